@@ -1,0 +1,39 @@
+# Two entry points (see README): `make demo` runs the main job on shipped defaults,
+# `make test` sets everything up and runs lint + the test suite.
+PYTHON ?= python3
+VENV ?= .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.installed-$(shell cat pyproject.toml | cksum | cut -d' ' -f1)
+export MUJOCO_GL ?= egl
+export PYOPENGL_PLATFORM ?= egl
+
+.PHONY: setup demo test lint bench clean
+
+$(STAMP): pyproject.toml
+	test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install -q --upgrade pip 2>/dev/null || true
+	# torch first and exactly pinned: the CPU build; never a CUDA build.
+	$(PY) -m pip install -q torch==2.13.0
+	$(PY) -m pip install -q -e '.[dev]'
+	# pyrvo (RVO2/ORCA bindings) declares a dependency on a whole simulator (ir-sim) it does not import.
+	$(PY) -m pip install -q --no-deps pyrvo==0.4.3
+	rm -f $(VENV)/.installed-*
+	touch $(STAMP)
+
+setup: $(STAMP)
+
+demo: setup
+	$(VENV)/bin/commnav scenes build
+
+lint: setup
+	$(VENV)/bin/ruff check .
+
+test: setup
+	$(VENV)/bin/ruff check .
+	$(PY) -m pytest -n 2 tests
+
+bench: setup
+	$(VENV)/bin/commnav bench geodesic
+
+clean:
+	rm -rf $(VENV) data
