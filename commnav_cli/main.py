@@ -1,14 +1,164 @@
-"""The `commnav` command line: thin Typer wrappers, each calling one library function."""
+"""The `commnav` command line: thin Typer wrappers, each parsing options and calling one library
+function. Errors a user can fix are printed as one line (`error: ...`) with exit code 2."""
 
 from __future__ import annotations
 
+import functools
+import json
+import sys
+from pathlib import Path
+
 import typer
 
-app = typer.Typer(no_args_is_help=True, add_completion=False, help="CommNav: communication-enabled social navigation.")
+app = typer.Typer(no_args_is_help=True, add_completion=False,
+                  help="CommNav: communication-enabled social navigation on MuJoCo.")
 scenes_app = typer.Typer(no_args_is_help=True, help="Build and inspect houses.")
-app.add_typer(scenes_app, name="scenes")
+episodes_app = typer.Typer(no_args_is_help=True, help="Fixed, versioned evaluation episode sets.")
+view_app = typer.Typer(no_args_is_help=True, help="Rerun recordings of episodes.")
 bench_app = typer.Typer(no_args_is_help=True, help="Speed benchmarks (print ratios and steps/s).")
+app.add_typer(scenes_app, name="scenes")
+app.add_typer(episodes_app, name="episodes")
+app.add_typer(view_app, name="view")
 app.add_typer(bench_app, name="bench")
+
+
+def user_errors(fn):
+    """Turn the library's bad-input errors into one clear line instead of a traceback."""
+
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        try:
+            return fn(*args, **kwargs)
+        except (ValueError, FileNotFoundError, RuntimeError) as e:
+            typer.echo(f"error: {str(e).splitlines()[0] if str(e) else type(e).__name__}", err=True)
+            raise typer.Exit(2) from None
+
+    return wrapper
+
+
+SCENES_OPT = typer.Option(None, "--scenes", help="scene folder (default data/scenes or $COMMNAV_SCENES)")
+
+
+# --- scenes ------------------------------------------------------------------------------------------
+@scenes_app.command("build")
+@user_errors
+def scenes_build(
+    out: Path = typer.Option(Path("data/scenes"), "--out", help="scene folder to write"),
+    split: str = typer.Option("all", help="train | val | test | all (train + test)"),
+    count: int = typer.Option(None, help="houses per split (default: 32 train, 12 test, 4 val)"),
+    seed: int = typer.Option(0, help="base seed (splits use disjoint seed ranges)"),
+    from_mesh: list[Path] = typer.Option(None, "--from-mesh", help="import floorplan mesh(es) instead of generating"),
+    scale: float = typer.Option(1.0, help="scale imported meshes to metres"),
+    up_axis: str = typer.Option("z", "--up-axis", help="up axis of imported meshes: z or y"),
+    force: bool = typer.Option(False, help="rebuild houses that already exist"),
+    workers: int = typer.Option(0, help="processes (0 = all cores)"),
+    strict: bool = typer.Option(False, help="fail (instead of warn) on disconnected free space"),
+):
+    """Build procedural houses (or import floorplan meshes) into MJCF scene folders."""
+    from scenes.catalog import build_scenes
+
+    build_scenes(out=out, split=split, count=count, seed=seed, from_mesh=from_mesh or None, scale=scale,
+                 up_axis=up_axis, force=force, workers=workers, strict=strict, progress=True)
+
+
+@scenes_app.command("show")
+@user_errors
+def scenes_show(name: str, root: Path = typer.Option(Path("data/scenes"), "--root")):
+    """Print a house's metadata and write its top-down preview PNG."""
+    from scenes.catalog import show_scene
+
+    meta, png = show_scene(name, root)
+    typer.echo(json.dumps({k: v for k, v in meta.items() if k != "boxes"}, indent=2))
+    typer.echo(f"preview: {png}")
+
+
+# --- episodes ----------------------------------------------------------------------------------------
+@episodes_app.command("build")
+@user_errors
+def episodes_build(
+    split: str = typer.Option("test"), count: int = typer.Option(400), num_humans: int = typer.Option(2),
+    seed: int = typer.Option(0), scenes: Path = SCENES_OPT,
+    out: Path = typer.Option(None, help="file to write (default: the shipped set in tasks/data/)"),
+):
+    """Sample a fixed episode set over the houses of a split."""
+    from tasks.episodes import build_episode_set_file
+
+    path = build_episode_set_file(split=split, count=count, num_humans=num_humans, seed=seed,
+                                  scenes_root=scenes, out=out)
+    typer.echo(f"wrote {path}")
+
+
+# --- view ----------------------------------------------------------------------------------------------
+@view_app.command("episode")
+@user_errors
+def view_episode(
+    policy: str = typer.Option("oracle"), index: int = typer.Option(0, help="episode index in the set"),
+    split: str = typer.Option("test"), num_humans: int = typer.Option(2), scenes: Path = SCENES_OPT,
+    comm_mode: str = typer.Option(None, help="none | structured | language (default: the policy's)"),
+    out: Path = typer.Option(Path("runs/episode.rrd"), help=".rrd file to write"),
+):
+    """Run one episode of the fixed set and write a rerun recording (open with `rerun FILE`)."""
+    from eval.recordings import record_set_episode
+
+    metrics = record_set_episode(policy=policy, index=index, split=split, num_humans=num_humans,
+                                 scenes_root=scenes, comm_mode=comm_mode, out=out)
+    typer.echo(json.dumps(metrics, indent=1))
+    typer.echo(f"wrote {out}")
+
+
+# --- evaluation ------------------------------------------------------------------------------------------
+@app.command("eval")
+@user_errors
+def eval_cmd(
+    policy: str = typer.Option(..., help="oracle | explorer | explorer-comm | random | still"),
+    episodes: int = typer.Option(400), split: str = typer.Option("test"), seeds: int = typer.Option(1),
+    num_humans: int = typer.Option(2, "--num-humans"), human_speed: float = typer.Option(1.0, "--human-speed"),
+    comm_mode: str = typer.Option(None, "--comm-mode", help="structured | language | none (default: the policy's)"),
+    mask: str = typer.Option("", help="message components to ablate: x_h,x_t,x_l,x_d,x_p,x_p20,x_p50"),
+    workers: int = typer.Option(2), record: int = typer.Option(0, help="write rerun recordings of K episodes"),
+    out: Path = typer.Option(None, help="result folder (default runs/eval/<policy>)"),
+    scenes: Path = SCENES_OPT, episode_set: Path = typer.Option(None, "--episode-set"),
+    force: bool = typer.Option(False, help="overwrite a result folder holding a different run"),
+):
+    """Evaluate a policy on the fixed test episodes; writes results.json, episodes.csv, summary.md."""
+    from eval.api import evaluate
+
+    out = out or Path("runs/eval") / policy
+    evaluate(policy=policy, out=out, episodes=episodes, split=split, seeds=seeds, num_humans=num_humans,
+             human_speed=human_speed, comm_mode=comm_mode, mask=mask, workers=workers, record=record,
+             scenes_root=scenes, episode_set=episode_set, force=force)
+    typer.echo((out / "summary.md").read_text())
+
+
+@app.command("report")
+@user_errors
+def report_cmd(result_dirs: list[Path], out: Path = typer.Option(Path("runs/report"))):
+    """Combine result folders into the paper's tables (markdown) and bar charts."""
+    from eval.report import build_report
+
+    path = build_report(result_dirs, out)
+    typer.echo(Path(path).read_text())
+
+
+# --- benchmarks --------------------------------------------------------------------------------------------
+@bench_app.command("geodesic")
+@user_errors
+def bench_geodesic_cmd(scene: Path = typer.Option(None, help="a house folder (default: a synthetic house)"),
+                       queries: int = typer.Option(2000)):
+    """Cost of geodesic distance / path queries."""
+    from scenes.bench import bench_geodesic
+
+    bench_geodesic(scene, queries)
+
+
+@bench_app.command("env")
+@user_errors
+def bench_env_cmd(steps: int = typer.Option(2000), backend: list[str] = typer.Option(["raycast", "gl"]),
+                  scenes: Path = SCENES_OPT, num_envs: int = typer.Option(8)):
+    """Env steps/s on 1 core and all cores, with a per-phase breakdown."""
+    from tasks.bench import bench_env
+
+    bench_env(steps=steps, backends=tuple(backend), scenes_root=scenes, num_envs=num_envs)
 
 
 def main() -> None:
@@ -16,4 +166,4 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

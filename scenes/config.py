@@ -34,6 +34,9 @@ ROBOT_RADIUS = 0.25
 ROBOT_CAMERA_HEIGHT = 1.2
 HUMAN_RADIUS = 0.3
 HUMAN_HEIGHT = 1.7
+#: Height of a human's eyes (sighting rays) and torso centre (robot visibility rays).
+HUMAN_EYE_HEIGHT = 1.55
+HUMAN_TORSO_HEIGHT = 1.0
 #: Humanoid bodies attached to a standalone scene.xml (the task compiles its own count).
 SCENE_HUMANS = 3
 
@@ -46,6 +49,19 @@ NAV_INFLATION_RADIUS = HUMAN_RADIUS
 MIN_ROBOT_TARGET_GEODESIC = 5.0
 MIN_AGENT_SEPARATION = 1.0
 
+# --- geodesic service (scenes/geodesic.py) ----------------------------------------------------------
+#: A query point in an occupied cell at most this many cells from free space is snapped into it.
+SNAP_DISTANCE_CELLS = 1.5
+#: Path corners sit this far (cells) inside free space from the obstacle vertex they wrap around.
+CORNER_INSET_CELLS = 1e-3
+#: Grid cells whose visible-corner sets the geodesic service keeps (LRU; about 0.5 KB each).
+GEODESIC_CELL_CACHE = 20_000
+
+# --- where houses live ------------------------------------------------------------------------------
+DEFAULT_SCENES_DIR = "data/scenes"
+#: Environment variable that overrides DEFAULT_SCENES_DIR.
+SCENES_ENV_VAR = "COMMNAV_SCENES"
+
 # --- splits (spec 2) --------------------------------------------------------------------------------
 DEFAULT_SPLIT_COUNTS = {"train": 32, "val": 4, "test": 12}
 #: Disjoint seed ranges per split: seed of house i of split s is SPLIT_SEED_BASE[s] + base_seed * 1000 + i.
@@ -57,3 +73,50 @@ GROUP_STRUCTURE = 1  # walls and furniture collision boxes (also what depth sens
 GROUP_VISUAL_MESH = 2  # the floorplan mesh, visual only (contype = conaffinity = 0)
 GROUP_HUMAN = 3
 GROUP_ROBOT = 4
+
+# --- procedural generator (spec 2, all *(ours)*) ----------------------------------------------------
+#: Shortest side of a generated room, between wall centre lines (m).
+ROOM_MIN_SIDE = 2.2
+#: Width of the generated circulation strip (between wall centre lines): a corridor or an open hall.
+CORRIDOR_WIDTH_RANGE = (1.2, 1.6)
+OPEN_AREA_WIDTH_RANGE = (2.6, 3.4)
+#: Probability that a generated house gets an open hall instead of a narrow corridor.
+OPEN_AREA_PROB = 0.35
+#: Doors keep at least this distance (m) between their jambs and the nearest wall junction.
+DOOR_JAMB_MARGIN = 0.3
+#: Furniture keeps out of a zone this deep (m) on both sides of every doorway.
+DOOR_CLEARANCE = 1.0
+#: Furniture pieces per generated house (inclusive range; fewer when they would block a room).
+FURNITURE_COUNT_RANGE = (3, 7)
+#: A room counts as reachable when at least this fraction of its floor is navigable and connected.
+MIN_ROOM_NAVIGABLE_FRACTION = 0.25
+
+# --- scene building (spec 2) -------------------------------------------------------------------------
+#: Navigable space (m^2) below which a floorplan is rejected: too small for a 5 m robot-target start.
+MIN_FREE_AREA = 8.0
+#: Navigable pockets smaller than this (m^2), e.g. behind furniture, are dropped without a warning.
+MIN_REGION_AREA = 0.5
+#: Agents placed at the spawn mount points keep this clearance (m) from any obstacle when possible.
+SPAWN_CLEARANCE = 0.5
+
+# --- robot actuation (spec 3) --------------------------------------------------------------------------
+#: ctrlrange of the velocity actuators robot_vx/vy (m/s) and robot_wz (rad/s); the task scales within it.
+ROBOT_CTRL_LIMIT = 2.0
+#: Velocity-servo gains (N s/m and N m s/rad): a time constant of ~0.05 s for the URDF's mass/inertia.
+ROBOT_KV_LINEAR = 400.0
+ROBOT_KV_YAW = 15.0
+
+# --- MJCF collision bitmasks (contype / conaffinity) -------------------------------------------------
+#: Floor and structure are static and share one bit; the robot and humans share another, so the robot
+#: collides with walls, furniture and humans, never with the floor (it has no vertical DOF).
+COLLISION_BIT_WORLD = 1
+COLLISION_BIT_AGENT = 2
+#: Furniture a generated house draws from: kind -> ((depth range), (length range), height) in metres.
+#: Every height stays below max(SLICE_HEIGHTS) so the builder tells furniture from walls.
+FURNITURE_KINDS = {
+    "bed": ((1.4, 1.8), (1.9, 2.1), 0.55),
+    "sofa": ((0.8, 0.95), (1.6, 2.2), 0.85),
+    "table": ((0.8, 1.0), (1.0, 1.6), 0.75),
+    "counter": ((0.6, 0.65), (1.4, 2.4), 0.95),
+    "cabinet": ((0.45, 0.6), (0.8, 1.4), 1.2),
+}

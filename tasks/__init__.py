@@ -1,0 +1,17 @@
+"""The CommNav task. `import tasks` registers CommNav-v0 and SocialNav-v0 with gymnasium.
+
+    import gymnasium as gym, tasks
+    env = gym.make("CommNav-v0", num_humans=2, obs_mode="depth", comm_mode="structured")
+
+Entry points are strings so that importing `tasks.config` stays cheap (no MuJoCo import).
+"""
+
+from tasks.config import TaskConfig
+from tasks.registration import REGISTERED_ENVS, register_env
+
+MAX_EPISODE_STEPS = TaskConfig().max_episode_steps
+
+register_env("CommNav-v0", max_episode_steps=MAX_EPISODE_STEPS)("tasks.env:CommNavEnv")
+register_env("SocialNav-v0", max_episode_steps=MAX_EPISODE_STEPS)("tasks.env:SocialNavEnv")
+
+__all__ = ["REGISTERED_ENVS", "TaskConfig", "register_env"]

@@ -43,6 +43,14 @@ class TaskConfig:
     orca_time_horizon_obst: float = 0.5
     #: A waypoint counts as reached within this distance *(ours)*.
     waypoint_tolerance: float = 0.2
+    #: A human's next goal is at least this far (straight line, so also geodesically) *(ours)*.
+    human_goal_min_distance: float = 2.0
+    #: No waypoint_tolerance of path progress for this long (s) = stuck: re-plan, then new goal *(ours)*.
+    human_stuck_time: float = 3.0
+    #: Time constant (s) of the heading's exponential smoothing towards the walking direction *(ours)*.
+    human_yaw_time_constant: float = 0.3
+    #: Below this speed (m/s) a human keeps its heading instead of following its velocity *(ours)*.
+    human_heading_min_speed: float = 0.1
 
     # --- communication state S (spec 5) ---------------------------------------------------------
     path_length: int = 100  # x_p: the speaker's last 100 positions

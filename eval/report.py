@@ -1,0 +1,200 @@
+"""`build_report`: several finished runs -> report.md with the paper's table layouts + one bar chart per metric.
+
+Which runs go where (a table is written only when some run matches it):
+- Table I (main results): runs with no mask, at full human speed, with at most 2 humans. Columns Int.
+  (comm_mode != "none") and MH (num_humans > 1), then S ... ES as mean ± std across seeds (the paper's
+  ±); a run with one seed shows the 95% CI half-width instead, marked †.
+- Table II (component ablation): each group of >= 2 runs identical except for their mask (and label),
+  with at least one masked run; rows "-x_h" etc., the unmasked run first under its own label. Means,
+  as in the paper.
+- Table III (more humans): unmasked runs with >= 3 humans, full speed before slower; #H and Speed columns.
+Rows keep the order of `result_dirs`, so the same inputs give byte-identical output (PNGs included:
+no timestamps or version strings are embedded).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402  (the backend must be chosen first)
+
+from scenes.navgrid import atomic_write_bytes  # noqa: E402
+
+from .aggregate import METRICS, TABLE_METRICS  # noqa: E402
+from .formatting import HEADERS, fmt, fmt_pm, fmt_speed, markdown_table  # noqa: E402
+from .results_io import load_results  # noqa: E402
+from .spec import PAPER_MASKS  # noqa: E402
+
+REPORT_MD = "report.md"
+PLOTS_DIR = "plots"
+CHECK = "✓"
+#: Config fields that do not change what is measured: ignored when grouping runs for Table II.
+_NOT_IDENTITY = ("label", "workers", "record", "config_hash", "mask")
+
+
+@dataclass(frozen=True)
+class Run:
+    label: str
+    path: Path
+    config: dict
+    metrics: dict  # aggregates["metrics"]
+
+    @property
+    def n_seeds(self) -> int:
+        return len(self.config["seeds"])
+
+    @property
+    def interactive(self) -> bool:
+        return self.config["comm_mode"] != "none"
+
+    def group_key(self) -> str:
+        """Identity without the mask: runs sharing it differ only by mask."""
+        ident = {k: v for k, v in self.config.items() if k not in _NOT_IDENTITY}
+        return hashlib.sha256(json.dumps(ident, sort_keys=True).encode()).hexdigest()
+
+
+def load_runs(result_dirs: list[Path]) -> list[Run]:
+    if not result_dirs:
+        raise ValueError("no result dirs given: pass one or more evaluation output dirs")
+    loaded = [(Path(d), load_results(Path(d))) for d in result_dirs]
+    labels = [r["config"]["label"] for _, r in loaded]
+    runs = []
+    for (path, res), label in zip(loaded, labels, strict=True):
+        # Two runs with one label (e.g. the same policy under two settings) are told apart by their dir.
+        shown = f"{label} ({path.name})" if labels.count(label) > 1 else label
+        runs.append(Run(shown, path, res["config"], res["aggregates"]["metrics"]))
+    return runs
+
+
+# --- tables ------------------------------------------------------------------------------------------
+def _mean(run: Run, m: str) -> str:
+    return fmt(m, run.metrics[m]["mean"])
+
+
+def _mean_pm(run: Run, m: str) -> str:
+    st = run.metrics[m]
+    if run.n_seeds > 1:
+        return fmt_pm(m, st["seed_mean"], st["seed_std"])
+    return fmt_pm(m, st["mean"], st["ci95_half"])
+
+
+def _yes(flag: bool) -> str:
+    return CHECK if flag else "-"
+
+
+def table_main(runs: list[Run]) -> str | None:
+    rows = [r for r in runs if not r.config["mask"] and r.config["human_speed_scale"] == 1
+            and r.config["num_humans"] <= 2]
+    if not rows:
+        return None
+    body = [[r.label + (" †" if r.n_seeds == 1 else ""), _yes(r.interactive), _yes(r.config["num_humans"] > 1),
+             *(_mean_pm(r, m) for m in TABLE_METRICS)] for r in rows]
+    table = markdown_table(["Model", "Int.", "MH", *(HEADERS[m] for m in TABLE_METRICS)], body)
+    note = "± : std across evaluation seeds. † one seed: ± is the 95% CI half-width over episodes."
+    return f"## Table I: main results\n\n{table}\n{note}\n"
+
+
+def _mask_label(mask: list[str]) -> str:
+    return " ".join(f"-{m}" for m in mask)
+
+
+def _mask_order(mask: list[str]) -> tuple:
+    order = {m: i for i, m in enumerate(PAPER_MASKS)}
+    return (len(mask), [order.get(m, len(order)) for m in mask], mask)
+
+
+def table_ablation(runs: list[Run]) -> str | None:
+    groups: dict[str, list[Run]] = {}
+    for r in runs:
+        groups.setdefault(r.group_key(), []).append(r)
+    sections = []
+    for members in groups.values():
+        if len(members) < 2 or not any(r.config["mask"] for r in members):
+            continue
+        base = [r for r in members if not r.config["mask"]]
+        masked = sorted((r for r in members if r.config["mask"]), key=lambda r: _mask_order(r.config["mask"]))
+        body = [[r.label, *(_mean(r, m) for m in TABLE_METRICS)] for r in base]
+        body += [[_mask_label(r.config["mask"]), *(_mean(r, m) for m in TABLE_METRICS)] for r in masked]
+        title = base[0].label if base else members[0].config["policy"]
+        sections.append(f"### {title}\n\n" + markdown_table(["Ablation", *(HEADERS[m] for m in TABLE_METRICS)], body))
+    if not sections:
+        return None
+    return "## Table II: ablation of S components (masked at test time)\n\n" + "\n".join(sections)
+
+
+def table_more_humans(runs: list[Run]) -> str | None:
+    rows = [r for r in runs if not r.config["mask"] and r.config["num_humans"] >= 3]
+    if not rows:
+        return None
+    rows = sorted(rows, key=lambda r: -r.config["human_speed_scale"])  # stable: input order within a speed
+    body = [[r.label, _yes(r.interactive), str(r.config["num_humans"]), fmt_speed(r.config["human_speed_scale"]),
+             *(_mean(r, m) for m in TABLE_METRICS)] for r in rows]
+    table = markdown_table(["Model", "Int.", "#H", "Speed", *(HEADERS[m] for m in TABLE_METRICS)], body)
+    return f"## Table III: more humans, full and reduced speed\n\n{table}"
+
+
+def runs_table(runs: list[Run]) -> str:
+    body = []
+    for r in runs:
+        c = r.config
+        body.append([r.label, f"`{r.path}`", f"`{c['policy']}`", f"{c['num_episodes']} {c['episode_set']}".strip(),
+                     ",".join(map(str, c["seeds"])), str(c["num_humans"]), fmt_speed(c["human_speed_scale"]),
+                     c["comm_mode"], ", ".join(c["mask"]) or "-", c["config_hash"][:12]])
+    return markdown_table(["Run", "dir", "policy", "episodes", "seeds", "#H", "speed", "comm", "mask", "config"],
+                          body)
+
+
+# --- plots -------------------------------------------------------------------------------------------
+def bar_chart(runs: list[Run], metric: str) -> bytes:
+    """PNG bytes: one bar per run (its mean over episodes), error bars = 95% CI; undefined means left empty."""
+    means, lo, hi = [], [], []
+    for r in runs:
+        st = r.metrics[metric]
+        m = st["mean"]
+        ci = st["ci95"]
+        ok = m is not None and not (isinstance(m, float) and math.isnan(m))
+        means.append(m if ok else 0.0)
+        ci_ok = ok and ci and all(c is not None for c in ci)
+        lo.append(m - ci[0] if ci_ok else 0.0)
+        hi.append(ci[1] - m if ci_ok else 0.0)
+    fig, ax = plt.subplots(figsize=(max(4.0, 0.9 * len(runs) + 1.5), 3.6), dpi=100)
+    x = list(range(len(runs)))
+    ax.bar(x, means, yerr=[lo, hi], capsize=4, color="#4C72B0", edgecolor="black", linewidth=0.5)
+    ax.set_xticks(x, [r.label for r in runs], rotation=30, ha="right")
+    ax.set_ylabel(HEADERS.get(metric, metric))
+    ax.set_title(f"{HEADERS.get(metric, metric)} (error bars: 95% CI)")
+    ax.grid(axis="y", alpha=0.3)
+    fig.tight_layout()
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", metadata={"Software": None})
+    plt.close(fig)
+    return buf.getvalue()
+
+
+# --- the report --------------------------------------------------------------------------------------
+def build_report(result_dirs: list[Path], out: Path) -> Path:
+    """Write `out/report.md` and `out/plots/<metric>.png` for the runs in result_dirs; return report.md."""
+    runs = load_runs(result_dirs)
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"report out {out} is a file: give a directory")
+    (out / PLOTS_DIR).mkdir(parents=True, exist_ok=True)
+    parts = ["# CommNav evaluation report\n", "## Runs\n\n" + runs_table(runs)]
+    parts += [t for t in (table_main(runs), table_ablation(runs), table_more_humans(runs)) if t]
+    plots = ["## Plots (mean over episodes, 95% CI)\n"]
+    for m in METRICS:
+        name = f"{m}.png"
+        atomic_write_bytes(out / PLOTS_DIR / name, bar_chart(runs, m))
+        plots.append(f"![{m}]({PLOTS_DIR}/{name})")
+    parts.append("\n".join(plots) + "\n")
+    report = out / REPORT_MD
+    atomic_write_bytes(report, "\n".join(parts).encode())
+    return report

@@ -1,0 +1,297 @@
+"""`run_evaluation`: run a policy on an episode set under several seeds, resumably, in parallel.
+
+Order of work: validate the spec (cheap) -> check the out dir's identity -> build one env and the policy
+in this process (an unknown policy fails here, before any episode) -> run the episodes not yet in
+`episodes.jsonl` -> aggregate every row -> write results. Rows are kept in canonical order (seed, then
+episode-set order) whatever order workers finish in, so the results do not depend on `workers`.
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import multiprocessing.connection as mp_connection
+import pickle
+import time
+from collections.abc import Callable, Iterable, Iterator
+from pathlib import Path
+
+from rich.progress import (
+    BarColumn,
+    MofNCompleteColumn,
+    Progress,
+    TextColumn,
+    TimeElapsedColumn,
+    TimeRemainingColumn,
+)
+
+from .aggregate import aggregate
+from .episode_log import EpisodeLog, row_key
+from .results_io import build_results, collect_versions, write_results
+from .spec import PAPER_MASKS, EvalConfigError, EvalSpec, episode_seed
+from .worker import Job, PolicyResetter, RerunRecorder, record_path, run_episode, worker_main
+
+
+class EvalRunError(RuntimeError):
+    """An episode (or a worker) failed during the run; finished episodes stay saved for a resume."""
+
+
+def _episode_failed(job: Job | None, where: str, detail: str) -> EvalRunError:
+    what = job.describe() if job is not None else "building the env/policy"
+    last = detail.strip().splitlines()[-1] if detail.strip() else "unknown error"
+    return EvalRunError(f"{what} failed{where}: {last} (finished episodes are saved; fix and rerun to resume)"
+                        f"\n{detail}")
+
+
+# --- executors: both turn a list of Jobs into a stream of rows -------------------------------------
+class InProcessExecutor:
+    """workers=1: run in this process on the env/policy built for validation (no spawn cost)."""
+
+    def __init__(self, env, policy, max_steps: int, recorder_factory=None):
+        self.env, self.policy, self.max_steps = env, policy, max_steps
+        self.resetter = PolicyResetter(policy)
+        self.recorder_factory = recorder_factory
+
+    def run(self, jobs: list[Job]) -> Iterator[dict]:
+        for job in jobs:
+            try:
+                row = run_episode(self.env, self.policy, job, self.max_steps, self.resetter, self.recorder_factory)
+            except Exception as exc:
+                raise _episode_failed(job, "", f"{type(exc).__name__}: {exc}") from exc
+            yield row
+
+
+class ProcessExecutor:
+    """workers>1: spawned processes each build env/policy once; this process hands out one Job at a time.
+
+    Handing out jobs (rather than a shared queue) means this process always knows which episode each
+    worker is on, so even a worker that dies without a word (segfault, OOM kill) is reported by episode.
+    """
+
+    def __init__(self, workers: int, env_factory, policy_factory, policy_name: str, env_config: dict,
+                 max_steps: int, recorder_factory=None):
+        self.workers = workers
+        self.args = (env_factory, policy_factory, policy_name, env_config, max_steps, recorder_factory)
+
+    def run(self, jobs: list[Job]) -> Iterator[dict]:
+        if not jobs:
+            return
+        ctx = mp.get_context("spawn")
+        todo = list(reversed(jobs))  # pop() from the end = canonical order
+        conns, procs, current = {}, {}, {}
+        try:
+            for i in range(min(self.workers, len(jobs))):
+                parent, child = ctx.Pipe()
+                procs[i] = ctx.Process(target=worker_main, args=(i, *self.args, child), daemon=True)
+                procs[i].start()
+                child.close()
+                conns[i] = parent
+                current[i] = todo.pop()
+                parent.send(current[i])
+            while conns:
+                ready = mp_connection.wait([*conns.values(), *(procs[i].sentinel for i in conns)])
+                for i in [i for i in list(conns) if conns[i] in ready or procs[i].sentinel in ready]:
+                    row = self._receive(i, conns[i], procs[i], current.get(i))
+                    if row is None:  # the worker exited after its stop signal
+                        conns.pop(i).close()
+                        continue
+                    yield row
+                    current[i] = todo.pop() if todo else None
+                    try:
+                        conns[i].send(current[i])
+                    except OSError:
+                        pass  # it died after its last row: the next wait sees its sentinel and names the job
+        finally:
+            for p in procs.values():
+                if p.is_alive():
+                    p.terminate()
+            for p in procs.values():
+                p.join(timeout=10)
+            for c in conns.values():
+                c.close()
+
+    @staticmethod
+    def _receive(i: int, conn, proc, job: Job | None) -> dict | None:
+        """The row worker i sent, None if it exited cleanly with no job, or raise naming the episode."""
+        try:
+            has_data = conn.poll()
+            msg = conn.recv() if has_data else None
+        except (EOFError, OSError):
+            msg = None
+        if msg is None:
+            proc.join(timeout=10)
+            if job is None and proc.exitcode == 0:
+                return None
+            raise _episode_failed(job, f" in worker {i}", f"the worker process died (exit code {proc.exitcode})")
+        kind, payload = msg
+        if kind == "row":
+            return payload
+        if kind == "init_error":
+            raise _episode_failed(None, f" in worker {i}", payload)
+        raise _episode_failed(job, f" in worker {i}", payload)
+
+
+# --- progress ----------------------------------------------------------------------------------------
+class RunProgress:
+    """A rich bar: episodes done/total and running means of S, ES, CR (over every finished row)."""
+
+    SHOWN = ("S", "ES", "CR")
+
+    def __init__(self, enabled: bool, total: int, done_rows: Iterable[dict], label: str):
+        self.enabled = enabled
+        self.sums = dict.fromkeys(self.SHOWN, 0.0)
+        self.count = 0
+        for r in done_rows:
+            self._add(r)
+        self._bar = None
+        if enabled:
+            self._bar = Progress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
+                                 TextColumn("{task.fields[means]}"), TimeElapsedColumn(), TimeRemainingColumn())
+            self._task = self._bar.add_task(label, total=total, completed=self.count, means=self._means())
+
+    def _add(self, row: dict) -> None:
+        self.count += 1
+        for k in self.SHOWN:
+            self.sums[k] += float(row.get(k) or 0.0)
+
+    def _means(self) -> str:
+        if not self.count:
+            return ""
+        return "  ".join(f"{k} {self.sums[k] / self.count:.3f}" for k in self.SHOWN)
+
+    def advance(self, row: dict) -> None:
+        self._add(row)
+        if self._bar is not None:
+            self._bar.update(self._task, advance=1, means=self._means())
+
+    def print(self, text: str) -> None:
+        if self._bar is not None:
+            self._bar.console.print(text)
+
+    def __enter__(self):
+        if self._bar is not None:
+            self._bar.start()
+        return self
+
+    def __exit__(self, *exc):
+        if self._bar is not None:
+            self._bar.stop()
+
+
+# --- the run -----------------------------------------------------------------------------------------
+def _check_picklable(**objs) -> None:
+    for name, obj in objs.items():
+        try:
+            pickle.dumps(obj)
+        except Exception as exc:
+            raise EvalConfigError(f"{name} cannot be pickled ({exc}): with workers > 1 pass a module-level "
+                                  "function or a functools.partial of one") from None
+
+
+def _build(env_factory, policy_factory, spec: EvalSpec, env_config: dict):
+    try:
+        env = env_factory(env_config)
+    except Exception as exc:
+        raise EvalConfigError(f"cannot make the env for this config: {type(exc).__name__}: {exc}") from exc
+    try:
+        policy = policy_factory(spec.policy, env)
+    except Exception as exc:
+        _close(env)
+        raise EvalConfigError(f"cannot make policy {spec.policy!r}: {exc}") from exc
+    return env, policy
+
+
+def _close(env) -> None:
+    close = getattr(env, "close", None)
+    if close is not None:
+        close()
+
+
+def _run_pending(spec: EvalSpec, log: EpisodeLog, executor, all_jobs: list[Job], progress: bool):
+    """Open the log, run the jobs it lacks, append each row durably; return (done, new rows, timing, bar)."""
+    with log:
+        done = log.open()
+        wanted = {j.key for j in all_jobs}
+        done = {k: r for k, r in done.items() if k in wanted}
+        pending = [j for j in all_jobs if j.key not in done]
+        new_rows: list[dict] = []
+        t0 = time.perf_counter()
+        with RunProgress(progress, len(all_jobs), done.values(), spec.display_label) as bar:
+            for row in executor.run(pending):
+                log.append(row)
+                new_rows.append(row)
+                bar.advance(row)
+            wall = time.perf_counter() - t0
+    steps = sum(int(r["env_steps"]) for r in new_rows)
+    rate = bool(new_rows) and wall > 0
+    timing = {
+        "wall_s": wall, "workers": spec.workers, "episodes_run": len(new_rows), "episodes_resumed": len(done),
+        "episodes_per_s": len(new_rows) / wall if rate else None,
+        "env_steps_per_s": steps / wall if rate else None,
+    }
+    if new_rows:
+        bar.print(f"{len(new_rows)} episodes in {wall:.1f} s: {timing['episodes_per_s']:.2f} episodes/s, "
+                  f"{timing['env_steps_per_s']:.0f} env steps/s ({spec.workers} worker(s)); {len(done)} resumed")
+    else:
+        bar.print(f"all {len(done)} episodes were already done: nothing run")
+    return done, new_rows, timing, bar
+
+
+def _make_jobs(spec: EvalSpec, out_dir: Path) -> list[Job]:
+    jobs = []
+    for k, (s, ep) in enumerate(spec.jobs()):
+        rec = record_path(out_dir, s, ep["episode_id"]) if k < spec.record else None
+        jobs.append(Job(seed=s, episode=ep, reset_seed=episode_seed(s, ep["episode_id"]), record_path=rec))
+    return jobs
+
+
+def run_evaluation(spec: EvalSpec, out_dir: Path, env_factory: Callable, policy_factory: Callable,
+                   progress: bool = True, *, known_masks: Iterable[str] = PAPER_MASKS,
+                   available_scenes: Iterable[str] | Callable[[], Iterable[str]] | None = None,
+                   force: bool = False, recorder_factory: Callable | None = RerunRecorder) -> dict:
+    """Run `spec` into `out_dir` (resuming what is there) and return the results dict (= results.json).
+
+    env_factory(config: dict) -> gymnasium.Env; policy_factory(spec.policy, env) -> Policy.
+    `known_masks`: valid mask names; `available_scenes`: names (or a callable listing them) in the scene
+    root, checked against the episodes' scenes; `force`: discard a different run held in out_dir;
+    `recorder_factory(env, path)`: records the first `spec.record` episodes (see worker.run_episode).
+    Raises EvalConfigError on bad input (before any episode) and EvalRunError when an episode fails.
+    """
+    out_dir = Path(out_dir)
+    spec.validate(known_masks=known_masks, available_scenes=available_scenes)
+    task_cfg = spec.task_config()
+    env_config = spec.env_config()
+    versions = collect_versions()
+    identity = spec.identity(versions)
+    config_hash = spec.config_hash(versions)
+    log = EpisodeLog(out_dir, config_hash, identity, force=force)
+    log.check()
+    if spec.record and recorder_factory is None:
+        raise EvalConfigError(f"record={spec.record} but no recorder_factory: pass one or set record=0")
+    if spec.workers > 1:
+        _check_picklable(env_factory=env_factory, policy_factory=policy_factory, recorder_factory=recorder_factory)
+
+    t_build = time.perf_counter()
+    env, policy = _build(env_factory, policy_factory, spec, env_config)
+    build_s = time.perf_counter() - t_build
+    all_jobs = _make_jobs(spec, out_dir)
+    if spec.workers > 1:
+        _close(env)  # built only to validate: each worker builds its own
+        executor = ProcessExecutor(spec.workers, env_factory, policy_factory, spec.policy, env_config,
+                                   task_cfg.max_episode_steps, recorder_factory)
+    else:
+        executor = InProcessExecutor(env, policy, task_cfg.max_episode_steps, recorder_factory)
+    try:
+        done, new_rows, timing, bar = _run_pending(spec, log, executor, all_jobs, progress)
+    finally:
+        if spec.workers == 1:
+            _close(env)
+    timing["build_s"] = build_s
+
+    by_key = {**done, **{row_key(r): r for r in new_rows}}
+    rows = [by_key[j.key] for j in all_jobs]
+    config = {**spec.to_dict(), "config_hash": config_hash}
+    results = build_results(config, task_cfg.to_dict(), versions, rows, aggregate(rows), timing)
+    paths = write_results(out_dir, results)
+    if progress:
+        bar.print(f"results: {paths['results']}  summary: {paths['summary']}")
+    return results

@@ -1,0 +1,97 @@
+"""The policy interface every baseline (scripted or learned) implements.
+
+A policy sees what the env returns (`obs`, `info`) and returns an action in [-1, 1]^2
+(linear, angular). Anything beyond the robot's own observations is privileged and must be asked for
+in `requires`:
+- "target_pose": the env is built with `privileged=True` (every human's last poses, the target pose);
+- "map": the policy gets a `MapView` (the house's navigation grid, geodesic planner and the episode's
+  start pose), i.e. privileged map knowledge a real robot would need to build itself.
+The evaluation harness reads `requires` / `obs_mode` / `comm_mode` and builds the env to match, so it
+treats every policy alike.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass
+class MapView:
+    """Privileged map knowledge: what the 'map' requirement grants."""
+
+    navgrid: object
+    geodesic: object
+    robot_start: np.ndarray  # world (x, y, yaw) of the episode's start pose
+
+    def robot_world_pose(self, gps_compass: np.ndarray) -> np.ndarray:
+        """World pose from the gps_compass observation (pose relative to the start)."""
+        x0, y0, t0 = self.robot_start
+        c, s = math.cos(t0), math.sin(t0)
+        dx, dy, dyaw = gps_compass
+        yaw = (t0 + dyaw + math.pi) % (2 * math.pi) - math.pi
+        return np.array([x0 + c * dx - s * dy, y0 + s * dx + c * dy, yaw])
+
+
+class Policy:
+    #: Privileged inputs this policy needs ("target_pose", "map").
+    requires: frozenset[str] = frozenset()
+    #: Observation and communication modes the env must be built with.
+    obs_mode: str = "state"
+    comm_mode: str = "structured"
+
+    def reset(self, map_view: MapView | None = None) -> None:
+        self.map_view = map_view
+
+    def act(self, obs: dict, info: dict) -> np.ndarray:
+        raise NotImplementedError
+
+
+def drive_towards(robot_pose: np.ndarray, goal_xy: np.ndarray, slow_radius: float = 0.5) -> np.ndarray:
+    """Turn-then-drive controller: (linear, angular) in [-1, 1] heading for a world point."""
+    dx, dy = goal_xy[0] - robot_pose[0], goal_xy[1] - robot_pose[1]
+    bearing = math.atan2(dy, dx) - robot_pose[2]
+    bearing = (bearing + math.pi) % (2 * math.pi) - math.pi
+    angular = float(np.clip(bearing / (1.0 / 12.0 * 2.0), -1.0, 1.0))
+    dist = math.hypot(dx, dy)
+    # Drive only when roughly facing the goal, so the robot does not sweep arcs into walls.
+    linear = max(0.0, math.cos(bearing)) ** 4 * min(1.0, dist / slow_radius)
+    return np.array([linear, angular], dtype=np.float32)
+
+
+def face_and_hold(rel_xy: np.ndarray, hold_distance: float, tolerance: float = 0.25) -> np.ndarray:
+    """Keep a point (robot frame) straight ahead at `hold_distance`: the follow controller."""
+    dist = math.hypot(rel_xy[0], rel_xy[1])
+    bearing = math.atan2(rel_xy[1], rel_xy[0])
+    angular = float(np.clip(bearing / (1.0 / 12.0 * 2.0), -1.0, 1.0))
+    error = dist - hold_distance
+    linear = 0.0 if abs(error) < tolerance else float(np.clip(error, -1.0, 1.0))
+    if linear > 0:
+        linear *= max(0.0, math.cos(bearing)) ** 2
+    return np.array([linear, angular], dtype=np.float32)
+
+
+class RandomPolicy(Policy):
+    """Uniform random commands: a sanity floor."""
+
+    def __init__(self, seed: int = 0):
+        self._seed = seed
+        self._rng = np.random.default_rng(seed)
+
+    def reset(self, map_view: MapView | None = None) -> None:
+        super().reset(map_view)
+
+    def seed(self, seed: int) -> None:
+        self._rng = np.random.default_rng(seed)
+
+    def act(self, obs: dict, info: dict) -> np.ndarray:
+        return self._rng.uniform(-1.0, 1.0, size=2).astype(np.float32)
+
+
+class StillPolicy(Policy):
+    """Never moves: the other sanity floor (finds the target only if it walks into the band)."""
+
+    def act(self, obs: dict, info: dict) -> np.ndarray:
+        return np.zeros(2, dtype=np.float32)

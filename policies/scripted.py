@@ -1,0 +1,248 @@
+"""Scripted baselines: a ceiling (oracle), a map-based searcher with and without talking.
+
+- `oracle`: privileged target pose + map; drives the geodesic path to the target and follows it in
+  the 1-2 m band, facing it. An upper bound.
+- `explorer`: no communication; privileged map (the house's navigation grid: a real robot would build
+  it first). Sweeps the house frontier by frontier (nearest unseen free space), walks up to every
+  person it sees to identify them, then follows the target.
+- `explorer-comm`: the same, and it also uses the bystanders' answers: after a message it heads for
+  the target estimate derived geometrically from S (last-seen location carried forward along the
+  seen direction for x_t steps at walking speed), re-planning on every new message.
+All use obs_mode "state": the `humans` rows are what a perfect person detector + tracker reports.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from policies.base import MapView, Policy, drive_towards, face_and_hold
+from tasks import comm as comm_lib
+from tasks.config import TaskConfig
+
+#: Follow distance in the middle of the 1-2 m band.
+FOLLOW_DISTANCE = 1.5
+#: Keep-out distance from bystanders while driving (centre to centre) *(ours)*.
+BYSTANDER_CLEARANCE = 1.0
+#: Replan a path after this many steps even if the goal did not change.
+REPLAN_EVERY = 10
+#: Coarse cell (m) of the explorers' seen-map.
+SEEN_CELL = 0.5
+#: A waypoint is passed within this distance.
+WAYPOINT_REACHED = 0.3
+#: Humans closer than this (m) with the facing condition count as checked (trigger range is 2 m).
+CHECK_DISTANCE = 1.6
+
+
+def _world_of(rel_xy: np.ndarray, robot: np.ndarray) -> np.ndarray:
+    c, s = math.cos(robot[2]), math.sin(robot[2])
+    return np.array([robot[0] + c * rel_xy[0] - s * rel_xy[1], robot[1] + s * rel_xy[0] + c * rel_xy[1]])
+
+
+class PathFollower:
+    """Follows geodesic paths to a goal, re-planning when the goal moves or every few steps."""
+
+    def __init__(self, map_view: MapView):
+        self.map = map_view
+        self.goal: np.ndarray | None = None
+        self.path: np.ndarray | None = None
+        self.age = 0
+
+    def set_goal(self, goal: np.ndarray, robot: np.ndarray, tolerance: float = 0.3) -> None:
+        if self.goal is None or np.hypot(*(goal - self.goal)) > tolerance or self.age >= REPLAN_EVERY:
+            self.goal = np.asarray(goal, dtype=np.float64)
+            path = self.map.geodesic.path(robot[:2], self.goal)
+            self.path = None if path is None or len(path) == 0 else np.asarray(path)
+            self.age = 0
+
+    def action(self, robot: np.ndarray) -> np.ndarray:
+        self.age += 1
+        if self.path is None:
+            return drive_towards(robot, self.goal)
+        while len(self.path) > 1 and np.hypot(*(self.path[0] - robot[:2])) < WAYPOINT_REACHED:
+            self.path = self.path[1:]
+        return drive_towards(robot, self.path[0] if len(self.path) > 1 else self.path[-1])
+
+    def reached(self, robot: np.ndarray, radius: float = 0.5) -> bool:
+        return self.goal is not None and np.hypot(*(self.goal - robot[:2])) < radius
+
+
+def avoid_bystanders(action: np.ndarray, rel_positions: list[np.ndarray]) -> np.ndarray:
+    """Stop forward motion (and back off) when a non-target person is close ahead."""
+    for rel in rel_positions:
+        dist = math.hypot(rel[0], rel[1])
+        if dist < BYSTANDER_CLEARANCE and rel[0] > 0 and abs(math.atan2(rel[1], rel[0])) < math.pi / 2.5:
+            action = action.copy()
+            action[0] = -0.5 if dist < 0.8 * BYSTANDER_CLEARANCE else min(action[0], 0.0)
+    return action
+
+
+class OraclePolicy(Policy):
+    requires = frozenset({"target_pose", "map"})
+    obs_mode = "state"
+    comm_mode = "none"
+
+    def reset(self, map_view: MapView | None = None) -> None:
+        super().reset(map_view)
+        self.follower = PathFollower(map_view)
+
+    def act(self, obs: dict, info: dict) -> np.ndarray:
+        robot = self.map_view.robot_world_pose(obs["gps_compass"])
+        rel = obs["target_pose"][:2]
+        target = _world_of(rel, robot)
+        dist = math.hypot(rel[0], rel[1])
+        others = [h[-1, :2] for k, h in enumerate(obs["humans_history"]) if np.hypot(*(h[-1, :2] - rel)) > 1e-6]
+        if dist < 2.5 and self.map_view.navgrid.segment_free(robot[:2], target):
+            return avoid_bystanders(face_and_hold(rel, FOLLOW_DISTANCE), others)
+        self.follower.set_goal(target, robot)
+        return avoid_bystanders(self.follower.action(robot), others)
+
+
+class SeenMap:
+    """Which coarse cells of the free space the robot has had in view (range, FOV, line of sight)."""
+
+    def __init__(self, map_view: MapView, cfg: TaskConfig):
+        grid = map_view.navgrid
+        self.grid = grid
+        self.cfg = cfg
+        h, w = grid.free.shape
+        step = max(1, int(round(SEEN_CELL / grid.resolution)))
+        rows, cols = np.mgrid[step // 2:h:step, step // 2:w:step]
+        free = grid.free[rows, cols]
+        self.cells = grid.cell_to_world(np.stack([rows[free], cols[free]], axis=-1))
+        self.seen = np.zeros(len(self.cells), dtype=bool)
+
+    def update(self, robot: np.ndarray) -> None:
+        offset = self.cells - robot[:2]
+        dist = np.hypot(offset[:, 0], offset[:, 1])
+        bearing = np.arctan2(offset[:, 1], offset[:, 0]) - robot[2]
+        bearing = (bearing + math.pi) % (2 * math.pi) - math.pi
+        half = math.radians(self.cfg.depth_hfov_deg) / 2
+        candidates = np.flatnonzero(~self.seen & (dist < self.cfg.depth_max_range) & (np.abs(bearing) < half))
+        for i in candidates:
+            if self.grid.segment_free(robot[:2], self.cells[i]):
+                self.seen[i] = True
+        self.seen[dist < 1.0] = True
+
+    def frontier(self, robot: np.ndarray, geodesic, prefer: np.ndarray | None = None) -> np.ndarray | None:
+        """The unseen cell to visit next: nearest by straight line (then geodesic), or nearest `prefer`."""
+        unseen = np.flatnonzero(~self.seen)
+        if len(unseen) == 0:
+            return None
+        anchor = robot[:2] if prefer is None else prefer
+        order = unseen[np.argsort(np.hypot(*(self.cells[unseen] - anchor).T))][:8]
+        dists = [geodesic.distance(anchor, self.cells[i]) for i in order]
+        best = order[int(np.argmin(dists))]
+        if not np.isfinite(min(dists)):
+            self.seen[order] = True  # unreachable leftovers: stop chasing them
+            return self.frontier(robot, geodesic, prefer)
+        return self.cells[best]
+
+
+class ExplorerPolicy(Policy):
+    requires = frozenset({"map"})
+    obs_mode = "state"
+    comm_mode = "none"
+    uses_messages = False
+
+    def __init__(self, cfg: TaskConfig | None = None):
+        self.cfg = cfg or TaskConfig()
+
+    def reset(self, map_view: MapView | None = None) -> None:
+        super().reset(map_view)
+        self.follower = PathFollower(map_view)
+        self.seen = SeenMap(map_view, self.cfg)
+        self.checked: set[int] = set()
+        self.target_index: int | None = None
+        self.target_last_seen: np.ndarray | None = None
+        self.estimate: np.ndarray | None = None
+        self.last_message_count = 0
+
+    # The explorer's decision list, in priority order.
+    def act(self, obs: dict, info: dict) -> np.ndarray:
+        robot = self.map_view.robot_world_pose(obs["gps_compass"])
+        self.seen.update(robot)
+        rows = obs["humans"]
+        visible = [k for k in range(len(rows)) if rows[k, 0] > 0]
+        identified = obs["target_identified"][0] > 0
+        if identified and self.target_index is None:
+            marked = [k for k in visible if rows[k, 4] > 0]
+            if marked:
+                self.target_index = marked[0]
+        self._mark_checked(rows, visible)
+        if self.uses_messages:
+            self._read_message(obs, robot)
+        others = [rows[k, 1:3] for k in visible if k != self.target_index]
+
+        if self.target_index is not None and self.target_index in visible:  # follow
+            rel = rows[self.target_index, 1:3]
+            self.target_last_seen = _world_of(rel, robot)
+            return avoid_bystanders(face_and_hold(rel, FOLLOW_DISTANCE), others)
+        if self.target_index is not None and self.target_last_seen is not None:  # lost it: last seen spot
+            if not self.follower.reached(robot, 0.7) or self.follower.goal is None:
+                self.follower.set_goal(self.target_last_seen, robot)
+                if not self.follower.reached(robot, 0.7):
+                    return avoid_bystanders(self.follower.action(robot), others)
+            self.target_last_seen = None
+        unchecked = [k for k in visible if k not in self.checked and k != self.target_index]
+        if unchecked and self.target_index is None:  # walk up to a person to ask / identify
+            k = min(unchecked, key=lambda i: rows[i, 3])
+            rel = rows[k, 1:3]
+            if rows[k, 3] < 2.5:
+                return face_and_hold(rel, 1.2)
+            self.follower.set_goal(_world_of(rel, robot), robot, tolerance=0.5)
+            return self.follower.action(robot)
+        if self.estimate is not None:  # a bystander's hint
+            if self.follower.reached(robot, 1.0):
+                self.estimate = None
+            else:
+                self.follower.set_goal(self.estimate, robot)
+                return avoid_bystanders(self.follower.action(robot), others)
+        goal = self.seen.frontier(robot, self.map_view.geodesic)
+        if goal is None:  # everything seen: start the sweep again
+            self.seen.seen[:] = False
+            goal = self.seen.frontier(robot, self.map_view.geodesic)
+        self.follower.set_goal(goal, robot, tolerance=0.6)
+        return avoid_bystanders(self.follower.action(robot), others)
+
+    def _mark_checked(self, rows: np.ndarray, visible: list[int]) -> None:
+        for k in visible:
+            rel = rows[k, 1:3]
+            dist = rows[k, 3]
+            if dist < CHECK_DISTANCE and rel[0] / max(dist, 1e-6) > 0.7:
+                self.checked.add(k)
+
+    def _read_message(self, obs: dict, robot: np.ndarray) -> None:
+        msg = obs.get("comm")
+        if msg is None or msg[comm_lib.MESSAGE_LAYOUT["valid"]][0] < 1:
+            return
+        age = int(msg[comm_lib.MESSAGE_LAYOUT["age"]][0])
+        if age != 0:
+            return  # not new
+        if msg[comm_lib.MESSAGE_LAYOUT["x_h"]][0] < 1:
+            return  # "I haven't seen them": nothing to chase
+        x_t = float(msg[comm_lib.MESSAGE_LAYOUT["x_t"]][0])
+        x_l = msg[comm_lib.MESSAGE_LAYOUT["x_l"]]
+        x_d = msg[comm_lib.MESSAGE_LAYOUT["x_d"]]
+        step_len = self.cfg.walking_speed * self.cfg.control_timestep
+        norm = float(np.linalg.norm(x_d))
+        est_speaker = x_l[:2] + (x_d[:2] / norm * step_len * x_t if norm > 0 else 0.0)
+        sx, sy, syaw = msg[comm_lib.MESSAGE_LAYOUT["speaker_pose"]]
+        speaker = np.array([*_world_of(np.array([sx, sy]), robot), robot[2] + syaw])
+        estimate = _world_of(est_speaker, speaker)
+        self.estimate = self._snap(estimate)
+
+    def _snap(self, xy: np.ndarray) -> np.ndarray:
+        """Nearest free point: a dead-reckoned estimate may fall inside a wall or outside the house."""
+        grid = self.map_view.navgrid
+        if grid.is_free(xy):
+            return xy
+        cells = np.argwhere(grid.free)
+        world = grid.cell_to_world(cells)
+        return world[int(np.argmin(np.hypot(*(world - xy).T)))]
+
+
+class ExplorerCommPolicy(ExplorerPolicy):
+    comm_mode = "structured"
+    uses_messages = True

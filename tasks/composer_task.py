@@ -1,0 +1,182 @@
+"""The CommNav search-and-follow task as a dm_control composer `Task`.
+
+`composer.Environment(CommNavTask(...))` is a working `dm_env`; the gymnasium env in `tasks.env`
+drives the very same task object through the same hooks, so both front ends share one
+`evaluate()` (success, failure and every per-step quantity the reward and metrics read).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import numpy as np
+from dm_control import composer
+from dm_control.composer.observation import observable
+
+from tasks import metrics as metrics_lib
+from tasks.config import TaskConfig
+from tasks.entities import HouseArena, Humanoid, Robot
+from tasks.observations import ObservationBuilder
+from tasks.world import CommNavWorld, Episode
+
+#: dm_env cannot carry strings: in language mode the composer observable holds the utterance as
+#: UTF-8 bytes, zero padded to this length.
+COMPOSER_UTTERANCE_BYTES = 512
+
+
+class CommNavTask(composer.Task):
+    """Find the target among the residents (asking bystanders), then follow it at 1-2 m."""
+
+    def __init__(self, scene, cfg: TaskConfig, episode_source: Callable[[np.random.RandomState], Episode],
+                 obs_mode: str = "depth", comm_mode: str = "structured", depth_backend: str = "raycast",
+                 privileged: bool = False, mask: frozenset = frozenset(), reward_mode: str = "dense",
+                 geodesic=None):
+        cfg.validate()
+        self.cfg = cfg
+        self.scene = scene
+        self._episode_source = episode_source
+        self._obs_args = dict(obs_mode=obs_mode, comm_mode=comm_mode, depth_backend=depth_backend,
+                              privileged=privileged, mask=mask)
+        self.reward_mode = reward_mode
+        self._geodesic = geodesic
+        self._arena = HouseArena(scene.house_xml_path)
+        self.robot = Robot()
+        self._arena.attach(self.robot)
+        self.humans = [Humanoid(k) for k in range(cfg.num_humans)]
+        for h in self.humans:
+            h.attach_to(self._arena)
+        self.set_timesteps(control_timestep=cfg.control_timestep, physics_timestep=cfg.physics_timestep)
+        self.world: CommNavWorld | None = None
+        self.obs_builder: ObservationBuilder | None = None
+        self._obs_cache: tuple[int, dict] = (-1, {})
+        self._task_observables = self._make_observables()
+
+    # --- composer plumbing ----------------------------------------------------------------------
+    @property
+    def root_entity(self):
+        return self._arena
+
+    @property
+    def task_observables(self):
+        return self._task_observables
+
+    def _make_observables(self) -> dict:
+        keys = ["gps_compass", "prev_action", "target_identified"]
+        if "depth" in self._obs_args["obs_mode"]:
+            keys += ["depth", "detector"]
+        if "state" in self._obs_args["obs_mode"]:
+            keys.append("humans")
+        if self._obs_args["comm_mode"] != "none":
+            keys.append("comm")
+        if self._obs_args["comm_mode"] == "language":
+            keys.append("comm_meta")
+        if self._obs_args["privileged"]:
+            keys += ["humans_history", "target_pose"]
+        obs = {}
+        for key in keys:
+            obs[key] = observable.Generic(lambda physics, k=key: self._composer_value(k))
+            obs[key].enabled = True
+        return obs
+
+    def _composer_value(self, key: str):
+        value = self.observation()[key]
+        if isinstance(value, str):
+            raw = value.encode("utf-8")[:COMPOSER_UTTERANCE_BYTES]
+            return np.frombuffer(raw.ljust(COMPOSER_UTTERANCE_BYTES, b"\0"), dtype=np.uint8).copy()
+        return value
+
+    def after_compile(self, physics, random_state):
+        self.world = CommNavWorld(physics, self.scene, self.robot, self.humans, self.cfg, self._geodesic)
+        self.obs_builder = ObservationBuilder(self.world, **self._obs_args)
+
+    def initialize_episode(self, physics, random_state):
+        self.start_episode(self._episode_source(random_state))
+
+    def before_step(self, physics, action, random_state):
+        self.world.apply_action(action)
+        self.world.move_humans()
+
+    def before_substep(self, physics, action, random_state):
+        self.world.update_base_ctrl()
+
+    def after_substep(self, physics, random_state):
+        self.world.scan_contacts()
+
+    def after_step(self, physics, random_state):
+        self.world.after_step()
+        self.last_info = self.evaluate()
+
+    def get_reward(self, physics) -> float:
+        return self.reward(self.last_info)
+
+    def should_terminate_episode(self, physics) -> bool:
+        return self.is_terminal(self.last_info)
+
+    def get_discount(self, physics) -> float:
+        # Shimmy maps LAST with discount 0 to `terminated`, > 0 to `truncated` (time limit).
+        return 0.0 if self.is_terminal(self.last_info) else 1.0
+
+    def action_spec(self, physics):
+        from dm_env import specs
+
+        return specs.BoundedArray((2,), np.float64, -1.0, 1.0, name="linear\tangular")
+
+    # --- the task logic shared with the gymnasium env -------------------------------------------------
+    def start_episode(self, episode: Episode) -> None:
+        self.world.reset(episode)
+        self.episode_metrics = metrics_lib.EpisodeMetrics(self.cfg)
+        self._prev_geodesic: float | None = None
+        self._success_reached = False
+        self.last_info = self.evaluate(update_metrics=False)
+        self._obs_cache = (-1, {})
+
+    def evaluate(self, update_metrics: bool = True) -> dict:
+        """The one source of truth: per-step quantities, success and failure (ManiSkill's evaluate)."""
+        w = self.world
+        info = w.measure()
+        step = w.step_count
+        if update_metrics and step > 0:
+            self.episode_metrics.update(
+                step=step, found=info["found"], collided_human=info["collided_human"],
+                collided_target=info["collided_target"], message_received=info["message_received"],
+                target_identified=info["target_identified"], comm_error=info["comm_error"],
+                oracle_distance=info["oracle_distance"],
+            )
+        found_steps = self.episode_metrics.found_steps
+        success = found_steps >= self.cfg.episode_success_steps
+        info["success_now"] = bool(success and not self._success_reached)
+        if success:
+            self._success_reached = True
+        info["success"] = bool(success)
+        info["fail"] = bool(info["collided_human"] >= 0)
+        info["found_steps"] = int(found_steps)
+        info["elapsed_steps"] = int(step)
+        info["first_step"] = step <= 1
+        return info
+
+    def reward(self, info: dict) -> float:
+        if self.reward_mode == "none":
+            return 0.0
+        if self.reward_mode == "sparse":
+            return float(info["success_now"]) - float(info["fail"])
+        terms = metrics_lib.reward_terms(
+            d=info["geodesic"], d_prev=self._prev_geodesic, facing_cos=info["facing_cos"],
+            first_step=info["first_step"] or self._prev_geodesic is None,
+            new_wall_collision=info["wall_collision"], human_collision=info["fail"],
+            success_now=info["success_now"], cfg=self.cfg,
+        )
+        self._prev_geodesic = info["geodesic"]
+        info["reward_terms"] = terms
+        return float(terms["total"])
+
+    def is_terminal(self, info: dict) -> bool:
+        return bool(info["fail"] or (self.cfg.end_on_success and info["success"]))
+
+    def finish_episode(self) -> dict:
+        return self.episode_metrics.finalize(self.world.step_count)
+
+    def observation(self) -> dict:
+        step = self.world.step_count
+        if self._obs_cache[0] != step:
+            self._obs_cache = (step, self.obs_builder.build())
+        return self._obs_cache[1]

@@ -1,0 +1,77 @@
+"""dm_control composer entities: the house arena, the robot and the capsule humanoids.
+
+Each entity owns one MJCF model and knows only its own elements; the task composes them. The MJCF
+comes from the scene pipeline (`scenes.agents`, the house folder's `house.xml`), so a built
+scene and the task always agree on geometry.
+"""
+
+from __future__ import annotations
+
+from dm_control import composer, mjcf
+
+from scenes import agents
+
+
+class HouseArena(composer.Arena):
+    """A built house (walls, furniture, floor, lights) loaded from its `house.xml`."""
+
+    def _build(self, house_xml_path, name: str = "house"):
+        self._mjcf_root = mjcf.from_path(str(house_xml_path))
+        self._mjcf_root.model = name
+
+    @property
+    def mjcf_model(self):
+        return self._mjcf_root
+
+
+class Robot(composer.Entity):
+    """The planar mobile base (x, y, yaw slides/hinge, velocity actuators, mast camera)."""
+
+    def _build(self, name: str = "robot"):
+        self._mjcf_root = mjcf.from_xml_string(agents.robot_mjcf_xml())
+        self._mjcf_root.model = name
+
+    @property
+    def mjcf_model(self):
+        return self._mjcf_root
+
+    @property
+    def joints(self):
+        return [self._mjcf_root.find("joint", n) for n in ("robot_x", "robot_y", "robot_yaw")]
+
+    @property
+    def actuators(self):
+        return [self._mjcf_root.find("actuator", n) for n in ("robot_vx", "robot_vy", "robot_wz")]
+
+    @property
+    def camera(self):
+        return self._mjcf_root.find("camera", "robot_camera")
+
+    @property
+    def base_body(self):
+        return self._mjcf_root.find("body", "robot")
+
+
+class Humanoid(composer.Entity):
+    """A kinematic capsule humanoid.
+
+    MuJoCo only accepts mocap bodies as direct children of the world, and PyMJCF attaches an entity
+    inside an attachment-frame body; so the humanoid's own body is a plain body and the task marks the
+    attachment frame itself as the mocap body (see `attach_to`).
+    """
+
+    def _build(self, index: int):
+        self.index = index
+        self._mjcf_root = mjcf.from_xml_string(agents.humanoid_mjcf_xml(index))
+        self._mjcf_root.model = f"human_{index}"
+        for body in self._mjcf_root.find_all("body"):
+            body.mocap = None
+
+    @property
+    def mjcf_model(self):
+        return self._mjcf_root
+
+    def attach_to(self, arena: composer.Arena):
+        frame = arena.attach(self)
+        frame.mocap = "true"
+        return frame

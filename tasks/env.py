@@ -1,0 +1,223 @@
+"""ManiSkill-style gymnasium API over the composer task.
+
+`CommNavEnv` is one class with a few hooks (`_load_scene`, `_initialize_episode`, `evaluate`,
+`compute_dense_reward`, `_get_obs_extra`); a variant is a small subclass (see `SocialNavEnv`).
+It drives the composer `CommNavTask` through the same hooks `composer.Environment` calls, without
+the observable buffering, so both front ends share one `evaluate()`.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+
+from scenes import config as scene_cfg
+from scenes.geodesic import GeodesicService
+from tasks import comm as comm_lib
+from tasks.composer_task import CommNavTask
+from tasks.config import TaskConfig
+from tasks.episodes import sample_episode
+from tasks.observations import COMM_MODES, DEPTH_BACKENDS, OBS_MODES, check_mode
+from tasks.world import Episode
+
+REWARD_MODES = ("dense", "sparse", "none")
+
+
+def default_scenes_root() -> Path:
+    return Path(os.environ.get(scene_cfg.SCENES_ENV_VAR, scene_cfg.DEFAULT_SCENES_DIR))
+
+
+class CommNavEnv(gym.Env):
+    """Find one target among `num_humans` residents, asking bystanders, then follow it at 1-2 m."""
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": int(round(1 / scene_cfg.CONTROL_TIMESTEP))}
+    SUPPORTED_OBS_MODES = OBS_MODES
+    SUPPORTED_REWARD_MODES = REWARD_MODES
+    SUPPORTED_COMM_MODES = COMM_MODES
+    #: Variant defaults (subclasses override these, not __init__).
+    default_num_humans = 2
+    default_comm_mode = "structured"
+
+    def __init__(self, num_humans: int | None = None, obs_mode: str = "depth", reward_mode: str = "dense",
+                 comm_mode: str | None = None, depth_backend: str = "raycast", privileged: bool = False,
+                 mask: str | frozenset = "", split: str = "train", scenes_root: str | Path | None = None,
+                 scene_names: list[str] | None = None, render_mode: str | None = None,
+                 task_overrides: dict | None = None, **config_overrides):
+        comm_mode = self.default_comm_mode if comm_mode is None else comm_mode
+        check_mode("obs_mode", obs_mode, OBS_MODES)
+        check_mode("reward_mode", reward_mode, REWARD_MODES)
+        check_mode("comm_mode", comm_mode, COMM_MODES)
+        check_mode("depth_backend", depth_backend, DEPTH_BACKENDS)
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ValueError(f"unknown render_mode {render_mode!r}: choose rgb_array or None")
+        overrides = {**(task_overrides or {}), **config_overrides}
+        overrides["num_humans"] = self.default_num_humans if num_humans is None else num_humans
+        self.cfg = TaskConfig.from_overrides(**overrides)
+        self.obs_mode, self.reward_mode, self.comm_mode = obs_mode, reward_mode, comm_mode
+        self.depth_backend, self.privileged, self.render_mode = depth_backend, privileged, render_mode
+        self.mask = mask if isinstance(mask, frozenset) else comm_lib.parse_mask(mask)
+        self.scenes_root = Path(scenes_root) if scenes_root is not None else default_scenes_root()
+        self.split = split
+        self._scene_names = self._find_scenes(scene_names)
+        self._tasks: dict[str, CommNavTask] = {}
+        self._task: CommNavTask | None = None
+        self._episode_counter = 0
+        self._load_scene({"scene": self._scene_names[0]})
+        self.observation_space = self._observation_space()
+        self.action_space = gym.spaces.Box(-1.0, 1.0, (2,), np.float32)
+
+    # --- hooks (override these in variants) ----------------------------------------------------------
+    def _load_scene(self, options: dict) -> None:
+        """Compile (once, then cache) the house the episode needs."""
+        name = options.get("scene") or self._scene_names[int(self.np_random.integers(len(self._scene_names)))]
+        if name not in self._tasks:
+            from scenes.catalog import load_scene
+
+            scene = load_scene(self.scenes_root / name)
+            task = CommNavTask(
+                scene, self.cfg, episode_source=self._random_episode_source(scene),
+                obs_mode=self.obs_mode, comm_mode=self.comm_mode, depth_backend=self.depth_backend,
+                privileged=self.privileged, mask=self.mask, reward_mode=self.reward_mode,
+                geodesic=GeodesicService(scene.navgrid),
+            )
+            from dm_control import mjcf
+
+            physics = mjcf.Physics.from_mjcf_model(task.root_entity.mjcf_model)
+            task.after_compile(physics, np.random.RandomState(0))
+            task.physics = physics
+            self._tasks[name] = task
+        self._task = self._tasks[name]
+
+    def _initialize_episode(self, options: dict) -> None:
+        """A fixed episode from options["episode"], else a random one in the current house."""
+        if "episode" in options:
+            episode = options["episode"]
+            episode = episode if isinstance(episode, Episode) else Episode.from_dict(episode)
+        else:
+            task = self._task
+            self._episode_counter += 1
+            episode = sample_episode(task.scene, task.world.geodesic, self.cfg.num_humans, self.np_random,
+                                     self.cfg, episode_id=f"random-{self._episode_counter}")
+        self._task.start_episode(episode)
+
+    def evaluate(self) -> dict:
+        """Single source of truth for success, failure and the per-step metric inputs."""
+        return self._task.evaluate()
+
+    def compute_dense_reward(self, obs, action, info) -> float:
+        return self._task.reward(info)
+
+    def compute_sparse_reward(self, obs, action, info) -> float:
+        return float(info["success_now"]) - float(info["fail"])
+
+    def _get_obs_extra(self, info: dict) -> dict:
+        """Task-specific extra observations; variants add keys here and in `_extra_observation_space`."""
+        return {}
+
+    def _extra_observation_space(self) -> dict:
+        return {}
+
+    # --- gymnasium API -------------------------------------------------------------------------------
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        options = dict(options or {})
+        if "episode" in options:
+            ep = options["episode"]
+            options["scene"] = ep.scene if isinstance(ep, Episode) else ep.get("scene")
+            if options["scene"] not in self._scene_names and not (self.scenes_root / options["scene"]).exists():
+                raise ValueError(
+                    f"episode needs house {options['scene']!r}, not found in {self.scenes_root}: run "
+                    "`commnav scenes build` or pass scenes_root"
+                )
+        self._load_scene(options)
+        self._initialize_episode(options)
+        self._elapsed = 0
+        info = dict(self._task.last_info)
+        return self._get_obs(info), info
+
+    def step(self, action):
+        task, world = self._task, self._task.world
+        world.apply_action(action)
+        world.move_humans()
+        world.run_physics()
+        world.after_step()
+        self._elapsed += 1
+        info = self.evaluate()
+        task.last_info = info
+        obs = self._get_obs(info)
+        reward = self.get_reward(obs, action, info)
+        terminated = task.is_terminal(info)
+        truncated = (not terminated) and self._elapsed >= self.cfg.max_episode_steps
+        if terminated or truncated:
+            info["episode_metrics"] = task.finish_episode()
+        return obs, reward, terminated, truncated, info
+
+    def get_reward(self, obs, action, info) -> float:
+        if self.reward_mode == "dense":
+            return self.compute_dense_reward(obs, action, info)
+        if self.reward_mode == "sparse":
+            return self.compute_sparse_reward(obs, action, info)
+        return 0.0
+
+    def render(self):
+        if self.render_mode != "rgb_array":
+            return None
+        from scenes.preview import render_topdown_state
+
+        w = self._task.world
+        return render_topdown_state(self._task.scene, w.robot_pose, w.crowd.positions, w.episode.target_index)
+
+    def close(self):
+        for task in self._tasks.values():
+            task.obs_builder.close()
+        self._tasks.clear()
+
+    # --- internals -------------------------------------------------------------------------------------
+    def _get_obs(self, info: dict) -> dict:
+        obs = dict(self._task.observation())
+        obs.update(self._get_obs_extra(info))
+        return obs
+
+    def _observation_space(self) -> gym.spaces.Dict:
+        space = self._task.obs_builder.observation_space()
+        return gym.spaces.Dict({**space.spaces, **self._extra_observation_space()})
+
+    def _find_scenes(self, scene_names: list[str] | None) -> list[str]:
+        if not self.scenes_root.is_dir():
+            raise FileNotFoundError(
+                f"scene folder {self.scenes_root} not found: run `commnav scenes build` (or pass scenes_root)"
+            )
+        if scene_names:
+            return list(scene_names)
+        names = sorted(p.name for p in self.scenes_root.iterdir()
+                       if (p / "meta.json").exists() and (self.split == "all" or p.name.startswith(self.split + "_")))
+        if not names:
+            raise FileNotFoundError(
+                f"no {self.split!r} houses in {self.scenes_root}: run `commnav scenes build --split {self.split}`"
+            )
+        return names
+
+    def _random_episode_source(self, scene):
+        def source(random_state: np.random.RandomState) -> Episode:
+            rng = np.random.default_rng(int(random_state.randint(2**31 - 1)))
+            task = self._tasks[scene.name]
+            return sample_episode(scene, task.world.geodesic, self.cfg.num_humans, rng, self.cfg, "composer")
+        return source
+
+    @property
+    def task(self) -> CommNavTask:
+        return self._task
+
+    @property
+    def world(self):
+        return self._task.world
+
+
+class SocialNavEnv(CommNavEnv):
+    """Habitat 3.0's single-human social navigation: one human (the target), no communication."""
+
+    default_num_humans = 1
+    default_comm_mode = "none"

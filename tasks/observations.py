@@ -1,0 +1,164 @@
+"""Policy observations (spec 7), built from a `CommNavWorld` for a given obs/comm mode.
+
+One builder serves both front ends: the gymnasium env returns `build()`'s dict, the composer task
+exposes each entry as a `Generic` observable. Modes are plain strings (ManiSkill style):
+- obs_mode "depth": egocentric `depth` + aligned `detector` images (Habitat style);
+- obs_mode "state": no images; `humans` lists what the robot sees of each human (a perfect detector);
+- obs_mode "depth+state": both;
+- comm_mode "none" | "structured" (`comm`: the S vector, spec 5-6) | "language" (`comm`: an utterance).
+Every mode also has `gps_compass`, `prev_action` and `target_identified`; `privileged=True` adds
+`humans_history` (every human's last 20 poses) and `target_pose` (for SDA and oracles).
+"""
+
+from __future__ import annotations
+
+import math
+import string
+
+import gymnasium as gym
+import numpy as np
+
+from scenes import config as scene_cfg
+from tasks import comm as comm_lib
+from tasks.sensors import make_depth_sensor, visible_humans
+from tasks.verbalise import make_verbaliser
+
+OBS_MODES = ("depth", "state", "depth+state")
+COMM_MODES = ("none", "structured", "language")
+DEPTH_BACKENDS = ("raycast", "gl")
+#: Longest utterance the language channel carries (characters).
+MAX_UTTERANCE_CHARS = 512
+UTTERANCE_CHARSET = string.printable
+#: Per-human row of the "humans" observation: visible, dx, dy (robot frame), distance, is_target.
+HUMAN_ROW = 5
+#: comm_meta in language mode: valid, age, speaker pose relative to the robot (dx, dy, dyaw).
+COMM_META_DIM = 5
+
+
+def check_mode(name: str, value: str, allowed: tuple[str, ...]) -> None:
+    if value not in allowed:
+        raise ValueError(f"unknown {name} {value!r}: choose one of {', '.join(allowed)}")
+
+
+def relative_pose(pose: np.ndarray, frame: np.ndarray) -> np.ndarray:
+    """(x, y, yaw) poses (..., 3) expressed in the frame of pose `frame` (3,)."""
+    c, s = math.cos(frame[2]), math.sin(frame[2])
+    dx, dy = pose[..., 0] - frame[0], pose[..., 1] - frame[1]
+    yaw = (pose[..., 2] - frame[2] + math.pi) % (2 * math.pi) - math.pi
+    return np.stack([c * dx + s * dy, -s * dx + c * dy, yaw], axis=-1)
+
+
+class ObservationBuilder:
+    def __init__(self, world, obs_mode: str = "depth", comm_mode: str = "structured",
+                 depth_backend: str = "raycast", privileged: bool = False, mask: frozenset = frozenset(),
+                 verbaliser: str = "template"):
+        check_mode("obs_mode", obs_mode, OBS_MODES)
+        check_mode("comm_mode", comm_mode, COMM_MODES)
+        check_mode("depth_backend", depth_backend, DEPTH_BACKENDS)
+        self.world = world
+        self.obs_mode, self.comm_mode, self.privileged, self.mask = obs_mode, comm_mode, privileged, mask
+        cfg = world.cfg
+        self.wants_depth = "depth" in obs_mode
+        self.wants_state = "state" in obs_mode
+        self.depth = None
+        if self.wants_depth:
+            self.depth = make_depth_sensor(
+                depth_backend, world.model, camera=world.camera_name, width=cfg.depth_width,
+                height=cfg.depth_height, hfov_deg=cfg.depth_hfov_deg, max_range=cfg.depth_max_range,
+                human_body_ids=world.human_body_ids, exclude_body=world.robot_body,
+            )
+        self.verbaliser = make_verbaliser(verbaliser) if comm_mode == "language" else None
+        self._utterance_cache: tuple[int, str] = (-2, "")
+
+    # --- spaces ---------------------------------------------------------------------------------
+    def observation_space(self) -> gym.spaces.Dict:
+        cfg, n = self.world.cfg, self.world.num_humans
+        f32 = np.float32
+        spaces: dict[str, gym.Space] = {}
+        if self.wants_depth:
+            shape = (cfg.depth_height, cfg.depth_width, 1)
+            spaces["depth"] = gym.spaces.Box(0.0, 1.0, shape, f32)
+            spaces["detector"] = gym.spaces.Box(0, 2, shape, np.uint8)
+        if self.wants_state:
+            spaces["humans"] = gym.spaces.Box(-np.inf, np.inf, (n, HUMAN_ROW), f32)
+        spaces["gps_compass"] = gym.spaces.Box(-np.inf, np.inf, (3,), f32)
+        spaces["prev_action"] = gym.spaces.Box(-1.0, 1.0, (2,), f32)
+        spaces["target_identified"] = gym.spaces.Box(0.0, 1.0, (1,), f32)
+        if self.comm_mode == "structured":
+            spaces["comm"] = gym.spaces.Box(-np.inf, np.inf, (comm_lib.MESSAGE_DIM,), f32)
+        elif self.comm_mode == "language":
+            spaces["comm"] = gym.spaces.Text(MAX_UTTERANCE_CHARS, min_length=0, charset=UTTERANCE_CHARSET)
+            spaces["comm_meta"] = gym.spaces.Box(-np.inf, np.inf, (COMM_META_DIM,), f32)
+        if self.privileged:
+            spaces["humans_history"] = gym.spaces.Box(-np.inf, np.inf, (n, cfg.privileged_history, 3), f32)
+            spaces["target_pose"] = gym.spaces.Box(-np.inf, np.inf, (3,), f32)
+        return gym.spaces.Dict(spaces)
+
+    # --- values -----------------------------------------------------------------------------------
+    def build(self) -> dict:
+        w = self.world
+        robot = w.robot_pose
+        obs: dict = {}
+        if self.wants_depth:
+            target = w.episode.target_index if w.identified else None
+            depth, detector = self.depth(w.data, target_index=target)
+            obs["depth"] = depth[..., None]
+            obs["detector"] = detector[..., None]
+        if self.wants_state:
+            obs["humans"] = self._humans_rows(robot)
+        start = np.asarray(w.episode.robot_start, dtype=np.float64)
+        obs["gps_compass"] = relative_pose(robot, start).astype(np.float32)
+        obs["prev_action"] = w.prev_action.astype(np.float32)
+        obs["target_identified"] = np.array([float(w.identified)], dtype=np.float32)
+        if self.comm_mode != "none":
+            self._add_comm(obs, robot)
+        if self.privileged:
+            obs["humans_history"] = relative_pose(w.human_history, robot).astype(np.float32)
+            tgt = w.episode.target_index
+            obs["target_pose"] = relative_pose(w.human_history[tgt, -1], robot).astype(np.float32)
+        return obs
+
+    def _humans_rows(self, robot: np.ndarray) -> np.ndarray:
+        w, cfg = self.world, self.world.cfg
+        pos = w.crowd.positions
+        xyz = np.concatenate([pos, np.full((len(pos), 1), scene_cfg.HUMAN_TORSO_HEIGHT)], axis=1)
+        eye = np.array([robot[0], robot[1], cfg.camera_height])
+        seen = visible_humans(w.model, w.data, eye, float(robot[2]), xyz, cfg.depth_hfov_deg,
+                              cfg.depth_max_range, w.robot_body)
+        rel = relative_pose(np.concatenate([pos, np.zeros((len(pos), 1))], axis=1), robot)
+        rows = np.zeros((len(pos), HUMAN_ROW), dtype=np.float32)
+        rows[:, 0] = seen
+        rows[seen, 1:3] = rel[seen, :2]
+        rows[seen, 3] = np.hypot(rel[seen, 0], rel[seen, 1])
+        if w.identified:
+            rows[w.episode.target_index, 4] = float(seen[w.episode.target_index])
+        return rows
+
+    def _add_comm(self, obs: dict, robot: np.ndarray) -> None:
+        w = self.world
+        msg = w.last_message
+        age = w.step_count - w.last_message_step if msg is not None else 0
+        robot_at_message = w.last_message_robot_pose if msg is not None else robot
+        if self.comm_mode == "structured":
+            obs["comm"] = comm_lib.encode_message(msg, robot_at_message, age, self.mask)
+            return
+        obs["comm"] = self._utterance(msg)
+        meta = np.zeros(COMM_META_DIM, dtype=np.float32)
+        if msg is not None:
+            speaker = np.asarray(msg.speaker_pose, dtype=np.float64)
+            meta[0], meta[1] = 1.0, age
+            meta[2:] = relative_pose(speaker, np.asarray(robot_at_message, dtype=np.float64))
+        obs["comm_meta"] = meta
+
+    def _utterance(self, msg) -> str:
+        if msg is None:
+            return ""
+        key = self.world.last_message_step
+        if self._utterance_cache[0] != key:  # verbalise once per message, not once per step
+            text = self.verbaliser(comm_lib.apply_mask(msg, self.mask))
+            self._utterance_cache = (key, text[:MAX_UTTERANCE_CHARS])
+        return self._utterance_cache[1]
+
+    def close(self) -> None:
+        if self.depth is not None and hasattr(self.depth, "close"):
+            self.depth.close()

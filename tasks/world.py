@@ -1,0 +1,319 @@
+"""The CommNav world: one compiled house with its robot, humans, communication and sensors.
+
+`CommNavWorld` is the engine both front ends drive: the dm_control composer task
+(`tasks.composer_task`) calls it from its hooks, the gymnasium env (`tasks.env`) calls the same
+hooks. It holds no API concerns (spaces, modes, rewards); it only advances the state by one control
+step and measures what `evaluate()` needs.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import mujoco
+import numpy as np
+from dm_control import mjcf
+
+from scenes import config as scene_cfg
+from scenes.geodesic import GeodesicService
+from tasks import comm as comm_lib
+from tasks import metrics as metrics_lib
+from tasks.config import TaskConfig
+from tasks.humans import HumanCrowd
+from tasks.sensors import line_of_sight
+
+
+def yaw_quat(yaw: float) -> np.ndarray:
+    """MuJoCo (w, x, y, z) quaternion of a rotation about +z."""
+    return np.array([math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2)])
+
+
+def wrap_angle(a: float) -> float:
+    return (a + math.pi) % (2 * math.pi) - math.pi
+
+
+@dataclass
+class Episode:
+    """Everything that fixes an episode (spec 2), so every method is scored on identical episodes."""
+
+    episode_id: str
+    scene: str
+    robot_start: tuple[float, float, float]  # x, y, yaw
+    human_starts: list[tuple[float, float, float]]
+    target_index: int
+    ignore_robot: list[bool]
+    human_seed: int
+    extras: dict = field(default_factory=dict)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> Episode:
+        missing = [k for k in ("episode_id", "scene", "robot_start", "human_starts", "target_index",
+                               "ignore_robot", "human_seed") if k not in d]
+        if missing:
+            raise ValueError(f"episode dict lacks {missing}: build episodes with `commnav episodes build`")
+        return cls(
+            episode_id=str(d["episode_id"]), scene=str(d["scene"]),
+            robot_start=tuple(float(v) for v in d["robot_start"]),
+            human_starts=[tuple(float(v) for v in h) for h in d["human_starts"]],
+            target_index=int(d["target_index"]), ignore_robot=[bool(b) for b in d["ignore_robot"]],
+            human_seed=int(d["human_seed"]), extras=dict(d.get("extras", {})),
+        )
+
+    def to_dict(self) -> dict:
+        return {
+            "episode_id": self.episode_id, "scene": self.scene,
+            "robot_start": [round(v, 6) for v in self.robot_start],
+            "human_starts": [[round(v, 6) for v in h] for h in self.human_starts],
+            "target_index": self.target_index, "ignore_robot": list(self.ignore_robot),
+            "human_seed": self.human_seed, "extras": self.extras,
+        }
+
+
+class CommNavWorld:
+    """Simulation state of one house. Built once per compiled model, reset once per episode."""
+
+    def __init__(self, physics: mjcf.Physics, scene, robot, humans, cfg: TaskConfig,
+                 geodesic: GeodesicService | None = None):
+        self.physics = physics
+        self.scene = scene
+        self.cfg = cfg
+        self.model: mujoco.MjModel = physics.model.ptr
+        self.data: mujoco.MjData = physics.data.ptr
+        self.num_humans = len(humans)
+        self.geodesic = geodesic or GeodesicService(scene.navgrid)
+        self.crowd = HumanCrowd(scene.navgrid, self.geodesic, scene.boxes, cfg)
+        self._index_model(robot, humans)
+        self.trigger = comm_lib.QueryTrigger(self.num_humans, cfg)
+        self.comm: comm_lib.CommState | None = None
+        self.episode: Episode | None = None
+
+    # --- model indexing (once) ------------------------------------------------------------------
+    def _index_model(self, robot, humans) -> None:
+        m, p = self.model, self.physics
+        joints = p.bind(robot.joints)
+        self.qpos_adr = np.array(joints.qposadr, dtype=int).ravel()
+        self.dof_adr = np.array(joints.dofadr, dtype=int).ravel()
+        self.act_ids = np.array(p.bind(robot.actuators).element_id, dtype=int).ravel()
+        self.robot_body = int(p.bind(robot.base_body).element_id)
+        self.camera_name = robot.camera.full_identifier
+        frames = [mjcf.get_attachment_frame(h.mjcf_model) for h in humans]
+        # (PyMJCF's bind() cannot look up an attachment frame marked mocap: use the compiled names.)
+        self.human_bodies = np.array([mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, f.full_identifier)
+                                      for f in frames], dtype=int)
+        self.human_mocap = np.array([m.body_mocapid[b] for b in self.human_bodies], dtype=int)
+        robot_frame = int(p.bind(mjcf.get_attachment_frame(robot.mjcf_model)).element_id)
+        # Map every body to the human (or robot) whose subtree holds it.
+        owner = np.full(m.nbody, -1, dtype=int)
+        for k, b in enumerate(self.human_bodies):
+            owner[b] = k
+        robot_bodies = np.zeros(m.nbody, dtype=bool)
+        robot_bodies[robot_frame] = True
+        for b in range(1, m.nbody):  # parents precede children in MuJoCo's body order
+            parent = m.body_parentid[b]
+            if owner[b] < 0 and owner[parent] >= 0:
+                owner[b] = owner[parent]
+            robot_bodies[b] |= robot_bodies[parent]
+        self.geom_human = owner[m.geom_bodyid]  # -1 when the geom is not a human's
+        self.geom_is_robot = robot_bodies[m.geom_bodyid]
+        self.geom_is_structure = m.geom_group == scene_cfg.GROUP_STRUCTURE
+        self.human_body_ids = [int(b) for b in self.human_bodies]
+
+    # --- state accessors ----------------------------------------------------------------------
+    @property
+    def robot_pose(self) -> np.ndarray:
+        q = self.data.qpos[self.qpos_adr]
+        return np.array([q[0], q[1], wrap_angle(q[2])])
+
+    @property
+    def robot_velocity(self) -> np.ndarray:
+        return self.data.qvel[self.dof_adr[:2]].copy()
+
+    @property
+    def human_positions(self) -> np.ndarray:
+        return self.crowd.positions
+
+    @property
+    def target_xy(self) -> np.ndarray:
+        return self.crowd.positions[self.episode.target_index]
+
+    # --- episode lifecycle ----------------------------------------------------------------------
+    def reset(self, episode: Episode) -> None:
+        if len(episode.human_starts) != self.num_humans:
+            raise ValueError(
+                f"episode {episode.episode_id} has {len(episode.human_starts)} humans but the task was "
+                f"built for {self.num_humans}: pass num_humans={len(episode.human_starts)}"
+            )
+        self.episode = episode
+        m, d, cfg = self.model, self.data, self.cfg
+        mujoco.mj_resetData(m, d)
+        x, y, yaw = episode.robot_start
+        d.qpos[self.qpos_adr] = (x, y, yaw)
+        starts = np.array(episode.human_starts, dtype=float)
+        self.crowd.reset(starts[:, :2], starts[:, 2], np.random.default_rng(episode.human_seed),
+                         np.array(episode.ignore_robot, dtype=bool))
+        self._write_mocap()
+        mujoco.mj_forward(m, d)
+
+        self.step_count = 0
+        self.comm = comm_lib.CommState(self.num_humans, episode.target_index, cfg)
+        self.comm.reset(self._human_xyz(), self.crowd.yaws)
+        self.trigger.reset()
+        self.identified = False
+        self.last_message: comm_lib.Message | None = None
+        self.last_message_step = -1
+        self.last_message_robot_pose = None
+        self.new_message = False
+        self.messages_received = 0
+        self.prev_action = np.zeros(2, dtype=np.float32)
+        self._command = (0.0, 0.0)
+        self.wall_contact_prev = False
+        self.step_wall_contact = False
+        self.new_wall_collision = False
+        self.collided_human = -1
+        self.start_field = self.geodesic.distances_from(np.array([x, y]))
+        history = np.concatenate([starts[:, :2], starts[:, 2:3]], axis=1)
+        self.human_history = np.repeat(history[:, None, :], cfg.privileged_history, axis=1)
+        self.robot_path = [self.robot_pose[:2].copy()]
+        self.last_comm_error: float | None = None
+
+    # --- one control step ------------------------------------------------------------------------
+    def apply_action(self, action: np.ndarray) -> None:
+        """Clip (linear, angular) to [-1, 1] and set the base's velocity actuators."""
+        a = np.clip(np.asarray(action, dtype=np.float64).reshape(2), -1.0, 1.0)
+        if not np.all(np.isfinite(a)):
+            raise ValueError(f"action {action!r} is not finite: the policy produced NaN/inf")
+        cfg = self.cfg
+        v = a[0] * cfg.max_linear_per_step / cfg.control_timestep
+        w = a[1] * cfg.max_angular_per_step / cfg.control_timestep
+        self._command = (v, w)
+        self.update_base_ctrl()
+        self.prev_action = a.astype(np.float32)
+        self.step_wall_contact = False
+        self.collided_human = -1
+
+    def update_base_ctrl(self) -> None:
+        """World-frame velocity targets from the body-frame command; redone every substep because the
+        heading turns during the step (no lateral motion)."""
+        v, w = self._command
+        yaw = self.data.qpos[self.qpos_adr[2]]
+        self.data.ctrl[self.act_ids] = (v * math.cos(yaw), v * math.sin(yaw), w)
+
+    def move_humans(self) -> None:
+        """ORCA step for the crowd, then teleport the mocap bodies (kinematic humans)."""
+        self.crowd.step(self.robot_pose[:2], self.robot_velocity)
+        self._write_mocap()
+
+    def run_physics(self) -> None:
+        """Physics substeps (fast path: raw mj_step); contacts are checked after each so no touch is missed."""
+        m, d = self.model, self.data
+        for _ in range(self.cfg.physics_substeps):
+            self.update_base_ctrl()
+            mujoco.mj_step(m, d)
+            self.scan_contacts()
+
+    def after_step(self) -> None:
+        """Everything that follows the physics: communication, queries, bookkeeping."""
+        # mj_step leaves body/camera poses at the start of its last substep: refresh them so rays and
+        # cameras see where everything is now.
+        mujoco.mj_kinematics(self.model, self.data)
+        mujoco.mj_camlight(self.model, self.data)
+        self.step_count += 1
+        self.new_wall_collision = self.step_wall_contact and not self.wall_contact_prev
+        self.wall_contact_prev = self.step_wall_contact
+        positions = self._human_xyz()
+        yaws = self.crowd.yaws
+        target = self.episode.target_index
+        heading = np.array([math.cos(yaws[target]), math.sin(yaws[target]), 0.0])
+        eye = scene_cfg.HUMAN_EYE_HEIGHT
+
+        def human_sees_target(k: int) -> bool:
+            a = np.array([positions[k, 0], positions[k, 1], eye])
+            b = np.array([positions[target, 0], positions[target, 1], eye])
+            return line_of_sight(self.model, self.data, a, b)
+
+        self.comm.update(positions, yaws, heading, human_sees_target)
+        self._handle_queries(positions)
+        pose = np.concatenate([self.crowd.positions, yaws[:, None]], axis=1)
+        self.human_history = np.roll(self.human_history, -1, axis=1)
+        self.human_history[:, -1] = pose
+        self.robot_path.append(self.robot_pose[:2].copy())
+
+    def _handle_queries(self, positions: np.ndarray) -> None:
+        robot = self.robot_pose
+        cam = self.cfg.camera_height
+
+        def robot_sees(k: int) -> bool:
+            a = np.array([robot[0], robot[1], cam])
+            b = np.array([positions[k, 0], positions[k, 1], cam])
+            return line_of_sight(self.model, self.data, a, b)
+
+        self.new_message = False
+        for k in self.trigger.check(robot[:2], robot[2], positions[:, :2], robot_sees):
+            if k == self.episode.target_index:
+                self.identified = True
+                continue
+            self.last_message = self.comm.message(k)
+            self.last_message_step = self.step_count
+            self.last_message_robot_pose = robot.copy()
+            self.messages_received += 1
+            self.new_message = True
+            est = comm_lib.geometric_estimate(self.last_message, self.cfg.walking_speed * self.cfg.control_timestep)
+            if est is not None:
+                sx, sy, syaw = self.last_message.speaker_pose
+                world = comm_lib.to_world(np.asarray(est)[None], np.array([sx, sy]), syaw)[0]
+                self.last_comm_error = comm_lib.comm_error(world[:2], self.target_xy)
+            else:
+                self.last_comm_error = None
+
+    # --- measurements for evaluate() -------------------------------------------------------------
+    def measure(self) -> dict:
+        """The per-step quantities that reward, termination and metrics read (spec 8-9)."""
+        robot = self.robot_pose
+        target = self.target_xy
+        offset = target - robot[:2]
+        euclid = float(np.hypot(*offset))
+        facing = float((math.cos(robot[2]) * offset[0] + math.sin(robot[2]) * offset[1]) / max(euclid, 1e-9))
+        geodesic = self.geodesic.distance(robot[:2], target)
+        oracle = float(self.start_field.at(target[None])[0])
+        return {
+            "geodesic": float(geodesic),
+            "euclidean": euclid,
+            "facing_cos": facing,
+            "found": metrics_lib.found(geodesic, facing, self.cfg),
+            "collided_human": int(self.collided_human),
+            "collided_target": bool(self.collided_human == self.episode.target_index),
+            "wall_collision": bool(self.new_wall_collision),
+            "message_received": bool(self.new_message),
+            "target_identified": bool(self.identified),
+            "oracle_distance": oracle,
+            "comm_error": self.last_comm_error if self.new_message else None,
+        }
+
+    # --- helpers -------------------------------------------------------------------------------------
+    def _human_xyz(self) -> np.ndarray:
+        p = self.crowd.positions
+        return np.concatenate([p, np.zeros((len(p), 1))], axis=1)
+
+    def _write_mocap(self) -> None:
+        d = self.data
+        for k, mid in enumerate(self.human_mocap):
+            d.mocap_pos[mid] = (self.crowd.positions[k, 0], self.crowd.positions[k, 1], 0.0)
+            d.mocap_quat[mid] = yaw_quat(float(self.crowd.yaws[k]))
+
+    def scan_contacts(self) -> None:
+        """Record robot-human and robot-wall contacts of the current physics state."""
+        d = self.data
+        if d.ncon == 0:
+            return
+        geoms = d.contact.geom[: d.ncon]
+        robot_side = self.geom_is_robot[geoms]
+        involves_robot = robot_side.any(axis=1)
+        if not involves_robot.any():
+            return
+        other = np.where(robot_side[:, 0], geoms[:, 1], geoms[:, 0])[involves_robot]
+        humans = self.geom_human[other]
+        if (humans >= 0).any() and self.collided_human < 0:
+            self.collided_human = int(humans[humans >= 0][0])
+        if self.geom_is_structure[other].any():
+            self.step_wall_contact = True

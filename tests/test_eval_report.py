@@ -1,0 +1,166 @@
+"""results.json / episodes.csv / summary.md content, and the combined report's tables and plots."""
+
+import csv
+import io
+import json
+
+import pytest
+
+from eval.aggregate import METRICS, aggregate
+from eval.report import build_report
+from eval.results_io import build_results, collect_versions, load_results, write_results
+from eval.spec import EvalSpec
+
+EPISODES = [{"episode_id": f"e{i}", "scene": "test_000"} for i in range(4)]
+VERSIONS = {"commnav": "0.1.0", "mujoco": "4.0.1", "python": "3.11.7", "numpy": "2.4.6", "torch": "2.13.0"}
+
+
+def rows_for(seeds, s_rate, comm=True):
+    """Rows whose S mean is s_rate per seed (4 episodes), other metrics fixed and known."""
+    out = []
+    for seed in seeds:
+        for i, ep in enumerate(EPISODES):
+            s = 1 if i < round(s_rate * 4) else 0
+            out.append({"seed": seed, "episode_id": ep["episode_id"], "scene": ep["scene"], "reset_seed": 7,
+                        "S": s, "S_steps": 300 if s else 1500, "SPS": 0.5 * s, "F": 0.1, "CR": i % 2, "CR_T": 0,
+                        "ES": s, "messages": 2 if comm else 0, "any_message": int(comm), "identified": s,
+                        "comm_error_mean": 1.5 if comm else None, "oracle_min_steps": 100, "steps": 1500,
+                        "env_steps": 1500, "return": -3.0, "wall_s": 0.25})
+    return out
+
+
+def make_run(path, label, seeds=(0,), s_rate=0.5, **kw):
+    spec = EvalSpec(policy=kw.pop("policy", label.lower()), episodes=EPISODES, seeds=list(seeds), label=label, **kw)
+    rows = rows_for(seeds, s_rate, comm=spec.comm_mode != "none")
+    config = {**spec.to_dict(), "config_hash": spec.config_hash(VERSIONS)}
+    res = build_results(config, spec.task_config().to_dict(), VERSIONS, rows, aggregate(rows), {"wall_s": 1.0})
+    write_results(path, res)
+    return path
+
+
+# --- results files ---------------------------------------------------------------------------------------
+def test_results_json_csv_and_summary_content(tmp_path):
+    make_run(tmp_path, "COMM", seeds=(0, 1), s_rate=0.75, comm_mode="structured")
+    res = load_results(tmp_path)
+    assert res["config"]["label"] == "COMM" and res["config"]["seeds"] == [0, 1]
+    assert res["task_config"]["episode_success_steps"] == 400
+    assert res["versions"] == VERSIONS
+    assert res["aggregates"]["metrics"]["S"]["mean"] == pytest.approx(0.75)
+    assert all("wall_s" not in r for r in res["episodes"]) and len(res["episodes"]) == 8
+    json.loads((tmp_path / "results.json").read_text(), parse_constant=pytest.fail)
+
+    table = list(csv.reader(io.StringIO((tmp_path / "episodes.csv").read_text())))
+    header = table[0]
+    assert header[:4] == ["seed", "episode_id", "scene", "reset_seed"]
+    assert header[4:4 + len(METRICS)] == list(METRICS)
+    assert len(table) == 9 and table[1][header.index("S_steps")] == "300"
+
+    summary = (tmp_path / "summary.md").read_text()
+    assert "# Evaluation: COMM" in summary
+    assert "| metric | mean | 95% CI | seed mean ± std | n |" in summary
+    s_line = next(x for x in summary.splitlines() if x.startswith("| S ↑"))
+    # seed means 0.75 and 0.75 -> std 0; CI over 4 episodes of 0/1 with mean 0.75
+    half = 1.96 * 0.5 / 2
+    assert s_line == f"| S ↑ | 0.75 | [{0.75 - half:.2f}, {0.75 + half:.2f}] | 0.75 ± 0.00 | 4 |"
+
+
+def test_nan_metric_is_null_in_json_and_blank_in_csv(tmp_path):
+    make_run(tmp_path, "DDPPO", comm_mode="none")
+    res = load_results(tmp_path)
+    assert res["aggregates"]["metrics"]["comm_error_mean"]["mean"] is None
+    assert res["episodes"][0]["comm_error_mean"] is None
+    table = list(csv.DictReader(io.StringIO((tmp_path / "episodes.csv").read_text())))
+    assert table[0]["comm_error_mean"] == ""
+    assert "| COMM error (m) | - | - | - | 0 |" in (tmp_path / "summary.md").read_text()
+
+
+def test_versions_are_recorded():
+    v = collect_versions()
+    assert set(v) == set(VERSIONS) and all(isinstance(x, str) and x for x in v.values())
+
+
+def test_load_results_of_a_non_run_is_a_clear_error(tmp_path):
+    with pytest.raises(FileNotFoundError, match="is not a finished evaluation run"):
+        load_results(tmp_path)
+
+
+# --- the report ------------------------------------------------------------------------------------------
+@pytest.fixture
+def runs(tmp_path):
+    d = tmp_path / "runs"
+    return [
+        make_run(d / "ddppo", "DDPPO", seeds=(0, 1, 2), s_rate=0.25, comm_mode="none"),
+        make_run(d / "comm", "COMM", s_rate=0.75, policy="comm"),
+        make_run(d / "comm_xt", "COMM", s_rate=0.5, policy="comm", mask=["x_t"]),
+        make_run(d / "comm_xh", "COMM", s_rate=0.5, policy="comm", mask=["x_h"]),
+        make_run(d / "comm_half", "COMM", s_rate=1.0, policy="comm", num_humans=3, human_speed_scale=0.5),
+        make_run(d / "ddppo3", "DDPPO", s_rate=0.25, comm_mode="none", num_humans=3),
+        make_run(d / "single", "SDA-1H", s_rate=0.5, comm_mode="none", num_humans=1),
+    ]
+
+
+def section(md, title):
+    start = md.index(title)
+    end = md.find("\n## ", start + 1)
+    return md[start:] if end < 0 else md[start:end]
+
+
+def table_rows(text):
+    return [line.split(" | ")[0].lstrip("| ") for line in text.splitlines() if line.startswith("| ")][1:]
+
+
+def test_report_tables_have_the_right_rows(tmp_path, runs):
+    report = build_report(runs, tmp_path / "report")
+    md = report.read_text()
+    t1 = section(md, "## Table I")
+    assert table_rows(t1) == ["DDPPO (ddppo)", "COMM (comm) †", "SDA-1H †"]
+    assert "| Model | Int. | MH | S ↑ | S_steps ↓ | SPS ↑ | F ↑ | CR ↓ | CR_T ↓ | ES ↑ |" in t1
+    ddppo = next(x for x in t1.splitlines() if x.startswith("| DDPPO"))
+    assert ddppo.startswith("| DDPPO (ddppo) | - | ✓ | 0.25 ± 0.00 | 1200 ± 0.00 |")
+    comm = next(x for x in t1.splitlines() if x.startswith("| COMM"))
+    assert comm.startswith(f"| COMM (comm) † | ✓ | ✓ | 0.75 ± {1.96 * 0.5 / 2:.2f} |")
+    assert "| SDA-1H † | - | - |" in t1
+
+    t2 = section(md, "## Table II")
+    assert table_rows(t2) == ["COMM (comm)", "-x_h", "-x_t"]
+    assert "| -x_h | 0.50 |" in t2
+
+    t3 = section(md, "## Table III")
+    assert "| Model | Int. | #H | Speed | S ↑ |" in t3
+    assert table_rows(t3) == ["DDPPO (ddppo3)", "COMM (comm_half)"]
+    assert "| COMM (comm_half) | ✓ | 3 | ½ | 1.00 |" in t3
+    assert "| DDPPO (ddppo3) | - | 3 | 1 | 0.25 |" in t3
+
+    for m in METRICS:
+        png = tmp_path / "report" / "plots" / f"{m}.png"
+        assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+        assert f"](plots/{m}.png)" in md
+
+
+def test_sections_only_for_matching_runs(tmp_path, runs):
+    md = build_report(runs[:2], tmp_path / "r").read_text()
+    assert "## Table I" in md and "## Table II" not in md and "## Table III" not in md
+    md = build_report([runs[4]], tmp_path / "r3").read_text()
+    assert "## Table I:" not in md and "## Table III" in md
+
+
+def test_report_is_deterministic(tmp_path, runs):
+    a = build_report(runs, tmp_path / "a").parent
+    b = build_report(runs, tmp_path / "b").parent
+    files = sorted(p.relative_to(a) for p in a.rglob("*") if p.is_file())
+    assert len(files) == 1 + len(METRICS)
+    for f in files:
+        assert (a / f).read_bytes() == (b / f).read_bytes(), f
+
+
+def test_report_bad_input(tmp_path):
+    with pytest.raises(ValueError, match="no result dirs given"):
+        build_report([], tmp_path / "r")
+    with pytest.raises(FileNotFoundError, match="not a finished evaluation run"):
+        build_report([tmp_path / "missing"], tmp_path / "r")
+
+
+def test_undefined_metric_plots_without_error(tmp_path):
+    run = make_run(tmp_path / "ddppo", "DDPPO", comm_mode="none")
+    out = build_report([run], tmp_path / "r")
+    assert (out.parent / "plots" / "comm_error_mean.png").stat().st_size > 0
