@@ -61,15 +61,20 @@ def drive_towards(robot_pose: np.ndarray, goal_xy: np.ndarray, slow_radius: floa
     return np.array([linear, angular], dtype=np.float32)
 
 
+#: Proportional gain (per metre of distance error) of the follow controller.
+FOLLOW_GAIN = 3.0
+
+
 def face_and_hold(rel_xy: np.ndarray, hold_distance: float, tolerance: float = 0.25) -> np.ndarray:
     """Keep a point (robot frame) straight ahead at `hold_distance`: the follow controller."""
     dist = math.hypot(rel_xy[0], rel_xy[1])
     bearing = math.atan2(rel_xy[1], rel_xy[0])
     angular = float(np.clip(bearing / (1.0 / 12.0 * 2.0), -1.0, 1.0))
     error = dist - hold_distance
-    linear = 0.0 if abs(error) < tolerance else float(np.clip(error, -1.0, 1.0))
+    # High gain: the target walks at the robot's top speed, so any lag costs the band.
+    linear = 0.0 if abs(error) < tolerance else float(np.clip(FOLLOW_GAIN * error, -1.0, 1.0))
     if linear > 0:
-        linear *= max(0.0, math.cos(bearing)) ** 2
+        linear *= max(0.0, math.cos(bearing))
     return np.array([linear, angular], dtype=np.float32)
 
 

@@ -120,9 +120,8 @@ class SeenMap:
         bearing = (bearing + math.pi) % (2 * math.pi) - math.pi
         half = math.radians(self.cfg.depth_hfov_deg) / 2
         candidates = np.flatnonzero(~self.seen & (dist < self.cfg.depth_max_range) & (np.abs(bearing) < half))
-        for i in candidates:
-            if self.grid.segment_free(robot[:2], self.cells[i]):
-                self.seen[i] = True
+        if len(candidates):
+            self.seen[candidates[self.grid.segments_free(robot[:2], self.cells[candidates])]] = True
         self.seen[dist < 1.0] = True
 
     def frontier(self, robot: np.ndarray, geodesic, prefer: np.ndarray | None = None) -> np.ndarray | None:

@@ -75,6 +75,18 @@ class NavGrid:
         t = np.linspace(0.0, 1.0, n)[:, None]
         return bool(self.is_free(a + t * (b - a)).all())
 
+    def segments_free(self, a: np.ndarray, ends: np.ndarray) -> np.ndarray:
+        """Vectorised `segment_free` from one point a to each of ends (K, 2) -> (K,) bool."""
+        a = np.asarray(a, dtype=np.float64)[:2]
+        ends = np.asarray(ends, dtype=np.float64).reshape(-1, 2)
+        if len(ends) == 0:
+            return np.zeros(0, dtype=bool)
+        longest = float(np.max(np.hypot(*(ends - a).T)))
+        n = max(2, int(np.ceil(longest / (0.5 * self.resolution))) + 1)
+        t = np.linspace(0.0, 1.0, n)[None, :, None]
+        points = a + t * (ends[:, None, :] - a)
+        return self.is_free(points).all(axis=1)
+
     # --- derived grids ------------------------------------------------------------------------
     def inflated(self, radius: float) -> NavGrid:
         """A new grid whose free space keeps only cells at least `radius` from any occupied cell."""

@@ -1,0 +1,370 @@
+"""HumanCrowd (tasks/humans.py) on synthetic house-like grids built from boxes in the test."""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+import math
+
+import numpy as np
+import pytest
+
+from scenes.config import GRID_RESOLUTION, WALL_HEIGHT, WALL_THICKNESS
+from scenes.geodesic import GeodesicService
+from scenes.navgrid import NavGrid
+from tasks.config import TaskConfig
+from tasks.humans import HumanCrowd, box_obstacles, sample_ignore_flags
+
+CFG = TaskConfig()
+EPS = 1e-3  # metres: float32 inside RVO2 and one-step discretisation
+
+
+def _wall(x0, y0, x1, y1, t=WALL_THICKNESS, h=WALL_HEIGHT):
+    """Axis-aligned wall box from (x0, y0) to (x1, y1) (one of the two extents is 0)."""
+    cx, cy = 0.5 * (x0 + x1), 0.5 * (y0 + y1)
+    hx = max(0.5 * abs(x1 - x0), 0.5 * t)
+    hy = max(0.5 * abs(y1 - y0), 0.5 * t)
+    return {"pos": [cx, cy, 0.5 * h], "size": [hx, hy, 0.5 * h], "kind": "wall"}
+
+
+def _furniture(cx, cy, hx, hy, hz=0.4):
+    return {"pos": [cx, cy, hz], "size": [hx, hy, hz], "kind": "furniture"}
+
+
+def _grid(boxes, x_size, y_size, res=GRID_RESOLUTION):
+    """Rasterise the boxes (a cell is occupied when it overlaps a box) and inflate by the human radius."""
+    w, h = round(x_size / res), round(y_size / res)
+    xs = (np.arange(w) + 0.5) * res
+    ys = (np.arange(h) + 0.5) * res
+    occ = np.zeros((h, w), dtype=bool)
+    for b in boxes:
+        (x, y, _), (hx, hy, _) = b["pos"], b["size"]
+        cols = np.abs(xs - x) < hx + 0.5 * res
+        rows = np.abs(ys - y) < hy + 0.5 * res
+        occ[np.ix_(rows, cols)] = True
+    raw = NavGrid(~occ, (0.0, 0.0), res, 0.0)
+    nav, _ = raw.inflated(CFG.human_radius).largest_component()
+    return nav
+
+
+def house():
+    """10 x 8 m: two rooms below and three above a 1.5 m corridor, 1 m doorways, some furniture."""
+    X, Y = 10.0, 8.0
+    boxes = [_wall(0, 0, X, 0), _wall(0, Y, X, Y), _wall(0, 0, 0, Y), _wall(X, 0, X, Y)]
+    # corridor walls y = 3.5 and y = 5.0 with doorways [1.5, 2.5], [7, 8] below and [1, 2], [5, 6], [8, 9] above
+    boxes += [_wall(0, 3.5, 1.5, 3.5), _wall(2.5, 3.5, 7, 3.5), _wall(8, 3.5, X, 3.5)]
+    boxes += [_wall(0, 5, 1, 5), _wall(2, 5, 5, 5), _wall(6, 5, 8, 5), _wall(9, 5, X, 5)]
+    boxes += [_wall(5, 0, 5, 3.5), _wall(4, 5, 4, Y), _wall(7, 5, 7, Y)]
+    boxes += [_furniture(2.5, 1.5, 0.6, 0.4), _furniture(8.5, 1.2, 0.5, 0.5), _furniture(5.5, 6.8, 0.8, 0.4)]
+    boxes += [{"pos": [1.5, 3.5, 2.25], "size": [0.6, 0.1, 0.25], "kind": "wall"}]  # lintel: no obstacle
+    return boxes, _grid(boxes, X, Y)
+
+
+def corridor():
+    """A 10 m x 1.5 m corridor (walls at y = 0 and y = 1.5)."""
+    X, Y = 10.0, 1.5
+    boxes = [_wall(0, 0, X, 0), _wall(0, Y, X, Y), _wall(0, 0, 0, Y), _wall(X, 0, X, Y)]
+    return boxes, _grid(boxes, X, Y)
+
+
+def _planner(nav):
+    return GeodesicService(nav)
+
+
+def _box_distance(p, boxes):
+    """(N,) distance from each point to the nearest obstacle footprint (0 inside)."""
+    polys = np.array(box_obstacles(boxes))  # (B, 4, 2)
+    lo, hi = polys.min(axis=1), polys.max(axis=1)
+    d = np.maximum(np.maximum(lo[None] - p[:, None], p[:, None] - hi[None]), 0.0)
+    return np.linalg.norm(d, axis=2).min(axis=1)
+
+
+def _starts(nav, rng, n, boxes, sep=1.0):
+    """Episode-like starts: free, >= 1 m apart, and clear of the boxes (the test grid's rasterisation
+    lets a free cell centre lie a few mm inside the human radius of a box)."""
+    while True:
+        p = nav.sample_free(rng, n)
+        if _box_distance(p, boxes).min() < CFG.human_radius:
+            continue
+        if all(np.linalg.norm(p[i] - p[j]) >= sep for i, j in itertools.combinations(range(n), 2)):
+            return p
+
+
+def _run(crowd, steps, robot=(-100.0, -100.0)):
+    traj = []
+    for _ in range(steps):
+        crowd.step(np.array(robot), np.zeros(2))
+        traj.append(crowd.positions.copy())
+    return np.array(traj)
+
+
+@pytest.fixture(scope="module")
+def scene():
+    boxes, nav = house()
+    return boxes, nav, _planner(nav)
+
+
+def test_box_obstacles_ccw_and_lintel_skipped():
+    boxes, _ = house()
+    polys = box_obstacles(boxes)
+    assert len(polys) == len(boxes) - 1  # the lintel above the doorway is above every footprint slice
+    for poly in polys:
+        x, y = np.array(poly).T
+        assert 0.5 * np.sum(x * np.roll(y, -1) - np.roll(x, -1) * y) > 0  # counter-clockwise
+    with pytest.raises(ValueError, match="malformed"):
+        box_obstacles([{"pos": [0, 0], "size": [1, 1, 1]}])
+
+
+def test_long_run_no_overlap_and_goals_keep_coming(scene):
+    boxes, nav, planner = scene
+    crowd = HumanCrowd(nav, planner, boxes, CFG)
+    rng = np.random.default_rng(3)
+    starts = _starts(nav, rng, 3, boxes)
+    crowd.reset(starts, np.zeros(3), rng, np.array([False, True, False]))  # both simulators in use
+    first = crowd.goals.copy()
+    traj = []
+    for t in range(1500):  # the robot paces the corridor (it is no obstacle to the ignoring human)
+        x = 5.0 + 4.0 * math.sin(t * CFG.robot_top_speed * CFG.control_timestep / 4.0)
+        vx = CFG.robot_top_speed * math.cos(t * CFG.robot_top_speed * CFG.control_timestep / 4.0)
+        crowd.step(np.array([x, 4.25]), np.array([vx, 0.0]))
+        traj.append(crowd.positions.copy())
+    traj = np.array(traj)
+    r = CFG.human_radius
+    for i, j in itertools.combinations(range(3), 2):
+        assert np.linalg.norm(traj[:, i] - traj[:, j], axis=1).min() >= 2 * r - EPS
+    assert _box_distance(traj.reshape(-1, 2), boxes).min() >= r - EPS
+    assert (crowd.goals_reached >= 3).all(), crowd.goals_reached
+    assert not np.allclose(crowd.goals, first)
+    # they actually walk: mean speed is a good fraction of the preferred one
+    speed = np.linalg.norm(np.diff(traj, axis=0), axis=2).mean() / CFG.control_timestep
+    assert speed > 0.5 * CFG.walking_speed
+
+
+def test_first_goal_reached_in_time(scene):
+    boxes, nav, planner = scene
+    crowd = HumanCrowd(nav, planner, boxes, CFG)
+    for seed in range(3):
+        rng = np.random.default_rng(100 + seed)
+        start = _starts(nav, rng, 1, boxes)
+        crowd.reset(start, np.zeros(1), rng, np.zeros(1, dtype=bool))
+        goal = crowd.goals[0].copy()
+        assert np.linalg.norm(goal - start[0]) >= CFG.human_goal_min_distance
+        assert nav.is_free(goal)
+        length = planner.distance(start[0], goal)
+        budget = int(2 * length / CFG.walking_speed / CFG.control_timestep) + 20
+        for _ in range(budget):
+            crowd.step(np.array([-100.0, -100.0]), np.zeros(2))
+            if crowd.goals_reached[0] >= 1:
+                break
+        assert crowd.goals_reached[0] == 1, f"seed {seed}: goal not reached in {budget} steps"
+        assert np.linalg.norm(crowd.positions[0] - goal) <= CFG.waypoint_tolerance + CFG.walking_speed * 0.1
+
+
+def test_doorway_crowd_never_overlaps():
+    """Six people swapping rooms through one 1 m doorway: ORCA alone overlaps them by ~1 cm here."""
+    X, Y = 8.0, 4.0
+    boxes = [_wall(0, 0, X, 0), _wall(0, Y, X, Y), _wall(0, 0, 0, Y), _wall(X, 0, X, Y)]
+    boxes += [_wall(4, 0, 4, 1.5), _wall(4, 2.5, 4, Y)]
+    nav = _grid(boxes, X, Y)
+    crowd = HumanCrowd(nav, _planner(nav), boxes, CFG)
+    rng = np.random.default_rng(1)
+    starts = np.array([[2.5, 1.2], [2.5, 2.8], [1.2, 2.0], [5.5, 1.2], [5.5, 2.8], [6.8, 2.0]])
+    starts += rng.uniform(-0.3, 0.3, size=(6, 2)) * [1.0, 0.5]
+    goals = np.array([[6, 2.8], [6, 1.2], [6.5, 2], [2, 2.8], [2, 1.2], [1.5, 2]])
+    crowd.reset(starts, np.zeros(6), rng, np.zeros(6, dtype=bool))
+    for i, g in enumerate(goals):
+        crowd.set_goal(i, g)
+    traj = _run(crowd, 400)
+    r = CFG.human_radius
+    for i, j in itertools.combinations(range(6), 2):
+        assert np.linalg.norm(traj[:, i] - traj[:, j], axis=1).min() >= 2 * r - EPS, (i, j)
+    assert _box_distance(traj.reshape(-1, 2), boxes).min() >= r - EPS
+    assert (crowd.goals_reached >= 1).sum() >= 5, crowd.goals_reached
+
+
+def test_fast_grid_segment_check_matches_navgrid(scene):
+    boxes, nav, planner = scene
+    crowd = HumanCrowd(nav, planner, boxes, CFG)
+    rng = np.random.default_rng(0)
+    a = nav.sample_free(rng, 3000)
+    b = a + rng.normal(size=a.shape) * rng.choice([0.3, 3.0], size=(len(a), 1))
+    b[:1000] = nav.sample_free(rng, 1000)
+    ref = np.array([nav.segment_free(x, y) for x, y in zip(a, b, strict=True)])
+    fast = np.array([crowd._grid_segment_free(*x, *y) for x, y in zip(a.tolist(), b.tolist(), strict=True)])
+    assert 0.2 < ref.mean() < 0.8  # a real mix of free and blocked segments
+    # both sample at <= half a cell, so they may differ only where a segment grazes a cell corner
+    assert (ref != fast).mean() < 0.005
+
+
+def _corridor_walk(ignore, steps=250):
+    boxes, nav = corridor()
+    crowd = HumanCrowd(nav, _planner(nav), boxes, CFG)
+    rng = np.random.default_rng(0)
+    crowd.reset(np.array([[1.0, 0.75]]), np.zeros(1), rng, np.array([ignore]))
+    crowd.set_goal(0, np.array([9.0, 0.75]))
+    robot = np.array([5.0, 0.75])
+    traj = _run(crowd, steps, robot=robot)
+    return np.linalg.norm(traj[:, 0] - robot, axis=1), crowd
+
+
+def test_robot_aware_human_keeps_clear_of_standing_robot():
+    d, crowd = _corridor_walk(ignore=False)
+    clear = CFG.human_radius + CFG.robot_radius
+    assert d.min() < clear + 0.3  # it did come up to the robot ...
+    assert d.min() >= clear - EPS  # ... without entering its disc
+    # blocked for good: the stuck test gave up on the goal behind the robot
+    assert not np.allclose(crowd.goals[0], [9.0, 0.75])
+
+
+def test_ignoring_human_walks_into_robot():
+    d, crowd = _corridor_walk(ignore=True)
+    assert d.min() < CFG.human_radius + CFG.robot_radius
+    assert crowd.goals_reached[0] >= 1  # it walked through to its goal behind the robot
+
+
+def test_robot_aware_human_never_steps_into_a_moving_robot(scene):
+    """A robot chasing humans: a non-ignoring human may be caught (the robot's move), but its own step
+    never ends inside the robot disc closer than it started (ORCA alone does, by up to ~7 cm here)."""
+    boxes, nav, planner = scene
+    clear = CFG.human_radius + CFG.robot_radius
+    worst = np.inf
+    for seed in range(4, 8):
+        crowd = HumanCrowd(nav, planner, boxes, CFG)
+        rng = np.random.default_rng(seed)
+        starts = _starts(nav, rng, 4, boxes)
+        crowd.reset(starts[:3], np.zeros(3), rng, np.zeros(3, dtype=bool))
+        robot = starts[3].copy()
+        for _ in range(500):
+            off = crowd.positions[0] - robot
+            dist = np.linalg.norm(off)
+            vel = off / dist * CFG.robot_top_speed if dist > clear + 0.05 else np.zeros(2)
+            robot = robot + vel * CFG.control_timestep
+            before = np.linalg.norm(crowd.positions - robot, axis=1)
+            crowd.step(robot, vel)
+            after = np.linalg.norm(crowd.positions - robot, axis=1)
+            worst = min(worst, (after - np.minimum(before, clear)).min())
+    assert worst >= -1e-6
+
+
+def test_ignore_frequency():
+    rng = np.random.default_rng(7)
+    n_ep, n_h = 2000, 3
+    flags = np.stack([sample_ignore_flags(rng, n_h, CFG) for _ in range(n_ep)])
+    assert flags.shape == (n_ep, n_h) and flags.dtype == bool
+    p, n = CFG.ignore_robot_prob, flags.size
+    assert abs(flags.mean() - p) < 4 * math.sqrt(p * (1 - p) / n)
+    # per episode, humans are drawn independently
+    assert abs(flags[:, 0].mean() - p) < 4 * math.sqrt(p * (1 - p) / n_ep)
+    assert not sample_ignore_flags(rng, 50, dataclasses.replace(CFG, ignore_robot_prob=0.0)).any()
+    assert sample_ignore_flags(rng, 50, dataclasses.replace(CFG, ignore_robot_prob=1.0)).all()
+
+
+def test_deterministic(scene):
+    boxes, nav, planner = scene
+    runs = []
+    for _ in range(2):
+        crowd = HumanCrowd(nav, planner, boxes, CFG)
+        rng = np.random.default_rng(11)
+        starts = _starts(nav, rng, 3, boxes)
+        crowd.reset(starts, np.zeros(3), rng, np.array([False, True, False]))
+        robot = []
+        for t in range(300):
+            xy = np.array([5.0 + math.cos(0.02 * t), 4.25])
+            crowd.step(xy, np.array([-0.02 * math.sin(0.02 * t) / CFG.control_timestep, 0.0]))
+            robot.append(crowd.positions.copy())
+        runs.append((np.array(robot), crowd.yaws.copy(), crowd.goals.copy()))
+    for a, b in zip(runs[0], runs[1], strict=True):
+        assert np.array_equal(a, b)
+    # a different seed gives different goals
+    crowd = HumanCrowd(nav, planner, boxes, CFG)
+    rng = np.random.default_rng(12)
+    crowd.reset(_starts(nav, rng, 3, boxes), np.zeros(3), rng, np.zeros(3, dtype=bool))
+    assert not np.allclose(crowd.goals, runs[0][2])
+
+
+def test_speed_scale_halves_step_length(scene):
+    boxes, nav, planner = scene
+    medians = {}
+    for scale in (1.0, 0.5):
+        cfg = dataclasses.replace(CFG, human_speed_scale=scale)
+        crowd = HumanCrowd(nav, planner, boxes, cfg)
+        rng = np.random.default_rng(5)
+        crowd.reset(_starts(nav, rng, 1, boxes), np.zeros(1), rng, np.zeros(1, dtype=bool))
+        step = np.linalg.norm(np.diff(_run(crowd, 400), axis=0), axis=2).ravel()
+        medians[scale] = np.median(step)
+        assert abs(medians[scale] - cfg.walking_speed * cfg.control_timestep) < 0.05 * medians[scale]
+    assert 0.45 < medians[0.5] / medians[1.0] < 0.55
+
+
+def test_heading_follows_velocity_and_is_kept_when_standing():
+    boxes, nav = corridor()
+    crowd = HumanCrowd(nav, _planner(nav), boxes, CFG)
+    rng = np.random.default_rng(0)
+    crowd.reset(np.array([[1.0, 0.75]]), np.array([math.pi / 2]), rng, np.array([False]))
+    crowd.set_goal(0, np.array([9.0, 0.75]))
+    _run(crowd, 30)
+    assert abs(crowd.yaws[0]) < 0.05  # walking +x: the heading turned from +y to ~0
+    # A robot parked in front: the human slows to a stand, is stuck, then turns to a new goal.
+    robot = np.array([crowd.positions[0, 0] + 1.0, 0.75])
+    standing = turning = 0
+    for _ in range(200):
+        yaw0 = crowd.yaws[0]
+        crowd.step(robot, np.zeros(2))
+        v, yaw = crowd.velocities[0], crowd.yaws[0]
+        if np.linalg.norm(v) <= CFG.human_heading_min_speed:
+            standing += 1
+            assert yaw == yaw0
+        else:
+            heading = math.atan2(v[1], v[0])
+            err0 = abs((yaw0 - heading + math.pi) % (2 * math.pi) - math.pi)
+            err1 = abs((yaw - heading + math.pi) % (2 * math.pi) - math.pi)
+            assert err1 <= err0 + 1e-12
+            turning += err0 > 0.5
+    assert standing > 5 and turning >= 1
+
+
+def test_no_path_means_standing_then_retrying(scene):
+    boxes, nav, planner = scene
+
+    class Failing:  # finds nothing for its first `fail` queries (e.g. a disconnected imported grid)
+        def __init__(self, fail):
+            self.fail = fail
+
+        def path(self, a, b):
+            self.fail -= 1
+            if self.fail >= 0:
+                raise ValueError("unreachable")
+            return planner.path(a, b)
+
+        def distance(self, a, b):
+            return planner.distance(a, b)
+
+    crowd = HumanCrowd(nav, Failing(8), boxes, CFG)
+    rng = np.random.default_rng(2)
+    start = _starts(nav, rng, 1, boxes)
+    crowd.reset(start, np.zeros(1), rng, np.zeros(1, dtype=bool))
+    stuck_steps = round(CFG.human_stuck_time / CFG.control_timestep)
+    traj = _run(crowd, stuck_steps + 20)
+    assert np.array_equal(traj[: stuck_steps - 1, 0], np.repeat(start, stuck_steps - 1, axis=0))
+    assert crowd.goals_reached[0] == 0  # standing is not "reaching a goal"
+    assert np.linalg.norm(traj[-1, 0] - start[0]) > 0.5  # then a retry found a path and it walks
+
+
+def test_state_is_read_only_snapshot_and_errors(scene):
+    boxes, nav, planner = scene
+    crowd = HumanCrowd(nav, planner, boxes, CFG)
+    with pytest.raises(RuntimeError, match="before reset"):
+        crowd.step(np.zeros(2), np.zeros(2))
+    rng = np.random.default_rng(1)
+    starts = _starts(nav, rng, 2, boxes)
+    crowd.reset(starts, np.zeros(2), rng, np.zeros(2, dtype=bool))
+    snap = crowd.positions
+    with pytest.raises(ValueError):
+        snap[0, 0] = 1.0
+    crowd.step(np.array([-100.0, -100.0]), np.zeros(2))
+    assert np.array_equal(snap, starts)
+    assert len(crowd.paths) == 2 and np.allclose(crowd.paths[0][-1], crowd.goals[0])
+    with pytest.raises(ValueError, match="one entry per human"):
+        crowd.reset(starts, np.zeros(3), rng, np.zeros(2, dtype=bool))
+    with pytest.raises(ValueError, match="not a free"):
+        crowd.set_goal(0, np.array([0.0, 0.0]))
