@@ -6,12 +6,17 @@
 Entry points are strings so that importing `tasks.config` stays cheap (no MuJoCo import).
 """
 
+from gymnasium.envs.registration import WrapperSpec
+
 from tasks.config import TaskConfig
 from tasks.registration import REGISTERED_ENVS, register_env
 
 MAX_EPISODE_STEPS = TaskConfig().max_episode_steps
 
-register_env("CommNav-v0", max_episode_steps=MAX_EPISODE_STEPS)("tasks.env:CommNavEnv")
-register_env("SocialNav-v0", max_episode_steps=MAX_EPISODE_STEPS)("tasks.env:SocialNavEnv")
+_FINAL_METRICS = (WrapperSpec("FinalMetricsOnTruncation", "tasks.env:FinalMetricsOnTruncation", {}),)
+register_env("CommNav-v0", max_episode_steps=MAX_EPISODE_STEPS,
+             additional_wrappers=_FINAL_METRICS)("tasks.env:CommNavEnv")
+register_env("SocialNav-v0", max_episode_steps=MAX_EPISODE_STEPS,
+             additional_wrappers=_FINAL_METRICS)("tasks.env:SocialNavEnv")
 
 __all__ = ["REGISTERED_ENVS", "TaskConfig", "register_env"]

@@ -7,8 +7,6 @@ drives the very same task object through the same hooks, so both front ends shar
 
 from __future__ import annotations
 
-from collections.abc import Callable
-
 import numpy as np
 from dm_control import composer
 from dm_control.composer.observation import observable
@@ -16,6 +14,7 @@ from dm_control.composer.observation import observable
 from tasks import metrics as metrics_lib
 from tasks.config import TaskConfig
 from tasks.entities import HouseArena, Humanoid, Robot
+from tasks.episodes import sample_episode
 from tasks.observations import ObservationBuilder
 from tasks.world import CommNavWorld, Episode
 
@@ -27,14 +26,14 @@ COMPOSER_UTTERANCE_BYTES = 512
 class CommNavTask(composer.Task):
     """Find the target among the residents (asking bystanders), then follow it at 1-2 m."""
 
-    def __init__(self, scene, cfg: TaskConfig, episode_source: Callable[[np.random.RandomState], Episode],
-                 obs_mode: str = "depth", comm_mode: str = "structured", depth_backend: str = "raycast",
+    def __init__(self, scene, cfg: TaskConfig, episodes: list[Episode] | None = None, obs_mode: str = "depth", comm_mode: str = "structured", depth_backend: str = "raycast",
                  privileged: bool = False, mask: frozenset = frozenset(), reward_mode: str = "dense",
                  geodesic=None):
         cfg.validate()
         self.cfg = cfg
         self.scene = scene
-        self._episode_source = episode_source
+        self._episodes = episodes
+        self._random_episodes = 0
         self._obs_args = dict(obs_mode=obs_mode, comm_mode=comm_mode, depth_backend=depth_backend,
                               privileged=privileged, mask=mask)
         self.reward_mode = reward_mode
@@ -88,9 +87,20 @@ class CommNavTask(composer.Task):
     def after_compile(self, physics, random_state):
         self.world = CommNavWorld(physics, self.scene, self.robot, self.humans, self.cfg, self._geodesic)
         self.obs_builder = ObservationBuilder(self.world, **self._obs_args)
+        # composer.Environment reads the observables (for its specs) before the first episode starts.
+        self.start_episode(self.next_episode(random_state))
 
     def initialize_episode(self, physics, random_state):
-        self.start_episode(self._episode_source(random_state))
+        self.start_episode(self.next_episode(random_state))
+
+    def next_episode(self, random_state: np.random.RandomState) -> Episode:
+        """One of the fixed `episodes` (drawn with random_state), else a fresh random episode."""
+        if self._episodes:
+            return self._episodes[random_state.randint(len(self._episodes))]
+        self._random_episodes += 1
+        rng = np.random.default_rng(int(random_state.randint(2**31 - 1)))
+        return sample_episode(self.scene, self.world.geodesic, self.cfg.num_humans, rng, self.cfg,
+                              episode_id=f"random-{self._random_episodes}")
 
     def before_step(self, physics, action, random_state):
         self.world.apply_action(action)

@@ -78,8 +78,7 @@ class CommNavEnv(gym.Env):
 
             scene = load_scene(self.scenes_root / name)
             task = CommNavTask(
-                scene, self.cfg, episode_source=self._random_episode_source(scene),
-                obs_mode=self.obs_mode, comm_mode=self.comm_mode, depth_backend=self.depth_backend,
+                scene, self.cfg, obs_mode=self.obs_mode, comm_mode=self.comm_mode, depth_backend=self.depth_backend,
                 privileged=self.privileged, mask=self.mask, reward_mode=self.reward_mode,
                 geodesic=GeodesicService(scene.navgrid),
             )
@@ -200,13 +199,6 @@ class CommNavEnv(gym.Env):
             )
         return names
 
-    def _random_episode_source(self, scene):
-        def source(random_state: np.random.RandomState) -> Episode:
-            rng = np.random.default_rng(int(random_state.randint(2**31 - 1)))
-            task = self._tasks[scene.name]
-            return sample_episode(scene, task.world.geodesic, self.cfg.num_humans, rng, self.cfg, "composer")
-        return source
-
     @property
     def task(self) -> CommNavTask:
         return self._task
@@ -221,3 +213,15 @@ class SocialNavEnv(CommNavEnv):
 
     default_num_humans = 1
     default_comm_mode = "none"
+
+
+class FinalMetricsOnTruncation(gym.Wrapper):
+    """Adds `episode_metrics` when an outer time limit (`gym.make(..., max_episode_steps=N)`) cuts an
+    episode before the task's own horizon. The metrics keep the task's horizon (1500 steps) in S_steps
+    and F; to change the horizon itself pass `max_episode_steps` through `task_overrides`."""
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        if (terminated or truncated) and "episode_metrics" not in info:
+            info["episode_metrics"] = self.env.unwrapped.task.finish_episode()
+        return obs, reward, terminated, truncated, info

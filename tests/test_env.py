@@ -1,0 +1,235 @@
+"""The CommNav task through both front ends: gymnasium (ManiSkill-style) and dm_env (composer)."""
+
+from __future__ import annotations
+
+import io
+import os
+import unittest
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import gymnasium as gym  # noqa: E402
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+
+import tasks  # noqa: E402,F401
+from tasks.config import TaskConfig  # noqa: E402
+from tasks.env import CommNavEnv  # noqa: E402
+from tasks.world import Episode  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def scenes_root(built_scenes_root):
+    return built_scenes_root
+
+
+def make(scenes_root, **kw):
+    kw.setdefault("split", "all")
+    return gym.make("CommNav-v0", scenes_root=str(scenes_root), **kw)
+
+
+def rollout(env, steps, seed=0, action_seed=0):
+    rng = np.random.default_rng(action_seed)
+    obs, _ = env.reset(seed=seed)
+    trace = []
+    for _ in range(steps):
+        obs, reward, term, trunc, info = env.step(rng.uniform(-1, 1, 2))
+        w = env.unwrapped.world
+        trace.append(np.concatenate([w.robot_pose, w.crowd.positions.ravel(), [reward]]))
+        if term or trunc:
+            obs, _ = env.reset()
+    return np.array(trace)
+
+
+def test_gymnasium_env_checker_passes(scenes_root):
+    from gymnasium.utils.env_checker import check_env
+
+    for obs_mode in ("depth", "state"):
+        env = make(scenes_root, obs_mode=obs_mode)
+        check_env(env.unwrapped, skip_render_check=True)
+        env.close()
+
+
+def test_social_nav_variant_has_one_human_and_no_comm(scenes_root):
+    env = gym.make("SocialNav-v0", scenes_root=str(scenes_root), split="all", obs_mode="state")
+    obs, _ = env.reset(seed=0)
+    assert env.unwrapped.world.num_humans == 1
+    assert "comm" not in obs and obs["humans"].shape == (1, 5)
+
+
+def test_dm_env_conformance(scenes_root):
+    """dm_env's own conformance mixin, run on composer.Environment(CommNavTask)."""
+    from dm_control import composer
+    from dm_env import test_utils
+
+    env = make(scenes_root, obs_mode="state").unwrapped
+    task = env.task
+
+    class Conformance(test_utils.EnvironmentTestMixin, unittest.TestCase):
+        def make_object_under_test(self):
+            return composer.Environment(task, time_limit=5.0, recompile_mjcf_every_episode=False,
+                                        strip_singleton_obs_buffer_dim=True)
+
+        def make_action_sequence(self):
+            rng = np.random.default_rng(0)
+            for _ in range(60):
+                yield rng.uniform(-1, 1, 2)
+
+    suite = unittest.defaultTestLoader.loadTestsFromTestCase(Conformance)
+    result = unittest.TextTestRunner(stream=io.StringIO()).run(suite)
+    assert result.wasSuccessful(), [str(e[1])[-1500:] for e in result.failures + result.errors]
+    assert result.testsRun >= 4
+    case = Conformance("test_reset")
+    case.setUp()
+    dm = case.object_under_test
+    timestep = dm.reset()
+    assert set(timestep.observation) >= {"gps_compass", "humans", "comm"}
+    timestep = dm.step(np.zeros(2))
+    assert timestep.reward is not None and np.isfinite(timestep.reward)
+
+
+def test_same_seed_same_trajectory(scenes_root):
+    a = rollout(make(scenes_root, obs_mode="state"), 200, seed=3)
+    b = rollout(make(scenes_root, obs_mode="state"), 200, seed=3)
+    c = rollout(make(scenes_root, obs_mode="state"), 200, seed=4)
+    np.testing.assert_array_equal(a, b)
+    assert not np.array_equal(a, c)
+
+
+def test_threaded_vector_env_matches_single_envs(scenes_root):
+    from tasks.vector import make_vector_env
+
+    venv = make_vector_env(2, mode="threads", obs_mode="state", scenes_root=str(scenes_root), split="all")
+    singles = [make(scenes_root, obs_mode="state").unwrapped for _ in range(2)]
+    venv.reset(seed=10)
+    for i, env in enumerate(singles):
+        env.reset(seed=10 + i)
+    rng = np.random.default_rng(1)
+    for _ in range(50):
+        actions = rng.uniform(-1, 1, (2, 2))
+        obs, rewards, term, trunc, _ = venv.step(actions)
+        for i, env in enumerate(singles):
+            o, r, te, tr, _ = env.step(actions[i])
+            if te or tr:
+                o, _ = env.reset()
+            assert r == rewards[i]
+            np.testing.assert_array_equal(o["gps_compass"], obs["gps_compass"][i])
+    venv.close()
+
+
+def test_fixed_episode_is_reproduced_exactly(scenes_root):
+    env = make(scenes_root, obs_mode="state").unwrapped
+    env.reset(seed=0)
+    episode = env.world.episode.to_dict()
+    first = rollout_fixed(env, episode)
+    env.reset(seed=99)  # a different random episode in between
+    second = rollout_fixed(env, episode)
+    np.testing.assert_array_equal(first, second)
+
+
+def rollout_fixed(env, episode, steps=120):
+    env.reset(seed=5, options={"episode": episode})
+    rng = np.random.default_rng(0)
+    out = []
+    for _ in range(steps):
+        env.step(rng.uniform(-1, 1, 2))
+        out.append(np.concatenate([env.world.robot_pose, env.world.crowd.positions.ravel()]))
+    return np.array(out)
+
+
+def test_final_info_has_every_metric(scenes_root):
+    for env in (make(scenes_root, obs_mode="state", task_overrides={"max_episode_steps": 30}),
+                make(scenes_root, obs_mode="state", max_episode_steps=30)):  # outer TimeLimit only
+        env.reset(seed=0)
+        for _ in range(30):
+            _, _, term, trunc, info = env.step(np.zeros(2))
+            if term or trunc:
+                break
+        assert term or trunc
+    metrics = info["episode_metrics"]
+    for key in ("S", "S_steps", "SPS", "F", "CR", "CR_T", "ES", "oracle_min_steps", "messages",
+                "any_message", "identified", "comm_error_mean", "steps"):
+        assert key in metrics
+
+
+def test_collision_with_a_human_ends_the_episode_with_penalty(scenes_root):
+    env = make(scenes_root, obs_mode="state").unwrapped
+    env.reset(seed=0)
+    w = env.world
+    ep = w.episode.to_dict()
+    # Start a bystander-free episode with the target standing right in front of the robot.
+    x, y, yaw = ep["robot_start"]
+    target = ep["target_index"]
+    ep["human_starts"][target] = [x + 0.62 * np.cos(yaw), y + 0.62 * np.sin(yaw), 0.0]
+    env.reset(options={"episode": Episode.from_dict(ep)})
+    for _ in range(20):
+        _, reward, term, _, info = env.step(np.array([1.0, 0.0]))
+        if term:
+            break
+    assert term and info["fail"] and info["collided_target"]
+    assert reward <= TaskConfig().human_collision_penalty + 3.0 + 2.0  # penalty dominates the step
+    assert info["episode_metrics"]["CR"] and info["episode_metrics"]["CR_T"]
+
+
+@pytest.mark.parametrize("kwargs, message", [
+    ({"obs_mode": "rgbd"}, "unknown obs_mode"),
+    ({"reward_mode": "shaped"}, "unknown reward_mode"),
+    ({"comm_mode": "telepathy"}, "unknown comm_mode"),
+    ({"depth_backend": "lidar"}, "unknown depth_backend"),
+    ({"num_humans": 0}, "num_humans must be >= 1"),
+    ({"mask": "x_q"}, "x_q"),
+])
+def test_bad_configuration_is_a_clear_error(scenes_root, kwargs, message):
+    with pytest.raises(ValueError, match=message):
+        CommNavEnv(scenes_root=scenes_root, split="all", **kwargs)
+
+
+def test_missing_scene_folder_is_a_clear_error(tmp_path):
+    with pytest.raises(FileNotFoundError, match="commnav scenes build"):
+        CommNavEnv(scenes_root=tmp_path / "nowhere")
+
+
+def test_language_mode_delivers_an_utterance(scenes_root):
+    env = make(scenes_root, obs_mode="state", comm_mode="language").unwrapped
+    env.reset(seed=0)
+    assert isinstance(env.observation_space["comm"], gym.spaces.Text)
+    w = env.world
+    bystander = next(k for k in range(w.num_humans) if k != w.episode.target_index)
+    w.last_message = w.comm.message(bystander)
+    w.last_message_step = w.step_count
+    w.last_message_robot_pose = w.robot_pose
+    obs = env.task.obs_builder.build()
+    assert isinstance(obs["comm"], str) and len(obs["comm"]) > 10
+    assert obs["comm_meta"][0] == 1.0
+    assert env.observation_space["comm"].contains(obs["comm"])
+
+
+def test_depth_backends_agree_on_a_house(scenes_root):
+    ray = make(scenes_root, obs_mode="depth", depth_backend="raycast").unwrapped
+    try:
+        gl = make(scenes_root, obs_mode="depth", depth_backend="gl").unwrapped
+    except RuntimeError as e:  # no GL context on this machine
+        pytest.skip(f"no GL context: {e}")
+    for seed in (0, 1):
+        a, _ = ray.reset(seed=seed)
+        b, _ = gl.reset(seed=seed)
+        assert np.abs(a["depth"] - b["depth"]).mean() < 0.02
+        human_a, human_b = a["detector"] > 0, b["detector"] > 0
+        union = (human_a | human_b).sum()
+        if union:
+            assert (human_a & human_b).sum() / union > 0.8
+
+
+def test_ignore_robot_probability_over_many_episodes(scenes_root):
+    from scenes.catalog import load_scene
+    from scenes.geodesic import GeodesicService
+    from tasks.episodes import sample_episode
+
+    name = sorted(p.name for p in scenes_root.iterdir() if (p / "meta.json").exists())[0]
+    scene = load_scene(scenes_root / name)
+    geo = GeodesicService(scene.navgrid)
+    rng = np.random.default_rng(0)
+    cfg = TaskConfig(num_humans=3)
+    flags = [f for i in range(300) for f in sample_episode(scene, geo, 3, rng, cfg, str(i)).ignore_robot]
+    p = np.mean(flags)
+    assert abs(p - 0.25) < 3 * np.sqrt(0.25 * 0.75 / len(flags))
