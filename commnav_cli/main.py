@@ -43,13 +43,13 @@ SCENES_OPT = typer.Option(None, "--scenes", help="scene folder (default data/sce
 @scenes_app.command("build")
 @user_errors
 def scenes_build(
-    out: Path = typer.Option(Path("data/scenes"), "--out", help="scene folder to write"),
+    out: Path = typer.Option(None, "--out", help="scene folder to write (default data/scenes or $COMMNAV_SCENES)"),
     split: str = typer.Option("all", help="train | val | test | all (train + test)"),
     count: int = typer.Option(None, help="houses per split (default: 32 train, 12 test, 4 val)"),
     seed: int = typer.Option(0, help="base seed (splits use disjoint seed ranges)"),
     from_mesh: list[Path] = typer.Option(None, "--from-mesh", help="import floorplan mesh(es) instead of generating"),
     scale: float = typer.Option(1.0, help="scale imported meshes to metres"),
-    up_axis: str = typer.Option("z", "--up-axis", help="up axis of imported meshes: z or y"),
+    up_axis: str = typer.Option("auto", "--up-axis", help="up axis of imported meshes: auto | y | z (auto: Y for GLB/glTF)"),
     force: bool = typer.Option(False, help="rebuild houses that already exist"),
     workers: int = typer.Option(0, help="processes (0 = all cores)"),
     strict: bool = typer.Option(False, help="fail (instead of warn) on disconnected free space"),
@@ -63,7 +63,7 @@ def scenes_build(
 
 @scenes_app.command("show")
 @user_errors
-def scenes_show(name: str, root: Path = typer.Option(Path("data/scenes"), "--root")):
+def scenes_show(name: str, root: Path = typer.Option(None, "--root", help="scene folder (default data/scenes)")):
     """Print a house's metadata and write its top-down preview PNG."""
     from scenes.catalog import show_scene
 

@@ -1,0 +1,663 @@
+"""One builder for every floorplan mesh (generated or imported) -> a house folder (docs/DESIGN.md).
+
+Pipeline (`build_house`):
+1. Slice the Z-up metre mesh at SLICE_HEIGHTS and rasterise each section at GRID_RESOLUTION (closed
+   surfaces by even-odd scanline fill of the raw section segments, open surfaces such as
+   single-sided walls as lines). A cell is *occupied* if any slice covers it; occupied at every
+   height = wall, otherwise furniture.
+2. Free space = inside the house and not occupied (free regions touching the grid border are the
+   outside, dropped when an enclosed interior exists). Inflating it by NAV_INFLATION_RADIUS and
+   keeping the largest region gives the navigation grid.
+3. Occupied cells are covered greedily by maximal rectangles (dm_control `covering` style), per
+   class: walls get WALL_HEIGHT; furniture gets its own top, found by casting rays down onto the mesh.
+4. house.xml = floor + boxes (the only collision geometry) + the mesh as a visual-only geom + lights +
+   spawn sites; scene.xml adds the robot and SCENE_HUMANS humanoids at the spawn mount points.
+5. Everything is written to a temp folder, scene.xml is compiled as a check, then the folder is
+   renamed into place: bad input leaves nothing behind.
+"""
+
+from __future__ import annotations
+
+import copy
+import hashlib
+import json
+import math
+import os
+import shutil
+import tempfile
+import warnings
+import xml.etree.ElementTree as ET
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import trimesh
+from scipy import ndimage
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+
+from scenes import agents
+from scenes.config import (
+    GENERATOR_VERSION,
+    GRID_RESOLUTION,
+    GROUP_FLOOR,
+    GROUP_STRUCTURE,
+    GROUP_VISUAL_MESH,
+    MIN_FREE_AREA,
+    MIN_REGION_AREA,
+    NAV_INFLATION_RADIUS,
+    PHYSICS_TIMESTEP,
+    SCENE_HUMANS,
+    SLICE_HEIGHTS,
+    SPAWN_CLEARANCE,
+    WALL_HEIGHT,
+    WALL_THICKNESS,
+)
+from scenes.importer import SceneError, SceneWarning
+from scenes.navgrid import NavGrid, atomic_write_bytes
+
+#: Files of a house folder, in hashing order (meta.json is hashed without its own hash field).
+HOUSE_FILES = (
+    "floorplan.obj",
+    "house.xml",
+    "scene.xml",
+    "occupancy.npy",
+    "occupancy.json",
+    "navgrid.npy",
+    "navgrid.json",
+    "preview.png",
+)
+_EPS = 1e-6
+#: Bounds within this fraction of a cell of a cell boundary snap to it (float32 formats such as STL).
+_SNAP_TOL = 1e-3
+#: Permissions of a finished house folder (rwxr-xr-x).
+_FOLDER_MODE = 0o755
+#: A mesh thinner than this (m) in z has no height.
+_MIN_MESH_HEIGHT = 0.01
+#: Section end points closer than this (m) are one point when telling closed curves from open ones.
+_POINT_MERGE = 1e-6
+#: Section coordinates this close (in cells) to a row centre count as on it.
+_ROW_SNAP = 1e-6
+#: Rounds of stripping dangling segment tails off closed curves (longer tails stay open lines).
+_TAIL_PRUNE_ROUNDS = 64
+#: Open section polylines are sampled this finely (fraction of a cell) when drawn as lines.
+_LINE_SAMPLES_PER_CELL = 4
+_RGBA_WALL = (0.82, 0.80, 0.76, 1.0)
+_RGBA_FURNITURE = (0.55, 0.40, 0.28, 1.0)
+_RGBA_MESH = (0.90, 0.88, 0.84, 1.0)
+
+
+# --- footprint -------------------------------------------------------------------------------------
+@dataclass
+class Footprint:
+    """Rasterised slices of a mesh: which cells each slice height covers."""
+
+    origin: tuple[float, float]
+    resolution: float
+    slices: np.ndarray  # (K, H, W) bool, K = len(heights)
+    heights: tuple[float, ...]
+
+    @property
+    def occupied(self) -> np.ndarray:
+        return self.slices.any(axis=0)
+
+    @property
+    def tall(self) -> np.ndarray:
+        """Occupied at every slice height: walls."""
+        return self.slices.all(axis=0)
+
+
+def grid_frame(bounds: np.ndarray, resolution: float = GRID_RESOLUTION) -> tuple[tuple[float, float], tuple[int, int]]:
+    """Grid origin (snapped to the resolution) and (H, W) covering the mesh's xy bounds."""
+    lo = np.floor(bounds[0, :2] / resolution + _SNAP_TOL) * resolution
+    hi = bounds[1, :2]
+    w = max(1, int(math.ceil((hi[0] - lo[0]) / resolution - _SNAP_TOL)))
+    h = max(1, int(math.ceil((hi[1] - lo[1]) / resolution - _SNAP_TOL)))
+    return (float(lo[0]), float(lo[1])), (h, w)
+
+
+def slice_footprint(
+    mesh: trimesh.Trimesh, heights: tuple[float, ...] = SLICE_HEIGHTS, resolution: float = GRID_RESOLUTION
+) -> Footprint:
+    """Slice `mesh` at `heights` and rasterise every section on one grid."""
+    origin, shape = grid_frame(mesh.bounds, resolution)
+    lines, to_3d, face_index = trimesh.intersections.mesh_multiplane(
+        mesh, plane_origin=[0.0, 0.0, 0.0], plane_normal=[0.0, 0.0, 1.0], heights=list(heights)
+    )
+    solid_faces = closed_surface_faces(mesh)
+    slices = np.zeros((len(heights), *shape), dtype=bool)
+    for k, (seg2d, tf, faces) in enumerate(zip(lines, to_3d, face_index, strict=True)):
+        if len(seg2d) == 0:
+            continue
+        tf = np.asarray(tf)
+        seg = (np.asarray(seg2d, dtype=np.float64).reshape(-1, 2) @ tf[:2, :2].T + tf[:2, 3]).reshape(-1, 2, 2)
+        # Sections of closed surfaces are filled; surfaces with a rim (single-sided walls) are lines,
+        # even where their sections happen to close up (four wall quads around a room).
+        solid = solid_faces[np.asarray(faces, dtype=np.int64)]
+        closed, open_ = split_closed_segments(seg[solid])
+        slices[k] = rasterise_closed(seg[solid][closed], origin, shape, resolution)
+        thin = np.concatenate([seg[solid][open_], seg[~solid]])
+        if len(thin):
+            slices[k] |= rasterise_lines(list(thin), origin, shape, resolution)
+    return Footprint(origin, resolution, slices, tuple(float(h) for h in heights))
+
+
+def closed_surface_faces(mesh: trimesh.Trimesh) -> np.ndarray:
+    """Per face: True when its connected surface has no rim, i.e. every edge is shared by an even
+    number of faces (closed volumes, including ones touching along an edge); False for open sheets."""
+    n_faces = len(mesh.faces)
+    _, inverse, counts = np.unique(mesh.edges_sorted, axis=0, return_inverse=True, return_counts=True)
+    rim = (counts[inverse.ravel()] % 2 == 1).reshape(-1, 3).any(axis=1)
+    adjacency = np.asarray(mesh.face_adjacency, dtype=np.int64).reshape(-1, 2)
+    graph = coo_matrix((np.ones(len(adjacency)), (adjacency[:, 0], adjacency[:, 1])), shape=(n_faces, n_faces))
+    _, component = connected_components(graph, directed=False)
+    open_component = np.zeros(int(component.max()) + 1, dtype=bool)
+    np.logical_or.at(open_component, component, rim)
+    return ~open_component[component]
+
+
+def split_closed_segments(seg: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Masks (closed, open) over section segments (N, 2, 2). Closed: in a connected piece whose every
+    end point is shared by an even number of segments (closed curves, pinches allowed), after dangling
+    tails are pruned; everything else (single-sided walls, broken meshes) is open."""
+    n = len(seg)
+    if n == 0:
+        return np.zeros(0, dtype=bool), np.zeros(0, dtype=bool)
+    keys = np.round(seg.reshape(-1, 2) / _POINT_MERGE).astype(np.int64)
+    _, ids = np.unique(keys, axis=0, return_inverse=True)
+    ids = ids.reshape(n, 2)
+    n_pts = int(ids.max()) + 1
+    degenerate = ids[:, 0] == ids[:, 1]  # shorter than the merge distance: no edge of the graph
+    live = ~degenerate
+    for _ in range(_TAIL_PRUNE_ROUNDS):
+        degree = np.bincount(ids[live].ravel(), minlength=n_pts)
+        tail = live & ((degree[ids[:, 0]] == 1) | (degree[ids[:, 1]] == 1))
+        if not tail.any():
+            break
+        live &= ~tail
+    degree = np.bincount(ids[live].ravel(), minlength=n_pts)
+    graph = coo_matrix((np.ones(int(live.sum())), (ids[live, 0], ids[live, 1])), shape=(n_pts, n_pts))
+    _, component = connected_components(graph, directed=False)
+    odd = np.zeros(int(component.max()) + 1, dtype=bool)
+    np.logical_or.at(odd, component, degree % 2 == 1)
+    in_closed_piece = ~odd[component[ids[:, 0]]] & (degree[ids[:, 0]] > 0)
+    # Degenerate pieces of a closed curve stay in it: float noise can make one straddle a row centre,
+    # and dropping its crossing would flip that row's parity.
+    closed = (live | degenerate) & in_closed_piece
+    open_ = ~closed & ~degenerate
+    return closed, open_
+
+
+def rasterise_closed(
+    seg: np.ndarray, origin: tuple[float, float], shape: tuple[int, int], resolution: float
+) -> np.ndarray:
+    """Even-odd scanline fill of closed section curves given as segments (N, 2, 2): a cell is inside
+    when its centre is. A row with an odd crossing count (numerically broken input) keeps only the
+    cells its crossings fall in, so damage stays on that row."""
+    out = np.zeros(shape, dtype=bool)
+    if len(seg) == 0:
+        return out
+    (x1, y1), (x2, y2) = seg[:, 0].T, seg[:, 1].T
+    # Row-centre units; a shared end point within float noise of a row centre must land on the same
+    # side of it for both of its segments, so those are snapped onto the row.
+    gy1 = _snap_to_int((y1 - origin[1]) / resolution - 0.5)
+    gy2 = _snap_to_int((y2 - origin[1]) / resolution - 0.5)
+    lo, hi = np.minimum(gy1, gy2), np.maximum(gy1, gy2)
+    # Rows r with lo <= r < hi (half-open, so a vertex on a row centre is counted once).
+    r_lo = np.clip(np.ceil(lo), 0, shape[0]).astype(np.int64)
+    r_hi = np.clip(np.ceil(hi), 0, shape[0]).astype(np.int64)
+    count = np.maximum(r_hi - r_lo, 0)
+    keep = count > 0
+    if not keep.any():
+        return out
+    idx = np.repeat(np.flatnonzero(keep), count[keep])
+    starts = np.repeat(np.cumsum(count[keep]) - count[keep], count[keep])
+    rows = r_lo[idx] + (np.arange(len(idx)) - starts)
+    t = (rows - gy1[idx]) / (gy2[idx] - gy1[idx])
+    xs = ((x1[idx] + t * (x2[idx] - x1[idx])) - origin[0]) / resolution - 0.5  # column-centre units
+    order = np.lexsort((xs, rows))
+    rows, xs = rows[order], xs[order]
+    per_row = np.bincount(rows, minlength=shape[0])
+    odd_row = (per_row % 2 == 1)[rows]
+    if odd_row.any():
+        cols = np.clip(np.floor(xs[odd_row] + 0.5), 0, shape[1] - 1).astype(np.int64)
+        out[rows[odd_row], cols] = True
+        rows, xs = rows[~odd_row], xs[~odd_row]
+    r_pair, x_in, x_out = rows[0::2], xs[0::2], xs[1::2]
+    c0 = np.clip(np.ceil(x_in), 0, shape[1]).astype(np.int64)
+    c1 = np.clip(np.floor(x_out) + 1, 0, shape[1]).astype(np.int64)
+    fill = c1 > c0
+    diff = np.zeros((shape[0], shape[1] + 1), dtype=np.int32)
+    np.add.at(diff, (r_pair[fill], c0[fill]), 1)
+    np.add.at(diff, (r_pair[fill], c1[fill]), -1)
+    return out | (np.cumsum(diff[:, :-1], axis=1) > 0)
+
+
+def _snap_to_int(v: np.ndarray) -> np.ndarray:
+    near = np.round(v)
+    return np.where(np.abs(v - near) < _ROW_SNAP, near, v)
+
+
+def rasterise_lines(
+    lines: list[np.ndarray], origin: tuple[float, float], shape: tuple[int, int], resolution: float
+) -> np.ndarray:
+    """Mark every cell an open polyline passes through (thin walls without thickness)."""
+    out = np.zeros(shape, dtype=bool)
+    pts = []
+    for line in lines:
+        for a, b in zip(line[:-1], line[1:], strict=True):
+            n = max(2, int(np.ceil(np.linalg.norm(b - a) / resolution * _LINE_SAMPLES_PER_CELL)) + 1)
+            pts.append(a + np.linspace(0.0, 1.0, n)[:, None] * (b - a))
+    if not pts:
+        return out
+    p = np.concatenate(pts)
+    # The grid spans the mesh bounds, so only a line lying on the far bound itself falls outside:
+    # clamp it onto the edge cells instead of losing the wall.
+    col = np.clip(np.floor((p[:, 0] - origin[0]) / resolution).astype(np.int64), 0, shape[1] - 1)
+    row = np.clip(np.floor((p[:, 1] - origin[1]) / resolution).astype(np.int64), 0, shape[0] - 1)
+    out[row, col] = True
+    return out
+
+
+def interior_free(occupied: np.ndarray) -> np.ndarray:
+    """Free cells inside the house: regions touching the grid border are the outside (when an
+    enclosed region exists; a house open to the outside keeps everything)."""
+    free = ~occupied
+    labels, n = ndimage.label(free)  # 4-connected: free space never leaks through a diagonal wall line
+    if n == 0:
+        return free
+    border = np.unique(np.concatenate([labels[0], labels[-1], labels[:, 0], labels[:, -1]]))
+    inside = free & ~np.isin(labels, border[border > 0])
+    return inside if inside.any() else free
+
+
+def navigable_grid(occupancy: NavGrid) -> tuple[NavGrid | None, int]:
+    """Inflate the free space by NAV_INFLATION_RADIUS, drop pockets under MIN_REGION_AREA and keep the
+    largest region. Returns (grid or None when nothing is left, number of regions kept before)."""
+    inflated = occupancy.inflated(NAV_INFLATION_RADIUS)
+    labels, n = ndimage.label(inflated.free, structure=np.ones((3, 3), dtype=int))
+    if n == 0:
+        return None, 0
+    sizes = np.bincount(labels.ravel())[1:] * occupancy.resolution**2
+    regions = int((sizes >= MIN_REGION_AREA).sum())
+    keep = labels == 1 + int(np.argmax(sizes))
+    return NavGrid(keep, inflated.origin, inflated.resolution, inflated.inflation_radius), regions
+
+
+def room_navigable_fractions(nav: NavGrid, rooms: list[dict]) -> list[float]:
+    """Fraction of each room's floor (its "rect" between wall centre lines, less half a wall) that is
+    free in `nav`, the navigable region: 0 for a room no one can reach."""
+    out = []
+    for room in rooms:
+        x0, y0, x1, y1 = room["rect"]
+        t2 = 0.5 * WALL_THICKNESS
+        lo = nav.world_to_cell(np.array([x0 + t2 + _EPS, y0 + t2 + _EPS]))
+        hi = nav.world_to_cell(np.array([x1 - t2 - _EPS, y1 - t2 - _EPS]))
+        r0, c0 = np.maximum(lo, 0)
+        r1, c1 = np.minimum(hi + 1, nav.shape)
+        window = nav.free[r0:r1, c0:c1]
+        out.append(float(window.mean()) if window.size else 0.0)
+    return out
+
+
+# --- boxes -----------------------------------------------------------------------------------------
+def cover_rectangles(mask: np.ndarray) -> list[tuple[int, int, int, int]]:
+    """Greedy cover of `mask` by maximal rectangles (r0, c0, r1, c1), half-open, in row-major order of
+    their first cell; rectangles may overlap inside the mask but never leave it."""
+    mask = np.asarray(mask, dtype=bool)
+    h, w = mask.shape
+    todo = mask.copy()
+    flat = todo.ravel()
+    rects = []
+    pos = 0
+    while True:
+        pos += int(np.argmax(flat[pos:]))
+        if not flat[pos]:
+            break
+        r, c = divmod(pos, w)
+        best = None
+        for first in ("row", "col"):
+            if first == "row":
+                run = mask[r, c:]
+                cw = len(run) if run.all() else int(np.argmin(run))
+                rows = mask[r:, c : c + cw].all(axis=1)
+                rh = len(rows) if rows.all() else int(np.argmin(rows))
+            else:
+                run = mask[r:, c]
+                rh = len(run) if run.all() else int(np.argmin(run))
+                cols = mask[r : r + rh, c:].all(axis=0)
+                cw = len(cols) if cols.all() else int(np.argmin(cols))
+            gain = int(todo[r : r + rh, c : c + cw].sum())
+            if best is None or gain > best[0]:
+                best = (gain, (r, c, r + rh, c + cw))
+        r0, c0, r1, c1 = best[1]
+        todo[r0:r1, c0:c1] = False
+        rects.append(best[1])
+    return rects
+
+
+def structure_boxes(mesh: trimesh.Trimesh, footprint: Footprint) -> list[dict]:
+    """Collision boxes for the occupied footprint: {"pos", "size" (half extents), "kind"}."""
+    res, (ox, oy) = footprint.resolution, footprint.origin
+    boxes = []
+    for r0, c0, r1, c1 in cover_rectangles(footprint.tall):
+        boxes.append(_box(ox, oy, res, r0, c0, r1, c1, WALL_HEIGHT, "wall"))
+    low = footprint.occupied & ~footprint.tall
+    if not low.any():
+        return boxes
+    tops = _furniture_tops(mesh, footprint, low)
+    # Cover each slice signature (which heights a cell is occupied at) on its own, so pieces of
+    # different heights standing side by side keep their own tops.
+    weights = (1 << np.arange(len(footprint.heights)))[:, None, None]
+    signature = np.where(low, (footprint.slices * weights).sum(axis=0), 0)
+    for sig in np.unique(signature[signature > 0]):
+        for r0, c0, r1, c1 in cover_rectangles(signature == sig):
+            top = float(np.nanmax(tops[r0:r1, c0:c1]))
+            boxes.append(_box(ox, oy, res, r0, c0, r1, c1, top, "furniture"))
+    return boxes
+
+
+def _box(ox: float, oy: float, res: float, r0: int, c0: int, r1: int, c1: int, top: float, kind: str) -> dict:
+    x0, x1, y0, y1 = ox + c0 * res, ox + c1 * res, oy + r0 * res, oy + r1 * res
+    return {
+        "pos": [_r(0.5 * (x0 + x1)), _r(0.5 * (y0 + y1)), _r(0.5 * top)],
+        "size": [_r(0.5 * (x1 - x0)), _r(0.5 * (y1 - y0)), _r(0.5 * top)],
+        "kind": kind,
+    }
+
+
+def _furniture_tops(mesh: trimesh.Trimesh, footprint: Footprint, low: np.ndarray) -> np.ndarray:
+    """Per-cell top (m) of the furniture: a ray cast down from the first free slice above the highest
+    occupied one (or WALL_HEIGHT) onto the mesh; NaN outside `low`."""
+    heights = np.asarray(footprint.heights)
+    ceilings = np.append(heights[1:], max(WALL_HEIGHT, heights[-1]))  # the slice above each slice
+    highest = len(heights) - 1 - np.argmax(footprint.slices[::-1], axis=0)  # index of highest occupied
+    rows, cols = np.nonzero(low)
+    start = ceilings[highest[rows, cols]]
+    floor_z = heights[highest[rows, cols]]
+    res, (ox, oy) = footprint.resolution, footprint.origin
+    origins = np.column_stack([ox + (cols + 0.5) * res, oy + (rows + 0.5) * res, start])
+    directions = np.tile([0.0, 0.0, -1.0], (len(origins), 1))
+    hit_z = np.full(len(origins), np.nan)
+    locations, index_ray, _ = mesh.ray.intersects_location(origins, directions, multiple_hits=False)
+    if len(index_ray):
+        hit_z[index_ray] = locations[:, 2]
+    # No hit (thin geometry between cell centres): assume it reaches the free slice above.
+    top = np.where(np.isnan(hit_z), start, np.clip(hit_z, floor_z, start))
+    tops = np.full(low.shape, np.nan)
+    tops[rows, cols] = top
+    return tops
+
+
+# --- spawn mount points ------------------------------------------------------------------------------
+def spawn_points(occupancy: NavGrid, nav: NavGrid, count: int = SCENE_HUMANS) -> dict:
+    """Deterministic mount points: the robot at the most open navigable cell, humans by farthest-point
+    sampling from it (preferring SPAWN_CLEARANCE from obstacles)."""
+    clearance = ndimage.distance_transform_edt(np.pad(occupancy.free, 1))[1:-1, 1:-1] * occupancy.resolution
+    cells = np.argwhere(nav.free)
+    clear = clearance[cells[:, 0], cells[:, 1]]
+    roomy = cells[clear >= SPAWN_CLEARANCE + NAV_INFLATION_RADIUS]
+    pool = roomy if len(roomy) > count else cells
+    robot_cell = cells[int(np.argmax(clear))]
+    chosen = [robot_cell]
+    pool_xy = nav.cell_to_world(pool)
+    nearest = np.linalg.norm(pool_xy - nav.cell_to_world(robot_cell), axis=1)
+    for _ in range(count):
+        k = int(np.argmax(nearest))
+        chosen.append(pool[k])
+        nearest = np.minimum(nearest, np.linalg.norm(pool_xy - pool_xy[k], axis=1))
+    xy = nav.cell_to_world(np.array(chosen))
+    return {
+        "robot": [_r(xy[0, 0]), _r(xy[0, 1]), 0.0],
+        "humans": [[_r(p[0]), _r(p[1])] for p in xy[1:]],
+    }
+
+
+# --- MJCF ------------------------------------------------------------------------------------------
+def house_xml_tree(name: str, boxes: list[dict], bounds: np.ndarray, spawn: dict, mesh_file: str) -> ET.Element:
+    """The arena: floor, structure boxes, the floorplan mesh (visual only), lights, spawn sites."""
+    fmt = agents.fmt
+    root = ET.Element("mujoco", model=f"house_{name}")
+    ET.SubElement(root, "compiler", angle="radian", autolimits="true")
+    ET.SubElement(root, "option", timestep=fmt(PHYSICS_TIMESTEP), integrator="implicitfast")
+    visual = ET.SubElement(root, "visual")
+    ET.SubElement(visual, "headlight", ambient="0.35 0.35 0.35", diffuse="0.45 0.45 0.45", specular="0.05 0.05 0.05")
+    ET.SubElement(visual, "map", znear="0.01")
+    asset = ET.SubElement(root, "asset")
+    ET.SubElement(
+        asset, "texture", name="floor_texture", type="2d", builtin="checker", rgb1="0.72 0.66 0.58",
+        rgb2="0.64 0.58 0.50", width="256", height="256",
+    )
+    ET.SubElement(asset, "material", name="floor_material", texture="floor_texture", texrepeat="1 1", texuniform="true")
+    ET.SubElement(asset, "material", name="wall_material", rgba=fmt(_RGBA_WALL))
+    ET.SubElement(asset, "material", name="furniture_material", rgba=fmt(_RGBA_FURNITURE))
+    ET.SubElement(asset, "mesh", name="floorplan", file=mesh_file, inertia="shell")
+
+    world = ET.SubElement(root, "worldbody")
+    centre = 0.5 * (bounds[0, :2] + bounds[1, :2])
+    half = 0.5 * (bounds[1, :2] - bounds[0, :2]) + 1.0
+    top = max(WALL_HEIGHT, float(bounds[1, 2]))
+    ET.SubElement(
+        world, "light", name="sun", directional="true", pos=fmt([centre[0], centre[1], top + 4.0]),
+        dir="0.3 0.2 -1", diffuse="0.5 0.5 0.5", castshadow="false",
+    )
+    ET.SubElement(
+        world, "light", name="fill", pos=fmt([centre[0], centre[1], top + 1.0]), dir="0 0 -1",
+        diffuse="0.3 0.3 0.3", castshadow="false",
+    )
+    ET.SubElement(
+        world, "geom", name="floor", type="plane", pos=fmt([centre[0], centre[1], 0.0]),
+        size=fmt([half[0], half[1], 0.1]), material="floor_material", group=str(GROUP_FLOOR),
+        contype=str(agents.COLLISION_BIT_WORLD), conaffinity=str(agents.COLLISION_BIT_WORLD),
+    )
+    counters = {"wall": 0, "furniture": 0}
+    for b in boxes:
+        kind = b["kind"]
+        ET.SubElement(
+            world, "geom", name=f"{kind}_{counters[kind]}", type="box", pos=fmt(b["pos"]), size=fmt(b["size"]),
+            material=f"{kind}_material", group=str(GROUP_STRUCTURE), contype=str(agents.STRUCTURE_CONTYPE),
+            conaffinity=str(agents.STRUCTURE_CONAFFINITY), condim="1",
+        )
+        counters[kind] += 1
+    ET.SubElement(
+        world, "geom", name="floorplan_visual", type="mesh", mesh="floorplan", rgba=fmt(_RGBA_MESH),
+        group=str(GROUP_VISUAL_MESH), contype="0", conaffinity="0",
+    )
+    rx, ry, _ = spawn["robot"]
+    ET.SubElement(world, "site", name="robot_spawn", pos=fmt([rx, ry, 0.0]), size="0.05", rgba="1 0 0 0.5", group="5")
+    for k, (hx, hy) in enumerate(spawn["humans"]):
+        ET.SubElement(
+            world, "site", name=f"human_spawn_{k}", pos=fmt([hx, hy, 0.0]), size="0.05", rgba="0 0 1 0.5", group="5"
+        )
+    return root
+
+
+def scene_xml_tree(house: ET.Element, spawn: dict) -> ET.Element:
+    """house.xml plus the robot at its spawn point and SCENE_HUMANS mocap humanoids."""
+    root = copy.deepcopy(house)
+    root.set("model", root.get("model").replace("house_", "scene_", 1))
+    world = root.find("worldbody")
+    rx, ry, _ = spawn["robot"]
+    world.append(agents.robot_body_element(rx, ry))
+    for k, (hx, hy) in enumerate(spawn["humans"][:SCENE_HUMANS]):
+        world.append(agents.humanoid_body_element(k, hx, hy))
+    actuator = ET.SubElement(root, "actuator")
+    actuator.extend(agents.robot_actuator_elements())
+    return root
+
+
+# --- the house folder ------------------------------------------------------------------------------
+def build_house(
+    mesh: trimesh.Trimesh,
+    out_dir: Path,
+    *,
+    name: str,
+    split: str,
+    seed: int | None = None,
+    source: dict | None = None,
+    layout: dict | None = None,
+    strict: bool = False,
+) -> dict:
+    """Build the house folder `out_dir` (replaced if it exists) from a Z-up metre floorplan mesh with
+    the floor at z = 0. `layout` is the generator's description (rooms, doors, furniture) if any.
+    Returns meta.json's content. Raises SceneError on unusable input, leaving `out_dir` untouched."""
+    from scenes.preview import render_preview
+
+    out_dir = Path(out_dir)
+    meta, files = house_files(mesh, name=name, split=split, seed=seed, source=source, layout=layout, strict=strict)
+    out_dir.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{name}.", dir=out_dir.parent))
+    os.chmod(tmp, _FOLDER_MODE)  # mkdtemp makes it private; houses are shared data
+    try:
+        for fname, data in files.items():
+            atomic_write_bytes(tmp / fname, data)
+        atomic_write_bytes(tmp / "preview.png", render_preview(tmp, meta))
+        meta["content_hash"] = content_hash(tmp, meta)
+        atomic_write_bytes(tmp / "meta.json", json_bytes(meta))
+        _check_compiles(tmp / "scene.xml")
+        _replace_dir(tmp, out_dir)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return meta
+
+
+def house_files(
+    mesh: trimesh.Trimesh,
+    *,
+    name: str,
+    split: str,
+    seed: int | None,
+    source: dict | None,
+    layout: dict | None,
+    strict: bool,
+) -> tuple[dict, dict[str, bytes]]:
+    """Everything of a house folder but preview.png and the hash: (meta dict, {file name: bytes})."""
+    if mesh is None or len(mesh.faces) == 0:
+        raise SceneError(f"{name}: the floorplan mesh has no faces: give a mesh with walls")
+    z_lo, z_hi = float(mesh.bounds[0, 2]), float(mesh.bounds[1, 2])
+    if z_hi - z_lo < _MIN_MESH_HEIGHT:
+        raise SceneError(
+            f"{name}: the floorplan mesh is flat (height {z_hi - z_lo:.3g} m): give a 3D mesh with walls, "
+            "or pass --up-axis y if it is Y-up"
+        )
+    footprint = slice_footprint(mesh)
+    if not footprint.occupied.any():
+        raise SceneError(
+            f"{name}: no walls at the slice heights {list(SLICE_HEIGHTS)} m (mesh z from {z_lo:.3g} to "
+            f"{z_hi:.3g} m): check the floor is at z = 0, the units (--scale) and the up axis (--up-axis)"
+        )
+    occupancy = NavGrid(interior_free(footprint.occupied), footprint.origin, footprint.resolution, 0.0)
+    nav, regions = navigable_grid(occupancy)
+    free_area = nav.free_area if nav is not None else 0.0
+    if nav is None or free_area < MIN_FREE_AREA:
+        raise SceneError(
+            f"{name}: navigable free space is {free_area:.2f} m^2 < {MIN_FREE_AREA} m^2 (after keeping "
+            f"{NAV_INFLATION_RADIUS} m from walls): check --scale (metres expected) or give a larger floorplan"
+        )
+    warns = []
+    if regions > 1:
+        msg = (
+            f"{name}: {regions} disconnected free regions: kept the largest ({free_area:.1f} m^2); "
+            "open doorways (>= 0.9 m) to join them"
+        )
+        if strict:
+            raise SceneError(msg + " (strict mode)")
+        warnings.warn(msg, SceneWarning, stacklevel=2)
+        warns.append(msg)
+
+    boxes = structure_boxes(mesh, footprint)
+    spawn = spawn_points(occupancy, nav)
+    layout = copy.deepcopy(layout) if layout else {}
+    rooms = layout.get("rooms", [])
+    for room, frac in zip(rooms, room_navigable_fractions(nav, rooms), strict=True):
+        room["navigable_fraction"] = _r(frac)
+    bounds = mesh.bounds
+    meta = {
+        "name": name,
+        "split": split,
+        "seed": None if seed is None else int(seed),
+        "generator_version": GENERATOR_VERSION,
+        "content_hash": "",
+        "source": source or {"kind": "generated"},
+        "bounds": [[_r(v) for v in bounds[0]], [_r(v) for v in bounds[1]]],
+        "area": _r(float((footprint.occupied | occupancy.free).sum()) * footprint.resolution**2),
+        "free_area": _r(free_area),
+        "occupancy_free_area": _r(occupancy.free_area),
+        "free_regions": regions,
+        "grid": {"origin": [_r(v) for v in footprint.origin], "resolution": footprint.resolution,
+                 "shape": list(occupancy.shape), "inflation_radius": NAV_INFLATION_RADIUS},
+        "slice_heights": list(SLICE_HEIGHTS),
+        "wall_height": WALL_HEIGHT,
+        "rooms": rooms,
+        "doors": layout.get("doors", []),
+        "furniture": layout.get("furniture", []),
+        "boxes": boxes,
+        "counts": {"walls": sum(b["kind"] == "wall" for b in boxes),
+                   "furniture": sum(b["kind"] == "furniture" for b in boxes)},
+        "spawn": spawn,
+        "warnings": warns,
+    }
+    house = house_xml_tree(name, boxes, bounds, spawn, "floorplan.obj")
+    scene = scene_xml_tree(house, spawn)
+    files = {
+        "floorplan.obj": obj_bytes(mesh),
+        "house.xml": agents.to_xml_string(house).encode(),
+        "scene.xml": agents.to_xml_string(scene).encode(),
+    }
+    for stem, grid in (("occupancy", occupancy), ("navgrid", nav)):
+        files.update(_grid_files(grid, stem))
+    return meta, files
+
+
+def obj_bytes(mesh: trimesh.Trimesh) -> bytes:
+    """The mesh as Wavefront OBJ (positions and faces only: small, and what MuJoCo needs)."""
+    text = mesh.export(file_type="obj", include_normals=False, include_color=False, include_texture=False)
+    return text.encode() if isinstance(text, str) else text
+
+
+def _grid_files(grid: NavGrid, stem: str) -> dict[str, bytes]:
+    """The bytes NavGrid.save writes, built in memory (same format, so NavGrid.load reads them)."""
+    with tempfile.TemporaryDirectory() as tmp:
+        grid.save(Path(tmp), stem)
+        return {f"{stem}.npy": (Path(tmp) / f"{stem}.npy").read_bytes(), f"{stem}.json": (Path(tmp) / f"{stem}.json").read_bytes()}
+
+
+def content_hash(folder: Path, meta: dict) -> str:
+    """sha256 over the house files (fixed order) and meta.json without its hash field."""
+    digest = hashlib.sha256()
+    for fname in HOUSE_FILES:
+        digest.update(fname.encode())
+        digest.update((Path(folder) / fname).read_bytes())
+    body = dict(meta)
+    body["content_hash"] = ""
+    digest.update(json_bytes(body))
+    return digest.hexdigest()
+
+
+def json_bytes(obj: dict) -> bytes:
+    return (json.dumps(obj, indent=2) + "\n").encode()
+
+
+def _check_compiles(xml_path: Path) -> None:
+    import mujoco
+
+    try:
+        mujoco.MjModel.from_xml_path(str(xml_path))
+    except ValueError as exc:  # MuJoCo compile errors
+        raise SceneError(f"{xml_path.parent.name}: scene.xml does not compile ({exc}): report this floorplan") from exc
+
+
+def _replace_dir(tmp: Path, final: Path) -> None:
+    """Move a finished folder into place; an old folder of that name is removed only afterwards."""
+    old = None
+    if final.exists():
+        old = final.with_name(f".{final.name}.old{os.getpid()}")
+        os.replace(final, old)
+    os.replace(tmp, final)
+    if old is not None:
+        shutil.rmtree(old, ignore_errors=True)
+
+
+def _r(x: float) -> float:
+    return round(float(x), 4)

@@ -1,0 +1,343 @@
+"""The house catalogue: build the splits (`build_scenes`, what `commnav scenes build` runs), load one
+house (`load_scene`), list them (`list_scenes`) and show one (`show_scene`).
+
+Houses live in `<root>/<name>/` (docs/DESIGN.md); `<root>/manifest.json` lists them. Generated houses
+are `train_000`, `test_011`, ... with seed SPLIT_SEED_BASE[split] + base_seed * 1000 + index, so splits
+never share a seed; imported meshes become `import_<stem>` (split "import"). A house already built
+with the same inputs (same generator version and seed, or the same source file, scale and up axis)
+and an intact content hash is skipped, so an interrupted build resumes where it stopped.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import multiprocessing
+import os
+import re
+import sys
+import warnings
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from scenes.builder import HOUSE_FILES, build_house, content_hash, json_bytes
+from scenes.config import (
+    DEFAULT_SCENES_DIR,
+    DEFAULT_SPLIT_COUNTS,
+    GENERATOR_VERSION,
+    SCENES_ENV_VAR,
+    SPLIT_SEED_BASE,
+)
+from scenes.importer import SceneError, SceneWarning, load_floorplan_mesh
+from scenes.navgrid import NavGrid, atomic_write_bytes
+
+SPLITS = tuple(DEFAULT_SPLIT_COUNTS)
+#: What split="all" builds (val only when asked for).
+ALL_SPLITS = ("train", "test")
+IMPORT_SPLIT = "import"
+MANIFEST = "manifest.json"
+_MANIFEST_FORMAT = 1
+#: Seeds of consecutive base seeds stay apart by this much (a split holds fewer houses).
+_SEEDS_PER_BASE = 1000
+
+
+@dataclass
+class SceneAsset:
+    """A built house, loaded: paths, meta.json, the navigation and occupancy grids, collision boxes."""
+
+    name: str
+    folder: Path
+    xml_path: Path  # scene.xml (house + robot + humans)
+    house_xml_path: Path  # house.xml (arena only)
+    meta: dict
+    navgrid: NavGrid
+    occupancy: NavGrid
+    boxes: list[dict] = field(default_factory=list)
+
+    @property
+    def split(self) -> str:
+        return self.meta["split"]
+
+    @property
+    def seed(self) -> int | None:
+        return self.meta.get("seed")
+
+    @property
+    def spawn(self) -> dict:
+        return self.meta["spawn"]
+
+    @property
+    def content_hash(self) -> str:
+        return self.meta["content_hash"]
+
+
+def default_scenes_root() -> Path:
+    """Where houses live unless told: $COMMNAV_SCENES (SCENES_ENV_VAR), else DEFAULT_SCENES_DIR."""
+    return Path(os.environ.get(SCENES_ENV_VAR, DEFAULT_SCENES_DIR))
+
+
+# --- building --------------------------------------------------------------------------------------
+def house_seed(split: str, index: int, base_seed: int = 0) -> int:
+    """Seed of house `index` of `split` (disjoint ranges per split)."""
+    if split not in SPLIT_SEED_BASE:
+        raise ValueError(f"unknown split '{split}': use one of {', '.join(SPLIT_SEED_BASE)}")
+    if not 0 <= index < _SEEDS_PER_BASE:
+        raise ValueError(f"house index {index} out of range: a split holds at most {_SEEDS_PER_BASE} houses")
+    return SPLIT_SEED_BASE[split] + base_seed * _SEEDS_PER_BASE + index
+
+
+def build_scenes(
+    out: Path | str | None = None,
+    split: str = "all",
+    count: int | None = None,
+    seed: int = 0,
+    from_mesh: list[Path] | None = None,
+    scale: float = 1.0,
+    up_axis: str = "auto",
+    force: bool = False,
+    workers: int = 0,
+    strict: bool = False,
+    progress: bool = True,
+) -> dict:
+    """Build houses into `out` (default: `default_scenes_root()`) and (re)write `out/manifest.json`;
+    returns the manifest.
+
+    split: "all" (train + test), "train", "val" or "test"; count: houses per split (default
+    DEFAULT_SPLIT_COUNTS); seed: base seed. from_mesh: import these floorplan meshes instead (with
+    `scale`, `up_axis` "auto"|"y"|"z", and `strict` failing on disconnected free space). force:
+    rebuild houses that are already valid. workers: processes (0 = all cores).
+    The returned dict also holds "built" and "skipped" (names), which are not written to disk.
+    """
+    out = Path(out) if out is not None else default_scenes_root()
+    if workers < 0:
+        raise ValueError(f"workers must be >= 0 (got {workers}): 0 uses all cores")
+    jobs = _import_jobs(from_mesh, scale, up_axis, strict) if from_mesh else _generated_jobs(split, count, seed)
+    out.mkdir(parents=True, exist_ok=True)
+    for job in jobs:
+        job.update(out=str(out), force=bool(force))
+
+    n_proc = min(len(jobs), workers or os.cpu_count() or 1)
+    results = []
+    with _progress_bar(progress, len(jobs)) as advance:
+        if n_proc <= 1:
+            for job in jobs:
+                results.append(_run_job(job))
+                advance(results[-1])
+        else:
+            ctx = multiprocessing.get_context("fork" if sys.platform.startswith("linux") else "spawn")
+            with ctx.Pool(n_proc) as pool:
+                for result in pool.imap_unordered(_run_job, jobs):
+                    results.append(result)
+                    advance(result)
+    for result in results:
+        for msg in result["warnings"]:
+            warnings.warn(msg, SceneWarning, stacklevel=2)
+
+    manifest = _update_manifest(out, results)
+    manifest = dict(manifest)
+    manifest["built"] = sorted(r["name"] for r in results if r["status"] == "built")
+    manifest["skipped"] = sorted(r["name"] for r in results if r["status"] == "skipped")
+    return manifest
+
+
+def _generated_jobs(split: str, count: int | None, seed: int) -> list[dict]:
+    if split == "all":
+        splits = ALL_SPLITS
+    elif split in SPLITS:
+        splits = (split,)
+    else:
+        raise ValueError(f"unknown split '{split}': use all, {', '.join(SPLITS)}")
+    if count is not None and count < 0:
+        raise ValueError(f"count must be >= 0 (got {count})")
+    if not isinstance(seed, int) or seed < 0:
+        raise ValueError(f"seed must be a non-negative integer (got {seed!r})")
+    jobs = []
+    for s in splits:
+        n = DEFAULT_SPLIT_COUNTS[s] if count is None else count
+        for i in range(n):
+            jobs.append({"kind": "generated", "name": f"{s}_{i:03d}", "split": s, "seed": house_seed(s, i, seed)})
+    return jobs
+
+
+def _import_jobs(paths: list[Path], scale: float, up_axis: str, strict: bool) -> list[dict]:
+    jobs, names = [], {}
+    for p in paths:
+        p = Path(p)
+        name = "import_" + (re.sub(r"[^a-z0-9_]+", "_", p.stem.lower()).strip("_") or "mesh")
+        if name in names:
+            raise SceneError(f"{p} and {names[name]} would both be house '{name}': rename one of the files")
+        names[name] = p
+        jobs.append(
+            {"kind": "imported", "name": name, "split": IMPORT_SPLIT, "seed": None, "path": str(p),
+             "scale": float(scale), "up_axis": up_axis, "strict": bool(strict)}
+        )
+    return jobs
+
+
+def _run_job(job: dict) -> dict:
+    """Build one house (or skip it when already valid); runs in a worker process."""
+    from scenes.generator import generate_floorplan
+
+    folder = Path(job["out"]) / job["name"]
+    if job["kind"] == "generated":
+        source = {"kind": "generated"}
+    else:
+        path = Path(job["path"])
+        if not path.is_file():
+            raise SceneError(f"floorplan mesh {path} not found: check the path")
+        source = {"kind": "imported", "file": path.name, "sha256": hashlib.sha256(path.read_bytes()).hexdigest(),
+                  "scale": job["scale"], "up_axis": job["up_axis"]}
+    expected = {"split": job["split"], "seed": job["seed"], "source": source}
+    if not job["force"] and is_valid_house(folder, expected):
+        meta = json.loads((folder / "meta.json").read_text())
+        return _result(meta, "skipped", [])
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", SceneWarning)
+        if job["kind"] == "generated":
+            plan = generate_floorplan(job["seed"])
+            meta = build_house(plan.mesh(), folder, name=job["name"], split=job["split"], seed=job["seed"],
+                               source=source, layout=plan.to_meta(), strict=True)
+        else:
+            mesh = load_floorplan_mesh(job["path"], scale=job["scale"], up_axis=job["up_axis"])
+            meta = build_house(mesh, folder, name=job["name"], split=job["split"], seed=None, source=source,
+                               strict=job["strict"])
+    return _result(meta, "built", [str(w.message) for w in caught if issubclass(w.category, SceneWarning)])
+
+
+def _result(meta: dict, status: str, warns: list[str]) -> dict:
+    return {"name": meta["name"], "split": meta["split"], "seed": meta["seed"], "content_hash": meta["content_hash"],
+            "source": meta["source"]["kind"], "status": status, "warnings": warns}
+
+
+def is_valid_house(folder: Path, expected: dict | None = None) -> bool:
+    """True when `folder` holds every house file, its content hash checks out and (if given) it was built
+    from `expected` {"split", "seed", "source"} with the current GENERATOR_VERSION."""
+    folder = Path(folder)
+    try:
+        meta = json.loads((folder / "meta.json").read_text())
+        if any(not (folder / f).is_file() for f in HOUSE_FILES):
+            return False
+        if meta.get("generator_version") != GENERATOR_VERSION:
+            return False
+        if expected is not None and any(meta.get(k) != v for k, v in expected.items()):
+            return False
+        return meta.get("content_hash") == content_hash(folder, meta)
+    except (OSError, ValueError, KeyError):
+        return False
+
+
+def _update_manifest(out: Path, results: list[dict]) -> dict:
+    """Merge this build's houses into manifest.json (entries of other splits stay if their folder does)."""
+    path = out / MANIFEST
+    entries = {}
+    if path.is_file():
+        try:
+            for e in json.loads(path.read_text()).get("houses", []):
+                if (out / e["name"] / "meta.json").is_file():
+                    entries[e["name"]] = e
+        except (ValueError, KeyError, TypeError):
+            entries = {}  # a corrupt manifest is rebuilt from this build
+    for r in results:
+        entries[r["name"]] = {k: r[k] for k in ("name", "split", "seed", "content_hash", "source")}
+    manifest = {
+        "format": _MANIFEST_FORMAT,
+        "generator_version": GENERATOR_VERSION,
+        "houses": [entries[k] for k in sorted(entries)],
+    }
+    atomic_write_bytes(path, json_bytes(manifest))
+    return manifest
+
+
+class _progress_bar:
+    """A rich progress bar (or nothing): `with _progress_bar(on, total) as advance: advance(result)`."""
+
+    def __init__(self, enabled: bool, total: int):
+        self.enabled, self.total, self.bar = enabled and total > 0, total, None
+
+    def __enter__(self):
+        if not self.enabled:
+            return lambda result: None
+        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+        self.bar = Progress(TextColumn("[bold]houses"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+                            TextColumn("{task.description}"))
+        self.bar.start()
+        task = self.bar.add_task("", total=self.total)
+
+        def advance(result: dict) -> None:
+            self.bar.update(task, advance=1, description=f"{result['name']} ({result['status']})")
+
+        return advance
+
+    def __exit__(self, *exc):
+        if self.bar is not None:
+            self.bar.stop()
+        return False
+
+
+# --- loading ---------------------------------------------------------------------------------------
+def load_scene(folder: Path | str) -> SceneAsset:
+    """Load a built house folder; a missing or damaged one raises SceneError saying how to rebuild it."""
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise SceneError(f"scene folder {folder} missing: run `commnav scenes build`")
+    missing = [f for f in (*HOUSE_FILES, "meta.json") if not (folder / f).is_file()]
+    if missing:
+        raise SceneError(
+            f"scene folder {folder} is incomplete (missing {', '.join(missing)}): run `commnav scenes build --force`"
+        )
+    try:
+        meta = json.loads((folder / "meta.json").read_text())
+        navgrid = NavGrid.load(folder, "navgrid")
+        occupancy = NavGrid.load(folder, "occupancy")
+        boxes = list(meta["boxes"])
+        name = meta["name"]
+    except (OSError, ValueError, KeyError) as exc:
+        raise SceneError(
+            f"scene folder {folder} is corrupt ({type(exc).__name__}: {exc}): run `commnav scenes build --force`"
+        ) from exc
+    return SceneAsset(
+        name=name,
+        folder=folder,
+        xml_path=folder / "scene.xml",
+        house_xml_path=folder / "house.xml",
+        meta=meta,
+        navgrid=navgrid,
+        occupancy=occupancy,
+        boxes=boxes,
+    )
+
+
+def list_scenes(root: Path | str | None = None, split: str | None = None, load: bool = False) -> list:
+    """Names of the houses under `root` (default `default_scenes_root()`; from manifest.json, else the
+    folders), optionally of one split; SceneAssets instead of names when `load`."""
+    root = Path(root) if root is not None else default_scenes_root()
+    if not root.is_dir():
+        raise SceneError(f"scenes folder {root} missing: run `commnav scenes build`")
+    if split is not None and split not in (*SPLITS, IMPORT_SPLIT):
+        raise ValueError(f"unknown split '{split}': use one of {', '.join((*SPLITS, IMPORT_SPLIT))}")
+    entries = []
+    manifest = root / MANIFEST
+    if manifest.is_file():
+        try:
+            entries = [(e["name"], e["split"]) for e in json.loads(manifest.read_text())["houses"]]
+        except (ValueError, KeyError, TypeError) as exc:
+            raise SceneError(f"{manifest} is corrupt ({exc}): run `commnav scenes build`") from exc
+    else:
+        for meta_path in sorted(root.glob("*/meta.json")):
+            try:
+                entries.append((meta_path.parent.name, json.loads(meta_path.read_text())["split"]))
+            except (ValueError, KeyError):
+                continue
+    names = sorted(name for name, s in entries if split is None or s == split)
+    return [load_scene(root / n) for n in names] if load else names
+
+
+def show_scene(name_or_path: str | Path, root: Path | str | None = None) -> tuple[dict, Path]:
+    """(meta dict, preview.png path) of a house given by folder path or by name under `root`
+    (default `default_scenes_root()`)."""
+    candidate = Path(name_or_path)
+    root = Path(root) if root is not None else default_scenes_root()
+    folder = candidate if candidate.is_dir() else root / str(name_or_path)
+    scene = load_scene(folder)
+    return scene.meta, folder / "preview.png"
