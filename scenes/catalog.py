@@ -16,6 +16,7 @@ import multiprocessing
 import os
 import re
 import sys
+import time
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -117,6 +118,7 @@ def build_scenes(
         job.update(out=str(out), force=bool(force))
 
     n_proc = min(len(jobs), workers or os.cpu_count() or 1)
+    started = time.perf_counter()
     results = []
     with _progress_bar(progress, len(jobs)) as advance:
         if n_proc <= 1:
@@ -137,6 +139,10 @@ def build_scenes(
     manifest = dict(manifest)
     manifest["built"] = sorted(r["name"] for r in results if r["status"] == "built")
     manifest["skipped"] = sorted(r["name"] for r in results if r["status"] == "skipped")
+    manifest["seconds"] = round(time.perf_counter() - started, 2)
+    if progress:
+        print(f"{len(manifest['built'])} houses built, {len(manifest['skipped'])} already valid, in "
+              f"{manifest['seconds']:.1f} s with {n_proc} worker(s) -> {out}")
     return manifest
 
 

@@ -124,7 +124,7 @@ class ObservationBuilder:
         xyz = np.concatenate([pos, np.full((len(pos), 1), scene_cfg.HUMAN_TORSO_HEIGHT)], axis=1)
         eye = np.array([robot[0], robot[1], cfg.camera_height])
         seen = visible_humans(w.model, w.data, eye, float(robot[2]), xyz, cfg.depth_hfov_deg,
-                              cfg.depth_max_range, w.robot_body)
+                              cfg.depth_max_range, w.robot_body, w.human_body_ids)
         rel = relative_pose(np.concatenate([pos, np.zeros((len(pos), 1))], axis=1), robot)
         rows = np.zeros((len(pos), HUMAN_ROW), dtype=np.float32)
         rows[:, 0] = seen

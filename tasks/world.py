@@ -24,11 +24,6 @@ from tasks.humans import HumanCrowd
 from tasks.sensors import line_of_sight
 
 
-def yaw_quat(yaw: float) -> np.ndarray:
-    """MuJoCo (w, x, y, z) quaternion of a rotation about +z."""
-    return np.array([math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2)])
-
-
 def wrap_angle(a: float) -> float:
     return (a + math.pi) % (2 * math.pi) - math.pi
 
@@ -118,6 +113,8 @@ class CommNavWorld:
         self.geom_is_robot = robot_bodies[m.geom_bodyid]
         self.geom_is_structure = m.geom_group == scene_cfg.GROUP_STRUCTURE
         self.human_body_ids = [int(b) for b in self.human_bodies]
+        self._mocap_pos = np.zeros((len(humans), 3))
+        self._mocap_quat = np.zeros((len(humans), 4))
 
     # --- state accessors ----------------------------------------------------------------------
     @property
@@ -296,10 +293,15 @@ class CommNavWorld:
         return np.concatenate([p, np.zeros((len(p), 1))], axis=1)
 
     def _write_mocap(self) -> None:
-        d = self.data
-        for k, mid in enumerate(self.human_mocap):
-            d.mocap_pos[mid] = (self.crowd.positions[k, 0], self.crowd.positions[k, 1], 0.0)
-            d.mocap_quat[mid] = yaw_quat(float(self.crowd.yaws[k]))
+        # Preallocated (N, 3) / (N, 4) buffers: this runs every step and numpy's stacking helpers cost
+        # more than the writes themselves.
+        pos, half = self._mocap_pos, self._mocap_quat
+        pos[:, :2] = self.crowd.positions
+        yaws = self.crowd.yaws
+        half[:, 0] = np.cos(0.5 * yaws)
+        half[:, 3] = np.sin(0.5 * yaws)
+        self.data.mocap_pos[self.human_mocap] = pos
+        self.data.mocap_quat[self.human_mocap] = half
 
     def scan_contacts(self) -> None:
         """Record robot-human and robot-wall contacts of the current physics state."""
