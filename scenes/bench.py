@@ -141,7 +141,12 @@ def bench_geodesic(
     seen = np.array([probe.line_of_sight(p, q) for p, q in zip(a, b, strict=True)])
     los = list(zip(a[seen], b[seen], strict=True))[:n_queries]
     hidden = list(zip(a[~seen], b[~seen], strict=True))[:n_queries]
-    out: dict = {"grid": name, "shape": list(grid.free.shape), "build_s": min(builds), "corners": svc.n_corners}
+    out: dict = {
+        "grid": name,
+        "shape": list(grid.free.shape),
+        "build_s": min(builds),
+        "corners": svc.n_corners,
+    }
     out["los_us"] = _per_call_us(svc.distance, los)
     out["nonlos_cold_us"] = _per_call_us(svc.distance, hidden)
     out["nonlos_warm_us"] = _per_call_us(svc.distance, hidden)
@@ -158,6 +163,12 @@ def bench_geodesic(
     out["field_at_us"] = _per_call_us(lambda p: field.at(p[None]), [(p,) for p in target])
     out["path_us"] = _per_call_us(svc.path, hidden[: max(len(hidden) // 4, 1)])
     out["cache"] = fresh.cache_info()
+    # Machine-speed reference: these figures are dominated by small-array numpy and Python overhead.
+    tiny = np.arange(8.0)
+    t0 = time.perf_counter()
+    for _ in range(20_000):
+        tiny + tiny  # noqa: B018
+    out["numpy_add_us"] = (time.perf_counter() - t0) / 20_000 * 1e6
 
     table = Table(title=f"geodesic service: {name}, grid {grid.free.shape[1]}x{grid.free.shape[0]}")
     table.add_column("measurement")
@@ -165,7 +176,9 @@ def bench_geodesic(
     table.add_row("build (s, best of 3)", f"{out['build_s']:.3f}")
     table.add_row("convex corners", str(out["corners"]))
     table.add_row(f"distance, line of sight ({len(los)} pairs)", f"{out['los_us']:.1f} µs")
-    table.add_row(f"distance, no line of sight, cold cache ({len(hidden)})", f"{out['nonlos_cold_us']:.1f} µs")
+    table.add_row(
+        f"distance, no line of sight, cold cache ({len(hidden)})", f"{out['nonlos_cold_us']:.1f} µs"
+    )
     table.add_row("distance, no line of sight, warm cache", f"{out['nonlos_warm_us']:.1f} µs")
     table.add_row(
         f"moving pair ({steps} steps of {STEP_LENGTH:.3f} m, "
@@ -176,5 +189,6 @@ def bench_geodesic(
     table.add_row("distances_from(source) build", f"{out['field_build_us']:.1f} µs")
     table.add_row("DistanceField.at(one point) along the target's walk", f"{out['field_at_us']:.1f} µs")
     table.add_row("path(a, b), no line of sight", f"{out['path_us']:.1f} µs")
+    table.add_row("reference: one 8-element numpy add", f"{out['numpy_add_us']:.2f} µs")
     (console or Console()).print(table)
     return out

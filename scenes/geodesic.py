@@ -85,7 +85,7 @@ class DistanceField:
     def __init__(self, service: GeodesicService, source: np.ndarray):
         self._svc = service
         self.source = np.asarray(source, dtype=np.float64)[:2].copy()
-        snapped = service._snap(service._to_grid(self.source))
+        snapped = service._locate(self.source)
         self._src = snapped  # None when the source is off the free space
         if snapped is None:
             self._g = None
@@ -110,8 +110,8 @@ class DistanceField:
         if self._src is None:
             return out
         src_gp = self._src[0]
-        for k, gpt in enumerate(svc._to_grid(pts)):
-            snapped = svc._snap(gpt)
+        for k, point in enumerate(pts):
+            snapped = svc._locate(point)
             if snapped is None:
                 continue
             gp, cell = snapped
@@ -140,6 +140,7 @@ class GeodesicService:
         self.navgrid = navgrid
         self.resolution = float(navgrid.resolution)
         self._origin = np.asarray(navgrid.origin, dtype=np.float64)
+        self._ox, self._oy = float(self._origin[0]), float(self._origin[1])
         self._h, self._w = free.shape
         self._cache_cells = int(cache_cells)
         self._cells: OrderedDict[int, tuple] = OrderedDict()
@@ -178,29 +179,27 @@ class GeodesicService:
 
     def snap(self, point: np.ndarray) -> np.ndarray | None:
         """The point moved into free space as queries see it, or None if it is too far from it."""
-        s = self._snap(self._to_grid(np.asarray(point, dtype=np.float64)[:2]))
-        return None if s is None else s[0] * self.resolution + self._origin
+        s = self._locate(point)
+        return None if s is None else np.asarray(s[0]) * self.resolution + self._origin
 
     def reachable(self, a: np.ndarray, b: np.ndarray) -> bool:
-        sa = self._snap(self._to_grid(np.asarray(a, dtype=np.float64)[:2]))
-        sb = self._snap(self._to_grid(np.asarray(b, dtype=np.float64)[:2]))
+        sa, sb = self._locate(a), self._locate(b)
         return sa is not None and sb is not None and self._label[sa[1]] == self._label[sb[1]]
 
     def line_of_sight(self, a: np.ndarray, b: np.ndarray) -> bool:
         """True when the straight segment a-b (after snapping) is free."""
-        sa = self._snap(self._to_grid(np.asarray(a, dtype=np.float64)[:2]))
-        sb = self._snap(self._to_grid(np.asarray(b, dtype=np.float64)[:2]))
+        sa, sb = self._locate(a), self._locate(b)
         return sa is not None and sb is not None and self._los(sa[0], sb[0])
 
     def distance(self, a: np.ndarray, b: np.ndarray) -> float:
         """Geodesic distance in metres between world points a and b; `math.inf` if unreachable."""
-        sa = self._snap(self._to_grid(np.asarray(a, dtype=np.float64)[:2]))
+        sa = self._locate(a)
         if sa is None:
             return math.inf
-        sb = self._snap(self._to_grid(np.asarray(b, dtype=np.float64)[:2]))
+        sb = self._locate(b)
         if sb is None:
             return math.inf
-        return self._distance(sa, sb)[0] * self.resolution
+        return self._distance(sa, sb, route=False)[0] * self.resolution
 
     def batch_distance(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
         """(N, 2), (N, 2) world points -> (N,) geodesic metres (row-wise pairs)."""
@@ -222,7 +221,7 @@ class GeodesicService:
         """
         a = np.asarray(a, dtype=np.float64)[:2]
         b = np.asarray(b, dtype=np.float64)[:2]
-        sa, sb = self._snap(self._to_grid(a)), self._snap(self._to_grid(b))
+        sa, sb = self._locate(a), self._locate(b)
         if sa is None or sb is None or self._label[sa[1]] != self._label[sb[1]]:
             raise ValueError(
                 f"no path from {a.tolist()} to {b.tolist()}: a point is off the free space or in a "
@@ -345,10 +344,13 @@ class GeodesicService:
         return end
 
     # ------------------------------------------------------------------ internals
-    def _to_grid(self, xy: np.ndarray) -> np.ndarray:
-        return (xy - self._origin) / self.resolution
+    def _locate(self, point) -> tuple[tuple[float, float], int] | None:
+        """World point (x, y[, z]) -> snapped (grid point, flat cell index), or None."""
+        return self._snap(
+            ((float(point[0]) - self._ox) / self.resolution, (float(point[1]) - self._oy) / self.resolution)
+        )
 
-    def _snap(self, gp: np.ndarray) -> tuple[np.ndarray, int] | None:
+    def _snap(self, gp) -> tuple[tuple[float, float], int] | None:
         """Grid point -> (grid point in free space, flat cell index), or None."""
         x, y = float(gp[0]), float(gp[1])
         if not (math.isfinite(x) and math.isfinite(y)):
@@ -358,7 +360,7 @@ class GeodesicService:
         if not (-reach <= col < self._w + reach and -reach <= row < self._h + reach):
             return None
         if 0 <= col < self._w and 0 <= row < self._h and self._label[row * self._w + col]:
-            return np.array([x, y]), row * self._w + col
+            return (x, y), row * self._w + col
         # Agents touch the inflated boundary, so a point just inside it is moved to the nearest point
         # of the nearest free cell (rare: a small window search).
         best, best_d2 = None, SNAP_DISTANCE_CELLS**2
@@ -373,7 +375,7 @@ class GeodesicService:
             return None
         r, c = best
         m = CORNER_INSET_CELLS
-        return np.array([min(max(x, c + m), c + 1 - m), min(max(y, r + m), r + 1 - m)]), r * self._w + c
+        return (min(max(x, c + m), c + 1 - m), min(max(y, r + m), r + 1 - m)), r * self._w + c
 
     def _los(self, p, q) -> bool:
         """Exact: is segment p-q (grid coordinates, both in free cells) free?
@@ -461,17 +463,18 @@ class GeodesicService:
 
         Returns (ids, xs, ys, extra, cx, cy, cand, radius). `ids` (coordinates xs, ys) are corners
         that every point of the cell sees and may path through (visible, tangent-admissible). `extra`
-        holds (corner, r) pairs decided per query: r is the signed distance (+ visible / - hidden at
-        the centre cx, cy) to the corner's nearest shadow edge, which comes inside the cell; r None
-        means the corner's axis lines cross the cell (admissibility varies) and it is tested directly.
-        `cand` / `radius` are the same signed distances for every admissible corner, kept so that a
-        neighbouring cell can be derived from this one.
+        holds (corner, r, cut) triples decided per query: r is the signed distance (+ visible /
+        - hidden at the centre cx, cy) to the corner's nearest shadow edge, which comes inside the
+        cell (None: not admissible); cut is None, or which of the corner's axis lines cut a sliver
+        off the cell (see `_band_extras`). `cand` / `radius` are the signed distances for every
+        admissible corner, kept so that a neighbouring cell can be derived from this one.
         """
         entry = self._cells.get(cell)
         if entry is not None:
-            # Another thread may evict it meanwhile; the cache tolerates such races (answers stay exact).
-            with contextlib.suppress(KeyError):
+            try:
                 self._cells.move_to_end(cell)
+            except KeyError:  # evicted by another thread meanwhile: harmless, answers stay exact
+                pass
             self.cache_hits += 1
             return entry
         self.cache_misses += 1
@@ -640,11 +643,12 @@ class GeodesicService:
                 xs, ys = self._corners[ids, 0], self._corners[ids, 1]
         return ids, np.hypot(xs - x, ys - y)
 
-    def _distance(self, sa: tuple[np.ndarray, int], sb: tuple[np.ndarray, int]) -> tuple:
+    def _distance(self, sa: tuple, sb: tuple, route: bool = True) -> tuple:
         """(distance in cells, first corner, last corner, fallback polyline or None).
 
-        Corners are -1 for a straight segment. The polyline (grid coordinates) is set only when the
-        corner graph finds no route inside one region, which a pathological grid can cause.
+        Corners are -1 for a straight segment (or when `route` is False: distance only). The polyline
+        (grid coordinates) is set only when the corner graph finds no route inside one region, which a
+        pathological grid can cause.
         """
         (pa, ca), (pb, cb) = sa, sb
         if self._label[ca] != self._label[cb]:
@@ -655,10 +659,15 @@ class GeodesicService:
         ib, db = self._visible_corners(pb, cb)
         if len(ia) and len(ib):
             total = da[:, None] + self._D[ia[:, None], ib] + db
-            k = int(np.argmin(total))
-            if math.isfinite(total.flat[k]):
-                u, v = divmod(k, len(ib))
-                return float(total.flat[k]), int(ia[u]), int(ib[v]), None
+            if not route:
+                best = float(total.min())
+                if best < math.inf:
+                    return best, -1, -1, None
+            else:
+                k = int(np.argmin(total))
+                if math.isfinite(total.flat[k]):
+                    u, v = divmod(k, len(ib))
+                    return float(total.flat[k]), int(ia[u]), int(ib[v]), None
         poly = self._grid_route(pa, ca, pb, cb)
         return float(np.linalg.norm(np.diff(poly, axis=0), axis=1).sum()), -1, -1, poly
 

@@ -6,10 +6,16 @@
 Entry points are strings so that importing `tasks.config` stays cheap (no MuJoCo import).
 """
 
-from gymnasium.envs.registration import WrapperSpec
+import os
 
-from tasks.config import TaskConfig
-from tasks.registration import REGISTERED_ENVS, register_env
+# Headless by default: without a display dm_control would try GLFW and warn on every import. EGL works
+# on Mesa (CPU) and NVIDIA; set MUJOCO_GL=osmesa (or glfw) before importing to choose otherwise.
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+from gymnasium.envs.registration import WrapperSpec  # noqa: E402
+
+from tasks.config import TaskConfig  # noqa: E402
+from tasks.registration import REGISTERED_ENVS, register_env  # noqa: E402
 
 MAX_EPISODE_STEPS = TaskConfig().max_episode_steps
 

@@ -41,6 +41,9 @@ class TaskConfig:
     orca_max_neighbors: int = 8
     orca_time_horizon: float = 2.0
     orca_time_horizon_obst: float = 0.5
+    #: Extra gap (m) that humans who do not ignore the robot keep from it *(ours)*: ORCA assumes the
+    #: robot does half of the avoiding; without a margin its cut-to-contact makes them brush the robot.
+    human_robot_clearance: float = 0.15
     #: A waypoint counts as reached within this distance *(ours)*.
     waypoint_tolerance: float = 0.2
     #: A human's next goal is at least this far (straight line, so also geodesically) *(ours)*.

@@ -115,7 +115,7 @@ class HumanCrowd:
         self._dt = float(cfg.control_timestep)
         self._speed = float(cfg.walking_speed)
         self._r = float(cfg.human_radius)
-        self._robot_r = float(cfg.robot_radius)
+        self._robot_r = float(cfg.robot_radius + cfg.human_robot_clearance)
         self._tol = float(cfg.waypoint_tolerance)
         self._stuck_steps = max(1, round(cfg.human_stuck_time / self._dt))
         # After the grid vetoes a shortcut, ask again only once the human has walked ~one tolerance.
