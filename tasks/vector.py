@@ -11,6 +11,7 @@ its last observation and info are in `infos["final_obs"]` / `infos["final_info"]
 
 from __future__ import annotations
 
+import functools
 from concurrent.futures import ThreadPoolExecutor
 
 import gymnasium as gym
@@ -31,22 +32,27 @@ def _stack(values: list):
 class ThreadedVectorEnv(VectorEnv):
     metadata = {"autoreset_mode": AutoresetMode.SAME_STEP}
 
-    def __init__(self, env_fns: list, num_threads: int | None = None):
-        self.envs = [fn() for fn in env_fns]
-        self.num_envs = len(self.envs)
+    def __init__(self, env_fns: list):
+        self.num_envs = len(env_fns)
+        # One thread per env, always the same one: an OpenGL context (depth_backend="gl") may only be
+        # current on one thread, and MuJoCo's ray casts and steps release the GIL on any thread.
+        self._threads = [ThreadPoolExecutor(max_workers=1) for _ in env_fns]
+        self.envs = self._run([(fn, {}) for fn in env_fns])
         self.single_observation_space = self.envs[0].observation_space
         self.single_action_space = self.envs[0].action_space
         self.observation_space = batch_space(self.single_observation_space, self.num_envs)
         self.action_space = batch_space(self.single_action_space, self.num_envs)
-        self._pool = ThreadPoolExecutor(max_workers=num_threads or min(self.num_envs, 8))
 
     def reset(self, *, seed: int | list[int] | None = None, options: dict | list[dict] | None = None):
         seeds = seed if isinstance(seed, list) else [None if seed is None else seed + i for i in range(self.num_envs)]
         opts = options if isinstance(options, list) else [options] * self.num_envs
-        results = list(self._pool.map(lambda a: a[0].reset(seed=a[1], options=a[2]),
-                                      zip(self.envs, seeds, opts, strict=True)))
+        results = self._run([(env.reset, {"seed": s, "options": o}) for env, s, o in zip(self.envs, seeds, opts, strict=True)])
         obs = _stack([r[0] for r in results])
         return obs, {"per_env": [r[1] for r in results]}
+
+    def _run(self, calls: list) -> list:
+        futures = [pool.submit(fn, **kwargs) for pool, (fn, kwargs) in zip(self._threads, calls, strict=True)]
+        return [f.result() for f in futures]
 
     def _step_one(self, env: gym.Env, action: np.ndarray):
         obs, reward, terminated, truncated, info = env.step(action)
@@ -57,7 +63,8 @@ class ThreadedVectorEnv(VectorEnv):
         return obs, reward, terminated, truncated, info, final
 
     def step(self, actions: np.ndarray):
-        results = list(self._pool.map(self._step_one, self.envs, list(actions)))
+        results = self._run([(functools.partial(self._step_one, env), {"action": a})
+                             for env, a in zip(self.envs, actions, strict=True)])
         obs = _stack([r[0] for r in results])
         rewards = np.array([r[1] for r in results], dtype=np.float64)
         terminated = np.array([r[2] for r in results], dtype=bool)
@@ -71,17 +78,22 @@ class ThreadedVectorEnv(VectorEnv):
         return obs, rewards, terminated, truncated, infos
 
     def close_extras(self, **kwargs):
-        for env in self.envs:
-            env.close()
-        self._pool.shutdown(wait=True)
+        self._run([(env.close, {}) for env in self.envs])
+        for pool in self._threads:
+            pool.shutdown(wait=True)
+
+
+def make_single_env(env_id: str, env_kwargs: dict):
+    """Picklable env constructor (spawned workers import `tasks` here, which registers the ids)."""
+    import tasks  # noqa: F401
+
+    return gym.make(env_id, **env_kwargs).unwrapped
 
 
 def make_vector_env(num_envs: int, env_id: str = "CommNav-v0", mode: str = "threads", seed: int = 0,
                     **env_kwargs) -> VectorEnv:
     """mode: "threads" (ThreadedVectorEnv), "sync" or "async" (gymnasium's own vector envs)."""
-    import tasks  # noqa: F401  (registers the env ids)
-
-    fns = [lambda: gym.make(env_id, **env_kwargs).unwrapped for _ in range(num_envs)]
+    fns = [functools.partial(make_single_env, env_id, env_kwargs) for _ in range(num_envs)]
     if mode == "threads":
         return ThreadedVectorEnv(fns)
     if mode in ("sync", "async"):
