@@ -31,6 +31,12 @@ REPLAN_EVERY = 10
 SEEN_CELL = 0.5
 #: A waypoint is passed within this distance.
 WAYPOINT_REACHED = 0.3
+#: Step (m) of the dead-reckoning march along a bystander's seen direction.
+CARRY_STEP = 0.1
+#: A search anchored on a bystander's estimate looks at unseen space within this radius (m) first.
+ANCHOR_RADIUS = 5.0
+#: Cells this close (m) to a bystander's path count as searched when it has not seen the target.
+PATH_CLEAR_RADIUS = 1.5
 #: Humans closer than this (m) with the facing condition count as checked (trigger range is 2 m).
 CHECK_DISTANCE = 1.6
 
@@ -124,6 +130,11 @@ class SeenMap:
             self.seen[candidates[self.grid.segments_free(robot[:2], self.cells[candidates])]] = True
         self.seen[dist < 1.0] = True
 
+    def mark_near(self, points: np.ndarray, radius: float) -> None:
+        """Mark cells within `radius` of any of `points` (world, (K, 2)) as seen."""
+        d = np.hypot(self.cells[:, None, 0] - points[None, :, 0], self.cells[:, None, 1] - points[None, :, 1])
+        self.seen |= (d < radius).any(axis=1)
+
     def frontier(self, robot: np.ndarray, geodesic, prefer: np.ndarray | None = None) -> np.ndarray | None:
         """The unseen cell to visit next: nearest by straight line (then geodesic), or nearest `prefer`."""
         unseen = np.flatnonzero(~self.seen)
@@ -156,7 +167,7 @@ class ExplorerPolicy(Policy):
         self.target_index: int | None = None
         self.target_last_seen: np.ndarray | None = None
         self.estimate: np.ndarray | None = None
-        self.last_message_count = 0
+        self.anchor: np.ndarray | None = None
 
     # The explorer's decision list, in priority order.
     def act(self, obs: dict, info: dict) -> np.ndarray:
@@ -198,7 +209,10 @@ class ExplorerPolicy(Policy):
             else:
                 self.follower.set_goal(self.estimate, robot)
                 return avoid_bystanders(self.follower.action(robot), others)
-        goal = self.seen.frontier(robot, self.map_view.geodesic)
+        goal = self.seen.frontier(robot, self.map_view.geodesic, prefer=self.anchor)
+        if goal is not None and self.anchor is not None and np.hypot(*(goal - self.anchor)) > ANCHOR_RADIUS:
+            self.anchor = None  # the hinted area is searched: back to the nearest frontier
+            goal = self.seen.frontier(robot, self.map_view.geodesic)
         if goal is None:  # everything seen: start the sweep again
             self.seen.seen[:] = False
             goal = self.seen.frontier(robot, self.map_view.geodesic)
@@ -219,18 +233,39 @@ class ExplorerPolicy(Policy):
         age = int(msg[comm_lib.MESSAGE_LAYOUT["age"]][0])
         if age != 0:
             return  # not new
+        sx, sy, syaw = msg[comm_lib.MESSAGE_LAYOUT["speaker_pose"]]
+        speaker = np.array([*_world_of(np.array([sx, sy]), robot), robot[2] + syaw])
         if msg[comm_lib.MESSAGE_LAYOUT["x_h"]][0] < 1:
-            return  # "I haven't seen them": nothing to chase
+            # "I haven't seen them" (over my last 100 steps): where the speaker walked is unlikely to
+            # hold the target, so the sweep skips it. A masked (zero) path says nothing.
+            path = msg[comm_lib.MESSAGE_LAYOUT["x_p"]].reshape(-1, 3)[:, :2]
+            path = path[np.any(path != 0.0, axis=1)]
+            if len(path):
+                self.seen.mark_near(np.array([_world_of(p, speaker) for p in path]), PATH_CLEAR_RADIUS)
+            return
         x_t = float(msg[comm_lib.MESSAGE_LAYOUT["x_t"]][0])
         x_l = msg[comm_lib.MESSAGE_LAYOUT["x_l"]]
         x_d = msg[comm_lib.MESSAGE_LAYOUT["x_d"]]
-        step_len = self.cfg.walking_speed * self.cfg.control_timestep
-        norm = float(np.linalg.norm(x_d))
-        est_speaker = x_l[:2] + (x_d[:2] / norm * step_len * x_t if norm > 0 else 0.0)
-        sx, sy, syaw = msg[comm_lib.MESSAGE_LAYOUT["speaker_pose"]]
-        speaker = np.array([*_world_of(np.array([sx, sy]), robot), robot[2] + syaw])
-        estimate = _world_of(est_speaker, speaker)
-        self.estimate = self._snap(estimate)
+        seen_at = self._snap(_world_of(x_l[:2], speaker))
+        c, s = math.cos(speaker[2]), math.sin(speaker[2])
+        heading = np.array([c * x_d[0] - s * x_d[1], s * x_d[0] + c * x_d[1]])
+        self.estimate = self._carry_forward(seen_at, heading, x_t * self.cfg.walking_speed * self.cfg.control_timestep)
+        self.anchor = self.estimate
+
+    def _carry_forward(self, start: np.ndarray, heading: np.ndarray, length: float) -> np.ndarray:
+        """The spec's dead reckoning (last seen + direction x time x speed), stopped at the first wall:
+        people turn at walls, so the free point before the wall is the better guess."""
+        norm = float(np.hypot(*heading))
+        if norm == 0 or length <= 0:
+            return start
+        steps = np.arange(1, int(length / CARRY_STEP) + 1) * CARRY_STEP
+        if len(steps) == 0:
+            return start
+        points = start + steps[:, None] * (heading / norm)
+        free = self.map_view.navgrid.is_free(points)
+        blocked = np.flatnonzero(~free)
+        last = len(points) if len(blocked) == 0 else blocked[0]
+        return start if last == 0 else points[last - 1]
 
     def _snap(self, xy: np.ndarray) -> np.ndarray:
         """Nearest free point: a dead-reckoned estimate may fall inside a wall or outside the house."""

@@ -1,0 +1,132 @@
+"""Scripted baselines on real houses, and the evaluation glue that runs them (eval.api)."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from eval.api import evaluate, make_eval_env, make_eval_policy
+from policies import SCRIPTED, make_policy
+from policies.base import MapView, drive_towards, face_and_hold
+from tasks.config import TaskConfig
+from tasks.episodes import EpisodeSetError, build_episode_set_file, load_episode_set
+
+
+@pytest.fixture(scope="module")
+def episode_set(built_scenes_root, tmp_path_factory):
+    path = tmp_path_factory.mktemp("episodes") / "test_h2.json"
+    build_episode_set_file(split="test", count=4, num_humans=2, seed=0, scenes_root=built_scenes_root, out=path)
+    return path
+
+
+def run_policy(name, scenes_root, episode, steps=None):
+    config = {"task": TaskConfig().to_dict(), "comm_mode": make_policy(name).comm_mode, "mask": []}
+    env = make_eval_env(config, str(scenes_root), name)
+    agent = make_eval_policy(name, env)
+    obs, info = env.reset(seed=0, options={"episode": episode})
+    agent.reset(0)
+    for _ in range(steps or env.cfg.max_episode_steps):
+        obs, _, term, trunc, info = env.step(agent.act(obs, info))
+        if term or trunc:
+            break
+    return env, info
+
+
+def test_controllers_point_the_robot_at_the_goal():
+    ahead = drive_towards(np.array([0.0, 0.0, 0.0]), np.array([3.0, 0.0]))
+    assert ahead[0] == pytest.approx(1.0) and ahead[1] == pytest.approx(0.0)
+    left = drive_towards(np.array([0.0, 0.0, 0.0]), np.array([0.0, 3.0]))
+    assert left[0] == pytest.approx(0.0, abs=1e-6) and left[1] == pytest.approx(1.0)  # turn first
+    assert face_and_hold(np.array([1.5, 0.0]), 1.5)[0] == 0.0  # in the band: hold
+    assert face_and_hold(np.array([3.0, 0.0]), 1.5)[0] == pytest.approx(1.0)  # behind: catch up
+    assert face_and_hold(np.array([0.6, 0.0]), 1.5)[0] < 0  # too close: back off
+
+
+def test_map_view_recovers_the_world_pose_from_gps_compass():
+    view = MapView(None, None, np.array([2.0, 1.0, math.pi / 2]))
+    pose = view.robot_world_pose(np.array([1.0, 0.0, 0.1]))  # 1 m forward of a start facing +y
+    np.testing.assert_allclose(pose, [2.0, 2.0, math.pi / 2 + 0.1], atol=1e-12)
+
+
+def test_unknown_policy_is_a_clear_error():
+    with pytest.raises(ValueError, match="unknown policy 'nope'"):
+        make_policy("nope")
+
+
+def test_every_policy_declares_its_inputs():
+    for name in SCRIPTED:
+        policy = make_policy(name)
+        assert policy.obs_mode in ("state", "depth", "depth+state")
+        assert set(policy.requires) <= {"map", "target_pose"}
+    assert "target_pose" in make_policy("oracle").requires
+    assert "target_pose" not in make_policy("explorer").requires
+    assert make_policy("explorer").comm_mode == "none" and make_policy("explorer-comm").comm_mode == "structured"
+
+
+def test_oracle_finds_and_follows_the_target(built_scenes_root, episode_set):
+    episodes = load_episode_set(episode_set)["episodes"]
+    found = 0
+    for episode in episodes[:3]:
+        _, info = run_policy("oracle", built_scenes_root, episode, steps=400)
+        found += info["found_steps"] > 0
+    assert found >= 2
+
+
+def test_explorer_comm_heads_for_the_bystanders_estimate(built_scenes_root, episode_set):
+    """Feed a message by hand: the policy's goal must become the dead-reckoned target estimate."""
+    episode = load_episode_set(episode_set)["episodes"][0]
+    config = {"task": TaskConfig().to_dict(), "comm_mode": "structured", "mask": []}
+    env = make_eval_env(config, str(built_scenes_root), "explorer-comm")
+    agent = make_eval_policy("explorer-comm", env)
+    obs, info = env.reset(seed=0, options={"episode": episode})
+    agent.reset(0)
+    world = env.world
+    bystander = next(k for k in range(world.num_humans) if k != world.episode.target_index)
+    world.comm._seen[bystander] = True  # the bystander saw the target where it stands now, just now
+    target_xyz = np.array([*world.crowd.positions[world.episode.target_index], 0.0])
+    world.comm._loc[bystander] = target_xyz
+    world.comm._dir[bystander] = np.array([1.0, 0.0, 0.0])
+    world.comm._x_t[bystander] = 0
+    world.last_message = world.comm.message(bystander)
+    world.last_message_step = world.step_count
+    world.last_message_robot_pose = world.robot_pose
+    obs = env.task.obs_builder.build()
+    agent.act(obs, info)
+    estimate = agent.policy.estimate
+    assert estimate is not None
+    assert np.hypot(*(estimate - target_xyz[:2])) < 0.3  # x_t = 0: the estimate is the sighting itself
+
+
+def test_evaluate_runs_writes_results_and_is_deterministic(built_scenes_root, episode_set, tmp_path):
+    a = evaluate("explorer-comm", tmp_path / "a", episodes=2, scenes_root=built_scenes_root,
+                 episode_set=episode_set, workers=1, progress=False)
+    b = evaluate("explorer-comm", tmp_path / "b", episodes=2, scenes_root=built_scenes_root,
+                 episode_set=episode_set, workers=1, progress=False)
+    rows_a = [{k: v for k, v in r.items() if k != "wall_s"} for r in a["episodes"]]
+    rows_b = [{k: v for k, v in r.items() if k != "wall_s"} for r in b["episodes"]]
+    assert rows_a == rows_b
+    for name in ("results.json", "episodes.csv", "summary.md"):
+        assert (tmp_path / "a" / name).exists()
+    results = json.loads((tmp_path / "a" / "results.json").read_text())
+    assert results["config"]["policy"] == "explorer-comm"
+
+
+def test_evaluate_rejects_bad_input_before_any_work(built_scenes_root, episode_set, tmp_path):
+    with pytest.raises(ValueError, match="unknown policy"):
+        evaluate("teleport", tmp_path / "x", episodes=1, scenes_root=built_scenes_root, episode_set=episode_set)
+    with pytest.raises(ValueError, match="x_q"):
+        evaluate("explorer", tmp_path / "x", episodes=1, mask="x_q", scenes_root=built_scenes_root,
+                 episode_set=episode_set)
+    with pytest.raises(ValueError, match="holds 4"):
+        evaluate("explorer", tmp_path / "x", episodes=400, scenes_root=built_scenes_root, episode_set=episode_set)
+    # A scene set that does not match the episode set: one house changed its content hash.
+    data = json.loads(episode_set.read_text())
+    data["scenes"] = {name: "0" * 64 for name in data["scenes"]}
+    other = tmp_path / "other.json"
+    other.write_text(json.dumps(data))
+    with pytest.raises(EpisodeSetError, match="differ"):
+        evaluate("explorer", tmp_path / "x", episodes=1, scenes_root=built_scenes_root, episode_set=other)
+    assert not (tmp_path / "x").exists()
