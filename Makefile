@@ -24,6 +24,9 @@ setup: $(STAMP)
 
 demo: setup
 	$(VENV)/bin/commnav scenes build
+	$(VENV)/bin/commnav eval --policy explorer --episodes 400 --workers 2 --out runs/eval/explorer
+	$(VENV)/bin/commnav eval --policy explorer-comm --episodes 400 --workers 2 --out runs/eval/explorer-comm
+	$(VENV)/bin/commnav report runs/eval/explorer runs/eval/explorer-comm --out runs/report
 
 lint: setup
 	$(VENV)/bin/ruff check .
@@ -34,6 +37,7 @@ test: setup
 
 bench: setup
 	$(VENV)/bin/commnav bench geodesic
+	$(VENV)/bin/commnav bench env
 
 clean:
 	rm -rf $(VENV) data
