@@ -25,14 +25,18 @@ def policy_class(name: str):
     return type(make_policy(name))
 
 
-def make_eval_env(config: dict, scenes_root: str, policy_name: str):
-    """Env factory for the harness: the env the policy needs (obs mode, privileged inputs)."""
+def make_eval_env(config: dict, scenes_root: str, policy_name: str, with_images: bool = False):
+    """Env factory for the harness: the env the policy needs (obs mode, privileged inputs).
+
+    `with_images` adds the depth/detector images for recordings; the sensors only observe, so the
+    episode (and its metrics) is the same either way."""
     from tasks.env import CommNavEnv
 
     cls = policy_class(policy_name)
+    obs_mode = cls.obs_mode if not with_images or "depth" in cls.obs_mode else "depth+state"
     task = dict(config["task"])
     num_humans = task.pop("num_humans")
-    return CommNavEnv(num_humans=num_humans, obs_mode=cls.obs_mode, comm_mode=config["comm_mode"],
+    return CommNavEnv(num_humans=num_humans, obs_mode=obs_mode, comm_mode=config["comm_mode"],
                       mask=frozenset(config["mask"]), privileged="target_pose" in cls.requires,
                       scenes_root=scenes_root, split="all", task_overrides=task)
 
@@ -94,6 +98,7 @@ def evaluate(policy: str, out: Path, episodes: int = 400, split: str = "test", s
                     num_humans=num_humans, human_speed_scale=human_speed, comm_mode=comm,
                     mask=mask_names, workers=workers, record=record, episode_set=set_path.name,
                     label=policy + (f" -{','.join(mask_names)}" if mask_names else ""))
-    env_factory = functools.partial(make_eval_env, scenes_root=str(scenes_root), policy_name=policy)
+    env_factory = functools.partial(make_eval_env, scenes_root=str(scenes_root), policy_name=policy,
+                                    with_images=record > 0)
     return run_evaluation(spec, Path(out), env_factory=env_factory, policy_factory=make_eval_policy,
                           progress=progress, available_scenes=lambda: sorted(hashes), force=force)

@@ -21,7 +21,7 @@ def record_set_episode(policy: str, index: int = 0, split: str = "test", num_hum
     episode = episodes[index]
     task = TaskConfig(num_humans=num_humans).to_dict()
     config = {"task": task, "comm_mode": comm_mode or policy_class(policy).comm_mode, "mask": []}
-    env = make_eval_env(config, str(scenes_root or default_scenes_root()), policy)
+    env = make_eval_env(config, str(scenes_root or default_scenes_root()), policy, with_images=True)
     agent = make_eval_policy(policy, env)
     metrics = record_episode(env, agent, Path(out), episode=episode, seed=0)
     env.close()

@@ -18,6 +18,8 @@ import rerun as rr
 ROBOT_COLOR = (40, 110, 220)
 TARGET_COLOR = (30, 170, 60)
 BYSTANDER_COLOR = (210, 70, 60)
+#: Paths grow every step; re-logging them every step would make a recording quadratic in its length.
+PATH_LOG_EVERY = 10
 
 
 class EpisodeRecorder:
@@ -52,8 +54,9 @@ class EpisodeRecorder:
         self._append_path("robot", robot[:2])
         for k in range(len(humans)):
             self._append_path(f"human_{k}", humans[k])
-        rec.log("world/paths", rr.LineStrips3D([np.c_[np.array(p), np.full(len(p), 0.05)] for p in self._paths.values()],
-                                               colors=[ROBOT_COLOR, *colors]))
+        if step % PATH_LOG_EVERY == 0 or info.get("episode_metrics") is not None:
+            rec.log("world/paths", rr.LineStrips3D([np.c_[np.array(p), np.full(len(p), 0.05)] for p in self._paths.values()],
+                                                   colors=[ROBOT_COLOR, *colors]))
         if "depth" in obs:
             rec.log("robot/depth", rr.DepthImage(obs["depth"][..., 0], meter=1.0))
             rec.log("robot/detector", rr.SegmentationImage(obs["detector"][..., 0]))

@@ -130,3 +130,25 @@ def test_evaluate_rejects_bad_input_before_any_work(built_scenes_root, episode_s
     with pytest.raises(EpisodeSetError, match="differ"):
         evaluate("explorer", tmp_path / "x", episodes=1, scenes_root=built_scenes_root, episode_set=other)
     assert not (tmp_path / "x").exists()
+
+
+def test_recording_an_episode_writes_a_valid_rrd(built_scenes_root, episode_set, tmp_path):
+    import shutil
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from tasks.record import record_episode
+
+    task = TaskConfig(max_episode_steps=30).to_dict()
+    env = make_eval_env({"task": task, "comm_mode": "structured", "mask": []}, str(built_scenes_root),
+                        "explorer-comm", with_images=True)
+    agent = make_eval_policy("explorer-comm", env)
+    episode = load_episode_set(episode_set)["episodes"][0]
+    metrics = record_episode(env, agent, tmp_path / "ep.rrd", episode=episode)
+    assert metrics["steps"] == 30
+    assert (tmp_path / "ep.rrd").stat().st_size > 10_000
+    assert not list(tmp_path.glob(".*.tmp"))  # written through a temp file, renamed at the end
+    rerun = shutil.which("rerun") or str(Path(sys.executable).parent / "rerun")
+    check = subprocess.run([rerun, "rrd", "verify", str(tmp_path / "ep.rrd")], capture_output=True, timeout=120)
+    assert check.returncode == 0, check.stderr.decode()[-500:]
