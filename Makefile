@@ -7,11 +7,10 @@ STAMP := $(VENV)/.installed-$(shell cat pyproject.toml | cksum | cut -d' ' -f1)
 export MUJOCO_GL ?= egl
 export PYOPENGL_PLATFORM ?= egl
 
-.PHONY: setup demo test lint bench clean
+.PHONY: setup demo test lint bench results clean
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
-	$(PY) -m pip install -q --upgrade pip 2>/dev/null || true
 	# torch first and exactly pinned: the CPU build; never a CUDA build.
 	$(PY) -m pip install -q torch==2.13.0
 	$(PY) -m pip install -q -e '.[dev]'
@@ -38,6 +37,18 @@ test: setup
 bench: setup
 	$(VENV)/bin/commnav bench geodesic
 	$(VENV)/bin/commnav bench env
+
+# The first numbers (docs/results/scripted.md): 4 scripted policies x (2 humans; 3 humans at full and
+# half speed) on the 400 test episodes, then the paper-style report.
+SCRIPTED_POLICIES := oracle explorer explorer-comm random
+results: setup
+	$(VENV)/bin/commnav scenes build
+	for p in $(SCRIPTED_POLICIES); do \
+	  $(VENV)/bin/commnav eval --policy $$p --episodes 400 --workers 2 --out runs/scripted/$$p-h2 || exit 1; \
+	  $(VENV)/bin/commnav eval --policy $$p --episodes 400 --workers 2 --num-humans 3 --out runs/scripted/$$p-h3 || exit 1; \
+	  $(VENV)/bin/commnav eval --policy $$p --episodes 400 --workers 2 --num-humans 3 --human-speed 0.5 --out runs/scripted/$$p-h3-half || exit 1; \
+	done
+	$(VENV)/bin/commnav report runs/scripted/* --out docs/results/scripted
 
 clean:
 	rm -rf $(VENV) data
