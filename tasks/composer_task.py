@@ -85,7 +85,8 @@ class CommNavTask(composer.Task):
         return value
 
     def after_compile(self, physics, random_state):
-        self.world = CommNavWorld(physics, self.scene, self.robot, self.humans, self.cfg, self._geodesic)
+        self.world = CommNavWorld(physics, self.scene, self.robot, self.humans, self.cfg, self._geodesic,
+                                  comm_enabled=self._obs_args["comm_mode"] != "none")
         self.obs_builder = ObservationBuilder(self.world, **self._obs_args)
         # composer.Environment reads the observables (for its specs) before the first episode starts.
         self.start_episode(self.next_episode(random_state))

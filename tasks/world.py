@@ -69,13 +69,15 @@ class CommNavWorld:
     """Simulation state of one house. Built once per compiled model, reset once per episode."""
 
     def __init__(self, physics: mjcf.Physics, scene, robot, humans, cfg: TaskConfig,
-                 geodesic: GeodesicService | None = None):
+                 geodesic: GeodesicService | None = None, comm_enabled: bool = True):
         self.physics = physics
         self.scene = scene
         self.cfg = cfg
         self.model: mujoco.MjModel = physics.model.ptr
         self.data: mujoco.MjData = physics.data.ptr
         self.num_humans = len(humans)
+        #: comm_mode "none": bystanders do not answer (the target is still identified by the trigger).
+        self.comm_enabled = comm_enabled
         self.geodesic = geodesic or GeodesicService(scene.navgrid)
         self.crowd = HumanCrowd(scene.navgrid, self.geodesic, scene.boxes, cfg)
         self._index_model(robot, humans)
@@ -249,6 +251,8 @@ class CommNavWorld:
         for k in self.trigger.check(robot[:2], robot[2], positions[:, :2], robot_sees):
             if k == self.episode.target_index:
                 self.identified = True
+                continue
+            if not self.comm_enabled:
                 continue
             self.last_message = self.comm.message(k)
             self.last_message_step = self.step_count
