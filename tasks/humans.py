@@ -151,7 +151,7 @@ class HumanCrowd:
             )
             for poly in self._polys:
                 sim.add_obstacle(poly)
-            sim.process_obstacles()  # builds the static obstacle tree once; agents are re-added per episode
+            sim.process_obstacles()
             self._sims[with_robot] = sim
         return sim
 
@@ -193,12 +193,15 @@ class HumanCrowd:
         self._idle = [False] * n  # no path found to any goal: standing until the next try
         self._veto = [(-1, 0)] * n  # (waypoint index, step) of the last grid veto of a shortcut
 
+        # Fresh simulators every episode: RVO2's agent kd-tree keeps pointers to the agents it was built
+        # with and only grows, so clearing and re-adding agents to a reused simulator reads freed memory
+        # (seen as run-to-run differences from the second episode in a house on).
+        self._sims.clear()
         # Only the simulators some human needs this episode are built/stepped.
         self._active = []
         for with_robot in (True, False):
             if any((not f) if with_robot else f for f in self._ign):
                 sim = self._sim(with_robot)
-                sim.clear_agents()
                 for i in range(n):
                     sim.add_agent((self._px[i], self._py[i]))
                 if with_robot:

@@ -368,3 +368,62 @@ def test_state_is_read_only_snapshot_and_errors(scene):
         crowd.reset(starts, np.zeros(3), rng, np.zeros(2, dtype=bool))
     with pytest.raises(ValueError, match="not a free"):
         crowd.set_goal(0, np.array([0.0, 0.0]))
+
+
+def test_a_reused_crowd_behaves_like_a_fresh_one(scene):
+    """An episode must not depend on the episodes before it (RVO2 simulators are rebuilt per reset)."""
+    boxes, nav, _ = scene
+    rng = np.random.default_rng(3)
+    # A larger crowd first: a simulator reused with fewer agents kept stale agents in its kd-tree.
+    first, second = _starts(nav, rng, 3, boxes), _starts(nav, rng, 2, boxes)
+    reused = HumanCrowd(nav, _planner(nav), boxes, TaskConfig())
+    reused.reset(first, np.zeros(3), np.random.default_rng(0), np.array([False, True, False]))
+    _run(reused, 80, robot=(first[0][0] + 1.0, first[0][1]))
+    flags = np.array([False, False])
+    reused.reset(second, np.zeros(2), np.random.default_rng(1), flags)
+    fresh = HumanCrowd(nav, _planner(nav), boxes, TaskConfig())
+    fresh.reset(second, np.zeros(2), np.random.default_rng(1), flags)
+    for _ in range(200):
+        reused.step(np.array([second[0][0] + 1.0, second[0][1]]), np.zeros(2))
+        fresh.step(np.array([second[0][0] + 1.0, second[0][1]]), np.zeros(2))
+        np.testing.assert_array_equal(reused.positions, fresh.positions)
+
+
+_REUSE_SCRIPT = """
+import hashlib, numpy as np
+import tests.test_humans as t
+from tasks.config import TaskConfig
+boxes, nav = t.house()
+rng = np.random.default_rng(3)
+crowd = t.HumanCrowd(nav, t._planner(nav), boxes, TaskConfig())
+h = hashlib.md5()
+for ep in range(3):
+    starts = t._starts(nav, rng, 3 - ep % 2, boxes)
+    crowd.reset(starts, np.zeros(len(starts)), np.random.default_rng(ep), np.zeros(len(starts), bool))
+    for _ in range(100):
+        crowd.step(np.array([starts[0][0] + 1.0, starts[0][1]]), np.zeros(2))
+        h.update(crowd.positions.tobytes())
+print(h.hexdigest())
+"""
+
+
+def test_episodes_do_not_read_freed_memory():
+    """Same episodes, different garbage in freed memory (glibc MALLOC_PERTURB_) -> same trajectories.
+
+    Reusing an RVO2 simulator across episodes left freed agents in its kd-tree; the results then
+    changed from run to run. In one process the freed memory usually still holds the old values, so only
+    a perturbed allocator shows it."""
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    hashes = set()
+    for perturb in ("1", "77"):
+        env = {**os.environ, "MALLOC_PERTURB_": perturb, "PYTHONPATH": str(root)}
+        out = subprocess.run([sys.executable, "-c", _REUSE_SCRIPT], env=env, cwd=root, capture_output=True,
+                             text=True, timeout=120)
+        assert out.returncode == 0, out.stderr[-800:]
+        hashes.add(out.stdout.strip())
+    assert len(hashes) == 1
