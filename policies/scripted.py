@@ -58,7 +58,10 @@ class PathFollower:
     def set_goal(self, goal: np.ndarray, robot: np.ndarray, tolerance: float = 0.3) -> None:
         if self.goal is None or np.hypot(*(goal - self.goal)) > tolerance or self.age >= REPLAN_EVERY:
             self.goal = np.asarray(goal, dtype=np.float64)
-            path = self.map.geodesic.path(robot[:2], self.goal)
+            try:
+                path = self.map.geodesic.path(robot[:2], self.goal)
+            except ValueError:  # an end off the free space (pressed into a wall): steer straight at it
+                path = None
             self.path = None if path is None or len(path) == 0 else np.asarray(path)
             self.age = 0
 
