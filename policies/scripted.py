@@ -23,6 +23,8 @@ from tasks.config import TaskConfig
 
 #: Follow distance in the middle of the 1-2 m band.
 FOLLOW_DISTANCE = 1.5
+#: Within this distance (m) of the target the oracle holds the follow band instead of path-following.
+ORACLE_HOLD_RANGE = 2.5
 #: Keep-out distance from bystanders while driving (centre to centre) *(ours)*.
 BYSTANDER_CLEARANCE = 1.0
 #: Replan a path after this many steps even if the goal did not change.
@@ -102,7 +104,9 @@ class OraclePolicy(Policy):
         target = _world_of(rel, robot)
         dist = math.hypot(rel[0], rel[1])
         others = [h[-1, :2] for k, h in enumerate(obs["humans_history"]) if np.hypot(*(h[-1, :2] - rel)) > 1e-6]
-        if dist < 2.5 and self.map_view.navgrid.segment_free(robot[:2], target):
+        # Close by, hold the band facing the target whatever the grid says: the inflated grid calls a
+        # clear view blocked near walls, and path-following would then drive into the target itself.
+        if dist < ORACLE_HOLD_RANGE:
             return avoid_bystanders(face_and_hold(rel, FOLLOW_DISTANCE), others)
         self.follower.set_goal(target, robot)
         return avoid_bystanders(self.follower.action(robot), others)
