@@ -1,21 +1,38 @@
 """`commnav bench env`: environment steps per second and where the time goes.
 
-Three measurements per depth backend:
-1. one env in this process, stepping with random actions, split into phases (physics, humans/ORCA,
-   communication + queries, evaluate (geodesic, metrics), observations (sensors), the rest = Python
-   overhead of the gymnasium step);
-2. a `ThreadedVectorEnv` in one process;
-3. gymnasium's AsyncVectorEnv with one process per core (the aggregate figure).
+Protocol: steady state inside episodes. Each measurement resets into an episode (seeded, so a given
+house), runs `warmup` steps (the house is compiled at the reset and its geodesic cell cache starts
+filling), then times `steps` steps with random actions; an episode that ends early (a collision) is
+restarted in the same house, so no house is compiled inside a timed window. House compiles and
+resets are timed separately. Per depth backend:
+1. one env in this process, over `EPISODES` episodes (houses): plain `env.step` steps/s (the 1-core
+   figure), then the same protocol split into phases (humans/ORCA, physics, communication, evaluate,
+   depth sensor, other observations, the rest = Python overhead), with the geodesic cache hit rate;
+2. `cores` independent processes, one env each, stepping at the same time with no communication:
+   the most this machine gives for env steps on all cores (the scaling ceiling);
+3. `ProcessVectorEnv` (tasks.vector) with `num_envs` envs on `cores` workers and gymnasium's
+   `AsyncVectorEnv` (one env per core, `shared_memory=True`): what a lock-step vector env delivers;
+4. a `ThreadedVectorEnv` in one process (GIL-bound);
+5. one env with obs_mode="state" (what scripted policies in evaluation use);
+6. the cost of an episode reset, in a compiled house and in a new one.
+Timings on a shared or virtualised machine move by tens of percent between runs: read ratios from one
+run, and repeat.
 """
 
 from __future__ import annotations
 
+import multiprocessing as mp
 import os
 import platform
 import time
 from collections import defaultdict
 
 import numpy as np
+
+#: Steps run in each episode before it is timed (the house's caches start filling).
+DEFAULT_WARMUP_STEPS = 300
+#: Episodes (seeds, hence houses) one env is measured on.
+EPISODES = 3
 
 
 def _make_env(depth_backend: str, scenes_root, obs_mode: str = "depth"):
@@ -27,78 +44,206 @@ def _make_env(depth_backend: str, scenes_root, obs_mode: str = "depth"):
                     scenes_root=scenes_root).unwrapped
 
 
-def profile_phases(env, steps: int, seed: int = 0) -> dict:
-    """Time each phase of CommNavEnv.step by replaying its body with timers around the phases."""
-    rng = np.random.default_rng(seed)
-    env.reset(seed=seed)
-    t = defaultdict(float)
-    done_steps = 0
-    start = time.perf_counter()
-    for _ in range(steps):
-        task, world = env.task, env.world
-        action = rng.uniform(-1, 1, size=2)
-        t0 = time.perf_counter()
-        world.apply_action(action)
-        world.move_humans()
-        t1 = time.perf_counter()
-        world.run_physics()
-        t2 = time.perf_counter()
-        world.after_step()
-        t3 = time.perf_counter()
-        env._elapsed += 1
-        info = env.evaluate()
-        task.last_info = info
-        t4 = time.perf_counter()
-        obs = env._get_obs(info)
-        t5 = time.perf_counter()
-        env.get_reward(obs, action, info)
-        terminated = task.is_terminal(info)
-        truncated = env._elapsed >= env.cfg.max_episode_steps
-        if terminated or truncated:
-            task.finish_episode()
-            env.reset()
-        t6 = time.perf_counter()
-        t["humans (ORCA) + action"] += t1 - t0
-        t["physics"] += t2 - t1
-        t["comm + queries"] += t3 - t2
-        t["evaluate (geodesic, metrics)"] += t4 - t3
-        t["observations (sensors)"] += t5 - t4
-        t["reward + bookkeeping"] += t6 - t5
-        done_steps += 1
-    total = time.perf_counter() - start
-    phases = {k: v / done_steps * 1e6 for k, v in t.items()}
-    phases["python overhead (loop)"] = max(0.0, total / done_steps * 1e6 - sum(phases.values()))
-    return {"steps_per_s": done_steps / total, "us_per_step": phases}
+def _window(steps: int, warmup: int, max_steps: int) -> tuple[int, int]:
+    """(warm-up, timed) steps that fit in one episode, so the timed window holds no truncation."""
+    warmup = min(warmup, max(0, max_steps // 3))
+    return warmup, max(1, min(steps, max_steps - warmup - 1))
 
 
-def time_plain_steps(env, steps: int, seed: int = 0) -> float:
+def _episode(env, seed: int, warmup: int):
+    """Reset into the episode of `seed`, run `warmup` steps; returns a stepping function for the
+    rest of it that restarts an episode ended early in the same house (no compile)."""
     rng = np.random.default_rng(seed)
     env.reset(seed=seed)
-    start = time.perf_counter()
-    for _ in range(steps):
+    scene = env.world.episode.scene
+
+    def step():
         _, _, term, trunc, _ = env.step(rng.uniform(-1, 1, size=2))
         if term or trunc:
-            env.reset()
-    return steps / (time.perf_counter() - start)
+            env.reset(options={"scene": scene})
+
+    for _ in range(warmup):
+        step()
+    return step
 
 
-def time_vector(mode: str, num_envs: int, steps: int, depth_backend: str, scenes_root) -> float:
-    from tasks.vector import make_vector_env
+def time_one_env(env, steps: int, warmup: int = DEFAULT_WARMUP_STEPS, episodes: int = EPISODES,
+                 seed: int = 0) -> float:
+    """Steady-state steps/s of one env: `steps` timed steps in each of `episodes` episodes."""
+    warmup, steps = _window(steps, warmup, env.cfg.max_episode_steps)
+    elapsed = 0.0
+    for k in range(episodes):
+        step = _episode(env, seed + k, warmup)
+        start = time.perf_counter()
+        for _ in range(steps):
+            step()
+        elapsed += time.perf_counter() - start
+    return steps * episodes / elapsed
 
-    venv = make_vector_env(num_envs, mode=mode, depth_backend=depth_backend, scenes_root=str(scenes_root))
-    rng = np.random.default_rng(0)
-    venv.reset(seed=0)
-    venv.step(rng.uniform(-1, 1, size=(num_envs, 2)))  # warm-up (worker start, first compile)
+
+class _Timed:
+    """Wraps a callable and adds its run time to `total` (the depth sensor inside `observation()`)."""
+
+    def __init__(self, fn):
+        self.fn, self.total = fn, 0.0
+
+    def __call__(self, *args, **kwargs):
+        t = time.perf_counter()
+        try:
+            return self.fn(*args, **kwargs)
+        finally:
+            self.total += time.perf_counter() - t
+
+    def __getattr__(self, name):
+        return getattr(self.fn, name)
+
+
+def profile_phases(env, steps: int, warmup: int = DEFAULT_WARMUP_STEPS, episodes: int = EPISODES,
+                   seed: int = 0) -> dict:
+    """Time each phase of CommNavEnv.step by replaying its body with timers around the phases."""
+    warmup, steps = _window(steps, warmup, env.cfg.max_episode_steps)
+    t = defaultdict(float)
+    sensor = hits = misses = total = 0.0
+    for k in range(episodes):
+        _episode(env, seed + k, warmup)
+        rng = np.random.default_rng(1000 + seed + k)
+        task, world = env.task, env.world
+        scene = world.episode.scene
+        builder = task.obs_builder
+        depth = builder.depth
+        if depth is not None:
+            builder.depth = timed = _Timed(depth)
+        cache0 = dict(world.geodesic.cache_info())
+        start = time.perf_counter()
+        try:
+            for _ in range(steps):
+                action = rng.uniform(-1, 1, size=2)
+                t0 = time.perf_counter()
+                world.apply_action(action)
+                world.move_humans()
+                t1 = time.perf_counter()
+                world.run_physics()
+                t2 = time.perf_counter()
+                world.after_step()
+                t3 = time.perf_counter()
+                env._elapsed += 1
+                info = env.evaluate()
+                task.last_info = info
+                t4 = time.perf_counter()
+                obs = env._get_obs(info)
+                t5 = time.perf_counter()
+                env.get_reward(obs, action, info)
+                terminated = task.is_terminal(info)
+                truncated = env._elapsed >= env.cfg.max_episode_steps
+                if terminated or truncated:
+                    task.finish_episode()
+                    env.reset(options={"scene": scene})
+                t6 = time.perf_counter()
+                t["humans (ORCA) + action"] += t1 - t0
+                t["physics (5 substeps)"] += t2 - t1
+                t["comm + queries"] += t3 - t2
+                t["evaluate (geodesic, metrics)"] += t4 - t3
+                t["observations"] += t5 - t4
+                t["reward + bookkeeping"] += t6 - t5
+            total += time.perf_counter() - start
+        finally:
+            if depth is not None:
+                builder.depth = depth
+                sensor += timed.total
+        info1 = world.geodesic.cache_info()
+        hits += info1["hits"] - cache0["hits"]
+        misses += info1["misses"] - cache0["misses"]
+    n = steps * episodes
+    phases = {}
+    for key, v in t.items():
+        if key == "observations":
+            if sensor:
+                phases["depth sensor (ray cast / render)"] = sensor / n * 1e6
+            phases["other observations (comm, pose, humans)"] = (v - sensor) / n * 1e6
+        else:
+            phases[key] = v / n * 1e6
+    phases["python overhead (loop)"] = max(0.0, total / n * 1e6 - sum(phases.values()))
+    return {"steps_per_s": n / total, "us_per_step": phases,
+            "geodesic_cache_hit_rate": hits / max(hits + misses, 1)}
+
+
+def time_resets(env, seed: int = 0) -> dict:
+    """Milliseconds of an episode reset in a compiled house, and of the first one in a new house."""
+    env.reset(seed=seed)
+    scene = env.world.episode.scene
+    start = time.perf_counter()
+    for _ in range(5):
+        env.reset(options={"scene": scene})
+    same = (time.perf_counter() - start) / 5 * 1e3
+    fresh = [name for name in env._scene_names if name not in env._tasks]
+    new = float("nan")
+    if fresh:
+        start = time.perf_counter()
+        env.reset(options={"scene": fresh[0]})
+        new = (time.perf_counter() - start) * 1e3
+    return {"reset_ms": same, "new_house_reset_ms": new}
+
+
+def _independent_worker(depth_backend: str, scenes_root: str, obs_mode: str, steps: int, warmup: int,
+                        seed: int, barrier, results) -> None:
+    if depth_backend == "gl":
+        os.environ.setdefault("MUJOCO_GL", "egl")
+    env = _make_env(depth_backend, scenes_root, obs_mode)
+    warmup, steps = _window(steps, warmup, env.cfg.max_episode_steps)
+    step = _episode(env, seed, warmup)
+    barrier.wait()  # all processes time the same wall-clock window
     start = time.perf_counter()
     for _ in range(steps):
-        venv.step(rng.uniform(-1, 1, size=(num_envs, 2)))
-    rate = steps * num_envs / (time.perf_counter() - start)
-    venv.close()
-    return rate
+        step()
+    results.put(steps / (time.perf_counter() - start))
+    env.close()
+
+
+def time_independent(processes: int, steps: int, depth_backend: str, scenes_root, obs_mode: str = "depth",
+                     warmup: int = DEFAULT_WARMUP_STEPS, seed: int = 0) -> list[float]:
+    """steps/s of each of `processes` spawned processes stepping their own env at the same time."""
+    ctx = mp.get_context("spawn")
+    barrier, results = ctx.Barrier(processes), ctx.Queue()
+    procs = [ctx.Process(target=_independent_worker, daemon=True,
+                         args=(depth_backend, str(scenes_root), obs_mode, steps, warmup, seed + k, barrier,
+                               results))
+             for k in range(processes)]
+    for p in procs:
+        p.start()
+    rates = [results.get() for _ in procs]
+    for p in procs:
+        p.join()
+    return rates
+
+
+def time_vector(mode: str, num_envs: int, steps: int, depth_backend: str, scenes_root,
+                warmup: int = DEFAULT_WARMUP_STEPS, workers: int | None = None, seed: int = 0) -> float:
+    """Aggregate steps/s of a vector env: `steps` timed vector steps after `warmup` vector steps in the
+    episodes of one reset (auto-resets inside the timed window are rare: an early collision)."""
+    from tasks.config import TaskConfig
+    from tasks.vector import make_vector_env
+
+    warmup, steps = _window(steps, warmup, TaskConfig().max_episode_steps)
+    kwargs = {"workers": workers} if mode == "processes" else {}
+    venv = make_vector_env(num_envs, mode=mode, depth_backend=depth_backend, scenes_root=str(scenes_root),
+                           **kwargs)
+    rng = np.random.default_rng(seed)
+    try:
+        venv.reset(seed=seed)
+        for _ in range(warmup):
+            venv.step(rng.uniform(-1, 1, size=(num_envs, 2)))
+        start = time.perf_counter()
+        for _ in range(steps):
+            venv.step(rng.uniform(-1, 1, size=(num_envs, 2)))
+        return steps * num_envs / (time.perf_counter() - start)
+    finally:
+        venv.close()
 
 
 def bench_env(steps: int = 2000, backends: tuple[str, ...] = ("raycast", "gl"), scenes_root=None,
-              num_envs: int = 8) -> dict:
+              num_envs: int = 8, warmup: int = DEFAULT_WARMUP_STEPS) -> dict:
+    """Run the measurements of the module docstring and print them; `steps` = timed steps per window
+    (at most an episode minus the warm-up)."""
     from rich.console import Console
     from rich.table import Table
 
@@ -108,27 +253,55 @@ def bench_env(steps: int = 2000, backends: tuple[str, ...] = ("raycast", "gl"), 
     cores = os.cpu_count() or 1
     console = Console()
     results: dict = {"machine": f"{platform.processor() or platform.machine()}, {cores} cores",
-                     "python": platform.python_version(), "backends": {}}
+                     "python": platform.python_version(), "warmup": warmup, "backends": {}}
     for backend in backends:
         if backend == "gl":
             os.environ.setdefault("MUJOCO_GL", "egl")
         env = _make_env(backend, scenes_root)
-        plain = time_plain_steps(env, steps)
-        prof = profile_phases(env, steps)
+        warm, timed = _window(steps, warmup, env.cfg.max_episode_steps)
+        plain = time_one_env(env, steps, warmup)
+        prof = profile_phases(env, steps, warmup, seed=100)  # other episodes: their own cache misses
+        resets = time_resets(env)
         env.close()
-        threads = time_vector("threads", num_envs, max(50, steps // num_envs), backend, scenes_root)
-        procs = time_vector("async", cores, max(100, steps // 2), backend, scenes_root)
-        results["backends"][backend] = {"one_env_steps_per_s": plain, "threads_steps_per_s": threads,
-                                        "processes_steps_per_s": procs, "processes": cores,
-                                        "phases_us_per_step": prof["us_per_step"]}
-        table = Table(title=f"commnav bench env — depth_backend={backend}, {cores} cores")
+        state_env = _make_env(backend, scenes_root, obs_mode="state")
+        state = time_one_env(state_env, steps, warmup)
+        state_env.close()
+        independent = time_independent(cores, steps, backend, scenes_root, warmup=warmup)
+        vec_steps = max(50, timed // 4)
+        procs = time_vector("processes", num_envs, vec_steps, backend, scenes_root, warmup, workers=cores)
+        async_ = time_vector("async", cores, vec_steps, backend, scenes_root, warmup)
+        threads = time_vector("threads", num_envs, vec_steps, backend, scenes_root, warmup)
+        agg = sum(independent)
+        results["backends"][backend] = {
+            "one_env_steps_per_s": plain, "state_steps_per_s": state,
+            "independent_processes_steps_per_s": agg, "independent_per_process": independent,
+            "process_vector_steps_per_s": procs, "async_vector_steps_per_s": async_,
+            "threads_steps_per_s": threads, "processes": cores, "num_envs": num_envs,
+            "phases_us_per_step": prof["us_per_step"],
+            "geodesic_cache_hit_rate": prof["geodesic_cache_hit_rate"], **resets,
+        }
+        table = Table(title=f"commnav bench env — depth_backend={backend}, {cores} cores; {timed} timed steps "
+                            f"per episode after {warm} warm-up steps")
         table.add_column("measurement")
-        table.add_column("value", justify="right")
-        table.add_row("1 env, 1 core (steps/s)", f"{plain:,.0f}")
-        table.add_row(f"threaded vector env, {num_envs} houses, 1 process (steps/s)", f"{threads:,.0f}")
-        table.add_row(f"async vector env, {cores} processes (steps/s)", f"{procs:,.0f}")
-        table.add_row("processes / 1 env (ratio)", f"{procs / plain:.2f}x")
-        for phase, us in prof["us_per_step"].items():
-            table.add_row(f"  {phase} (µs/step)", f"{us:,.1f}")
+        table.add_column("steps/s", justify="right")
+        table.add_column("vs 1 env", justify="right")
+        table.add_row(f"1 env, 1 core ({EPISODES} episodes)", f"{plain:,.0f}", "1.00x")
+        each = ", ".join(f"{r:,.0f}" for r in independent)
+        table.add_row(f"{cores} independent processes, 1 env each (the ceiling; each {each})", f"{agg:,.0f}",
+                      f"{agg / plain:.2f}x")
+        table.add_row(f"ProcessVectorEnv, {num_envs} envs on {cores} workers", f"{procs:,.0f}", f"{procs / plain:.2f}x")
+        table.add_row(f"gymnasium AsyncVectorEnv, {cores} processes (shared memory)", f"{async_:,.0f}",
+                      f"{async_ / plain:.2f}x")
+        table.add_row(f"ThreadedVectorEnv, {num_envs} envs, 1 process", f"{threads:,.0f}", f"{threads / plain:.2f}x")
+        table.add_row('1 env, 1 core, obs_mode="state"', f"{state:,.0f}", f"{state / plain:.2f}x")
         console.print(table)
+        phases = Table(title=f"one step (1 env, depth_backend={backend}; geodesic cache hit rate "
+                             f"{prof['geodesic_cache_hit_rate']:.0%}); reset {resets['reset_ms']:.1f} ms, "
+                             f"first reset in a new house {resets['new_house_reset_ms']:.0f} ms")
+        phases.add_column("phase")
+        phases.add_column("µs/step", justify="right")
+        for phase, us in prof["us_per_step"].items():
+            phases.add_row(phase, f"{us:,.1f}")
+        phases.add_row("total", f"{sum(prof['us_per_step'].values()):,.1f}")
+        console.print(phases)
     return results

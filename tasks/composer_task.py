@@ -144,7 +144,8 @@ class CommNavTask(composer.Task):
     def evaluate(self, update_metrics: bool = True) -> dict:
         """The one source of truth: per-step quantities, success and failure (ManiSkill's evaluate)."""
         w = self.world
-        info = w.measure()
+        # The start-to-target geodesic only feeds the oracle minimum: not needed once it is known.
+        info = w.measure(oracle=not self.episode_metrics.oracle.reached)
         step = w.step_count
         if update_metrics and step > 0:
             self.episode_metrics.update(

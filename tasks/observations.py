@@ -48,6 +48,15 @@ def relative_pose(pose: np.ndarray, frame: np.ndarray) -> np.ndarray:
     return np.stack([c * dx + s * dy, -s * dx + c * dy, yaw], axis=-1)
 
 
+def relative_pose_floats(pose, frame) -> tuple[float, float, float]:
+    """`relative_pose` for one pose, on plain floats (same operations, so the same values)."""
+    x, y, yaw = pose
+    fx, fy, fyaw = frame
+    c, s = math.cos(fyaw), math.sin(fyaw)
+    dx, dy = x - fx, y - fy
+    return c * dx + s * dy, -s * dx + c * dy, (yaw - fyaw + math.pi) % (2 * math.pi) - math.pi
+
+
 class ObservationBuilder:
     def __init__(self, world, obs_mode: str = "depth", comm_mode: str = "structured",
                  depth_backend: str = "raycast", privileged: bool = False, mask: frozenset = frozenset(),
@@ -69,6 +78,9 @@ class ObservationBuilder:
             )
         self.verbaliser = make_verbaliser(verbaliser) if comm_mode == "language" else None
         self._utterance_cache: tuple[int, str] = (-2, "")
+        # The encoded message changes only in its age between messages: (message, encoding).
+        self._comm_cache: tuple = (None, None)
+        self._comm_age = comm_lib.MESSAGE_LAYOUT["age"].start
 
     # --- spaces ---------------------------------------------------------------------------------
     def observation_space(self) -> gym.spaces.Dict:
@@ -97,7 +109,7 @@ class ObservationBuilder:
     # --- values -----------------------------------------------------------------------------------
     def build(self) -> dict:
         w = self.world
-        robot = w.robot_pose
+        pose = w.robot_pose_tuple()
         obs: dict = {}
         if self.wants_depth:
             target = w.episode.target_index if w.identified else None
@@ -105,42 +117,59 @@ class ObservationBuilder:
             obs["depth"] = depth[..., None]
             obs["detector"] = detector[..., None]
         if self.wants_state:
-            obs["humans"] = self._humans_rows(robot)
-        start = np.asarray(w.episode.robot_start, dtype=np.float64)
-        obs["gps_compass"] = relative_pose(robot, start).astype(np.float32)
+            obs["humans"] = self._humans_rows(pose)
+        start = tuple(float(v) for v in w.episode.robot_start)
+        obs["gps_compass"] = np.array(relative_pose_floats(pose, start), dtype=np.float32)
         obs["prev_action"] = w.prev_action.astype(np.float32)
         obs["target_identified"] = np.array([float(w.identified)], dtype=np.float32)
         if self.comm_mode != "none":
-            self._add_comm(obs, robot)
+            self._add_comm(obs, pose)
         if self.privileged:
+            robot = np.array(pose)
             obs["humans_history"] = relative_pose(w.human_history, robot).astype(np.float32)
             tgt = w.episode.target_index
             obs["target_pose"] = relative_pose(w.human_history[tgt, -1], robot).astype(np.float32)
         return obs
 
-    def _humans_rows(self, robot: np.ndarray) -> np.ndarray:
+    def _humans_rows(self, robot: tuple[float, float, float]) -> np.ndarray:
         w, cfg = self.world, self.world.cfg
         pos = w.crowd.positions
-        xyz = np.concatenate([pos, np.full((len(pos), 1), scene_cfg.HUMAN_TORSO_HEIGHT)], axis=1)
-        eye = np.array([robot[0], robot[1], cfg.camera_height])
-        seen = visible_humans(w.model, w.data, eye, float(robot[2]), xyz, cfg.depth_hfov_deg,
+        x, y, yaw = robot
+        xyz = np.empty((len(pos), 3))
+        xyz[:, :2] = pos
+        xyz[:, 2] = scene_cfg.HUMAN_TORSO_HEIGHT
+        eye = np.array([x, y, cfg.camera_height])
+        seen = visible_humans(w.model, w.data, eye, yaw, xyz, cfg.depth_hfov_deg,
                               cfg.depth_max_range, w.robot_body, w.human_body_ids)
-        rel = relative_pose(np.concatenate([pos, np.zeros((len(pos), 1))], axis=1), robot)
         rows = np.zeros((len(pos), HUMAN_ROW), dtype=np.float32)
         rows[:, 0] = seen
-        rows[seen, 1:3] = rel[seen, :2]
-        rows[seen, 3] = np.hypot(rel[seen, 0], rel[seen, 1])
+        # Plain floats for the few seen humans: relative_pose's operations, without its arrays.
+        c, s = math.cos(yaw), math.sin(yaw)
+        for k in np.flatnonzero(seen).tolist():
+            hx, hy = pos[k].tolist()
+            dx, dy = hx - x, hy - y
+            rx, ry = c * dx + s * dy, -s * dx + c * dy
+            rows[k, 1:4] = (rx, ry, np.hypot(rx, ry))
         if w.identified:
             rows[w.episode.target_index, 4] = float(seen[w.episode.target_index])
         return rows
 
-    def _add_comm(self, obs: dict, robot: np.ndarray) -> None:
+    def _add_comm(self, obs: dict, robot: tuple[float, float, float]) -> None:
         w = self.world
         msg = w.last_message
         age = w.step_count - w.last_message_step if msg is not None else 0
-        robot_at_message = w.last_message_robot_pose if msg is not None else robot
+        robot_at_message = w.last_message_robot_pose if msg is not None else np.array(robot)
         if self.comm_mode == "structured":
-            obs["comm"] = comm_lib.encode_message(msg, robot_at_message, age, self.mask)
+            cached_msg, encoded = self._comm_cache
+            if msg is None or msg is not cached_msg:
+                encoded = comm_lib.encode_message(msg, robot_at_message, age, self.mask)
+                self._comm_cache = (msg, encoded)
+            # Only the age moves between messages (the speaker pose block is relative to the robot
+            # at reception); a fresh copy each step, since callers may keep observations.
+            out = encoded.copy()
+            if msg is not None:
+                out[self._comm_age] = age
+            obs["comm"] = out
             return
         obs["comm"] = self._utterance(msg)
         meta = np.zeros(COMM_META_DIM, dtype=np.float32)

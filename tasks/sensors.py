@@ -264,7 +264,9 @@ class RaycastDepth(_SensorBase):
         self._vec_flat = self._vec.reshape(-1)
         self._geomid = np.empty(n, dtype=np.int32)
         self._dist = np.empty(n, dtype=np.float64)
-        self._gid1 = np.empty(n, dtype=np.int32)
+        # The geom -> human table rotated by one, so that geomid -1 (a miss) indexes its last entry
+        # (np.take mode="wrap"): saves the geomid + 1 pass.
+        self._geom_human_wrap = np.roll(self._geom_human, -1)
         self._human = np.empty(n, dtype=np.int32)
         self._mask = np.empty(n, dtype=bool)
         self._depth64 = np.empty(n, dtype=np.float64)
@@ -297,8 +299,7 @@ class RaycastDepth(_SensorBase):
         np.multiply(dist, self._cos_over_range, out=d)
         np.less(dist, 0.0, out=mask)
         np.copyto(d, 1.0, where=mask)  # misses
-        np.add(geomid, 1, out=self._gid1)
-        np.take(self._geom_human, self._gid1, out=human)
+        np.take(self._geom_human_wrap, geomid, out=human, mode="wrap")
         np.greater(d, 1.0, out=mask)
         np.copyto(human, 0, where=mask)  # beyond range: not seen (as the GL far plane clips it)
         np.minimum(d, 1.0, out=d)
@@ -362,6 +363,10 @@ class GLDepth(_SensorBase):
         super().__init__(model, camera, width, height, hfov_deg, max_range, human_body_ids)
         self._gl = None
         self._con = None
+        # llvmpipe (Mesa's CPU rasteriser) splits every frame over a thread per core by default; for
+        # sensor-sized images the hand-offs cost more than the rasterisation, and the threads compete
+        # with the other envs' processes. Identical images; read when the first context is created.
+        os.environ.setdefault("LP_NUM_THREADS", "0")
         vis = model.vis.global_
         vis.offwidth = max(int(vis.offwidth), self.width)
         vis.offheight = max(int(vis.offheight), self.height)

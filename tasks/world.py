@@ -117,16 +117,41 @@ class CommNavWorld:
         self.human_body_ids = [int(b) for b in self.human_bodies]
         self._mocap_pos = np.zeros((len(humans), 3))
         self._mocap_quat = np.zeros((len(humans), 4))
+        # Per-step hot paths use plain ints and persistent views of MjData's buffers (they survive
+        # mj_resetData): numpy fancy indexing costs more than the reads and writes themselves.
+        d = self.data
+        self._qpos, self._qvel, self._ctrl = d.qpos, d.qvel, d.ctrl
+        self._iqx, self._iqy, self._iqyaw = (int(i) for i in self.qpos_adr)
+        self._ivx, self._ivy = (int(i) for i in self.dof_adr[:2])
+        self._iax, self._iay, self._iaw = (int(i) for i in self.act_ids)
+        mocap = [int(i) for i in self.human_mocap]
+        # Humans' mocap rows as a slice when contiguous (always, for bodies added in order).
+        first = mocap[0] if mocap else 0
+        self._mocap_rows = (slice(first, first + len(mocap)) if mocap == list(range(first, first + len(mocap)))
+                            else self.human_mocap)
+        self._substeps = self.cfg.physics_substeps
+        self._linear_scale = (float(self.cfg.max_linear_per_step), float(self.cfg.control_timestep))
+        self._angular_scale = (float(self.cfg.max_angular_per_step), float(self.cfg.control_timestep))
 
     # --- state accessors ----------------------------------------------------------------------
     @property
     def robot_pose(self) -> np.ndarray:
-        q = self.data.qpos[self.qpos_adr]
-        return np.array([q[0], q[1], wrap_angle(q[2])])
+        return np.array(self.robot_pose_tuple())
+
+    def robot_pose_tuple(self) -> tuple[float, float, float]:
+        """(x, y, yaw wrapped to [-pi, pi)) as floats: what `robot_pose` holds, without an array."""
+        q = self._qpos
+        return float(q[self._iqx]), float(q[self._iqy]), wrap_angle(float(q[self._iqyaw]))
 
     @property
     def robot_velocity(self) -> np.ndarray:
-        return self.data.qvel[self.dof_adr[:2]].copy()
+        return np.array([self._qvel[self._ivx], self._qvel[self._ivy]])
+
+    @property
+    def human_history(self) -> np.ndarray:
+        """(N, privileged_history, 3) world poses (x, y, yaw), oldest first (a ring buffer inside)."""
+        h = self._history_head
+        return np.concatenate((self._history[:, h + 1:], self._history[:, : h + 1]), axis=1)
 
     @property
     def human_positions(self) -> np.ndarray:
@@ -172,22 +197,23 @@ class CommNavWorld:
         self.collided_human = -1
         self.start_field = self.geodesic.distances_from(np.array([x, y]))
         history = np.concatenate([starts[:, :2], starts[:, 2:3]], axis=1)
-        self.human_history = np.repeat(history[:, None, :], cfg.privileged_history, axis=1)
+        self._history = np.repeat(history[:, None, :], cfg.privileged_history, axis=1)
+        self._history_head = cfg.privileged_history - 1  # slot of the newest pose
         self.robot_path = [self.robot_pose[:2].copy()]
         self.last_comm_error: float | None = None
 
     # --- one control step ------------------------------------------------------------------------
     def apply_action(self, action: np.ndarray) -> None:
         """Clip (linear, angular) to [-1, 1] and set the base's velocity actuators."""
-        a = np.clip(np.asarray(action, dtype=np.float64).reshape(2), -1.0, 1.0)
-        if not np.all(np.isfinite(a)):
+        a0, a1 = np.asarray(action, dtype=np.float64).reshape(2).tolist()
+        # Same values as np.clip (NaN stays NaN), on plain floats.
+        a0, a1 = min(max(a0, -1.0), 1.0), min(max(a1, -1.0), 1.0)
+        if not (math.isfinite(a0) and math.isfinite(a1)):
             raise ValueError(f"action {action!r} is not finite: the policy produced NaN/inf")
-        cfg = self.cfg
-        v = a[0] * cfg.max_linear_per_step / cfg.control_timestep
-        w = a[1] * cfg.max_angular_per_step / cfg.control_timestep
-        self._command = (v, w)
+        (lin, dt), (ang, _) = self._linear_scale, self._angular_scale
+        self._command = (a0 * lin / dt, a1 * ang / dt)
         self.update_base_ctrl()
-        self.prev_action = a.astype(np.float32)
+        self.prev_action = np.array([a0, a1], dtype=np.float32)
         self.step_wall_contact = False
         self.collided_human = -1
 
@@ -195,21 +221,27 @@ class CommNavWorld:
         """World-frame velocity targets from the body-frame command; redone every substep because the
         heading turns during the step (no lateral motion)."""
         v, w = self._command
-        yaw = self.data.qpos[self.qpos_adr[2]]
-        self.data.ctrl[self.act_ids] = (v * math.cos(yaw), v * math.sin(yaw), w)
+        yaw = float(self._qpos[self._iqyaw])
+        ctrl = self._ctrl
+        ctrl[self._iax] = v * math.cos(yaw)
+        ctrl[self._iay] = v * math.sin(yaw)
+        ctrl[self._iaw] = w
 
     def move_humans(self) -> None:
         """ORCA step for the crowd, then teleport the mocap bodies (kinematic humans)."""
-        self.crowd.step(self.robot_pose[:2], self.robot_velocity)
+        x, y, _ = self.robot_pose_tuple()
+        qvel = self._qvel
+        self.crowd.step((x, y), (float(qvel[self._ivx]), float(qvel[self._ivy])))
         self._write_mocap()
 
     def run_physics(self) -> None:
         """Physics substeps (fast path: raw mj_step); contacts are checked after each so no touch is missed."""
-        m, d = self.model, self.data
-        for _ in range(self.cfg.physics_substeps):
+        m, d, step = self.model, self.data, mujoco.mj_step
+        for _ in range(self._substeps):
             self.update_base_ctrl()
-            mujoco.mj_step(m, d)
-            self.scan_contacts()
+            step(m, d)
+            if d.ncon:
+                self.scan_contacts()
 
     def after_step(self) -> None:
         """Everything that follows the physics: communication, queries, bookkeeping."""
@@ -233,22 +265,23 @@ class CommNavWorld:
 
         self.comm.update(positions, yaws, heading, human_sees_target)
         self._handle_queries(positions)
-        pose = np.concatenate([self.crowd.positions, yaws[:, None]], axis=1)
-        self.human_history = np.roll(self.human_history, -1, axis=1)
-        self.human_history[:, -1] = pose
-        self.robot_path.append(self.robot_pose[:2].copy())
+        h = self._history_head = (self._history_head + 1) % self._history.shape[1]
+        self._history[:, h, :2] = self.crowd.positions
+        self._history[:, h, 2] = yaws
+        x, y, _ = self.robot_pose_tuple()
+        self.robot_path.append(np.array([x, y]))
 
     def _handle_queries(self, positions: np.ndarray) -> None:
-        robot = self.robot_pose
+        x, y, yaw = self.robot_pose_tuple()
         cam = self.cfg.camera_height
 
         def robot_sees(k: int) -> bool:
-            a = np.array([robot[0], robot[1], cam])
+            a = np.array([x, y, cam])
             b = np.array([positions[k, 0], positions[k, 1], cam])
             return line_of_sight(self.model, self.data, a, b)
 
         self.new_message = False
-        for k in self.trigger.check(robot[:2], robot[2], positions[:, :2], robot_sees):
+        for k in self.trigger.check((x, y), yaw, positions, robot_sees):
             if k == self.episode.target_index:
                 self.identified = True
                 continue
@@ -256,7 +289,7 @@ class CommNavWorld:
                 continue
             self.last_message = self.comm.message(k)
             self.last_message_step = self.step_count
-            self.last_message_robot_pose = robot.copy()
+            self.last_message_robot_pose = np.array([x, y, yaw])
             self.messages_received += 1
             self.new_message = True
             est = comm_lib.geometric_estimate(self.last_message, self.cfg.walking_speed * self.cfg.control_timestep)
@@ -268,15 +301,19 @@ class CommNavWorld:
                 self.last_comm_error = None
 
     # --- measurements for evaluate() -------------------------------------------------------------
-    def measure(self) -> dict:
-        """The per-step quantities that reward, termination and metrics read (spec 8-9)."""
-        robot = self.robot_pose
-        target = self.target_xy
-        offset = target - robot[:2]
-        euclid = float(np.hypot(*offset))
-        facing = float((math.cos(robot[2]) * offset[0] + math.sin(robot[2]) * offset[1]) / max(euclid, 1e-9))
-        geodesic = self.geodesic.distance(robot[:2], target)
-        oracle = float(self.start_field.at(target[None])[0])
+    def measure(self, oracle: bool = True) -> dict:
+        """The per-step quantities that reward, termination and metrics read (spec 8-9).
+
+        ``oracle=False`` skips the geodesic from the robot's start to the target (`oracle_distance` is
+        then NaN): the task asks for it only until the oracle minimum is known.
+        """
+        x, y, yaw = self.robot_pose_tuple()
+        tx, ty = self.target_xy.tolist()
+        ox, oy = tx - x, ty - y
+        euclid = float(np.hypot(ox, oy))
+        facing = float((math.cos(yaw) * ox + math.sin(yaw) * oy) / max(euclid, 1e-9))
+        geodesic = self.geodesic.distance((x, y), (tx, ty))
+        oracle = self.start_field((tx, ty)) if oracle else math.nan
         return {
             "geodesic": float(geodesic),
             "euclidean": euclid,
@@ -294,7 +331,9 @@ class CommNavWorld:
     # --- helpers -------------------------------------------------------------------------------------
     def _human_xyz(self) -> np.ndarray:
         p = self.crowd.positions
-        return np.concatenate([p, np.zeros((len(p), 1))], axis=1)
+        out = np.zeros((len(p), 3))
+        out[:, :2] = p
+        return out
 
     def _write_mocap(self) -> None:
         # Preallocated (N, 3) / (N, 4) buffers: this runs every step and numpy's stacking helpers cost
@@ -304,8 +343,9 @@ class CommNavWorld:
         yaws = self.crowd.yaws
         half[:, 0] = np.cos(0.5 * yaws)
         half[:, 3] = np.sin(0.5 * yaws)
-        self.data.mocap_pos[self.human_mocap] = pos
-        self.data.mocap_quat[self.human_mocap] = half
+        d, rows = self.data, self._mocap_rows
+        d.mocap_pos[rows] = pos
+        d.mocap_quat[rows] = half
 
     def scan_contacts(self) -> None:
         """Record robot-human and robot-wall contacts of the current physics state."""

@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import hashlib
 import io
+import json
+import math
 import os
 import unittest
 
@@ -233,3 +236,140 @@ def test_ignore_robot_probability_over_many_episodes(scenes_root):
     flags = [f for i in range(300) for f in sample_episode(scene, geo, 3, rng, cfg, str(i)).ignore_robot]
     p = np.mean(flags)
     assert abs(p - 0.25) < 3 * np.sqrt(0.25 * 0.75 / len(flags))
+
+
+# --- golden trajectory: guards bit-exact behaviour (and determinism) across performance work ----------
+#: sha256 of `golden_digest` on the conftest houses. A change that alters behaviour on purpose must say so
+#: and update these (print them with `python -c "from tests.test_env import print_golden; print_golden()"`).
+GOLDEN = {
+    "depth+state": "9f7e34e212ba05cc4aac22b42a6fb4e833881820cb855e6eaf7edaf61b5c6b0c",
+    "language": "d8040494cccf5a88070586efffe2cbe1d8646d23c16a994b66b90e9b8b232db8",
+}
+GOLDEN_KWARGS = {
+    "depth+state": {"obs_mode": "depth+state", "privileged": True},
+    "language": {"obs_mode": "state", "comm_mode": "language"},
+}
+
+
+def golden_digest(scenes_root, episodes=3, steps=150, **kwargs) -> str:
+    """sha256 over a fixed rollout: poses, rewards, every observation, the per-step info, final metrics.
+
+    Actions: seeded noise for 10 steps out of 50, else walking up to a bystander (first 100 steps of an
+    episode) and then to the target along the geodesic path, so queries, messages, identification,
+    "found" and wall contacts all happen.
+    """
+    env = make(scenes_root, **kwargs).unwrapped
+    h = hashlib.sha256()
+    rng = np.random.default_rng(123)
+    for ep in range(episodes):
+        env.reset(seed=1000 + ep)
+        for t in range(steps):
+            w = env.world
+            action = noise = rng.uniform(-1, 1, 2)
+            if t % 50 >= 10:
+                target = w.episode.target_index
+                k = target if t >= 100 else next(i for i in range(w.num_humans) if i != target)
+                x, y, yaw = w.robot_pose
+                path = w.geodesic.path(np.array([x, y]), w.crowd.positions[k])
+                wx, wy = path[1] if len(path) > 1 else path[0]
+                err = (math.atan2(wy - y, wx - x) - yaw + math.pi) % (2 * math.pi) - math.pi
+                action = np.clip([float(abs(err) < 0.5), 3.0 * err] + 0.2 * noise, -1, 1)
+            oracle_open = not env.task.episode_metrics.oracle.reached
+            obs, reward, term, trunc, info = env.step(action)
+            for a in (w.robot_pose, w.crowd.positions, w.crowd.yaws, reward):
+                h.update(np.ascontiguousarray(a, dtype=np.float64).tobytes())
+            for k in sorted(obs):
+                v = obs[k]
+                h.update(k.encode() + (v.encode() if isinstance(v, str) else np.ascontiguousarray(v).tobytes()))
+            keys = ["geodesic", "facing_cos", "found", "collided_human", "wall_collision", "message_received",
+                    "target_identified", "success", "fail", "found_steps", "comm_error"]
+            if oracle_open:  # only needed, hence only computed, until the oracle minimum is known
+                keys.append("oracle_distance")
+            h.update(repr([info[k] for k in keys]).encode())
+            if term or trunc:
+                h.update(json.dumps(info["episode_metrics"], sort_keys=True).encode())
+                break
+    env.close()
+    return h.hexdigest()
+
+
+def print_golden():
+    import tempfile
+    from pathlib import Path
+
+    from scenes.catalog import build_scenes
+
+    with tempfile.TemporaryDirectory() as root:
+        build_scenes(root, split="all", count=1, seed=0, workers=1, progress=False)
+        for name, kwargs in GOLDEN_KWARGS.items():
+            print(name, golden_digest(Path(root), **kwargs))
+
+
+@pytest.mark.parametrize("name", sorted(GOLDEN))
+def test_golden_trajectory_is_unchanged(scenes_root, name):
+    assert golden_digest(scenes_root, **GOLDEN_KWARGS[name]) == GOLDEN[name], (
+        "the fixed rollout changed: an intended behaviour change must say so and update GOLDEN "
+        "(print_golden()); otherwise an optimisation changed results"
+    )
+
+
+def test_privileged_history_holds_the_last_poses_oldest_first(scenes_root):
+    env = make(scenes_root, obs_mode="state", privileged=True).unwrapped
+    env.reset(seed=2)
+    w = env.world
+    poses = []
+    for _ in range(25):
+        env.step(np.array([0.3, 0.2]))
+        poses.append(np.concatenate([w.crowd.positions, w.crowd.yaws[:, None]], axis=1))
+    history = w.human_history
+    n = env.cfg.privileged_history
+    np.testing.assert_array_equal(history, np.stack(poses[-n:], axis=1))
+    obs = env.task.obs_builder.build()
+    from tasks.observations import relative_pose
+
+    np.testing.assert_array_equal(obs["humans_history"], relative_pose(history, w.robot_pose).astype(np.float32))
+
+
+def test_oracle_distance_is_computed_until_the_oracle_minimum_is_known(scenes_root):
+    env = make(scenes_root, obs_mode="state").unwrapped
+    env.reset(seed=0)
+    field = env.world.start_field
+    for _ in range(400):
+        reached_before = env.task.episode_metrics.oracle.reached
+        _, _, term, trunc, info = env.step(np.array([1.0, 0.1]))
+        if reached_before:
+            assert math.isnan(info["oracle_distance"])
+        else:
+            assert info["oracle_distance"] == field(env.world.target_xy)
+        if term or trunc:
+            break
+    assert env.task.episode_metrics.oracle.reached or term
+
+
+def test_process_vector_env_matches_single_envs(scenes_root):
+    from tasks.vector import make_single_env, make_vector_env
+
+    kwargs = {"obs_mode": "depth+state", "scenes_root": str(scenes_root), "split": "all"}
+    venv = make_vector_env(3, mode="processes", workers=2, **kwargs)
+    singles = [make_single_env("CommNav-v0", kwargs) for _ in range(3)]
+    try:
+        obs, _ = venv.reset(seed=[7, 8, 9])
+        for i, env in enumerate(singles):
+            o, _ = env.reset(seed=7 + i)
+            for k in o:
+                np.testing.assert_array_equal(o[k], obs[k][i])
+        rng = np.random.default_rng(0)
+        for _ in range(40):
+            actions = rng.uniform(-1, 1, (3, 2)).astype(np.float32)
+            obs, rewards, term, trunc, infos = venv.step(actions)
+            for i, env in enumerate(singles):
+                o, r, te, tr, info = env.step(actions[i])
+                if te or tr:
+                    assert infos["final_info"][i]["episode_metrics"] == info["episode_metrics"]
+                    o, _ = env.reset()
+                assert (r, te, tr) == (rewards[i], term[i], trunc[i])
+                assert infos["per_env"][i]["geodesic"] == info["geodesic"]
+                for k in o:
+                    np.testing.assert_array_equal(o[k], obs[k][i])
+    finally:
+        venv.close()
