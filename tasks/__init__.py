@@ -11,6 +11,10 @@ import os
 # Headless by default: without a display dm_control would try GLFW and warn on every import. EGL works
 # on Mesa (CPU) and NVIDIA; set MUJOCO_GL=osmesa (or glfw) before importing to choose otherwise.
 os.environ.setdefault("MUJOCO_GL", "egl")
+# Mesa's CPU rasteriser (llvmpipe, depth_backend="gl" without a GPU) splits every frame over a thread per
+# core; for sensor-sized images the hand-offs cost more than the drawing (~1.0 vs ~0.6 ms at 32x24) and
+# compete with other envs' processes. It reads LP_NUM_THREADS when EGL starts (dm_control's import).
+os.environ.setdefault("LP_NUM_THREADS", "0")
 
 from gymnasium.envs.registration import WrapperSpec  # noqa: E402
 

@@ -364,8 +364,8 @@ class GLDepth(_SensorBase):
         self._gl = None
         self._con = None
         # llvmpipe (Mesa's CPU rasteriser) splits every frame over a thread per core by default; for
-        # sensor-sized images the hand-offs cost more than the rasterisation, and the threads compete
-        # with the other envs' processes. Identical images; read when the first context is created.
+        # sensor-sized images the hand-offs cost more than the rasterisation. Same images. Mesa reads
+        # this when EGL starts, so it only helps if no EGL user (dm_control: see tasks/__init__.py) came first.
         os.environ.setdefault("LP_NUM_THREADS", "0")
         vis = model.vis.global_
         vis.offwidth = max(int(vis.offwidth), self.width)
