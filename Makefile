@@ -48,7 +48,11 @@ results: setup
 	  $(VENV)/bin/commnav eval --policy $$p --episodes 400 --workers 2 --num-humans 3 --out runs/scripted/$$p-h3 || exit 1; \
 	  $(VENV)/bin/commnav eval --policy $$p --episodes 400 --workers 2 --num-humans 3 --human-speed 0.5 --out runs/scripted/$$p-h3-half || exit 1; \
 	done
+	for m in x_h x_t x_l x_d x_p x_p20 x_p50; do \
+	  $(VENV)/bin/commnav eval --policy explorer-comm --episodes 400 --workers 2 --mask $$m --out runs/masks/explorer-comm-no-$$m || exit 1; \
+	done
 	$(VENV)/bin/commnav report runs/scripted/* --out docs/results/scripted
+	$(VENV)/bin/commnav report runs/scripted/explorer-comm-h2 runs/masks/* --out runs/report_masks
 
 clean:
 	rm -rf $(VENV) data
