@@ -199,7 +199,6 @@ class CommNavWorld:
         history = np.concatenate([starts[:, :2], starts[:, 2:3]], axis=1)
         self._history = np.repeat(history[:, None, :], cfg.privileged_history, axis=1)
         self._history_head = cfg.privileged_history - 1  # slot of the newest pose
-        self.robot_path = [self.robot_pose[:2].copy()]
         self.last_comm_error: float | None = None
 
     # --- one control step ------------------------------------------------------------------------
@@ -268,8 +267,6 @@ class CommNavWorld:
         h = self._history_head = (self._history_head + 1) % self._history.shape[1]
         self._history[:, h, :2] = self.crowd.positions
         self._history[:, h, 2] = yaws
-        x, y, _ = self.robot_pose_tuple()
-        self.robot_path.append(np.array([x, y]))
 
     def _handle_queries(self, positions: np.ndarray) -> None:
         x, y, yaw = self.robot_pose_tuple()

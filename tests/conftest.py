@@ -25,3 +25,32 @@ def built_scenes_root(tmp_path_factory) -> Path:
     manifest = build_scenes(root, split="all", count=1, seed=0, workers=1, progress=False)
     assert sorted(h["name"] for h in manifest["houses"]) == list(BUILT_SCENE_NAMES)
     return root
+
+
+def assert_vector_matches_singles(venv, singles, seeds, steps, check_infos=False):
+    """Step a vector env and one plain env per slot in lockstep: same rewards, ends and observations.
+
+    Finished single envs are reset by hand, as the vector env auto-resets in the same step.
+    `check_infos`: also compare the per-env info and final metrics (CommNav's own vector envs)."""
+    import numpy as np
+
+    obs, _ = venv.reset(seed=list(seeds))
+    for i, env in enumerate(singles):
+        o, _ = env.reset(seed=seeds[i])
+        for k in o:
+            np.testing.assert_array_equal(o[k], obs[k][i])
+    rng = np.random.default_rng(0)
+    for _ in range(steps):
+        actions = rng.uniform(-1, 1, (len(singles), 2)).astype(np.float32)
+        obs, rewards, term, trunc, infos = venv.step(actions)
+        for i, env in enumerate(singles):
+            o, r, te, tr, info = env.step(actions[i])
+            if te or tr:
+                if check_infos:
+                    assert infos["final_info"][i]["episode_metrics"] == info["episode_metrics"]
+                o, _ = env.reset()
+            assert (r, te, tr) == (rewards[i], term[i], trunc[i])
+            if check_infos:
+                assert infos["per_env"][i]["geodesic"] == info["geodesic"]
+            for k in o:
+                np.testing.assert_array_equal(o[k], obs[k][i])

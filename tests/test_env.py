@@ -19,6 +19,7 @@ import tasks  # noqa: E402,F401
 from tasks.config import TaskConfig  # noqa: E402
 from tasks.env import CommNavEnv  # noqa: E402
 from tasks.world import Episode  # noqa: E402
+from tests.conftest import assert_vector_matches_singles  # noqa: E402
 
 
 @pytest.fixture(scope="module")
@@ -104,20 +105,10 @@ def test_threaded_vector_env_matches_single_envs(scenes_root):
 
     venv = make_vector_env(2, mode="threads", obs_mode="state", scenes_root=str(scenes_root), split="all")
     singles = [make(scenes_root, obs_mode="state").unwrapped for _ in range(2)]
-    venv.reset(seed=10)
-    for i, env in enumerate(singles):
-        env.reset(seed=10 + i)
-    rng = np.random.default_rng(1)
-    for _ in range(50):
-        actions = rng.uniform(-1, 1, (2, 2))
-        obs, rewards, term, trunc, _ = venv.step(actions)
-        for i, env in enumerate(singles):
-            o, r, te, tr, _ = env.step(actions[i])
-            if te or tr:
-                o, _ = env.reset()
-            assert r == rewards[i]
-            np.testing.assert_array_equal(o["gps_compass"], obs["gps_compass"][i])
-    venv.close()
+    try:
+        assert_vector_matches_singles(venv, singles, seeds=[10, 11], steps=50, check_infos=True)
+    finally:
+        venv.close()
 
 
 def test_fixed_episode_is_reproduced_exactly(scenes_root):
@@ -353,23 +344,6 @@ def test_process_vector_env_matches_single_envs(scenes_root):
     venv = make_vector_env(3, mode="processes", workers=2, **kwargs)
     singles = [make_single_env("CommNav-v0", kwargs) for _ in range(3)]
     try:
-        obs, _ = venv.reset(seed=[7, 8, 9])
-        for i, env in enumerate(singles):
-            o, _ = env.reset(seed=7 + i)
-            for k in o:
-                np.testing.assert_array_equal(o[k], obs[k][i])
-        rng = np.random.default_rng(0)
-        for _ in range(40):
-            actions = rng.uniform(-1, 1, (3, 2)).astype(np.float32)
-            obs, rewards, term, trunc, infos = venv.step(actions)
-            for i, env in enumerate(singles):
-                o, r, te, tr, info = env.step(actions[i])
-                if te or tr:
-                    assert infos["final_info"][i]["episode_metrics"] == info["episode_metrics"]
-                    o, _ = env.reset()
-                assert (r, te, tr) == (rewards[i], term[i], trunc[i])
-                assert infos["per_env"][i]["geodesic"] == info["geodesic"]
-                for k in o:
-                    np.testing.assert_array_equal(o[k], obs[k][i])
+        assert_vector_matches_singles(venv, singles, seeds=[7, 8, 9], steps=40, check_infos=True)
     finally:
         venv.close()

@@ -2,9 +2,8 @@
 
 from __future__ import annotations
 
-import numpy as np
-
 from tasks.vector import make_single_env, make_vector_env
+from tests.conftest import assert_vector_matches_singles
 
 
 def test_async_vector_env_matches_single_envs(built_scenes_root):
@@ -12,19 +11,6 @@ def test_async_vector_env_matches_single_envs(built_scenes_root):
     venv = make_vector_env(2, mode="async", **kwargs)
     singles = [make_single_env("CommNav-v0", kwargs) for _ in range(2)]
     try:
-        obs, _ = venv.reset(seed=[7, 8])
-        for i, env in enumerate(singles):
-            o, _ = env.reset(seed=7 + i)
-            np.testing.assert_array_equal(o["gps_compass"], obs["gps_compass"][i])
-        rng = np.random.default_rng(0)
-        for _ in range(30):
-            actions = rng.uniform(-1, 1, (2, 2)).astype(np.float32)
-            obs, rewards, term, trunc, _ = venv.step(actions)
-            for i, env in enumerate(singles):
-                o, r, te, tr, _ = env.step(actions[i])
-                if te or tr:
-                    o, _ = env.reset()
-                assert r == rewards[i]
-                np.testing.assert_array_equal(o["humans"], obs["humans"][i])
+        assert_vector_matches_singles(venv, singles, seeds=[7, 8], steps=30)
     finally:
         venv.close()
