@@ -14,8 +14,6 @@ $(STAMP): pyproject.toml
 	# torch first and exactly pinned: the CPU build; never a CUDA build.
 	$(PY) -m pip install -q torch==2.13.0
 	$(PY) -m pip install -q -e '.[dev]'
-	# pyrvo (RVO2/ORCA bindings) declares a dependency on a whole simulator (ir-sim) it does not import.
-	$(PY) -m pip install -q --no-deps pyrvo==0.4.3
 	rm -f $(VENV)/.installed-*
 	touch $(STAMP)
 
@@ -29,9 +27,11 @@ demo: setup
 
 lint: setup
 	$(VENV)/bin/ruff check .
+	$(VENV)/bin/ruff format --check .
 
 test: setup
 	$(VENV)/bin/ruff check .
+	$(VENV)/bin/ruff format --check .
 	$(PY) -m pytest -n 2 tests
 
 bench: setup

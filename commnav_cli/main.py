@@ -10,8 +10,11 @@ from pathlib import Path
 
 import typer
 
-app = typer.Typer(no_args_is_help=True, add_completion=False,
-                  help="CommNav: communication-enabled social navigation on MuJoCo.")
+app = typer.Typer(
+    no_args_is_help=True,
+    add_completion=False,
+    help="CommNav: communication-enabled social navigation on MuJoCo.",
+)
 scenes_app = typer.Typer(no_args_is_help=True, help="Build and inspect houses.")
 episodes_app = typer.Typer(no_args_is_help=True, help="Fixed, versioned evaluation episode sets.")
 view_app = typer.Typer(no_args_is_help=True, help="Rerun recordings of episodes.")
@@ -43,13 +46,19 @@ SCENES_OPT = typer.Option(None, "--scenes", help="scene folder (default data/sce
 @scenes_app.command("build")
 @user_errors
 def scenes_build(
-    out: Path = typer.Option(None, "--out", help="scene folder to write (default data/scenes or $COMMNAV_SCENES)"),
+    out: Path = typer.Option(
+        None, "--out", help="scene folder to write (default data/scenes or $COMMNAV_SCENES)"
+    ),
     split: str = typer.Option("all", help="train | val | test | all (train + test)"),
     count: int = typer.Option(None, help="houses per split (default: 32 train, 12 test, 4 val)"),
     seed: int = typer.Option(0, help="base seed (splits use disjoint seed ranges)"),
-    from_mesh: list[Path] = typer.Option(None, "--from-mesh", help="import floorplan mesh(es) instead of generating"),
+    from_mesh: list[Path] = typer.Option(
+        None, "--from-mesh", help="import floorplan mesh(es) instead of generating"
+    ),
     scale: float = typer.Option(1.0, help="scale imported meshes to metres"),
-    up_axis: str = typer.Option("auto", "--up-axis", help="up axis of imported meshes: auto | y | z (auto: Y for GLB/glTF)"),
+    up_axis: str = typer.Option(
+        "auto", "--up-axis", help="up axis of imported meshes: auto | y | z (auto: Y for GLB/glTF)"
+    ),
     force: bool = typer.Option(False, help="rebuild houses that already exist"),
     workers: int = typer.Option(0, help="processes (0 = all cores)"),
     strict: bool = typer.Option(False, help="fail (instead of warn) on disconnected free space"),
@@ -57,13 +66,26 @@ def scenes_build(
     """Build procedural houses (or import floorplan meshes) into MJCF scene folders."""
     from scenes.catalog import build_scenes
 
-    build_scenes(out=out, split=split, count=count, seed=seed, from_mesh=from_mesh or None, scale=scale,
-                 up_axis=up_axis, force=force, workers=workers, strict=strict, progress=True)
+    build_scenes(
+        out=out,
+        split=split,
+        count=count,
+        seed=seed,
+        from_mesh=from_mesh or None,
+        scale=scale,
+        up_axis=up_axis,
+        force=force,
+        workers=workers,
+        strict=strict,
+        progress=True,
+    )
 
 
 @scenes_app.command("show")
 @user_errors
-def scenes_show(name: str, root: Path = typer.Option(None, "--root", help="scene folder (default data/scenes)")):
+def scenes_show(
+    name: str, root: Path = typer.Option(None, "--root", help="scene folder (default data/scenes)")
+):
     """Print a house's metadata and write its top-down preview PNG."""
     from scenes.catalog import show_scene
 
@@ -76,15 +98,19 @@ def scenes_show(name: str, root: Path = typer.Option(None, "--root", help="scene
 @episodes_app.command("build")
 @user_errors
 def episodes_build(
-    split: str = typer.Option("test"), count: int = typer.Option(400), num_humans: int = typer.Option(2),
-    seed: int = typer.Option(0), scenes: Path = SCENES_OPT,
+    split: str = typer.Option("test"),
+    count: int = typer.Option(400),
+    num_humans: int = typer.Option(2),
+    seed: int = typer.Option(0),
+    scenes: Path = SCENES_OPT,
     out: Path = typer.Option(None, help="file to write (default: the shipped set in tasks/data/)"),
 ):
     """Sample a fixed episode set over the houses of a split."""
     from tasks.episodes import build_episode_set_file
 
-    path = build_episode_set_file(split=split, count=count, num_humans=num_humans, seed=seed,
-                                  scenes_root=scenes, out=out)
+    path = build_episode_set_file(
+        split=split, count=count, num_humans=num_humans, seed=seed, scenes_root=scenes, out=out
+    )
     typer.echo(f"wrote {path}")
 
 
@@ -92,16 +118,26 @@ def episodes_build(
 @view_app.command("episode")
 @user_errors
 def view_episode(
-    policy: str = typer.Option("oracle"), index: int = typer.Option(0, help="episode index in the set"),
-    split: str = typer.Option("test"), num_humans: int = typer.Option(2), scenes: Path = SCENES_OPT,
+    policy: str = typer.Option("oracle"),
+    index: int = typer.Option(0, help="episode index in the set"),
+    split: str = typer.Option("test"),
+    num_humans: int = typer.Option(2),
+    scenes: Path = SCENES_OPT,
     comm_mode: str = typer.Option(None, help="none | structured | language (default: the policy's)"),
     out: Path = typer.Option(Path("runs/episode.rrd"), help=".rrd file to write"),
 ):
     """Run one episode of the fixed set and write a rerun recording (open with `rerun FILE`)."""
     from eval.recordings import record_set_episode
 
-    metrics = record_set_episode(policy=policy, index=index, split=split, num_humans=num_humans,
-                                 scenes_root=scenes, comm_mode=comm_mode, out=out)
+    metrics = record_set_episode(
+        policy=policy,
+        index=index,
+        split=split,
+        num_humans=num_humans,
+        scenes_root=scenes,
+        comm_mode=comm_mode,
+        out=out,
+    )
     typer.echo(json.dumps(metrics, indent=1))
     typer.echo(f"wrote {out}")
 
@@ -111,22 +147,42 @@ def view_episode(
 @user_errors
 def eval_cmd(
     policy: str = typer.Option(..., help="oracle | explorer | explorer-comm | random | still"),
-    episodes: int = typer.Option(400), split: str = typer.Option("test"), seeds: int = typer.Option(1),
-    num_humans: int = typer.Option(2, "--num-humans"), human_speed: float = typer.Option(1.0, "--human-speed"),
-    comm_mode: str = typer.Option(None, "--comm-mode", help="structured | language | none (default: the policy's)"),
+    episodes: int = typer.Option(400),
+    split: str = typer.Option("test"),
+    seeds: int = typer.Option(1),
+    num_humans: int = typer.Option(2, "--num-humans"),
+    human_speed: float = typer.Option(1.0, "--human-speed"),
+    comm_mode: str = typer.Option(
+        None, "--comm-mode", help="structured | language | none (default: the policy's)"
+    ),
     mask: str = typer.Option("", help="message components to ablate: x_h,x_t,x_l,x_d,x_p,x_p20,x_p50"),
-    workers: int = typer.Option(2), record: int = typer.Option(0, help="write rerun recordings of K episodes"),
+    workers: int = typer.Option(2),
+    record: int = typer.Option(0, help="write rerun recordings of K episodes"),
     out: Path = typer.Option(None, help="result folder (default runs/eval/<policy>)"),
-    scenes: Path = SCENES_OPT, episode_set: Path = typer.Option(None, "--episode-set"),
+    scenes: Path = SCENES_OPT,
+    episode_set: Path = typer.Option(None, "--episode-set"),
     force: bool = typer.Option(False, help="overwrite a result folder holding a different run"),
 ):
     """Evaluate a policy on the fixed test episodes; writes results.json, episodes.csv, summary.md."""
     from eval.api import evaluate
 
     out = out or Path("runs/eval") / policy
-    evaluate(policy=policy, out=out, episodes=episodes, split=split, seeds=seeds, num_humans=num_humans,
-             human_speed=human_speed, comm_mode=comm_mode, mask=mask, workers=workers, record=record,
-             scenes_root=scenes, episode_set=episode_set, force=force)
+    evaluate(
+        policy=policy,
+        out=out,
+        episodes=episodes,
+        split=split,
+        seeds=seeds,
+        num_humans=num_humans,
+        human_speed=human_speed,
+        comm_mode=comm_mode,
+        mask=mask,
+        workers=workers,
+        record=record,
+        scenes_root=scenes,
+        episode_set=episode_set,
+        force=force,
+    )
     typer.echo((out / "summary.md").read_text())
 
 
@@ -143,8 +199,10 @@ def report_cmd(result_dirs: list[Path], out: Path = typer.Option(Path("runs/repo
 # --- benchmarks --------------------------------------------------------------------------------------------
 @bench_app.command("geodesic")
 @user_errors
-def bench_geodesic_cmd(scene: Path = typer.Option(None, help="a house folder (default: a synthetic house)"),
-                       queries: int = typer.Option(2000)):
+def bench_geodesic_cmd(
+    scene: Path = typer.Option(None, help="a house folder (default: a synthetic house)"),
+    queries: int = typer.Option(2000),
+):
     """Cost of geodesic distance / path queries."""
     from scenes.bench import bench_geodesic
 
@@ -153,8 +211,12 @@ def bench_geodesic_cmd(scene: Path = typer.Option(None, help="a house folder (de
 
 @bench_app.command("env")
 @user_errors
-def bench_env_cmd(steps: int = typer.Option(2000), backend: list[str] = typer.Option(["raycast", "gl"]),
-                  scenes: Path = SCENES_OPT, num_envs: int = typer.Option(8)):
+def bench_env_cmd(
+    steps: int = typer.Option(2000),
+    backend: list[str] = typer.Option(["raycast", "gl"]),
+    scenes: Path = SCENES_OPT,
+    num_envs: int = typer.Option(8),
+):
     """Env steps/s on 1 core and all cores, with a per-phase breakdown."""
     from tasks.bench import bench_env
 

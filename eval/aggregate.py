@@ -19,8 +19,19 @@ import math
 import numpy as np
 
 #: Metric order of the paper's tables, then the communication extras.
-METRICS = ("S", "S_steps", "SPS", "F", "CR", "CR_T", "ES", "messages", "any_message", "identified",
-           "comm_error_mean")
+METRICS = (
+    "S",
+    "S_steps",
+    "SPS",
+    "F",
+    "CR",
+    "CR_T",
+    "ES",
+    "messages",
+    "any_message",
+    "identified",
+    "comm_error_mean",
+)
 #: The columns of the paper's Tables I-III.
 TABLE_METRICS = METRICS[:7]
 #: z for a two-sided 95% normal interval (as documented above; 1.96, not 1.959964).
@@ -29,8 +40,10 @@ Z95 = 1.96
 
 def _value(row: dict, metric: str) -> float:
     if metric not in row:
-        raise ValueError(f"row for episode {row.get('episode_id')!r} seed {row.get('seed')!r} lacks metric "
-                         f"{metric!r}: rows must carry every aggregated metric (None when undefined)")
+        raise ValueError(
+            f"row for episode {row.get('episode_id')!r} seed {row.get('seed')!r} lacks metric "
+            f"{metric!r}: rows must carry every aggregated metric (None when undefined)"
+        )
     v = row[metric]
     return math.nan if v is None else float(v)
 
@@ -67,7 +80,7 @@ def metric_stats(values: np.ndarray) -> dict:
 
 
 def aggregate(rows: list[dict], metrics=METRICS) -> dict:
-    """Rows (each with "seed", "episode_id" and the metrics) -> {"n_episodes", "seeds", "metrics": {m: stats}}.
+    """Rows (each with "seed", "episode_id", metrics) -> {"n_episodes", "seeds", "metrics": {m: stats}}.
 
     The statistics are described in the module docstring. Missing (seed, episode) pairs count as NaN.
     """

@@ -36,9 +36,16 @@ def make_eval_env(config: dict, scenes_root: str, policy_name: str, with_images:
     obs_mode = cls.obs_mode if not with_images or "depth" in cls.obs_mode else "depth+state"
     task = dict(config["task"])
     num_humans = task.pop("num_humans")
-    return CommNavEnv(num_humans=num_humans, obs_mode=obs_mode, comm_mode=config["comm_mode"],
-                      mask=frozenset(config["mask"]), privileged="target_pose" in cls.requires,
-                      scenes_root=scenes_root, split="all", task_overrides=task)
+    return CommNavEnv(
+        num_humans=num_humans,
+        obs_mode=obs_mode,
+        comm_mode=config["comm_mode"],
+        mask=frozenset(config["mask"]),
+        privileged="target_pose" in cls.requires,
+        scenes_root=scenes_root,
+        split="all",
+        task_overrides=task,
+    )
 
 
 class EvalPolicy:
@@ -75,10 +82,23 @@ def available_scene_hashes(scenes_root: Path) -> dict[str, str]:
     return out
 
 
-def evaluate(policy: str, out: Path, episodes: int = 400, split: str = "test", seeds: int = 1,
-             num_humans: int = 2, human_speed: float = 1.0, comm_mode: str | None = None,
-             mask: str = "", workers: int = 1, record: int = 0, scenes_root: Path | None = None,
-             episode_set: Path | None = None, force: bool = False, progress: bool = True) -> dict:
+def evaluate(
+    policy: str,
+    out: Path,
+    episodes: int = 400,
+    split: str = "test",
+    seeds: int = 1,
+    num_humans: int = 2,
+    human_speed: float = 1.0,
+    comm_mode: str | None = None,
+    mask: str = "",
+    workers: int = 1,
+    record: int = 0,
+    scenes_root: Path | None = None,
+    episode_set: Path | None = None,
+    force: bool = False,
+    progress: bool = True,
+) -> dict:
     from tasks.comm import parse_mask
     from tasks.env import default_scenes_root
 
@@ -91,14 +111,33 @@ def evaluate(policy: str, out: Path, episodes: int = 400, split: str = "test", s
     hashes = available_scene_hashes(scenes_root)
     check_scenes_match(eps, hashes)
     if episodes > len(eps["episodes"]):
-        raise ValueError(f"--episodes {episodes} but the set {set_path.name} holds {len(eps['episodes'])}: "
-                         "ask for fewer or build a larger set with `commnav episodes build`")
+        raise ValueError(
+            f"--episodes {episodes} but the set {set_path.name} holds {len(eps['episodes'])}: "
+            "ask for fewer or build a larger set with `commnav episodes build`"
+        )
     comm = comm_mode or policy_class(policy).comm_mode
-    spec = EvalSpec(policy=policy, episodes=eps["episodes"][:episodes], seeds=list(range(seeds)),
-                    num_humans=num_humans, human_speed_scale=human_speed, comm_mode=comm,
-                    mask=mask_names, workers=workers, record=record, episode_set=set_path.name,
-                    label=policy + (f" -{','.join(mask_names)}" if mask_names else ""))
-    env_factory = functools.partial(make_eval_env, scenes_root=str(scenes_root), policy_name=policy,
-                                    with_images=record > 0)
-    return run_evaluation(spec, Path(out), env_factory=env_factory, policy_factory=make_eval_policy,
-                          progress=progress, available_scenes=lambda: sorted(hashes), force=force)
+    spec = EvalSpec(
+        policy=policy,
+        episodes=eps["episodes"][:episodes],
+        seeds=list(range(seeds)),
+        num_humans=num_humans,
+        human_speed_scale=human_speed,
+        comm_mode=comm,
+        mask=mask_names,
+        workers=workers,
+        record=record,
+        episode_set=set_path.name,
+        label=policy + (f" -{','.join(mask_names)}" if mask_names else ""),
+    )
+    env_factory = functools.partial(
+        make_eval_env, scenes_root=str(scenes_root), policy_name=policy, with_images=record > 0
+    )
+    return run_evaluation(
+        spec,
+        Path(out),
+        env_factory=env_factory,
+        policy_factory=make_eval_policy,
+        progress=progress,
+        available_scenes=lambda: sorted(hashes),
+        force=force,
+    )

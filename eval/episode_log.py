@@ -52,17 +52,21 @@ class EpisodeLog:
             return
         if not cfg_path.exists():
             if self.path.exists():
-                raise EvalConfigError(f"out dir {self.out_dir} has {EPISODES_JSONL} but no {RUN_CONFIG}: "
-                                      "use a new --out or --force")
+                raise EvalConfigError(
+                    f"out dir {self.out_dir} has {EPISODES_JSONL} but no {RUN_CONFIG}: "
+                    "use a new --out or --force"
+                )
             return
         try:
             held = json.loads(cfg_path.read_text())["config_hash"]
         except (OSError, ValueError, KeyError, TypeError):
-            raise EvalConfigError(f"out dir {self.out_dir} has an unreadable {RUN_CONFIG}: "
-                                  "use a new --out or --force") from None
+            raise EvalConfigError(
+                f"out dir {self.out_dir} has an unreadable {RUN_CONFIG}: use a new --out or --force"
+            ) from None
         if held != self.config_hash:
-            raise EvalConfigError(f"out dir {self.out_dir} holds a run with a different config: "
-                                  "use a new --out or --force")
+            raise EvalConfigError(
+                f"out dir {self.out_dir} holds a run with a different config: use a new --out or --force"
+            )
         self._parsed = self._parse()
 
     def open(self) -> dict[tuple[int, str], dict]:
@@ -75,11 +79,15 @@ class EpisodeLog:
             for name in RUN_OUTPUT_DIRS:
                 shutil.rmtree(self.out_dir / name, ignore_errors=True)
         cfg = {"config_hash": self.config_hash, "identity": self.identity}
-        atomic_write_bytes(self.out_dir / RUN_CONFIG, (json.dumps(cfg, indent=2, sort_keys=True) + "\n").encode())
+        atomic_write_bytes(
+            self.out_dir / RUN_CONFIG, (json.dumps(cfg, indent=2, sort_keys=True) + "\n").encode()
+        )
         rows, repaired = self._parsed or ({}, None)
         if repaired is not None:
-            warnings.warn(f"{self.path}: dropped a truncated last line (a crash mid-write); that episode "
-                          "will be rerun", stacklevel=2)
+            warnings.warn(
+                f"{self.path}: dropped a truncated last line (a crash mid-write); that episode will be rerun",
+                stacklevel=2,
+            )
             atomic_write_bytes(self.path, repaired)
         self._fh = self.path.open("a", encoding="utf-8")
         return rows
@@ -97,8 +105,9 @@ class EpisodeLog:
                 row = json.loads(line)
                 key = row_key(row)
             except (ValueError, KeyError, TypeError):
-                raise EvalConfigError(f"{self.path} line {i + 1} is damaged: fix or delete the line, "
-                                      "or rerun with --force") from None
+                raise EvalConfigError(
+                    f"{self.path} line {i + 1} is damaged: fix or delete the line, or rerun with --force"
+                ) from None
             rows.setdefault(key, row)
         repaired = b"".join(line + b"\n" for line in lines) if tail else None
         return rows, repaired

@@ -6,8 +6,16 @@ import math
 
 #: Column headers with the paper's arrows (up = higher is better).
 HEADERS = {
-    "S": "S ↑", "S_steps": "S_steps ↓", "SPS": "SPS ↑", "F": "F ↑", "CR": "CR ↓", "CR_T": "CR_T ↓",
-    "ES": "ES ↑", "messages": "messages", "any_message": "any message", "identified": "identified",
+    "S": "S ↑",
+    "S_steps": "S_steps ↓",
+    "SPS": "SPS ↑",
+    "F": "F ↑",
+    "CR": "CR ↓",
+    "CR_T": "CR_T ↓",
+    "ES": "ES ↑",
+    "messages": "messages",
+    "any_message": "any message",
+    "identified": "identified",
     "comm_error_mean": "COMM error (m)",
 }
 #: Decimals of the mean; S_steps is a step count (the paper prints it as an integer).

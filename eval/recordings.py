@@ -9,9 +9,15 @@ from tasks.config import TaskConfig
 from tasks.episodes import load_episode_set, shipped_episode_set_path
 
 
-def record_set_episode(policy: str, index: int = 0, split: str = "test", num_humans: int = 2,
-                       scenes_root: Path | None = None, comm_mode: str | None = None,
-                       out: Path = Path("runs/episode.rrd")) -> dict:
+def record_set_episode(
+    policy: str,
+    index: int = 0,
+    split: str = "test",
+    num_humans: int = 2,
+    scenes_root: Path | None = None,
+    comm_mode: str | None = None,
+    out: Path = Path("runs/episode.rrd"),
+) -> dict:
     from tasks.env import default_scenes_root
     from tasks.record import record_episode
 

@@ -1,4 +1,4 @@
-"""`build_report`: several finished runs -> report.md with the paper's table layouts + one bar chart per metric.
+"""`build_report`: finished runs -> report.md in the paper's table layouts + one bar chart per metric.
 
 Which runs go where (a table is written only when some run matches it):
 - Table I (main results): runs with no mask, at full human speed, with at most 2 humans. Columns Int.
@@ -91,12 +91,22 @@ def _yes(flag: bool) -> str:
 
 
 def table_main(runs: list[Run]) -> str | None:
-    rows = [r for r in runs if not r.config["mask"] and r.config["human_speed_scale"] == 1
-            and r.config["num_humans"] <= 2]
+    rows = [
+        r
+        for r in runs
+        if not r.config["mask"] and r.config["human_speed_scale"] == 1 and r.config["num_humans"] <= 2
+    ]
     if not rows:
         return None
-    body = [[r.label + (" †" if r.n_seeds == 1 else ""), _yes(r.interactive), _yes(r.config["num_humans"] > 1),
-             *(_mean_pm(r, m) for m in TABLE_METRICS)] for r in rows]
+    body = [
+        [
+            r.label + (" †" if r.n_seeds == 1 else ""),
+            _yes(r.interactive),
+            _yes(r.config["num_humans"] > 1),
+            *(_mean_pm(r, m) for m in TABLE_METRICS),
+        ]
+        for r in rows
+    ]
     table = markdown_table(["Model", "Int.", "MH", *(HEADERS[m] for m in TABLE_METRICS)], body)
     note = "± : std across evaluation seeds. † one seed: ± is the 95% CI half-width over episodes."
     return f"## Table I: main results\n\n{table}\n{note}\n"
@@ -124,7 +134,9 @@ def table_ablation(runs: list[Run]) -> str | None:
         body = [[r.label, *(_mean(r, m) for m in TABLE_METRICS)] for r in base]
         body += [[_mask_label(r.config["mask"]), *(_mean(r, m) for m in TABLE_METRICS)] for r in masked]
         title = base[0].label if base else members[0].config["policy"]
-        sections.append(f"### {title}\n\n" + markdown_table(["Ablation", *(HEADERS[m] for m in TABLE_METRICS)], body))
+        sections.append(
+            f"### {title}\n\n" + markdown_table(["Ablation", *(HEADERS[m] for m in TABLE_METRICS)], body)
+        )
     if not sections:
         return None
     return "## Table II: ablation of S components (masked at test time)\n\n" + "\n".join(sections)
@@ -135,8 +147,16 @@ def table_more_humans(runs: list[Run]) -> str | None:
     if not rows:
         return None
     rows = sorted(rows, key=lambda r: -r.config["human_speed_scale"])  # stable: input order within a speed
-    body = [[r.label, _yes(r.interactive), str(r.config["num_humans"]), fmt_speed(r.config["human_speed_scale"]),
-             *(_mean(r, m) for m in TABLE_METRICS)] for r in rows]
+    body = [
+        [
+            r.label,
+            _yes(r.interactive),
+            str(r.config["num_humans"]),
+            fmt_speed(r.config["human_speed_scale"]),
+            *(_mean(r, m) for m in TABLE_METRICS),
+        ]
+        for r in rows
+    ]
     table = markdown_table(["Model", "Int.", "#H", "Speed", *(HEADERS[m] for m in TABLE_METRICS)], body)
     return f"## Table III: more humans, full and reduced speed\n\n{table}"
 
@@ -145,16 +165,28 @@ def runs_table(runs: list[Run]) -> str:
     body = []
     for r in runs:
         c = r.config
-        body.append([r.label, f"`{r.path}`", f"`{c['policy']}`", f"{c['num_episodes']} {c['episode_set']}".strip(),
-                     ",".join(map(str, c["seeds"])), str(c["num_humans"]), fmt_speed(c["human_speed_scale"]),
-                     c["comm_mode"], ", ".join(c["mask"]) or "-", c["config_hash"][:12]])
-    return markdown_table(["Run", "dir", "policy", "episodes", "seeds", "#H", "speed", "comm", "mask", "config"],
-                          body)
+        body.append(
+            [
+                r.label,
+                f"`{r.path}`",
+                f"`{c['policy']}`",
+                f"{c['num_episodes']} {c['episode_set']}".strip(),
+                ",".join(map(str, c["seeds"])),
+                str(c["num_humans"]),
+                fmt_speed(c["human_speed_scale"]),
+                c["comm_mode"],
+                ", ".join(c["mask"]) or "-",
+                c["config_hash"][:12],
+            ]
+        )
+    return markdown_table(
+        ["Run", "dir", "policy", "episodes", "seeds", "#H", "speed", "comm", "mask", "config"], body
+    )
 
 
 # --- plots -------------------------------------------------------------------------------------------
 def bar_chart(runs: list[Run], metric: str) -> bytes:
-    """PNG bytes: one bar per run (its mean over episodes), error bars = 95% CI; undefined means left empty."""
+    """PNG bytes: one bar per run (its mean over episodes), error bars = 95% CI; undefined means empty."""
     means, lo, hi = [], [], []
     for r in runs:
         st = r.metrics[metric]

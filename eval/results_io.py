@@ -84,17 +84,20 @@ def row_columns(rows: list[dict]) -> list[str]:
     return fixed + sorted(keys - set(fixed))
 
 
-def build_results(config: dict, task_config: dict, versions: dict, rows: list[dict], aggregates: dict,
-                  timing: dict) -> dict:
-    return jsonable({
-        "format": FORMAT,
-        "config": config,
-        "versions": versions,
-        "task_config": task_config,
-        "aggregates": aggregates,
-        "episodes": [strip_timing(r) for r in rows],
-        "timing": timing,
-    })
+def build_results(
+    config: dict, task_config: dict, versions: dict, rows: list[dict], aggregates: dict, timing: dict
+) -> dict:
+    return jsonable(
+        {
+            "format": FORMAT,
+            "config": config,
+            "versions": versions,
+            "task_config": task_config,
+            "aggregates": aggregates,
+            "episodes": [strip_timing(r) for r in rows],
+            "timing": timing,
+        }
+    )
 
 
 def _dumps(obj) -> bytes:
@@ -128,11 +131,20 @@ def summary_markdown(results: dict) -> str:
     ]
     rows = []
     for m, st in agg["metrics"].items():
-        rows.append([HEADERS.get(m, m), fmt(m, st["mean"]), fmt_ci(m, st["ci95"]),
-                     fmt_pm(m, st["seed_mean"], st["seed_std"]), str(st["n"])])
+        rows.append(
+            [
+                HEADERS.get(m, m),
+                fmt(m, st["mean"]),
+                fmt_ci(m, st["ci95"]),
+                fmt_pm(m, st["seed_mean"], st["seed_std"]),
+                str(st["n"]),
+            ]
+        )
     lines.append(markdown_table(["metric", "mean", "95% CI", "seed mean ± std", "n"], rows))
-    lines.append("95% CI: normal approximation over episodes (each averaged over seeds); "
-                 "± : sample std of the per-seed means (blank with one seed).")
+    lines.append(
+        "95% CI: normal approximation over episodes (each averaged over seeds); "
+        "± : sample std of the per-seed means (blank with one seed)."
+    )
     return "\n".join(lines) + "\n"
 
 
@@ -140,7 +152,11 @@ def write_results(out_dir: Path, results: dict) -> dict[str, Path]:
     """Write results.json, episodes.csv and summary.md into out_dir; return their paths."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    paths = {"results": out_dir / RESULTS_JSON, "csv": out_dir / EPISODES_CSV, "summary": out_dir / SUMMARY_MD}
+    paths = {
+        "results": out_dir / RESULTS_JSON,
+        "csv": out_dir / EPISODES_CSV,
+        "summary": out_dir / SUMMARY_MD,
+    }
     atomic_write_bytes(paths["csv"], episodes_csv(results["episodes"]).encode())
     atomic_write_bytes(paths["summary"], summary_markdown(results).encode())
     # results.json last: its presence means the other two are complete.
@@ -151,12 +167,15 @@ def write_results(out_dir: Path, results: dict) -> dict[str, Path]:
 def load_results(run_dir: Path) -> dict:
     path = Path(run_dir) / RESULTS_JSON
     if not path.is_file():
-        raise FileNotFoundError(f"{path} not found: {run_dir} is not a finished evaluation run "
-                                "(run `commnav eval` into it first)")
+        raise FileNotFoundError(
+            f"{path} not found: {run_dir} is not a finished evaluation run (run `commnav eval` into it first)"
+        )
     try:
         data = json.loads(path.read_text())
     except ValueError as exc:
         raise ValueError(f"{path} is not valid JSON ({exc}): rerun the evaluation") from None
     if data.get("format") != FORMAT:
-        raise ValueError(f"{path} has format {data.get('format')!r}, expected {FORMAT!r}: rerun the evaluation")
+        raise ValueError(
+            f"{path} has format {data.get('format')!r}, expected {FORMAT!r}: rerun the evaluation"
+        )
     return data

@@ -38,8 +38,9 @@ class EvalRunError(RuntimeError):
 def _episode_failed(job: Job | None, where: str, detail: str) -> EvalRunError:
     what = job.describe() if job is not None else "building the env/policy"
     last = detail.strip().splitlines()[-1] if detail.strip() else "unknown error"
-    return EvalRunError(f"{what} failed{where}: {last} (finished episodes are saved; fix and rerun to resume)"
-                        f"\n{detail}")
+    return EvalRunError(
+        f"{what} failed{where}: {last} (finished episodes are saved; fix and rerun to resume)\n{detail}"
+    )
 
 
 # --- executors: both turn a list of Jobs into a stream of rows -------------------------------------
@@ -54,7 +55,9 @@ class InProcessExecutor:
     def run(self, jobs: list[Job]) -> Iterator[dict]:
         for job in jobs:
             try:
-                row = run_episode(self.env, self.policy, job, self.max_steps, self.resetter, self.recorder_factory)
+                row = run_episode(
+                    self.env, self.policy, job, self.max_steps, self.resetter, self.recorder_factory
+                )
             except Exception as exc:
                 raise _episode_failed(job, "", f"{type(exc).__name__}: {exc}") from exc
             yield row
@@ -67,8 +70,16 @@ class ProcessExecutor:
     worker is on, so even a worker that dies without a word (segfault, OOM kill) is reported by episode.
     """
 
-    def __init__(self, workers: int, env_factory, policy_factory, policy_name: str, env_config: dict,
-                 max_steps: int, recorder_factory=None):
+    def __init__(
+        self,
+        workers: int,
+        env_factory,
+        policy_factory,
+        policy_name: str,
+        env_config: dict,
+        max_steps: int,
+        recorder_factory=None,
+    ):
         self.workers = workers
         self.args = (env_factory, policy_factory, policy_name, env_config, max_steps, recorder_factory)
 
@@ -121,7 +132,9 @@ class ProcessExecutor:
             proc.join(timeout=10)
             if job is None and proc.exitcode == 0:
                 return None
-            raise _episode_failed(job, f" in worker {i}", f"the worker process died (exit code {proc.exitcode})")
+            raise _episode_failed(
+                job, f" in worker {i}", f"the worker process died (exit code {proc.exitcode})"
+            )
         kind, payload = msg
         if kind == "row":
             return payload
@@ -144,8 +157,14 @@ class RunProgress:
             self._add(r)
         self._bar = None
         if enabled:
-            self._bar = Progress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
-                                 TextColumn("{task.fields[means]}"), TimeElapsedColumn(), TimeRemainingColumn())
+            self._bar = Progress(
+                TextColumn("[bold]{task.description}"),
+                BarColumn(),
+                MofNCompleteColumn(),
+                TextColumn("{task.fields[means]}"),
+                TimeElapsedColumn(),
+                TimeRemainingColumn(),
+            )
             self._task = self._bar.add_task(label, total=total, completed=self.count, means=self._means())
 
     def _add(self, row: dict) -> None:
@@ -183,8 +202,10 @@ def _check_picklable(**objs) -> None:
         try:
             pickle.dumps(obj)
         except Exception as exc:
-            raise EvalConfigError(f"{name} cannot be pickled ({exc}): with workers > 1 pass a module-level "
-                                  "function or a functools.partial of one") from None
+            raise EvalConfigError(
+                f"{name} cannot be pickled ({exc}): with workers > 1 pass a module-level "
+                "function or a functools.partial of one"
+            ) from None
 
 
 def _build(env_factory, policy_factory, spec: EvalSpec, env_config: dict):
@@ -224,13 +245,18 @@ def _run_pending(spec: EvalSpec, log: EpisodeLog, executor, all_jobs: list[Job],
     steps = sum(int(r["env_steps"]) for r in new_rows)
     rate = bool(new_rows) and wall > 0
     timing = {
-        "wall_s": wall, "workers": spec.workers, "episodes_run": len(new_rows), "episodes_resumed": len(done),
+        "wall_s": wall,
+        "workers": spec.workers,
+        "episodes_run": len(new_rows),
+        "episodes_resumed": len(done),
         "episodes_per_s": len(new_rows) / wall if rate else None,
         "env_steps_per_s": steps / wall if rate else None,
     }
     if new_rows:
-        bar.print(f"{len(new_rows)} episodes in {wall:.1f} s: {timing['episodes_per_s']:.2f} episodes/s, "
-                  f"{timing['env_steps_per_s']:.0f} env steps/s ({spec.workers} worker(s)); {len(done)} resumed")
+        bar.print(
+            f"{len(new_rows)} episodes in {wall:.1f} s: {timing['episodes_per_s']:.2f} episodes/s, "
+            f"{timing['env_steps_per_s']:.0f} env steps/s ({spec.workers} worker(s)); {len(done)} resumed"
+        )
     else:
         bar.print(f"all {len(done)} episodes were already done: nothing run")
     return done, new_rows, timing, bar
@@ -244,10 +270,18 @@ def _make_jobs(spec: EvalSpec, out_dir: Path) -> list[Job]:
     return jobs
 
 
-def run_evaluation(spec: EvalSpec, out_dir: Path, env_factory: Callable, policy_factory: Callable,
-                   progress: bool = True, *, known_masks: Iterable[str] = PAPER_MASKS,
-                   available_scenes: Iterable[str] | Callable[[], Iterable[str]] | None = None,
-                   force: bool = False, recorder_factory: Callable | None = RerunRecorder) -> dict:
+def run_evaluation(
+    spec: EvalSpec,
+    out_dir: Path,
+    env_factory: Callable,
+    policy_factory: Callable,
+    progress: bool = True,
+    *,
+    known_masks: Iterable[str] = PAPER_MASKS,
+    available_scenes: Iterable[str] | Callable[[], Iterable[str]] | None = None,
+    force: bool = False,
+    recorder_factory: Callable | None = RerunRecorder,
+) -> dict:
     """Run `spec` into `out_dir` (resuming what is there) and return the results dict (= results.json).
 
     env_factory(config: dict) -> gymnasium.Env; policy_factory(spec.policy, env) -> Policy.
@@ -268,7 +302,9 @@ def run_evaluation(spec: EvalSpec, out_dir: Path, env_factory: Callable, policy_
     if spec.record and recorder_factory is None:
         raise EvalConfigError(f"record={spec.record} but no recorder_factory: pass one or set record=0")
     if spec.workers > 1:
-        _check_picklable(env_factory=env_factory, policy_factory=policy_factory, recorder_factory=recorder_factory)
+        _check_picklable(
+            env_factory=env_factory, policy_factory=policy_factory, recorder_factory=recorder_factory
+        )
 
     t_build = time.perf_counter()
     env, policy = _build(env_factory, policy_factory, spec, env_config)
@@ -276,8 +312,15 @@ def run_evaluation(spec: EvalSpec, out_dir: Path, env_factory: Callable, policy_
     all_jobs = _make_jobs(spec, out_dir)
     if spec.workers > 1:
         _close(env)  # built only to validate: each worker builds its own
-        executor = ProcessExecutor(spec.workers, env_factory, policy_factory, spec.policy, env_config,
-                                   task_cfg.max_episode_steps, recorder_factory)
+        executor = ProcessExecutor(
+            spec.workers,
+            env_factory,
+            policy_factory,
+            spec.policy,
+            env_config,
+            task_cfg.max_episode_steps,
+            recorder_factory,
+        )
     else:
         executor = InProcessExecutor(env, policy, task_cfg.max_episode_steps, recorder_factory)
     try:

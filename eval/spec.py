@@ -63,7 +63,8 @@ class EvalSpec:
         for key in ("num_humans", "human_speed_scale"):
             if key in self.task and self.task[key] != getattr(self, key):
                 raise EvalConfigError(
-                    f"task override {key}={self.task[key]!r} contradicts the run's {key}={getattr(self, key)!r}: "
+                    f"task override {key}={self.task[key]!r} contradicts the "
+                    f"run's {key}={getattr(self, key)!r}: "
                     f"set it once, through the run's {key}"
                 )
         overrides = {**self.task, "num_humans": self.num_humans, "human_speed_scale": self.human_speed_scale}
@@ -133,15 +134,22 @@ class EvalSpec:
         if len(set(self.mask)) != len(self.mask):
             raise EvalConfigError(f"mask {self.mask} repeats a name: list each component once")
         if self.mask and self.comm_mode == "none":
-            raise EvalConfigError(f"mask {self.mask} given with comm_mode 'none': masks apply to messages; "
-                                  "pick a comm_mode or drop the mask")
+            raise EvalConfigError(
+                f"mask {self.mask} given with comm_mode 'none': masks apply to messages; "
+                "pick a comm_mode or drop the mask"
+            )
         if not isinstance(self.workers, int) or self.workers < 1:
             raise EvalConfigError(f"workers must be an integer >= 1 (got {self.workers!r})")
         if not isinstance(self.record, int) or self.record < 0:
             raise EvalConfigError(f"record must be an integer >= 0 (got {self.record!r})")
-        if not (isinstance(self.human_speed_scale, int | float) and self.human_speed_scale > 0
-                and math.isfinite(self.human_speed_scale)):
-            raise EvalConfigError(f"human_speed_scale must be a positive number (got {self.human_speed_scale!r})")
+        if not (
+            isinstance(self.human_speed_scale, int | float)
+            and self.human_speed_scale > 0
+            and math.isfinite(self.human_speed_scale)
+        ):
+            raise EvalConfigError(
+                f"human_speed_scale must be a positive number (got {self.human_speed_scale!r})"
+            )
         self.task_config()
         if available_scenes is not None:
             self._validate_scenes(available_scenes)
@@ -161,26 +169,33 @@ class EvalSpec:
         seen: set[str] = set()
         for i, ep in enumerate(self.episodes):
             if not isinstance(ep, dict):
-                raise EvalConfigError(f"episode #{i} is a {type(ep).__name__}, not a dict: episodes are dicts")
+                raise EvalConfigError(
+                    f"episode #{i} is a {type(ep).__name__}, not a dict: episodes are dicts"
+                )
             for key in ("episode_id", "scene"):
                 if not isinstance(ep.get(key), str) or not ep[key]:
-                    raise EvalConfigError(f"episode #{i} has no string {key!r}: every episode needs "
-                                          "'episode_id' and 'scene'")
+                    raise EvalConfigError(
+                        f"episode #{i} has no string {key!r}: every episode needs 'episode_id' and 'scene'"
+                    )
             if ep["episode_id"] in seen:
                 raise EvalConfigError(f"episode_id {ep['episode_id']!r} appears twice: ids must be unique")
             seen.add(ep["episode_id"])
         try:
             json.dumps(self.episodes, allow_nan=False)
         except (TypeError, ValueError) as exc:
-            raise EvalConfigError(f"episodes are not JSON-serialisable ({exc}): use plain lists/numbers/str") from None
+            raise EvalConfigError(
+                f"episodes are not JSON-serialisable ({exc}): use plain lists/numbers/str"
+            ) from None
 
     def _validate_scenes(self, available_scenes) -> None:
         names = set(available_scenes() if callable(available_scenes) else available_scenes)
         missing = sorted({ep["scene"] for ep in self.episodes} - names)
         if missing:
             shown = ", ".join(missing[:5]) + (f" (+{len(missing) - 5} more)" if len(missing) > 5 else "")
-            raise EvalConfigError(f"the episode set needs scene(s) {shown} that the scene root lacks: build them "
-                                  "(`commnav scenes build`) or point to the scene root they were made for")
+            raise EvalConfigError(
+                f"the episode set needs scene(s) {shown} that the scene root lacks: build them "
+                "(`commnav scenes build`) or point to the scene root they were made for"
+            )
 
 
 def episode_seed(seed: int, episode_id: str) -> int:

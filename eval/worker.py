@@ -15,8 +15,21 @@ from dataclasses import dataclass
 from pathlib import Path
 
 #: The keys `info["episode_metrics"]` must carry at episode end (docs/DESIGN.md).
-EPISODE_METRIC_KEYS = ("S", "S_steps", "SPS", "F", "CR", "CR_T", "ES", "oracle_min_steps", "messages",
-                       "any_message", "identified", "comm_error_mean", "steps")
+EPISODE_METRIC_KEYS = (
+    "S",
+    "S_steps",
+    "SPS",
+    "F",
+    "CR",
+    "CR_T",
+    "ES",
+    "oracle_min_steps",
+    "messages",
+    "any_message",
+    "identified",
+    "comm_error_mean",
+    "steps",
+)
 #: Row fields that are timing, never compared or aggregated.
 TIMING_FIELDS = ("wall_s",)
 
@@ -92,8 +105,9 @@ class RerunRecorder:
         self.rec.close()
 
 
-def run_episode(env, policy, job: Job, max_steps: int, resetter: PolicyResetter | None = None,
-                recorder_factory=None) -> dict:
+def run_episode(
+    env, policy, job: Job, max_steps: int, resetter: PolicyResetter | None = None, recorder_factory=None
+) -> dict:
     """Run one episode to its end; return the row (job keys + episode_metrics + return + wall time).
 
     `max_steps` is a guard: an env that never ends an episode is an error, not a hang. When the job has a
@@ -120,8 +134,9 @@ def run_episode(env, policy, job: Job, max_steps: int, resetter: PolicyResetter 
         if terminated or truncated:
             break
         if steps >= max_steps:
-            raise EpisodeError(f"the env did not end the episode after {steps} steps: it must truncate at "
-                               "max_episode_steps")
+            raise EpisodeError(
+                f"the env did not end the episode after {steps} steps: it must truncate at max_episode_steps"
+            )
     if recorder is not None:
         recorder.close()
     metrics = info.get("episode_metrics")
@@ -130,8 +145,12 @@ def run_episode(env, policy, job: Job, max_steps: int, resetter: PolicyResetter 
     missing = [k for k in EPISODE_METRIC_KEYS if k not in metrics]
     if missing:
         raise EpisodeError(f"info['episode_metrics'] lacks {missing}")
-    row = {"seed": job.seed, "episode_id": job.episode["episode_id"], "scene": job.episode["scene"],
-           "reset_seed": job.reset_seed}
+    row = {
+        "seed": job.seed,
+        "episode_id": job.episode["episode_id"],
+        "scene": job.episode["scene"],
+        "reset_seed": job.reset_seed,
+    }
     row.update({k: _scalar(k, v) for k, v in metrics.items()})
     row["env_steps"] = steps
     row["return"] = total_reward
@@ -139,8 +158,16 @@ def run_episode(env, policy, job: Job, max_steps: int, resetter: PolicyResetter 
     return row
 
 
-def worker_main(index: int, env_factory, policy_factory, policy_name: str, env_config: dict, max_steps: int,
-                recorder_factory, conn) -> None:
+def worker_main(
+    index: int,
+    env_factory,
+    policy_factory,
+    policy_name: str,
+    env_config: dict,
+    max_steps: int,
+    recorder_factory,
+    conn,
+) -> None:
     """Worker process: build once, then run each Job received on `conn` until a None; reply per job.
 
     Replies: ("row", row) or ("error", traceback text). A failed build replies ("init_error", text).

@@ -103,7 +103,9 @@ class OraclePolicy(Policy):
         rel = obs["target_pose"][:2]
         target = _world_of(rel, robot)
         dist = math.hypot(rel[0], rel[1])
-        others = [h[-1, :2] for k, h in enumerate(obs["humans_history"]) if np.hypot(*(h[-1, :2] - rel)) > 1e-6]
+        others = [
+            h[-1, :2] for k, h in enumerate(obs["humans_history"]) if np.hypot(*(h[-1, :2] - rel)) > 1e-6
+        ]
         # Close by, hold the band facing the target whatever the grid says: the inflated grid calls a
         # clear view blocked near walls, and path-following would then drive into the target itself.
         if dist < ORACLE_HOLD_RANGE:
@@ -121,7 +123,7 @@ class SeenMap:
         self.cfg = cfg
         h, w = grid.free.shape
         step = max(1, int(round(SEEN_CELL / grid.resolution)))
-        rows, cols = np.mgrid[step // 2:h:step, step // 2:w:step]
+        rows, cols = np.mgrid[step // 2 : h : step, step // 2 : w : step]
         free = grid.free[rows, cols]
         self.cells = grid.cell_to_world(np.stack([rows[free], cols[free]], axis=-1))
         self.seen = np.zeros(len(self.cells), dtype=bool)
@@ -256,7 +258,9 @@ class ExplorerPolicy(Policy):
         seen_at = self._snap(_world_of(x_l[:2], speaker))
         c, s = math.cos(speaker[2]), math.sin(speaker[2])
         heading = np.array([c * x_d[0] - s * x_d[1], s * x_d[0] + c * x_d[1]])
-        self.estimate = self._carry_forward(seen_at, heading, x_t * self.cfg.walking_speed * self.cfg.control_timestep)
+        self.estimate = self._carry_forward(
+            seen_at, heading, x_t * self.cfg.walking_speed * self.cfg.control_timestep
+        )
         self.anchor = self.estimate
 
     def _carry_forward(self, start: np.ndarray, heading: np.ndarray, length: float) -> np.ndarray:

@@ -106,7 +106,9 @@ def load_robot_description(urdf_path: str | Path = ROBOT_URDF_PATH) -> RobotDesc
 
     path = Path(urdf_path)
     if not path.is_file():
-        raise FileNotFoundError(f"robot URDF {path} missing: reinstall the package (it ships scenes/assets/robot.urdf)")
+        raise FileNotFoundError(
+            f"robot URDF {path} missing: reinstall the package (it ships scenes/assets/robot.urdf)"
+        )
     urdf = yourdfpy.URDF.load(str(path), load_meshes=False, build_scene_graph=True)
     base = urdf.base_link
     colors = {m.name: m.color.rgba for m in urdf.robot.materials if m.color is not None}
@@ -125,7 +127,9 @@ def load_robot_description(urdf_path: str | Path = ROBOT_URDF_PATH) -> RobotDesc
                         color = colors.get(mat.name)
                     rgba = tuple(float(c) for c in (color if color is not None else (0.5, 0.5, 0.5, 1.0)))
                 role = "collision" if collide else "visual"
-                geoms.append(_geom_from_urdf(item.geometry, tf, rgba, collide, f"{link.name}_{role}_{j}", path))
+                geoms.append(
+                    _geom_from_urdf(item.geometry, tf, rgba, collide, f"{link.name}_{role}_{j}", path)
+                )
         if link.inertial is not None and link.inertial.mass > 0:
             tf = link_tf @ link.inertial.origin
             masses.append(float(link.inertial.mass))
@@ -163,13 +167,19 @@ def _geom_from_urdf(geometry, tf: np.ndarray, rgba, collide: bool, name: str, pa
     elif geometry.sphere is not None:
         kind, size = "sphere", (geometry.sphere.radius,)
     else:
-        raise ValueError(f"robot URDF {path}: link geometry {name} is not a box, cylinder or sphere: use primitives")
+        raise ValueError(
+            f"robot URDF {path}: link geometry {name} is not a box, cylinder or sphere: use primitives"
+        )
     return _Geom(kind, tuple(float(s) for s in size), pos, tuple(float(q) for q in quat), rgba, collide, name)
 
 
 def _check_against_config(geoms: list[_Geom], camera_tf: np.ndarray, path: Path) -> None:
     footprint = max(
-        (g.size[0] + float(np.hypot(g.pos[0], g.pos[1])) for g in geoms if g.collide and g.kind == "cylinder"),
+        (
+            g.size[0] + float(np.hypot(g.pos[0], g.pos[1]))
+            for g in geoms
+            if g.collide and g.kind == "cylinder"
+        ),
         default=None,
     )
     if footprint is None or abs(footprint - ROBOT_RADIUS) > 1e-6:
@@ -188,9 +198,7 @@ def robot_body_element(x: float = 0.0, y: float = 0.0) -> ET.Element:
     """The robot body at (x, y) facing +x, with joint refs so that joint values are world coordinates."""
     desc = load_robot_description()
     body = ET.Element("body", name=ROBOT_BODY, pos=fmt([x, y, 0.0]))
-    ET.SubElement(
-        body, "inertial", pos=fmt(desc.com), mass=fmt(desc.mass), fullinertia=fmt(desc.fullinertia)
-    )
+    ET.SubElement(body, "inertial", pos=fmt(desc.com), mass=fmt(desc.mass), fullinertia=fmt(desc.fullinertia))
     ET.SubElement(body, "joint", name=ROBOT_JOINTS[0], type="slide", axis="1 0 0", ref=fmt(x))
     ET.SubElement(body, "joint", name=ROBOT_JOINTS[1], type="slide", axis="0 1 0", ref=fmt(y))
     ET.SubElement(body, "joint", name=ROBOT_JOINTS[2], type="hinge", axis="0 0 1", armature="0.01")
@@ -267,23 +275,49 @@ def humanoid_body_element(index: int, x: float = 0.0, y: float = 0.0, mocap: boo
     visual = {"group": str(GROUP_HUMAN), "contype": "0", "conaffinity": "0"}
     for part, fromto, radius, rgba in parts:
         ET.SubElement(
-            body, "geom", name=f"{name}_{part}", type="capsule", fromto=fmt(fromto), size=fmt(radius),
-            rgba=fmt(rgba), **visual,
+            body,
+            "geom",
+            name=f"{name}_{part}",
+            type="capsule",
+            fromto=fmt(fromto),
+            size=fmt(radius),
+            rgba=fmt(rgba),
+            **visual,
         )
     ET.SubElement(
-        body, "geom", name=f"{name}_head", type="sphere", pos=fmt([0, 0, h - head_r]), size=fmt(head_r),
-        rgba=fmt(skin), **visual,
+        body,
+        "geom",
+        name=f"{name}_head",
+        type="sphere",
+        pos=fmt([0, 0, h - head_r]),
+        size=fmt(head_r),
+        rgba=fmt(skin),
+        **visual,
     )
     # A nose shows which way the person faces.
     ET.SubElement(
-        body, "geom", name=f"{name}_nose", type="sphere", pos=fmt([head_r, 0, h - head_r]),
-        size=fmt(0.2 * head_r), rgba=fmt(skin), **visual,
+        body,
+        "geom",
+        name=f"{name}_nose",
+        type="sphere",
+        pos=fmt([head_r, 0, h - head_r]),
+        size=fmt(0.2 * head_r),
+        rgba=fmt(skin),
+        **visual,
     )
     # The contact shape: a HUMAN_RADIUS cylinder (the ORCA disc), so robot contact starts exactly where
     # the task's radius says; alpha 0 keeps it out of renders and mj_ray depth (MuJoCo skips alpha-0 geoms).
     ET.SubElement(
-        body, "geom", name=f"{name}_collider", type="cylinder", pos=fmt([0, 0, 0.5 * h]), size=fmt([r, 0.5 * h]),
-        rgba="0 0 0 0", group=str(GROUP_HUMAN), contype=str(AGENT_CONTYPE), conaffinity=str(AGENT_CONAFFINITY),
+        body,
+        "geom",
+        name=f"{name}_collider",
+        type="cylinder",
+        pos=fmt([0, 0, 0.5 * h]),
+        size=fmt([r, 0.5 * h]),
+        rgba="0 0 0 0",
+        group=str(GROUP_HUMAN),
+        contype=str(AGENT_CONTYPE),
+        conaffinity=str(AGENT_CONAFFINITY),
         condim="1",
     )
     return body

@@ -107,7 +107,9 @@ class Footprint:
         return self.slices.all(axis=0)
 
 
-def grid_frame(bounds: np.ndarray, resolution: float = GRID_RESOLUTION) -> tuple[tuple[float, float], tuple[int, int]]:
+def grid_frame(
+    bounds: np.ndarray, resolution: float = GRID_RESOLUTION
+) -> tuple[tuple[float, float], tuple[int, int]]:
     """Grid origin (snapped to the resolution) and (H, W) covering the mesh's xy bounds."""
     lo = np.floor(bounds[0, :2] / resolution + _SNAP_TOL) * resolution
     hi = bounds[1, :2]
@@ -130,7 +132,9 @@ def slice_footprint(
         if len(seg2d) == 0:
             continue
         tf = np.asarray(tf)
-        seg = (np.asarray(seg2d, dtype=np.float64).reshape(-1, 2) @ tf[:2, :2].T + tf[:2, 3]).reshape(-1, 2, 2)
+        seg = (np.asarray(seg2d, dtype=np.float64).reshape(-1, 2) @ tf[:2, :2].T + tf[:2, 3]).reshape(
+            -1, 2, 2
+        )
         # Sections of closed surfaces are filled; surfaces with a rim (single-sided walls) are lines,
         # even where their sections happen to close up (four wall quads around a room).
         solid = solid_faces[np.asarray(faces, dtype=np.int64)]
@@ -149,7 +153,9 @@ def closed_surface_faces(mesh: trimesh.Trimesh) -> np.ndarray:
     _, inverse, counts = np.unique(mesh.edges_sorted, axis=0, return_inverse=True, return_counts=True)
     rim = (counts[inverse.ravel()] % 2 == 1).reshape(-1, 3).any(axis=1)
     adjacency = np.asarray(mesh.face_adjacency, dtype=np.int64).reshape(-1, 2)
-    graph = coo_matrix((np.ones(len(adjacency)), (adjacency[:, 0], adjacency[:, 1])), shape=(n_faces, n_faces))
+    graph = coo_matrix(
+        (np.ones(len(adjacency)), (adjacency[:, 0], adjacency[:, 1])), shape=(n_faces, n_faces)
+    )
     _, component = connected_components(graph, directed=False)
     open_component = np.zeros(int(component.max()) + 1, dtype=bool)
     np.logical_or.at(open_component, component, rim)
@@ -414,21 +420,34 @@ def spawn_points(occupancy: NavGrid, nav: NavGrid, count: int = SCENE_HUMANS) ->
 
 
 # --- MJCF ------------------------------------------------------------------------------------------
-def house_xml_tree(name: str, boxes: list[dict], bounds: np.ndarray, spawn: dict, mesh_file: str) -> ET.Element:
+def house_xml_tree(
+    name: str, boxes: list[dict], bounds: np.ndarray, spawn: dict, mesh_file: str
+) -> ET.Element:
     """The arena: floor, structure boxes, the floorplan mesh (visual only), lights, spawn sites."""
     fmt = agents.fmt
     root = ET.Element("mujoco", model=f"house_{name}")
     ET.SubElement(root, "compiler", angle="radian", autolimits="true")
     ET.SubElement(root, "option", timestep=fmt(PHYSICS_TIMESTEP), integrator="implicitfast")
     visual = ET.SubElement(root, "visual")
-    ET.SubElement(visual, "headlight", ambient="0.35 0.35 0.35", diffuse="0.45 0.45 0.45", specular="0.05 0.05 0.05")
+    ET.SubElement(
+        visual, "headlight", ambient="0.35 0.35 0.35", diffuse="0.45 0.45 0.45", specular="0.05 0.05 0.05"
+    )
     ET.SubElement(visual, "map", znear="0.01")
     asset = ET.SubElement(root, "asset")
     ET.SubElement(
-        asset, "texture", name="floor_texture", type="2d", builtin="checker", rgb1="0.72 0.66 0.58",
-        rgb2="0.64 0.58 0.50", width="256", height="256",
+        asset,
+        "texture",
+        name="floor_texture",
+        type="2d",
+        builtin="checker",
+        rgb1="0.72 0.66 0.58",
+        rgb2="0.64 0.58 0.50",
+        width="256",
+        height="256",
     )
-    ET.SubElement(asset, "material", name="floor_material", texture="floor_texture", texrepeat="1 1", texuniform="true")
+    ET.SubElement(
+        asset, "material", name="floor_material", texture="floor_texture", texrepeat="1 1", texuniform="true"
+    )
     ET.SubElement(asset, "material", name="wall_material", rgba=fmt(_RGBA_WALL))
     ET.SubElement(asset, "material", name="furniture_material", rgba=fmt(_RGBA_FURNITURE))
     ET.SubElement(asset, "mesh", name="floorplan", file=mesh_file, inertia="shell")
@@ -438,36 +457,77 @@ def house_xml_tree(name: str, boxes: list[dict], bounds: np.ndarray, spawn: dict
     half = 0.5 * (bounds[1, :2] - bounds[0, :2]) + 1.0
     top = max(WALL_HEIGHT, float(bounds[1, 2]))
     ET.SubElement(
-        world, "light", name="sun", directional="true", pos=fmt([centre[0], centre[1], top + 4.0]),
-        dir="0.3 0.2 -1", diffuse="0.5 0.5 0.5", castshadow="false",
+        world,
+        "light",
+        name="sun",
+        directional="true",
+        pos=fmt([centre[0], centre[1], top + 4.0]),
+        dir="0.3 0.2 -1",
+        diffuse="0.5 0.5 0.5",
+        castshadow="false",
     )
     ET.SubElement(
-        world, "light", name="fill", pos=fmt([centre[0], centre[1], top + 1.0]), dir="0 0 -1",
-        diffuse="0.3 0.3 0.3", castshadow="false",
+        world,
+        "light",
+        name="fill",
+        pos=fmt([centre[0], centre[1], top + 1.0]),
+        dir="0 0 -1",
+        diffuse="0.3 0.3 0.3",
+        castshadow="false",
     )
     ET.SubElement(
-        world, "geom", name="floor", type="plane", pos=fmt([centre[0], centre[1], 0.0]),
-        size=fmt([half[0], half[1], 0.1]), material="floor_material", group=str(GROUP_FLOOR),
-        contype=str(agents.COLLISION_BIT_WORLD), conaffinity=str(agents.COLLISION_BIT_WORLD),
+        world,
+        "geom",
+        name="floor",
+        type="plane",
+        pos=fmt([centre[0], centre[1], 0.0]),
+        size=fmt([half[0], half[1], 0.1]),
+        material="floor_material",
+        group=str(GROUP_FLOOR),
+        contype=str(agents.COLLISION_BIT_WORLD),
+        conaffinity=str(agents.COLLISION_BIT_WORLD),
     )
     counters = {"wall": 0, "furniture": 0}
     for b in boxes:
         kind = b["kind"]
         ET.SubElement(
-            world, "geom", name=f"{kind}_{counters[kind]}", type="box", pos=fmt(b["pos"]), size=fmt(b["size"]),
-            material=f"{kind}_material", group=str(GROUP_STRUCTURE), contype=str(agents.STRUCTURE_CONTYPE),
-            conaffinity=str(agents.STRUCTURE_CONAFFINITY), condim="1",
+            world,
+            "geom",
+            name=f"{kind}_{counters[kind]}",
+            type="box",
+            pos=fmt(b["pos"]),
+            size=fmt(b["size"]),
+            material=f"{kind}_material",
+            group=str(GROUP_STRUCTURE),
+            contype=str(agents.STRUCTURE_CONTYPE),
+            conaffinity=str(agents.STRUCTURE_CONAFFINITY),
+            condim="1",
         )
         counters[kind] += 1
     ET.SubElement(
-        world, "geom", name="floorplan_visual", type="mesh", mesh="floorplan", rgba=fmt(_RGBA_MESH),
-        group=str(GROUP_VISUAL_MESH), contype="0", conaffinity="0",
+        world,
+        "geom",
+        name="floorplan_visual",
+        type="mesh",
+        mesh="floorplan",
+        rgba=fmt(_RGBA_MESH),
+        group=str(GROUP_VISUAL_MESH),
+        contype="0",
+        conaffinity="0",
     )
     rx, ry, _ = spawn["robot"]
-    ET.SubElement(world, "site", name="robot_spawn", pos=fmt([rx, ry, 0.0]), size="0.05", rgba="1 0 0 0.5", group="5")
+    ET.SubElement(
+        world, "site", name="robot_spawn", pos=fmt([rx, ry, 0.0]), size="0.05", rgba="1 0 0 0.5", group="5"
+    )
     for k, (hx, hy) in enumerate(spawn["humans"]):
         ET.SubElement(
-            world, "site", name=f"human_spawn_{k}", pos=fmt([hx, hy, 0.0]), size="0.05", rgba="0 0 1 0.5", group="5"
+            world,
+            "site",
+            name=f"human_spawn_{k}",
+            pos=fmt([hx, hy, 0.0]),
+            size="0.05",
+            rgba="0 0 1 0.5",
+            group="5",
         )
     return root
 
@@ -504,7 +564,9 @@ def build_house(
     from scenes.preview import render_preview
 
     out_dir = Path(out_dir)
-    meta, files = house_files(mesh, name=name, split=split, seed=seed, source=source, layout=layout, strict=strict)
+    meta, files = house_files(
+        mesh, name=name, split=split, seed=seed, source=source, layout=layout, strict=strict
+    )
     out_dir.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{name}.", dir=out_dir.parent))
     os.chmod(tmp, _FOLDER_MODE)  # mkdtemp makes it private; houses are shared data
@@ -553,7 +615,8 @@ def house_files(
     if nav is None or free_area < MIN_FREE_AREA:
         raise SceneError(
             f"{name}: navigable free space is {free_area:.2f} m^2 < {MIN_FREE_AREA} m^2 (after keeping "
-            f"{NAV_INFLATION_RADIUS} m from walls): check --scale (metres expected) or give a larger floorplan"
+            f"{NAV_INFLATION_RADIUS} m from walls): check --scale "
+            f"(metres expected) or give a larger floorplan"
         )
     warns = []
     if regions > 1:
@@ -585,16 +648,22 @@ def house_files(
         "free_area": _r(free_area),
         "occupancy_free_area": _r(occupancy.free_area),
         "free_regions": regions,
-        "grid": {"origin": [_r(v) for v in footprint.origin], "resolution": footprint.resolution,
-                 "shape": list(occupancy.shape), "inflation_radius": NAV_INFLATION_RADIUS},
+        "grid": {
+            "origin": [_r(v) for v in footprint.origin],
+            "resolution": footprint.resolution,
+            "shape": list(occupancy.shape),
+            "inflation_radius": NAV_INFLATION_RADIUS,
+        },
         "slice_heights": list(SLICE_HEIGHTS),
         "wall_height": WALL_HEIGHT,
         "rooms": rooms,
         "doors": layout.get("doors", []),
         "furniture": layout.get("furniture", []),
         "boxes": boxes,
-        "counts": {"walls": sum(b["kind"] == "wall" for b in boxes),
-                   "furniture": sum(b["kind"] == "furniture" for b in boxes)},
+        "counts": {
+            "walls": sum(b["kind"] == "wall" for b in boxes),
+            "furniture": sum(b["kind"] == "furniture" for b in boxes),
+        },
         "spawn": spawn,
         "warnings": warns,
     }
@@ -620,7 +689,10 @@ def _grid_files(grid: NavGrid, stem: str) -> dict[str, bytes]:
     """The bytes NavGrid.save writes, built in memory (same format, so NavGrid.load reads them)."""
     with tempfile.TemporaryDirectory() as tmp:
         grid.save(Path(tmp), stem)
-        return {f"{stem}.npy": (Path(tmp) / f"{stem}.npy").read_bytes(), f"{stem}.json": (Path(tmp) / f"{stem}.json").read_bytes()}
+        return {
+            f"{stem}.npy": (Path(tmp) / f"{stem}.npy").read_bytes(),
+            f"{stem}.json": (Path(tmp) / f"{stem}.json").read_bytes(),
+        }
 
 
 def content_hash(folder: Path, meta: dict) -> str:
@@ -645,7 +717,9 @@ def _check_compiles(xml_path: Path) -> None:
     try:
         mujoco.MjModel.from_xml_path(str(xml_path))
     except ValueError as exc:  # MuJoCo compile errors
-        raise SceneError(f"{xml_path.parent.name}: scene.xml does not compile ({exc}): report this floorplan") from exc
+        raise SceneError(
+            f"{xml_path.parent.name}: scene.xml does not compile ({exc}): report this floorplan"
+        ) from exc
 
 
 def _replace_dir(tmp: Path, final: Path) -> None:

@@ -112,7 +112,9 @@ def build_scenes(
     out = Path(out) if out is not None else default_scenes_root()
     if workers < 0:
         raise ValueError(f"workers must be >= 0 (got {workers}): 0 uses all cores")
-    jobs = _import_jobs(from_mesh, scale, up_axis, strict) if from_mesh else _generated_jobs(split, count, seed)
+    jobs = (
+        _import_jobs(from_mesh, scale, up_axis, strict) if from_mesh else _generated_jobs(split, count, seed)
+    )
     out.mkdir(parents=True, exist_ok=True)
     for job in jobs:
         job.update(out=str(out), force=bool(force))
@@ -141,8 +143,10 @@ def build_scenes(
     manifest["skipped"] = sorted(r["name"] for r in results if r["status"] == "skipped")
     manifest["seconds"] = round(time.perf_counter() - started, 2)
     if progress:
-        print(f"{len(manifest['built'])} houses built, {len(manifest['skipped'])} already valid, in "
-              f"{manifest['seconds']:.1f} s with {n_proc} worker(s) -> {out}")
+        print(
+            f"{len(manifest['built'])} houses built, {len(manifest['skipped'])} already valid, in "
+            f"{manifest['seconds']:.1f} s with {n_proc} worker(s) -> {out}"
+        )
     return manifest
 
 
@@ -161,7 +165,9 @@ def _generated_jobs(split: str, count: int | None, seed: int) -> list[dict]:
     for s in splits:
         n = DEFAULT_SPLIT_COUNTS[s] if count is None else count
         for i in range(n):
-            jobs.append({"kind": "generated", "name": f"{s}_{i:03d}", "split": s, "seed": house_seed(s, i, seed)})
+            jobs.append(
+                {"kind": "generated", "name": f"{s}_{i:03d}", "split": s, "seed": house_seed(s, i, seed)}
+            )
     return jobs
 
 
@@ -174,8 +180,16 @@ def _import_jobs(paths: list[Path], scale: float, up_axis: str, strict: bool) ->
             raise SceneError(f"{p} and {names[name]} would both be house '{name}': rename one of the files")
         names[name] = p
         jobs.append(
-            {"kind": "imported", "name": name, "split": IMPORT_SPLIT, "seed": None, "path": str(p),
-             "scale": float(scale), "up_axis": up_axis, "strict": bool(strict)}
+            {
+                "kind": "imported",
+                "name": name,
+                "split": IMPORT_SPLIT,
+                "seed": None,
+                "path": str(p),
+                "scale": float(scale),
+                "up_axis": up_axis,
+                "strict": bool(strict),
+            }
         )
     return jobs
 
@@ -191,8 +205,13 @@ def _run_job(job: dict) -> dict:
         path = Path(job["path"])
         if not path.is_file():
             raise SceneError(f"floorplan mesh {path} not found: check the path")
-        source = {"kind": "imported", "file": path.name, "sha256": hashlib.sha256(path.read_bytes()).hexdigest(),
-                  "scale": job["scale"], "up_axis": job["up_axis"]}
+        source = {
+            "kind": "imported",
+            "file": path.name,
+            "sha256": hashlib.sha256(path.read_bytes()).hexdigest(),
+            "scale": job["scale"],
+            "up_axis": job["up_axis"],
+        }
     expected = {"split": job["split"], "seed": job["seed"], "source": source}
     if not job["force"] and is_valid_house(folder, expected):
         meta = json.loads((folder / "meta.json").read_text())
@@ -201,18 +220,40 @@ def _run_job(job: dict) -> dict:
         warnings.simplefilter("always", SceneWarning)
         if job["kind"] == "generated":
             plan = generate_floorplan(job["seed"])
-            meta = build_house(plan.mesh(), folder, name=job["name"], split=job["split"], seed=job["seed"],
-                               source=source, layout=plan.to_meta(), strict=True)
+            meta = build_house(
+                plan.mesh(),
+                folder,
+                name=job["name"],
+                split=job["split"],
+                seed=job["seed"],
+                source=source,
+                layout=plan.to_meta(),
+                strict=True,
+            )
         else:
             mesh = load_floorplan_mesh(job["path"], scale=job["scale"], up_axis=job["up_axis"])
-            meta = build_house(mesh, folder, name=job["name"], split=job["split"], seed=None, source=source,
-                               strict=job["strict"])
+            meta = build_house(
+                mesh,
+                folder,
+                name=job["name"],
+                split=job["split"],
+                seed=None,
+                source=source,
+                strict=job["strict"],
+            )
     return _result(meta, "built", [str(w.message) for w in caught if issubclass(w.category, SceneWarning)])
 
 
 def _result(meta: dict, status: str, warns: list[str]) -> dict:
-    return {"name": meta["name"], "split": meta["split"], "seed": meta["seed"], "content_hash": meta["content_hash"],
-            "source": meta["source"]["kind"], "status": status, "warnings": warns}
+    return {
+        "name": meta["name"],
+        "split": meta["split"],
+        "seed": meta["seed"],
+        "content_hash": meta["content_hash"],
+        "source": meta["source"]["kind"],
+        "status": status,
+        "warnings": warns,
+    }
 
 
 def is_valid_house(folder: Path, expected: dict | None = None) -> bool:
@@ -265,8 +306,13 @@ class _progress_bar:
             return lambda result: None
         from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-        self.bar = Progress(TextColumn("[bold]houses"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
-                            TextColumn("{task.description}"))
+        self.bar = Progress(
+            TextColumn("[bold]houses"),
+            BarColumn(),
+            MofNCompleteColumn(),
+            TimeElapsedColumn(),
+            TextColumn("{task.description}"),
+        )
         self.bar.start()
         task = self.bar.add_task("", total=self.total)
 
@@ -290,7 +336,8 @@ def load_scene(folder: Path | str) -> SceneAsset:
     missing = [f for f in (*HOUSE_FILES, "meta.json") if not (folder / f).is_file()]
     if missing:
         raise SceneError(
-            f"scene folder {folder} is incomplete (missing {', '.join(missing)}): run `commnav scenes build --force`"
+            f"scene folder {folder} is incomplete (missing {', '.join(missing)}): "
+            "run `commnav scenes build --force`"
         )
     try:
         meta = json.loads((folder / "meta.json").read_text())
@@ -300,7 +347,8 @@ def load_scene(folder: Path | str) -> SceneAsset:
         name = meta["name"]
     except (OSError, ValueError, KeyError) as exc:
         raise SceneError(
-            f"scene folder {folder} is corrupt ({type(exc).__name__}: {exc}): run `commnav scenes build --force`"
+            f"scene folder {folder} is corrupt ({type(exc).__name__}: "
+            f"{exc}): run `commnav scenes build --force`"
         ) from exc
     return SceneAsset(
         name=name,

@@ -177,13 +177,17 @@ class Floorplan:
         for poly in getattr(union, "geoms", [union]):
             loops.append(np.asarray(poly.exterior.coords)[:-1])
             loops.extend(np.asarray(ring.coords)[:-1] for ring in poly.interiors)
-        solid = manifold3d.Manifold.extrude(manifold3d.CrossSection(loops, manifold3d.FillRule.EvenOdd), WALL_HEIGHT)
+        solid = manifold3d.Manifold.extrude(
+            manifold3d.CrossSection(loops, manifold3d.FillRule.EvenOdd), WALL_HEIGHT
+        )
         for piece in self.furniture:
             r = piece.rect
             block = manifold3d.Manifold.cube([r.width, r.height, piece.height]).translate([r.x0, r.y0, 0.0])
             solid = solid + block
         out = solid.to_mesh64()
-        return trimesh.Trimesh(np.asarray(out.vert_properties[:, :3], dtype=np.float64), np.asarray(out.tri_verts))
+        return trimesh.Trimesh(
+            np.asarray(out.vert_properties[:, :3], dtype=np.float64), np.asarray(out.tri_verts)
+        )
 
     def to_meta(self) -> dict:
         """The structured description that goes into meta.json."""
@@ -193,7 +197,12 @@ class Floorplan:
             "seed": int(self.seed),
             "size": [_r(self.size[0]), _r(self.size[1])],
             "rooms": [
-                {"name": r.name, "kind": r.kind, "rect": r.rect.as_list(), "center": [_r(c) for c in r.rect.center]}
+                {
+                    "name": r.name,
+                    "kind": r.kind,
+                    "rect": r.rect.as_list(),
+                    "center": [_r(c) for c in r.rect.center],
+                }
                 for r in self.rooms
             ],
             "doors": [
@@ -232,7 +241,9 @@ def generate_floorplan(seed: int) -> Floorplan:
         if plan is not None:
             _place_furniture(plan, rng)
             return plan
-    raise RuntimeError(f"no valid layout for seed {seed} after {_MAX_LAYOUT_ATTEMPTS} attempts: try another seed")
+    raise RuntimeError(
+        f"no valid layout for seed {seed} after {_MAX_LAYOUT_ATTEMPTS} attempts: try another seed"
+    )
 
 
 # --- layout ----------------------------------------------------------------------------------------
@@ -431,7 +442,9 @@ def _wall_pieces(rooms: list[Room], doors: list[Door]) -> list[Rect]:
     for d in doors:
         along = d.center[0] if d.wall_axis == "x" else d.center[1]
         across = d.center[1] if d.wall_axis == "x" else d.center[0]
-        cuts.setdefault((d.wall_axis, round(across, 6)), []).append((along - 0.5 * d.width, along + 0.5 * d.width))
+        cuts.setdefault((d.wall_axis, round(across, 6)), []).append(
+            (along - 0.5 * d.width, along + 0.5 * d.width)
+        )
     t2 = 0.5 * WALL_THICKNESS
     pieces = []
     for (axis, coord), spans in sorted(lines.items()):
@@ -439,7 +452,9 @@ def _wall_pieces(rooms: list[Room], doors: list[Door]) -> list[Rect]:
             for a, b in _subtract_intervals((lo - t2, hi + t2), sorted(cuts.get((axis, coord), []))):
                 if b - a < _EPS:
                     continue
-                pieces.append(Rect(a, coord - t2, b, coord + t2) if axis == "x" else Rect(coord - t2, a, coord + t2, b))
+                pieces.append(
+                    Rect(a, coord - t2, b, coord + t2) if axis == "x" else Rect(coord - t2, a, coord + t2, b)
+                )
     return pieces
 
 
@@ -453,7 +468,9 @@ def _merge_intervals(spans: list[tuple[float, float]]) -> list[tuple[float, floa
     return [(a, b) for a, b in out]
 
 
-def _subtract_intervals(span: tuple[float, float], cuts: list[tuple[float, float]]) -> list[tuple[float, float]]:
+def _subtract_intervals(
+    span: tuple[float, float], cuts: list[tuple[float, float]]
+) -> list[tuple[float, float]]:
     pieces, cursor = [], span[0]
     for lo, hi in cuts:
         if hi <= cursor or lo >= span[1]:

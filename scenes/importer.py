@@ -54,9 +54,13 @@ def load_floorplan_mesh(path: str | Path, scale: float = 1.0, up_axis: str = "au
         raise
     except Exception as exc:  # trimesh raises many types for corrupt files
         reason = str(exc).splitlines()[0][:120] if str(exc) else type(exc).__name__
-        raise SceneError(f"cannot read floorplan mesh {path.name} ({reason}): re-export it as OBJ, STL, PLY or GLB") from exc
+        raise SceneError(
+            f"cannot read floorplan mesh {path.name} ({reason}): re-export it as OBJ, STL, PLY or GLB"
+        ) from exc
     if mesh is None or len(mesh.faces) == 0 or len(mesh.vertices) == 0:
-        raise SceneError(f"floorplan mesh {path.name} is empty (no triangles): export the walls as a surface mesh")
+        raise SceneError(
+            f"floorplan mesh {path.name} is empty (no triangles): export the walls as a surface mesh"
+        )
     if not np.isfinite(mesh.vertices).all():
         raise SceneError(f"floorplan mesh {path.name} has NaN/inf vertices: repair it in your modelling tool")
 
@@ -91,4 +95,6 @@ def _as_single_mesh(scene: trimesh.Scene) -> trimesh.Trimesh | None:
         return None
     mesh = trimesh.util.concatenate(meshes) if len(meshes) > 1 else meshes[0]
     # Drop visuals (textures are not needed and keep files large).
-    return trimesh.Trimesh(vertices=np.asarray(mesh.vertices, dtype=np.float64), faces=np.asarray(mesh.faces), process=True)
+    return trimesh.Trimesh(
+        vertices=np.asarray(mesh.vertices, dtype=np.float64), faces=np.asarray(mesh.faces), process=True
+    )

@@ -50,7 +50,13 @@ def render_preview(folder: Path, meta: dict) -> bytes:
         _disc(draw, to_px(rx, ry), ROBOT_RADIUS / occupancy.resolution * ppc, _COLORS["robot"])
         for hx, hy in spawn.get("humans", []):
             _disc(draw, to_px(hx, hy), HUMAN_RADIUS / occupancy.resolution * ppc, _COLORS["human"])
-    _footer(draw, image, occupancy.resolution, ppc, f"{meta.get('name', '')}  {meta.get('free_area', 0):.1f} m2 navigable")
+    _footer(
+        draw,
+        image,
+        occupancy.resolution,
+        ppc,
+        f"{meta.get('name', '')}  {meta.get('free_area', 0):.1f} m2 navigable",
+    )
     buf = io.BytesIO()
     image.save(buf, format="PNG", optimize=False)
     return buf.getvalue()
@@ -106,7 +112,7 @@ def _to_px(occupancy: NavGrid, ppc: int):
 
 
 def _house_layer(occupancy: NavGrid, nav: NavGrid, meta: dict):
-    """The static picture: floor, 1 m grid, boxes and doors; returns (image, world->pixel, pixels per cell)."""
+    """The static picture: floor, 1 m grid, boxes, doors; returns (image, world->pixel, pixels per cell)."""
     h, w = occupancy.shape
     ppc = int(np.clip(_TARGET_WIDTH // max(w, 1), 1, _MAX_PIXELS_PER_CELL))
     res = occupancy.resolution
@@ -137,7 +143,11 @@ def _house_layer(occupancy: NavGrid, nav: NavGrid, meta: dict):
     for door in meta.get("doors", []):
         cx, cy = door["center"]
         half = 0.5 * door["width"]
-        a, b = ((cx - half, cy), (cx + half, cy)) if door["wall_axis"] == "x" else ((cx, cy - half), (cx, cy + half))
+        a, b = (
+            ((cx - half, cy), (cx + half, cy))
+            if door["wall_axis"] == "x"
+            else ((cx, cy - half), (cx, cy + half))
+        )
         thick = max(2, int(round(WALL_THICKNESS / res * ppc)))
         draw.line([px(*a), px(*b)], fill=_COLORS[door.get("kind", "door")], width=thick)
     return image, px, ppc

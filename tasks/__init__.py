@@ -24,9 +24,11 @@ from tasks.registration import REGISTERED_ENVS, register_env  # noqa: E402
 MAX_EPISODE_STEPS = TaskConfig().max_episode_steps
 
 _FINAL_METRICS = (WrapperSpec("FinalMetricsOnTruncation", "tasks.env:FinalMetricsOnTruncation", {}),)
-register_env("CommNav-v0", max_episode_steps=MAX_EPISODE_STEPS,
-             additional_wrappers=_FINAL_METRICS)("tasks.env:CommNavEnv")
-register_env("SocialNav-v0", max_episode_steps=MAX_EPISODE_STEPS,
-             additional_wrappers=_FINAL_METRICS)("tasks.env:SocialNavEnv")
+register_env("CommNav-v0", max_episode_steps=MAX_EPISODE_STEPS, additional_wrappers=_FINAL_METRICS)(
+    "tasks.env:CommNavEnv"
+)
+register_env("SocialNav-v0", max_episode_steps=MAX_EPISODE_STEPS, additional_wrappers=_FINAL_METRICS)(
+    "tasks.env:SocialNavEnv"
+)
 
 __all__ = ["REGISTERED_ENVS", "TaskConfig", "register_env"]

@@ -40,8 +40,9 @@ def _make_env(depth_backend: str, scenes_root, obs_mode: str = "depth"):
 
     import tasks  # noqa: F401
 
-    return gym.make("CommNav-v0", depth_backend=depth_backend, obs_mode=obs_mode,
-                    scenes_root=scenes_root).unwrapped
+    return gym.make(
+        "CommNav-v0", depth_backend=depth_backend, obs_mode=obs_mode, scenes_root=scenes_root
+    ).unwrapped
 
 
 def _window(steps: int, warmup: int, max_steps: int) -> tuple[int, int]:
@@ -67,8 +68,9 @@ def _episode(env, seed: int, warmup: int):
     return step
 
 
-def time_one_env(env, steps: int, warmup: int = DEFAULT_WARMUP_STEPS, episodes: int = EPISODES,
-                 seed: int = 0) -> float:
+def time_one_env(
+    env, steps: int, warmup: int = DEFAULT_WARMUP_STEPS, episodes: int = EPISODES, seed: int = 0
+) -> float:
     """Steady-state steps/s of one env: `steps` timed steps in each of `episodes` episodes."""
     warmup, steps = _window(steps, warmup, env.cfg.max_episode_steps)
     elapsed = 0.0
@@ -98,8 +100,9 @@ class _Timed:
         return getattr(self.fn, name)
 
 
-def profile_phases(env, steps: int, warmup: int = DEFAULT_WARMUP_STEPS, episodes: int = EPISODES,
-                   seed: int = 0) -> dict:
+def profile_phases(
+    env, steps: int, warmup: int = DEFAULT_WARMUP_STEPS, episodes: int = EPISODES, seed: int = 0
+) -> dict:
     """Time each phase of CommNavEnv.step by replaying its body with timers around the phases."""
     warmup, steps = _window(steps, warmup, env.cfg.max_episode_steps)
     t = defaultdict(float)
@@ -163,8 +166,11 @@ def profile_phases(env, steps: int, warmup: int = DEFAULT_WARMUP_STEPS, episodes
         else:
             phases[key] = v / n * 1e6
     phases["python overhead (loop)"] = max(0.0, total / n * 1e6 - sum(phases.values()))
-    return {"steps_per_s": n / total, "us_per_step": phases,
-            "geodesic_cache_hit_rate": hits / max(hits + misses, 1)}
+    return {
+        "steps_per_s": n / total,
+        "us_per_step": phases,
+        "geodesic_cache_hit_rate": hits / max(hits + misses, 1),
+    }
 
 
 def time_resets(env, seed: int = 0) -> dict:
@@ -184,8 +190,9 @@ def time_resets(env, seed: int = 0) -> dict:
     return {"reset_ms": same, "new_house_reset_ms": new}
 
 
-def _independent_worker(depth_backend: str, scenes_root: str, obs_mode: str, steps: int, warmup: int,
-                        seed: int, barrier, results) -> None:
+def _independent_worker(
+    depth_backend: str, scenes_root: str, obs_mode: str, steps: int, warmup: int, seed: int, barrier, results
+) -> None:
     if depth_backend == "gl":
         os.environ.setdefault("MUJOCO_GL", "egl")
     env = _make_env(depth_backend, scenes_root, obs_mode)
@@ -199,15 +206,26 @@ def _independent_worker(depth_backend: str, scenes_root: str, obs_mode: str, ste
     env.close()
 
 
-def time_independent(processes: int, steps: int, depth_backend: str, scenes_root, obs_mode: str = "depth",
-                     warmup: int = DEFAULT_WARMUP_STEPS, seed: int = 0) -> list[float]:
+def time_independent(
+    processes: int,
+    steps: int,
+    depth_backend: str,
+    scenes_root,
+    obs_mode: str = "depth",
+    warmup: int = DEFAULT_WARMUP_STEPS,
+    seed: int = 0,
+) -> list[float]:
     """steps/s of each of `processes` spawned processes stepping their own env at the same time."""
     ctx = mp.get_context("spawn")
     barrier, results = ctx.Barrier(processes), ctx.Queue()
-    procs = [ctx.Process(target=_independent_worker, daemon=True,
-                         args=(depth_backend, str(scenes_root), obs_mode, steps, warmup, seed + k, barrier,
-                               results))
-             for k in range(processes)]
+    procs = [
+        ctx.Process(
+            target=_independent_worker,
+            daemon=True,
+            args=(depth_backend, str(scenes_root), obs_mode, steps, warmup, seed + k, barrier, results),
+        )
+        for k in range(processes)
+    ]
     for p in procs:
         p.start()
     rates = [results.get() for _ in procs]
@@ -216,8 +234,16 @@ def time_independent(processes: int, steps: int, depth_backend: str, scenes_root
     return rates
 
 
-def time_vector(mode: str, num_envs: int, steps: int, depth_backend: str, scenes_root,
-                warmup: int = DEFAULT_WARMUP_STEPS, workers: int | None = None, seed: int = 0) -> float:
+def time_vector(
+    mode: str,
+    num_envs: int,
+    steps: int,
+    depth_backend: str,
+    scenes_root,
+    warmup: int = DEFAULT_WARMUP_STEPS,
+    workers: int | None = None,
+    seed: int = 0,
+) -> float:
     """Aggregate steps/s of a vector env: `steps` timed vector steps after `warmup` vector steps in the
     episodes of one reset (auto-resets inside the timed window are rare: an early collision)."""
     from tasks.config import TaskConfig
@@ -225,8 +251,9 @@ def time_vector(mode: str, num_envs: int, steps: int, depth_backend: str, scenes
 
     warmup, steps = _window(steps, warmup, TaskConfig().max_episode_steps)
     kwargs = {"workers": workers} if mode == "processes" else {}
-    venv = make_vector_env(num_envs, mode=mode, depth_backend=depth_backend, scenes_root=str(scenes_root),
-                           **kwargs)
+    venv = make_vector_env(
+        num_envs, mode=mode, depth_backend=depth_backend, scenes_root=str(scenes_root), **kwargs
+    )
     rng = np.random.default_rng(seed)
     try:
         venv.reset(seed=seed)
@@ -240,8 +267,13 @@ def time_vector(mode: str, num_envs: int, steps: int, depth_backend: str, scenes
         venv.close()
 
 
-def bench_env(steps: int = 2000, backends: tuple[str, ...] = ("raycast", "gl"), scenes_root=None,
-              num_envs: int = 8, warmup: int = DEFAULT_WARMUP_STEPS) -> dict:
+def bench_env(
+    steps: int = 2000,
+    backends: tuple[str, ...] = ("raycast", "gl"),
+    scenes_root=None,
+    num_envs: int = 8,
+    warmup: int = DEFAULT_WARMUP_STEPS,
+) -> dict:
     """Run the measurements of the module docstring and print them; `steps` = timed steps per window
     (at most an episode minus the warm-up)."""
     from rich.console import Console
@@ -252,8 +284,12 @@ def bench_env(steps: int = 2000, backends: tuple[str, ...] = ("raycast", "gl"), 
     scenes_root = scenes_root or default_scenes_root()
     cores = os.cpu_count() or 1
     console = Console()
-    results: dict = {"machine": f"{platform.processor() or platform.machine()}, {cores} cores",
-                     "python": platform.python_version(), "warmup": warmup, "backends": {}}
+    results: dict = {
+        "machine": f"{platform.processor() or platform.machine()}, {cores} cores",
+        "python": platform.python_version(),
+        "warmup": warmup,
+        "backends": {},
+    }
     for backend in backends:
         if backend == "gl":
             os.environ.setdefault("MUJOCO_GL", "egl")
@@ -273,31 +309,51 @@ def bench_env(steps: int = 2000, backends: tuple[str, ...] = ("raycast", "gl"), 
         threads = time_vector("threads", num_envs, vec_steps, backend, scenes_root, warmup)
         agg = sum(independent)
         results["backends"][backend] = {
-            "one_env_steps_per_s": plain, "state_steps_per_s": state,
-            "independent_processes_steps_per_s": agg, "independent_per_process": independent,
-            "process_vector_steps_per_s": procs, "async_vector_steps_per_s": async_,
-            "threads_steps_per_s": threads, "processes": cores, "num_envs": num_envs,
+            "one_env_steps_per_s": plain,
+            "state_steps_per_s": state,
+            "independent_processes_steps_per_s": agg,
+            "independent_per_process": independent,
+            "process_vector_steps_per_s": procs,
+            "async_vector_steps_per_s": async_,
+            "threads_steps_per_s": threads,
+            "processes": cores,
+            "num_envs": num_envs,
             "phases_us_per_step": prof["us_per_step"],
-            "geodesic_cache_hit_rate": prof["geodesic_cache_hit_rate"], **resets,
+            "geodesic_cache_hit_rate": prof["geodesic_cache_hit_rate"],
+            **resets,
         }
-        table = Table(title=f"commnav bench env — depth_backend={backend}, {cores} cores; {timed} timed steps "
-                            f"per episode after {warm} warm-up steps")
+        table = Table(
+            title=f"commnav bench env — depth_backend={backend}, {cores} cores; {timed} timed steps "
+            f"per episode after {warm} warm-up steps"
+        )
         table.add_column("measurement")
         table.add_column("steps/s", justify="right")
         table.add_column("vs 1 env", justify="right")
         table.add_row(f"1 env, 1 core ({EPISODES} episodes)", f"{plain:,.0f}", "1.00x")
         each = ", ".join(f"{r:,.0f}" for r in independent)
-        table.add_row(f"{cores} independent processes, 1 env each (the ceiling; each {each})", f"{agg:,.0f}",
-                      f"{agg / plain:.2f}x")
-        table.add_row(f"ProcessVectorEnv, {num_envs} envs on {cores} workers", f"{procs:,.0f}", f"{procs / plain:.2f}x")
-        table.add_row(f"gymnasium AsyncVectorEnv, {cores} processes (shared memory)", f"{async_:,.0f}",
-                      f"{async_ / plain:.2f}x")
-        table.add_row(f"ThreadedVectorEnv, {num_envs} envs, 1 process", f"{threads:,.0f}", f"{threads / plain:.2f}x")
+        table.add_row(
+            f"{cores} independent processes, 1 env each (the ceiling; each {each})",
+            f"{agg:,.0f}",
+            f"{agg / plain:.2f}x",
+        )
+        table.add_row(
+            f"ProcessVectorEnv, {num_envs} envs on {cores} workers", f"{procs:,.0f}", f"{procs / plain:.2f}x"
+        )
+        table.add_row(
+            f"gymnasium AsyncVectorEnv, {cores} processes (shared memory)",
+            f"{async_:,.0f}",
+            f"{async_ / plain:.2f}x",
+        )
+        table.add_row(
+            f"ThreadedVectorEnv, {num_envs} envs, 1 process", f"{threads:,.0f}", f"{threads / plain:.2f}x"
+        )
         table.add_row('1 env, 1 core, obs_mode="state"', f"{state:,.0f}", f"{state / plain:.2f}x")
         console.print(table)
-        phases = Table(title=f"one step (1 env, depth_backend={backend}; geodesic cache hit rate "
-                             f"{prof['geodesic_cache_hit_rate']:.0%}); reset {resets['reset_ms']:.1f} ms, "
-                             f"first reset in a new house {resets['new_house_reset_ms']:.0f} ms")
+        phases = Table(
+            title=f"one step (1 env, depth_backend={backend}; geodesic cache hit rate "
+            f"{prof['geodesic_cache_hit_rate']:.0%}); reset {resets['reset_ms']:.1f} ms, "
+            f"first reset in a new house {resets['new_house_reset_ms']:.0f} ms"
+        )
         phases.add_column("phase")
         phases.add_column("µs/step", justify="right")
         for phase, us in prof["us_per_step"].items():

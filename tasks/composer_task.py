@@ -26,16 +26,31 @@ COMPOSER_UTTERANCE_BYTES = 512
 class CommNavTask(composer.Task):
     """Find the target among the residents (asking bystanders), then follow it at 1-2 m."""
 
-    def __init__(self, scene, cfg: TaskConfig, episodes: list[Episode] | None = None, obs_mode: str = "depth", comm_mode: str = "structured", depth_backend: str = "raycast",
-                 privileged: bool = False, mask: frozenset = frozenset(), reward_mode: str = "dense",
-                 geodesic=None):
+    def __init__(
+        self,
+        scene,
+        cfg: TaskConfig,
+        episodes: list[Episode] | None = None,
+        obs_mode: str = "depth",
+        comm_mode: str = "structured",
+        depth_backend: str = "raycast",
+        privileged: bool = False,
+        mask: frozenset = frozenset(),
+        reward_mode: str = "dense",
+        geodesic=None,
+    ):
         cfg.validate()
         self.cfg = cfg
         self.scene = scene
         self._episodes = episodes
         self._random_episodes = 0
-        self._obs_args = dict(obs_mode=obs_mode, comm_mode=comm_mode, depth_backend=depth_backend,
-                              privileged=privileged, mask=mask)
+        self._obs_args = dict(
+            obs_mode=obs_mode,
+            comm_mode=comm_mode,
+            depth_backend=depth_backend,
+            privileged=privileged,
+            mask=mask,
+        )
         self.reward_mode = reward_mode
         self._geodesic = geodesic
         self._arena = HouseArena(scene.house_xml_path)
@@ -85,8 +100,15 @@ class CommNavTask(composer.Task):
         return value
 
     def after_compile(self, physics, random_state):
-        self.world = CommNavWorld(physics, self.scene, self.robot, self.humans, self.cfg, self._geodesic,
-                                  comm_enabled=self._obs_args["comm_mode"] != "none")
+        self.world = CommNavWorld(
+            physics,
+            self.scene,
+            self.robot,
+            self.humans,
+            self.cfg,
+            self._geodesic,
+            comm_enabled=self._obs_args["comm_mode"] != "none",
+        )
         self.obs_builder = ObservationBuilder(self.world, **self._obs_args)
         # composer.Environment reads the observables (for its specs) before the first episode starts.
         self.start_episode(self.next_episode(random_state))
@@ -100,8 +122,14 @@ class CommNavTask(composer.Task):
             return self._episodes[random_state.randint(len(self._episodes))]
         self._random_episodes += 1
         rng = np.random.default_rng(int(random_state.randint(2**31 - 1)))
-        return sample_episode(self.scene, self.world.geodesic, self.cfg.num_humans, rng, self.cfg,
-                              episode_id=f"random-{self._random_episodes}")
+        return sample_episode(
+            self.scene,
+            self.world.geodesic,
+            self.cfg.num_humans,
+            rng,
+            self.cfg,
+            episode_id=f"random-{self._random_episodes}",
+        )
 
     def before_step(self, physics, action, random_state):
         self.world.apply_action(action)
@@ -149,9 +177,13 @@ class CommNavTask(composer.Task):
         step = w.step_count
         if update_metrics and step > 0:
             self.episode_metrics.update(
-                step=step, found=info["found"], collided_human=info["collided_human"],
-                collided_target=info["collided_target"], message_received=info["message_received"],
-                target_identified=info["target_identified"], comm_error=info["comm_error"],
+                step=step,
+                found=info["found"],
+                collided_human=info["collided_human"],
+                collided_target=info["collided_target"],
+                message_received=info["message_received"],
+                target_identified=info["target_identified"],
+                comm_error=info["comm_error"],
                 oracle_distance=info["oracle_distance"],
             )
         found_steps = self.episode_metrics.found_steps
@@ -172,10 +204,14 @@ class CommNavTask(composer.Task):
         if self.reward_mode == "sparse":
             return float(info["success_now"]) - float(info["fail"])
         terms = metrics_lib.reward_terms(
-            d=info["geodesic"], d_prev=self._prev_geodesic, facing_cos=info["facing_cos"],
+            d=info["geodesic"],
+            d_prev=self._prev_geodesic,
+            facing_cos=info["facing_cos"],
             first_step=info["first_step"] or self._prev_geodesic is None,
-            new_wall_collision=info["wall_collision"], human_collision=info["fail"],
-            success_now=info["success_now"], cfg=self.cfg,
+            new_wall_collision=info["wall_collision"],
+            human_collision=info["fail"],
+            success_now=info["success_now"],
+            cfg=self.cfg,
         )
         self._prev_geodesic = info["geodesic"]
         info["reward_terms"] = terms

@@ -41,11 +41,22 @@ class CommNavEnv(gym.Env):
     default_num_humans = 2
     default_comm_mode = "structured"
 
-    def __init__(self, num_humans: int | None = None, obs_mode: str = "depth", reward_mode: str = "dense",
-                 comm_mode: str | None = None, depth_backend: str = "raycast", privileged: bool = False,
-                 mask: str | frozenset = "", split: str = "train", scenes_root: str | Path | None = None,
-                 scene_names: list[str] | None = None, render_mode: str | None = None,
-                 task_overrides: dict | None = None, **config_overrides):
+    def __init__(
+        self,
+        num_humans: int | None = None,
+        obs_mode: str = "depth",
+        reward_mode: str = "dense",
+        comm_mode: str | None = None,
+        depth_backend: str = "raycast",
+        privileged: bool = False,
+        mask: str | frozenset = "",
+        split: str = "train",
+        scenes_root: str | Path | None = None,
+        scene_names: list[str] | None = None,
+        render_mode: str | None = None,
+        task_overrides: dict | None = None,
+        **config_overrides,
+    ):
         comm_mode = self.default_comm_mode if comm_mode is None else comm_mode
         check_mode("obs_mode", obs_mode, OBS_MODES)
         check_mode("reward_mode", reward_mode, REWARD_MODES)
@@ -78,8 +89,14 @@ class CommNavEnv(gym.Env):
 
             scene = load_scene(self.scenes_root / name)
             task = CommNavTask(
-                scene, self.cfg, obs_mode=self.obs_mode, comm_mode=self.comm_mode, depth_backend=self.depth_backend,
-                privileged=self.privileged, mask=self.mask, reward_mode=self.reward_mode,
+                scene,
+                self.cfg,
+                obs_mode=self.obs_mode,
+                comm_mode=self.comm_mode,
+                depth_backend=self.depth_backend,
+                privileged=self.privileged,
+                mask=self.mask,
+                reward_mode=self.reward_mode,
                 geodesic=GeodesicService(scene.navgrid),
             )
             from dm_control import mjcf
@@ -98,8 +115,14 @@ class CommNavEnv(gym.Env):
         else:
             task = self._task
             self._episode_counter += 1
-            episode = sample_episode(task.scene, task.world.geodesic, self.cfg.num_humans, self.np_random,
-                                     self.cfg, episode_id=f"random-{self._episode_counter}")
+            episode = sample_episode(
+                task.scene,
+                task.world.geodesic,
+                self.cfg.num_humans,
+                self.np_random,
+                self.cfg,
+                episode_id=f"random-{self._episode_counter}",
+            )
         self._task.start_episode(episode)
 
     def evaluate(self) -> dict:
@@ -126,7 +149,10 @@ class CommNavEnv(gym.Env):
         if "episode" in options:
             ep = options["episode"]
             options["scene"] = ep.scene if isinstance(ep, Episode) else ep.get("scene")
-            if options["scene"] not in self._scene_names and not (self.scenes_root / options["scene"]).exists():
+            if (
+                options["scene"] not in self._scene_names
+                and not (self.scenes_root / options["scene"]).exists()
+            ):
                 raise ValueError(
                     f"episode needs house {options['scene']!r}, not found in {self.scenes_root}: run "
                     "`commnav scenes build` or pass scenes_root"
@@ -191,11 +217,15 @@ class CommNavEnv(gym.Env):
             )
         if scene_names:
             return list(scene_names)
-        names = sorted(p.name for p in self.scenes_root.iterdir()
-                       if (p / "meta.json").exists() and (self.split == "all" or p.name.startswith(self.split + "_")))
+        names = sorted(
+            p.name
+            for p in self.scenes_root.iterdir()
+            if (p / "meta.json").exists() and (self.split == "all" or p.name.startswith(self.split + "_"))
+        )
         if not names:
             raise FileNotFoundError(
-                f"no {self.split!r} houses in {self.scenes_root}: run `commnav scenes build --split {self.split}`"
+                f"no {self.split!r} houses in {self.scenes_root}: run "
+                f"`commnav scenes build --split {self.split}`"
             )
         return names
 

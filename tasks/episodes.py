@@ -30,8 +30,9 @@ class EpisodeSetError(ValueError):
     """An episode set that cannot be used (missing, corrupt, or built for other houses)."""
 
 
-def sample_episode(scene, geodesic, num_humans: int, rng: np.random.Generator, cfg: TaskConfig,
-                   episode_id: str) -> Episode:
+def sample_episode(
+    scene, geodesic, num_humans: int, rng: np.random.Generator, cfg: TaskConfig, episode_id: str
+) -> Episode:
     """Robot and target >= 5 m apart (geodesic); all agents in free space, >= 1 m from each other."""
     grid = scene.navgrid
     for _ in range(MAX_PLACEMENT_TRIES):
@@ -53,20 +54,26 @@ def sample_episode(scene, geodesic, num_humans: int, rng: np.random.Generator, c
         yaws = rng.uniform(-math.pi, math.pi, size=num_humans + 1)
         ignore = rng.random(num_humans) < cfg.ignore_robot_prob
         return Episode(
-            episode_id=episode_id, scene=scene.name,
+            episode_id=episode_id,
+            scene=scene.name,
             robot_start=(float(robot[0]), float(robot[1]), float(yaws[0])),
-            human_starts=[(float(h[0]), float(h[1]), float(y)) for h, y in zip(humans, yaws[1:], strict=True)],
-            target_index=target, ignore_robot=[bool(b) for b in ignore],
+            human_starts=[
+                (float(h[0]), float(h[1]), float(y)) for h, y in zip(humans, yaws[1:], strict=True)
+            ],
+            target_index=target,
+            ignore_robot=[bool(b) for b in ignore],
             human_seed=int(rng.integers(2**31 - 1)),
         )
     raise EpisodeSetError(
         f"house {scene.name} cannot host an episode with {num_humans} humans (no robot/target pair "
-        f">= {scene_cfg.MIN_ROBOT_TARGET_GEODESIC} m apart after {MAX_PLACEMENT_TRIES} tries): use a larger house"
+        f">= {scene_cfg.MIN_ROBOT_TARGET_GEODESIC} m apart after "
+        f"{MAX_PLACEMENT_TRIES} tries): use a larger house"
     )
 
 
-def build_episode_set(scenes: list, geodesics: dict, count: int, num_humans: int, seed: int,
-                      cfg: TaskConfig, split: str) -> dict:
+def build_episode_set(
+    scenes: list, geodesics: dict, count: int, num_humans: int, seed: int, cfg: TaskConfig, split: str
+) -> dict:
     """`count` episodes spread round-robin over `scenes` (the paper: 400 over 12 test houses)."""
     if not scenes:
         raise EpisodeSetError("no houses to sample episodes in: run `commnav scenes build` first")
@@ -74,12 +81,17 @@ def build_episode_set(scenes: list, geodesics: dict, count: int, num_humans: int
     episodes = []
     for i in range(count):
         scene = scenes[i % len(scenes)]
-        ep = sample_episode(scene, geodesics[scene.name], num_humans, rng, cfg,
-                            episode_id=f"{split}-h{num_humans}-{i:04d}")
+        ep = sample_episode(
+            scene, geodesics[scene.name], num_humans, rng, cfg, episode_id=f"{split}-h{num_humans}-{i:04d}"
+        )
         episodes.append(ep.to_dict())
     return {
-        "version": EPISODE_SET_VERSION, "split": split, "num_humans": num_humans, "seed": seed,
-        "count": count, "scenes": {s.name: s.meta.get("content_hash", "") for s in scenes},
+        "version": EPISODE_SET_VERSION,
+        "split": split,
+        "num_humans": num_humans,
+        "seed": seed,
+        "count": count,
+        "scenes": {s.name: s.meta.get("content_hash", "") for s in scenes},
         "episodes": episodes,
     }
 
@@ -103,7 +115,9 @@ def load_episode_set(path: Path) -> dict:
         data = json.loads(path.read_text())
         _ = data["episodes"], data["scenes"], data["version"]
     except (json.JSONDecodeError, KeyError, TypeError) as e:
-        raise EpisodeSetError(f"episode set {path} is corrupt ({e}): rebuild it with `commnav episodes build`") from e
+        raise EpisodeSetError(
+            f"episode set {path} is corrupt ({e}): rebuild it with `commnav episodes build`"
+        ) from e
     if data["version"] != EPISODE_SET_VERSION:
         raise EpisodeSetError(
             f"episode set {path} is version {data['version']}, this CommNav reads version "
@@ -128,9 +142,15 @@ def check_scenes_match(episode_set: dict, available: dict[str, str]) -> None:
         )
 
 
-def build_episode_set_file(split: str = "test", count: int = 400, num_humans: int = 2, seed: int = 0,
-                           scenes_root: Path | None = None, out: Path | None = None,
-                           cfg: TaskConfig | None = None) -> Path:
+def build_episode_set_file(
+    split: str = "test",
+    count: int = 400,
+    num_humans: int = 2,
+    seed: int = 0,
+    scenes_root: Path | None = None,
+    out: Path | None = None,
+    cfg: TaskConfig | None = None,
+) -> Path:
     """`commnav episodes build`: sample a set over every house of `split` and write it atomically."""
     from scenes.catalog import load_scene
     from scenes.geodesic import GeodesicService

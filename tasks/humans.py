@@ -146,8 +146,13 @@ class HumanCrowd:
         if sim is None:
             c = self.cfg
             sim = pyrvo.RVOSimulator(
-                self._dt, c.orca_neighbor_dist, c.orca_max_neighbors, c.orca_time_horizon,
-                c.orca_time_horizon_obst, self._r, self._speed,
+                self._dt,
+                c.orca_neighbor_dist,
+                c.orca_max_neighbors,
+                c.orca_time_horizon,
+                c.orca_time_horizon_obst,
+                self._r,
+                self._speed,
             )
             for poly in self._polys:
                 sim.add_obstacle(poly)
@@ -207,8 +212,13 @@ class HumanCrowd:
                 if with_robot:
                     # The robot agent never runs ORCA usefully: no neighbours, no speed.
                     self._robot_id = sim.add_agent(
-                        (_FAR, _FAR), 0.0, 0, self.cfg.orca_time_horizon, self.cfg.orca_time_horizon_obst,
-                        self._robot_r, 0.0,
+                        (_FAR, _FAR),
+                        0.0,
+                        0,
+                        self.cfg.orca_time_horizon,
+                        self.cfg.orca_time_horizon_obst,
+                        self._robot_r,
+                        0.0,
                     )
                 self._active.append((with_robot, sim))
         self._sim_of = [self._sims[not f] for f in self._ign]
@@ -220,12 +230,18 @@ class HumanCrowd:
     def set_goal(self, i: int, goal: np.ndarray) -> None:
         """Send human i to `goal` now (scripted scenarios, tests); it draws random goals afterwards."""
         if not 0 <= i < self._n:
-            raise IndexError(f"human index {i} out of range: the crowd has {self._n} humans (call reset first)")
+            raise IndexError(
+                f"human index {i} out of range: the crowd has {self._n} humans (call reset first)"
+            )
         g = np.asarray(goal, dtype=np.float64).reshape(2)
         if not bool(self.navgrid.is_free(g)):
-            raise ValueError(f"goal {g.tolist()} is not a free navigation-grid point: pick one from sample_free")
+            raise ValueError(
+                f"goal {g.tolist()} is not a free navigation-grid point: pick one from sample_free"
+            )
         if not self._plan(i, (float(g[0]), float(g[1]))):
-            raise ValueError(f"no path from human {i} at {self._px[i]:.2f},{self._py[i]:.2f} to goal {g.tolist()}")
+            raise ValueError(
+                f"no path from human {i} at {self._px[i]:.2f},{self._py[i]:.2f} to goal {g.tolist()}"
+            )
         self._replanned[i] = self._idle[i] = False
         self._publish()
 
@@ -374,15 +390,21 @@ class HumanCrowd:
         return dx / d * s, dy / d * s
 
     def step(self, robot_xy: np.ndarray, robot_velocity_xy: np.ndarray) -> None:
-        """Advance every human by one control step; the robot is at robot_xy moving at robot_velocity_xy (m/s)."""
+        """Advance every human by one control step; the robot is at robot_xy moving at robot_velocity_xy."""
         if self._n == 0:
-            raise RuntimeError("HumanCrowd.step() before reset(): call reset(positions, yaws, rng, ignore_robot)")
+            raise RuntimeError(
+                "HumanCrowd.step() before reset(): call reset(positions, yaws, rng, ignore_robot)"
+            )
         n, dt = self._n, self._dt
         px, py, vx, vy = self._px, self._py, self._vx, self._vy
         prefs = [self._preferred(i) for i in range(n)]
         rx, ry = float(robot_xy[0]), float(robot_xy[1])
         for with_robot, sim in self._active:
-            set_p, set_v, set_pref = sim.set_agent_position, sim.set_agent_velocity, sim.set_agent_pref_velocity
+            set_p, set_v, set_pref = (
+                sim.set_agent_position,
+                sim.set_agent_velocity,
+                sim.set_agent_pref_velocity,
+            )
             for i in range(n):
                 set_p(i, (px[i], py[i]))
                 set_v(i, (vx[i], vy[i]))
@@ -466,7 +488,9 @@ class HumanCrowd:
     @property
     def paths(self) -> list[np.ndarray]:
         """Per human, the waypoints still ahead (current target first, goal last), shape (K_i, 2)."""
-        return [np.array(p[k:], dtype=np.float64).reshape(-1, 2) for p, k in zip(self._path, self._k, strict=True)]
+        return [
+            np.array(p[k:], dtype=np.float64).reshape(-1, 2) for p, k in zip(self._path, self._k, strict=True)
+        ]
 
 
 def _contact_fraction(ox: float, oy: float, mx: float, my: float, clear: float) -> float:

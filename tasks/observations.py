@@ -58,9 +58,16 @@ def relative_pose_floats(pose, frame) -> tuple[float, float, float]:
 
 
 class ObservationBuilder:
-    def __init__(self, world, obs_mode: str = "depth", comm_mode: str = "structured",
-                 depth_backend: str = "raycast", privileged: bool = False, mask: frozenset = frozenset(),
-                 verbaliser: str = "template"):
+    def __init__(
+        self,
+        world,
+        obs_mode: str = "depth",
+        comm_mode: str = "structured",
+        depth_backend: str = "raycast",
+        privileged: bool = False,
+        mask: frozenset = frozenset(),
+        verbaliser: str = "template",
+    ):
         check_mode("obs_mode", obs_mode, OBS_MODES)
         check_mode("comm_mode", comm_mode, COMM_MODES)
         check_mode("depth_backend", depth_backend, DEPTH_BACKENDS)
@@ -72,9 +79,15 @@ class ObservationBuilder:
         self.depth = None
         if self.wants_depth:
             self.depth = make_depth_sensor(
-                depth_backend, world.model, camera=world.camera_name, width=cfg.depth_width,
-                height=cfg.depth_height, hfov_deg=cfg.depth_hfov_deg, max_range=cfg.depth_max_range,
-                human_body_ids=world.human_body_ids, exclude_body=world.robot_body,
+                depth_backend,
+                world.model,
+                camera=world.camera_name,
+                width=cfg.depth_width,
+                height=cfg.depth_height,
+                hfov_deg=cfg.depth_hfov_deg,
+                max_range=cfg.depth_max_range,
+                human_body_ids=world.human_body_ids,
+                exclude_body=world.robot_body,
             )
         self.verbaliser = make_verbaliser(verbaliser) if comm_mode == "language" else None
         self._utterance_cache: tuple[int, str] = (-2, "")
@@ -139,8 +152,17 @@ class ObservationBuilder:
         xyz[:, :2] = pos
         xyz[:, 2] = scene_cfg.HUMAN_TORSO_HEIGHT
         eye = np.array([x, y, cfg.camera_height])
-        seen = visible_humans(w.model, w.data, eye, yaw, xyz, cfg.depth_hfov_deg,
-                              cfg.depth_max_range, w.robot_body, w.human_body_ids)
+        seen = visible_humans(
+            w.model,
+            w.data,
+            eye,
+            yaw,
+            xyz,
+            cfg.depth_hfov_deg,
+            cfg.depth_max_range,
+            w.robot_body,
+            w.human_body_ids,
+        )
         rows = np.zeros((len(pos), HUMAN_ROW), dtype=np.float32)
         rows[:, 0] = seen
         # Plain floats for the few seen humans: relative_pose's operations, without its arrays.

@@ -30,10 +30,15 @@ class EpisodeRecorder:
         self.rec = rr.RecordingStream("commnav", recording_id=f"{scene.name}-{episode_id}")
         self.rec.save(str(self._tmp))
         boxes = scene.boxes
-        self.rec.log("world/house", rr.Boxes3D(
-            centers=[b["pos"] for b in boxes], half_sizes=[b["size"] for b in boxes],
-            colors=[(150, 150, 150) if b["kind"] == "wall" else (180, 140, 90) for b in boxes],
-        ), static=True)
+        self.rec.log(
+            "world/house",
+            rr.Boxes3D(
+                centers=[b["pos"] for b in boxes],
+                half_sizes=[b["size"] for b in boxes],
+                colors=[(150, 150, 150) if b["kind"] == "wall" else (180, 140, 90) for b in boxes],
+            ),
+            static=True,
+        )
         self.rec.log("dialogue", rr.TextLog(f"episode {episode_id} in {scene.name}"), static=True)
         self._paths: dict[str, list] = {}
 
@@ -43,20 +48,44 @@ class EpisodeRecorder:
         robot = world.robot_pose
         humans = world.crowd.positions
         target = world.episode.target_index
-        rec.log("world/robot", rr.Points3D([[robot[0], robot[1], 0.6]], radii=world.cfg.robot_radius,
-                                           colors=[ROBOT_COLOR], labels=["robot"]))
-        rec.log("world/robot/heading", rr.Arrows3D(origins=[[robot[0], robot[1], 0.6]],
-                                                   vectors=[[0.6 * np.cos(robot[2]), 0.6 * np.sin(robot[2]), 0]]))
+        rec.log(
+            "world/robot",
+            rr.Points3D(
+                [[robot[0], robot[1], 0.6]],
+                radii=world.cfg.robot_radius,
+                colors=[ROBOT_COLOR],
+                labels=["robot"],
+            ),
+        )
+        rec.log(
+            "world/robot/heading",
+            rr.Arrows3D(
+                origins=[[robot[0], robot[1], 0.6]],
+                vectors=[[0.6 * np.cos(robot[2]), 0.6 * np.sin(robot[2]), 0]],
+            ),
+        )
         colors = [TARGET_COLOR if k == target else BYSTANDER_COLOR for k in range(len(humans))]
         labels = [("target" if k == target else f"bystander {k}") for k in range(len(humans))]
-        rec.log("world/humans", rr.Points3D(np.c_[humans, np.full(len(humans), 0.9)],
-                                            radii=world.cfg.human_radius, colors=colors, labels=labels))
+        rec.log(
+            "world/humans",
+            rr.Points3D(
+                np.c_[humans, np.full(len(humans), 0.9)],
+                radii=world.cfg.human_radius,
+                colors=colors,
+                labels=labels,
+            ),
+        )
         self._append_path("robot", robot[:2])
         for k in range(len(humans)):
             self._append_path(f"human_{k}", humans[k])
         if step % PATH_LOG_EVERY == 0 or info.get("episode_metrics") is not None:
-            rec.log("world/paths", rr.LineStrips3D([np.c_[np.array(p), np.full(len(p), 0.05)] for p in self._paths.values()],
-                                                   colors=[ROBOT_COLOR, *colors]))
+            rec.log(
+                "world/paths",
+                rr.LineStrips3D(
+                    [np.c_[np.array(p), np.full(len(p), 0.05)] for p in self._paths.values()],
+                    colors=[ROBOT_COLOR, *colors],
+                ),
+            )
         if "depth" in obs:
             rec.log("robot/depth", rr.DepthImage(obs["depth"][..., 0], meter=1.0))
             rec.log("robot/detector", rr.SegmentationImage(obs["detector"][..., 0]))
@@ -68,7 +97,9 @@ class EpisodeRecorder:
             rec.log("dialogue", rr.TextLog("target identified"))
             self._identified_logged = True
         rec.log("metrics/reward", rr.Scalars(float(reward)))
-        rec.log("metrics/geodesic", rr.Scalars(float(info["geodesic"]) if np.isfinite(info["geodesic"]) else 0.0))
+        rec.log(
+            "metrics/geodesic", rr.Scalars(float(info["geodesic"]) if np.isfinite(info["geodesic"]) else 0.0)
+        )
         rec.log("metrics/found", rr.Scalars(float(info["found"])))
         rec.log("metrics/found_steps", rr.Scalars(float(info.get("found_steps", 0))))
 
@@ -79,8 +110,10 @@ class EpisodeRecorder:
     def _describe(world) -> str:
         m = world.last_message
         if m.x_h:
-            return (f"human {m.speaker}: saw the target {m.x_t} steps ago at "
-                    f"({m.x_l[0]:.1f}, {m.x_l[1]:.1f}) m in my frame, heading ({m.x_d[0]:.2f}, {m.x_d[1]:.2f})")
+            return (
+                f"human {m.speaker}: saw the target {m.x_t} steps ago at "
+                f"({m.x_l[0]:.1f}, {m.x_l[1]:.1f}) m in my frame, heading ({m.x_d[0]:.2f}, {m.x_d[1]:.2f})"
+            )
         return f"human {m.speaker}: I have not seen the target"
 
     def close(self) -> Path:

@@ -279,8 +279,18 @@ class RaycastDepth(_SensorBase):
         cid = self.camera_id
         np.matmul(self._dirs_cam, data.cam_xmat[cid].reshape(3, 3).T, out=self._vec)
         mujoco.mj_multiRay(
-            self.model, data, data.cam_xpos[cid], self._vec_flat, _SENSOR_MASK, 1, self.exclude_body,
-            self._geomid, self._dist, None, self._geomid.size, self.cutoff,
+            self.model,
+            data,
+            data.cam_xpos[cid],
+            self._vec_flat,
+            _SENSOR_MASK,
+            1,
+            self.exclude_body,
+            self._geomid,
+            self._dist,
+            None,
+            self._geomid.size,
+            self.cutoff,
         )
         return self._geomid, self._dist
 
@@ -365,7 +375,7 @@ class GLDepth(_SensorBase):
         self._con = None
         # llvmpipe (Mesa's CPU rasteriser) splits every frame over a thread per core by default; for
         # sensor-sized images the hand-offs cost more than the rasterisation. Same images. Mesa reads
-        # this when EGL starts, so it only helps if no EGL user (dm_control: see tasks/__init__.py) came first.
+        # this when EGL starts, so it only helps if no EGL user (dm_control: tasks/__init__.py) came first.
         os.environ.setdefault("LP_NUM_THREADS", "0")
         vis = model.vis.global_
         vis.offwidth = max(int(vis.offwidth), self.width)
@@ -380,15 +390,23 @@ class GLDepth(_SensorBase):
             raise
         except Exception as err:  # platform libraries raise many types (ImportError, GLError, FatalError)
             self.close()
-            raise GLUnavailableError(f"cannot create an OpenGL context ({type(err).__name__}: {err}): {_GL_HELP}") from err
+            raise GLUnavailableError(
+                f"cannot create an OpenGL context ({type(err).__name__}: {err}): {_GL_HELP}"
+            ) from err
         self._con.readDepthMap = mujoco.mjtDepthMap.mjDEPTH_ZEROFAR
         self._rect = mujoco.MjrRect(0, 0, self.width, self.height)
 
         self._scene = mujoco.MjvScene(model, maxgeom=max(1, model.ngeom))
         self._option = mujoco.MjvOption()
         self._option.geomgroup[:] = _SENSOR_MASK
-        for groups in (self._option.sitegroup, self._option.jointgroup, self._option.tendongroup,
-                       self._option.actuatorgroup, self._option.flexgroup, self._option.skingroup):
+        for groups in (
+            self._option.sitegroup,
+            self._option.jointgroup,
+            self._option.tendongroup,
+            self._option.actuatorgroup,
+            self._option.flexgroup,
+            self._option.skingroup,
+        ):
             groups[:] = 0
         self._option.flags[:] = 0
         self._option.flags[mujoco.mjtVisFlag.mjVIS_STATIC] = 1  # walls and floor are static bodies

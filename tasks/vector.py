@@ -53,9 +53,15 @@ class ThreadedVectorEnv(VectorEnv):
         self.action_space = batch_space(self.single_action_space, self.num_envs)
 
     def reset(self, *, seed: int | list[int] | None = None, options: dict | list[dict] | None = None):
-        seeds = seed if isinstance(seed, list) else [None if seed is None else seed + i for i in range(self.num_envs)]
+        seeds = (
+            seed
+            if isinstance(seed, list)
+            else [None if seed is None else seed + i for i in range(self.num_envs)]
+        )
         opts = options if isinstance(options, list) else [options] * self.num_envs
-        results = self._run([(env.reset, {"seed": s, "options": o}) for env, s, o in zip(self.envs, seeds, opts, strict=True)])
+        results = self._run(
+            [(env.reset, {"seed": s, "options": o}) for env, s, o in zip(self.envs, seeds, opts, strict=True)]
+        )
         obs = _stack([r[0] for r in results])
         return obs, {"per_env": [r[1] for r in results]}
 
@@ -72,8 +78,12 @@ class ThreadedVectorEnv(VectorEnv):
         return obs, reward, terminated, truncated, info, final
 
     def step(self, actions: np.ndarray):
-        results = self._run([(functools.partial(self._step_one, env), {"action": a})
-                             for env, a in zip(self.envs, actions, strict=True)])
+        results = self._run(
+            [
+                (functools.partial(self._step_one, env), {"action": a})
+                for env, a in zip(self.envs, actions, strict=True)
+            ]
+        )
         obs = _stack([r[0] for r in results])
         rewards = np.array([r[1] for r in results], dtype=np.float64)
         terminated = np.array([r[2] for r in results], dtype=bool)
@@ -99,8 +109,14 @@ def make_single_env(env_id: str, env_kwargs: dict):
     return gym.make(env_id, **env_kwargs).unwrapped
 
 
-def make_vector_env(num_envs: int, env_id: str = "CommNav-v0", mode: str = "threads", seed: int = 0,
-                    workers: int | None = None, **env_kwargs) -> VectorEnv:
+def make_vector_env(
+    num_envs: int,
+    env_id: str = "CommNav-v0",
+    mode: str = "threads",
+    seed: int = 0,
+    workers: int | None = None,
+    **env_kwargs,
+) -> VectorEnv:
     """mode: "threads" (ThreadedVectorEnv), "processes" (ProcessVectorEnv, `workers` processes,
     default min(num_envs, cpu count)), "sync" or "async" (gymnasium's own vector envs)."""
     fns = [functools.partial(make_single_env, env_id, env_kwargs) for _ in range(num_envs)]
@@ -126,8 +142,10 @@ def _shared_keys(space: gym.spaces.Dict) -> list[str]:
 
 def _views(buffers: dict, space: gym.spaces.Dict, num_envs: int) -> dict[str, np.ndarray]:
     """numpy views (num_envs, ...) onto the shared buffers."""
-    return {k: np.frombuffer(buf, dtype=space[k].dtype).reshape((num_envs, *space[k].shape))
-            for k, buf in buffers.items()}
+    return {
+        k: np.frombuffer(buf, dtype=space[k].dtype).reshape((num_envs, *space[k].shape))
+        for k, buf in buffers.items()
+    }
 
 
 def _process_worker(pipe, env_fns: list, first: int, buffers: dict | None, results, num_envs: int) -> None:
@@ -138,8 +156,10 @@ def _process_worker(pipe, env_fns: list, first: int, buffers: dict | None, resul
         space = envs[0].observation_space
         pipe.send(("ok", None))  # ready
         obs_views = _views(buffers, space, num_envs)
-        rewards, terms, truncs = (np.frombuffer(results[k], dtype=dt) for k, dt in
-                                  (("reward", np.float64), ("terminated", np.bool_), ("truncated", np.bool_)))
+        rewards, terms, truncs = (
+            np.frombuffer(results[k], dtype=dt)
+            for k, dt in (("reward", np.float64), ("terminated", np.bool_), ("truncated", np.bool_))
+        )
         actions = np.frombuffer(results["action"], dtype=np.float64).reshape(num_envs, -1)
         pickled = [k for k in space.spaces if k not in obs_views]
 
@@ -200,23 +220,36 @@ class ProcessVectorEnv(VectorEnv):
         bounds = [round(w * self.num_envs / workers) for w in range(workers + 1)]
         self._pipes, self._procs = [], []
         self._closed = False
-        self._results = {"reward": ctx.RawArray("b", 8 * self.num_envs),
-                         "terminated": ctx.RawArray("b", self.num_envs),
-                         "truncated": ctx.RawArray("b", self.num_envs)}
+        self._results = {
+            "reward": ctx.RawArray("b", 8 * self.num_envs),
+            "terminated": ctx.RawArray("b", self.num_envs),
+            "truncated": ctx.RawArray("b", self.num_envs),
+        }
         # The spaces size the shared memory, so one env is built here first (as AsyncVectorEnv does).
         probe = env_fns[0]()
         space, action_space = probe.observation_space, probe.action_space
         probe.close()
         adim = int(np.prod(action_space.shape))
         self._results["action"] = ctx.RawArray("b", 8 * self.num_envs * adim)
-        self._buffers = {k: ctx.RawArray("b", self.num_envs * int(np.prod(space[k].shape)) * space[k].dtype.itemsize)
-                         for k in _shared_keys(space)}
+        self._buffers = {
+            k: ctx.RawArray("b", self.num_envs * int(np.prod(space[k].shape)) * space[k].dtype.itemsize)
+            for k in _shared_keys(space)
+        }
         try:
             for w in range(workers):
                 parent, child = ctx.Pipe()
-                proc = ctx.Process(target=_process_worker, daemon=True,
-                                   args=(child, env_fns[bounds[w]:bounds[w + 1]], bounds[w], self._buffers,
-                                         self._results, self.num_envs))
+                proc = ctx.Process(
+                    target=_process_worker,
+                    daemon=True,
+                    args=(
+                        child,
+                        env_fns[bounds[w] : bounds[w + 1]],
+                        bounds[w],
+                        self._buffers,
+                        self._results,
+                        self.num_envs,
+                    ),
+                )
                 proc.start()
                 child.close()
                 self._pipes.append(parent)
@@ -252,11 +285,15 @@ class ProcessVectorEnv(VectorEnv):
         return {k: obs[k] for k in self.single_observation_space.spaces}
 
     def reset(self, *, seed: int | list[int] | None = None, options: dict | list[dict] | None = None):
-        seeds = seed if isinstance(seed, list) else [None if seed is None else seed + i for i in range(self.num_envs)]
+        seeds = (
+            seed
+            if isinstance(seed, list)
+            else [None if seed is None else seed + i for i in range(self.num_envs)]
+        )
         opts = options if isinstance(options, list) else [options] * self.num_envs
         calls = [{"seed": s, "options": o} for s, o in zip(seeds, opts, strict=True)]
         for w, pipe in enumerate(self._pipes):
-            pipe.send(("reset", calls[self._bounds[w]:self._bounds[w + 1]]))
+            pipe.send(("reset", calls[self._bounds[w] : self._bounds[w + 1]]))
         results = [r for pipe in self._pipes for r in self._receive(pipe)]
         return self._gather([r[0] for r in results]), {"per_env": [r[1] for r in results]}
 

@@ -43,33 +43,58 @@ class Episode:
 
     @classmethod
     def from_dict(cls, d: dict) -> Episode:
-        missing = [k for k in ("episode_id", "scene", "robot_start", "human_starts", "target_index",
-                               "ignore_robot", "human_seed") if k not in d]
+        missing = [
+            k
+            for k in (
+                "episode_id",
+                "scene",
+                "robot_start",
+                "human_starts",
+                "target_index",
+                "ignore_robot",
+                "human_seed",
+            )
+            if k not in d
+        ]
         if missing:
             raise ValueError(f"episode dict lacks {missing}: build episodes with `commnav episodes build`")
         return cls(
-            episode_id=str(d["episode_id"]), scene=str(d["scene"]),
+            episode_id=str(d["episode_id"]),
+            scene=str(d["scene"]),
             robot_start=tuple(float(v) for v in d["robot_start"]),
             human_starts=[tuple(float(v) for v in h) for h in d["human_starts"]],
-            target_index=int(d["target_index"]), ignore_robot=[bool(b) for b in d["ignore_robot"]],
-            human_seed=int(d["human_seed"]), extras=dict(d.get("extras", {})),
+            target_index=int(d["target_index"]),
+            ignore_robot=[bool(b) for b in d["ignore_robot"]],
+            human_seed=int(d["human_seed"]),
+            extras=dict(d.get("extras", {})),
         )
 
     def to_dict(self) -> dict:
         return {
-            "episode_id": self.episode_id, "scene": self.scene,
+            "episode_id": self.episode_id,
+            "scene": self.scene,
             "robot_start": [round(v, 6) for v in self.robot_start],
             "human_starts": [[round(v, 6) for v in h] for h in self.human_starts],
-            "target_index": self.target_index, "ignore_robot": list(self.ignore_robot),
-            "human_seed": self.human_seed, "extras": self.extras,
+            "target_index": self.target_index,
+            "ignore_robot": list(self.ignore_robot),
+            "human_seed": self.human_seed,
+            "extras": self.extras,
         }
 
 
 class CommNavWorld:
     """Simulation state of one house. Built once per compiled model, reset once per episode."""
 
-    def __init__(self, physics: mjcf.Physics, scene, robot, humans, cfg: TaskConfig,
-                 geodesic: GeodesicService | None = None, comm_enabled: bool = True):
+    def __init__(
+        self,
+        physics: mjcf.Physics,
+        scene,
+        robot,
+        humans,
+        cfg: TaskConfig,
+        geodesic: GeodesicService | None = None,
+        comm_enabled: bool = True,
+    ):
         self.physics = physics
         self.scene = scene
         self.cfg = cfg
@@ -96,8 +121,9 @@ class CommNavWorld:
         self.camera_name = robot.camera.full_identifier
         frames = [mjcf.get_attachment_frame(h.mjcf_model) for h in humans]
         # (PyMJCF's bind() cannot look up an attachment frame marked mocap: use the compiled names.)
-        self.human_bodies = np.array([mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, f.full_identifier)
-                                      for f in frames], dtype=int)
+        self.human_bodies = np.array(
+            [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, f.full_identifier) for f in frames], dtype=int
+        )
         self.human_mocap = np.array([m.body_mocapid[b] for b in self.human_bodies], dtype=int)
         robot_frame = int(p.bind(mjcf.get_attachment_frame(robot.mjcf_model)).element_id)
         # Map every body to the human (or robot) whose subtree holds it.
@@ -127,8 +153,11 @@ class CommNavWorld:
         mocap = [int(i) for i in self.human_mocap]
         # Humans' mocap rows as a slice when contiguous (always, for bodies added in order).
         first = mocap[0] if mocap else 0
-        self._mocap_rows = (slice(first, first + len(mocap)) if mocap == list(range(first, first + len(mocap)))
-                            else self.human_mocap)
+        self._mocap_rows = (
+            slice(first, first + len(mocap))
+            if mocap == list(range(first, first + len(mocap)))
+            else self.human_mocap
+        )
         self._substeps = self.cfg.physics_substeps
         self._linear_scale = (float(self.cfg.max_linear_per_step), float(self.cfg.control_timestep))
         self._angular_scale = (float(self.cfg.max_angular_per_step), float(self.cfg.control_timestep))
@@ -151,7 +180,7 @@ class CommNavWorld:
     def human_history(self) -> np.ndarray:
         """(N, privileged_history, 3) world poses (x, y, yaw), oldest first (a ring buffer inside)."""
         h = self._history_head
-        return np.concatenate((self._history[:, h + 1:], self._history[:, : h + 1]), axis=1)
+        return np.concatenate((self._history[:, h + 1 :], self._history[:, : h + 1]), axis=1)
 
     @property
     def human_positions(self) -> np.ndarray:
@@ -174,8 +203,12 @@ class CommNavWorld:
         x, y, yaw = episode.robot_start
         d.qpos[self.qpos_adr] = (x, y, yaw)
         starts = np.array(episode.human_starts, dtype=float)
-        self.crowd.reset(starts[:, :2], starts[:, 2], np.random.default_rng(episode.human_seed),
-                         np.array(episode.ignore_robot, dtype=bool))
+        self.crowd.reset(
+            starts[:, :2],
+            starts[:, 2],
+            np.random.default_rng(episode.human_seed),
+            np.array(episode.ignore_robot, dtype=bool),
+        )
         self._write_mocap()
         mujoco.mj_forward(m, d)
 
@@ -234,7 +267,7 @@ class CommNavWorld:
         self._write_mocap()
 
     def run_physics(self) -> None:
-        """Physics substeps (fast path: raw mj_step); contacts are checked after each so no touch is missed."""
+        """Physics substeps (fast path: raw mj_step); contacts are checked after each: no touch is missed."""
         m, d, step = self.model, self.data, mujoco.mj_step
         for _ in range(self._substeps):
             self.update_base_ctrl()
@@ -289,7 +322,9 @@ class CommNavWorld:
             self.last_message_robot_pose = np.array([x, y, yaw])
             self.messages_received += 1
             self.new_message = True
-            est = comm_lib.geometric_estimate(self.last_message, self.cfg.walking_speed * self.cfg.control_timestep)
+            est = comm_lib.geometric_estimate(
+                self.last_message, self.cfg.walking_speed * self.cfg.control_timestep
+            )
             if est is not None:
                 sx, sy, syaw = self.last_message.speaker_pose
                 world = comm_lib.to_world(np.asarray(est)[None], np.array([sx, sy]), syaw)[0]

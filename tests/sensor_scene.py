@@ -50,8 +50,11 @@ def build_sensor_spec(num_humans: int = scene_cfg.SCENE_HUMANS) -> mujoco.MjSpec
     world.add_light(name="sun", pos=[0, 0, 6], dir=[0, 0, -1])
 
     world.add_geom(
-        name="floor", type=mujoco.mjtGeom.mjGEOM_PLANE, size=[FLOOR_HALF, FLOOR_HALF, 0.1],
-        group=scene_cfg.GROUP_FLOOR, rgba=[0.8, 0.8, 0.8, 1],
+        name="floor",
+        type=mujoco.mjtGeom.mjGEOM_PLANE,
+        size=[FLOOR_HALF, FLOOR_HALF, 0.1],
+        group=scene_cfg.GROUP_FLOOR,
+        rgba=[0.8, 0.8, 0.8, 1],
     )
     half_t = scene_cfg.WALL_THICKNESS / 2
     half_h = scene_cfg.WALL_HEIGHT / 2
@@ -62,15 +65,25 @@ def build_sensor_spec(num_humans: int = scene_cfg.SCENE_HUMANS) -> mujoco.MjSpec
     ]
     for i, (pos, size) in enumerate(walls):
         world.add_geom(
-            name=f"wall_{i}", type=mujoco.mjtGeom.mjGEOM_BOX, pos=list(pos), size=list(size),
-            group=scene_cfg.GROUP_STRUCTURE, rgba=[0.6, 0.5, 0.4, 1],
+            name=f"wall_{i}",
+            type=mujoco.mjtGeom.mjGEOM_BOX,
+            pos=list(pos),
+            size=list(size),
+            group=scene_cfg.GROUP_STRUCTURE,
+            rgba=[0.6, 0.5, 0.4, 1],
         )
 
     # Visual-only floorplan-mesh stand-in: a box mesh right across the line of sight.
     spec.add_mesh(name="floorplan", uservert=_box_mesh_vertices((0.1, 0.8, 1.5)))
     world.add_geom(
-        name="mesh_0", type=mujoco.mjtGeom.mjGEOM_MESH, meshname="floorplan", pos=[MESH_X, 0, 1.5],
-        group=scene_cfg.GROUP_VISUAL_MESH, contype=0, conaffinity=0, rgba=[0.9, 0.9, 0.9, 1],
+        name="mesh_0",
+        type=mujoco.mjtGeom.mjGEOM_MESH,
+        meshname="floorplan",
+        pos=[MESH_X, 0, 1.5],
+        group=scene_cfg.GROUP_VISUAL_MESH,
+        contype=0,
+        conaffinity=0,
+        rgba=[0.9, 0.9, 0.9, 1],
     )
 
     robot = world.add_body(name="robot")
@@ -78,23 +91,40 @@ def build_sensor_spec(num_humans: int = scene_cfg.SCENE_HUMANS) -> mujoco.MjSpec
     robot.add_joint(name="robot_y", type=mujoco.mjtJoint.mjJNT_SLIDE, axis=[0, 1, 0])
     robot.add_joint(name="robot_yaw", type=mujoco.mjtJoint.mjJNT_HINGE, axis=[0, 0, 1])
     robot.add_geom(
-        name="robot_base", type=mujoco.mjtGeom.mjGEOM_CYLINDER, size=[scene_cfg.ROBOT_RADIUS, 0.15, 0],
-        pos=[0, 0, 0.16], group=scene_cfg.GROUP_ROBOT, mass=20.0,
+        name="robot_base",
+        type=mujoco.mjtGeom.mjGEOM_CYLINDER,
+        size=[scene_cfg.ROBOT_RADIUS, 0.15, 0],
+        pos=[0, 0, 0.16],
+        group=scene_cfg.GROUP_ROBOT,
+        mass=20.0,
     )
     # Camera frame: x = body -y (image right), y = body +z (image up), so it looks along body +x.
     robot.add_camera(
-        name="robot_camera", pos=[0, 0, scene_cfg.ROBOT_CAMERA_HEIGHT], xyaxes=[0, -1, 0, 0, 0, 1],
+        name="robot_camera",
+        pos=[0, 0, scene_cfg.ROBOT_CAMERA_HEIGHT],
+        xyaxes=[0, -1, 0, 0, 0, 1],
     )
     mast = robot.add_body(name="robot_mast")
     mast.add_geom(
-        name="robot_mast", type=mujoco.mjtGeom.mjGEOM_CYLINDER, size=[0.03, 0.55, 0],
-        pos=[0, 0, 0.85], group=scene_cfg.GROUP_ROBOT, mass=1.0, contype=0, conaffinity=0,
+        name="robot_mast",
+        type=mujoco.mjtGeom.mjGEOM_CYLINDER,
+        size=[0.03, 0.55, 0],
+        pos=[0, 0, 0.85],
+        group=scene_cfg.GROUP_ROBOT,
+        mass=1.0,
+        contype=0,
+        conaffinity=0,
     )
     # A visor 10 cm in front of the lens: blocks every ray unless robot geoms are skipped.
     mast.add_geom(
-        name="robot_visor", type=mujoco.mjtGeom.mjGEOM_BOX, size=[0.01, 0.5, 0.4],
-        pos=[0.1, 0, scene_cfg.ROBOT_CAMERA_HEIGHT], group=scene_cfg.GROUP_ROBOT, mass=0.1,
-        contype=0, conaffinity=0,
+        name="robot_visor",
+        type=mujoco.mjtGeom.mjGEOM_BOX,
+        size=[0.01, 0.5, 0.4],
+        pos=[0.1, 0, scene_cfg.ROBOT_CAMERA_HEIGHT],
+        group=scene_cfg.GROUP_ROBOT,
+        mass=0.1,
+        contype=0,
+        conaffinity=0,
     )
 
     r, h = scene_cfg.HUMAN_RADIUS, scene_cfg.HUMAN_HEIGHT
@@ -103,13 +133,20 @@ def build_sensor_spec(num_humans: int = scene_cfg.SCENE_HUMANS) -> mujoco.MjSpec
         x, y = HUMAN_XY[k % len(HUMAN_XY)]
         body = world.add_body(name=f"human_{k}", mocap=True, pos=[x, y, 0])
         body.add_geom(
-            name=f"human_{k}_torso", type=mujoco.mjtGeom.mjGEOM_CAPSULE,
-            fromto=[0, 0, r, 0, 0, h - 2 * head_r - r], size=[r, 0, 0],
-            group=scene_cfg.GROUP_HUMAN, rgba=[0.2, 0.3, 0.8, 1],
+            name=f"human_{k}_torso",
+            type=mujoco.mjtGeom.mjGEOM_CAPSULE,
+            fromto=[0, 0, r, 0, 0, h - 2 * head_r - r],
+            size=[r, 0, 0],
+            group=scene_cfg.GROUP_HUMAN,
+            rgba=[0.2, 0.3, 0.8, 1],
         )
         body.add_geom(
-            name=f"human_{k}_head", type=mujoco.mjtGeom.mjGEOM_SPHERE, size=[head_r, 0, 0],
-            pos=[0, 0, h - head_r], group=scene_cfg.GROUP_HUMAN, rgba=[0.9, 0.7, 0.6, 1],
+            name=f"human_{k}_head",
+            type=mujoco.mjtGeom.mjGEOM_SPHERE,
+            size=[head_r, 0, 0],
+            pos=[0, 0, h - head_r],
+            group=scene_cfg.GROUP_HUMAN,
+            rgba=[0.9, 0.7, 0.6, 1],
         )
     return spec
 

@@ -71,8 +71,9 @@ def test_dm_env_conformance(scenes_root):
 
     class Conformance(test_utils.EnvironmentTestMixin, unittest.TestCase):
         def make_object_under_test(self):
-            return composer.Environment(task, time_limit=5.0, recompile_mjcf_every_episode=False,
-                                        strip_singleton_obs_buffer_dim=True)
+            return composer.Environment(
+                task, time_limit=5.0, recompile_mjcf_every_episode=False, strip_singleton_obs_buffer_dim=True
+            )
 
         def make_action_sequence(self):
             rng = np.random.default_rng(0)
@@ -132,8 +133,10 @@ def rollout_fixed(env, episode, steps=120):
 
 
 def test_final_info_has_every_metric(scenes_root):
-    for env in (make(scenes_root, obs_mode="state", task_overrides={"max_episode_steps": 30}),
-                make(scenes_root, obs_mode="state", max_episode_steps=30)):  # outer TimeLimit only
+    for env in (
+        make(scenes_root, obs_mode="state", task_overrides={"max_episode_steps": 30}),
+        make(scenes_root, obs_mode="state", max_episode_steps=30),
+    ):  # outer TimeLimit only
         env.reset(seed=0)
         for _ in range(30):
             _, _, term, trunc, info = env.step(np.zeros(2))
@@ -141,8 +144,21 @@ def test_final_info_has_every_metric(scenes_root):
                 break
         assert term or trunc
     metrics = info["episode_metrics"]
-    for key in ("S", "S_steps", "SPS", "F", "CR", "CR_T", "ES", "oracle_min_steps", "messages",
-                "any_message", "identified", "comm_error_mean", "steps"):
+    for key in (
+        "S",
+        "S_steps",
+        "SPS",
+        "F",
+        "CR",
+        "CR_T",
+        "ES",
+        "oracle_min_steps",
+        "messages",
+        "any_message",
+        "identified",
+        "comm_error_mean",
+        "steps",
+    ):
         assert key in metrics
 
 
@@ -165,14 +181,17 @@ def test_collision_with_a_human_ends_the_episode_with_penalty(scenes_root):
     assert info["episode_metrics"]["CR"] and info["episode_metrics"]["CR_T"]
 
 
-@pytest.mark.parametrize("kwargs, message", [
-    ({"obs_mode": "rgbd"}, "unknown obs_mode"),
-    ({"reward_mode": "shaped"}, "unknown reward_mode"),
-    ({"comm_mode": "telepathy"}, "unknown comm_mode"),
-    ({"depth_backend": "lidar"}, "unknown depth_backend"),
-    ({"num_humans": 0}, "num_humans must be >= 1"),
-    ({"mask": "x_q"}, "x_q"),
-])
+@pytest.mark.parametrize(
+    "kwargs, message",
+    [
+        ({"obs_mode": "rgbd"}, "unknown obs_mode"),
+        ({"reward_mode": "shaped"}, "unknown reward_mode"),
+        ({"comm_mode": "telepathy"}, "unknown comm_mode"),
+        ({"depth_backend": "lidar"}, "unknown depth_backend"),
+        ({"num_humans": 0}, "num_humans must be >= 1"),
+        ({"mask": "x_q"}, "x_q"),
+    ],
+)
 def test_bad_configuration_is_a_clear_error(scenes_root, kwargs, message):
     with pytest.raises(ValueError, match=message):
         CommNavEnv(scenes_root=scenes_root, split="all", **kwargs)
@@ -271,9 +290,22 @@ def golden_digest(scenes_root, episodes=3, steps=150, **kwargs) -> str:
                 h.update(np.ascontiguousarray(a, dtype=np.float64).tobytes())
             for k in sorted(obs):
                 v = obs[k]
-                h.update(k.encode() + (v.encode() if isinstance(v, str) else np.ascontiguousarray(v).tobytes()))
-            keys = ["geodesic", "facing_cos", "found", "collided_human", "wall_collision", "message_received",
-                    "target_identified", "success", "fail", "found_steps", "comm_error"]
+                h.update(
+                    k.encode() + (v.encode() if isinstance(v, str) else np.ascontiguousarray(v).tobytes())
+                )
+            keys = [
+                "geodesic",
+                "facing_cos",
+                "found",
+                "collided_human",
+                "wall_collision",
+                "message_received",
+                "target_identified",
+                "success",
+                "fail",
+                "found_steps",
+                "comm_error",
+            ]
             if oracle_open:  # only needed, hence only computed, until the oracle minimum is known
                 keys.append("oracle_distance")
             h.update(repr([info[k] for k in keys]).encode())
@@ -318,7 +350,9 @@ def test_privileged_history_holds_the_last_poses_oldest_first(scenes_root):
     obs = env.task.obs_builder.build()
     from tasks.observations import relative_pose
 
-    np.testing.assert_array_equal(obs["humans_history"], relative_pose(history, w.robot_pose).astype(np.float32))
+    np.testing.assert_array_equal(
+        obs["humans_history"], relative_pose(history, w.robot_pose).astype(np.float32)
+    )
 
 
 def test_oracle_distance_is_computed_until_the_oracle_minimum_is_known(scenes_root):

@@ -20,7 +20,9 @@ def test_metric_order_matches_paper_tables():
 
 
 def test_single_seed_mean_and_normal_ci():
-    rows = [row(0, f"e{i}", S=s, S_steps=t) for i, (s, t) in enumerate([(1, 100), (0, 1500), (1, 300), (1, 500)])]
+    rows = [
+        row(0, f"e{i}", S=s, S_steps=t) for i, (s, t) in enumerate([(1, 100), (0, 1500), (1, 300), (1, 500)])
+    ]
     agg = aggregate(rows)
     st = agg["metrics"]["S"]
     assert agg["n_episodes"] == 4 and agg["seeds"] == [0]
@@ -36,8 +38,14 @@ def test_single_seed_mean_and_normal_ci():
 
 
 def test_several_seeds_std_of_seed_means_and_episode_unit():
-    rows = [row(0, "a", S=1), row(0, "b", S=0), row(1, "a", S=1), row(1, "b", S=1),
-            row(2, "a", S=0), row(2, "b", S=0)]
+    rows = [
+        row(0, "a", S=1),
+        row(0, "b", S=0),
+        row(1, "a", S=1),
+        row(1, "b", S=1),
+        row(2, "a", S=0),
+        row(2, "b", S=0),
+    ]
     st = aggregate(rows)["metrics"]["S"]
     assert st["seed_means"] == pytest.approx([0.5, 1.0, 0.0])
     assert st["seed_mean"] == pytest.approx(0.5)
@@ -49,8 +57,12 @@ def test_several_seeds_std_of_seed_means_and_episode_unit():
 
 
 def test_nan_and_none_are_left_out_of_that_metric_only():
-    rows = [row(0, "a", comm_error_mean=None, S=1), row(0, "b", comm_error_mean=2.0, S=0),
-            row(0, "c", comm_error_mean=float("nan"), S=1), row(0, "d", comm_error_mean=4.0, S=0)]
+    rows = [
+        row(0, "a", comm_error_mean=None, S=1),
+        row(0, "b", comm_error_mean=2.0, S=0),
+        row(0, "c", comm_error_mean=float("nan"), S=1),
+        row(0, "d", comm_error_mean=4.0, S=0),
+    ]
     agg = aggregate(rows)["metrics"]
     assert agg["comm_error_mean"]["mean"] == pytest.approx(3.0)
     assert agg["comm_error_mean"]["n"] == 2
@@ -65,8 +77,12 @@ def test_all_nan_metric_is_nan_without_warnings():
 
 
 def test_nan_on_one_seed_uses_the_other_for_that_episode():
-    rows = [row(0, "a", comm_error_mean=None), row(1, "a", comm_error_mean=3.0),
-            row(0, "b", comm_error_mean=1.0), row(1, "b", comm_error_mean=1.0)]
+    rows = [
+        row(0, "a", comm_error_mean=None),
+        row(1, "a", comm_error_mean=3.0),
+        row(0, "b", comm_error_mean=1.0),
+        row(1, "b", comm_error_mean=1.0),
+    ]
     st = aggregate(rows)["metrics"]["comm_error_mean"]
     assert st["n"] == 2 and st["mean"] == pytest.approx(2.0)  # a -> 3.0, b -> 1.0
     assert st["seed_means"] == pytest.approx([1.0, 2.0])

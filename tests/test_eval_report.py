@@ -21,19 +21,42 @@ def rows_for(seeds, s_rate, comm=True):
     for seed in seeds:
         for i, ep in enumerate(EPISODES):
             s = 1 if i < round(s_rate * 4) else 0
-            out.append({"seed": seed, "episode_id": ep["episode_id"], "scene": ep["scene"], "reset_seed": 7,
-                        "S": s, "S_steps": 300 if s else 1500, "SPS": 0.5 * s, "F": 0.1, "CR": i % 2, "CR_T": 0,
-                        "ES": s, "messages": 2 if comm else 0, "any_message": int(comm), "identified": s,
-                        "comm_error_mean": 1.5 if comm else None, "oracle_min_steps": 100, "steps": 1500,
-                        "env_steps": 1500, "return": -3.0, "wall_s": 0.25})
+            out.append(
+                {
+                    "seed": seed,
+                    "episode_id": ep["episode_id"],
+                    "scene": ep["scene"],
+                    "reset_seed": 7,
+                    "S": s,
+                    "S_steps": 300 if s else 1500,
+                    "SPS": 0.5 * s,
+                    "F": 0.1,
+                    "CR": i % 2,
+                    "CR_T": 0,
+                    "ES": s,
+                    "messages": 2 if comm else 0,
+                    "any_message": int(comm),
+                    "identified": s,
+                    "comm_error_mean": 1.5 if comm else None,
+                    "oracle_min_steps": 100,
+                    "steps": 1500,
+                    "env_steps": 1500,
+                    "return": -3.0,
+                    "wall_s": 0.25,
+                }
+            )
     return out
 
 
 def make_run(path, label, seeds=(0,), s_rate=0.5, **kw):
-    spec = EvalSpec(policy=kw.pop("policy", label.lower()), episodes=EPISODES, seeds=list(seeds), label=label, **kw)
+    spec = EvalSpec(
+        policy=kw.pop("policy", label.lower()), episodes=EPISODES, seeds=list(seeds), label=label, **kw
+    )
     rows = rows_for(seeds, s_rate, comm=spec.comm_mode != "none")
     config = {**spec.to_dict(), "config_hash": spec.config_hash(VERSIONS)}
-    res = build_results(config, spec.task_config().to_dict(), VERSIONS, rows, aggregate(rows), {"wall_s": 1.0})
+    res = build_results(
+        config, spec.task_config().to_dict(), VERSIONS, rows, aggregate(rows), {"wall_s": 1.0}
+    )
     write_results(path, res)
     return path
 
@@ -52,7 +75,7 @@ def test_results_json_csv_and_summary_content(tmp_path):
     table = list(csv.reader(io.StringIO((tmp_path / "episodes.csv").read_text())))
     header = table[0]
     assert header[:4] == ["seed", "episode_id", "scene", "reset_seed"]
-    assert header[4:4 + len(METRICS)] == list(METRICS)
+    assert header[4 : 4 + len(METRICS)] == list(METRICS)
     assert len(table) == 9 and table[1][header.index("S_steps")] == "300"
 
     summary = (tmp_path / "summary.md").read_text()

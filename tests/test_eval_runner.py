@@ -28,8 +28,9 @@ class FakeEnv(gym.Env):
     `endless`: never ends an episode.
     """
 
-    def __init__(self, config, reset_log=None, fail_on=None, endless=False, no_metrics=False, pid_log=None,
-                 die_on=None):
+    def __init__(
+        self, config, reset_log=None, fail_on=None, endless=False, no_metrics=False, pid_log=None, die_on=None
+    ):
         self.config = config
         self.die_on = die_on
         self.pid_log = pid_log
@@ -77,11 +78,21 @@ class FakeEnv(gym.Env):
         s_steps = self.found[0] if self.found else self.max_steps
         messages = 0 if self.config["comm_mode"] == "none" else int(self.np_random.integers(0, 3))
         cr = int(self.np_random.random() < 0.3)
-        return {"S": s, "S_steps": s_steps, "SPS": s * m / max(m, s_steps), "F": len(self.found) / (self.max_steps - m),
-                "CR": cr, "CR_T": int(cr and self.np_random.random() < 0.5), "ES": int(len(self.found) >= 3),
-                "oracle_min_steps": m, "messages": messages, "any_message": messages > 0,
-                "identified": np.bool_(s), "comm_error_mean": float(self.np_random.random()) if messages else math.nan,
-                "steps": self.t}
+        return {
+            "S": s,
+            "S_steps": s_steps,
+            "SPS": s * m / max(m, s_steps),
+            "F": len(self.found) / (self.max_steps - m),
+            "CR": cr,
+            "CR_T": int(cr and self.np_random.random() < 0.5),
+            "ES": int(len(self.found) >= 3),
+            "oracle_min_steps": m,
+            "messages": messages,
+            "any_message": messages > 0,
+            "identified": np.bool_(s),
+            "comm_error_mean": float(self.np_random.random()) if messages else math.nan,
+            "steps": self.t,
+        }
 
 
 class FakePolicy:
@@ -126,14 +137,21 @@ SCENES = ["test_000", "test_001"]
 
 
 def spec(**kw):
-    base = dict(policy="good", episodes=EPISODES, seeds=[0, 1], task={"max_episode_steps": MAX_STEPS},
-                comm_mode="structured")
+    base = dict(
+        policy="good",
+        episodes=EPISODES,
+        seeds=[0, 1],
+        task={"max_episode_steps": MAX_STEPS},
+        comm_mode="structured",
+    )
     base.update(kw)
     return EvalSpec(**base)
 
 
 def run(out, s=None, env_factory=make_env, **kw):
-    return run_evaluation(s or spec(), out, env_factory, make_policy, progress=False, available_scenes=SCENES, **kw)
+    return run_evaluation(
+        s or spec(), out, env_factory, make_policy, progress=False, available_scenes=SCENES, **kw
+    )
 
 
 def comparable(results):
@@ -148,7 +166,9 @@ def resets(log):
 def test_run_writes_rows_in_canonical_order_with_derived_seeds(tmp_path):
     res = run(tmp_path / "r")
     rows = res["episodes"]
-    assert [(r["seed"], r["episode_id"]) for r in rows] == [(s, e["episode_id"]) for s in (0, 1) for e in EPISODES]
+    assert [(r["seed"], r["episode_id"]) for r in rows] == [
+        (s, e["episode_id"]) for s in (0, 1) for e in EPISODES
+    ]
     assert all(r["reset_seed"] == episode_seed(r["seed"], r["episode_id"]) for r in rows)
     assert len({r["reset_seed"] for r in rows}) == len(rows)
     assert all(r["identified"] in (0, 1) and r["any_message"] in (0, 1) for r in rows)
@@ -178,7 +198,9 @@ def test_two_runs_are_identical_apart_from_timing(tmp_path):
 def test_resume_after_a_crash_redoes_nothing_and_matches(tmp_path):
     log = tmp_path / "resets.txt"
     crashing = functools.partial(make_env, reset_log=str(log), fail_on="ep3")
-    with pytest.raises(EvalRunError, match=r"episode 'ep3' \(scene 'test_001', seed 0\) failed.*simulated crash"):
+    with pytest.raises(
+        EvalRunError, match=r"episode 'ep3' \(scene 'test_001', seed 0\) failed.*simulated crash"
+    ):
         run(tmp_path / "r", env_factory=crashing)
     assert len((tmp_path / "r" / "episodes.jsonl").read_text().splitlines()) == 3
     assert not (tmp_path / "r" / "results.json").exists()
@@ -229,7 +251,9 @@ def test_damaged_middle_line_is_an_error(tmp_path):
 def test_config_mismatch_is_an_error_and_force_replaces(tmp_path):
     run(tmp_path / "r")
     other = spec(policy="bad")
-    with pytest.raises(EvalConfigError, match=r"holds a run with a different config: use a new --out or --force"):
+    with pytest.raises(
+        EvalConfigError, match=r"holds a run with a different config: use a new --out or --force"
+    ):
         run(tmp_path / "r", other)
     res = run(tmp_path / "r", other, force=True)
     assert res["config"]["policy"] == "bad"
@@ -247,20 +271,26 @@ def _never(config):
     raise AssertionError("the env must not be built for a bad spec")
 
 
-@pytest.mark.parametrize(("kw", "msg"), [
-    ({"mask": ["x_q"]}, r"unknown mask name\(s\) \['x_q'\]: valid names are"),
-    ({"mask": ["x_h"], "comm_mode": "none"}, "masks apply to messages"),
-    ({"comm_mode": "telepathy"}, "unknown comm_mode 'telepathy'"),
-    ({"episodes": EPISODES + [{"episode_id": "x", "scene": "test_099"}]}, "scene.* test_099 that the scene root lacks"),
-    ({"episodes": EPISODES + [dict(EPISODES[0])]}, "episode_id 'ep0' appears twice"),
-    ({"episodes": [{"scene": "test_000"}]}, "episode #0 has no string 'episode_id'"),
-    ({"episodes": []}, "episode set is empty"),
-    ({"seeds": []}, "no evaluation seeds"),
-    ({"seeds": [1, 1]}, "repeat a value"),
-    ({"task": {"max_episode_steps": 5, "bogus": 1}}, r"unknown task config key\(s\) \['bogus'\]"),
-    ({"task": {"num_humans": 3}}, "contradicts the run's num_humans=2"),
-    ({"workers": 0}, "workers must be an integer >= 1"),
-])
+@pytest.mark.parametrize(
+    ("kw", "msg"),
+    [
+        ({"mask": ["x_q"]}, r"unknown mask name\(s\) \['x_q'\]: valid names are"),
+        ({"mask": ["x_h"], "comm_mode": "none"}, "masks apply to messages"),
+        ({"comm_mode": "telepathy"}, "unknown comm_mode 'telepathy'"),
+        (
+            {"episodes": EPISODES + [{"episode_id": "x", "scene": "test_099"}]},
+            "scene.* test_099 that the scene root lacks",
+        ),
+        ({"episodes": EPISODES + [dict(EPISODES[0])]}, "episode_id 'ep0' appears twice"),
+        ({"episodes": [{"scene": "test_000"}]}, "episode #0 has no string 'episode_id'"),
+        ({"episodes": []}, "episode set is empty"),
+        ({"seeds": []}, "no evaluation seeds"),
+        ({"seeds": [1, 1]}, "repeat a value"),
+        ({"task": {"max_episode_steps": 5, "bogus": 1}}, r"unknown task config key\(s\) \['bogus'\]"),
+        ({"task": {"num_humans": 3}}, "contradicts the run's num_humans=2"),
+        ({"workers": 0}, "workers must be an integer >= 1"),
+    ],
+)
 def test_bad_spec_errors_before_work(tmp_path, kw, msg):
     with pytest.raises(EvalConfigError, match=msg):
         run(tmp_path / "r", spec(**kw), env_factory=_never)
@@ -269,7 +299,9 @@ def test_bad_spec_errors_before_work(tmp_path, kw, msg):
 
 def test_unknown_policy_errors_before_any_episode(tmp_path):
     log = tmp_path / "resets.txt"
-    with pytest.raises(EvalConfigError, match=r"cannot make policy 'nope': unknown policy 'nope': choose one of"):
+    with pytest.raises(
+        EvalConfigError, match=r"cannot make policy 'nope': unknown policy 'nope': choose one of"
+    ):
         run(tmp_path / "r", spec(policy="nope"), env_factory=functools.partial(make_env, reset_log=str(log)))
     assert not log.exists() and not (tmp_path / "r").exists()
 
@@ -315,7 +347,9 @@ def test_two_workers_give_the_same_rows_as_one(tmp_path):
 
 def test_worker_error_names_the_episode(tmp_path):
     crashing = functools.partial(make_env, fail_on="ep1")
-    with pytest.raises(EvalRunError, match=r"episode 'ep1' \(scene 'test_001', seed \d\) failed in worker \d"):
+    with pytest.raises(
+        EvalRunError, match=r"episode 'ep1' \(scene 'test_001', seed \d\) failed in worker \d"
+    ):
         run(tmp_path / "r", spec(workers=2), env_factory=crashing)
     rows = [json.loads(x) for x in (tmp_path / "r" / "episodes.jsonl").read_text().splitlines()]
     assert all(r["episode_id"] != "ep1" for r in rows)
@@ -323,7 +357,9 @@ def test_worker_error_names_the_episode(tmp_path):
 
 
 def test_progress_prints_throughput(tmp_path, capsys):
-    run_evaluation(spec(seeds=[0]), tmp_path / "r", make_env, make_policy, progress=True, available_scenes=SCENES)
+    run_evaluation(
+        spec(seeds=[0]), tmp_path / "r", make_env, make_policy, progress=True, available_scenes=SCENES
+    )
     out = capsys.readouterr().out
     assert "5 episodes in" in out and "episodes/s" in out and "env steps/s" in out
     assert "results: " in out
@@ -331,5 +367,7 @@ def test_progress_prints_throughput(tmp_path, capsys):
 
 def test_dead_worker_names_its_episode(tmp_path):
     dying = functools.partial(make_env, die_on="ep2")
-    with pytest.raises(EvalRunError, match=r"episode 'ep2' .*failed in worker \d: the worker process died \(exit code 3\)"):
+    with pytest.raises(
+        EvalRunError, match=r"episode 'ep2' .*failed in worker \d: the worker process died \(exit code 3\)"
+    ):
         run(tmp_path / "r", spec(workers=2, seeds=[0]), env_factory=dying)

@@ -117,7 +117,7 @@ def test_snapping_and_off_grid_points():
         assert svc.snap(far) is None
 
 
-# --- independent references on a house-like grid -------------------------------------------------------------
+# --- independent references on a house-like grid --------------------------------------------------
 def polygon_reference(grid: NavGrid, points: np.ndarray) -> np.ndarray:
     """Exact geodesics by a visibility graph on the free polygon (shapely), all pairs of `points`."""
     boxes = []

@@ -51,7 +51,7 @@ def house():
     """10 x 8 m: two rooms below and three above a 1.5 m corridor, 1 m doorways, some furniture."""
     X, Y = 10.0, 8.0
     boxes = [_wall(0, 0, X, 0), _wall(0, Y, X, Y), _wall(0, 0, 0, Y), _wall(X, 0, X, Y)]
-    # corridor walls y = 3.5 and y = 5.0 with doorways [1.5, 2.5], [7, 8] below and [1, 2], [5, 6], [8, 9] above
+    # corridor walls y = 3.5 and y = 5.0; doorways [1.5, 2.5], [7, 8] below and [1, 2], [5, 6], [8, 9] above
     boxes += [_wall(0, 3.5, 1.5, 3.5), _wall(2.5, 3.5, 7, 3.5), _wall(8, 3.5, X, 3.5)]
     boxes += [_wall(0, 5, 1, 5), _wall(2, 5, 5, 5), _wall(6, 5, 8, 5), _wall(9, 5, X, 5)]
     boxes += [_wall(5, 0, 5, 3.5), _wall(4, 5, 4, Y), _wall(7, 5, 7, Y)]
@@ -422,8 +422,14 @@ def test_episodes_do_not_read_freed_memory():
     hashes = set()
     for perturb in ("1", "77"):
         env = {**os.environ, "MALLOC_PERTURB_": perturb, "PYTHONPATH": str(root)}
-        out = subprocess.run([sys.executable, "-c", _REUSE_SCRIPT], env=env, cwd=root, capture_output=True,
-                             text=True, timeout=120)
+        out = subprocess.run(
+            [sys.executable, "-c", _REUSE_SCRIPT],
+            env=env,
+            cwd=root,
+            capture_output=True,
+            text=True,
+            timeout=120,
+        )
         assert out.returncode == 0, out.stderr[-800:]
         hashes.add(out.stdout.strip())
     assert len(hashes) == 1

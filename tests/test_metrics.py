@@ -70,7 +70,7 @@ def test_reward_unreachable_geodesic_is_finite():
     assert t["distance"] == 0.0 and t["facing"] == 0.0 and math.isfinite(t["total"])
 
 
-# --- oracle minimum ------------------------------------------------------------------------------------------
+# --- oracle minimum --------------------------------------------------------------------------------
 def test_oracle_static_target():
     o = OracleMinimum(CFG)
     for t in range(0, 100):

@@ -18,7 +18,9 @@ from tasks.episodes import EpisodeSetError, build_episode_set_file, load_episode
 @pytest.fixture(scope="module")
 def episode_set(built_scenes_root, tmp_path_factory):
     path = tmp_path_factory.mktemp("episodes") / "test_h2.json"
-    build_episode_set_file(split="test", count=4, num_humans=2, seed=0, scenes_root=built_scenes_root, out=path)
+    build_episode_set_file(
+        split="test", count=4, num_humans=2, seed=0, scenes_root=built_scenes_root, out=path
+    )
     return path
 
 
@@ -63,7 +65,9 @@ def test_every_policy_declares_its_inputs():
         assert set(policy.requires) <= {"map", "target_pose"}
     assert "target_pose" in make_policy("oracle").requires
     assert "target_pose" not in make_policy("explorer").requires
-    assert make_policy("explorer").comm_mode == "none" and make_policy("explorer-comm").comm_mode == "structured"
+    assert (
+        make_policy("explorer").comm_mode == "none" and make_policy("explorer-comm").comm_mode == "structured"
+    )
 
 
 def test_oracle_finds_and_follows_the_target(built_scenes_root, episode_set):
@@ -101,10 +105,24 @@ def test_explorer_comm_heads_for_the_bystanders_estimate(built_scenes_root, epis
 
 
 def test_evaluate_runs_writes_results_and_is_deterministic(built_scenes_root, episode_set, tmp_path):
-    a = evaluate("explorer-comm", tmp_path / "a", episodes=2, scenes_root=built_scenes_root,
-                 episode_set=episode_set, workers=1, progress=False)
-    b = evaluate("explorer-comm", tmp_path / "b", episodes=2, scenes_root=built_scenes_root,
-                 episode_set=episode_set, workers=1, progress=False)
+    a = evaluate(
+        "explorer-comm",
+        tmp_path / "a",
+        episodes=2,
+        scenes_root=built_scenes_root,
+        episode_set=episode_set,
+        workers=1,
+        progress=False,
+    )
+    b = evaluate(
+        "explorer-comm",
+        tmp_path / "b",
+        episodes=2,
+        scenes_root=built_scenes_root,
+        episode_set=episode_set,
+        workers=1,
+        progress=False,
+    )
     rows_a = [{k: v for k, v in r.items() if k != "wall_s"} for r in a["episodes"]]
     rows_b = [{k: v for k, v in r.items() if k != "wall_s"} for r in b["episodes"]]
     assert rows_a == rows_b
@@ -116,12 +134,22 @@ def test_evaluate_runs_writes_results_and_is_deterministic(built_scenes_root, ep
 
 def test_evaluate_rejects_bad_input_before_any_work(built_scenes_root, episode_set, tmp_path):
     with pytest.raises(ValueError, match="unknown policy"):
-        evaluate("teleport", tmp_path / "x", episodes=1, scenes_root=built_scenes_root, episode_set=episode_set)
+        evaluate(
+            "teleport", tmp_path / "x", episodes=1, scenes_root=built_scenes_root, episode_set=episode_set
+        )
     with pytest.raises(ValueError, match="x_q"):
-        evaluate("explorer", tmp_path / "x", episodes=1, mask="x_q", scenes_root=built_scenes_root,
-                 episode_set=episode_set)
+        evaluate(
+            "explorer",
+            tmp_path / "x",
+            episodes=1,
+            mask="x_q",
+            scenes_root=built_scenes_root,
+            episode_set=episode_set,
+        )
     with pytest.raises(ValueError, match="holds 4"):
-        evaluate("explorer", tmp_path / "x", episodes=400, scenes_root=built_scenes_root, episode_set=episode_set)
+        evaluate(
+            "explorer", tmp_path / "x", episodes=400, scenes_root=built_scenes_root, episode_set=episode_set
+        )
     # A scene set that does not match the episode set: one house changed its content hash.
     data = json.loads(episode_set.read_text())
     data["scenes"] = {name: "0" * 64 for name in data["scenes"]}
@@ -141,8 +169,12 @@ def test_recording_an_episode_writes_a_valid_rrd(built_scenes_root, episode_set,
     from tasks.record import record_episode
 
     task = TaskConfig(max_episode_steps=30).to_dict()
-    env = make_eval_env({"task": task, "comm_mode": "structured", "mask": []}, str(built_scenes_root),
-                        "explorer-comm", with_images=True)
+    env = make_eval_env(
+        {"task": task, "comm_mode": "structured", "mask": []},
+        str(built_scenes_root),
+        "explorer-comm",
+        with_images=True,
+    )
     agent = make_eval_policy("explorer-comm", env)
     episode = load_episode_set(episode_set)["episodes"][0]
     metrics = record_episode(env, agent, tmp_path / "ep.rrd", episode=episode)
@@ -150,5 +182,7 @@ def test_recording_an_episode_writes_a_valid_rrd(built_scenes_root, episode_set,
     assert (tmp_path / "ep.rrd").stat().st_size > 10_000
     assert not list(tmp_path.glob(".*.tmp"))  # written through a temp file, renamed at the end
     rerun = shutil.which("rerun") or str(Path(sys.executable).parent / "rerun")
-    check = subprocess.run([rerun, "rrd", "verify", str(tmp_path / "ep.rrd")], capture_output=True, timeout=120)
+    check = subprocess.run(
+        [rerun, "rrd", "verify", str(tmp_path / "ep.rrd")], capture_output=True, timeout=120
+    )
     assert check.returncode == 0, check.stderr.decode()[-500:]

@@ -51,7 +51,9 @@ def default_root(tmp_path_factory):
 
 
 def _files(folder: Path) -> dict[str, bytes]:
-    return {p.relative_to(folder).as_posix(): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()}
+    return {
+        p.relative_to(folder).as_posix(): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()
+    }
 
 
 # --- the default splits ------------------------------------------------------------------------------
@@ -206,7 +208,9 @@ def test_show_scene_and_preview(built_scenes_root):
     from scenes.preview import render_topdown_state
 
     scene = load_scene(built_scenes_root / "train_000")
-    rgb = render_topdown_state(scene, np.array([*scene.spawn["robot"][:2], 0.5]), np.array(scene.spawn["humans"]), 0)
+    rgb = render_topdown_state(
+        scene, np.array([*scene.spawn["robot"][:2], 0.5]), np.array(scene.spawn["humans"]), 0
+    )
     assert rgb.dtype == np.uint8 and rgb.ndim == 3 and rgb.shape[2] == 3
 
 
@@ -266,7 +270,9 @@ def test_robot_stops_at_wall_and_slides(square_room):
     _, _, diag = _drive(square_room, [0.8, 0.3, 0.0], 12.0)
     hit = int(np.argmax(diag[:, 0] >= stop - 0.01))
     assert hit > 0 and diag[hit, 1] < 4.85 - ROBOT_RADIUS - 0.3
-    assert diag[-1, 1] == pytest.approx(4.85 - ROBOT_RADIUS, abs=0.01) and diag[-1, 0] == pytest.approx(stop, abs=0.01)
+    assert diag[-1, 1] == pytest.approx(4.85 - ROBOT_RADIUS, abs=0.01) and diag[-1, 0] == pytest.approx(
+        stop, abs=0.01
+    )
     assert abs(diag[-1, 2]) < 1e-3, "wall contact should not spin the robot"
 
 
@@ -299,7 +305,9 @@ def test_robot_urdf_and_camera():
 
 
 def test_urdf_disagreeing_with_config_is_rejected(tmp_path):
-    text = agents.ROBOT_URDF_PATH.read_text().replace('<cylinder radius="0.25" length="0.4"/>', '<cylinder radius="0.3" length="0.4"/>')
+    text = agents.ROBOT_URDF_PATH.read_text().replace(
+        '<cylinder radius="0.25" length="0.4"/>', '<cylinder radius="0.3" length="0.4"/>'
+    )
     bad = tmp_path / "robot.urdf"
     bad.write_text(text)
     with pytest.raises(ValueError, match="ROBOT_RADIUS"):

@@ -96,7 +96,10 @@ def test_furniture_stays_clear_of_doors_and_inside_rooms(plans):
             assert 0 < piece.height < max(SLICE_HEIGHTS) < WALL_HEIGHT
             room = plan.rooms[piece.room].rect.shrink(0.5 * WALL_THICKNESS)
             r = piece.rect
-            assert room.x0 - 1e-6 <= r.x0 < r.x1 <= room.x1 + 1e-6 and room.y0 - 1e-6 <= r.y0 < r.y1 <= room.y1 + 1e-6
+            assert (
+                room.x0 - 1e-6 <= r.x0 < r.x1 <= room.x1 + 1e-6
+                and room.y0 - 1e-6 <= r.y0 < r.y1 <= room.y1 + 1e-6
+            )
             for door in plan.doors:
                 assert not r.intersects(door.clearance_rect()), (seed, piece, door)
     assert np.mean(counts) >= FURNITURE_COUNT_RANGE[0] - 1, f"too little furniture placed: {counts}"
@@ -111,7 +114,9 @@ def test_mesh_slices_reproduce_the_layout_exactly(plans):
         footprint = slice_footprint(mesh)
         expected = ~plan.footprint_grid().free
         assert footprint.occupied.shape == expected.shape, seed
-        assert np.array_equal(footprint.occupied, expected), f"seed {seed}: {np.sum(footprint.occupied ^ expected)} cells differ"
+        assert np.array_equal(footprint.occupied, expected), (
+            f"seed {seed}: {np.sum(footprint.occupied ^ expected)} cells differ"
+        )
 
 
 def test_every_room_is_reachable_by_a_human(plans):

@@ -46,11 +46,15 @@ def _write(mesh: trimesh.Trimesh, path, y_up: bool = False, scale: float = 1.0):
     return path
 
 
-@pytest.mark.parametrize(("ext", "y_up"), [("obj", False), ("stl", False), ("ply", False), ("glb", True), ("gltf", True)])
+@pytest.mark.parametrize(
+    ("ext", "y_up"), [("obj", False), ("stl", False), ("ply", False), ("glb", True), ("gltf", True)]
+)
 def test_formats_import_to_the_same_footprint(tmp_path, house_mesh, reference, ext, y_up):
     path = _write(house_mesh, tmp_path / f"house.{ext}", y_up=y_up)
     mesh = load_floorplan_mesh(path)
-    assert mesh.bounds[0, 2] == pytest.approx(0.0, abs=1e-6) and mesh.bounds[1, 2] == pytest.approx(WALL_HEIGHT, abs=1e-4)
+    assert mesh.bounds[0, 2] == pytest.approx(0.0, abs=1e-6) and mesh.bounds[1, 2] == pytest.approx(
+        WALL_HEIGHT, abs=1e-4
+    )
     footprint = slice_footprint(mesh)
     assert _iou(footprint, reference) > 0.999
     assert np.array_equal(footprint.tall, reference.tall)
@@ -104,7 +108,10 @@ def _bad_inputs(tmp_path):
     cases["empty"] = (tmp_path / "points.obj", "empty")
     flat = trimesh.Trimesh([[0, 0, 0], [8, 0, 0], [8, 6, 0], [0, 6, 0]], [[0, 1, 2], [0, 2, 3]])
     cases["flat"] = (_write(flat, tmp_path / "flat.ply"), "flat")
-    cases["no_walls"] = (_write(_ring((0, 0, 8, 6), height=0.2), tmp_path / "low.stl"), "no walls at the slice heights")
+    cases["no_walls"] = (
+        _write(_ring((0, 0, 8, 6), height=0.2), tmp_path / "low.stl"),
+        "no walls at the slice heights",
+    )
     cases["too_small"] = (_write(_ring((0, 0, 1.6, 1.6)), tmp_path / "closet.obj"), "free space")
     two = trimesh.util.concatenate([_ring((0, 0, 5, 5)), _ring((5.5, 0, 10.5, 5))])
     cases["strict_disconnected"] = (_write(two, tmp_path / "two.obj"), "disconnected")
@@ -112,7 +119,8 @@ def _bad_inputs(tmp_path):
 
 
 @pytest.mark.parametrize(
-    "case", ["missing", "format", "unreadable", "empty", "flat", "no_walls", "too_small", "strict_disconnected"]
+    "case",
+    ["missing", "format", "unreadable", "empty", "flat", "no_walls", "too_small", "strict_disconnected"],
 )
 def test_bad_input_is_a_clear_error_and_leaves_nothing(tmp_path, case):
     path, fragment = _bad_inputs(tmp_path)[case]
@@ -172,11 +180,21 @@ def test_pinched_section_curves_fill_exactly():
 def test_single_sided_walls_import(tmp_path):
     """Zero-thickness wall quads (a common floorplan export) become 1-cell walls that still stop agents."""
     quads = []
-    for (x0, y0), (x1, y1) in [((0, 0), (8, 0)), ((8, 0), (8, 6)), ((8, 6), (0, 6)), ((0, 6), (0, 0)),
-                               ((4, 0), (4, 2.5)), ((4, 3.5), (4, 6))]:  # a partition with a 1 m gap
+    for (x0, y0), (x1, y1) in [
+        ((0, 0), (8, 0)),
+        ((8, 0), (8, 6)),
+        ((8, 6), (0, 6)),
+        ((0, 6), (0, 0)),
+        ((4, 0), (4, 2.5)),
+        ((4, 3.5), (4, 6)),
+    ]:  # a partition with a 1 m gap
         base = len(quads) * 4
-        quads.append(([[x0, y0, 0], [x1, y1, 0], [x1, y1, WALL_HEIGHT], [x0, y0, WALL_HEIGHT]],
-                      [[base, base + 1, base + 2], [base, base + 2, base + 3]]))
+        quads.append(
+            (
+                [[x0, y0, 0], [x1, y1, 0], [x1, y1, WALL_HEIGHT], [x0, y0, WALL_HEIGHT]],
+                [[base, base + 1, base + 2], [base, base + 2, base + 3]],
+            )
+        )
     mesh = trimesh.Trimesh(np.concatenate([q[0] for q in quads]), np.concatenate([q[1] for q in quads]))
     path = _write(mesh, tmp_path / "thin.obj")
     out = tmp_path / "scenes"
