@@ -89,8 +89,10 @@ class ObservationBuilder:
                 human_body_ids=world.human_body_ids,
                 exclude_body=world.robot_body,
             )
-        self.verbaliser = make_verbaliser(verbaliser) if comm_mode == "language" else None
-        self._utterance_cache: tuple[int, str] = (-2, "")
+        self.verbaliser = make_verbaliser(verbaliser, cfg=cfg) if comm_mode == "language" else None
+        # (message, utterance): keyed on the message object itself, not on its step, which repeats
+        # across episodes (a new episode's message at the same step must not reuse the old sentence).
+        self._utterance_cache: tuple = (None, "")
         # The encoded message changes only in its age between messages: (message, encoding).
         self._comm_cache: tuple = (None, None)
         self._comm_age = comm_lib.MESSAGE_LAYOUT["age"].start
@@ -204,10 +206,9 @@ class ObservationBuilder:
     def _utterance(self, msg) -> str:
         if msg is None:
             return ""
-        key = self.world.last_message_step
-        if self._utterance_cache[0] != key:  # verbalise once per message, not once per step
+        if self._utterance_cache[0] is not msg:  # verbalise once per message, not once per step
             text = self.verbaliser(comm_lib.apply_mask(msg, self.mask))
-            self._utterance_cache = (key, text[:MAX_UTTERANCE_CHARS])
+            self._utterance_cache = (msg, text[:MAX_UTTERANCE_CHARS])
         return self._utterance_cache[1]
 
     def close(self) -> None:

@@ -185,3 +185,41 @@ def test_registry_errors():
         make_verbaliser("qwen")
     with pytest.raises(ValueError, match="precision"):
         TemplateVerbaliser("vague")
+
+
+# --- the language observation (tasks/observations.py) ------------------------------------------------
+def test_language_obs_never_shows_the_previous_episodes_utterance(built_scenes_root):
+    """Regression: the utterance cache was keyed on the message's step and survived reset, so a new
+    episode's message at the same step number showed the previous episode's sentence."""
+    import gymnasium as gym
+
+    import tasks  # noqa: F401  (registers the envs)
+
+    env = gym.make(
+        "CommNav-v0", scenes_root=str(built_scenes_root), split="all", obs_mode="state", comm_mode="language"
+    ).unwrapped
+    try:
+        answers = [make_msg(x_h=1), make_msg(x_h=0)]  # episode 1: "I saw them", episode 2: "No, ..."
+        texts = []
+        for seed, msg in enumerate(answers):
+            env.reset(seed=seed, options={"scene": "test_000"})  # one house: one observation builder
+            w = env.world
+            # A message received at step 0 of each episode, set as the world's query handler sets it.
+            w.last_message, w.last_message_step = msg, w.step_count
+            w.last_message_robot_pose = np.array(w.robot_pose)
+            texts.append(env.task.obs_builder.build()["comm"])
+        assert texts == [TemplateVerbaliser()(m) for m in answers]
+        assert texts[1].startswith("No, I haven't seen them.")
+    finally:
+        env.close()
+
+
+def test_language_obs_speaks_in_the_tasks_own_time_step():
+    """The verbaliser counts seconds with the task's control_timestep, not the default config's."""
+    from types import SimpleNamespace
+
+    from tasks.observations import ObservationBuilder
+
+    cfg = TaskConfig(control_timestep=0.2, physics_timestep=0.01)
+    builder = ObservationBuilder(SimpleNamespace(cfg=cfg), obs_mode="state", comm_mode="language")
+    assert "10 seconds ago" in builder.verbaliser(make_msg(x_t=50))
