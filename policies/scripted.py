@@ -167,6 +167,8 @@ class ExplorerPolicy(Policy):
 
     def __init__(self, cfg: TaskConfig | None = None):
         self.cfg = cfg or TaskConfig()
+        # The comm vector's layout follows the env's path_length: build the policy with the env's cfg.
+        self.layout = comm_lib.message_layout(self.cfg)
 
     def reset(self, map_view: MapView | None = None) -> None:
         super().reset(map_view)
@@ -237,24 +239,28 @@ class ExplorerPolicy(Policy):
 
     def _read_message(self, obs: dict, robot: np.ndarray) -> None:
         msg = obs.get("comm")
-        if msg is None or msg[comm_lib.MESSAGE_LAYOUT["valid"]][0] < 1:
+        if msg is None:
             return
-        age = int(msg[comm_lib.MESSAGE_LAYOUT["age"]][0])
+        L = self.layout
+        L.check(msg)
+        if msg[L["valid"]][0] < 1:
+            return
+        age = int(msg[L["age"]][0])
         if age != 0:
             return  # not new
-        sx, sy, syaw = msg[comm_lib.MESSAGE_LAYOUT["speaker_pose"]]
+        sx, sy, syaw = msg[L["speaker_pose"]]
         speaker = np.array([*_world_of(np.array([sx, sy]), robot), robot[2] + syaw])
-        if msg[comm_lib.MESSAGE_LAYOUT["x_h"]][0] < 1:
-            # "I haven't seen them" (over my last 100 steps): where the speaker walked is unlikely to
-            # hold the target, so the sweep skips it. A masked (zero) path says nothing.
-            path = msg[comm_lib.MESSAGE_LAYOUT["x_p"]].reshape(-1, 3)[:, :2]
+        if msg[L["x_h"]][0] < 1:
+            # "I haven't seen them" (over my last path_length steps): where the speaker walked is
+            # unlikely to hold the target, so the sweep skips it. A masked (zero) path says nothing.
+            path = msg[L["x_p"]].reshape(-1, 3)[:, :2]
             path = path[np.any(path != 0.0, axis=1)]
             if len(path):
                 self.seen.mark_near(np.array([_world_of(p, speaker) for p in path]), PATH_CLEAR_RADIUS)
             return
-        x_t = float(msg[comm_lib.MESSAGE_LAYOUT["x_t"]][0])
-        x_l = msg[comm_lib.MESSAGE_LAYOUT["x_l"]]
-        x_d = msg[comm_lib.MESSAGE_LAYOUT["x_d"]]
+        x_t = float(msg[L["x_t"]][0])
+        x_l = msg[L["x_l"]]
+        x_d = msg[L["x_d"]]
         seen_at = self._snap(_world_of(x_l[:2], speaker))
         c, s = math.cos(speaker[2]), math.sin(speaker[2])
         heading = np.array([c * x_d[0] - s * x_d[1], s * x_d[0] + c * x_d[1]])

@@ -12,6 +12,7 @@ read, which is equivalent to re-expressing S every step (spec 5) but costs nothi
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
@@ -22,8 +23,6 @@ from tasks.config import TaskConfig
 
 __all__ = [
     "MASK_NAMES",
-    "MESSAGE_DIM",
-    "MESSAGE_LAYOUT",
     "CommState",
     "Message",
     "MessageLayout",
@@ -34,6 +33,7 @@ __all__ = [
     "facing_cos",
     "geometric_estimate",
     "kept_path",
+    "message_layout",
     "parse_mask",
     "path_keep",
     "to_egocentric",
@@ -367,12 +367,15 @@ class MessageLayout:
     [valid, age, x_h, x_t, x_l(3), x_d(3), x_p(path_length*3, oldest first, row-major),
     speaker pose relative to the robot (dx, dy in the robot frame, dyaw in [-pi, pi))].
     age and x_t are raw step counts; distances in metres. Slices are attributes by name.
+    The size depends on ``TaskConfig.path_length``: build it with :func:`message_layout` (cfg).
     """
 
     def __init__(self, path_length: int):
-        self.path_length = path_length
+        if isinstance(path_length, bool) or not isinstance(path_length, int | np.integer) or path_length < 1:
+            raise ValueError(f"path_length must be a whole number >= 1 (got {path_length!r})")
+        self.path_length = int(path_length)
         sizes = [("valid", 1), ("age", 1), ("x_h", 1), ("x_t", 1), ("x_l", 3), ("x_d", 3)]
-        sizes += [("x_p", 3 * path_length), ("speaker_pose", 3)]
+        sizes += [("x_p", 3 * self.path_length), ("speaker_pose", 3)]
         self.slices: dict[str, slice] = {}
         start = 0
         for name, size in sizes:
@@ -383,9 +386,28 @@ class MessageLayout:
     def __getitem__(self, name: str) -> slice:
         return self.slices[name]
 
+    def check(self, vector) -> None:
+        """Raise a clear error when an encoded message was built for another path_length."""
+        n = int(np.shape(vector)[-1])
+        if n != self.dim:
+            other = (n - (self.dim - 3 * self.path_length)) / 3
+            raise ValueError(
+                f"comm vector has {n} entries but this layout (path_length {self.path_length}) has "
+                f"{self.dim}"
+                + (f"; it was encoded with path_length {int(other)}" if other == int(other) else "")
+                + ": build the policy with the env's TaskConfig"
+            )
 
-MESSAGE_LAYOUT = MessageLayout(TaskConfig().path_length)
-MESSAGE_DIM = MESSAGE_LAYOUT.dim
+
+def message_layout(cfg: TaskConfig | int) -> MessageLayout:
+    """The message layout of a config (or a path length). The task, the policies and the tests all
+    build it from the config in use, so the layout always follows ``cfg.path_length``."""
+    return _layout(int(cfg if isinstance(cfg, int) else cfg.path_length))
+
+
+@functools.lru_cache(maxsize=16)
+def _layout(path_length: int) -> MessageLayout:
+    return MessageLayout(path_length)
 
 
 def encode_message(
@@ -393,7 +415,8 @@ def encode_message(
     robot_pose,
     age_steps: int,
     mask: frozenset[str] = frozenset(),
-    layout: MessageLayout = MESSAGE_LAYOUT,
+    *,
+    layout: MessageLayout,
 ) -> np.ndarray:
     """Encode a message for the policy (layout: :class:`MessageLayout`); None -> the zero placeholder.
 
@@ -406,7 +429,7 @@ def encode_message(
     if len(msg.x_p) != layout.path_length:
         raise ValueError(
             f"message path has {len(msg.x_p)} points but the layout expects {layout.path_length}: "
-            "pass layout=MessageLayout(cfg.path_length)"
+            "pass layout=message_layout(cfg) for the cfg that built the message"
         )
     msg = apply_mask(msg, mask)
     out[layout["valid"]] = 1.0

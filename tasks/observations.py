@@ -95,7 +95,8 @@ class ObservationBuilder:
         self._utterance_cache: tuple = (None, "")
         # The encoded message changes only in its age between messages: (message, encoding).
         self._comm_cache: tuple = (None, None)
-        self._comm_age = comm_lib.MESSAGE_LAYOUT["age"].start
+        self.message_layout = comm_lib.message_layout(cfg)
+        self._comm_age = self.message_layout["age"].start
 
     # --- spaces ---------------------------------------------------------------------------------
     def observation_space(self) -> gym.spaces.Dict:
@@ -112,7 +113,7 @@ class ObservationBuilder:
         spaces["prev_action"] = gym.spaces.Box(-1.0, 1.0, (2,), f32)
         spaces["target_identified"] = gym.spaces.Box(0.0, 1.0, (1,), f32)
         if self.comm_mode == "structured":
-            spaces["comm"] = gym.spaces.Box(-np.inf, np.inf, (comm_lib.MESSAGE_DIM,), f32)
+            spaces["comm"] = gym.spaces.Box(-np.inf, np.inf, (self.message_layout.dim,), f32)
         elif self.comm_mode == "language":
             spaces["comm"] = gym.spaces.Text(MAX_UTTERANCE_CHARS, min_length=0, charset=UTTERANCE_CHARSET)
             spaces["comm_meta"] = gym.spaces.Box(-np.inf, np.inf, (COMM_META_DIM,), f32)
@@ -186,7 +187,9 @@ class ObservationBuilder:
         if self.comm_mode == "structured":
             cached_msg, encoded = self._comm_cache
             if msg is None or msg is not cached_msg:
-                encoded = comm_lib.encode_message(msg, robot_at_message, age, self.mask)
+                encoded = comm_lib.encode_message(
+                    msg, robot_at_message, age, self.mask, layout=self.message_layout
+                )
                 self._comm_cache = (msg, encoded)
             # Only the age moves between messages (the speaker pose block is relative to the robot
             # at reception); a fresh copy each step, since callers may keep observations.

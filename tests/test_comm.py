@@ -9,8 +9,6 @@ import pytest
 
 from tasks.comm import (
     MASK_NAMES,
-    MESSAGE_DIM,
-    MESSAGE_LAYOUT,
     CommState,
     MessageLayout,
     QueryTrigger,
@@ -20,6 +18,7 @@ from tasks.comm import (
     facing_cos,
     geometric_estimate,
     kept_path,
+    message_layout,
     parse_mask,
     to_egocentric,
     to_world,
@@ -27,6 +26,7 @@ from tasks.comm import (
 from tasks.config import TaskConfig
 
 CFG = TaskConfig()
+LAYOUT = message_layout(CFG)
 SPEAKER, TARGET = 0, 1
 EAST = np.array([1.0, 0.0, 0.0])
 
@@ -257,17 +257,17 @@ def test_each_mask_zeroes_exactly_its_slice(name):
     m = seen_message()
     assert m.x_h == 1 and m.x_t > 0
     pose = (0.3, -0.2, 0.1)
-    full = encode_message(m, pose, 7)
-    masked = encode_message(m, pose, 7, frozenset({name}))
-    sl = MESSAGE_LAYOUT[name if not name.startswith("x_p") else "x_p"]
+    full = encode_message(m, pose, 7, layout=LAYOUT)
+    masked = encode_message(m, pose, 7, frozenset({name}), layout=LAYOUT)
+    sl = LAYOUT[name if not name.startswith("x_p") else "x_p"]
     changed = np.flatnonzero(full != masked)
     assert len(changed) > 0
     assert changed.min() >= sl.start and changed.max() < sl.stop
     assert np.all(masked[changed] == 0.0)
     if name.startswith("x_p") and name != "x_p":
         keep = int(name[3:])
-        path = masked[MESSAGE_LAYOUT["x_p"]].reshape(-1, 3)
-        np.testing.assert_array_equal(path[-keep:], full[MESSAGE_LAYOUT["x_p"]].reshape(-1, 3)[-keep:])
+        path = masked[LAYOUT["x_p"]].reshape(-1, 3)
+        np.testing.assert_array_equal(path[-keep:], full[LAYOUT["x_p"]].reshape(-1, 3)[-keep:])
         np.testing.assert_array_equal(path[:-keep], 0.0)
 
 
@@ -284,16 +284,16 @@ def test_apply_mask_records_names_and_kept_path():
 
 # --- encoding -------------------------------------------------------------------------------------------
 def test_encoding_layout():
-    assert MESSAGE_DIM == 4 + 3 + 3 + 3 * CFG.path_length + 3
+    assert LAYOUT.dim == 4 + 3 + 3 + 3 * CFG.path_length + 3
     m = seen_message()
     robot = (
         m.speaker_pose[0] - 1.0,
         m.speaker_pose[1],
         math.pi / 2,
     )  # speaker 1 m east of a north-facing robot
-    v = encode_message(m, robot, 12)
-    assert v.dtype == np.float32 and v.shape == (MESSAGE_DIM,)
-    L = MESSAGE_LAYOUT
+    v = encode_message(m, robot, 12, layout=LAYOUT)
+    assert v.dtype == np.float32 and v.shape == (LAYOUT.dim,)
+    L = LAYOUT
     assert v[L["valid"]][0] == 1.0 and v[L["age"]][0] == 12.0
     assert v[L["x_h"]][0] == m.x_h and v[L["x_t"]][0] == m.x_t
     np.testing.assert_allclose(v[L["x_l"]], m.x_l, rtol=1e-6)
@@ -304,10 +304,33 @@ def test_encoding_layout():
 
 
 def test_placeholder_and_layout_mismatch():
-    z = encode_message(None, (0, 0, 0), 0)
-    assert z.shape == (MESSAGE_DIM,) and not z.any()
+    z = encode_message(None, (0, 0, 0), 0, layout=LAYOUT)
+    assert z.shape == (LAYOUT.dim,) and not z.any()
     with pytest.raises(ValueError, match="layout"):
         encode_message(seen_message(), (0, 0, 0), 0, layout=MessageLayout(20))
+
+
+def test_layout_follows_the_configs_path_length():
+    """Regression: the layout was frozen from the default config at import (path_length 100), so any
+    other path_length crashed at the first message."""
+    cfg = TaskConfig(path_length=50)
+    layout = message_layout(cfg)
+    assert layout.path_length == 50 and layout.dim == 13 + 3 * 50
+    assert message_layout(cfg) is layout and message_layout(50) is layout
+    s = CommState(2, TARGET, cfg)
+    s.reset(*poses((0.0, 0.0), (3.0, 0.0)))
+    for k in range(1, 61):
+        s.update(*poses((0.1 * k, 0.0), (3.0 + 0.1 * k, 0.0)), EAST, always)
+    m = s.message(SPEAKER)
+    v = encode_message(m, (0.0, 0.0, 0.0), 1, layout=layout)
+    assert v.shape == (layout.dim,)
+    np.testing.assert_allclose(v[layout["x_p"]].reshape(-1, 3), m.x_p, atol=1e-5)
+    assert v[layout["speaker_pose"]][0] == pytest.approx(6.0, abs=1e-5)
+    layout.check(v)
+    with pytest.raises(ValueError, match="encoded with path_length 50: build the policy with the env's"):
+        LAYOUT.check(v)
+    with pytest.raises(ValueError, match="path_length must be a whole number >= 1"):
+        MessageLayout(0)
 
 
 # --- geometric estimate ----------------------------------------------------------------------------------

@@ -186,3 +186,41 @@ def test_recording_an_episode_writes_a_valid_rrd(built_scenes_root, episode_set,
         [rerun, "rrd", "verify", str(tmp_path / "ep.rrd")], capture_output=True, timeout=120
     )
     assert check.returncode == 0, check.stderr.decode()[-500:]
+
+
+def test_path_length_50_end_to_end(built_scenes_root, episode_set):
+    """Regression: the message layout was frozen at path_length 100, so any other path_length crashed
+    at the first message. The env must step through messages and explorer-comm must read them."""
+    from tasks.comm import message_layout
+
+    cfg = TaskConfig(path_length=50)
+    layout = message_layout(cfg)
+    config = {"task": cfg.to_dict(), "comm_mode": "structured", "mask": []}
+    env = make_eval_env(config, str(built_scenes_root), "explorer-comm")
+    assert env.observation_space["comm"].shape == (layout.dim,) == (13 + 3 * 50,)
+    agent = make_eval_policy("explorer-comm", env)
+    read = {"seen": 0, "unseen": 0}
+    for episode in load_episode_set(episode_set)["episodes"]:
+        obs, info = env.reset(seed=0, options={"episode": episode})
+        agent.reset(0)
+        for _ in range(200):
+            obs, _, term, trunc, info = env.step(agent.act(obs, info))
+            if info["message_received"] or term or trunc:
+                break
+        if not info["message_received"]:
+            continue
+        msg = env.world.last_message
+        assert obs["comm"].shape == (layout.dim,) and obs["comm"] in env.observation_space["comm"]
+        np.testing.assert_allclose(obs["comm"][layout["x_p"]].reshape(-1, 3), msg.x_p, atol=1e-5)
+        agent.act(obs, info)  # the policy reads the message now
+        if msg.x_h:
+            assert agent.policy.estimate is not None
+            read["seen"] += 1
+        else:
+            read["unseen"] += 1
+    assert read["seen"] >= 1, read
+    # A policy built for another path_length says so instead of misreading the vector.
+    wrong = make_policy("explorer-comm", TaskConfig())
+    wrong.reset(agent.policy.map_view)
+    with pytest.raises(ValueError, match="encoded with path_length 50"):
+        wrong.act(obs, info)
