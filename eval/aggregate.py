@@ -18,22 +18,12 @@ import math
 
 import numpy as np
 
-#: Metric order of the paper's tables, then the communication extras.
-METRICS = (
-    "S",
-    "S_steps",
-    "SPS",
-    "F",
-    "CR",
-    "CR_T",
-    "ES",
-    "messages",
-    "any_message",
-    "identified",
-    "comm_error_mean",
-)
+from tasks.metrics import PAPER_METRICS
+
+#: Metric order of the paper's tables, then the communication extras (keys from tasks/metrics.py).
+METRICS = (*PAPER_METRICS, "messages", "any_message", "identified", "comm_error_mean")
 #: The columns of the paper's Tables I-III.
-TABLE_METRICS = METRICS[:7]
+TABLE_METRICS = PAPER_METRICS
 #: z for a two-sided 95% normal interval (as documented above; 1.96, not 1.959964).
 Z95 = 1.96
 

@@ -99,8 +99,8 @@ def evaluate(
     force: bool = False,
     progress: bool = True,
 ) -> dict:
+    from scenes.catalog import default_scenes_root
     from tasks.comm import parse_mask
-    from tasks.env import default_scenes_root
 
     if policy not in SCRIPTED:
         raise ValueError(f"unknown policy {policy!r}: choose one of {', '.join(SCRIPTED)}")

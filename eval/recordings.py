@@ -18,7 +18,7 @@ def record_set_episode(
     comm_mode: str | None = None,
     out: Path = Path("runs/episode.rrd"),
 ) -> dict:
-    from tasks.env import default_scenes_root
+    from scenes.catalog import default_scenes_root
     from tasks.record import record_episode
 
     episodes = load_episode_set(shipped_episode_set_path(split, num_humans))["episodes"]

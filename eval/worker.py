@@ -14,22 +14,8 @@ import traceback
 from dataclasses import dataclass
 from pathlib import Path
 
-#: The keys `info["episode_metrics"]` must carry at episode end (docs/DESIGN.md).
-EPISODE_METRIC_KEYS = (
-    "S",
-    "S_steps",
-    "SPS",
-    "F",
-    "CR",
-    "CR_T",
-    "ES",
-    "oracle_min_steps",
-    "messages",
-    "any_message",
-    "identified",
-    "comm_error_mean",
-    "steps",
-)
+from tasks.metrics import EPISODE_METRIC_KEYS  # the keys info["episode_metrics"] must carry
+
 #: Row fields that are timing, never compared or aggregated.
 TIMING_FIELDS = ("wall_s",)
 

@@ -19,14 +19,14 @@ from scenes.config import (
     HOUSE_X_RANGE,
     HOUSE_Y_RANGE,
     NAV_INFLATION_RADIUS,
+    ROBOT_STEP_LENGTH,
     WALL_THICKNESS,
 )
 from scenes.geodesic import GeodesicService
 from scenes.navgrid import NavGrid
-from tasks.config import TaskConfig
 
 #: Distance an agent covers per step at top speed (robot and humans alike), for the moving case.
-STEP_LENGTH = TaskConfig().max_linear_per_step
+STEP_LENGTH = ROBOT_STEP_LENGTH
 
 
 def synthetic_house_grid(

@@ -53,8 +53,9 @@ from scenes.config import (
     WALL_HEIGHT,
     WALL_THICKNESS,
 )
+from scenes.fileio import atomic_write_bytes
 from scenes.importer import SceneError, SceneWarning
-from scenes.navgrid import NavGrid, atomic_write_bytes
+from scenes.navgrid import NavGrid
 
 #: Files of a house folder, in hashing order (meta.json is hashed without its own hash field).
 HOUSE_FILES = (

@@ -29,8 +29,9 @@ from scenes.config import (
     SCENES_ENV_VAR,
     SPLIT_SEED_BASE,
 )
+from scenes.fileio import atomic_write_bytes
 from scenes.importer import SceneError, SceneWarning, load_floorplan_mesh
-from scenes.navgrid import NavGrid, atomic_write_bytes
+from scenes.navgrid import NavGrid
 
 SPLITS = tuple(DEFAULT_SPLIT_COUNTS)
 #: What split="all" builds (val only when asked for).
@@ -363,27 +364,27 @@ def load_scene(folder: Path | str) -> SceneAsset:
 
 
 def list_scenes(root: Path | str | None = None, split: str | None = None, load: bool = False) -> list:
-    """Names of the houses under `root` (default `default_scenes_root()`; from manifest.json, else the
-    folders), optionally of one split; SceneAssets instead of names when `load`."""
+    """Names of the houses under `root` (default `default_scenes_root()`), sorted; only those of `split`
+    unless it is None or "all"; SceneAssets instead of names when `load`.
+
+    The one scene listing (the env, episode sets and benchmarks all use it). A house is a folder with a
+    readable meta.json, and its split is the one meta.json records: the folders on disk are the truth,
+    so a manifest.json left behind by an interrupted or edited build can never list a house that is
+    gone or miss one that is there."""
     root = Path(root) if root is not None else default_scenes_root()
     if not root.is_dir():
         raise SceneError(f"scenes folder {root} missing: run `commnav scenes build`")
-    if split is not None and split not in (*SPLITS, IMPORT_SPLIT):
-        raise ValueError(f"unknown split '{split}': use one of {', '.join((*SPLITS, IMPORT_SPLIT))}")
-    entries = []
-    manifest = root / MANIFEST
-    if manifest.is_file():
+    valid = (*SPLITS, IMPORT_SPLIT)
+    if split is not None and split != "all" and split not in valid:
+        raise ValueError(f"unknown split '{split}': use all or one of {', '.join(valid)}")
+    names = []
+    for meta_path in sorted(root.glob("*/meta.json")):
         try:
-            entries = [(e["name"], e["split"]) for e in json.loads(manifest.read_text())["houses"]]
-        except (ValueError, KeyError, TypeError) as exc:
-            raise SceneError(f"{manifest} is corrupt ({exc}): run `commnav scenes build`") from exc
-    else:
-        for meta_path in sorted(root.glob("*/meta.json")):
-            try:
-                entries.append((meta_path.parent.name, json.loads(meta_path.read_text())["split"]))
-            except (ValueError, KeyError):
-                continue
-    names = sorted(name for name, s in entries if split is None or s == split)
+            house_split = json.loads(meta_path.read_text())["split"]
+        except (OSError, ValueError, KeyError, TypeError):
+            continue  # a damaged folder is not a house; load_scene names it when asked for by name
+        if split in (None, "all") or house_split == split:
+            names.append(meta_path.parent.name)
     return [load_scene(root / n) for n in names] if load else names
 
 

@@ -100,6 +100,9 @@ MIN_REGION_AREA = 0.5
 SPAWN_CLEARANCE = 0.5
 
 # --- robot actuation (spec 3) --------------------------------------------------------------------------
+#: A full linear command moves the robot this far per control step (Habitat 3.0: speed 10 at 120 Hz);
+#: TaskConfig.max_linear_per_step defaults to it, and scene-level tools (bench) read it from here.
+ROBOT_STEP_LENGTH = 1.0 / 12.0
 #: ctrlrange of the velocity actuators robot_vx/vy (m/s) and robot_wz (rad/s); the task scales within it.
 ROBOT_CTRL_LIMIT = 2.0
 #: Velocity-servo gains (N s/m and N m s/rad): a time constant of ~0.05 s for the URDF's mass/inertia.

@@ -9,7 +9,6 @@ world position of the grid's lower-left corner. Saved as ``navgrid.npy`` (uint8,
 from __future__ import annotations
 
 import json
-import os
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -17,14 +16,7 @@ import numpy as np
 from scipy import ndimage
 
 from scenes.config import GRID_RESOLUTION
-
-
-def atomic_write_bytes(path: Path, data: bytes) -> None:
-    """Write a file through a temp file + rename so a crash never leaves it half written."""
-    path = Path(path)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    tmp.write_bytes(data)
-    os.replace(tmp, path)
+from scenes.fileio import atomic_write_bytes
 
 
 @dataclass

@@ -279,7 +279,7 @@ def bench_env(
     from rich.console import Console
     from rich.table import Table
 
-    from tasks.env import default_scenes_root
+    from scenes.catalog import default_scenes_root
 
     scenes_root = scenes_root or default_scenes_root()
     cores = os.cpu_count() or 1

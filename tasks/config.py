@@ -22,7 +22,7 @@ class TaskConfig:
 
     # --- robot (spec 3) --------------------------------------------------------------------------
     #: A full command moves 1/12 m and 1/12 rad per step (Habitat 3.0: speed 10 at 120 Hz).
-    max_linear_per_step: float = 1.0 / 12.0
+    max_linear_per_step: float = scene_cfg.ROBOT_STEP_LENGTH
     max_angular_per_step: float = 1.0 / 12.0
     robot_radius: float = scene_cfg.ROBOT_RADIUS
     camera_height: float = scene_cfg.ROBOT_CAMERA_HEIGHT

@@ -8,13 +8,13 @@ the observable buffering, so both front ends share one `evaluate()`.
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
 
 from scenes import config as scene_cfg
+from scenes.catalog import default_scenes_root, list_scenes
 from scenes.geodesic import GeodesicService
 from tasks import comm as comm_lib
 from tasks.composer_task import CommNavTask
@@ -24,10 +24,6 @@ from tasks.observations import COMM_MODES, DEPTH_BACKENDS, OBS_MODES, check_mode
 from tasks.world import Episode
 
 REWARD_MODES = ("dense", "sparse", "none")
-
-
-def default_scenes_root() -> Path:
-    return Path(os.environ.get(scene_cfg.SCENES_ENV_VAR, scene_cfg.DEFAULT_SCENES_DIR))
 
 
 class CommNavEnv(gym.Env):
@@ -217,15 +213,13 @@ class CommNavEnv(gym.Env):
             )
         if scene_names:
             return list(scene_names)
-        names = sorted(
-            p.name
-            for p in self.scenes_root.iterdir()
-            if (p / "meta.json").exists() and (self.split == "all" or p.name.startswith(self.split + "_"))
-        )
+        names = list_scenes(self.scenes_root, self.split)  # the one listing (scenes/catalog.py)
         if not names:
+            how = (
+                "--from-mesh FILE" if self.split == "import" else f"--split {self.split}"
+            )  # imports are meshes, not a split to generate
             raise FileNotFoundError(
-                f"no {self.split!r} houses in {self.scenes_root}: run "
-                f"`commnav scenes build --split {self.split}`"
+                f"no {self.split!r} houses in {self.scenes_root}: run `commnav scenes build {how}`"
             )
         return names
 

@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from scenes import config as scene_cfg
-from scenes.navgrid import atomic_write_bytes
+from scenes.fileio import atomic_write_bytes
 from tasks.config import TaskConfig
 from tasks.world import Episode
 
@@ -152,9 +152,8 @@ def build_episode_set_file(
     cfg: TaskConfig | None = None,
 ) -> Path:
     """`commnav episodes build`: sample a set over every house of `split` and write it atomically."""
-    from scenes.catalog import load_scene
+    from scenes.catalog import default_scenes_root, load_scene
     from scenes.geodesic import GeodesicService
-    from tasks.env import default_scenes_root
 
     root = Path(scenes_root) if scenes_root is not None else default_scenes_root()
     folders = sorted(p for p in root.glob(f"{split}_*") if (p / "meta.json").exists())

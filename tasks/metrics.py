@@ -10,7 +10,30 @@ import math
 
 from tasks.config import TaskConfig
 
-__all__ = ["REWARD_TERMS", "EpisodeMetrics", "OracleMinimum", "found", "reward_terms"]
+__all__ = [
+    "EPISODE_METRIC_KEYS",
+    "PAPER_METRICS",
+    "REWARD_TERMS",
+    "EpisodeMetrics",
+    "OracleMinimum",
+    "found",
+    "reward_terms",
+]
+
+#: The spec-9 metrics in the order of the paper's tables.
+PAPER_METRICS = ("S", "S_steps", "SPS", "F", "CR", "CR_T", "ES")
+#: Every key of :meth:`EpisodeMetrics.finalize` (= `info["episode_metrics"]`), in its order: the one
+#: list the evaluation harness checks episodes against and the results files are laid out by.
+EPISODE_METRIC_KEYS = (
+    *PAPER_METRICS,
+    "oracle_min_steps",
+    "messages",
+    "any_message",
+    "identified",
+    "comm_error_mean",
+    "steps",
+    "found_steps",
+)
 
 
 def found(geodesic_distance: float, facing_cos: float, cfg: TaskConfig) -> bool:

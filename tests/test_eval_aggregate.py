@@ -19,6 +19,18 @@ def test_metric_order_matches_paper_tables():
     assert METRICS[7:] == ("messages", "any_message", "identified", "comm_error_mean")
 
 
+def test_metric_keys_have_one_home_and_match_what_an_episode_reports():
+    """The harness checks episodes against tasks.metrics.EPISODE_METRIC_KEYS (no second list in eval/),
+    and those are exactly the keys EpisodeMetrics.finalize returns, in order."""
+    from eval import worker
+    from tasks.config import TaskConfig
+    from tasks.metrics import EPISODE_METRIC_KEYS, EpisodeMetrics
+
+    assert worker.EPISODE_METRIC_KEYS is EPISODE_METRIC_KEYS
+    assert tuple(EpisodeMetrics(TaskConfig()).finalize(0)) == EPISODE_METRIC_KEYS
+    assert set(METRICS) <= set(EPISODE_METRIC_KEYS)
+
+
 def test_single_seed_mean_and_normal_ci():
     rows = [
         row(0, f"e{i}", S=s, S_steps=t) for i, (s, t) in enumerate([(1, 100), (0, 1500), (1, 300), (1, 500)])

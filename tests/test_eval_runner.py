@@ -92,6 +92,7 @@ class FakeEnv(gym.Env):
             "identified": np.bool_(s),
             "comm_error_mean": float(self.np_random.random()) if messages else math.nan,
             "steps": self.t,
+            "found_steps": len(self.found),
         }
 
 

@@ -1,0 +1,130 @@
+"""Code layout rules (docs: /README "What is where"): packages in layers, one home per shared helper.
+
+Layers, top to bottom: commnav_cli -> eval -> policies -> tasks -> scenes. A module may import its own
+package and the ones below it, never one above (lazy imports inside functions count too).
+"""
+
+from __future__ import annotations
+
+import ast
+import json
+import shutil
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+LAYERS = ("scenes", "tasks", "policies", "eval", "commnav_cli")
+
+
+def _imports(path: Path) -> list[tuple[int, str]]:
+    """(line, module) of every absolute import in a file, including those inside functions."""
+    out = []
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.Import):
+            out += [(node.lineno, a.name) for a in node.names]
+        elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+            out.append((node.lineno, node.module))
+    return out
+
+
+def _modules(package: str) -> dict[str, Path]:
+    return {
+        ".".join(p.relative_to(ROOT).with_suffix("").parts): p for p in sorted((ROOT / package).rglob("*.py"))
+    }
+
+
+def test_no_package_imports_a_layer_above_it():
+    upward = []
+    for package in LAYERS:
+        for name, path in _modules(package).items():
+            for line, module in _imports(path):
+                top = module.split(".")[0]
+                if top in LAYERS and LAYERS.index(top) > LAYERS.index(package):
+                    upward.append(f"{name}:{line} imports {module}")
+    assert not upward, upward
+
+
+def test_tasks_modules_import_no_circle():
+    """tasks/ imports form no cycle (there was composer_task -> episodes -> env -> composer_task)."""
+    mods = _modules("tasks")
+    graph = {}
+    for name, path in mods.items():
+        deps = set()
+        for _, module in _imports(path):
+            if module in mods:
+                deps.add(module)
+            elif module == "tasks":
+                deps.add("tasks.__init__")
+        graph[name] = deps - {name}
+    state: dict[str, int] = {}  # 1 = on the DFS stack, 2 = done
+
+    def visit(node: str, stack: list[str]) -> None:
+        state[node] = 1
+        for dep in sorted(graph[node]):
+            if state.get(dep) == 1:
+                raise AssertionError("import circle: " + " -> ".join([*stack, node, dep]))
+            if dep in graph and dep not in state:
+                visit(dep, [*stack, node])
+        state[node] = 2
+
+    for node in sorted(graph):
+        if node not in state:
+            visit(node, [])
+
+
+def _defined_in(name: str) -> list[str]:
+    found = []
+    for package in LAYERS:
+        for mod, path in _modules(package).items():
+            for node in ast.parse(path.read_text()).body:
+                if isinstance(node, ast.FunctionDef) and node.name == name:
+                    found.append(mod)
+    return found
+
+
+@pytest.mark.parametrize(
+    ("function", "home"),
+    [
+        ("atomic_write_bytes", "scenes.fileio"),
+        ("default_scenes_root", "scenes.catalog"),
+        ("list_scenes", "scenes.catalog"),
+    ],
+)
+def test_shared_helpers_have_one_home(function, home):
+    assert _defined_in(function) == [home]
+
+
+def test_atomic_write_replaces_whole_files_and_leaves_no_temp(tmp_path):
+    from scenes.fileio import atomic_write_bytes
+
+    target = tmp_path / "a.json"
+    atomic_write_bytes(target, b"one")
+    atomic_write_bytes(target, b"two")
+    assert target.read_bytes() == b"two"
+    with pytest.raises(IsADirectoryError):
+        atomic_write_bytes(tmp_path, b"x")  # the rename fails: the temp file must not stay behind
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a.json"]
+
+
+def test_env_and_catalog_list_the_same_houses(built_scenes_root, tmp_path):
+    """One listing: houses are the folders on disk with their meta.json split, whatever manifest.json
+    says (here it is stale: it names a deleted house and misses one) and whatever the folder is named."""
+    from scenes.catalog import list_scenes
+    from tasks.env import CommNavEnv
+
+    root = tmp_path / "scenes"
+    for name in ("train_000", "test_000"):
+        shutil.copytree(built_scenes_root / name, root / name)
+    (root / "manifest.json").write_text(
+        json.dumps(
+            {"houses": [{"name": "train_000", "split": "train"}, {"name": "test_999", "split": "test"}]}
+        )
+    )
+    assert list_scenes(root, "test") == ["test_000"]
+    assert list_scenes(root, "all") == list_scenes(root) == ["test_000", "train_000"]
+    env = CommNavEnv(scenes_root=root, split="test", obs_mode="state")
+    try:
+        assert env._scene_names == list_scenes(root, "test")
+    finally:
+        env.close()
