@@ -134,7 +134,11 @@ def rollout_fixed(env, episode, steps=120):
 
 def test_final_info_has_every_metric(scenes_root):
     for env in (
-        make(scenes_root, obs_mode="state", task_overrides={"max_episode_steps": 30}),
+        make(
+            scenes_root,
+            obs_mode="state",
+            task_overrides={"max_episode_steps": 30, "episode_success_steps": 30},
+        ),
         make(scenes_root, obs_mode="state", max_episode_steps=30),
     ):  # outer TimeLimit only
         env.reset(seed=0)

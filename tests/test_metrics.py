@@ -158,7 +158,7 @@ def test_collisions_cr_vs_cr_t():
 
 
 def test_f_denominator():
-    short = TaskConfig(max_episode_steps=30)
+    short = TaskConfig(max_episode_steps=30, episode_success_steps=30)
     r = run(found_steps=[5], cfg=short)  # 5 m target never reachable in 30 steps: m = 30
     assert r["oracle_min_steps"] == 30 and r["F"] == 0.0
     assert r["SPS"] == 1.0  # found at 5 <= m

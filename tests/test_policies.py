@@ -168,7 +168,7 @@ def test_recording_an_episode_writes_a_valid_rrd(built_scenes_root, episode_set,
 
     from tasks.record import record_episode
 
-    task = TaskConfig(max_episode_steps=30).to_dict()
+    task = TaskConfig(max_episode_steps=30, episode_success_steps=30).to_dict()
     env = make_eval_env(
         {"task": task, "comm_mode": "structured", "mask": []},
         str(built_scenes_root),
