@@ -142,7 +142,7 @@ def spec(**kw):
         policy="good",
         episodes=EPISODES,
         seeds=[0, 1],
-        task={"max_episode_steps": MAX_STEPS},
+        task={"max_episode_steps": MAX_STEPS, "episode_success_steps": MAX_STEPS},
         comm_mode="structured",
     )
     base.update(kw)
