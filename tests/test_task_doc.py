@@ -6,7 +6,7 @@ import dataclasses
 import re
 from pathlib import Path
 
-from tasks.comm import MessageLayout
+from tasks.comm import message_layout
 from tasks.config import TaskConfig
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -33,7 +33,7 @@ def test_sections_are_numbered_in_order():
 
 
 def test_comm_layout_table_matches_message_layout():
-    layout = MessageLayout(TaskConfig().path_length)
+    layout = message_layout(TaskConfig())
     rows = re.findall(r"^\| (\d+)(?:-(\d+))? \| `(\w+)` \|", _text(), flags=re.M)
     documented = {name: slice(int(a), int(b or a) + 1) for a, b, name in rows}
     assert documented == layout.slices
