@@ -1,5 +1,6 @@
 """MJCF for the agents: the robot (from `assets/robot.urdf` via yourdfpy) and capsule humanoids.
 
+MJCF names come from `scenes.config` (ROBOT_BODY, ROBOT_JOINTS, ...; re-exported here).
 Robot: body `robot` with planar joints `robot_x`, `robot_y` (slide) and `robot_yaw` (hinge), velocity
 actuators `robot_vx`, `robot_vy` (world-frame m/s) and `robot_wz` (rad/s), camera `robot_camera` at
 the URDF's camera_link looking along the body's +x; all geoms in GROUP_ROBOT. Joint values equal
@@ -30,21 +31,23 @@ from scenes.config import (
     COLLISION_BIT_WORLD,
     GROUP_HUMAN,
     GROUP_ROBOT,
+    HUMAN_COLLIDER_SUFFIX,
     HUMAN_HEIGHT,
     HUMAN_RADIUS,
     PHYSICS_TIMESTEP,
+    ROBOT_ACTUATORS,
+    ROBOT_BODY,
+    ROBOT_CAMERA,
     ROBOT_CAMERA_HEIGHT,
     ROBOT_CTRL_LIMIT,
+    ROBOT_JOINTS,
     ROBOT_KV_LINEAR,
     ROBOT_KV_YAW,
     ROBOT_RADIUS,
+    human_body_name,
 )
 
 ROBOT_URDF_PATH = Path(__file__).resolve().parent / "assets" / "robot.urdf"
-ROBOT_BODY = "robot"
-ROBOT_JOINTS = ("robot_x", "robot_y", "robot_yaw")
-ROBOT_ACTUATORS = ("robot_vx", "robot_vy", "robot_wz")
-ROBOT_CAMERA = "robot_camera"
 #: The URDF link whose origin is the camera (REP 103: x forward).
 _CAMERA_LINK = "camera_link"
 #: MuJoCo cameras look along their -z with +y up: x = body -y, y = body +z makes -z = body +x.
@@ -204,7 +207,7 @@ def robot_body_element(x: float = 0.0, y: float = 0.0) -> ET.Element:
     ET.SubElement(body, "joint", name=ROBOT_JOINTS[2], type="hinge", axis="0 0 1", armature="0.01")
     for g in desc.geoms:
         attrs = {
-            "name": f"robot_{g.name}",
+            "name": f"{ROBOT_BODY}_{g.name}",
             "type": g.kind,
             "size": fmt(g.size),
             "pos": fmt(g.pos),
@@ -246,10 +249,6 @@ def robot_spec() -> mujoco.MjSpec:
 
 
 # --- humanoids -------------------------------------------------------------------------------------
-def human_body_name(index: int) -> str:
-    return f"human_{int(index)}"
-
-
 def humanoid_body_element(index: int, x: float = 0.0, y: float = 0.0, mocap: bool = True) -> ET.Element:
     """A capsule humanoid `human_{index}` standing at (x, y), facing +x."""
     if index < 0:
@@ -310,7 +309,7 @@ def humanoid_body_element(index: int, x: float = 0.0, y: float = 0.0, mocap: boo
     ET.SubElement(
         body,
         "geom",
-        name=f"{name}_collider",
+        name=f"{name}{HUMAN_COLLIDER_SUFFIX}",
         type="cylinder",
         pos=fmt([0, 0, 0.5 * h]),
         size=fmt([r, 0.5 * h]),

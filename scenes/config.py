@@ -67,6 +67,28 @@ DEFAULT_SPLIT_COUNTS = {"train": 32, "val": 4, "test": 12}
 #: Disjoint seed ranges per split: seed of house i of split s is SPLIT_SEED_BASE[s] + base_seed * 1000 + i.
 SPLIT_SEED_BASE = {"train": 0, "val": 500_000, "test": 1_000_000}
 
+# --- MJCF names (docs/DESIGN.md "MJCF names"; the scene builder and the task find elements by these) --
+ROBOT_BODY = "robot"
+#: Planar joints: slide x, slide y, hinge yaw (joint values are world coordinates).
+ROBOT_JOINTS = ("robot_x", "robot_y", "robot_yaw")
+#: Velocity actuators on ROBOT_JOINTS, in the same order.
+ROBOT_ACTUATORS = ("robot_vx", "robot_vy", "robot_wz")
+ROBOT_CAMERA = "robot_camera"
+#: Humanoid k is the body HUMAN_BODY_PREFIX + str(k) (`human_0`, `human_1`, ...); in the composer task
+#: the PyMJCF attachment frame `human_k/` carries that role (see `tasks.entities.Humanoid`).
+HUMAN_BODY_PREFIX = "human_"
+#: Suffix of a humanoid's contact cylinder geom (`human_0_collider`).
+HUMAN_COLLIDER_SUFFIX = "_collider"
+#: Structure boxes are named `<kind>_<i>` with kind one of these (group GROUP_STRUCTURE).
+STRUCTURE_KINDS = ("wall", "furniture")
+FLOOR_GEOM = "floor"
+
+
+def human_body_name(index: int) -> str:
+    """`human_{index}`: the MJCF body (or composer model) name of humanoid `index`."""
+    return f"{HUMAN_BODY_PREFIX}{int(index)}"
+
+
 # --- MJCF geom groups (rays and renderers select by group) -----------------------------------------
 GROUP_FLOOR = 0
 GROUP_STRUCTURE = 1  # walls and furniture collision boxes (also what depth sensors see)

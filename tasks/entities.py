@@ -10,6 +10,7 @@ from __future__ import annotations
 from dm_control import composer, mjcf
 
 from scenes import agents
+from scenes import config as scene_cfg
 
 
 class HouseArena(composer.Arena):
@@ -27,7 +28,7 @@ class HouseArena(composer.Arena):
 class Robot(composer.Entity):
     """The planar mobile base (x, y, yaw slides/hinge, velocity actuators, mast camera)."""
 
-    def _build(self, name: str = "robot"):
+    def _build(self, name: str = scene_cfg.ROBOT_BODY):
         self._mjcf_root = mjcf.from_xml_string(agents.robot_mjcf_xml())
         self._mjcf_root.model = name
 
@@ -37,19 +38,19 @@ class Robot(composer.Entity):
 
     @property
     def joints(self):
-        return [self._mjcf_root.find("joint", n) for n in ("robot_x", "robot_y", "robot_yaw")]
+        return [self._mjcf_root.find("joint", n) for n in scene_cfg.ROBOT_JOINTS]
 
     @property
     def actuators(self):
-        return [self._mjcf_root.find("actuator", n) for n in ("robot_vx", "robot_vy", "robot_wz")]
+        return [self._mjcf_root.find("actuator", n) for n in scene_cfg.ROBOT_ACTUATORS]
 
     @property
     def camera(self):
-        return self._mjcf_root.find("camera", "robot_camera")
+        return self._mjcf_root.find("camera", scene_cfg.ROBOT_CAMERA)
 
     @property
     def base_body(self):
-        return self._mjcf_root.find("body", "robot")
+        return self._mjcf_root.find("body", scene_cfg.ROBOT_BODY)
 
 
 class Humanoid(composer.Entity):
@@ -63,7 +64,7 @@ class Humanoid(composer.Entity):
     def _build(self, index: int):
         self.index = index
         self._mjcf_root = mjcf.from_xml_string(agents.humanoid_mjcf_xml(index))
-        self._mjcf_root.model = f"human_{index}"
+        self._mjcf_root.model = scene_cfg.human_body_name(index)
         for body in self._mjcf_root.find_all("body"):
             body.mocap = None
 

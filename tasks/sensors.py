@@ -126,9 +126,10 @@ def default_human_body_ids(model: mujoco.MjModel) -> list[int]:
     ids: list[int] = []
     while True:
         k = len(ids)
-        bid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, f"human_{k}")
+        name = scene_cfg.human_body_name(k)
+        bid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, name)
         if bid < 0:
-            bid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, f"human_{k}/")
+            bid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, f"{name}/")
         if bid < 0:
             return ids
         ids.append(bid)
@@ -242,7 +243,7 @@ class RaycastDepth(_SensorBase):
     def __init__(
         self,
         model: mujoco.MjModel,
-        camera: str | int = "robot_camera",
+        camera: str | int = scene_cfg.ROBOT_CAMERA,
         width: int = _DEFAULTS.depth_width,
         height: int = _DEFAULTS.depth_height,
         hfov_deg: float = _DEFAULTS.depth_hfov_deg,
@@ -363,7 +364,7 @@ class GLDepth(_SensorBase):
     def __init__(
         self,
         model: mujoco.MjModel,
-        camera: str | int = "robot_camera",
+        camera: str | int = scene_cfg.ROBOT_CAMERA,
         width: int = _DEFAULTS.depth_width,
         height: int = _DEFAULTS.depth_height,
         hfov_deg: float = _DEFAULTS.depth_hfov_deg,
