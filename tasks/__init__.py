@@ -21,14 +21,10 @@ from gymnasium.envs.registration import WrapperSpec  # noqa: E402
 from tasks.config import TaskConfig  # noqa: E402
 from tasks.registration import REGISTERED_ENVS, register_env  # noqa: E402
 
-MAX_EPISODE_STEPS = TaskConfig().max_episode_steps
-
-_FINAL_METRICS = (WrapperSpec("FinalMetricsOnTruncation", "tasks.env:FinalMetricsOnTruncation", {}),)
-register_env("CommNav-v0", max_episode_steps=MAX_EPISODE_STEPS, additional_wrappers=_FINAL_METRICS)(
-    "tasks.env:CommNavEnv"
-)
-register_env("SocialNav-v0", max_episode_steps=MAX_EPISODE_STEPS, additional_wrappers=_FINAL_METRICS)(
-    "tasks.env:SocialNavEnv"
-)
+# No registered TimeLimit: the task truncates at its own horizon (TaskConfig.max_episode_steps), and
+# `gym.make(..., max_episode_steps=N)` sets that horizon (tasks.env.TaskHorizon), so it is one number.
+_HORIZON = (WrapperSpec("TaskHorizon", "tasks.env:TaskHorizon", {}),)
+register_env("CommNav-v0", additional_wrappers=_HORIZON)("tasks.env:CommNavEnv")
+register_env("SocialNav-v0", additional_wrappers=_HORIZON)("tasks.env:SocialNavEnv")
 
 __all__ = ["REGISTERED_ENVS", "TaskConfig", "register_env"]

@@ -103,56 +103,44 @@ class _Timed:
 def profile_phases(
     env, steps: int, warmup: int = DEFAULT_WARMUP_STEPS, episodes: int = EPISODES, seed: int = 0
 ) -> dict:
-    """Time each phase of CommNavEnv.step by replaying its body with timers around the phases."""
+    """Time each phase of `CommNavEnv.step`: the env steps as usual, with timers around its phases (the
+    world's step pieces, evaluate, observations; the depth sensor inside them), so the profile measures
+    the one step path itself. The timers' own cost lands in the phases they wrap (well under 1 us)."""
     warmup, steps = _window(steps, warmup, env.cfg.max_episode_steps)
+    phase_of = {
+        "begin_step": "humans (ORCA) + action",
+        "run_physics": "physics (substeps)",
+        "end_step": "comm + queries",
+    }
     t = defaultdict(float)
     sensor = hits = misses = total = 0.0
     for k in range(episodes):
-        _episode(env, seed + k, warmup)
-        rng = np.random.default_rng(1000 + seed + k)
+        step = _episode(env, seed + k, warmup)
         task, world = env.task, env.world
-        scene = world.episode.scene
         builder = task.obs_builder
+        timers = {name: _Timed(getattr(world, name)) for name in phase_of}
+        timers["evaluate"], timers["_get_obs"] = _Timed(env.evaluate), _Timed(env._get_obs)
         depth = builder.depth
+        for name, timer in timers.items():  # instance attributes shadow the methods step() calls
+            setattr(env if name in ("evaluate", "_get_obs") else world, name, timer)
         if depth is not None:
             builder.depth = timed = _Timed(depth)
         cache0 = dict(world.geodesic.cache_info())
         start = time.perf_counter()
         try:
             for _ in range(steps):
-                action = rng.uniform(-1, 1, size=2)
-                t0 = time.perf_counter()
-                world.apply_action(action)
-                world.move_humans()
-                t1 = time.perf_counter()
-                world.run_physics()
-                t2 = time.perf_counter()
-                world.after_step()
-                t3 = time.perf_counter()
-                env._elapsed += 1
-                info = env.evaluate()
-                task.last_info = info
-                t4 = time.perf_counter()
-                obs = env._get_obs(info)
-                t5 = time.perf_counter()
-                env.get_reward(obs, action, info)
-                terminated = task.is_terminal(info)
-                truncated = env._elapsed >= env.cfg.max_episode_steps
-                if terminated or truncated:
-                    task.finish_episode()
-                    env.reset(options={"scene": scene})
-                t6 = time.perf_counter()
-                t["humans (ORCA) + action"] += t1 - t0
-                t["physics (5 substeps)"] += t2 - t1
-                t["comm + queries"] += t3 - t2
-                t["evaluate (geodesic, metrics)"] += t4 - t3
-                t["observations"] += t5 - t4
-                t["reward + bookkeeping"] += t6 - t5
+                step()  # restarts an early-ended episode in the same house (timed as bookkeeping)
             total += time.perf_counter() - start
         finally:
+            for name in timers:
+                delattr(env if name in ("evaluate", "_get_obs") else world, name)
             if depth is not None:
                 builder.depth = depth
                 sensor += timed.total
+        for name, label in phase_of.items():
+            t[label] += timers[name].total
+        t["evaluate (geodesic, metrics)"] += timers["evaluate"].total
+        t["observations"] += timers["_get_obs"].total
         info1 = world.geodesic.cache_info()
         hits += info1["hits"] - cache0["hits"]
         misses += info1["misses"] - cache0["misses"]
@@ -165,7 +153,7 @@ def profile_phases(
             phases["other observations (comm, pose, humans)"] = (v - sensor) / n * 1e6
         else:
             phases[key] = v / n * 1e6
-    phases["python overhead (loop)"] = max(0.0, total / n * 1e6 - sum(phases.values()))
+    phases["reward, bookkeeping, loop"] = max(0.0, total / n * 1e6 - sum(phases.values()))
     return {
         "steps_per_s": n / total,
         "us_per_step": phases,

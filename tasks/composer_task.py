@@ -1,8 +1,11 @@
 """The CommNav search-and-follow task as a dm_control composer `Task`.
 
 `composer.Environment(CommNavTask(...))` is a working `dm_env`; the gymnasium env in `tasks.env`
-drives the very same task object through the same hooks, so both front ends share one
-`evaluate()` (success, failure and every per-step quantity the reward and metrics read).
+drives the very same task object, so both front ends share one step path (`CommNavWorld.step`, whose
+pieces the composer hooks below call) and one `evaluate()` (success, failure and every per-step
+quantity the reward and metrics read). The task ends its own episodes at its horizon
+(`TaskConfig.max_episode_steps`, a truncation: discount 1), so `composer.Environment(task)` needs no
+`time_limit`.
 """
 
 from __future__ import annotations
@@ -100,6 +103,10 @@ class CommNavTask(composer.Task):
         return value
 
     def after_compile(self, physics, random_state):
+        # dm_control's legacy Physics.step runs mj_step2 then mj_step1, so the contacts it leaves (and the
+        # velocities set before a substep) are one substep apart from a plain mj_step: the task steps with
+        # plain mj_step in both front ends (CommNavWorld.run_physics is the same loop).
+        physics.legacy_step = False
         self.world = CommNavWorld(
             physics,
             self.scene,
@@ -131,29 +138,42 @@ class CommNavTask(composer.Task):
             episode_id=f"random-{self._random_episodes}",
         )
 
+    # composer.Environment.step = before_step, n x (before_substep, physics.step() = mj_step,
+    # after_substep), after_step: the pieces of CommNavWorld.step, in its order.
     def before_step(self, physics, action, random_state):
-        self.world.apply_action(action)
-        self.world.move_humans()
+        self._check_plain_stepping(physics)
+        self.world.begin_step(action)
 
     def before_substep(self, physics, action, random_state):
-        self.world.update_base_ctrl()
+        self.world.set_base_velocity()
 
     def after_substep(self, physics, random_state):
-        self.world.scan_contacts()
+        self.world.after_substep()
 
     def after_step(self, physics, random_state):
-        self.world.after_step()
+        self.world.end_step()
         self.last_info = self.evaluate()
+        self._end = self.episode_end(self.last_info)
+        if any(self._end):
+            self.last_info["episode_metrics"] = self.finish_episode()
 
     def get_reward(self, physics) -> float:
         return self.reward(self.last_info)
 
     def should_terminate_episode(self, physics) -> bool:
-        return self.is_terminal(self.last_info)
+        return any(self._end)
 
     def get_discount(self, physics) -> float:
-        # Shimmy maps LAST with discount 0 to `terminated`, > 0 to `truncated` (time limit).
-        return 0.0 if self.is_terminal(self.last_info) else 1.0
+        # Shimmy maps LAST with discount 0 to `terminated`, > 0 to `truncated` (the horizon).
+        return 0.0 if self._end[0] else 1.0
+
+    @staticmethod
+    def _check_plain_stepping(physics) -> None:
+        if physics.legacy_step:
+            raise RuntimeError(
+                "CommNavTask steps with plain mj_step (Physics.legacy_step = False, set in after_compile): "
+                "something turned legacy stepping back on; leave composer.Environment's legacy_step alone"
+            )
 
     def action_spec(self, physics):
         from dm_env import specs
@@ -167,6 +187,7 @@ class CommNavTask(composer.Task):
         self._prev_geodesic: float | None = None
         self._success_reached = False
         self.last_info = self.evaluate(update_metrics=False)
+        self._end = (False, False)
         self._obs_cache = (-1, {})
 
     def evaluate(self, update_metrics: bool = True) -> dict:
@@ -219,6 +240,18 @@ class CommNavTask(composer.Task):
 
     def is_terminal(self, info: dict) -> bool:
         return bool(info["fail"] or (self.cfg.end_on_success and info["success"]))
+
+    @property
+    def horizon(self) -> int:
+        """Steps per episode (`TaskConfig.max_episode_steps`): the one horizon of both front ends, gym.make's
+        TimeLimit and the metrics (S_steps, F)."""
+        return self.cfg.max_episode_steps
+
+    def episode_end(self, info: dict) -> tuple[bool, bool]:
+        """(terminated, truncated) after a step: a human contact (or success with end_on_success) ends
+        it; reaching the horizon truncates it."""
+        terminated = self.is_terminal(info)
+        return terminated, (not terminated) and self.world.step_count >= self.horizon
 
     def finish_episode(self) -> dict:
         return self.episode_metrics.finalize(self.world.step_count)

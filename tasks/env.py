@@ -8,6 +8,7 @@ the observable buffering, so both front ends share one `evaluate()`.
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import gymnasium as gym
@@ -62,6 +63,8 @@ class CommNavEnv(gym.Env):
             raise ValueError(f"unknown render_mode {render_mode!r}: choose rgb_array or None")
         overrides = {**(task_overrides or {}), **config_overrides}
         overrides["num_humans"] = self.default_num_humans if num_humans is None else num_humans
+        #: Whether the caller fixed the horizon (TaskHorizon rejects a gym.make max_episode_steps against it).
+        self.horizon_given = "max_episode_steps" in overrides
         self.cfg = TaskConfig.from_overrides(**overrides)
         self.obs_mode, self.reward_mode, self.comm_mode = obs_mode, reward_mode, comm_mode
         self.depth_backend, self.privileged, self.render_mode = depth_backend, privileged, render_mode
@@ -155,26 +158,32 @@ class CommNavEnv(gym.Env):
                 )
         self._load_scene(options)
         self._initialize_episode(options)
-        self._elapsed = 0
         info = dict(self._task.last_info)
         return self._get_obs(info), info
 
     def step(self, action):
-        task, world = self._task, self._task.world
-        world.apply_action(action)
-        world.move_humans()
-        world.run_physics()
-        world.after_step()
-        self._elapsed += 1
+        task = self._task
+        task.world.step(action)  # the one step path (composer.Environment runs the same pieces)
         info = self.evaluate()
         task.last_info = info
         obs = self._get_obs(info)
         reward = self.get_reward(obs, action, info)
-        terminated = task.is_terminal(info)
-        truncated = (not terminated) and self._elapsed >= self.cfg.max_episode_steps
+        terminated, truncated = task.episode_end(info)
         if terminated or truncated:
             info["episode_metrics"] = task.finish_episode()
         return obs, reward, terminated, truncated, info
+
+    def set_max_episode_steps(self, steps: int) -> None:
+        """Set the task horizon (`TaskConfig.max_episode_steps`) after construction (`gym.make`'s
+        max_episode_steps does, through `TaskHorizon`). Compiled houses hold the config: they are rebuilt."""
+        steps = int(steps)
+        if steps == self.cfg.max_episode_steps:
+            return
+        cfg = dataclasses.replace(self.cfg, max_episode_steps=steps)
+        cfg.validate()
+        self.close()
+        self.cfg = cfg
+        self._load_scene({"scene": self._scene_names[0]})
 
     def get_reward(self, obs, action, info) -> float:
         if self.reward_mode == "dense":
@@ -239,13 +248,42 @@ class SocialNavEnv(CommNavEnv):
     default_comm_mode = "none"
 
 
-class FinalMetricsOnTruncation(gym.Wrapper):
-    """Adds `episode_metrics` when an outer time limit (`gym.make(..., max_episode_steps=N)`) cuts an
-    episode before the task's own horizon. The metrics keep the task's horizon (1500 steps) in S_steps
-    and F; to change the horizon itself pass `max_episode_steps` through `task_overrides`."""
+class TaskHorizon(gym.Wrapper, gym.utils.RecordConstructorArgs):
+    """Makes the task's horizon (`TaskConfig.max_episode_steps`) the one horizon of a `gym.make` env.
+
+    `gym.make` applies it (the registered additional wrapper) around its own TimeLimit. CommNav envs are
+    registered without a default TimeLimit: the task truncates at its horizon itself, so
+    `task_overrides={"max_episode_steps": N}` (or `max_episode_steps=N` as an env kwarg) moves the end of
+    the episode, S_steps and F together. `gym.make(id, max_episode_steps=N)` means the same: it sets the
+    task horizon to N (the TimeLimit gymnasium adds then ends episodes at the same step as the task).
+    `env.spec.max_episode_steps` reports the task horizon.
+    """
+
+    def __init__(self, env):
+        gym.utils.RecordConstructorArgs.__init__(self)
+        gym.Wrapper.__init__(self, env)
+        inner = env
+        while isinstance(inner, gym.Wrapper):
+            if isinstance(inner, gym.wrappers.TimeLimit):
+                base, steps = self.env.unwrapped, inner._max_episode_steps
+                if base.horizon_given and steps != base.cfg.max_episode_steps:
+                    raise ValueError(
+                        f"gym.make(..., max_episode_steps={steps}) contradicts the task's max_episode_steps "
+                        f"{base.cfg.max_episode_steps}: give the horizon once (either sets it)"
+                    )
+                base.set_max_episode_steps(steps)
+                break
+            inner = inner.env
 
     def step(self, action):
         obs, reward, terminated, truncated, info = self.env.step(action)
-        if (terminated or truncated) and "episode_metrics" not in info:
+        if (terminated or truncated) and "episode_metrics" not in info:  # an unexpected outer cut
             info["episode_metrics"] = self.env.unwrapped.task.finish_episode()
         return obs, reward, terminated, truncated, info
+
+    @property
+    def spec(self):
+        spec = super().spec
+        if spec is not None:
+            spec.max_episode_steps = self.env.unwrapped.cfg.max_episode_steps
+        return spec

@@ -148,7 +148,7 @@ class CommNavWorld:
         d = self.data
         self._qpos, self._qvel, self._ctrl = d.qpos, d.qvel, d.ctrl
         self._iqx, self._iqy, self._iqyaw = (int(i) for i in self.qpos_adr)
-        self._ivx, self._ivy = (int(i) for i in self.dof_adr[:2])
+        self._ivx, self._ivy, self._ivyaw = (int(i) for i in self.dof_adr)
         self._iax, self._iay, self._iaw = (int(i) for i in self.act_ids)
         mocap = [int(i) for i in self.human_mocap]
         # Humans' mocap rows as a slice when contiguous (always, for bodies added in order).
@@ -235,8 +235,24 @@ class CommNavWorld:
         self.last_comm_error: float | None = None
 
     # --- one control step ------------------------------------------------------------------------
+    # THE step path. `step()` is what the gymnasium env and the bench call; composer.Environment calls
+    # the very same pieces through the task's hooks (before_step -> begin_step, before_substep /
+    # physics.step() / after_substep -> one `substep`, after_step -> end_step), with its Physics set
+    # to plain mj_step (`CommNavTask.after_compile` turns dm_control's legacy stepping off). So both
+    # front ends run the same MuJoCo calls in the same order (tests/test_frontends.py checks it).
+    def step(self, action: np.ndarray) -> None:
+        """Advance one control step: the action, the humans, the physics, then everything after."""
+        self.begin_step(action)
+        self.run_physics()
+        self.end_step()
+
+    def begin_step(self, action: np.ndarray) -> None:
+        """Take the action and move the humans (composer: `before_step`)."""
+        self.apply_action(action)
+        self.move_humans()
+
     def apply_action(self, action: np.ndarray) -> None:
-        """Clip (linear, angular) to [-1, 1] and set the base's velocity actuators."""
+        """Clip (linear, angular) to [-1, 1] and scale it to the base's velocity command."""
         a0, a1 = np.asarray(action, dtype=np.float64).reshape(2).tolist()
         # Same values as np.clip (NaN stays NaN), on plain floats.
         a0, a1 = min(max(a0, -1.0), 1.0), min(max(a1, -1.0), 1.0)
@@ -244,14 +260,13 @@ class CommNavWorld:
             raise ValueError(f"action {action!r} is not finite: the policy produced NaN/inf")
         (lin, dt), (ang, _) = self._linear_scale, self._angular_scale
         self._command = (a0 * lin / dt, a1 * ang / dt)
-        self.update_base_ctrl()
         self.prev_action = np.array([a0, a1], dtype=np.float32)
         self.step_wall_contact = False
         self.collided_human = -1
 
-    def update_base_ctrl(self) -> None:
-        """World-frame velocity targets from the body-frame command; redone every substep because the
-        heading turns during the step (no lateral motion)."""
+    def set_base_velocity(self) -> None:
+        """World-frame velocity targets from the body-frame command (composer: `before_substep`); redone
+        every substep because the heading turns during the step (no lateral motion)."""
         v, w = self._command
         yaw = float(self._qpos[self._iqyaw])
         ctrl = self._ctrl
@@ -262,21 +277,28 @@ class CommNavWorld:
     def move_humans(self) -> None:
         """ORCA step for the crowd, then teleport the mocap bodies (kinematic humans)."""
         x, y, _ = self.robot_pose_tuple()
-        qvel = self._qvel
+        qvel = self._qvel  # the robot's velocity as the last step left it (ORCA sees current velocities)
         self.crowd.step((x, y), (float(qvel[self._ivx]), float(qvel[self._ivy])))
         self._write_mocap()
 
     def run_physics(self) -> None:
-        """Physics substeps (fast path: raw mj_step); contacts are checked after each: no touch is missed."""
+        """The physics substeps of one control step (composer.Environment runs the same loop)."""
         m, d, step = self.model, self.data, mujoco.mj_step
         for _ in range(self._substeps):
-            self.update_base_ctrl()
+            self.set_base_velocity()
             step(m, d)
-            if d.ncon:
-                self.scan_contacts()
+            self.after_substep()
 
-    def after_step(self) -> None:
-        """Everything that follows the physics: communication, queries, bookkeeping."""
+    def after_substep(self) -> None:
+        """Record this substep's contacts (composer: `after_substep`): no touch is missed.
+
+        mj_step leaves in `d.contact` the contacts of the state it started from."""
+        if self.data.ncon:
+            self.scan_contacts()
+
+    def end_step(self) -> None:
+        """Everything that follows the physics: communication, queries, bookkeeping (composer:
+        `after_step`)."""
         # mj_step leaves body/camera poses at the start of its last substep: refresh them so rays and
         # cameras see where everything is now.
         mujoco.mj_kinematics(self.model, self.data)

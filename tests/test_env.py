@@ -140,7 +140,7 @@ def test_final_info_has_every_metric(scenes_root):
             task_overrides={"max_episode_steps": 30, "episode_success_steps": 30},
         ),
         make(scenes_root, obs_mode="state", max_episode_steps=30),
-    ):  # outer TimeLimit only
+    ):  # gym.make(max_episode_steps=30) sets the task horizon
         env.reset(seed=0)
         for _ in range(30):
             _, _, term, trunc, info = env.step(np.zeros(2))
@@ -385,3 +385,50 @@ def test_process_vector_env_matches_single_envs(scenes_root):
         assert_vector_matches_singles(venv, singles, seeds=[7, 8, 9], steps=40, check_infos=True)
     finally:
         venv.close()
+
+
+# --- one horizon: the task's max_episode_steps ends episodes in gym.make, the composer task and metrics --
+def still_episode(env, seed: int) -> dict:
+    """A random episode of `env` in which no human walks into the robot (all of them avoid it)."""
+    env.reset(seed=seed)
+    ep = env.unwrapped.world.episode.to_dict()
+    ep["ignore_robot"] = [False] * len(ep["ignore_robot"])
+    return ep
+
+
+def run_still(env, episode: dict, limit: int):
+    env.reset(options={"episode": episode})
+    for t in range(1, limit + 1):
+        _, _, term, trunc, info = env.step(np.zeros(2))
+        if term or trunc:
+            return t, term, trunc, info
+    return limit, False, False, info
+
+
+def test_task_horizon_override_moves_the_time_limit_and_the_metrics(scenes_root):
+    horizon = 1540  # beyond the default 1500, where the registered TimeLimit used to cut
+    env = make(scenes_root, obs_mode="state", task_overrides={"max_episode_steps": horizon})
+    assert env.spec.max_episode_steps == horizon
+    t, term, trunc, info = run_still(env, still_episode(env, 0), horizon + 5)
+    assert (t, term, trunc) == (horizon, False, True)
+    metrics = info["episode_metrics"]
+    assert metrics["steps"] == horizon
+    m = metrics["oracle_min_steps"]
+    assert metrics["F"] == pytest.approx(metrics["found_steps"] / (horizon - m))
+    assert metrics["S"] or metrics["S_steps"] == horizon
+
+
+def test_gym_make_max_episode_steps_sets_the_task_horizon(scenes_root):
+    env = make(scenes_root, obs_mode="state", max_episode_steps=25)
+    assert env.unwrapped.cfg.max_episode_steps == 25 and env.spec.max_episode_steps == 25
+    t, term, trunc, info = run_still(env, still_episode(env, 1), 40)
+    assert (t, term, trunc) == (25, False, True)
+    assert info["episode_metrics"]["steps"] == 25
+    assert info["episode_metrics"]["S"] or info["episode_metrics"]["S_steps"] == 25  # not 1500
+    # -1: gymnasium's "no TimeLimit"; the task keeps its own horizon.
+    assert make(scenes_root, obs_mode="state", max_episode_steps=-1).unwrapped.cfg.max_episode_steps == 1500
+    # The same number twice is fine; two different numbers are a clear error.
+    same = make(scenes_root, obs_mode="state", max_episode_steps=30, task_overrides={"max_episode_steps": 30})
+    assert same.unwrapped.cfg.max_episode_steps == 30
+    with pytest.raises(ValueError, match="contradicts the task's max_episode_steps 30"):
+        make(scenes_root, obs_mode="state", max_episode_steps=25, task_overrides={"max_episode_steps": 30})
