@@ -180,7 +180,12 @@ class CommNavEnv(gym.Env):
         if steps == self.cfg.max_episode_steps:
             return
         cfg = dataclasses.replace(self.cfg, max_episode_steps=steps)
-        cfg.validate()
+        try:
+            cfg.validate()
+        except ValueError as e:
+            raise ValueError(
+                f"gym.make(max_episode_steps={steps}) sets the task horizon, and then {e}"
+            ) from None
         self.close()
         self.cfg = cfg
         self._load_scene({"scene": self._scene_names[0]})

@@ -139,7 +139,9 @@ def test_final_info_has_every_metric(scenes_root):
             obs_mode="state",
             task_overrides={"max_episode_steps": 30, "episode_success_steps": 30},
         ),
-        make(scenes_root, obs_mode="state", max_episode_steps=30),
+        make(
+            scenes_root, obs_mode="state", max_episode_steps=30, task_overrides={"episode_success_steps": 30}
+        ),
     ):  # gym.make(max_episode_steps=30) sets the task horizon
         env.reset(seed=0)
         for _ in range(30):
@@ -419,7 +421,8 @@ def test_task_horizon_override_moves_the_time_limit_and_the_metrics(scenes_root)
 
 
 def test_gym_make_max_episode_steps_sets_the_task_horizon(scenes_root):
-    env = make(scenes_root, obs_mode="state", max_episode_steps=25)
+    short = {"episode_success_steps": 20}  # ES must stay reachable within the horizon
+    env = make(scenes_root, obs_mode="state", max_episode_steps=25, task_overrides=short)
     assert env.unwrapped.cfg.max_episode_steps == 25 and env.spec.max_episode_steps == 25
     t, term, trunc, info = run_still(env, still_episode(env, 1), 40)
     assert (t, term, trunc) == (25, False, True)
@@ -428,7 +431,11 @@ def test_gym_make_max_episode_steps_sets_the_task_horizon(scenes_root):
     # -1: gymnasium's "no TimeLimit"; the task keeps its own horizon.
     assert make(scenes_root, obs_mode="state", max_episode_steps=-1).unwrapped.cfg.max_episode_steps == 1500
     # The same number twice is fine; two different numbers are a clear error.
-    same = make(scenes_root, obs_mode="state", max_episode_steps=30, task_overrides={"max_episode_steps": 30})
+    both = {"max_episode_steps": 30, **short}
+    same = make(scenes_root, obs_mode="state", max_episode_steps=30, task_overrides=both)
     assert same.unwrapped.cfg.max_episode_steps == 30
     with pytest.raises(ValueError, match="contradicts the task's max_episode_steps 30"):
-        make(scenes_root, obs_mode="state", max_episode_steps=25, task_overrides={"max_episode_steps": 30})
+        make(scenes_root, obs_mode="state", max_episode_steps=25, task_overrides=both)
+    # A horizon the rest of the config cannot live with is the config's own one-line error.
+    with pytest.raises(ValueError, match=r"gym.make\(max_episode_steps=25\).*episode_success_steps"):
+        make(scenes_root, obs_mode="state", max_episode_steps=25)

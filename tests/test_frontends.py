@@ -115,7 +115,10 @@ def test_front_ends_agree_up_to_the_horizon(built_scenes_root):
     rng = np.random.default_rng(3)
     actions = [rng.uniform(-1, 1, 2) for _ in range(60)]
     infos = lockstep(
-        built_scenes_root, Episode.from_dict(ep), actions, task_overrides={"max_episode_steps": 40}
+        built_scenes_root,
+        Episode.from_dict(ep),
+        actions,
+        task_overrides={"max_episode_steps": 40, "episode_success_steps": 40},
     )
     assert len(infos) == 40 and infos[-1]["episode_metrics"]["steps"] == 40
 
@@ -127,7 +130,7 @@ def test_readme_composer_example_truncates_at_the_horizon(built_scenes_root):
         scenes_root=str(built_scenes_root),
         split="all",
         obs_mode="state",
-        task_overrides={"max_episode_steps": 30},
+        task_overrides={"max_episode_steps": 30, "episode_success_steps": 30},
     )
     env.reset(seed=0)
     dm = composer.Environment(env.unwrapped.task, strip_singleton_obs_buffer_dim=True)
