@@ -183,7 +183,9 @@ class CommNavTask(composer.Task):
     # --- the task logic shared with the gymnasium env -------------------------------------------------
     def start_episode(self, episode: Episode) -> None:
         self.world.reset(episode)
-        self.episode_metrics = metrics_lib.EpisodeMetrics(self.cfg)
+        self.episode_metrics = metrics_lib.EpisodeMetrics(
+            self.cfg, episode.robot_start, self.world.path_from_start
+        )
         self._prev_geodesic: float | None = None
         self._success_reached = False
         self.last_info = self.evaluate(update_metrics=False)
@@ -206,6 +208,7 @@ class CommNavTask(composer.Task):
                 target_identified=info["target_identified"],
                 comm_error=info["comm_error"],
                 oracle_distance=info["oracle_distance"],
+                oracle_target=w.target_xy,
             )
         found_steps = self.episode_metrics.found_steps
         success = found_steps >= self.cfg.episode_success_steps

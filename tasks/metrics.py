@@ -9,6 +9,7 @@ from __future__ import annotations
 import math
 
 from tasks.config import TaskConfig
+from tasks.frames import wrap_angle
 
 __all__ = [
     "EPISODE_METRIC_KEYS",
@@ -18,6 +19,7 @@ __all__ = [
     "OracleMinimum",
     "found",
     "reward_terms",
+    "turn_then_move_steps",
 ]
 
 #: The spec-9 metrics in the order of the paper's tables.
@@ -85,31 +87,110 @@ def reward_terms(
     return terms
 
 
-class OracleMinimum:
-    """Online oracle minimum steps m (spec 9).
+def turn_then_move_steps(path, start_yaw: float, target_xy, cfg: TaskConfig) -> float:
+    """Steps a turn-then-move robot needs from the start of ``path`` to be "found" by a target standing
+    at ``target_xy`` (the path's end): within the follow band (geodesic, closed) and facing it
+    (cos > found_cos). Habitat 3.0's social-nav oracle (``_compute_robot_to_human_min_step``).
 
-    Reading of the spec: a robot leaving its start at top speed (cfg.max_linear_per_step metres per
-    step = robot_top_speed * control_timestep) along the geodesic could, by step t, be anywhere within
-    t * step_len of the start along free space. It reaches the found band of the target's position at
-    t when it is within follow_band[1] of it, so m = the first t with
-    max(0, d_start(target_t) - follow_band[1]) <= t * step_len, d_start = geodesic from the robot's
-    start to the target's position at t. It ignores turning (and the facing condition) and the
-    band's inner edge, so m is a lower bound. m = max_episode_steps if never reached.
+    The robot turns in place at cfg.max_angular_per_step (rad per step) to face the next path segment,
+    then drives it at cfg.max_linear_per_step (m per step), and so on along the geodesic ``path``
+    ((K, 2) world points, first = the robot's start, last = the target); once its remaining geodesic
+    is in the band it turns in place until it faces the target. It may stop anywhere in the band (the
+    best point is searched every half step and at every path vertex). Turning and driving times add up
+    as real numbers (a step may hold a partial turn or move): the caller rounds the total up once, so
+    this is the turn-then-move robot's minimum. Inside the band's inner edge from the start it turns to
+    face the target and backs straight off (walls ignored). Returns a float number of steps.
+    """
+    v, w = cfg.max_linear_per_step, cfg.max_angular_per_step
+    lo, hi = cfg.follow_band
+    tx, ty = float(target_xy[0]), float(target_xy[1])
+    half = math.acos(cfg.found_cos)  # facing holds while |bearing - heading| < half
+
+    def deficit(x: float, y: float, heading: float) -> float:
+        """Turn (rad) still needed at (x, y) with ``heading`` to face the target."""
+        if x == tx and y == ty:
+            return math.pi  # no direction to face (and outside the band anyway)
+        return max(0.0, abs(wrap_angle(math.atan2(ty - y, tx - x) - heading)) - half)
+
+    pts = [(float(p[0]), float(p[1])) for p in path]
+    # Segments of positive length: (start x, start y, heading, length, arc length at start).
+    segs = []
+    arc = 0.0
+    for (x0, y0), (x1, y1) in zip(pts[:-1], pts[1:], strict=True):
+        length = math.hypot(x1 - x0, y1 - y0)
+        if length > 0.0:
+            segs.append((x0, y0, math.atan2(y1 - y0, x1 - x0), length, arc))
+            arc += length
+    total = arc
+    sx, sy = pts[0]
+    if total < lo:  # inside the inner edge: face the target, back straight off
+        return deficit(sx, sy, start_yaw) / w + (lo - total) / v
+    s_lo, s_hi = max(0.0, total - hi), total - lo
+    if s_lo == 0.0:
+        best = deficit(sx, sy, start_yaw) / w  # already in the band: just turn to face
+    else:
+        best = math.inf
+    # Turn (rad) accumulated before driving segment i: onto segment 0, then at each vertex.
+    turned, heading = 0.0, start_yaw
+    step = 0.5 * v
+    for x0, y0, phi, length, s0 in segs:
+        turned += abs(wrap_angle(phi - heading))
+        heading = phi
+        a, b = max(s_lo, s0), min(s_hi, s0 + length)
+        if a > b or (b == s0 and s0 > 0.0):
+            continue  # no band point on this segment (a vertex is scored with the segment before)
+        n = max(1, math.ceil((b - a) / step))
+        c, s = math.cos(phi), math.sin(phi)
+        for k in range(n + 1):
+            s_k = a + (b - a) * k / n
+            x, y = x0 + c * (s_k - s0), y0 + s * (s_k - s0)
+            best = min(best, turned / w + s_k / v + deficit(x, y, phi) / w)
+    return best
+
+
+class OracleMinimum:
+    """Online oracle minimum steps m (spec 9), turn-aware as Habitat 3.0 computes it.
+
+    m = the first step t >= 1 at which a turn-then-move robot leaving the robot's start pose could be
+    found by the target standing where it is at t (in the follow band AND facing it):
+    ceil(:func:`turn_then_move_steps`) <= t, on the geodesic path from the start to the target's
+    position at t. m = max_episode_steps if never reached. Habitat simulates that robot step by step;
+    here its turning and driving times add up exactly and are rounded up once (so m is that robot's
+    minimum). Only a step that passes the no-turning bound max(0, d_start - follow_band[1]) <= t *
+    max_linear_per_step needs the path (d_start: geodesic start -> target at t).
     """
 
-    def __init__(self, cfg: TaskConfig):
+    def __init__(self, cfg: TaskConfig, start_pose=None, path_from_start=None):
         self.cfg = cfg
-        self._step_len = cfg.robot_top_speed * cfg.control_timestep
+        self._step_len = cfg.max_linear_per_step
+        self._path, self._yaw = None, 0.0
+        self.reset(start_pose, path_from_start)
+
+    def reset(self, start_pose=None, path_from_start=None) -> None:
+        """``start_pose``: the robot's world (x, y, yaw) at the start; ``path_from_start(xy)``: the
+        geodesic path from the start position to ``xy`` ((K, 2) points; ValueError if unreachable)."""
         self._m: int | None = None
+        if start_pose is not None:
+            self._yaw = float(start_pose[2])
+        if path_from_start is not None:
+            self._path = path_from_start
 
-    def reset(self) -> None:
-        self._m = None
-
-    def update(self, t: int, geodesic_from_start_to_target_now: float) -> None:
-        if self._m is not None:
+    def update(self, t: int, target_xy, geodesic_from_start: float) -> None:
+        """Step t with the target at ``target_xy`` and ``geodesic_from_start`` (start -> target, m)."""
+        if self._m is not None or not math.isfinite(geodesic_from_start):
             return
-        gap = max(0.0, geodesic_from_start_to_target_now - self.cfg.follow_band[1])
-        if gap <= t * self._step_len + 1e-9:  # slack for the t * step_len float product
+        if max(0.0, geodesic_from_start - self.cfg.follow_band[1]) > t * self._step_len + 1e-9:
+            return  # not even a robot that never turns could be there yet
+        if self._path is None:
+            raise RuntimeError(
+                "OracleMinimum needs the robot's start pose and a geodesic path function: pass "
+                "start_pose and path_from_start (EpisodeMetrics(cfg, start_pose, path_from_start))"
+            )
+        try:
+            path = self._path(target_xy)
+        except ValueError:  # the target is off the free space this step
+            return
+        if math.ceil(turn_then_move_steps(path, self._yaw, target_xy, self.cfg) - 1e-9) <= t:
             self._m = int(t)
 
     @property
@@ -124,13 +205,15 @@ class OracleMinimum:
 class EpisodeMetrics:
     """Accumulates one episode's spec-9 metrics; call :meth:`update` every step, then :meth:`finalize`."""
 
-    def __init__(self, cfg: TaskConfig):
+    def __init__(self, cfg: TaskConfig, start_pose=None, path_from_start=None):
+        """``start_pose`` (robot's world x, y, yaw) and ``path_from_start`` feed the oracle minimum m
+        (see :class:`OracleMinimum`); without them m stays max_episode_steps unless given to finalize."""
         self.cfg = cfg
-        self.oracle = OracleMinimum(cfg)
+        self.oracle = OracleMinimum(cfg, start_pose, path_from_start)
         self.reset()
 
-    def reset(self) -> None:
-        self.oracle.reset()
+    def reset(self, start_pose=None, path_from_start=None) -> None:
+        self.oracle.reset(start_pose, path_from_start)
         self._last_step = -1
         self._found_steps = 0
         self._first_found: int | None = None
@@ -151,10 +234,12 @@ class EpisodeMetrics:
         target_identified: bool,
         comm_error: float | None,
         oracle_distance: float,
+        oracle_target=None,
     ) -> None:
         """One env step. ``collided_human``: index of a human touched this step, -1 for none.
         ``comm_error``: estimate error (m) of a message received this step, else None.
-        ``oracle_distance``: geodesic from the robot's START to the target's current position."""
+        ``oracle_distance``: geodesic from the robot's START to the target's current position
+        ``oracle_target`` (x, y); NaN once the oracle minimum is known."""
         if step <= self._last_step:
             raise ValueError(
                 f"EpisodeMetrics.update got step {step} after {self._last_step}: steps must increase"
@@ -175,7 +260,7 @@ class EpisodeMetrics:
         if comm_error is not None:
             self._err_sum += float(comm_error)
             self._err_count += 1
-        self.oracle.update(step, oracle_distance)
+        self.oracle.update(step, oracle_target, oracle_distance)
 
     @property
     def found_steps(self) -> int:

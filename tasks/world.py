@@ -229,6 +229,7 @@ class CommNavWorld:
         self.new_wall_collision = False
         self.collided_human = -1
         self.start_field = self.geodesic.distances_from(np.array([x, y]))
+        self._start_xy = np.array([x, y])
         history = np.concatenate([starts[:, :2], starts[:, 2:3]], axis=1)
         self._history = np.repeat(history[:, None, :], cfg.privileged_history, axis=1)
         self._history_head = cfg.privileged_history - 1  # slot of the newest pose
@@ -381,6 +382,10 @@ class CommNavWorld:
             "oracle_distance": oracle,
             "comm_error": self.last_comm_error if self.new_message else None,
         }
+
+    def path_from_start(self, xy) -> np.ndarray:
+        """Geodesic path from the robot's start to ``xy`` (the oracle minimum m follows it)."""
+        return self.geodesic.path(self._start_xy, np.asarray(xy, dtype=np.float64))
 
     # --- helpers -------------------------------------------------------------------------------------
     def _human_xyz(self) -> np.ndarray:

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import math
 
+import numpy as np
 import pytest
 
 from tasks.config import TaskConfig
@@ -71,35 +72,147 @@ def test_reward_unreachable_geodesic_is_finite():
 
 
 # --- oracle minimum --------------------------------------------------------------------------------
-def test_oracle_static_target():
-    o = OracleMinimum(CFG)
-    for t in range(0, 100):
-        o.update(t, 5.0)  # the band starts 3 m away: 36 steps of 1/12 m
-    assert o.value == 36
+def straight(start=(0.0, 0.0)):
+    """path_from_start in open space: the straight segment from the start."""
+    return lambda xy: np.array([start, (float(xy[0]), float(xy[1]))])
+
+
+def corridor(*corners):
+    """path_from_start through fixed corners (an L-shaped corridor), then to the target."""
+    return lambda xy: np.array([*corners, (float(xy[0]), float(xy[1]))])
+
+
+def oracle_m(target_at, yaw=0.0, path=None, steps=400, cfg=CFG):
+    """m for a target at target_at(t), robot starting at the origin with ``yaw``."""
+    path = path or straight()
+    o = OracleMinimum(cfg, (0.0, 0.0, yaw), path)
+    for t in range(1, steps):
+        xy = target_at(t)
+        o.update(t, xy, float(np.sum(np.linalg.norm(np.diff(path(xy), axis=0), axis=1))))
+    return o.value
+
+
+def test_oracle_static_target_ahead():
+    assert oracle_m(lambda t: (5.0, 0.0)) == 36  # the band starts 3 m away: 36 steps of 1/12 m
 
 
 def test_oracle_receding_target():
-    o = OracleMinimum(CFG)
-    for t in range(0, 200):
-        o.update(t, 5.0 + 0.05 * t)  # gap 3 + 0.05 t closes at 1/12 - 0.05 = 1/30 m per step
-    assert o.value == 90
+    # gap 3 + 0.05 t closes at 1/12 - 0.05 = 1/30 m per step
+    assert oracle_m(lambda t: (5.0 + 0.05 * t, 0.0)) == 90
 
 
 def test_oracle_never_and_already_in_band():
-    o = OracleMinimum(CFG)
-    for t in range(CFG.max_episode_steps):
-        o.update(t, 5.0 + STEP_LEN * t)  # runs away at top speed
-    assert not o.reached and o.value == CFG.max_episode_steps
-    o.reset()
-    o.update(0, 1.8)
+    assert oracle_m(lambda t: (5.0 + STEP_LEN * t, 0.0), steps=CFG.max_episode_steps) == CFG.max_episode_steps
+    o = OracleMinimum(CFG, (0.0, 0.0, 0.0), straight())
+    o.update(0, (1.8, 0.0), 1.8)
     assert o.value == 0
+
+
+def test_oracle_turns_before_it_moves():
+    """Regression: m ignored turning. A target behind the robot needs a half turn (pi / (1/12) = 37.7
+    steps) before the 36 steps of driving: m grows by 38 steps; a quarter turn adds 19."""
+    assert oracle_m(lambda t: (5.0, 0.0), yaw=math.pi) == 74
+    assert oracle_m(lambda t: (5.0, 0.0), yaw=math.pi / 2) == 55
+    assert oracle_m(lambda t: (5.0, 0.0), yaw=-math.pi / 2) == 55
+
+
+def test_oracle_must_also_face_the_target():
+    # In the band from the start (1.5 m) but 90 degrees off: turn until cos > 0.5 (30 deg = 6.3 steps).
+    assert oracle_m(lambda t: (0.0, 1.5), yaw=0.0) == 7
+    assert oracle_m(lambda t: (0.0, 1.5), yaw=math.pi / 2) == 1  # facing already: found at step 1
+
+
+def test_oracle_turns_at_corners_and_stops_where_it_is_cheapest():
+    # L corridor 4 m east then 4 m north: 48 + 19 (corner) + 24 steps; no-turning bound: 72.
+    assert oracle_m(lambda t: (4.0, 4.0), path=corridor((0.0, 0.0), (4.0, 0.0))) == 91
+    # Target 1.5 m past the corner: stop 0.5 m before the corner (in the band) and turn 11.6 deg to
+    # face it (42 + 2.4 steps), cheaper than the corner's 90 deg turn.
+    assert oracle_m(lambda t: (4.0, 1.5), path=corridor((0.0, 0.0), (4.0, 0.0))) == 45
+
+
+def test_oracle_inside_the_inner_edge_faces_and_backs_off():
+    # 0.6 m ahead: back off 0.4 m (4.8 steps), already facing.
+    assert oracle_m(lambda t: (0.6, 0.0)) == 5
+
+
+def _simulate_turn_then_move(path, yaw, target, cfg=CFG, limit=2000):
+    """Habitat's oracle loop, step by step: turn (at most max_angular_per_step) to face the next
+    waypoint, else drive (at most max_linear_per_step) towards it; done once in the band, facing."""
+    from tasks.frames import wrap_angle
+
+    pos, k = np.array(path[0], dtype=float), 1
+    lo, hi = cfg.follow_band
+    for step in range(limit):
+        remaining = np.linalg.norm(path[k] - pos) + sum(
+            np.linalg.norm(path[j + 1] - path[j]) for j in range(k, len(path) - 1)
+        )
+        to_target = target - pos
+        facing = np.dot((math.cos(yaw), math.sin(yaw)), to_target) / max(np.linalg.norm(to_target), 1e-12)
+        if lo <= remaining <= hi and facing > cfg.found_cos:
+            return step
+        goal = target if remaining <= hi else path[k]  # in the band: turn towards the target
+        err = wrap_angle(math.atan2(goal[1] - pos[1], goal[0] - pos[0]) - yaw)
+        if remaining <= hi or abs(err) > 1e-9:
+            yaw += max(-cfg.max_angular_per_step, min(cfg.max_angular_per_step, err))
+            continue
+        seg = path[k] - pos
+        d = min(cfg.max_linear_per_step, float(np.linalg.norm(seg)))
+        pos = pos + seg / np.linalg.norm(seg) * d
+        if np.linalg.norm(path[k] - pos) < 1e-12 and k < len(path) - 1:
+            k += 1
+    return limit
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_oracle_is_the_minimum_of_the_step_by_step_turn_then_move_robot(seed):
+    """Our continuous count (rounded up once) is never above Habitat's discrete loop, and below it by
+    at most the rounding of each turn and each leg."""
+    from tasks.metrics import turn_then_move_steps
+
+    rng = np.random.default_rng(seed)
+    path = np.cumsum(np.vstack([[0.0, 0.0], rng.uniform(-3, 3, (3, 2))]), axis=0)
+    yaw = float(rng.uniform(-math.pi, math.pi))
+    ours = math.ceil(turn_then_move_steps(path, yaw, path[-1], CFG) - 1e-9)
+    discrete = _simulate_turn_then_move(path, yaw, path[-1])
+    assert ours <= discrete <= ours + 2 * len(path)
+
+
+def test_oracle_on_a_real_episode_is_at_least_the_no_turning_bound(built_scenes_root):
+    """In a house the turn-aware m (from the world's geodesic path hook) is >= the old no-turning
+    bound computed from the same per-step oracle distances; trajectories are unchanged by it."""
+    import gymnasium as gym
+
+    import tasks  # noqa: F401  (registers the envs)
+
+    env = gym.make("CommNav-v0", scenes_root=str(built_scenes_root), split="all", obs_mode="state").unwrapped
+    try:
+        for seed in range(3):
+            env.reset(seed=seed)
+            w, bound = env.world, None
+            for _ in range(400):
+                target = w.target_xy.copy()
+                _, _, term, trunc, info = env.step(np.array([0.0, 0.0]))
+                d = w.start_field(target)
+                t = info["elapsed_steps"]
+                if bound is None and max(0.0, d - CFG.follow_band[1]) <= t * STEP_LEN + 1e-9:
+                    bound = t
+                if env.task.episode_metrics.oracle.reached or term or trunc:
+                    break
+            m = env.task.episode_metrics.oracle.value
+            assert bound is not None and m >= bound
+            start = w.episode.robot_start
+            path = w.path_from_start(w.target_xy)
+            np.testing.assert_allclose(path[0], start[:2])
+    finally:
+        env.close()
 
 
 # --- episode metrics ----------------------------------------------------------------------------------------
 def run(found_steps=(), cfg=CFG, n=None, oracle_d=5.0, events=None):
-    """Episode of n steps with a static target (m = 36 at oracle_d = 5); events: step -> update kwargs."""
+    """Episode of n steps with a static target straight ahead (m = 36 at oracle_d = 5); events: step ->
+    update kwargs."""
     n = cfg.max_episode_steps if n is None else n
-    em = EpisodeMetrics(cfg)
+    em = EpisodeMetrics(cfg, (0.0, 0.0, 0.0), straight())
     found_set = set(found_steps)
     for step in range(1, n + 1):
         kw = dict(
@@ -110,7 +223,7 @@ def run(found_steps=(), cfg=CFG, n=None, oracle_d=5.0, events=None):
             comm_error=None,
         )
         kw.update((events or {}).get(step, {}))
-        em.update(step, step in found_set, oracle_distance=oracle_d, **kw)
+        em.update(step, step in found_set, oracle_distance=oracle_d, oracle_target=(oracle_d, 0.0), **kw)
     return em.finalize(n)
 
 
