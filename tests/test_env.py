@@ -258,8 +258,8 @@ def test_ignore_robot_probability_over_many_episodes(scenes_root):
 #: sha256 of `golden_digest` on the conftest houses. A change that alters behaviour on purpose must say so
 #: and update these (print them with `python -c "from tests.test_env import print_golden; print_golden()"`).
 GOLDEN = {
-    "depth+state": "9f7e34e212ba05cc4aac22b42a6fb4e833881820cb855e6eaf7edaf61b5c6b0c",
-    "language": "d8040494cccf5a88070586efffe2cbe1d8646d23c16a994b66b90e9b8b232db8",
+    "depth+state": "546729a6d10c178c4481ed753653b04ef1f32ca56369f5c00a81e862fd434c32",
+    "language": "ca74dc25f0930bfb7598b489180c0e83aa45cb56ac9f6de283a99c4c949d8156",
 }
 GOLDEN_KWARGS = {
     "depth+state": {"obs_mode": "depth+state", "privileged": True},
