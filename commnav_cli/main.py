@@ -13,6 +13,7 @@ import typer
 app = typer.Typer(
     no_args_is_help=True,
     add_completion=False,
+    pretty_exceptions_show_locals=False,  # a bug's traceback, not pages of local variables
     help="CommNav: communication-enabled social navigation on MuJoCo.",
 )
 scenes_app = typer.Typer(no_args_is_help=True, help="Build and inspect houses.")
@@ -24,15 +25,46 @@ app.add_typer(episodes_app, name="episodes")
 app.add_typer(view_app, name="view")
 app.add_typer(bench_app, name="bench")
 
+#: Bad input, as CommNav raises it (SceneError, EpisodeSetError, EvalConfigError, OverrideError are
+#: ValueErrors): one line when CommNav's own code raised it (a library's ValueError is a bug: traceback).
+USER_VALUE_ERRORS = (ValueError,)
+#: A path the user gave that is missing or unusable: one line wherever it was raised (the message names
+#: the path, and numpy/trimesh raise these for a bad --scene or mesh path as well as CommNav does).
+USER_PATH_ERRORS = (FileNotFoundError, NotADirectoryError, IsADirectoryError, PermissionError)
+_PACKAGES = tuple(
+    Path(__file__).resolve().parent.parent / p for p in ("scenes", "tasks", "policies", "eval", "commnav_cli")
+)
+
+
+def raised_by_commnav(exc: BaseException) -> bool:
+    """True when the innermost Python frame of `exc` is CommNav's own code (a check it made), false when
+    a library raised it (numpy, json, torch...)."""
+    tb = exc.__traceback__
+    if tb is None:
+        return False
+    while tb.tb_next is not None:
+        tb = tb.tb_next
+    where = Path(tb.tb_frame.f_code.co_filename).resolve()
+    return any(where.is_relative_to(p) for p in _PACKAGES)
+
+
+def is_user_error(exc: BaseException) -> bool:
+    if isinstance(exc, USER_PATH_ERRORS):
+        return True
+    return isinstance(exc, USER_VALUE_ERRORS) and raised_by_commnav(exc)
+
 
 def user_errors(fn):
-    """Turn the library's bad-input errors into one clear line instead of a traceback."""
+    """Bad input becomes one clear line and exit code 2; everything else (RuntimeErrors from torch or
+    NCCL, a failed episode, a library's own ValueError) propagates with its traceback (exit code 1)."""
 
     @functools.wraps(fn)
     def wrapper(*args, **kwargs):
         try:
             return fn(*args, **kwargs)
-        except (ValueError, FileNotFoundError, RuntimeError) as e:
+        except (*USER_VALUE_ERRORS, *USER_PATH_ERRORS) as e:
+            if not is_user_error(e):
+                raise
             typer.echo(f"error: {str(e).splitlines()[0] if str(e) else type(e).__name__}", err=True)
             raise typer.Exit(2) from None
 
@@ -40,6 +72,18 @@ def user_errors(fn):
 
 
 SCENES_OPT = typer.Option(None, "--scenes", help="scene folder (default data/scenes or $COMMNAV_SCENES)")
+EPISODE_SET_OPT = typer.Option(
+    None,
+    "--episode-set",
+    help="episode set file (default: the shipped benchmark set on the default houses, else the set "
+    "in <scenes>/episodes/, built when missing)",
+)
+HOUSE_OPT = typer.Option(None, "--house", help="only this house (repeatable)")
+SPLIT_OPT = typer.Option(
+    None, help="train | val | test | import (default: test, or import without test houses)"
+)
+SET_OPT = typer.Option(None, "--set", help="a task constant, key=value (repeatable), e.g. sight_range=4.0")
+CONFIG_OPT = typer.Option(None, "--config", help="task constants from a JSON or TOML file")
 
 
 # --- scenes ------------------------------------------------------------------------------------------
@@ -98,18 +142,27 @@ def scenes_show(
 @episodes_app.command("build")
 @user_errors
 def episodes_build(
-    split: str = typer.Option("test"),
+    split: str = SPLIT_OPT,
     count: int = typer.Option(400),
     num_humans: int = typer.Option(2),
     seed: int = typer.Option(0),
     scenes: Path = SCENES_OPT,
-    out: Path = typer.Option(None, help="file to write (default: the shipped set in tasks/data/)"),
+    house: list[str] = HOUSE_OPT,
+    out: Path = typer.Option(
+        None, help="file to write (default: <scenes>/episodes/episodes_<split>_...json)"
+    ),
 ):
-    """Sample a fixed episode set over the houses of a split."""
+    """Sample a fixed episode set over the houses of a split (or the named --house ones)."""
     from tasks.episodes import build_episode_set_file
 
     path = build_episode_set_file(
-        split=split, count=count, num_humans=num_humans, seed=seed, scenes_root=scenes, out=out
+        split=split,
+        count=count,
+        num_humans=num_humans,
+        seed=seed,
+        scenes_root=scenes,
+        out=out,
+        houses=house or None,
     )
     typer.echo(f"wrote {path}")
 
@@ -120,9 +173,11 @@ def episodes_build(
 def view_episode(
     policy: str = typer.Option("oracle"),
     index: int = typer.Option(0, help="episode index in the set"),
-    split: str = typer.Option("test"),
+    split: str = SPLIT_OPT,
     num_humans: int = typer.Option(2),
     scenes: Path = SCENES_OPT,
+    episode_set: Path = EPISODE_SET_OPT,
+    house: list[str] = HOUSE_OPT,
     comm_mode: str = typer.Option(None, help="none | structured | language (default: the policy's)"),
     out: Path = typer.Option(Path("runs/episode.rrd"), help=".rrd file to write"),
 ):
@@ -137,6 +192,8 @@ def view_episode(
         scenes_root=scenes,
         comm_mode=comm_mode,
         out=out,
+        episode_set=episode_set,
+        houses=house or None,
     )
     typer.echo(json.dumps(metrics, indent=1))
     typer.echo(f"wrote {out}")
@@ -148,10 +205,10 @@ def view_episode(
 def eval_cmd(
     policy: str = typer.Option(..., help="oracle | explorer | explorer-comm | random | still"),
     episodes: int = typer.Option(400),
-    split: str = typer.Option("test"),
+    split: str = SPLIT_OPT,
     seeds: int = typer.Option(1),
-    num_humans: int = typer.Option(2, "--num-humans"),
-    human_speed: float = typer.Option(1.0, "--human-speed"),
+    num_humans: int = typer.Option(None, "--num-humans", help="humans per episode (default 2)"),
+    human_speed: float = typer.Option(None, "--human-speed", help="walking speed multiplier (default 1)"),
     comm_mode: str = typer.Option(
         None, "--comm-mode", help="structured | language | none (default: the policy's)"
     ),
@@ -160,10 +217,13 @@ def eval_cmd(
     record: int = typer.Option(0, help="write rerun recordings of K episodes"),
     out: Path = typer.Option(None, help="result folder (default runs/eval/<policy>)"),
     scenes: Path = SCENES_OPT,
-    episode_set: Path = typer.Option(None, "--episode-set"),
+    episode_set: Path = EPISODE_SET_OPT,
+    house: list[str] = HOUSE_OPT,
+    set_: list[str] = SET_OPT,
+    config: Path = CONFIG_OPT,
     force: bool = typer.Option(False, help="overwrite a result folder holding a different run"),
 ):
-    """Evaluate a policy on the fixed test episodes; writes results.json, episodes.csv, summary.md."""
+    """Evaluate a policy on a fixed episode set; writes results.json, episodes.csv, summary.md."""
     from eval.api import evaluate
 
     out = out or Path("runs/eval") / policy
@@ -181,6 +241,9 @@ def eval_cmd(
         record=record,
         scenes_root=scenes,
         episode_set=episode_set,
+        houses=house or None,
+        config_file=config,
+        set_items=set_ or (),
         force=force,
     )
     typer.echo((out / "summary.md").read_text())
@@ -215,12 +278,21 @@ def bench_env_cmd(
     steps: int = typer.Option(2000),
     backend: list[str] = typer.Option(["raycast", "gl"]),
     scenes: Path = SCENES_OPT,
+    episode_set: Path = typer.Option(None, "--episode-set", help="benchmark in this set's houses"),
+    house: list[str] = HOUSE_OPT,
     num_envs: int = typer.Option(8),
 ):
     """Env steps/s on 1 core and all cores, with a per-phase breakdown."""
     from tasks.bench import bench_env
 
-    bench_env(steps=steps, backends=tuple(backend), scenes_root=scenes, num_envs=num_envs)
+    bench_env(
+        steps=steps,
+        backends=tuple(backend),
+        scenes_root=scenes,
+        num_envs=num_envs,
+        episode_set=episode_set,
+        houses=house or None,
+    )
 
 
 def main() -> None:

@@ -8,16 +8,16 @@ CLI makes.
 from __future__ import annotations
 
 import functools
-import json
 from pathlib import Path
 
 import numpy as np
 
+from eval.overrides import task_overrides
 from eval.runner import run_evaluation
 from eval.spec import EvalSpec
 from policies import SCRIPTED, make_policy
 from policies.base import MapView
-from tasks.episodes import check_scenes_match, load_episode_set, shipped_episode_set_path
+from tasks.episodes import DEFAULT_EPISODE_COUNT, resolve_episode_set, scene_hashes
 
 
 def policy_class(name: str):
@@ -72,49 +72,56 @@ def make_eval_policy(name: str, env) -> EvalPolicy:
     return EvalPolicy(make_policy(name, env.unwrapped.cfg), env)
 
 
-def available_scene_hashes(scenes_root: Path) -> dict[str, str]:
-    out = {}
-    for meta in sorted(Path(scenes_root).glob("*/meta.json")):
-        try:
-            out[meta.parent.name] = json.loads(meta.read_text()).get("content_hash", "")
-        except json.JSONDecodeError:
-            continue
-    return out
-
-
 def evaluate(
     policy: str,
     out: Path,
-    episodes: int = 400,
-    split: str = "test",
+    episodes: int = DEFAULT_EPISODE_COUNT,
+    split: str | None = None,
     seeds: int = 1,
-    num_humans: int = 2,
-    human_speed: float = 1.0,
+    num_humans: int | None = None,
+    human_speed: float | None = None,
     comm_mode: str | None = None,
     mask: str = "",
     workers: int = 1,
     record: int = 0,
     scenes_root: Path | None = None,
     episode_set: Path | None = None,
+    houses: list[str] | None = None,
+    config_file: Path | None = None,
+    set_items: list[str] | tuple[str, ...] = (),
     force: bool = False,
     progress: bool = True,
 ) -> dict:
+    """`commnav eval`: run `policy` on the first `episodes` episodes of the set `resolve_episode_set`
+    picks for `scenes_root` (the shipped benchmark set on the default houses; a set built beside your
+    own houses otherwise) and write the results into `out`.
+
+    Task constants: `config_file` (JSON/TOML) then `set_items` ("key=value"), see eval/overrides.py;
+    `num_humans` / `human_speed` (the paper's study axes) may come from either or from their own
+    arguments (defaults 2 and 1.0), but not from both with different values. Both sources and the
+    resolved task config are recorded in results.json."""
     from scenes.catalog import default_scenes_root
     from tasks.comm import parse_mask
 
     if policy not in SCRIPTED:
         raise ValueError(f"unknown policy {policy!r}: choose one of {', '.join(SCRIPTED)}")
+    if episodes < 1:
+        raise ValueError(f"--episodes must be >= 1 (got {episodes})")
     scenes_root = Path(scenes_root or default_scenes_root())
     mask_names = sorted(parse_mask(mask))
-    set_path = Path(episode_set) if episode_set else shipped_episode_set_path(split, num_humans)
-    eps = load_episode_set(set_path)
-    hashes = available_scene_hashes(scenes_root)
-    check_scenes_match(eps, hashes)
-    if episodes > len(eps["episodes"]):
-        raise ValueError(
-            f"--episodes {episodes} but the set {set_path.name} holds {len(eps['episodes'])}: "
-            "ask for fewer or build a larger set with `commnav episodes build`"
-        )
+    task = task_overrides(config_file, set_items)
+    num_humans = _one_value("num_humans", num_humans, task, "--num-humans", 2)
+    human_speed = _one_value("human_speed_scale", human_speed, task, "--human-speed", 1.0)
+    eps, set_path = resolve_episode_set(
+        scenes_root,
+        split,
+        num_humans,
+        episode_set=episode_set,
+        houses=houses,
+        count=episodes,
+        log=print if progress else None,
+    )
+    hashes = scene_hashes(scenes_root)
     comm = comm_mode or policy_class(policy).comm_mode
     spec = EvalSpec(
         policy=policy,
@@ -126,6 +133,11 @@ def evaluate(
         mask=mask_names,
         workers=workers,
         record=record,
+        task=task,
+        task_sources={
+            "config_file": str(config_file) if config_file is not None else None,
+            "set": list(set_items),
+        },
         episode_set=set_path.name,
         label=policy + (f" -{','.join(mask_names)}" if mask_names else ""),
     )
@@ -141,3 +153,14 @@ def evaluate(
         available_scenes=lambda: sorted(hashes),
         force=force,
     )
+
+
+def _one_value(key: str, given, task: dict, option: str, default):
+    """A study axis set once: by its own option, or by --set/--config (then taken out of `task`, as
+    EvalSpec holds it in its own slot)."""
+    from_task = task.pop(key, None)
+    if given is not None and from_task is not None and given != from_task:
+        raise ValueError(
+            f"{option} {given} and {key}={from_task} (from --set/--config) disagree: set {key} once"
+        )
+    return given if given is not None else from_task if from_task is not None else default

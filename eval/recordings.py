@@ -5,30 +5,48 @@ from __future__ import annotations
 from pathlib import Path
 
 from eval.api import make_eval_env, make_eval_policy, policy_class
+from eval.spec import episode_seed
 from tasks.config import TaskConfig
-from tasks.episodes import load_episode_set, shipped_episode_set_path
+from tasks.episodes import resolve_episode_set
 
 
 def record_set_episode(
     policy: str,
     index: int = 0,
-    split: str = "test",
+    split: str | None = None,
     num_humans: int = 2,
     scenes_root: Path | None = None,
     comm_mode: str | None = None,
     out: Path = Path("runs/episode.rrd"),
+    episode_set: Path | None = None,
+    houses: list[str] | None = None,
+    progress: bool = True,
 ) -> dict:
+    """Record episode `index` of the set `resolve_episode_set` picks (the same set `commnav eval` runs
+    with the same --scenes / --episode-set / --house / --split), played by `policy`, to `out`."""
     from scenes.catalog import default_scenes_root
     from tasks.record import record_episode
 
-    episodes = load_episode_set(shipped_episode_set_path(split, num_humans))["episodes"]
-    if not 0 <= index < len(episodes):
-        raise ValueError(f"--index {index} is outside the set (0..{len(episodes) - 1})")
-    episode = episodes[index]
+    if index < 0:
+        raise ValueError(f"--index must be >= 0 (got {index})")
+    scenes_root = Path(scenes_root or default_scenes_root())
+    data, path = resolve_episode_set(
+        scenes_root,
+        split,
+        num_humans,
+        episode_set=episode_set,
+        houses=houses,
+        count=index + 1,
+        log=print if progress else None,
+    )
+    episode = data["episodes"][index]
     task = TaskConfig(num_humans=num_humans).to_dict()
     config = {"task": task, "comm_mode": comm_mode or policy_class(policy).comm_mode, "mask": []}
-    env = make_eval_env(config, str(scenes_root or default_scenes_root()), policy, with_images=True)
-    agent = make_eval_policy(policy, env)
-    metrics = record_episode(env, agent, Path(out), episode=episode, seed=0)
-    env.close()
-    return metrics
+    env = make_eval_env(config, str(scenes_root), policy, with_images=True)
+    try:
+        agent = make_eval_policy(policy, env)
+        # The reset seed `commnav eval` gives this episode under its seed 0: the recording is that run.
+        seed = episode_seed(0, episode["episode_id"])
+        return record_episode(env, agent, Path(out), episode=episode, seed=seed)
+    finally:
+        env.close()

@@ -125,6 +125,11 @@ def summary_markdown(results: dict) -> str:
         f"- episodes: {agg['n_episodes']} ({cfg['episode_set'] or 'unnamed set'}), seeds: {cfg['seeds']}",
         f"- humans: {cfg['num_humans']}, speed: x{fmt_speed(cfg['human_speed_scale'])}, "
         f"comm: {cfg['comm_mode']}, mask: {mask}",
+        *(
+            [f"- task overrides: {', '.join(f'{k}={v}' for k, v in sorted(cfg['task_overrides'].items()))}"]
+            if cfg.get("task_overrides")
+            else []
+        ),
         f"- config hash: `{cfg['config_hash'][:16]}`",
         "- versions: " + ", ".join(f"{k} {v}" for k, v in results["versions"].items()),
         "",

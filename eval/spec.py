@@ -52,6 +52,9 @@ class EvalSpec:
     label: str = ""
     #: Name/version of the episode set (recorded only).
     episode_set: str = ""
+    #: Where `task` came from: {"config_file": path or None, "set": ["key=value", ...]} (recorded only:
+    #: the same overrides from a file or from --set are the same run).
+    task_sources: dict = field(default_factory=dict)
 
     # --- derived ---------------------------------------------------------------------------------
     @property
@@ -99,13 +102,16 @@ class EvalSpec:
             "comm_mode": self.comm_mode,
             "mask": list(self.mask),
             "task_overrides": dict(self.task),
+            "task_sources": dict(self.task_sources),
             "workers": self.workers,
             "record": self.record,
         }
 
     def identity(self, versions: dict) -> dict:
         """What must match for two runs' episode rows to be interchangeable (see module doc)."""
-        ident = {k: v for k, v in self.to_dict().items() if k not in ("workers", "record", "label")}
+        ident = {
+            k: v for k, v in self.to_dict().items() if k not in ("workers", "record", "label", "task_sources")
+        }
         ident["task"] = _jsonable(self.task_config().to_dict())
         ident["policy_checkpoint_sha256"] = _file_sha256(self.policy)
         ident["versions"] = dict(versions)

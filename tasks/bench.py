@@ -35,13 +35,17 @@ DEFAULT_WARMUP_STEPS = 300
 EPISODES = 3
 
 
-def _make_env(depth_backend: str, scenes_root, obs_mode: str = "depth"):
+def _make_env(depth_backend: str, scenes_root, obs_mode: str = "depth", scene_names=None):
     import gymnasium as gym
 
     import tasks  # noqa: F401
 
     return gym.make(
-        "CommNav-v0", depth_backend=depth_backend, obs_mode=obs_mode, scenes_root=scenes_root
+        "CommNav-v0",
+        depth_backend=depth_backend,
+        obs_mode=obs_mode,
+        scenes_root=scenes_root,
+        scene_names=scene_names,
     ).unwrapped
 
 
@@ -179,11 +183,19 @@ def time_resets(env, seed: int = 0) -> dict:
 
 
 def _independent_worker(
-    depth_backend: str, scenes_root: str, obs_mode: str, steps: int, warmup: int, seed: int, barrier, results
+    depth_backend: str,
+    scenes_root: str,
+    obs_mode: str,
+    steps: int,
+    warmup: int,
+    seed: int,
+    barrier,
+    results,
+    scene_names=None,
 ) -> None:
     if depth_backend == "gl":
         os.environ.setdefault("MUJOCO_GL", "egl")
-    env = _make_env(depth_backend, scenes_root, obs_mode)
+    env = _make_env(depth_backend, scenes_root, obs_mode, scene_names)
     warmup, steps = _window(steps, warmup, env.cfg.max_episode_steps)
     step = _episode(env, seed, warmup)
     barrier.wait()  # all processes time the same wall-clock window
@@ -202,6 +214,7 @@ def time_independent(
     obs_mode: str = "depth",
     warmup: int = DEFAULT_WARMUP_STEPS,
     seed: int = 0,
+    scene_names=None,
 ) -> list[float]:
     """steps/s of each of `processes` spawned processes stepping their own env at the same time."""
     ctx = mp.get_context("spawn")
@@ -211,6 +224,7 @@ def time_independent(
             target=_independent_worker,
             daemon=True,
             args=(depth_backend, str(scenes_root), obs_mode, steps, warmup, seed + k, barrier, results),
+            kwargs={"scene_names": scene_names},
         )
         for k in range(processes)
     ]
@@ -231,6 +245,7 @@ def time_vector(
     warmup: int = DEFAULT_WARMUP_STEPS,
     workers: int | None = None,
     seed: int = 0,
+    scene_names=None,
 ) -> float:
     """Aggregate steps/s of a vector env: `steps` timed vector steps after `warmup` vector steps in the
     episodes of one reset (auto-resets inside the timed window are rare: an early collision)."""
@@ -240,7 +255,12 @@ def time_vector(
     warmup, steps = _window(steps, warmup, TaskConfig().max_episode_steps)
     kwargs = {"workers": workers} if mode == "processes" else {}
     venv = make_vector_env(
-        num_envs, mode=mode, depth_backend=depth_backend, scenes_root=str(scenes_root), **kwargs
+        num_envs,
+        mode=mode,
+        depth_backend=depth_backend,
+        scenes_root=str(scenes_root),
+        scene_names=scene_names,
+        **kwargs,
     )
     rng = np.random.default_rng(seed)
     try:
@@ -261,15 +281,20 @@ def bench_env(
     scenes_root=None,
     num_envs: int = 8,
     warmup: int = DEFAULT_WARMUP_STEPS,
+    episode_set=None,
+    houses: list[str] | None = None,
 ) -> dict:
     """Run the measurements of the module docstring and print them; `steps` = timed steps per window
-    (at most an episode minus the warm-up)."""
+    (at most an episode minus the warm-up). Houses: `tasks.episodes.bench_houses` (the train split,
+    the houses of `episode_set`, the named `houses`, or every house of a folder of imports)."""
     from rich.console import Console
     from rich.table import Table
 
     from scenes.catalog import default_scenes_root
+    from tasks.episodes import bench_houses
 
     scenes_root = scenes_root or default_scenes_root()
+    names = bench_houses(scenes_root, episode_set, houses)
     cores = os.cpu_count() or 1
     console = Console()
     results: dict = {
@@ -281,20 +306,23 @@ def bench_env(
     for backend in backends:
         if backend == "gl":
             os.environ.setdefault("MUJOCO_GL", "egl")
-        env = _make_env(backend, scenes_root)
+        env = _make_env(backend, scenes_root, scene_names=names)
         warm, timed = _window(steps, warmup, env.cfg.max_episode_steps)
         plain = time_one_env(env, steps, warmup)
         prof = profile_phases(env, steps, warmup, seed=100)  # other episodes: their own cache misses
         resets = time_resets(env)
         env.close()
-        state_env = _make_env(backend, scenes_root, obs_mode="state")
+        state_env = _make_env(backend, scenes_root, obs_mode="state", scene_names=names)
         state = time_one_env(state_env, steps, warmup)
         state_env.close()
-        independent = time_independent(cores, steps, backend, scenes_root, warmup=warmup)
+        independent = time_independent(cores, steps, backend, scenes_root, warmup=warmup, scene_names=names)
         vec_steps = max(50, timed // 4)
-        procs = time_vector("processes", num_envs, vec_steps, backend, scenes_root, warmup, workers=cores)
-        async_ = time_vector("async", cores, vec_steps, backend, scenes_root, warmup)
-        threads = time_vector("threads", num_envs, vec_steps, backend, scenes_root, warmup)
+        vec = {"scene_names": names}
+        procs = time_vector(
+            "processes", num_envs, vec_steps, backend, scenes_root, warmup, workers=cores, **vec
+        )
+        async_ = time_vector("async", cores, vec_steps, backend, scenes_root, warmup, **vec)
+        threads = time_vector("threads", num_envs, vec_steps, backend, scenes_root, warmup, **vec)
         agg = sum(independent)
         results["backends"][backend] = {
             "one_env_steps_per_s": plain,

@@ -7,6 +7,7 @@ hash of every house it was sampled in, so it can never be scored on different ho
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 from pathlib import Path
@@ -24,6 +25,10 @@ EPISODE_SET_VERSION = 1
 MAX_PLACEMENT_TRIES = 500
 #: Fixed evaluation sets shipped with the package (built by `commnav episodes build`).
 SHIPPED_DIR = Path(__file__).parent / "data"
+#: Episodes in a set unless asked otherwise (the paper's test set: 400 over 12 houses).
+DEFAULT_EPISODE_COUNT = 400
+#: Own episode sets live in this folder of the scene folder they were sampled in.
+EPISODES_SUBDIR = "episodes"
 
 
 class EpisodeSetError(ValueError):
@@ -104,6 +109,8 @@ def save_episode_set(episode_set: dict, path: Path) -> Path:
 
 
 def shipped_episode_set_path(split: str, num_humans: int) -> Path:
+    """The benchmark's fixed set (package data, read only: `commnav episodes build` never writes here
+    unless given this path with --out)."""
     return SHIPPED_DIR / f"episodes_{split}_h{num_humans}_v{EPISODE_SET_VERSION}.json"
 
 
@@ -111,10 +118,12 @@ def load_episode_set(path: Path) -> dict:
     path = Path(path)
     if not path.exists():
         raise EpisodeSetError(f"episode set {path} not found: build it with `commnav episodes build`")
+    if not path.is_file():
+        raise EpisodeSetError(f"episode set {path} is a directory, not a file: give the set's .json file")
     try:
         data = json.loads(path.read_text())
         _ = data["episodes"], data["scenes"], data["version"]
-    except (json.JSONDecodeError, KeyError, TypeError) as e:
+    except (json.JSONDecodeError, UnicodeDecodeError, KeyError, TypeError) as e:
         raise EpisodeSetError(
             f"episode set {path} is corrupt ({e}): rebuild it with `commnav episodes build`"
         ) from e
@@ -138,29 +147,220 @@ def check_scenes_match(episode_set: dict, available: dict[str, str]) -> None:
     if changed:
         raise EpisodeSetError(
             f"houses {changed[:4]} differ from the ones the episode set was built on (content hash): rebuild "
-            "the scenes with the default seed, or rebuild the episodes with `commnav episodes build`"
+            "the scenes with the default seed, or build a set for these houses with `commnav episodes build "
+            "--scenes DIR` and pass it with --episode-set"
         )
 
 
+# --- which houses, which set: the one resolution `eval`, `view episode` and `bench env` share ----------
+def scene_hashes(scenes_root: Path) -> dict[str, str]:
+    """House name -> content hash of every house under `scenes_root` (scenes.catalog.list_scenes)."""
+    from scenes.catalog import list_scenes
+
+    out = {}
+    for name in list_scenes(scenes_root):
+        try:
+            out[name] = json.loads((Path(scenes_root) / name / "meta.json").read_text()).get(
+                "content_hash", ""
+            )
+        except (OSError, ValueError):
+            continue
+    return out
+
+
+def _split_of(scenes_root: Path, names: list[str]) -> str:
+    splits = {json.loads((Path(scenes_root) / n / "meta.json").read_text())["split"] for n in names}
+    return splits.pop() if len(splits) == 1 else "all"
+
+
+def select_houses(
+    scenes_root: Path | str, split: str | None = None, houses: list[str] | None = None
+) -> tuple[str, list[str]]:
+    """(split label, house names) an own episode set covers: the named `houses` (any split), else every
+    house of `split`, else (split None) the test houses, or the imported ones when there are none."""
+    from scenes.catalog import IMPORT_SPLIT, list_scenes
+
+    root = Path(scenes_root)
+    if not root.is_dir():
+        raise EpisodeSetError(f"scene folder {root} not found: run `commnav scenes build` or fix --scenes")
+    every = list_scenes(root)
+    if houses:
+        unknown = sorted(set(houses) - set(every))
+        if unknown:
+            shown = ", ".join(every[:8]) + (" ..." if len(every) > 8 else "") if every else "none"
+            raise EpisodeSetError(f"no house {unknown[0]!r} in {root} (houses there: {shown}): check --house")
+        names = sorted(set(houses))
+        return (split or _split_of(root, names)), names
+    if split is None:
+        split = "test" if list_scenes(root, "test") or not list_scenes(root, IMPORT_SPLIT) else IMPORT_SPLIT
+    names = list_scenes(root, split)
+    if not names:
+        how = "--from-mesh FILE" if split == IMPORT_SPLIT else f"--split {split}"
+        raise EpisodeSetError(
+            f"no {split!r} houses in {root}: build them with `commnav scenes build {how} --out {root}` "
+            "or choose another --split"
+        )
+    return split, names
+
+
+def own_episode_set_path(
+    scenes_root: Path | str, split: str, num_humans: int, houses: list[str] | None = None
+) -> Path:
+    """Where the set for houses of one scene folder lives: `<scenes_root>/episodes/`, beside the houses
+    it was sampled in (never in the installed package). A set for chosen houses names them."""
+    tag = ""
+    if houses:
+        joined = "+".join(sorted(houses))
+        tag = "_" + (joined if len(joined) <= 60 else hashlib.sha256(joined.encode()).hexdigest()[:12])
+    return (
+        Path(scenes_root)
+        / EPISODES_SUBDIR
+        / f"episodes_{split}_h{num_humans}_v{EPISODE_SET_VERSION}{tag}.json"
+    )
+
+
+def _filter_houses(episode_set: dict, houses: list[str] | None, path: Path) -> dict:
+    if not houses:
+        return episode_set
+    unknown = sorted(set(houses) - set(episode_set["scenes"]))
+    if unknown:
+        raise EpisodeSetError(
+            f"episode set {path.name} has no episodes in house {unknown[0]!r} (its houses: "
+            f"{', '.join(sorted(episode_set['scenes']))}): check --house"
+        )
+    keep = set(houses)
+    return {
+        **episode_set,
+        "scenes": {n: h for n, h in episode_set["scenes"].items() if n in keep},
+        "episodes": [e for e in episode_set["episodes"] if e["scene"] in keep],
+    }
+
+
+def resolve_episode_set(
+    scenes_root: Path | str | None = None,
+    split: str | None = None,
+    num_humans: int = 2,
+    episode_set: Path | str | None = None,
+    houses: list[str] | None = None,
+    count: int = DEFAULT_EPISODE_COUNT,
+    log=None,
+) -> tuple[dict, Path]:
+    """(episode set, its path) to run on the houses of `scenes_root` (default `default_scenes_root()`),
+    checked against them; the set holds at least `count` episodes or it is an error.
+
+    1. `episode_set` given: that file (limited to `houses`, if given).
+    2. Else the benchmark: the shipped set of `split` (default test) when the folder holds its houses
+       (limited to `houses`, if all are among them); houses that differ are an error, never a new set.
+    3. Else the folder's own set (`own_episode_set_path`) for the selected houses (`select_houses`),
+       built when missing and rebuilt (same seed) when it is stale, damaged or shorter than `count`:
+       it is derived data of the houses, and sampling is prefix-stable, so a longer set starts with the
+       episodes of the shorter one. `log(msg)` hears when a set is built.
+    """
+    from scenes.catalog import default_scenes_root
+
+    root = Path(scenes_root) if scenes_root is not None else default_scenes_root()
+    if not root.is_dir():
+        raise EpisodeSetError(f"scene folder {root} not found: run `commnav scenes build` or fix --scenes")
+    hashes = scene_hashes(root)
+    if episode_set is not None:
+        path = Path(episode_set)
+        data = _filter_houses(load_episode_set(path), houses, path)
+    else:
+        path = shipped_episode_set_path(split or "test", num_humans)
+        data = load_episode_set(path) if path.is_file() else None
+        benchmark = data is not None and (
+            set(houses) <= set(data["scenes"]) if houses else bool(set(data["scenes"]) & set(hashes))
+        )
+        if benchmark:
+            data = _filter_houses(data, houses, path)
+        else:
+            split, names = select_houses(root, split, houses)
+            path = own_episode_set_path(root, split, num_humans, names if houses else None)
+            data = _own_set(root, path, split, names, num_humans, count, hashes, log)
+    check_scenes_match(data, hashes)
+    if count > len(data["episodes"]):
+        where = f" in houses {', '.join(sorted(data['scenes']))}" if houses else ""
+        raise EpisodeSetError(
+            f"{count} episodes asked for but the set {path.name} holds {len(data['episodes'])}{where}: "
+            "ask for fewer or build a larger set with `commnav episodes build --count N`"
+        )
+    return data, path
+
+
+def bench_houses(
+    scenes_root: Path | str, episode_set: Path | str | None = None, houses: list[str] | None = None
+) -> list[str] | None:
+    """Houses `commnav bench env` steps in: those of `episode_set` (checked against the folder) or the
+    named `houses`; else None (the env's default, the train split) when the folder has train houses,
+    or every house there (a folder of your own imports)."""
+    from scenes.catalog import list_scenes
+
+    root = Path(scenes_root)
+    if episode_set is not None:
+        data, _ = resolve_episode_set(root, episode_set=episode_set, houses=houses, count=1)
+        return sorted(data["scenes"])
+    if houses:
+        return select_houses(root, None, houses)[1]
+    if not root.is_dir():
+        raise EpisodeSetError(f"scene folder {root} not found: run `commnav scenes build` or fix --scenes")
+    if list_scenes(root, "train"):
+        return None
+    names = list_scenes(root)
+    if not names:
+        raise EpisodeSetError(f"no houses in {root}: run `commnav scenes build` or fix --scenes")
+    return names
+
+
+def _own_set(root, path, split, names, num_humans, count, hashes, log) -> dict:
+    seed = 0
+    if path.is_file():
+        try:
+            data = load_episode_set(path)
+            fresh = data["scenes"] == {n: hashes.get(n) for n in names}
+            if fresh and len(data["episodes"]) >= count:
+                return data
+            seed = int(data.get("seed", 0))
+            why = "it is shorter than asked" if fresh else "its houses changed"
+        except EpisodeSetError:
+            why = "it was damaged"
+        if log:
+            log(f"rebuilding {path} ({why})")
+    build_episode_set_file(
+        split=split,
+        count=max(count, DEFAULT_EPISODE_COUNT),
+        num_humans=num_humans,
+        seed=seed,
+        scenes_root=root,
+        houses=names,
+        out=path,
+    )
+    if log:
+        log(f"built episode set {path} ({max(count, DEFAULT_EPISODE_COUNT)} episodes in {len(names)} houses)")
+    return load_episode_set(path)
+
+
 def build_episode_set_file(
-    split: str = "test",
-    count: int = 400,
+    split: str | None = None,
+    count: int = DEFAULT_EPISODE_COUNT,
     num_humans: int = 2,
     seed: int = 0,
     scenes_root: Path | None = None,
     out: Path | None = None,
     cfg: TaskConfig | None = None,
+    houses: list[str] | None = None,
 ) -> Path:
-    """`commnav episodes build`: sample a set over every house of `split` and write it atomically."""
+    """`commnav episodes build`: sample a set over the houses `select_houses` picks (every house of
+    `split`, or the named `houses`) and write it atomically, by default to `own_episode_set_path`
+    under the scene folder (never into the installed package)."""
     from scenes.catalog import default_scenes_root, load_scene
     from scenes.geodesic import GeodesicService
 
+    if count < 1:
+        raise EpisodeSetError(f"--count must be >= 1 (got {count})")
     root = Path(scenes_root) if scenes_root is not None else default_scenes_root()
-    folders = sorted(p for p in root.glob(f"{split}_*") if (p / "meta.json").exists())
-    if not folders:
-        raise EpisodeSetError(f"no {split!r} houses in {root}: run `commnav scenes build` first")
-    scenes = [load_scene(f) for f in folders]
+    split, names = select_houses(root, split, houses)
+    scenes = [load_scene(root / n) for n in names]
     geodesics = {s.name: GeodesicService(s.navgrid) for s in scenes}
     cfg = cfg or TaskConfig(num_humans=num_humans)
     episode_set = build_episode_set(scenes, geodesics, count, num_humans, seed, cfg, split)
-    return save_episode_set(episode_set, out or shipped_episode_set_path(split, num_humans))
+    return save_episode_set(episode_set, out or own_episode_set_path(root, split, num_humans, houses))
