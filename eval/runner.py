@@ -208,16 +208,23 @@ def _check_picklable(**objs) -> None:
             ) from None
 
 
+#: Errors of env/policy construction that mean bad input (a wrong name, a missing file); anything else
+#: (a RuntimeError from torch, MuJoCo or a GL driver) is not re-labelled and keeps its traceback.
+_INPUT_ERRORS = (ValueError, FileNotFoundError)
+
+
 def _build(env_factory, policy_factory, spec: EvalSpec, env_config: dict):
     try:
         env = env_factory(env_config)
-    except Exception as exc:
+    except _INPUT_ERRORS as exc:
         raise EvalConfigError(f"cannot make the env for this config: {type(exc).__name__}: {exc}") from exc
     try:
         policy = policy_factory(spec.policy, env)
-    except Exception as exc:
+    except BaseException as exc:
         _close(env)
-        raise EvalConfigError(f"cannot make policy {spec.policy!r}: {exc}") from exc
+        if isinstance(exc, _INPUT_ERRORS):
+            raise EvalConfigError(f"cannot make policy {spec.policy!r}: {exc}") from exc
+        raise
     return env, policy
 
 

@@ -1,0 +1,188 @@
+"""The `commnav` command line: bad input is one line on stderr and exit code 2, for every command;
+anything else (a RuntimeError from torch or NCCL, a library's own ValueError) keeps its traceback."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from typer.testing import CliRunner
+
+from commnav_cli.main import app
+from tasks.episodes import build_episode_set_file
+
+ROOT = Path(__file__).resolve().parent.parent
+runner = CliRunner()
+
+
+@pytest.fixture(scope="module")
+def episode_set(built_scenes_root, tmp_path_factory):
+    path = tmp_path_factory.mktemp("episodes") / "test_h2.json"
+    build_episode_set_file(split="test", count=2, scenes_root=built_scenes_root, out=path)
+    return path
+
+
+def one_line_error(args: list[str], fragment: str) -> str:
+    result = runner.invoke(app, args)
+    lines = result.stderr.strip().splitlines()
+    assert result.exit_code == 2, (result.exit_code, result.output, result.exception)
+    assert len(lines) == 1 and lines[0].startswith("error: "), result.stderr
+    assert fragment in lines[0], lines[0]
+    return lines[0]
+
+
+def test_eval_bad_input(built_scenes_root, episode_set, tmp_path):
+    common = [
+        "--scenes",
+        str(built_scenes_root),
+        "--episode-set",
+        str(episode_set),
+        "--out",
+        str(tmp_path / "r"),
+    ]
+    ev = ["eval", "--episodes", "1", "--workers", "1"]
+    one_line_error([*ev, "--policy", "teleport", *common], "unknown policy 'teleport'")
+    one_line_error([*ev, "--policy", "explorer", "--mask", "x_q", *common], "x_q")
+    one_line_error(
+        [*ev, "--policy", "explorer", "--set", "bogus=1", *common], "unknown task config key 'bogus'"
+    )
+    one_line_error([*ev, "--policy", "explorer", "--set", "sight_range=far", *common], "must be a number")
+    one_line_error([*ev, "--policy", "explorer", "--set", "num_humans=0", *common], "num_humans must be >= 1")
+    one_line_error(
+        [*ev, "--policy", "explorer", "--config", str(tmp_path / "none.toml"), *common], "config file"
+    )
+    one_line_error(
+        [*ev, "--policy", "explorer", "--house", "kitchen", *common], "no episodes in house 'kitchen'"
+    )
+    one_line_error(
+        [*ev, "--policy", "explorer", "--num-humans", "3", "--set", "num_humans=2", *common], "disagree"
+    )
+    one_line_error(["eval", "--policy", "explorer", "--scenes", str(tmp_path / "nowhere")], "scene folder")
+    one_line_error(
+        [
+            "eval",
+            "--policy",
+            "explorer",
+            "--scenes",
+            str(built_scenes_root),
+            "--episode-set",
+            str(tmp_path / "x.json"),
+        ],
+        "not found: build it with `commnav episodes build`",
+    )
+    one_line_error(
+        ["eval", "--policy", "explorer", "--scenes", str(built_scenes_root), "--episodes", "0"], "--episodes"
+    )
+    assert not (tmp_path / "r").exists()
+
+
+def test_episodes_build_bad_input(built_scenes_root, tmp_path):
+    one_line_error(["episodes", "build", "--scenes", str(tmp_path / "nowhere")], "not found")
+    one_line_error(
+        ["episodes", "build", "--scenes", str(built_scenes_root), "--house", "kitchen"], "'kitchen'"
+    )
+    one_line_error(
+        ["episodes", "build", "--scenes", str(built_scenes_root), "--split", "attic"], "unknown split"
+    )
+    one_line_error(["episodes", "build", "--scenes", str(built_scenes_root), "--count", "0"], "--count")
+
+
+def test_view_bad_input(built_scenes_root, episode_set, tmp_path):
+    base = ["view", "episode", "--scenes", str(built_scenes_root), "--episode-set", str(episode_set)]
+    one_line_error([*base, "--index", "7", "--out", str(tmp_path / "e.rrd")], "holds 2")
+    one_line_error([*base, "--policy", "teleport", "--out", str(tmp_path / "e.rrd")], "unknown policy")
+    one_line_error([*base, "--index", "-1"], "--index")
+    assert not (tmp_path / "e.rrd").exists()
+
+
+def test_bench_bad_input(built_scenes_root, tmp_path):
+    one_line_error(["bench", "env", "--scenes", str(tmp_path / "nowhere")], "not found")
+    one_line_error(["bench", "env", "--scenes", str(built_scenes_root), "--house", "kitchen"], "'kitchen'")
+    one_line_error(
+        ["bench", "env", "--scenes", str(built_scenes_root), "--episode-set", str(tmp_path / "x.json")],
+        "not found",
+    )
+    one_line_error(["bench", "geodesic", "--scene", str(tmp_path / "nowhere")], "nowhere")
+
+
+def test_report_and_scenes_bad_input(tmp_path, monkeypatch):
+    one_line_error(["report", str(tmp_path)], "not a finished evaluation run")
+    one_line_error(
+        ["scenes", "build", "--from-mesh", str(tmp_path / "plan.obj"), "--out", str(tmp_path / "s")],
+        "plan.obj",
+    )
+    (tmp_path / "notes.txt").write_text("not a mesh")
+    one_line_error(
+        ["scenes", "build", "--from-mesh", str(tmp_path / "notes.txt"), "--out", str(tmp_path / "s")], "notes"
+    )
+    one_line_error(["scenes", "build", "--split", "attic", "--out", str(tmp_path / "s")], "unknown split")
+    monkeypatch.setenv("COMMNAV_SCENES", str(tmp_path / "nowhere"))
+    one_line_error(["scenes", "show", "test_000"], "missing")
+
+
+def test_library_failures_keep_their_tracebacks(monkeypatch):
+    """Not bad input: a RuntimeError (torch, NCCL, a failed episode) or a ValueError that a library
+    raised is a bug or a broken setup, so the CLI neither shortens it nor turns it into exit code 2."""
+    import eval.api
+
+    def nccl(**kwargs):
+        raise RuntimeError("NCCL error: unhandled system error (run with NCCL_DEBUG=INFO for details)")
+
+    monkeypatch.setattr(eval.api, "evaluate", nccl)
+    result = runner.invoke(app, ["eval", "--policy", "explorer"])
+    assert result.exit_code == 1 and isinstance(result.exception, RuntimeError)
+    assert "error:" not in result.stderr
+
+    def library_bug(**kwargs):
+        json.loads("{broken")  # a ValueError raised inside the json module, not by a CommNav check
+
+    monkeypatch.setattr(eval.api, "evaluate", library_bug)
+    result = runner.invoke(app, ["eval", "--policy", "explorer"])
+    assert result.exit_code == 1 and isinstance(result.exception, json.JSONDecodeError)
+
+
+def test_user_error_detection_is_by_origin():
+    from commnav_cli.main import is_user_error
+    from eval.overrides import OverrideError, parse_set_items
+
+    try:
+        parse_set_items(["bogus=1"])
+    except OverrideError as exc:
+        assert is_user_error(exc)
+    try:
+        json.loads("{")
+    except ValueError as exc:
+        assert not is_user_error(exc)
+    try:
+        Path("/nonexistent/commnav").read_text()
+    except FileNotFoundError as exc:
+        assert is_user_error(exc)  # a path the user gave, wherever it was opened
+    assert not is_user_error(RuntimeError("CUDA out of memory"))
+
+
+def test_python_dash_m_runs_the_cli(tmp_path):
+    env = {"PYTHONPATH": str(ROOT), "PATH": "/usr/bin:/bin"}
+    ok = subprocess.run(
+        [sys.executable, "-m", "commnav_cli", "--help"],
+        capture_output=True,
+        text=True,
+        cwd=tmp_path,
+        env=env,
+        timeout=120,
+    )
+    assert ok.returncode == 0 and "eval" in ok.stdout and "episodes" in ok.stdout
+    bad = subprocess.run(
+        [sys.executable, "-m", "commnav_cli", "eval", "--policy", "teleport"],
+        capture_output=True,
+        text=True,
+        cwd=tmp_path,
+        env=env,
+        timeout=120,
+    )
+    assert bad.returncode == 2
+    assert bad.stderr.strip().splitlines() == [
+        "error: unknown policy 'teleport': choose one of oracle, explorer, explorer-comm, random, still"
+    ]

@@ -1,0 +1,162 @@
+"""Every task constant from the command line (`--set key=value`) or a config file (`--config FILE`)."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from eval.api import evaluate
+from eval.overrides import OverrideError, load_config_file, parse_set_items, task_overrides
+from tasks.episodes import build_episode_set_file
+
+
+@pytest.fixture(scope="module")
+def episode_set(built_scenes_root, tmp_path_factory):
+    path = tmp_path_factory.mktemp("episodes") / "test_h2.json"
+    build_episode_set_file(
+        split="test", count=2, num_humans=2, seed=0, scenes_root=built_scenes_root, out=path
+    )
+    return path
+
+
+def test_values_are_typed_by_the_field():
+    got = parse_set_items(
+        [
+            "sight_range=4",
+            "max_episode_steps=300",
+            "end_on_success=yes",
+            "follow_band=1.0,2.5",
+            'extras={"note": "x"}',
+        ]
+    )
+    assert got == {
+        "sight_range": 4.0,
+        "max_episode_steps": 300,
+        "end_on_success": True,
+        "follow_band": (1.0, 2.5),
+        "extras": {"note": "x"},
+    }
+    assert type(got["sight_range"]) is float and type(got["max_episode_steps"]) is int
+    assert parse_set_items(["end_on_success=false"]) == {"end_on_success": False}
+
+
+@pytest.mark.parametrize(
+    ("item", "message"),
+    [
+        ("bogus=1", "unknown task config key 'bogus' (--set bogus=1): valid keys are band_reward, "),
+        ("sight_range", "is not key=value"),
+        ("=3", "is not key=value"),
+        ("sight_range=far", "sight_range (--set sight_range=far) must be a number, not 'far'"),
+        ("sight_range=inf", "must be a finite number"),
+        ("max_episode_steps=1.5", "must be an integer"),
+        ("end_on_success=maybe", "must be true or false"),
+        ("follow_band=1.0", "takes 2 comma-separated values (e.g. follow_band=1.0,1.0)"),
+        ("extras=[1]", "must be a JSON object"),
+    ],
+)
+def test_bad_items_are_one_line_errors(item, message):
+    with pytest.raises(OverrideError) as info:
+        parse_set_items([item])
+    assert message in str(info.value) and "\n" not in str(info.value)
+
+
+def test_unknown_key_lists_every_valid_key():
+    import dataclasses
+
+    from tasks.config import TaskConfig
+
+    with pytest.raises(OverrideError) as info:
+        parse_set_items(["sightrange=4"])
+    for f in dataclasses.fields(TaskConfig):
+        assert f.name in str(info.value)
+
+
+def test_range_checks_are_taskconfig_validate():
+    with pytest.raises(OverrideError, match="bad task config: num_humans must be >= 1"):
+        task_overrides(set_items=["num_humans=0"])
+
+
+@pytest.mark.parametrize("suffix", [".json", ".toml"])
+def test_config_file_then_set_items_on_top(tmp_path, suffix):
+    path = tmp_path / f"task{suffix}"
+    if suffix == ".json":
+        path.write_text(json.dumps({"sight_range": 4, "follow_band": [1.0, 2.5], "max_episode_steps": 300}))
+    else:
+        path.write_text("sight_range = 4\nfollow_band = [1.0, 2.5]\nmax_episode_steps = 300\n")
+    assert load_config_file(path) == {"sight_range": 4.0, "follow_band": (1.0, 2.5), "max_episode_steps": 300}
+    merged = task_overrides(path, ["sight_range=3.5"])
+    assert merged == {"sight_range": 3.5, "follow_band": (1.0, 2.5), "max_episode_steps": 300}
+
+
+@pytest.mark.parametrize(
+    ("name", "text", "message"),
+    [
+        ("task.yaml", "a: 1", "is not .json or .toml"),
+        ("task.json", "{", "does not parse"),
+        ("task.json", "[1, 2]", "holds a list, not key/value pairs"),
+        ("task.json", '{"nope": 1}', "unknown task config key 'nope' (in task.json)"),
+        ("task.json", '{"max_episode_steps": true}', "max_episode_steps (in task.json) must be an integer"),
+        ("task.toml", "follow_band = [1.0]", "must be a list of 2 values"),
+    ],
+)
+def test_bad_config_files_are_one_line_errors(tmp_path, name, text, message):
+    path = tmp_path / name
+    path.write_text(text)
+    with pytest.raises(OverrideError) as info:
+        load_config_file(path)
+    assert message in str(info.value) and "\n" not in str(info.value)
+    with pytest.raises(OverrideError, match="not found"):
+        load_config_file(tmp_path / "missing.json")
+
+
+def test_eval_applies_and_records_both_sources(built_scenes_root, episode_set, tmp_path):
+    config = tmp_path / "task.toml"
+    config.write_text("max_episode_steps = 40\nsight_range = 4.0\n")
+    results = evaluate(
+        "explorer-comm",
+        tmp_path / "run",
+        episodes=1,
+        scenes_root=built_scenes_root,
+        episode_set=episode_set,
+        workers=1,
+        config_file=config,
+        set_items=["follow_band=1.0,2.5", "num_humans=2"],
+        progress=False,
+    )
+    assert results["episodes"][0]["steps"] == 40  # the horizon from the file is the one the env ran
+    saved = json.loads((tmp_path / "run" / "results.json").read_text())
+    assert saved["task_config"]["sight_range"] == 4.0 and saved["task_config"]["follow_band"] == [1.0, 2.5]
+    assert saved["config"]["task_overrides"] == {
+        "max_episode_steps": 40,
+        "sight_range": 4.0,
+        "follow_band": [1.0, 2.5],
+    }
+    assert saved["config"]["task_sources"] == {
+        "config_file": str(config),
+        "set": ["follow_band=1.0,2.5", "num_humans=2"],
+    }
+    assert "task overrides: follow_band=" in (tmp_path / "run" / "summary.md").read_text()
+
+
+def test_study_axes_are_set_once(built_scenes_root, episode_set, tmp_path):
+    with pytest.raises(ValueError, match="--num-humans 3 and num_humans=2 .* disagree"):
+        evaluate(
+            "explorer",
+            tmp_path / "x",
+            episodes=1,
+            num_humans=3,
+            set_items=["num_humans=2"],
+            scenes_root=built_scenes_root,
+            episode_set=episode_set,
+        )
+    with pytest.raises(OverrideError, match="unknown task config key 'bogus'"):
+        evaluate(
+            "explorer",
+            tmp_path / "x",
+            episodes=1,
+            set_items=["bogus=1"],
+            scenes_root=built_scenes_root,
+            episode_set=episode_set,
+        )
+    assert not (tmp_path / "x").exists()
