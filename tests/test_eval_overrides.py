@@ -81,12 +81,12 @@ def test_range_checks_are_taskconfig_validate():
 def test_config_file_then_set_items_on_top(tmp_path, suffix):
     path = tmp_path / f"task{suffix}"
     if suffix == ".json":
-        path.write_text(json.dumps({"sight_range": 4, "follow_band": [1.0, 2.5], "max_episode_steps": 300}))
+        path.write_text(json.dumps({"sight_range": 4, "follow_band": [1.0, 2.5], "max_episode_steps": 900}))
     else:
-        path.write_text("sight_range = 4\nfollow_band = [1.0, 2.5]\nmax_episode_steps = 300\n")
-    assert load_config_file(path) == {"sight_range": 4.0, "follow_band": (1.0, 2.5), "max_episode_steps": 300}
+        path.write_text("sight_range = 4\nfollow_band = [1.0, 2.5]\nmax_episode_steps = 900\n")
+    assert load_config_file(path) == {"sight_range": 4.0, "follow_band": (1.0, 2.5), "max_episode_steps": 900}
     merged = task_overrides(path, ["sight_range=3.5"])
-    assert merged == {"sight_range": 3.5, "follow_band": (1.0, 2.5), "max_episode_steps": 300}
+    assert merged == {"sight_range": 3.5, "follow_band": (1.0, 2.5), "max_episode_steps": 900}
 
 
 @pytest.mark.parametrize(
@@ -112,7 +112,7 @@ def test_bad_config_files_are_one_line_errors(tmp_path, name, text, message):
 
 def test_eval_applies_and_records_both_sources(built_scenes_root, episode_set, tmp_path):
     config = tmp_path / "task.toml"
-    config.write_text("max_episode_steps = 40\nsight_range = 4.0\n")
+    config.write_text("max_episode_steps = 40\nepisode_success_steps = 20\nsight_range = 4.0\n")
     results = evaluate(
         "explorer-comm",
         tmp_path / "run",
@@ -129,6 +129,7 @@ def test_eval_applies_and_records_both_sources(built_scenes_root, episode_set, t
     assert saved["task_config"]["sight_range"] == 4.0 and saved["task_config"]["follow_band"] == [1.0, 2.5]
     assert saved["config"]["task_overrides"] == {
         "max_episode_steps": 40,
+        "episode_success_steps": 20,
         "sight_range": 4.0,
         "follow_band": [1.0, 2.5],
     }
@@ -136,7 +137,10 @@ def test_eval_applies_and_records_both_sources(built_scenes_root, episode_set, t
         "config_file": str(config),
         "set": ["follow_band=1.0,2.5", "num_humans=2"],
     }
-    assert "task overrides: follow_band=" in (tmp_path / "run" / "summary.md").read_text()
+    summary = (tmp_path / "run" / "summary.md").read_text()
+    assert (
+        "- task overrides: episode_success_steps=20, follow_band=[1.0, 2.5], max_episode_steps=40" in summary
+    )
 
 
 def test_study_axes_are_set_once(built_scenes_root, episode_set, tmp_path):
