@@ -90,6 +90,9 @@ CONFIG_OPT = typer.Option(None, "--config", help="task constants from a JSON or 
 @scenes_app.command("build")
 @user_errors
 def scenes_build(
+    meshes: list[Path] = typer.Argument(
+        None, help="floorplan meshes to import (same as --from-mesh; several may follow one flag)"
+    ),
     out: Path = typer.Option(
         None, "--out", help="scene folder to write (default data/scenes or $COMMNAV_SCENES)"
     ),
@@ -97,7 +100,7 @@ def scenes_build(
     count: int = typer.Option(None, help="houses per split (default: 32 train, 12 test, 4 val)"),
     seed: int = typer.Option(0, help="base seed (splits use disjoint seed ranges)"),
     from_mesh: list[Path] = typer.Option(
-        None, "--from-mesh", help="import floorplan mesh(es) instead of generating"
+        None, "--from-mesh", help="import a floorplan mesh instead of generating (repeatable)"
     ),
     scale: float = typer.Option(1.0, help="scale imported meshes to metres"),
     up_axis: str = typer.Option(
@@ -107,15 +110,17 @@ def scenes_build(
     workers: int = typer.Option(0, help="processes (0 = all cores)"),
     strict: bool = typer.Option(False, help="fail (instead of warn) on disconnected free space"),
 ):
-    """Build procedural houses (or import floorplan meshes) into MJCF scene folders."""
+    """Build procedural houses (or import floorplan meshes: `--from-mesh A.obj B.glb` or just
+    `A.obj B.glb`) into MJCF scene folders."""
     from scenes.catalog import build_scenes
 
+    # Typer options take one value each: meshes after the flag arrive as positional arguments.
     build_scenes(
         out=out,
         split=split,
         count=count,
         seed=seed,
-        from_mesh=from_mesh or None,
+        from_mesh=[*(from_mesh or []), *(meshes or [])] or None,
         scale=scale,
         up_axis=up_axis,
         force=force,
@@ -128,12 +133,14 @@ def scenes_build(
 @scenes_app.command("show")
 @user_errors
 def scenes_show(
-    name: str, root: Path = typer.Option(None, "--root", help="scene folder (default data/scenes)")
+    name: str,
+    scenes: Path = SCENES_OPT,
+    root: Path = typer.Option(None, "--root", hidden=True, help="old name of --scenes"),
 ):
     """Print a house's metadata and write its top-down preview PNG."""
     from scenes.catalog import show_scene
 
-    meta, png = show_scene(name, root)
+    meta, png = show_scene(name, scenes or root)
     typer.echo(json.dumps({k: v for k, v in meta.items() if k != "boxes"}, indent=2))
     typer.echo(f"preview: {png}")
 

@@ -5,11 +5,14 @@ Pipeline (`build_house`):
    surfaces by even-odd scanline fill of the raw section segments, open surfaces such as
    single-sided walls as lines). A cell is *occupied* if any slice covers it; occupied at every
    height = wall, otherwise furniture.
-2. Free space = inside the house and not occupied (free regions touching the grid border are the
-   outside, dropped when an enclosed interior exists). Inflating it by NAV_INFLATION_RADIUS and
-   keeping the largest region gives the navigation grid.
+2. Free space = inside the house and not occupied, decided from the building's outline
+   (`scenes.outline`): outer openings up to MAX_DOORWAY_WIDTH (a front door) are closed by door
+   boxes, the yard and courtyards reached only from outside are dropped, sealed pockets stay.
+   Inflating it by NAV_INFLATION_RADIUS and keeping the largest region gives the navigation grid,
+   so nothing can leave the map.
 3. Occupied cells are covered greedily by maximal rectangles (dm_control `covering` style), per
-   class: walls get WALL_HEIGHT; furniture gets its own top, found by casting rays down onto the mesh.
+   class: walls and closed outer doors get WALL_HEIGHT; furniture gets its own top, found by casting
+   rays down onto the mesh.
 4. house.xml = floor + boxes (the only collision geometry) + the mesh as a visual-only geom + lights +
    spawn sites; scene.xml adds the robot and SCENE_HUMANS humanoids at the spawn mount points.
 5. Everything is written to a temp folder, scene.xml is compiled as a check, then the folder is
@@ -43,6 +46,7 @@ from scenes.config import (
     GROUP_FLOOR,
     GROUP_STRUCTURE,
     GROUP_VISUAL_MESH,
+    MAX_DOORWAY_WIDTH,
     MIN_FREE_AREA,
     MIN_REGION_AREA,
     NAV_INFLATION_RADIUS,
@@ -56,6 +60,7 @@ from scenes.config import (
 from scenes.fileio import atomic_write_bytes
 from scenes.importer import SceneError, SceneWarning
 from scenes.navgrid import NavGrid
+from scenes.outline import Outline, classify, detect_rooms
 
 #: Files of a house folder, in hashing order (meta.json is hashed without its own hash field).
 HOUSE_FILES = (
@@ -69,14 +74,17 @@ HOUSE_FILES = (
     "preview.png",
 )
 _EPS = 1e-6
-#: Bounds within this fraction of a cell of a cell boundary snap to it (float32 formats such as STL).
-_SNAP_TOL = 1e-3
+#: Bounds within this fraction of a cell of a cell boundary snap to it (float32 formats such as STL,
+#: and imported meshes quantised to MESH_QUANTUM, under 1% of a cell).
+_SNAP_TOL = 2e-2
 #: Permissions of a finished house folder (rwxr-xr-x).
 _FOLDER_MODE = 0o755
 #: A mesh thinner than this (m) in z has no height.
 _MIN_MESH_HEIGHT = 0.01
 #: Section end points closer than this (m) are one point when telling closed curves from open ones.
-_POINT_MERGE = 1e-6
+#: A binary step (about 1e-6): end points of quantised meshes (scenes.importer, binary multiples) cut
+#: at decimal heights would sit exactly halfway on a decimal step and split on float noise.
+_POINT_MERGE = 2.0**-20
 #: Section coordinates this close (in cells) to a row centre count as on it.
 _ROW_SNAP = 1e-6
 #: Rounds of stripping dangling segment tails off closed curves (longer tails stay open lines).
@@ -86,6 +94,7 @@ _LINE_SAMPLES_PER_CELL = 4
 _RGBA_WALL = (0.82, 0.80, 0.76, 1.0)
 _RGBA_FURNITURE = (0.55, 0.40, 0.28, 1.0)
 _RGBA_MESH = (0.90, 0.88, 0.84, 1.0)
+_RGBA_DOOR = (0.45, 0.30, 0.20, 1.0)
 
 
 # --- footprint -------------------------------------------------------------------------------------
@@ -266,18 +275,6 @@ def rasterise_lines(
     return out
 
 
-def interior_free(occupied: np.ndarray) -> np.ndarray:
-    """Free cells inside the house: regions touching the grid border are the outside (when an
-    enclosed region exists; a house open to the outside keeps everything)."""
-    free = ~occupied
-    labels, n = ndimage.label(free)  # 4-connected: free space never leaks through a diagonal wall line
-    if n == 0:
-        return free
-    border = np.unique(np.concatenate([labels[0], labels[-1], labels[:, 0], labels[:, -1]]))
-    inside = free & ~np.isin(labels, border[border > 0])
-    return inside if inside.any() else free
-
-
 def navigable_grid(occupancy: NavGrid) -> tuple[NavGrid | None, int]:
     """Inflate the free space by NAV_INFLATION_RADIUS, drop pockets under MIN_REGION_AREA and keep the
     largest region. Returns (grid or None when nothing is left, number of regions kept before)."""
@@ -289,6 +286,64 @@ def navigable_grid(occupancy: NavGrid) -> tuple[NavGrid | None, int]:
     regions = int((sizes >= MIN_REGION_AREA).sum())
     keep = labels == 1 + int(np.argmax(sizes))
     return NavGrid(keep, inflated.origin, inflated.resolution, inflated.inflation_radius), regions
+
+
+def detected_layout(outline: Outline, nav: NavGrid) -> dict:
+    """Rooms and doors of an imported plan, found from its geometry (`outline.detect_rooms`), in the
+    generator's meta format; closed outer doors are doors of kind "outer" to room -1 (outside)."""
+    res, (ox, oy) = nav.resolution, nav.origin
+    labels, n_rooms, found = detect_rooms(outline.inside, res)
+
+    def world(cells: np.ndarray) -> np.ndarray:
+        return np.column_stack([ox + (cells[:, 1] + 0.5) * res, oy + (cells[:, 0] + 0.5) * res])
+
+    rooms = []
+    for k in range(1, n_rooms + 1):
+        cells = np.argwhere(labels == k)
+        xy = world(cells)
+        lo, hi = xy.min(axis=0) - 0.5 * res, xy.max(axis=0) + 0.5 * res
+        rooms.append(
+            {
+                "name": f"room_{k - 1}",
+                "kind": "room",
+                "rect": [_r(lo[0]), _r(lo[1]), _r(hi[0]), _r(hi[1])],
+                "center": [_r(v) for v in xy.mean(axis=0)],
+                "area": _r(len(cells) * res**2),
+                "navigable_fraction": _r(nav.free[cells[:, 0], cells[:, 1]].mean()),
+            }
+        )
+    doors = []
+    for door in found:
+        centre = world(door["cells"]).mean(axis=0)
+        dr, dc = door["direction"]
+        doors.append(
+            {
+                "rooms": [door["rooms"][0] - 1, door["rooms"][1] - 1],
+                "center": [_r(centre[0]), _r(centre[1])],
+                "width": _r(door["width"]),
+                "wall_axis": "x" if abs(dc) >= abs(dr) else "y",
+                "kind": "door",
+            }
+        )
+    plugs, n_plugs = ndimage.label(outline.plugs, structure=np.ones((3, 3), dtype=int))
+    for k in range(1, n_plugs + 1):
+        cells = np.argwhere(plugs == k)
+        xy = world(cells)
+        extent = xy.max(axis=0) - xy.min(axis=0) + res
+        around = labels[
+            ndimage.binary_dilation(plugs == k, structure=np.ones((3, 3), dtype=bool), iterations=3)
+        ]
+        touching = [int(v) - 1 for v in np.unique(around[around > 0])]
+        doors.append(
+            {
+                "rooms": [touching[0] if touching else -1, -1],
+                "center": [_r(v) for v in xy.mean(axis=0)],
+                "width": _r(extent.max()),
+                "wall_axis": "x" if extent[0] >= extent[1] else "y",
+                "kind": "outer",
+            }
+        )
+    return {"rooms": rooms, "doors": doors, "furniture": []}
 
 
 def room_navigable_fractions(nav: NavGrid, rooms: list[dict]) -> list[float]:
@@ -362,6 +417,12 @@ def structure_boxes(mesh: trimesh.Trimesh, footprint: Footprint) -> list[dict]:
             top = float(np.nanmax(tops[r0:r1, c0:c1]))
             boxes.append(_box(ox, oy, res, r0, c0, r1, c1, top, "furniture"))
     return boxes
+
+
+def door_boxes(plugs: np.ndarray, footprint: Footprint) -> list[dict]:
+    """Wall-height boxes closing the outer openings (`outline.Outline.plugs`): the world's edge."""
+    res, (ox, oy) = footprint.resolution, footprint.origin
+    return [_box(ox, oy, res, *rect, WALL_HEIGHT, "door") for rect in cover_rectangles(plugs)]
 
 
 def _box(ox: float, oy: float, res: float, r0: int, c0: int, r1: int, c1: int, top: float, kind: str) -> dict:
@@ -451,6 +512,8 @@ def house_xml_tree(
     )
     ET.SubElement(asset, "material", name="wall_material", rgba=fmt(_RGBA_WALL))
     ET.SubElement(asset, "material", name="furniture_material", rgba=fmt(_RGBA_FURNITURE))
+    if any(b["kind"] == "door" for b in boxes):  # only imports have closed outer doors
+        ET.SubElement(asset, "material", name="door_material", rgba=fmt(_RGBA_DOOR))
     ET.SubElement(asset, "mesh", name="floorplan", file=mesh_file, inertia="shell")
 
     world = ET.SubElement(root, "worldbody")
@@ -488,7 +551,7 @@ def house_xml_tree(
         contype=str(agents.COLLISION_BIT_WORLD),
         conaffinity=str(agents.COLLISION_BIT_WORLD),
     )
-    counters = {"wall": 0, "furniture": 0}
+    counters = {"wall": 0, "furniture": 0, "door": 0}
     for b in boxes:
         kind = b["kind"]
         ET.SubElement(
@@ -610,7 +673,19 @@ def house_files(
             f"{name}: no walls at the slice heights {list(SLICE_HEIGHTS)} m (mesh z from {z_lo:.3g} to "
             f"{z_hi:.3g} m): check the floor is at z = 0, the units (--scale) and the up axis (--up-axis)"
         )
-    occupancy = NavGrid(interior_free(footprint.occupied), footprint.origin, footprint.resolution, 0.0)
+    if not footprint.tall.any():
+        raise SceneError(
+            f"{name}: nothing stands at every slice height {list(SLICE_HEIGHTS)} m, so the mesh has no "
+            f"walls (mesh z from {z_lo:.3g} to {z_hi:.3g} m): give a floor plan with walls at least "
+            f"{max(SLICE_HEIGHTS)} m tall"
+        )
+    outline = classify(footprint.occupied, footprint.resolution)
+    if not outline.inside.any():
+        raise SceneError(
+            f"{name}: the walls enclose no interior (openings wider than {MAX_DOORWAY_WIDTH} m count as "
+            "outdoors): close the outer walls, leaving doors at most that wide"
+        )
+    occupancy = NavGrid(outline.inside, footprint.origin, footprint.resolution, 0.0)
     nav, regions = navigable_grid(occupancy)
     free_area = nav.free_area if nav is not None else 0.0
     if nav is None or free_area < MIN_FREE_AREA:
@@ -630,12 +705,14 @@ def house_files(
         warnings.warn(msg, SceneWarning, stacklevel=2)
         warns.append(msg)
 
-    boxes = structure_boxes(mesh, footprint)
+    boxes = structure_boxes(mesh, footprint) + door_boxes(outline.plugs, footprint)
     spawn = spawn_points(occupancy, nav)
-    layout = copy.deepcopy(layout) if layout else {}
+    detected = layout is None  # an import: rooms and doors come from the geometry
+    layout = copy.deepcopy(layout) if layout else detected_layout(outline, nav)
     rooms = layout.get("rooms", [])
-    for room, frac in zip(rooms, room_navigable_fractions(nav, rooms), strict=True):
-        room["navigable_fraction"] = _r(frac)
+    if not detected:
+        for room, frac in zip(rooms, room_navigable_fractions(nav, rooms), strict=True):
+            room["navigable_fraction"] = _r(frac)
     bounds = mesh.bounds
     meta = {
         "name": name,
@@ -645,7 +722,9 @@ def house_files(
         "content_hash": "",
         "source": source or {"kind": "generated"},
         "bounds": [[_r(v) for v in bounds[0]], [_r(v) for v in bounds[1]]],
-        "area": _r(float((footprint.occupied | occupancy.free).sum()) * footprint.resolution**2),
+        # The building's footprint (walls + interior), not the grid: a yard or a courtyard reached
+        # only from outside is not counted.
+        "area": _r(float(outline.building.sum()) * footprint.resolution**2),
         "free_area": _r(free_area),
         "occupancy_free_area": _r(occupancy.free_area),
         "free_regions": regions,
@@ -668,6 +747,12 @@ def house_files(
         "spawn": spawn,
         "warnings": warns,
     }
+    if detected:
+        meta["outline"] = {
+            "outer_doors_closed": outline.openings_closed,
+            "regions_reached_only_from_outside": outline.outside_regions,
+            "rooms_and_doors": "detected from the geometry (scenes/outline.py)",
+        }
     house = house_xml_tree(name, boxes, bounds, spawn, "floorplan.obj")
     scene = scene_xml_tree(house, spawn)
     files = {
@@ -697,13 +782,17 @@ def _grid_files(grid: NavGrid, stem: str) -> dict[str, bytes]:
 
 
 def content_hash(folder: Path, meta: dict) -> str:
-    """sha256 over the house files (fixed order) and meta.json without its hash field."""
+    """sha256 over the house files (fixed order) and meta.json without its hash field. An imported
+    house's "source" (file name, its sha256, scale, up axis) is provenance, not content, and is left
+    out: the same plan as OBJ or GLB, in metres or millimetres, is the same house."""
     digest = hashlib.sha256()
     for fname in HOUSE_FILES:
         digest.update(fname.encode())
         digest.update((Path(folder) / fname).read_bytes())
     body = dict(meta)
     body["content_hash"] = ""
+    if (meta.get("source") or {}).get("kind") == "imported":
+        body.pop("source")
     digest.update(json_bytes(body))
     return digest.hexdigest()
 

@@ -26,11 +26,12 @@ from scenes.config import (
     DEFAULT_SCENES_DIR,
     DEFAULT_SPLIT_COUNTS,
     GENERATOR_VERSION,
+    IMPORTER_VERSION,
     SCENES_ENV_VAR,
     SPLIT_SEED_BASE,
 )
 from scenes.fileio import atomic_write_bytes
-from scenes.importer import SceneError, SceneWarning, load_floorplan_mesh
+from scenes.importer import SceneError, SceneWarning, check_floorplan_path, load_floorplan_mesh
 from scenes.navgrid import NavGrid
 
 SPLITS = tuple(DEFAULT_SPLIT_COUNTS)
@@ -122,23 +123,38 @@ def build_scenes(
 
     n_proc = min(len(jobs), workers or os.cpu_count() or 1)
     started = time.perf_counter()
-    results = []
-    with _progress_bar(progress, len(jobs)) as advance:
-        if n_proc <= 1:
-            for job in jobs:
-                results.append(_run_job(job))
-                advance(results[-1])
-        else:
-            ctx = multiprocessing.get_context("fork" if sys.platform.startswith("linux") else "spawn")
-            with ctx.Pool(n_proc) as pool:
-                for result in pool.imap_unordered(_run_job, jobs):
-                    results.append(result)
-                    advance(result)
+    results: list[dict] = []
+    manifest: dict = {}
+    # A house that fails does not stop the others, and manifest.json always lists what is on disk:
+    # it is written in `finally`, even when a worker dies of something unexpected.
+    try:
+        with _progress_bar(progress, len(jobs)) as advance:
+            if n_proc <= 1:
+                for job in jobs:
+                    results.append(_run_job_safely(job))
+                    advance(results[-1])
+            else:
+                ctx = multiprocessing.get_context("fork" if sys.platform.startswith("linux") else "spawn")
+                with ctx.Pool(n_proc) as pool:
+                    for result in pool.imap_unordered(_run_job_safely, jobs):
+                        results.append(result)
+                        advance(result)
+    finally:
+        done = [r for r in results if r["status"] != "failed"]
+        if done or len(done) == len(jobs) or (out / MANIFEST).is_file():
+            manifest = _update_manifest(out, done)
     for result in results:
         for msg in result["warnings"]:
             warnings.warn(msg, SceneWarning, stacklevel=2)
-
-    manifest = _update_manifest(out, results)
+    failed = sorted((r for r in results if r["status"] == "failed"), key=lambda r: r["name"])
+    if failed:
+        if len(failed) == 1 and len(jobs) == 1:
+            raise SceneError(failed[0]["error"])
+        kept = f"; the {len(done)} others are built and listed in {out / MANIFEST}" if done else ""
+        raise SceneError(
+            f"{len(failed)} of {len(jobs)} houses failed{kept}: "
+            + "; ".join(f"{r['name']}: {r['error']}" for r in failed)
+        )
     manifest = dict(manifest)
     manifest["built"] = sorted(r["name"] for r in results if r["status"] == "built")
     manifest["skipped"] = sorted(r["name"] for r in results if r["status"] == "skipped")
@@ -173,9 +189,11 @@ def _generated_jobs(split: str, count: int | None, seed: int) -> list[dict]:
 
 
 def _import_jobs(paths: list[Path], scale: float, up_axis: str, strict: bool) -> list[dict]:
+    """One job per mesh; every path is checked (exists, is a file, known format) before any is built."""
     jobs, names = [], {}
     for p in paths:
         p = Path(p)
+        check_floorplan_path(p)
         name = "import_" + (re.sub(r"[^a-z0-9_]+", "_", p.stem.lower()).strip("_") or "mesh")
         if name in names:
             raise SceneError(f"{p} and {names[name]} would both be house '{name}': rename one of the files")
@@ -195,6 +213,14 @@ def _import_jobs(paths: list[Path], scale: float, up_axis: str, strict: bool) ->
     return jobs
 
 
+def _run_job_safely(job: dict) -> dict:
+    """`_run_job`, with a bad-input error (SceneError) returned as a "failed" result."""
+    try:
+        return _run_job(job)
+    except SceneError as exc:
+        return {"name": job["name"], "status": "failed", "error": str(exc), "warnings": []}
+
+
 def _run_job(job: dict) -> dict:
     """Build one house (or skip it when already valid); runs in a worker process."""
     from scenes.generator import generate_floorplan
@@ -212,6 +238,7 @@ def _run_job(job: dict) -> dict:
             "sha256": hashlib.sha256(path.read_bytes()).hexdigest(),
             "scale": job["scale"],
             "up_axis": job["up_axis"],
+            "importer": IMPORTER_VERSION,
         }
     expected = {"split": job["split"], "seed": job["seed"], "source": source}
     if not job["force"] and is_valid_house(folder, expected):

@@ -10,6 +10,9 @@ from __future__ import annotations
 # --- versioning ---------------------------------------------------------------------------------
 #: Bumped whenever generated houses change for the same seed (recorded in every meta.json).
 GENERATOR_VERSION = "1"
+#: Bumped whenever imported houses change for the same file (recorded in their meta.json "source", so
+#: houses imported by an older importer are rebuilt rather than skipped).
+IMPORTER_VERSION = "2"
 
 # --- time (spec 1) -------------------------------------------------------------------------------
 #: One environment step in seconds *(ours)*.
@@ -118,6 +121,24 @@ MIN_ROOM_NAVIGABLE_FRACTION = 0.25
 MIN_FREE_AREA = 8.0
 #: Navigable pockets smaller than this (m^2), e.g. behind furniture, are dropped without a warning.
 MIN_REGION_AREA = 0.5
+#: Imported meshes are quantised to this grid (m; 2^-10, about 1 mm) before slicing, so the same
+#: geometry in any format or unit gives the same mesh bit for bit. A binary step: a decimal
+#: coordinate (metres, centimetres, millimetres, inches) can never sit exactly halfway.
+MESH_QUANTUM = 2.0**-10
+#: Openings up to this wide (m) are doorways: in the outer walls they are closed (a collision box at
+#: the front door bounds the world), between interior regions they split rooms *(ours)*. Wider ones
+#: (an open garage, a patio gap) leave the space behind them outdoors.
+MAX_DOORWAY_WIDTH = 1.5
+#: Chord angles over 180 degrees tried when bridging doorways (scenes/outline.py).
+CHORD_DIRECTIONS = 16
+#: Deepest wall gap (m, the wall's thickness) still detected as a doorway on imports.
+DOORWAY_DEPTH = 0.5
+#: A doorway's chord meets the jambs within this angle (degrees) of square.
+HEAD_ON_ANGLE = 30.0
+#: Detected rooms on imports are regions of at least this area (m^2) once doorways are closed.
+MIN_ROOM_AREA = 1.0
+#: Depth (m) of the closed-door collision box put into an outer opening, from its outer face.
+OUTER_DOOR_PLUG_DEPTH = 0.2
 #: Agents placed at the spawn mount points keep this clearance (m) from any obstacle when possible.
 SPAWN_CLEARANCE = 0.5
 

@@ -1,7 +1,8 @@
 """Top-down preview of a house folder as PNG bytes (PIL; deterministic for the same inputs).
 
 Walls are dark, furniture brown, navigable floor white, floor too close to obstacles grey, the
-outside darker; doorways green (wide openings light green); the robot spawn red, human spawns blue;
+outside darker; doorways green (wide openings light green), closed outer doors orange; the robot
+spawn red, human spawns blue;
 a 1 m grid over the floor and a 1 m scale bar with the house name underneath.
 `render_topdown_state` draws the same plan with the robot and humans where they are now.
 """
@@ -21,6 +22,8 @@ from scenes.navgrid import NavGrid
 _TARGET_WIDTH = 800
 _MAX_PIXELS_PER_CELL = 4
 _FOOTER = 28
+#: Box kind -> colour key; "door" boxes are closed outer doors (the world's edge on imports).
+_BOX_COLOR = {"wall": "wall", "furniture": "furniture", "door": "closed_door"}
 _COLORS = {
     "outside": (70, 72, 78),
     "floor": (205, 205, 200),
@@ -29,6 +32,8 @@ _COLORS = {
     "wall": (38, 38, 44),
     "furniture": (150, 104, 68),
     "door": (40, 170, 80),
+    "closed_door": (200, 120, 30),
+    "outer": (200, 120, 30),
     "opening": (140, 215, 150),
     "robot": (220, 40, 40),
     "human": (40, 90, 220),
@@ -139,7 +144,7 @@ def _house_layer(occupancy: NavGrid, nav: NavGrid, meta: dict):
         (cx, cy, _), (hx, hy, _) = b["pos"], b["size"]
         x0, y0 = px(cx - hx, cy + hy)
         x1, y1 = px(cx + hx, cy - hy)
-        draw.rectangle([x0, y0, x1 - 1, y1 - 1], fill=_COLORS[b["kind"]])
+        draw.rectangle([x0, y0, x1 - 1, y1 - 1], fill=_COLORS[_BOX_COLOR[b["kind"]]])
     for door in meta.get("doors", []):
         cx, cy = door["center"]
         half = 0.5 * door["width"]

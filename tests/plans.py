@@ -1,0 +1,74 @@
+"""Third-party-style floor plans for the import tests, made with shapely + trimesh.
+
+Each plan is a Z-up metre mesh of wall (and furniture) solids extruded from 2D polygons, the way a
+modelling tool exports a floor: outer walls with a front-door gap, interior walls with doorways,
+closed storerooms, hollow columns, courtyards. Sizes follow the issue's repro (12 x 8 m, 0.2 m walls).
+"""
+
+from __future__ import annotations
+
+import trimesh
+from shapely.geometry import Polygon
+from shapely.geometry import box as sbox
+from shapely.ops import unary_union
+
+WALL = 0.2
+HEIGHT = 2.5
+
+
+def wall_ring(x0, y0, x1, y1, t=WALL):
+    """The walls of a rectangle (outer bounds x0..x1, y0..y1), t thick."""
+    return sbox(x0, y0, x1, y1).difference(sbox(x0 + t, y0 + t, x1 - t, y1 - t))
+
+
+def extrude(shape, height=HEIGHT, z0=0.0) -> trimesh.Trimesh:
+    """Extrude a (multi)polygon into one mesh standing at z0."""
+    polys = list(shape.geoms) if hasattr(shape, "geoms") else [shape]
+    parts = [trimesh.creation.extrude_polygon(p, height) for p in polys if isinstance(p, Polygon)]
+    mesh = trimesh.util.concatenate(parts)
+    mesh.apply_translation([0.0, 0.0, z0])
+    return mesh
+
+
+def front_door_house(pocket: str | None = "storeroom", door=1.0) -> trimesh.Trimesh:
+    """12 x 8 m, 0.2 m walls, a `door` m gap in the south wall at x = 6 (the front door), an interior
+    wall with a 1 m doorway splitting it into two rooms, and a pocket: "storeroom" (a closed 4.5 x 4.5 m
+    room in the north-east corner, no door), "column" (a hollow 0.5 x 0.5 m column) or None."""
+    walls = wall_ring(0, 0, 12, 8)
+    walls = walls.difference(sbox(6 - door / 2, -1, 6 + door / 2, 1))  # the front door
+    # Interior partition at x = 4 with a 1 m doorway at y = 2..3.
+    walls = unary_union(
+        [walls, sbox(4 - WALL / 2, 0, 4 + WALL / 2, 2), sbox(4 - WALL / 2, 3, 4 + WALL / 2, 8)]
+    )
+    if pocket == "storeroom":
+        walls = unary_union([walls, wall_ring(7.5, 3.5, 12, 8)])
+    elif pocket == "column":
+        walls = unary_union([walls, wall_ring(2.0, 5.5, 2.5, 6.0, t=0.05)])
+    return extrude(walls)
+
+
+def courtyard_house(courtyard_door: str = "inside") -> trimesh.Trimesh:
+    """A 14 x 12 m ring of rooms around a 6 x 4 m open courtyard, front door in the south wall.
+    courtyard_door "inside": the courtyard opens (1 m door) onto the house; "outside": the courtyard
+    is reached only through a 1 m passage from the street on the east side, walled off from the rooms."""
+    walls = wall_ring(0, 0, 14, 12)
+    walls = walls.difference(sbox(3, -1, 4, 1))  # front door at x = 3..4
+    court = wall_ring(4, 4, 10, 8)
+    if courtyard_door == "inside":
+        court = court.difference(sbox(6.5, 3.5, 7.5, 4.5))  # south courtyard wall door, into the house
+        walls = unary_union([walls, court])
+    else:
+        # Passage y = 5.5..6.5 from the courtyard's east wall (x = 10) to the street (x = 14).
+        passage = unary_union([sbox(10 - WALL, 5.3, 14, 5.5), sbox(10 - WALL, 6.5, 14, 6.7)])
+        walls = unary_union([walls, court, passage])
+        walls = walls.difference(sbox(9.7, 5.5, 14.5, 6.5))
+    return extrude(walls)
+
+
+def slab_with_table() -> trimesh.Trimesh:
+    """A 10 x 8 m floor slab with a table on it: no walls."""
+    slab = trimesh.creation.box([10, 8, 0.1])
+    slab.apply_translation([5, 4, 0.05])
+    table = trimesh.creation.box([1.2, 0.8, 0.75])
+    table.apply_translation([5, 4, 0.1 + 0.375])
+    return trimesh.util.concatenate([slab, table])
