@@ -106,11 +106,12 @@ def classify(occupied: np.ndarray, resolution: float) -> Outline:
         kept_plugs = np.isin(plug_parts, np.flatnonzero(touches_keep) + 1)
         openings = int(touches_keep.sum())
     inside = (free & ~reach) | keep
-    # The building: everything the outside (what is free and neither inside nor plugged) cannot reach.
-    outdoor = free & ~inside & ~kept_plugs
-    olab, _ = ndimage.label(outdoor, structure=_CROSS)
-    oids = np.unique(np.concatenate([olab[0], olab[-1], olab[:, 0], olab[:, -1]]))
-    building = ~np.isin(olab, oids[oids > 0])
+    # The building: the inside, its plugs and the structure touching them (not a free-standing garden
+    # wall), with everything they enclose.
+    solid, n_solid = ndimage.label(occ, structure=_SQUARE)
+    touches_house = _touching(solid, n_solid, inside | kept_plugs, structure=_SQUARE)
+    walls = np.isin(solid, np.flatnonzero(touches_house) + 1)
+    building = ndimage.binary_fill_holes(inside | kept_plugs | walls)
     crop = (slice(_PAD, -_PAD), slice(_PAD, -_PAD))
     return Outline(inside[crop], kept_plugs[crop], building[crop], openings, dropped)
 

@@ -30,10 +30,11 @@ def extrude(shape, height=HEIGHT, z0=0.0) -> trimesh.Trimesh:
     return mesh
 
 
-def front_door_house(pocket: str | None = "storeroom", door=1.0) -> trimesh.Trimesh:
+def front_door_house(pocket: str | None = "storeroom", door=1.0, yard: bool = True) -> trimesh.Trimesh:
     """12 x 8 m, 0.2 m walls, a `door` m gap in the south wall at x = 6 (the front door), an interior
     wall with a 1 m doorway splitting it into two rooms, and a pocket: "storeroom" (a closed 4.5 x 4.5 m
-    room in the north-east corner, no door), "column" (a hollow 0.5 x 0.5 m column) or None."""
+    room in the north-east corner, no door), "column" (a hollow 0.5 x 0.5 m column) or None. With
+    `yard`, a free-standing 4 m garden wall 3 m south of the house puts a yard inside the mesh bounds."""
     walls = wall_ring(0, 0, 12, 8)
     walls = walls.difference(sbox(6 - door / 2, -1, 6 + door / 2, 1))  # the front door
     # Interior partition at x = 4 with a 1 m doorway at y = 2..3.
@@ -44,6 +45,8 @@ def front_door_house(pocket: str | None = "storeroom", door=1.0) -> trimesh.Trim
         walls = unary_union([walls, wall_ring(7.5, 3.5, 12, 8)])
     elif pocket == "column":
         walls = unary_union([walls, wall_ring(2.0, 5.5, 2.5, 6.0, t=0.05)])
+    if yard:
+        walls = unary_union([walls, sbox(4, -3.2, 8, -3.0)])
     return extrude(walls)
 
 

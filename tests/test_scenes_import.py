@@ -70,8 +70,8 @@ def test_scale_and_up_axis_overrides(tmp_path, house_mesh, reference):
     assert _iou(slice_footprint(load_floorplan_mesh(glb_z, up_axis="z")), reference) > 0.999
     obj_y = _write(house_mesh, tmp_path / "house_y.obj", y_up=True)
     assert _iou(slice_footprint(load_floorplan_mesh(obj_y, up_axis="y")), reference) > 0.999
-    lying = slice_footprint(load_floorplan_mesh(obj_y))  # read as Z-up: the house lies on its side
-    assert lying.slices.shape != reference.slices.shape or _iou(lying, reference) < 0.5
+    with pytest.raises(SceneError, match="looks Y-up: pass --up-axis y"):  # read as Z-up: on its side
+        load_floorplan_mesh(obj_y)
 
 
 def test_import_builds_a_house(tmp_path, house_mesh):
@@ -102,8 +102,15 @@ def _bad_inputs(tmp_path):
     cases["missing"] = (tmp_path / "nope.obj", "not found")
     (tmp_path / "plan.fbx").write_bytes(b"x")
     cases["format"] = (tmp_path / "plan.fbx", "unsupported floorplan format")
-    (tmp_path / "garbage.glb").write_bytes(b"this is not a GLB file" * 8)
+    (tmp_path / "garbage.glb").write_bytes(bytes(range(256)) * 8)
     cases["unreadable"] = (tmp_path / "garbage.glb", "cannot read")
+    (tmp_path / "notes.glb").write_text("this is not a GLB file\n" * 8)
+    cases["text_glb"] = (tmp_path / "notes.glb", "is a text file, not a GLB mesh")
+    (tmp_path / "notes.stl").write_text("rooms: kitchen, bath\n")
+    cases["text_stl"] = (tmp_path / "notes.stl", "is not a mesh")
+    (tmp_path / "zero.obj").write_bytes(b"")
+    cases["zero_bytes"] = (tmp_path / "zero.obj", "empty file")
+    cases["directory"] = (tmp_path, "is a directory")
     (tmp_path / "points.obj").write_text("v 0 0 0\nv 1 0 0\nv 0 1 3\n")
     cases["empty"] = (tmp_path / "points.obj", "empty")
     flat = trimesh.Trimesh([[0, 0, 0], [8, 0, 0], [8, 6, 0], [0, 6, 0]], [[0, 1, 2], [0, 2, 3]])
@@ -120,7 +127,20 @@ def _bad_inputs(tmp_path):
 
 @pytest.mark.parametrize(
     "case",
-    ["missing", "format", "unreadable", "empty", "flat", "no_walls", "too_small", "strict_disconnected"],
+    [
+        "missing",
+        "format",
+        "unreadable",
+        "text_glb",
+        "text_stl",
+        "zero_bytes",
+        "directory",
+        "empty",
+        "flat",
+        "no_walls",
+        "too_small",
+        "strict_disconnected",
+    ],
 )
 def test_bad_input_is_a_clear_error_and_leaves_nothing(tmp_path, case):
     path, fragment = _bad_inputs(tmp_path)[case]
@@ -154,8 +174,10 @@ def test_bad_arguments(tmp_path, house_mesh):
         load_floorplan_mesh(path, scale=0.0)
     with pytest.raises(SceneError, match="unknown up axis"):
         load_floorplan_mesh(path, up_axis="x")
+    (tmp_path / "sub").mkdir()
+    other = _write(house_mesh, tmp_path / "sub" / "h.obj")
     with pytest.raises(SceneError, match="would both be house"):
-        build_scenes(tmp_path / "o", from_mesh=[path, tmp_path / "sub" / "h.obj"], workers=1, progress=False)
+        build_scenes(tmp_path / "o", from_mesh=[path, other], workers=1, progress=False)
 
 
 def test_pinched_section_curves_fill_exactly():

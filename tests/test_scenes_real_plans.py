@@ -1,0 +1,318 @@
+"""Third-party-style floor plans through `commnav scenes build --from-mesh`, as a user runs them: front
+doors, closed storerooms, hollow columns, courtyards, yards, wrong up axes and units, several formats.
+Each test here failed on the importer before issue 7 (see the comments)."""
+
+from __future__ import annotations
+
+import json
+import math
+import xml.etree.ElementTree as ET
+
+import numpy as np
+import pytest
+import trimesh
+from typer.testing import CliRunner
+
+from commnav_cli.main import app
+from scenes.catalog import build_scenes, load_scene
+from scenes.config import GROUP_STRUCTURE, ROBOT_RADIUS
+from scenes.importer import SceneError
+from tests import plans
+
+_Z_TO_Y_UP = trimesh.transformations.rotation_matrix(-np.pi / 2, [1.0, 0.0, 0.0])
+#: The 12 x 8 m house: its footprint, its interior (inside the 0.2 m outer walls).
+HOUSE_AREA = 12 * 8
+FRONT_DOOR = (6.0, 0.1)
+
+
+def _cli_build(out, *paths, extra=()):
+    result = CliRunner().invoke(
+        app, ["scenes", "build", "--out", str(out), "--workers", "1", "--from-mesh", *map(str, paths), *extra]
+    )
+    return result
+
+
+def _built(tmp_path, mesh, name="house", ext="obj", extra=()):
+    path = tmp_path / f"{name}.{ext}"
+    mesh.export(str(path))
+    out = tmp_path / "scenes"
+    result = _cli_build(out, path, extra=extra)
+    assert result.exit_code == 0, result.output
+    return load_scene(out / f"import_{name}")
+
+
+def _free(grid, *points) -> list[bool]:
+    return [bool(v) for v in grid.is_free(np.array(points, dtype=float))]
+
+
+# --- inside vs outside ----------------------------------------------------------------------------
+def test_front_door_and_closed_storeroom_keep_the_house(tmp_path):
+    """Before: every border-touching region was outside, so the front door made the interior
+    'outside' and the house was built as just the storeroom (13 m^2 navigable)."""
+    scene = _built(tmp_path, plans.front_door_house("storeroom"))
+    meta, nav = scene.meta, scene.navgrid
+    assert 50.0 < meta["free_area"] < 60.0  # both rooms less the storeroom, 0.3 m from walls
+    assert _free(nav, (2.0, 4.0), (6.0, 2.0), (10.0, 2.0)) == [True, True, True]  # both rooms
+    assert _free(nav, (9.75, 5.75)) == [False]  # the sealed storeroom: inside, not navigable
+    assert _free(scene.occupancy, (9.75, 5.75)) == [True]
+    assert meta["area"] == pytest.approx(HOUSE_AREA, abs=0.5)  # the building, not the bounding box
+    assert meta["free_regions"] == 2 and "disconnected" in meta["warnings"][0]
+    assert meta["outline"]["outer_doors_closed"] == 1
+
+
+def test_hollow_column_keeps_the_house(tmp_path):
+    """Before: 'navigable free space is 0.00 m^2 ... check --scale' (only the column's cavity was in)."""
+    scene = _built(tmp_path, plans.front_door_house("column"))
+    assert scene.meta["free_area"] > 65.0 and scene.meta["free_regions"] == 1
+    assert not _free(scene.navgrid, (2.25, 5.75))[0]
+
+
+def test_yard_is_outside_and_the_front_door_is_closed(tmp_path):
+    """Before: with nothing enclosed, the yard was navigable, area was the bounding box and robots
+    spawned outdoors."""
+    scene = _built(tmp_path, plans.front_door_house(None, yard=True))
+    meta, nav = scene.meta, scene.navgrid
+    assert meta["bounds"][0][1] == pytest.approx(-3.2, abs=1e-3)  # the garden wall is in the mesh
+    assert meta["area"] == pytest.approx(HOUSE_AREA, abs=0.5)
+    assert _free(nav, (6.0, -1.5), (2.0, -2.0)) == [False, False]
+    assert not scene.occupancy.is_free(np.array([[6.0, -1.5]]))[0]
+    inside = lambda p: 0.2 < p[0] < 11.8 and 0.2 < p[1] < 7.8  # noqa: E731
+    assert inside(meta["spawn"]["robot"]) and all(inside(h) for h in meta["spawn"]["humans"])
+    # The front door is a collision box of the structure group in house.xml.
+    doors = [b for b in scene.boxes if b["kind"] == "door"]
+    assert len(doors) == 1
+    (cx, cy, _), (hx, hy, hz) = doors[0]["pos"], doors[0]["size"]
+    assert abs(cx - FRONT_DOOR[0]) < 0.05 and hx == pytest.approx(0.5, abs=0.03) and hy >= 0.02
+    geoms = ET.parse(scene.house_xml_path).getroot().iter("geom")
+    door_geoms = [g for g in geoms if g.get("name", "").startswith("door_")]
+    assert len(door_geoms) == 1 and door_geoms[0].get("group") == str(GROUP_STRUCTURE)
+    outer = [d for d in meta["doors"] if d["kind"] == "outer"]
+    assert len(outer) == 1 and outer[0]["center"][0] == pytest.approx(6.0, abs=0.05)
+
+
+def test_courtyard_through_an_interior_door_is_inside(tmp_path):
+    scene = _built(tmp_path, plans.courtyard_house("inside"))
+    assert _free(scene.navgrid, (7.0, 6.0), (2.0, 2.0)) == [True, True]  # courtyard and a room
+    assert scene.meta["area"] == pytest.approx(14 * 12, abs=0.5)
+    assert scene.meta["outline"]["regions_reached_only_from_outside"] == 0
+
+
+def test_courtyard_reached_only_from_the_street_is_outside(tmp_path):
+    """A courtyard whose only way in is a passage from the street is outdoors: not navigable, not in
+    the area, its passage left open; the house (front door closed) is kept."""
+    scene = _built(tmp_path, plans.courtyard_house("outside"))
+    meta, nav = scene.meta, scene.navgrid
+    assert _free(nav, (7.0, 6.0), (12.0, 6.0)) == [False, False]  # courtyard, passage
+    assert _free(nav, (2.0, 2.0), (12.0, 10.0)) == [True, True]
+    assert meta["area"] == pytest.approx(14 * 12 - 5.6 * 3.6 - 1.0 * 4.2, abs=0.5)  # courtyard walls stay
+    assert meta["outline"] == {
+        **meta["outline"],
+        "outer_doors_closed": 1,
+        "regions_reached_only_from_outside": 1,
+    }
+    assert [b["pos"][0] < 5 for b in scene.boxes if b["kind"] == "door"] == [True]  # only the front door
+
+
+def test_open_plan_without_enclosure_is_rejected(tmp_path):
+    """A U of walls (one side fully open) encloses nothing: before, it built with the open air inside."""
+    u = plans.wall_ring(0, 0, 10, 8).difference(plans.sbox(0.5, -1, 9.5, 1))
+    path = tmp_path / "u.obj"
+    plans.extrude(u).export(str(path))
+    with pytest.raises(SceneError, match="enclose no interior"):
+        build_scenes(tmp_path / "s", from_mesh=[path], workers=1, progress=False)
+
+
+def test_episode_in_an_imported_house_starts_inside_and_the_robot_cannot_leave(tmp_path):
+    """Before: a robot could drive out of the front door and leave the map (geodesic inf)."""
+    from tasks.env import CommNavEnv
+    from tasks.world import Episode
+
+    scene = _built(tmp_path, plans.front_door_house(None, yard=True))
+    env = CommNavEnv(split="import", scenes_root=scene.folder.parent, num_humans=2)
+    try:
+        for seed in range(3):
+            _, info = env.reset(seed=seed)
+            x, y, _ = env._task.world.robot_pose_tuple()
+            assert 0.2 < x < 11.8 and 0.2 < y < 7.8 and math.isfinite(info["geodesic"])
+        episode = Episode(
+            episode_id="door-run",
+            scene=scene.name,
+            robot_start=(FRONT_DOOR[0], 1.2, -math.pi / 2),  # facing the front door, 1.1 m from it
+            human_starts=[(2.0, 6.0, 0.0), (10.0, 6.0, 0.0)],
+            target_index=0,
+            ignore_robot=[True, True],
+            human_seed=0,
+        )
+        env.reset(options={"episode": episode})
+        lowest = math.inf
+        for _ in range(60):  # full speed at the door for 6 s
+            _, _, terminated, truncated, info = env.step(np.array([1.0, 0.0], dtype=np.float32))
+            lowest = min(lowest, env._task.world.robot_pose_tuple()[1])
+            assert math.isfinite(info["geodesic"])
+            if terminated or truncated:
+                break
+        assert lowest > 0.2 + ROBOT_RADIUS - 0.05, f"robot reached y = {lowest:.2f} (door at y 0..0.2)"
+    finally:
+        env.close()
+
+
+# --- up axis and units ----------------------------------------------------------------------------
+@pytest.mark.parametrize(
+    ("case", "fix"),
+    [
+        ("y_up_obj", "--up-axis y"),
+        ("z_up_glb", "--up-axis z"),
+        ("feet_obj", "--scale 0.3048"),
+        ("mm_stl", "--scale 0.001"),
+    ],
+)
+def test_wrong_up_axis_or_units_name_the_fix(tmp_path, case, fix):
+    """Before: a Y-up OBJ, a Z-up GLB and a plan in feet all built junk houses silently."""
+    mesh = plans.front_door_house("storeroom", yard=False)
+    ext = {"y_up_obj": "obj", "z_up_glb": "glb", "feet_obj": "obj", "mm_stl": "stl"}[case]
+    if case == "y_up_obj":
+        mesh.apply_transform(_Z_TO_Y_UP)
+    elif case == "feet_obj":
+        mesh.apply_scale(1 / 0.3048)
+    elif case == "mm_stl":
+        mesh.apply_scale(1000.0)
+    path = tmp_path / f"plan.{ext}"
+    mesh.export(str(path))  # the GLB holds the plan Z-up, against the glTF convention
+    result = _cli_build(tmp_path / "s", path)
+    assert result.exit_code == 2
+    line = result.output.strip().splitlines()[-1]
+    assert line.startswith("error: ") and fix in line, result.output
+    fixed = _cli_build(tmp_path / "s", path, extra=fix.split())
+    assert fixed.exit_code == 0, fixed.output
+    assert json.loads((tmp_path / "s" / "import_plan" / "meta.json").read_text())["free_area"] > 50.0
+
+
+# --- the same house in every format and unit --------------------------------------------------------
+def test_same_geometry_any_format_or_unit_gives_the_same_house(tmp_path):
+    """Before: the same plan as OBJ/PLY/GLB/STL or in mm/cm gave free areas 119.70 to 120.82 m^2."""
+    base = plans.front_door_house("storeroom")
+    base.apply_translation([0.0123, 0.0371, 0.0])  # off the grid, as real exports are
+    variants = {"obj": (1.0, False), "ply": (1.0, False), "stl": (1.0, False), "glb": (1.0, True)}
+    variants.update({"mm.obj": (1000.0, False), "cm.ply": (100.0, False)})
+    hashes, grids = {}, {}
+    for key, (factor, y_up) in variants.items():
+        mesh = base.copy()
+        mesh.apply_scale(factor)
+        if y_up:
+            mesh.apply_transform(_Z_TO_Y_UP)
+        folder = tmp_path / key.replace(".", "_")
+        folder.mkdir()
+        path = folder / f"house.{key.split('.')[-1]}"
+        mesh.export(str(path))
+        out = folder / "scenes"
+        build_scenes(out, from_mesh=[path], scale=1.0 / factor, workers=1, progress=False)
+        house = out / "import_house"
+        hashes[key] = json.loads((house / "meta.json").read_text())["content_hash"]
+        grids[key] = (house / "navgrid.npy").read_bytes() + (house / "floorplan.obj").read_bytes()
+    assert len(set(grids.values())) == 1, "grids or meshes differ between formats"
+    assert len(set(hashes.values())) == 1, hashes
+
+
+# --- inputs that are not plans ---------------------------------------------------------------------
+def test_text_file_directory_and_slab_are_named(tmp_path):
+    notes = tmp_path / "notes.obj"
+    notes.write_text("my house: three rooms and a garden\n")
+    slab = tmp_path / "slab.glb"
+    mesh = plans.slab_with_table()
+    mesh.apply_transform(_Z_TO_Y_UP)  # GLB is Y-up
+    mesh.export(str(slab))
+    folder = tmp_path / "plans.obj"
+    folder.mkdir()
+    cases = [
+        (notes, "is not a mesh"),  # before: "empty (no triangles)"
+        (tmp_path, "is a directory"),  # before: "not found"
+        (folder, "is a directory"),
+        (slab, "no walls"),  # before: built a wall-less house
+    ]
+    for path, fragment in cases:
+        with pytest.raises(SceneError, match=fragment) as info:
+            build_scenes(tmp_path / "s", from_mesh=[path], workers=1, progress=False)
+        assert "\n" not in str(info.value)
+
+
+# --- batches and the command line --------------------------------------------------------------------
+def test_bad_mesh_in_a_batch_keeps_the_others_and_the_manifest(tmp_path):
+    """Before: the run stopped at the bad mesh and, with one worker, left no manifest.json."""
+    good_a, bad, good_b = tmp_path / "a.obj", tmp_path / "b.obj", tmp_path / "c.obj"
+    plans.front_door_house(None).export(str(good_a))
+    plans.slab_with_table().export(str(bad))
+    plans.courtyard_house("inside").export(str(good_b))
+    out = tmp_path / "scenes"
+    with pytest.raises(SceneError, match=r"1 of 3 houses failed.*import_b.*no walls"):
+        build_scenes(out, from_mesh=[good_a, bad, good_b], workers=1, progress=False)
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert [h["name"] for h in manifest["houses"]] == ["import_a", "import_c"]
+    assert sorted(p.name for p in out.iterdir()) == ["import_a", "import_c", "manifest.json"]
+    # A missing file is caught before anything is built.
+    with pytest.raises(SceneError, match="not found"):
+        build_scenes(tmp_path / "other", from_mesh=[good_a, tmp_path / "nope.obj"], workers=1, progress=False)
+    assert not (tmp_path / "other" / "import_a").exists()
+
+
+def test_cli_from_mesh_takes_several_paths_and_show_takes_scenes(tmp_path):
+    """Before: `--from-mesh a.obj b.obj` failed ("unexpected extra argument"); `scenes show` only
+    took --root."""
+    a, b = tmp_path / "a.obj", tmp_path / "b.ply"
+    plans.front_door_house(None).export(str(a))
+    plans.courtyard_house("inside").export(str(b))
+    out = tmp_path / "scenes"
+    result = _cli_build(out, a, b)
+    assert result.exit_code == 0, result.output
+    assert sorted(h["name"] for h in json.loads((out / "manifest.json").read_text())["houses"]) == [
+        "import_a",
+        "import_b",
+    ]
+    runner = CliRunner()
+    for flag in ("--scenes", "--root"):  # --root stays as a hidden alias
+        shown = runner.invoke(app, ["scenes", "show", "import_a", flag, str(out)])
+        assert shown.exit_code == 0, shown.output
+        assert '"name": "import_a"' in shown.output
+    missing = runner.invoke(app, ["scenes", "show", "import_zz", "--scenes", str(out)])
+    assert missing.exit_code == 2 and missing.output.startswith("error: ")
+
+
+# --- rooms and doors ---------------------------------------------------------------------------------
+def test_rooms_and_doors_are_detected_on_imports(tmp_path):
+    """Before: meta.json had empty rooms/doors lists for every import and the preview showed no door."""
+    scene = _built(tmp_path, plans.front_door_house("storeroom"))
+    rooms, doors = scene.meta["rooms"], scene.meta["doors"]
+    assert len(rooms) == 3  # west room, east room, the sealed storeroom
+    by_area = sorted(rooms, key=lambda r: r["area"])
+    assert by_area[0]["navigable_fraction"] == 0.0 and by_area[0]["area"] == pytest.approx(4.1 * 4.1, abs=0.3)
+    inner = [d for d in doors if d["kind"] == "door"]
+    assert len(inner) == 1
+    assert inner[0]["center"] == pytest.approx([4.0, 2.5], abs=0.06) and inner[0]["wall_axis"] == "y"
+    assert inner[0]["width"] == pytest.approx(1.0, abs=0.06)
+    # The preview draws it (door green across the partition's gap).
+    from PIL import Image
+
+    from scenes.preview import _COLORS
+
+    image = np.asarray(Image.open(scene.folder / "preview.png").convert("RGB"))
+    occ = scene.occupancy
+    ppc = image.shape[1] // occ.shape[1]
+    col = int((4.0 - occ.origin[0]) / occ.resolution * ppc)
+    row = int((occ.shape[0] - (2.5 - occ.origin[1]) / occ.resolution) * ppc)
+    assert tuple(image[row, col]) == _COLORS["door"]
+
+
+@pytest.mark.parametrize(("seed", "extra"), [(1_000_005, 0), (0, 1)])
+def test_detected_doors_match_a_generated_plan(tmp_path, seed, extra):
+    """A generated house imported as a mesh: its doors (<= MAX_DOORWAY_WIDTH) are found where the
+    generator put them; `extra` false doors allowed (house 0: a pinch beside its 5 m wide opening)."""
+    from scenes.config import MAX_DOORWAY_WIDTH
+    from scenes.generator import generate_floorplan
+
+    plan = generate_floorplan(seed)
+    truth = [d for d in plan.to_meta()["doors"] if d["width"] <= MAX_DOORWAY_WIDTH]
+    scene = _built(tmp_path, plan.mesh())
+    found = [d for d in scene.meta["doors"] if d["kind"] == "door"]
+    assert len(truth) <= len(found) <= len(truth) + extra
+    for door in truth:
+        gaps = [math.dist(door["center"], f["center"]) for f in found]
+        assert min(gaps) < 0.3, (door, found)
