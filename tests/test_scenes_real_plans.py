@@ -15,7 +15,7 @@ from typer.testing import CliRunner
 
 from commnav_cli.main import app
 from scenes.catalog import build_scenes, load_scene
-from scenes.config import GROUP_STRUCTURE, ROBOT_RADIUS
+from scenes.config import GROUP_STRUCTURE, ROBOT_RADIUS, WALL_HEIGHT
 from scenes.importer import SceneError
 from tests import plans
 
@@ -83,6 +83,7 @@ def test_yard_is_outside_and_the_front_door_is_closed(tmp_path):
     assert len(doors) == 1
     (cx, cy, _), (hx, hy, hz) = doors[0]["pos"], doors[0]["size"]
     assert abs(cx - FRONT_DOOR[0]) < 0.05 and hx == pytest.approx(0.5, abs=0.03) and hy >= 0.02
+    assert 0.0 <= cy - hy and cy + hy <= 0.21 and 2 * hz == pytest.approx(WALL_HEIGHT)  # in the wall
     geoms = ET.parse(scene.house_xml_path).getroot().iter("geom")
     door_geoms = [g for g in geoms if g.get("name", "").startswith("door_")]
     assert len(door_geoms) == 1 and door_geoms[0].get("group") == str(GROUP_STRUCTURE)
