@@ -54,6 +54,7 @@ from scenes.config import (
     SCENE_HUMANS,
     SLICE_HEIGHTS,
     SPAWN_CLEARANCE,
+    STRUCTURE_KINDS,
     WALL_HEIGHT,
     WALL_THICKNESS,
 )
@@ -551,7 +552,7 @@ def house_xml_tree(
         contype=str(agents.COLLISION_BIT_WORLD),
         conaffinity=str(agents.COLLISION_BIT_WORLD),
     )
-    counters = {"wall": 0, "furniture": 0, "door": 0}
+    counters = dict.fromkeys(STRUCTURE_KINDS, 0)
     for b in boxes:
         kind = b["kind"]
         ET.SubElement(

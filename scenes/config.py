@@ -83,7 +83,7 @@ HUMAN_BODY_PREFIX = "human_"
 #: Suffix of a humanoid's contact cylinder geom (`human_0_collider`).
 HUMAN_COLLIDER_SUFFIX = "_collider"
 #: Structure boxes are named `<kind>_<i>` with kind one of these (group GROUP_STRUCTURE).
-STRUCTURE_KINDS = ("wall", "furniture")
+STRUCTURE_KINDS = ("wall", "furniture", "door")  # door: a closed outer door (imports)
 FLOOR_GEOM = "floor"
 
 
