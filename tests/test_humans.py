@@ -433,3 +433,67 @@ def test_episodes_do_not_read_freed_memory():
         assert out.returncode == 0, out.stderr[-800:]
         hashes.add(out.stdout.strip())
     assert len(hashes) == 1
+
+
+# --- crowd golden digest: the compiled step must reproduce the reference behaviour bit for bit -----------
+#: sha256 of `_crowd_digest` per case, recorded with the pure-Python crowd step. A change that alters the
+#: crowd's behaviour on purpose must say so and update these (`python -m tests.test_humans`).
+CROWD_GOLDEN = {
+    "2 humans": "1736af474c194a87f4c24ebd284e8bde08f80ce4180cbf7fdbcae9af234965d7",
+    "3 humans": "b43a22cc32dce0a07bfc51d50de3803a7513bbd0c96ad8310be73ed8c4f8a1bb",
+    "6 in a doorway": "1d1fe1a4283a7804336e586cd3cd5676ed62915c27945f7997bf46ae7aae1816",
+}
+#: (humans, episodes, steps): a robot that paces, chases and parks by the humans; mixed ignore flags.
+CROWD_CASES = {"2 humans": (2, 6, 400), "3 humans": (3, 6, 400), "6 in a doorway": (6, 2, 300)}
+
+
+def _crowd_digest(case: str) -> str:
+    """sha256 over every published array of the crowd, every step, on fixed episodes."""
+    import hashlib
+
+    n, episodes, steps = CROWD_CASES[case]
+    doorway = case.startswith("6")
+    if doorway:  # two rooms joined by one 1 m doorway: separation and stuck handling every episode
+        X, Y = 8.0, 4.0
+        boxes = [_wall(0, 0, X, 0), _wall(0, Y, X, Y), _wall(0, 0, 0, Y), _wall(X, 0, X, Y)]
+        boxes += [_wall(4, 0, 4, 1.5), _wall(4, 2.5, 4, Y)]
+        nav = _grid(boxes, X, Y)
+    else:
+        boxes, nav = house()
+    crowd = HumanCrowd(nav, _planner(nav), boxes, CFG)
+    h = hashlib.sha256()
+    rng = np.random.default_rng(7)
+    for ep in range(episodes):
+        starts = _starts(nav, rng, n, boxes, sep=0.7)
+        flags = (np.arange(n) + ep) % 3 == 0  # some episodes use both simulators, some one
+        crowd.reset(starts, rng.uniform(-math.pi, math.pi, n), np.random.default_rng(ep), flags)
+        robot = nav.sample_free(rng, 1)[0]
+        for t in range(steps):
+            # pace towards a human (chase), then park next to where it was (parked robot)
+            k = (t // 100) % n
+            aim = crowd.positions[k] + (0.6, 0.0)
+            vel = np.zeros(2)
+            if t % 100 < 60:
+                step = aim - robot
+                dist = float(np.linalg.norm(step))
+                vel = step / max(dist, 1e-9) * min(CFG.robot_top_speed, dist / CFG.control_timestep)
+            robot = robot + vel * CFG.control_timestep
+            crowd.step(robot, vel)
+            for a in (crowd.positions, crowd.velocities, crowd.yaws, crowd.goals, crowd.goals_reached):
+                h.update(np.ascontiguousarray(a, dtype=np.float64).tobytes())
+            for p in crowd.paths:
+                h.update(p.tobytes())
+    return h.hexdigest()
+
+
+@pytest.mark.parametrize("case", sorted(CROWD_CASES))
+def test_crowd_golden_digest_is_unchanged(case):
+    assert _crowd_digest(case) == CROWD_GOLDEN[case], (
+        "the crowd's fixed rollout changed: an intended behaviour change must say so and update "
+        "CROWD_GOLDEN (python -m tests.test_humans); otherwise an optimisation changed results"
+    )
+
+
+if __name__ == "__main__":
+    for name in sorted(CROWD_CASES):
+        print(f"    {name!r}: {_crowd_digest(name)!r},")
