@@ -439,12 +439,69 @@ def test_episodes_do_not_read_freed_memory():
 #: sha256 of `_crowd_digest` per case, recorded with the pure-Python crowd step. A change that alters the
 #: crowd's behaviour on purpose must say so and update these (`python -m tests.test_humans`).
 CROWD_GOLDEN = {
-    "2 humans": "1736af474c194a87f4c24ebd284e8bde08f80ce4180cbf7fdbcae9af234965d7",
-    "3 humans": "b43a22cc32dce0a07bfc51d50de3803a7513bbd0c96ad8310be73ed8c4f8a1bb",
-    "6 in a doorway": "1d1fe1a4283a7804336e586cd3cd5676ed62915c27945f7997bf46ae7aae1816",
+    "2 humans": "9df2098fa66404f1926820570b066a3254254ad1280330fba980f7eba2065fe0",
+    "3 humans": "3c91aa7cdb65535d5811216911c952e1d767703f9af1aa30b7ebaf0944248277",
+    "6 in a doorway": "a163486ba7bd8252fdcb31616bb515e052ca847867506e73152baf7f50dafaad",
 }
 #: (humans, episodes, steps): a robot that paces, chases and parks by the humans; mixed ignore flags.
 CROWD_CASES = {"2 humans": (2, 6, 400), "3 humans": (3, 6, 400), "6 in a doorway": (6, 2, 300)}
+
+
+class _GridPlanner:
+    """A planner that does not depend on scenes/geodesic.py, so the crowd digest guards humans.py alone:
+    8-connected Dijkstra over the free cells (no corner cutting), pulled taut with NavGrid.segment_free."""
+
+    def __init__(self, nav):
+        from scipy.sparse import csr_matrix
+
+        self.nav = nav
+        free = nav.free
+        h, w = free.shape
+        self.cells = np.argwhere(free)
+        self.index = np.full(free.shape, -1)
+        self.index[free] = np.arange(len(self.cells))
+        rows, cols, weights = [], [], []
+        r0, c0 = self.cells[:, 0], self.cells[:, 1]
+        for dr, dc in ((0, 1), (1, 0), (1, 1), (1, -1)):
+            r1, c1 = r0 + dr, c0 + dc
+            ok = (r1 >= 0) & (r1 < h) & (c1 >= 0) & (c1 < w)
+            ok[ok] &= free[r1[ok], c1[ok]]
+            if dr and dc:
+                ok[ok] &= free[r0[ok] + dr, c0[ok]] & free[r0[ok], c0[ok] + dc]
+            rows.append(self.index[r0[ok], c0[ok]])
+            cols.append(self.index[r1[ok], c1[ok]])
+            weights.append(np.full(int(ok.sum()), math.hypot(dr, dc)))
+        n = len(self.cells)
+        self.graph = csr_matrix(
+            (np.concatenate(weights), (np.concatenate(rows), np.concatenate(cols))), (n, n)
+        )
+
+    def path(self, a, b):
+        from scipy.sparse.csgraph import dijkstra
+
+        a, b = np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)
+        (ra, ca), (rb, cb) = self.nav.world_to_cell(a), self.nav.world_to_cell(b)
+        ia, ib = self.index[ra, ca], self.index[rb, cb]
+        if ia < 0 or ib < 0:
+            raise ValueError("off the free space")
+        dist, pred = dijkstra(self.graph, directed=False, indices=ia, return_predecessors=True)
+        if not np.isfinite(dist[ib]):
+            raise ValueError("unreachable")
+        chain = [ib]
+        while chain[-1] != ia:
+            chain.append(pred[chain[-1]])
+        pts = [a, *self.nav.cell_to_world(self.cells[chain[::-1][1:-1]]), b]
+        out, j = [a], 0
+        while j < len(pts) - 1:
+            k = j + 1
+            while k + 1 < len(pts) and self.nav.segment_free(pts[j], pts[k + 1]):
+                k += 1
+            out.append(pts[k])
+            j = k
+        return np.array(out)
+
+    def distance(self, a, b):
+        raise NotImplementedError  # HumanCrowd only plans paths
 
 
 def _crowd_digest(case: str) -> str:
@@ -460,7 +517,7 @@ def _crowd_digest(case: str) -> str:
         nav = _grid(boxes, X, Y)
     else:
         boxes, nav = house()
-    crowd = HumanCrowd(nav, _planner(nav), boxes, CFG)
+    crowd = HumanCrowd(nav, _GridPlanner(nav), boxes, CFG)
     h = hashlib.sha256()
     rng = np.random.default_rng(7)
     for ep in range(episodes):
