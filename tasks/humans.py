@@ -25,6 +25,16 @@ it is directly reachable: RVO2's visibility query against the boxes as a cheap p
 segments that cross a box; its radius test is partial), then the nav grid's segment test.
 Stuck (no ``waypoint_tolerance`` of path progress for ``cfg.human_stuck_time``): re-plan to the same
 goal once, then draw a new goal.
+
+Speed: the per-step rules run in two numba kernels over per-human state rows (``_prefer``: waypoints,
+shortcuts, stuck test, preferred velocity; ``_move``: safety layer, integration, heading); Python only
+talks to RVO2 and the planner. RVO2's visibility query (C++) is asked before the kernel for each
+human's current next waypoint (a pure query, so asking when the answer is not needed changes nothing);
+the kernel hands a human back to Python only for another query, a new goal or a re-plan. The kernels
+reproduce the former pure-Python step bit for bit: CPython's ``math.hypot`` (its own correctly rounded
+algorithm, not libm's ``hypot``) is ported as ``_py_hypot``, and the one ``x ** 2`` (libm ``pow``, which
+differs from ``x * x`` in the last bit for ~0.1% of inputs) is re-evaluated in Python when the kernel's
+``x * x`` lies within rounding of the threshold.
 """
 
 from __future__ import annotations
@@ -32,6 +42,7 @@ from __future__ import annotations
 import math
 from typing import Protocol
 
+import numba
 import numpy as np
 import pyrvo
 from scipy import ndimage
@@ -45,10 +56,43 @@ from tasks.config import TaskConfig
 #: implementation limits, not behaviour.
 _GOAL_CANDIDATES = 64
 _PLAN_TRIES = 8
+#: Goal changes one human may make in one step (a goal reached at once draws the next).
+_GOAL_CHANGES = 4
 #: Squared-distance slack (m^2) so a move cut exactly to contact is not cut again by rounding.
 _ROUNDING = 1e-9
 #: The robot agent starts far away until the first step() places it.
 _FAR = 1.0e6
+#: Waypoint slots per human at reset (grown when a longer path comes).
+_PATH_CAPACITY = 64
+#: |x*x - x**2| is at most a few ulps: a pair gate this close (m^2) to its threshold is decided in Python.
+_GATE_SLACK = 1e-12
+
+# Per-human state rows (one array each for floats and ints, so a kernel call passes few arguments).
+# Floats F[i]: position, velocity, yaw, best remaining path length (stuck test), goal, preferred
+# velocity; the visibility query to ask before the next step (ask 0/1, from, to, its waypoint k); the
+# ORCA velocity of this step; _move's scratch (the ORCA move, the fraction taken, the end point).
+_PX, _PY, _VX, _VY, _YAW, _BEST, _GX, _GY, _UX, _UY = range(10)
+_QASK, _QAX, _QAY, _QBX, _QBY, _QK = range(10, 16)
+_OVX, _OVY = range(16, 18)
+_SMX, _SMY, _SFRAC, _SEX, _SEY = range(18, 23)
+_NF = 23
+# Ints IS[i]: target waypoint k, path length, step of the best progress, re-planned once, idle (no goal
+# reachable), last grid veto of a shortcut (waypoint, step), goals reached, ignores the robot, kernel
+# phase, goal changes this step, the waypoint whose shortcut RVO2 was asked about and its answer.
+_K, _LEN, _TBEST, _REPLANNED, _IDLE, _VETO_K, _VETO_T, _REACHED, _IGNORE, _PHASE, _CHANGES, _VIS_K, _VIS = (
+    range(13)
+)
+_NI = 13
+# Kernel phases: where a human is in this step's rules; the last four are requests to Python.
+_START, _ADVANCE, _DIRECT, _DONE, _NEED_VIS, _GOAL_REACHED, _STUCK, _IDLE_OVER = range(8)
+# Scalar parameters, one float64 vector.
+_P_TOL, _P_SPEED, _P_DT, _P_STUCK, _P_RECHECK, _P_RES, _P_OX, _P_OY, _P_MARGIN, _P_HALF = range(10)
+_P_CLEAR, _P_PAIR_LIMIT, _P_PAIR_CLEAR, _P_ALPHA, _P_HMIN = range(10, 15)
+_NP = 15
+# _move's answer: done, or "decide the pair gate in Python" (F's scratch holds the end points).
+_MOVED, _ASK_GATE = 0, 1
+# Waypoint rows WP[i, j]: x, y, path length from waypoint j to the goal (stuck test).
+_WX, _WY, _WSUF = range(3)
 
 
 class Planner(Protocol):
@@ -97,6 +141,309 @@ def _wrap(a: float) -> float:
     return (a + math.pi) % (2.0 * math.pi) - math.pi
 
 
+# --- compiled kernels ---------------------------------------------------------------------------------
+@numba.njit(cache=True, inline="always")
+def _py_hypot(a: float, b: float) -> float:
+    """CPython 3.11's math.hypot(a, b) bit for bit (Modules/mathmodule.c vector_norm: power-of-two
+    scaling, Veltkamp-Dekker squaring, compensated sum, one corrected square root). libm's hypot, which
+    numba's math.hypot calls, differs in the last bit for ~0.2% of inputs."""
+    x0, x1 = abs(a), abs(b)
+    if math.isinf(x0) or math.isinf(x1):
+        return math.inf
+    if math.isnan(x0) or math.isnan(x1):
+        return math.nan
+    mx = x0 if x0 > x1 else x1
+    if mx == 0.0:
+        return mx
+    max_e = math.frexp(mx)[1]
+    csum, frac1, frac2, frac3 = 1.0, 0.0, 0.0, 0.0
+    if max_e < -1023:  # subnormal: divide by max instead of scaling
+        for v in (x0, x1):
+            x = v / mx
+            x = x * x
+            old = csum
+            csum += x
+            frac1 += (old - csum) + x
+        return mx * math.sqrt(csum - 1.0 + frac1)
+    scale = math.ldexp(1.0, -max_e)
+    t27 = 134217729.0  # 2**27 + 1
+    for v in (x0, x1):
+        x = v * scale
+        t = x * t27
+        hi = t - (t - x)
+        lo = x - hi
+        x = hi * hi
+        old = csum
+        csum += x
+        frac1 += (old - csum) + x
+        x = 2.0 * hi * lo
+        old = csum
+        csum += x
+        frac2 += (old - csum) + x
+        frac3 += lo * lo
+    h = math.sqrt(csum - 1.0 + (frac1 + frac2 + frac3))
+    x = h
+    t = x * t27
+    hi = t - (t - x)
+    lo = x - hi
+    x = -hi * hi
+    old = csum
+    csum += x
+    frac1 += (old - csum) + x
+    x = -2.0 * hi * lo
+    old = csum
+    csum += x
+    frac2 += (old - csum) + x
+    x = -lo * lo
+    old = csum
+    csum += x
+    frac3 += (old - csum) + x
+    x = csum - 1.0 + (frac1 + frac2 + frac3)
+    return (h + x / (2.0 * h)) / scale
+
+
+@numba.njit(cache=True)
+def _nb_hypot_many(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """_py_hypot over arrays (for the test that pins it to the interpreter's math.hypot)."""
+    out = np.empty(a.shape[0])
+    for i in range(a.shape[0]):
+        out[i] = _py_hypot(a[i], b[i])
+    return out
+
+
+@numba.njit(cache=True, inline="always")
+def _nb_wrap(a: float) -> float:
+    return (a + math.pi) % (2.0 * math.pi) - math.pi
+
+
+@numba.njit(cache=True)
+def _grid_free(clear: np.ndarray, prm: np.ndarray, ax: float, ay: float, bx: float, by: float) -> bool:
+    """NavGrid.segment_free (every cell the segment crosses is free, sampled at <= res/2), fast.
+
+    From a sample in a cell whose centre is `c` from the nearest blocked centre, every point closer
+    than c - (cell diagonal) lies in a free cell, so the walk jumps that far; near walls it falls back
+    to half-cell steps like segment_free. A few lookups in open rooms.
+    """
+    res, ox, oy = prm[_P_RES], prm[_P_OX], prm[_P_OY]
+    margin, half = prm[_P_MARGIN], prm[_P_HALF]
+    h, w = clear.shape
+    dx, dy = bx - ax, by - ay
+    length = _py_hypot(dx, dy)
+    ux, uy = (dx / length, dy / length) if length > 0.0 else (0.0, 0.0)
+    s = 0.0
+    while True:
+        x, y = ax + ux * s, ay + uy * s
+        col, row = math.floor((x - ox) / res), math.floor((y - oy) / res)
+        if not (0 <= row < h and 0 <= col < w):
+            return False
+        c = clear[row, col]
+        if c <= 0.0:
+            return False
+        if s >= length:
+            return True
+        s = min(length, s + max(c - margin, half))
+
+
+@numba.njit(cache=True, inline="always")
+def _contact(ox: float, oy: float, mx: float, my: float, clear: float) -> float:
+    """Fraction in [0, 1] of the move (mx, my) from offset (ox, oy) before the distance first reaches `clear`.
+
+    1 when the move ends outside `clear` or does not close in; 0 when it starts inside and closes in.
+    """
+    ex, ey = ox + mx, oy + my
+    if ex * ex + ey * ey >= clear * clear - _ROUNDING:
+        return 1.0
+    a = mx * mx + my * my
+    b = ox * mx + oy * my
+    if a < 1e-18 or b >= 0.0:  # not approaching: ORCA's own push-out, or sliding away
+        return 1.0
+    c = ox * ox + oy * oy - clear * clear
+    if c <= 0.0:
+        return 0.0
+    return max(0.0, (-b - math.sqrt(max(b * b - a * c, 0.0))) / a)
+
+
+@numba.njit(cache=True, inline="always")
+def _set_direct(F: np.ndarray, IS: np.ndarray, WP: np.ndarray, i: int, speed: float, dt: float) -> None:
+    """Preferred velocity straight at the current waypoint, slowing to land on it."""
+    k = IS[i, _K]
+    dx, dy = WP[i, k, 0] - F[i, _PX], WP[i, k, 1] - F[i, _PY]
+    d = _py_hypot(dx, dy)
+    if d < 1e-9:
+        F[i, _UX], F[i, _UY] = 0.0, 0.0
+        return
+    s = min(speed, d / dt)
+    F[i, _UX], F[i, _UY] = dx / d * s, dy / d * s
+
+
+@numba.njit(cache=True)
+def _prefer(F, IS, WP, clear, prm, t: int, fresh: bool) -> int:
+    """Preferred velocities F[:, _UX:_UY] of the humans not done yet; returns how many wait for Python.
+
+    Per human: waypoint advance (tolerance, or a shortcut RVO2 and the grid both allow), goal reached,
+    stuck test. A human that needs an RVO2 query, a new goal or a re-plan stops with that request as its
+    phase; Python serves it and calls again, and the human resumes where it stopped.
+    """
+    tol, speed, dt = prm[_P_TOL], prm[_P_SPEED], prm[_P_DT]
+    stuck, recheck = prm[_P_STUCK], prm[_P_RECHECK]
+    waiting = 0
+    for i in range(F.shape[0]):
+        if fresh:
+            IS[i, _PHASE] = _START
+        ph = IS[i, _PHASE]
+        if ph == _DONE:
+            continue
+        if ph == _START:
+            if IS[i, _IDLE]:
+                if t - IS[i, _TBEST] < stuck:
+                    F[i, _UX], F[i, _UY] = 0.0, 0.0
+                    IS[i, _PHASE] = _DONE
+                else:
+                    IS[i, _PHASE] = _IDLE_OVER
+                    waiting += 1
+                continue
+            IS[i, _CHANGES] = 0
+            ph = _ADVANCE
+        if ph == _DIRECT:
+            _set_direct(F, IS, WP, i, speed, dt)
+            IS[i, _PHASE] = _DONE
+            continue
+        # _ADVANCE (first time, or resumed after a query / a new goal)
+        px, py = F[i, _PX], F[i, _PY]
+        k, last = IS[i, _K], IS[i, _LEN] - 1
+        wx, wy = WP[i, k, 0], WP[i, k, 1]
+        d = _py_hypot(wx - px, wy - py)
+        if IS[i, _CHANGES] < _GOAL_CHANGES:
+            ask = False
+            while k < last:
+                if d > tol:  # not at the waypoint: skip it only if the next one is directly reachable
+                    if IS[i, _VIS_K] != k:
+                        ask = True
+                        break
+                    if IS[i, _VIS] == 0:
+                        break
+                    if IS[i, _VETO_K] == k and t - IS[i, _VETO_T] < recheck:
+                        break
+                    if not _grid_free(clear, prm, px, py, WP[i, k + 1, 0], WP[i, k + 1, 1]):
+                        IS[i, _VETO_K], IS[i, _VETO_T] = k, t
+                        break
+                k += 1
+                wx, wy = WP[i, k, 0], WP[i, k, 1]
+                d = _py_hypot(wx - px, wy - py)
+            IS[i, _K] = k
+            if ask:
+                IS[i, _PHASE] = _NEED_VIS
+                waiting += 1
+                continue
+            if k == last and d <= tol:
+                IS[i, _CHANGES] += 1
+                IS[i, _PHASE] = _GOAL_REACHED
+                waiting += 1
+                continue
+        # Stuck test on the remaining path length.
+        rem = d + WP[i, k, _WSUF]
+        if rem < F[i, _BEST] - tol:
+            F[i, _BEST], IS[i, _TBEST] = rem, t
+        elif t - IS[i, _TBEST] >= stuck:
+            IS[i, _PHASE] = _STUCK
+            waiting += 1
+            continue
+        IS[i, _PHASE] = _DONE
+        if d < 1e-9:
+            F[i, _UX], F[i, _UY] = 0.0, 0.0
+            continue
+        s = speed if k < last else min(speed, d / dt)
+        F[i, _UX], F[i, _UY] = (wx - px) / d * s, (wy - py) / d * s
+    return waiting
+
+
+@numba.njit(cache=True)
+def _fill_queries(F, IS, WP) -> None:
+    """Q: the RVO2 visibility query each human's next step will probably need (its next waypoint)."""
+    for i in range(F.shape[0]):
+        k = IS[i, _K]
+        ask = IS[i, _IDLE] == 0 and k < IS[i, _LEN] - 1
+        F[i, _QASK] = 1.0 if ask else 0.0
+        if ask:
+            F[i, _QAX], F[i, _QAY] = F[i, _PX], F[i, _PY]
+            F[i, _QBX], F[i, _QBY] = WP[i, k + 1, 0], WP[i, k + 1, 1]
+            F[i, _QK] = k
+
+
+@numba.njit(cache=True)
+def _move(F, IS, WP, prm, rx: float, ry: float, gate: int) -> int:
+    """ORCA velocities (F[:, _OVX:_OVY]) through the safety layer; integrate, turn, refresh the queries.
+
+    gate: -1 = decide whether any pair ends within contact here, 0/1 = Python decided it; returns
+    _ASK_GATE (nothing changed) when the decision lies within rounding of the threshold.
+    """
+    n = F.shape[0]
+    dt, clear = prm[_P_DT], prm[_P_CLEAR]
+    for i in range(n):
+        mx, my = F[i, _OVX] * dt, F[i, _OVY] * dt
+        f = 1.0 if IS[i, _IGNORE] else _contact(F[i, _PX] - rx, F[i, _PY] - ry, mx, my, clear)
+        F[i, _SMX], F[i, _SMY], F[i, _SFRAC] = mx, my, f
+        F[i, _SEX], F[i, _SEY] = F[i, _PX] + mx * f, F[i, _PY] + my * f
+    # Most steps nobody ends within 2 r of anybody: one squared-distance test per pair.
+    if gate < 0:
+        limit = prm[_P_PAIR_LIMIT]
+        gate = 0
+        for i in range(n):
+            for j in range(i + 1, n):
+                dx, dy = F[i, _SEX] - F[j, _SEX], F[i, _SEY] - F[j, _SEY]
+                g = dx * dx + dy * dy
+                if abs(g - limit) <= _GATE_SLACK:
+                    return _ASK_GATE
+                if g < limit:
+                    gate = 1
+    if gate:
+        _separate(F, prm[_P_PAIR_CLEAR])
+    alpha, hmin = prm[_P_ALPHA], prm[_P_HMIN]
+    for i in range(n):
+        ux, uy = F[i, _SMX] * F[i, _SFRAC], F[i, _SMY] * F[i, _SFRAC]
+        F[i, _PX] += ux
+        F[i, _PY] += uy
+        vx, vy = ux / dt, uy / dt
+        F[i, _VX], F[i, _VY] = vx, vy
+        if _py_hypot(vx, vy) > hmin:
+            yaw = F[i, _YAW]
+            F[i, _YAW] = _nb_wrap(yaw + alpha * _nb_wrap(math.atan2(vy, vx) - yaw))
+    _fill_queries(F, IS, WP)
+    return _MOVED
+
+
+@numba.njit(cache=True)
+def _separate(F, clear: float) -> None:
+    """Shrink the move fractions in place until no pair of humans ends closer than `clear` while approaching.
+
+    ORCA gives up human-human constraints when walls make its program infeasible (three people in a
+    doorway), which lets discs overlap by centimetres; this layer forbids that. Shrinking only pulls a
+    human back along its own step towards its last position, so it terminates: after 2N scaling sweeps
+    both humans of a pair still in conflict stand still for this step (each such sweep stops at least
+    one more human, and a pair that both stand cannot conflict).
+    """
+    n = F.shape[0]
+    sweep = 0
+    while True:
+        conflict = False
+        for i in range(n):
+            for j in range(i + 1, n):
+                rx = F[i, _SMX] * F[i, _SFRAC] - F[j, _SMX] * F[j, _SFRAC]
+                ry = F[i, _SMY] * F[i, _SFRAC] - F[j, _SMY] * F[j, _SFRAC]
+                t = _contact(F[i, _PX] - F[j, _PX], F[i, _PY] - F[j, _PY], rx, ry, clear)
+                if t < 1.0:
+                    conflict = True
+                    if sweep < 2 * n:
+                        F[i, _SFRAC] *= t
+                        F[j, _SFRAC] *= t
+                    else:
+                        F[i, _SFRAC] = 0.0
+                        F[j, _SFRAC] = 0.0
+        if not conflict:
+            return
+        sweep += 1
+
+
 class HumanCrowd:
     """N kinematic humans; see the module docstring for the model.
 
@@ -116,22 +463,46 @@ class HumanCrowd:
         self._speed = float(cfg.walking_speed)
         self._r = float(cfg.human_radius)
         self._robot_r = float(cfg.robot_radius + cfg.human_robot_clearance)
-        self._tol = float(cfg.waypoint_tolerance)
-        self._stuck_steps = max(1, round(cfg.human_stuck_time / self._dt))
+        tol = float(cfg.waypoint_tolerance)
+        stuck_steps = max(1, round(cfg.human_stuck_time / self._dt))
         # After the grid vetoes a shortcut, ask again only once the human has walked ~one tolerance.
-        self._recheck_steps = max(1, math.ceil(self._tol / (self._speed * self._dt)))
+        recheck_steps = max(1, math.ceil(tol / (self._speed * self._dt)))
         self._pair_limit_sq = (2.0 * self._r) ** 2 - _ROUNDING
-        self._yaw_alpha = 1.0 - math.exp(-self._dt / max(cfg.human_yaw_time_constant, 1e-9))
-        self._heading_speed = float(cfg.human_heading_min_speed)
+        res = float(navgrid.resolution)
+        prm = np.zeros(_NP)
+        prm[[_P_TOL, _P_SPEED, _P_DT, _P_STUCK, _P_RECHECK]] = (
+            tol,
+            self._speed,
+            self._dt,
+            stuck_steps,
+            recheck_steps,
+        )
+        prm[[_P_RES, _P_OX, _P_OY, _P_MARGIN, _P_HALF]] = (
+            res,
+            float(navgrid.origin[0]),
+            float(navgrid.origin[1]),
+            res * math.sqrt(2.0),
+            0.5 * res,
+        )
+        prm[[_P_CLEAR, _P_PAIR_LIMIT, _P_PAIR_CLEAR]] = (
+            self._r + self._robot_r,
+            self._pair_limit_sq,
+            2.0 * self._r,
+        )
+        prm[_P_ALPHA] = 1.0 - math.exp(-self._dt / max(cfg.human_yaw_time_constant, 1e-9))
+        prm[_P_HMIN] = float(cfg.human_heading_min_speed)
+        self._prm = prm
         self._polys = box_obstacles(boxes)
         # Nearest free cell of every cell: a start that ORCA pushed just off the free grid is snapped
         # onto it for planning (the real position is kept as the path's first point).
         _, idx = ndimage.distance_transform_edt(~navgrid.free, return_indices=True)
         self._nearest_free = np.stack(idx, axis=-1)
         # Clearance (m) of each free cell centre to the nearest blocked one (the border counts as
-        # blocked): lets _grid_segment_free skip whole stretches instead of sampling every half cell.
+        # blocked): lets the grid segment test skip whole stretches instead of sampling every half cell.
         padded = np.pad(navgrid.free, 1, constant_values=False)
-        self._clearance = ndimage.distance_transform_edt(padded)[1:-1, 1:-1] * navgrid.resolution
+        self._clearance = np.ascontiguousarray(
+            ndimage.distance_transform_edt(padded)[1:-1, 1:-1] * navgrid.resolution
+        )
         # NavGrid.sample_free's draw on cached free cells (it re-lists them per call: ~0.2 ms a goal).
         self._free_cells = np.argwhere(navgrid.free)
         if len(self._free_cells) == 0:
@@ -182,21 +553,16 @@ class HumanCrowd:
         if not isinstance(rng, np.random.Generator):
             raise TypeError(f"rng must be a numpy.random.Generator (got {type(rng).__name__})")
         self._n, self._rng, self._t = n, rng, 0
-        self._px, self._py = pos[:, 0].tolist(), pos[:, 1].tolist()
-        self._vx, self._vy = [0.0] * n, [0.0] * n
-        self._yaw = [_wrap(a) for a in yaw.tolist()]
+        F = self._F = np.zeros((n, _NF))
+        F[:, _PX], F[:, _PY] = pos[:, 0], pos[:, 1]
+        F[:, _YAW] = [_wrap(a) for a in yaw.tolist()]
+        F[:, _BEST] = math.inf
+        IS = self._IS = np.zeros((n, _NI), dtype=np.int64)
+        IS[:, _IGNORE] = ign
+        IS[:, _VETO_K] = IS[:, _VIS_K] = -1
+        self._WP = np.zeros((n, _PATH_CAPACITY, 3))
         self._ign = ign.tolist()
         self._ignore_arr = self._frozen(ign.copy())
-        self._reached = [0] * n
-        self._goal = [(0.0, 0.0)] * n
-        self._path: list[list[tuple[float, float]]] = [[] for _ in range(n)]
-        self._suffix: list[list[float]] = [[] for _ in range(n)]
-        self._k = [0] * n
-        self._best = [math.inf] * n
-        self._t_best = [0] * n
-        self._replanned = [False] * n
-        self._idle = [False] * n  # no path found to any goal: standing until the next try
-        self._veto = [(-1, 0)] * n  # (waypoint index, step) of the last grid veto of a shortcut
 
         # Fresh simulators every episode: RVO2's agent kd-tree keeps pointers to the agents it was built
         # with and only grows, so clearing and re-adding agents to a reused simulator reads freed memory
@@ -204,11 +570,12 @@ class HumanCrowd:
         self._sims.clear()
         # Only the simulators some human needs this episode are built/stepped.
         self._active = []
+        xy = pos.tolist()
         for with_robot in (True, False):
             if any((not f) if with_robot else f for f in self._ign):
                 sim = self._sim(with_robot)
                 for i in range(n):
-                    sim.add_agent((self._px[i], self._py[i]))
+                    sim.add_agent((xy[i][0], xy[i][1]))
                 if with_robot:
                     # The robot agent never runs ORCA usefully: no neighbours, no speed.
                     self._robot_id = sim.add_agent(
@@ -225,6 +592,7 @@ class HumanCrowd:
         self._pairs = [(i, j) for i in range(n) for j in range(i + 1, n)]
         for i in range(n):
             self._new_goal(i)
+        _fill_queries(F, IS, self._WP)
         self._publish()
 
     def set_goal(self, i: int, goal: np.ndarray) -> None:
@@ -240,9 +608,10 @@ class HumanCrowd:
             )
         if not self._plan(i, (float(g[0]), float(g[1]))):
             raise ValueError(
-                f"no path from human {i} at {self._px[i]:.2f},{self._py[i]:.2f} to goal {g.tolist()}"
+                f"no path from human {i} at {self._F[i, _PX]:.2f},{self._F[i, _PY]:.2f} to goal {g.tolist()}"
             )
-        self._replanned[i] = self._idle[i] = False
+        self._IS[i, _REPLANNED] = self._IS[i, _IDLE] = 0
+        _fill_queries(self._F, self._IS, self._WP)
         self._publish()
 
     # --- planning ------------------------------------------------------------------------------
@@ -256,9 +625,24 @@ class HumanCrowd:
         rc = np.clip(rc, 0, [h - 1, w - 1])
         return g.cell_to_world(self._nearest_free[rc[0], rc[1]])
 
+    def _set_path(self, i: int, pts: list[tuple[float, float]], suffix: list[float]) -> None:
+        """Install waypoints (first = the human's position) and their remaining lengths; target = 1."""
+        m = len(pts)
+        if m > self._WP.shape[1]:  # a longer path than any so far: grow every human's slots
+            cap = max(m, 2 * self._WP.shape[1])
+            wp = np.zeros((self._n, cap, 3))
+            wp[:, : self._WP.shape[1]] = self._WP
+            self._WP = wp
+        self._WP[i, :m, _WX : _WY + 1] = pts
+        self._WP[i, :m, _WSUF] = suffix
+        IS = self._IS
+        IS[i, _LEN], IS[i, _K], IS[i, _TBEST] = m, 1, self._t
+        IS[i, _VIS_K] = -1  # a new path: the RVO2 answer asked for the old one does not apply
+        self._F[i, _BEST] = math.inf
+
     def _plan(self, i: int, goal: tuple[float, float]) -> bool:
         """Path from the human's position to goal; False when the planner finds none."""
-        start = (self._px[i], self._py[i])
+        start = (float(self._F[i, _PX]), float(self._F[i, _PY]))
         s = self._snap(start)
         try:
             path = np.asarray(self.planner.path(s, np.array(goal)), dtype=np.float64)
@@ -274,13 +658,12 @@ class HumanCrowd:
         suffix = [0.0] * len(pts)
         for j in range(len(pts) - 2, -1, -1):
             suffix[j] = suffix[j + 1] + seg[j]
-        self._goal[i] = (float(goal[0]), float(goal[1]))
-        self._path[i], self._suffix[i], self._k[i] = pts, suffix, 1
-        self._best[i], self._t_best[i] = math.inf, self._t
+        self._F[i, _GX], self._F[i, _GY] = float(goal[0]), float(goal[1])
+        self._set_path(i, pts, suffix)
         return True
 
     def _new_goal(self, i: int) -> None:
-        p = np.array([self._px[i], self._py[i]])
+        p = self._F[i, _PX : _PY + 1].copy()
         for _ in range(_PLAN_TRIES):
             pick = self._free_cells[self._rng.integers(0, len(self._free_cells), size=_GOAL_CANDIDATES)]
             jitter = self._rng.uniform(-0.5, 0.5, size=(_GOAL_CANDIDATES, 2)) * self.navgrid.resolution
@@ -289,105 +672,59 @@ class HumanCrowd:
             ok = np.flatnonzero(d >= self.cfg.human_goal_min_distance)
             g = cand[ok[0]] if len(ok) else cand[int(np.argmax(d))]  # tiny house: the farthest candidate
             if self._plan(i, (float(g[0]), float(g[1]))):
-                self._replanned[i] = self._idle[i] = False
+                self._IS[i, _REPLANNED] = self._IS[i, _IDLE] = 0
                 return
         # Nowhere reachable (e.g. pushed into a pocket): stand still and try again after human_stuck_time.
-        start = (self._px[i], self._py[i])
-        self._goal[i] = start
-        self._path[i], self._suffix[i], self._k[i] = [start, start], [0.0, 0.0], 1
-        self._best[i], self._t_best[i], self._idle[i] = math.inf, self._t, True
-
-    def _shortcut(self, i: int, k: int, px: float, py: float) -> bool:
-        """True when waypoint k+1 is directly reachable from (px, py), so waypoint k can be skipped."""
-        nxt = self._path[i][k + 1]
-        if not self._sim_of[i].query_visibility((px, py), nxt, self._r):
-            return False
-        vk, vt = self._veto[i]
-        if vk == k and self._t - vt < self._recheck_steps:
-            return False
-        if self._grid_segment_free(px, py, nxt[0], nxt[1]):
-            return True
-        self._veto[i] = (k, self._t)
-        return False
+        start = (float(p[0]), float(p[1]))
+        self._F[i, _GX], self._F[i, _GY] = start
+        self._set_path(i, [start, start], [0.0, 0.0])
+        self._IS[i, _IDLE] = 1
 
     def _grid_segment_free(self, ax: float, ay: float, bx: float, by: float) -> bool:
-        """NavGrid.segment_free (every cell the segment crosses is free, sampled at <= res/2), fast.
-
-        From a sample in a cell whose centre is `c` from the nearest blocked centre, every point closer
-        than c - (cell diagonal) lies in a free cell, so the walk jumps that far; near walls it falls back
-        to half-cell steps like segment_free. Pure-Python scalars: a few lookups in open rooms.
-        """
-        g = self.navgrid
-        res, ox, oy = g.resolution, g.origin[0], g.origin[1]
-        h, w = g.free.shape
-        clear = self._clearance
-        margin, half = res * math.sqrt(2.0), 0.5 * res
-        dx, dy = bx - ax, by - ay
-        length = math.hypot(dx, dy)
-        ux, uy = (dx / length, dy / length) if length > 0.0 else (0.0, 0.0)
-        s = 0.0
-        while True:
-            x, y = ax + ux * s, ay + uy * s
-            col, row = math.floor((x - ox) / res), math.floor((y - oy) / res)
-            if not (0 <= row < h and 0 <= col < w):
-                return False
-            c = clear[row, col]
-            if c <= 0.0:
-                return False
-            if s >= length:
-                return True
-            s = min(length, s + max(c - margin, half))
+        """NavGrid.segment_free (every cell the segment crosses is free, sampled at <= res/2), fast."""
+        return bool(_grid_free(self._clearance, self._prm, ax, ay, bx, by))
 
     # --- stepping --------------------------------------------------------------------------------
-    def _preferred(self, i: int) -> tuple[float, float]:
-        """Preferred velocity of human i; advances waypoints, draws goals and handles being stuck."""
-        if self._idle[i]:
-            if self._t - self._t_best[i] < self._stuck_steps:
-                return 0.0, 0.0
-            self._new_goal(i)
-            if self._idle[i]:
-                return 0.0, 0.0
-        px, py = self._px[i], self._py[i]
-        tol = self._tol
-        for _ in range(4):  # at most a few goal changes in one step
-            path, k = self._path[i], self._k[i]
-            last = len(path) - 1
-            while True:
-                wx, wy = path[k]
-                d = math.hypot(wx - px, wy - py)
-                if k < last and (d <= tol or self._shortcut(i, k, px, py)):
-                    k += 1
-                    continue
-                break
-            self._k[i] = k
-            if k == last and d <= tol:
-                self._reached[i] += 1
-                self._new_goal(i)
-                continue
-            break
-        # Stuck test on the remaining path length.
-        rem = d + self._suffix[i][k]
-        if rem < self._best[i] - tol:
-            self._best[i], self._t_best[i] = rem, self._t
-        elif self._t - self._t_best[i] >= self._stuck_steps:
-            if not self._replanned[i] and self._plan(i, self._goal[i]):
-                self._replanned[i] = True
-            else:
-                self._new_goal(i)
-            return self._preferred_direct(i)
-        if d < 1e-9:
-            return 0.0, 0.0
-        speed = self._speed if k < len(self._path[i]) - 1 else min(self._speed, d / self._dt)
-        return (wx - px) / d * speed, (wy - py) / d * speed
-
-    def _preferred_direct(self, i: int) -> tuple[float, float]:
-        wx, wy = self._path[i][self._k[i]]
-        dx, dy = wx - self._px[i], wy - self._py[i]
-        d = math.hypot(dx, dy)
-        if d < 1e-9:
-            return 0.0, 0.0
-        s = min(self._speed, d / self._dt)
-        return dx / d * s, dy / d * s
+    def _preferred(self) -> None:
+        """Preferred velocities into F[:, _UX:_UY]: the kernel, serving its requests until all are done."""
+        F, IS, WP = self._F, self._IS, self._WP
+        r, t = self._r, self._t
+        # The RVO2 shortcut query of each human's current next waypoint, asked up front.
+        for i, q in enumerate(F.tolist()):
+            if q[_QASK]:
+                IS[i, _VIS] = self._sim_of[i].query_visibility((q[_QAX], q[_QAY]), (q[_QBX], q[_QBY]), r)
+                IS[i, _VIS_K] = int(q[_QK])
+        waiting = _prefer(F, IS, WP, self._clearance, self._prm, t, True)
+        while waiting:
+            for i, phase in enumerate(IS[:, _PHASE].tolist()):
+                if phase == _NEED_VIS:
+                    k = int(IS[i, _K])
+                    a = (float(F[i, _PX]), float(F[i, _PY]))
+                    b = (float(self._WP[i, k + 1, 0]), float(self._WP[i, k + 1, 1]))
+                    IS[i, _VIS] = self._sim_of[i].query_visibility(a, b, r)
+                    IS[i, _VIS_K] = k
+                    IS[i, _PHASE] = _ADVANCE
+                elif phase == _GOAL_REACHED:
+                    IS[i, _REACHED] += 1
+                    self._new_goal(i)
+                    IS[i, _PHASE] = _ADVANCE
+                elif phase == _STUCK:
+                    if not IS[i, _REPLANNED] and self._plan(i, (float(F[i, _GX]), float(F[i, _GY]))):
+                        IS[i, _REPLANNED] = 1
+                    else:
+                        self._new_goal(i)
+                    IS[i, _PHASE] = _DIRECT
+                elif phase == _IDLE_OVER:
+                    self._new_goal(i)
+                    if IS[i, _IDLE]:
+                        F[i, _UX] = F[i, _UY] = 0.0
+                        IS[i, _PHASE] = _DONE
+                    else:
+                        IS[i, _CHANGES] = 0
+                        IS[i, _PHASE] = _ADVANCE
+            # _new_goal/_plan may have grown the waypoint slots
+            WP = self._WP
+            waiting = _prefer(F, IS, WP, self._clearance, self._prm, t, False)
 
     def step(self, robot_xy: np.ndarray, robot_velocity_xy: np.ndarray) -> None:
         """Advance every human by one control step; the robot is at robot_xy moving at robot_velocity_xy."""
@@ -395,10 +732,11 @@ class HumanCrowd:
             raise RuntimeError(
                 "HumanCrowd.step() before reset(): call reset(positions, yaws, rng, ignore_robot)"
             )
-        n, dt = self._n, self._dt
-        px, py, vx, vy = self._px, self._py, self._vx, self._vy
-        prefs = [self._preferred(i) for i in range(n)]
+        n = self._n
+        self._preferred()
+        F = self._F
         rx, ry = float(robot_xy[0]), float(robot_xy[1])
+        state = F.tolist()
         for with_robot, sim in self._active:
             set_p, set_v, set_pref = (
                 sim.set_agent_position,
@@ -406,39 +744,25 @@ class HumanCrowd:
                 sim.set_agent_pref_velocity,
             )
             for i in range(n):
-                set_p(i, (px[i], py[i]))
-                set_v(i, (vx[i], vy[i]))
-                set_pref(i, prefs[i])
+                row = state[i]
+                set_p(i, (row[_PX], row[_PY]))
+                set_v(i, (row[_VX], row[_VY]))
+                set_pref(i, (row[_UX], row[_UY]))
             if with_robot:
                 rv = (float(robot_velocity_xy[0]), float(robot_velocity_xy[1]))
                 sim.set_agent_position(self._robot_id, (rx, ry))
                 sim.set_agent_velocity(self._robot_id, rv)
                 sim.set_agent_pref_velocity(self._robot_id, rv)
             sim.do_step()
-        # Each human's move this step, then the fraction of it actually taken (hard safety layer).
-        vel = [sim.get_agent_velocity(i) for i, sim in enumerate(self._sim_of)]
-        mx = [v.x * dt for v in vel]
-        my = [v.y * dt for v in vel]
-        clear = self._r + self._robot_r
-        frac = [
-            1.0 if ign else _contact_fraction(px[i] - rx, py[i] - ry, mx[i], my[i], clear)
-            for i, ign in enumerate(self._ign)
-        ]
-        # Most steps nobody ends within 2 r of anybody: one squared-distance test per pair, no call.
-        ex = [px[i] + mx[i] * frac[i] for i in range(n)]
-        ey = [py[i] + my[i] * frac[i] for i in range(n)]
-        limit = self._pair_limit_sq
-        if any((ex[i] - ex[j]) ** 2 + (ey[i] - ey[j]) ** 2 < limit for i, j in self._pairs):
-            _separate(px, py, mx, my, frac, 2.0 * self._r, self._pairs)
-        alpha, hmin = self._yaw_alpha, self._heading_speed
-        for i in range(n):
-            ux, uy = mx[i] * frac[i], my[i] * frac[i]
-            px[i] += ux
-            py[i] += uy
-            vx[i], vy[i] = ux / dt, uy / dt
-            if math.hypot(vx[i], vy[i]) > hmin:
-                yaw = self._yaw[i]
-                self._yaw[i] = _wrap(yaw + alpha * _wrap(math.atan2(vy[i], vx[i]) - yaw))
+        for i, sim in enumerate(self._sim_of):
+            v = sim.get_agent_velocity(i)
+            F[i, _OVX], F[i, _OVY] = v.x, v.y
+        if _move(F, self._IS, self._WP, self._prm, rx, ry, -1) == _ASK_GATE:
+            # A pair ends within rounding of contact: decide with the reference expression (libm pow).
+            ex, ey = F[:, _SEX].tolist(), F[:, _SEY].tolist()
+            limit = self._pair_limit_sq
+            gate = any((ex[i] - ex[j]) ** 2 + (ey[i] - ey[j]) ** 2 < limit for i, j in self._pairs)
+            _move(F, self._IS, self._WP, self._prm, rx, ry, int(gate))
         self._t += 1
         self._publish()
 
@@ -449,12 +773,12 @@ class HumanCrowd:
         return a
 
     def _publish(self) -> None:
-        self._cache: dict[str, np.ndarray] = {}  # arrays are built on first access after a change
+        self._cache: dict[str, np.ndarray] = {}  # arrays are copied out on first access after a change
 
-    def _array(self, name: str, build) -> np.ndarray:
+    def _array(self, name: str, cols) -> np.ndarray:
         a = self._cache.get(name)
         if a is None:
-            a = self._cache[name] = self._frozen(np.asarray(build(), dtype=np.float64))
+            a = self._cache[name] = self._frozen(self._F[:, cols].copy())
         return a
 
     @property
@@ -463,19 +787,19 @@ class HumanCrowd:
 
     @property
     def positions(self) -> np.ndarray:
-        return self._array("p", lambda: np.column_stack((self._px, self._py)))
+        return self._array("p", slice(_PX, _PY + 1))
 
     @property
     def velocities(self) -> np.ndarray:
-        return self._array("v", lambda: np.column_stack((self._vx, self._vy)))
+        return self._array("v", slice(_VX, _VY + 1))
 
     @property
     def yaws(self) -> np.ndarray:
-        return self._array("yaw", lambda: self._yaw)
+        return self._array("yaw", _YAW)
 
     @property
     def goals(self) -> np.ndarray:
-        return self._array("goal", lambda: np.reshape(self._goal, (self._n, 2)))
+        return self._array("goal", slice(_GX, _GY + 1))
 
     @property
     def ignore_robot(self) -> np.ndarray:
@@ -483,58 +807,12 @@ class HumanCrowd:
 
     @property
     def goals_reached(self) -> np.ndarray:
-        return np.array(self._reached, dtype=np.int64)
+        return self._IS[:, _REACHED].copy()
 
     @property
     def paths(self) -> list[np.ndarray]:
         """Per human, the waypoints still ahead (current target first, goal last), shape (K_i, 2)."""
         return [
-            np.array(p[k:], dtype=np.float64).reshape(-1, 2) for p, k in zip(self._path, self._k, strict=True)
+            self._WP[i, k:m, _WX : _WY + 1].copy()
+            for i, (k, m) in enumerate(self._IS[:, [_K, _LEN]].tolist())
         ]
-
-
-def _contact_fraction(ox: float, oy: float, mx: float, my: float, clear: float) -> float:
-    """Fraction in [0, 1] of the move (mx, my) from offset (ox, oy) before the distance first reaches `clear`.
-
-    1 when the move ends outside `clear` or does not close in; 0 when it starts inside and closes in.
-    """
-    ex, ey = ox + mx, oy + my
-    if ex * ex + ey * ey >= clear * clear - _ROUNDING:
-        return 1.0
-    a = mx * mx + my * my
-    b = ox * mx + oy * my
-    if a < 1e-18 or b >= 0.0:  # not approaching: ORCA's own push-out, or sliding away
-        return 1.0
-    c = ox * ox + oy * oy - clear * clear
-    if c <= 0.0:
-        return 0.0
-    return max(0.0, (-b - math.sqrt(max(b * b - a * c, 0.0))) / a)
-
-
-def _separate(px: list, py: list, mx: list, my: list, frac: list, clear: float, pairs: list) -> None:
-    """Shrink the move fractions in place until no pair of humans ends closer than `clear` while approaching.
-
-    ORCA gives up human-human constraints when walls make its program infeasible (three people in a
-    doorway), which lets discs overlap by centimetres; this layer forbids that. Shrinking only pulls a
-    human back along its own step towards its last position, so it terminates: after 2N scaling sweeps
-    both humans of a pair still in conflict stand still for this step (each such sweep stops at least
-    one more human, and a pair that both stand cannot conflict).
-    """
-    n = len(px)
-    sweep = 0
-    while True:
-        conflict = False
-        for i, j in pairs:
-            rx = mx[i] * frac[i] - mx[j] * frac[j]
-            ry = my[i] * frac[i] - my[j] * frac[j]
-            t = _contact_fraction(px[i] - px[j], py[i] - py[j], rx, ry, clear)
-            if t < 1.0:
-                conflict = True
-                if sweep < 2 * n:
-                    frac[i] *= t
-                    frac[j] *= t
-                else:
-                    frac[i] = frac[j] = 0.0
-        if not conflict:
-            return
-        sweep += 1

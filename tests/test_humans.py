@@ -554,3 +554,43 @@ def test_crowd_golden_digest_is_unchanged(case):
 if __name__ == "__main__":
     for name in sorted(CROWD_CASES):
         print(f"    {name!r}: {_crowd_digest(name)!r},")
+
+
+def test_compiled_hypot_is_the_interpreters_math_hypot():
+    """The kernels' _py_hypot must equal math.hypot bit for bit (libm's hypot differs in ~0.2% of
+    cases); a new interpreter whose math.hypot changed (CPython 3.12 rewrote vector_norm) fails here."""
+    from tasks.humans import _nb_hypot_many
+
+    rng = np.random.default_rng(0)
+    a = np.concatenate([rng.normal(size=20000) * s for s in (1e-9, 0.05, 1.0, 30.0, 1e300)])
+    b = a * rng.choice([0.0, 1e-3, 0.7, 1.0, 40.0], size=a.shape) * rng.choice([-1.0, 1.0], size=a.shape)
+    a[:4], b[:4] = (math.inf, math.nan, 0.0, 5e-324), (1.0, 1.0, 0.0, 5e-324)
+    ref = np.array([math.hypot(x, y) for x, y in zip(a.tolist(), b.tolist(), strict=True)])
+    got = _nb_hypot_many(a, b)
+    np.testing.assert_array_equal(got[1:2], ref[1:2])  # NaN
+    assert got[np.arange(len(a)) != 1].tobytes() == ref[np.arange(len(a)) != 1].tobytes()
+    assert (np.hypot(a, b) != ref).sum() > 10  # libm's hypot is not it: the port is needed
+
+
+def test_pair_gate_within_rounding_is_decided_in_python():
+    """Two humans whose ends are exactly at the pair threshold: the kernel hands the decision back
+    (x*x and CPython's x**2 may differ in the last bit there) and then applies the one it is given."""
+    import tasks.humans as h
+
+    boxes, nav = corridor()
+    crowd = HumanCrowd(nav, _planner(nav), boxes, CFG)
+    crowd.reset(
+        np.array([[3.0, 0.75], [5.0, 0.75]]), np.zeros(2), np.random.default_rng(0), np.zeros(2, bool)
+    )
+    F, IS, WP = crowd._F.copy(), crowd._IS.copy(), crowd._WP
+    F[:, [h._OVX, h._OVY]] = 0.0  # both stand: the ends are the positions
+    F[1, h._PX] = F[0, h._PX] + math.sqrt(crowd._pair_limit_sq)
+    F[1, h._PY] = F[0, h._PY]
+    d2 = (F[1, h._PX] - F[0, h._PX]) ** 2
+    assert abs(d2 - crowd._pair_limit_sq) <= h._GATE_SLACK
+    before = F.copy()
+    assert h._move(F, IS, WP, crowd._prm, 100.0, 100.0, -1) == h._ASK_GATE
+    np.testing.assert_array_equal(F[:, : h._UY + 1], before[:, : h._UY + 1])  # nothing moved yet
+    assert h._move(F, IS, WP, crowd._prm, 100.0, 100.0, 0) == h._MOVED
+    F[1, h._PX] += 1.0  # far apart: decided in the kernel
+    assert h._move(F, IS, WP, crowd._prm, 100.0, 100.0, -1) == h._MOVED
