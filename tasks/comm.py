@@ -143,13 +143,14 @@ class CommState:
         self._range2 = cfg.sight_range**2
         self._cos_fov = math.cos(math.radians(cfg.sight_half_fov_deg))
         n, length = num_humans, cfg.path_length
-        # Ring buffer of world positions; _head is the slot of the newest entry (shared by all rows).
+        # Ring buffer of world positions; _head is the slot of the newest entry (shared by all rows), so
+        # the speakers' current positions are _path[:, _head]. Per-step state is plain Python (lists of
+        # floats): per-element numpy writes cost more than the rules themselves.
         self._path = np.zeros((n, length, 3))
         self._head = length - 1
-        self._pos = np.zeros((n, 3))
-        self._yaw = np.zeros(n)
-        self._loc = np.zeros((n, 3))  # last-seen target position, world
-        self._dir = np.zeros((n, 3))  # last-seen target heading, world
+        self._yaw = [0.0] * n
+        self._loc = [[0.0, 0.0, 0.0]] * n  # last-seen target position, world
+        self._dir = [[0.0, 0.0, 0.0]] * n  # last-seen target heading, world
         self._seen = [False] * n
         self._x_t = [0] * n
         self._step = 0
@@ -165,10 +166,9 @@ class CommState:
         pos, yaw = self._check(positions, yaws)
         self._path[:] = pos[:, None, :]
         self._head = self.cfg.path_length - 1
-        self._pos[:] = pos
-        self._yaw[:] = yaw
-        self._loc[:] = 0.0
-        self._dir[:] = 0.0
+        self._yaw = yaw.tolist()
+        self._loc = [[0.0, 0.0, 0.0]] * self.num_humans
+        self._dir = [[0.0, 0.0, 0.0]] * self.num_humans
         self._seen = [False] * self.num_humans
         self._x_t = [0] * self.num_humans
         self._step = 0
@@ -185,27 +185,29 @@ class CommState:
         pos, yaw = self._check(positions, yaws)
         self._head = (self._head + 1) % self.cfg.path_length
         self._path[:, self._head] = pos
-        self._pos[:] = pos
-        self._yaw[:] = yaw
         self._step += 1
         p = pos.tolist()
-        tx, ty = p[self.target_index][0], p[self.target_index][1]
+        self._yaw = yl = yaw.tolist()
+        target = p[self.target_index]
+        tx, ty = target[0], target[1]
+        seen, x_t, range2, cos_fov = self._seen, self._x_t, self._range2, self._cos_fov
+        heading = None
         for i in self._speakers:
             dx, dy = tx - p[i][0], ty - p[i][1]
             d2 = dx * dx + dy * dy
-            sighted = False
-            if d2 <= self._range2:
-                yi = float(yaw[i])
+            if d2 <= range2:
+                yi = yl[i]
                 ahead = math.cos(yi) * dx + math.sin(yi) * dy
-                if ahead >= math.sqrt(d2) * self._cos_fov - _EDGE_EPS and line_of_sight(i):
-                    sighted = True
-            if sighted:
-                self._seen[i] = True
-                self._x_t[i] = 0
-                self._loc[i] = pos[self.target_index]
-                self._dir[i] = target_heading_world
-            elif self._seen[i]:
-                self._x_t[i] += 1
+                if ahead >= math.sqrt(d2) * cos_fov - _EDGE_EPS and line_of_sight(i):
+                    if heading is None:  # a copy: the caller may reuse its array
+                        heading = np.asarray(target_heading_world, dtype=np.float64).reshape(3).tolist()
+                    seen[i] = True
+                    x_t[i] = 0
+                    self._loc[i] = target
+                    self._dir[i] = heading
+                    continue
+            if seen[i]:
+                x_t[i] += 1
 
     def has_seen(self, speaker: int) -> bool:
         return self._seen[self._speaker(speaker)]
@@ -215,9 +217,9 @@ class CommState:
         i = self._speaker(speaker)
         if not self._ready:
             raise RuntimeError("CommState.message called before reset: call reset(positions, yaws) first")
-        origin = (float(self._pos[i, 0]), float(self._pos[i, 1]))
-        yaw = float(self._yaw[i])
         h = self._head
+        origin = (float(self._path[i, h, 0]), float(self._path[i, h, 1]))
+        yaw = self._yaw[i]
         path_world = np.concatenate((self._path[i, h + 1 :], self._path[i, : h + 1]))
         if self._seen[i]:
             x_l = to_egocentric(self._loc[i], origin, yaw)
@@ -283,16 +285,18 @@ class QueryTrigger:
         rx, ry = float(robot_xy[0]), float(robot_xy[1])
         c, s = math.cos(robot_yaw), math.sin(robot_yaw)
         cfg = self.cfg
+        rearm, query_range, query_cos = cfg.reencounter_range, cfg.query_range, cfg.query_cos
+        armed = self._armed
         answered = []
-        for i, (hx, hy) in enumerate(hp[:, :2].tolist()):
-            dx, dy = hx - rx, hy - ry
+        for i, row in enumerate(hp.tolist()):
+            dx, dy = row[0] - rx, row[1] - ry
             dist = math.hypot(dx, dy)
-            if dist > cfg.reencounter_range:
-                self._armed[i] = True
-            if not self._armed[i] or dist > cfg.query_range or dist == 0.0:
+            if dist > rearm:
+                armed[i] = True
+            if not armed[i] or dist > query_range or dist == 0.0:
                 continue
-            if (c * dx + s * dy) / dist > cfg.query_cos and line_of_sight(i):
-                self._armed[i] = False
+            if (c * dx + s * dy) / dist > query_cos and line_of_sight(i):
+                armed[i] = False
                 answered.append(i)
         return answered
 
