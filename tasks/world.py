@@ -159,6 +159,8 @@ class CommNavWorld:
             else self.human_mocap
         )
         self._substeps = self.cfg.physics_substeps
+        self._physics_dt = float(self.model.opt.timestep)
+        self._yaw_next = 0.0
         self._linear_scale = (float(self.cfg.max_linear_per_step), float(self.cfg.control_timestep))
         self._angular_scale = (float(self.cfg.max_angular_per_step), float(self.cfg.control_timestep))
 
@@ -253,7 +255,7 @@ class CommNavWorld:
         self.move_humans()
 
     def apply_action(self, action: np.ndarray) -> None:
-        """Clip (linear, angular) to [-1, 1] and scale it to the base's velocity command."""
+        """Clip (linear, angular) to [-1, 1] and scale it to the base velocity held during the step."""
         a0, a1 = np.asarray(action, dtype=np.float64).reshape(2).tolist()
         # Same values as np.clip (NaN stays NaN), on plain floats.
         a0, a1 = min(max(a0, -1.0), 1.0), min(max(a1, -1.0), 1.0)
@@ -266,14 +268,29 @@ class CommNavWorld:
         self.collided_human = -1
 
     def set_base_velocity(self) -> None:
-        """World-frame velocity targets from the body-frame command (composer: `before_substep`); redone
-        every substep because the heading turns during the step (no lateral motion)."""
+        """Set the base's joint velocities to the command, in the world frame (composer: `before_substep`).
+
+        Kinematic base, as Habitat's base-velocity action: a full command moves exactly 1/12 m or rad
+        per control step from any previous velocity (TASK_SPEC 3; a velocity servo lagged: 0.048 m in
+        the first step from rest). Setting qvel before every mj_step, rather than teleporting qpos, keeps
+        MuJoCo's contact solver in the loop: with no contact nothing accelerates the planar joints (no
+        gravity along them) and mj_step integrates the commanded velocity exactly; against a wall the
+        frictionless contact (condim 1) removes only the normal part, so the robot stops and slides
+        along it, and robot-human contacts are still detected. The heading is kinematic outright
+        (`after_substep` rewrites it): the URDF's centre of mass is off the yaw axis, so a wall's push
+        would otherwise turn the base (0.035 rad over 10 steps of sliding). The world-frame direction is
+        redone every substep because the heading turns during the step (no lateral motion). The velocity
+        actuators get the same targets, so they apply no force unless a contact slows the base (the
+        motors then push, as a stalled base does). Turning on the spot shifts the base by ~4e-6 m per
+        step: the URDF's centre of mass is 3.6 mm off the yaw axis (a bounded circle, not a drift).
+        """
         v, w = self._command
         yaw = float(self._qpos[self._iqyaw])
-        ctrl = self._ctrl
-        ctrl[self._iax] = v * math.cos(yaw)
-        ctrl[self._iay] = v * math.sin(yaw)
-        ctrl[self._iaw] = w
+        self._yaw_next = yaw + w * self._physics_dt  # what mj_step gives when nothing touches the base
+        vx, vy = v * math.cos(yaw), v * math.sin(yaw)
+        qvel, ctrl = self._qvel, self._ctrl
+        qvel[self._ivx], qvel[self._ivy], qvel[self._ivyaw] = vx, vy, w
+        ctrl[self._iax], ctrl[self._iay], ctrl[self._iaw] = vx, vy, w
 
     def move_humans(self) -> None:
         """ORCA step for the crowd, then teleport the mocap bodies (kinematic humans)."""
@@ -291,10 +308,10 @@ class CommNavWorld:
             self.after_substep()
 
     def after_substep(self) -> None:
-        """Record this substep's contacts (composer: `after_substep`): no touch is missed.
-
-        mj_step leaves in `d.contact` the contacts of the state it started from."""
+        """Hold the commanded heading and record this substep's contacts (composer: `after_substep`): no
+        touch is missed. mj_step leaves in `d.contact` the contacts of the state it started from."""
         if self.data.ncon:
+            self._qpos[self._iqyaw] = self._yaw_next  # bit-identical to mj_step's own result without contact
             self.scan_contacts()
 
     def end_step(self) -> None:

@@ -439,3 +439,108 @@ def test_gym_make_max_episode_steps_sets_the_task_horizon(scenes_root):
     # A horizon the rest of the config cannot live with is the config's own one-line error.
     with pytest.raises(ValueError, match=r"gym.make\(max_episode_steps=25\).*episode_success_steps"):
         make(scenes_root, obs_mode="state", max_episode_steps=25)
+
+
+# --- robot motion (TASK_SPEC 3): exact per control step, walls stop it and it slides along them ---------
+STEP = TaskConfig().max_linear_per_step
+
+
+def quiet_episode(env, robot_start, seed=0) -> Episode:
+    """An episode of the current house with the robot at `robot_start` and every human at least 3 m away,
+    avoiding the robot (none walks into it)."""
+    env.reset(seed=seed)
+    w = env.world
+    ep = w.episode.to_dict()
+    ep["robot_start"] = list(robot_start)
+    rng = np.random.default_rng(seed)
+    starts = []
+    while len(starts) < w.num_humans:
+        p = w.scene.navgrid.sample_free(rng, 1)[0]
+        far = np.hypot(*(p - np.asarray(robot_start[:2]))) > 3.0
+        if far and all(np.hypot(*(p - np.asarray(q[:2]))) > 1.0 for q in starts):
+            starts.append([float(p[0]), float(p[1]), 0.0])
+    ep["human_starts"] = starts
+    ep["ignore_robot"] = [False] * w.num_humans
+    return Episode.from_dict(ep)
+
+
+def test_a_full_command_moves_exactly_one_twelfth_per_step(scenes_root):
+    env = make(scenes_root, obs_mode="state").unwrapped
+    env.reset(seed=0)
+    env.reset(options={"episode": quiet_episode(env, env.world.episode.robot_start)})
+    w = env.world
+
+    def move(action):
+        before = w.robot_pose
+        env.step(np.array(action))
+        after = w.robot_pose
+        heading = np.array([math.cos(before[2]), math.sin(before[2])])
+        d = after[:2] - before[:2]
+        return float(d @ heading), float(d @ [-heading[1], heading[0]]), float(after[2] - before[2])
+
+    # From rest: the first step already moves the full 1/12 m (the old servo moved 0.048 m).
+    ahead, side, turn = move([1.0, 0.0])
+    assert ahead == pytest.approx(STEP, abs=1e-6) and abs(side) < 1e-9 and abs(turn) < 1e-9
+    ahead, _, _ = move([1.0, 0.0])
+    assert ahead == pytest.approx(STEP, abs=1e-6)
+    # Reversing at once moves the full 1/12 m back (the servo gave -0.013 m).
+    ahead, side, _ = move([-1.0, 0.0])
+    assert ahead == pytest.approx(-STEP, abs=1e-6) and abs(side) < 1e-9
+    # A full turn turns 1/12 rad, in place (up to the few-micrometre centre-of-mass wobble).
+    ahead, side, turn = move([0.0, 1.0])
+    assert turn == pytest.approx(TaskConfig().max_angular_per_step, abs=1e-9)
+    assert math.hypot(ahead, side) < 1e-5
+    ahead, _, turn = move([0.5, -0.5])
+    assert turn == pytest.approx(-0.5 * TaskConfig().max_angular_per_step, abs=1e-9)
+    assert ahead == pytest.approx(0.5 * STEP, rel=1e-3)  # a slight arc
+
+
+def wall_run_up(scene):
+    """A long wall and a free start 0.45 m from its face, midway, heading 45 degrees into it: (start pose,
+    wall face coordinate, axis along the wall, sign of the wall normal pointing at the robot)."""
+    for box in sorted(scene.boxes, key=lambda b: -max(b["size"][:2])):
+        if box["kind"] != "wall" or max(box["size"][:2]) < 1.5:
+            continue
+        along = 0 if box["size"][0] > box["size"][1] else 1
+        across = 1 - along
+        for side in (1.0, -1.0):
+            face = box["pos"][across] + side * box["size"][across]
+            start = np.array(box["pos"][:2], dtype=float)
+            start[along] -= 0.8
+            start[across] = face + side * 0.45
+            ahead = start.copy()
+            ahead[along] += 1.6
+            ahead[across] = face + side * 0.3
+            if scene.navgrid.is_free(start[None])[0] and scene.navgrid.segment_free(start, ahead):
+                direction = np.zeros(2)
+                direction[along], direction[across] = 1.0, -side
+                yaw = math.atan2(direction[1], direction[0])
+                return (float(start[0]), float(start[1]), yaw), face, along, side
+    raise AssertionError("no long free wall in the test house")
+
+
+def test_walls_stop_the_robot_and_it_slides_along_them(scenes_root):
+    env = make(scenes_root, obs_mode="state").unwrapped
+    env.reset(seed=0)
+    start, face, along, side = wall_run_up(env.task.scene)
+    env.reset(options={"episode": quiet_episode(env, start)})
+    w = env.world
+    across = 1 - along
+    radius = TaskConfig().robot_radius
+    contacts, slides = [], []
+    for _ in range(14):
+        before = w.robot_pose
+        _, reward, term, _, info = env.step(np.array([1.0, 0.0]))
+        after = w.robot_pose
+        assert not term
+        contacts.append(info["wall_collision"])
+        gap = side * (after[across] - face) - radius
+        assert gap > -0.03, f"the robot went {-gap:.3f} m into the wall"
+        if w.step_wall_contact:
+            slides.append(after[along] - before[along])
+    # Contact is flagged (once: a new collision) and the robot keeps sliding along the wall at about
+    # the along-wall part of its velocity, cos(45 deg) x 1/12 m per step.
+    assert sum(contacts) == 1
+    assert len(slides) >= 5
+    assert np.all(np.array(slides[1:]) > 0.8 * STEP * math.cos(math.pi / 4))
+    assert abs(math.remainder(w.robot_pose[2] - start[2], 2 * math.pi)) < 1e-9  # contacts do not turn it

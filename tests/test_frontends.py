@@ -133,7 +133,7 @@ def test_readme_composer_example_truncates_at_the_horizon(built_scenes_root):
         task_overrides={"max_episode_steps": 30, "episode_success_steps": 30},
     )
     env.reset(seed=0)
-    dm = composer.Environment(env.unwrapped.task, strip_singleton_obs_buffer_dim=True)
+    dm = composer.Environment(env.unwrapped.task, random_state=0, strip_singleton_obs_buffer_dim=True)
     timestep = dm.reset()
     steps = 0
     while not timestep.last():
