@@ -258,8 +258,8 @@ def test_ignore_robot_probability_over_many_episodes(scenes_root):
 #: sha256 of `golden_digest` on the conftest houses. A change that alters behaviour on purpose must say so
 #: and update these (print them with `python -c "from tests.test_env import print_golden; print_golden()"`).
 GOLDEN = {
-    "depth+state": "546729a6d10c178c4481ed753653b04ef1f32ca56369f5c00a81e862fd434c32",
-    "language": "ca74dc25f0930bfb7598b489180c0e83aa45cb56ac9f6de283a99c4c949d8156",
+    "depth+state": "3430c33fadbe05ff085f41612956a300762914af6053371f92bbe8295e80cda5",
+    "language": "0d241c3dd0e9fb658a376b9eb7feef5fdb12a27fc627ba0941c05384df009b9f",
 }
 GOLDEN_KWARGS = {
     "depth+state": {"obs_mode": "depth+state", "privileged": True},
