@@ -696,6 +696,17 @@ def house_files(
             f"(metres expected) or give a larger floorplan"
         )
     warns = []
+    for area, (row, col) in outline.enclosed_outdoors:
+        x = footprint.origin[0] + (col + 0.5) * footprint.resolution
+        y = footprint.origin[1] + (row + 0.5) * footprint.resolution
+        msg = (
+            f"{name}: {area:.0f} m^2 of floor around ({x:.1f}, {y:.1f}) is walled on most sides but open "
+            f"to the outside (an opening wider than {MAX_DOORWAY_WIDTH} m, or a courtyard reached only from "
+            "outside), so it is left outdoors: narrow or close the opening in the mesh to make it part "
+            "of the house"
+        )
+        warnings.warn(msg, SceneWarning, stacklevel=2)
+        warns.append(msg)
     if regions > 1:
         msg = (
             f"{name}: {regions} disconnected free regions: kept the largest ({free_area:.1f} m^2); "

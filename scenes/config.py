@@ -131,6 +131,13 @@ MESH_QUANTUM = 2.0**-10
 MAX_DOORWAY_WIDTH = 1.5
 #: Chord angles over 180 degrees tried when bridging doorways (scenes/outline.py).
 CHORD_DIRECTIONS = 16
+#: Outdoor floor is "walled on most sides" (warned about: a room behind an opening wider than
+#: MAX_DOORWAY_WIDTH?) when at least ENCLOSED_FRACTION of ENCLOSURE_RAYS rays from it meet structure
+#: within ENCLOSURE_RANGE (m); sampled every ENCLOSURE_STEP (m).
+ENCLOSED_FRACTION = 0.8
+ENCLOSURE_RAYS = 32
+ENCLOSURE_RANGE = 15.0
+ENCLOSURE_STEP = 0.5
 #: Deepest wall gap (m, the wall's thickness) still detected as a doorway on imports.
 DOORWAY_DEPTH = 0.5
 #: A doorway's chord meets the jambs within this angle (degrees) of square.

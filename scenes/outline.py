@@ -24,7 +24,7 @@ border; an enclosed pocket then looks like the only interior). Here:
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numba
 import numpy as np
@@ -34,7 +34,12 @@ from scenes.config import (
     CHORD_DIRECTIONS,
     DOORWAY_DEPTH,
     HEAD_ON_ANGLE,
+    ENCLOSED_FRACTION,
+    ENCLOSURE_RANGE,
+    ENCLOSURE_RAYS,
+    ENCLOSURE_STEP,
     MAX_DOORWAY_WIDTH,
+    MIN_FREE_AREA,
     MIN_ROOM_AREA,
     OUTER_DOOR_PLUG_DEPTH,
 )
@@ -54,6 +59,9 @@ class Outline:
     building: np.ndarray  # the building's footprint: inside, plugs and the walls around them
     openings_closed: int  # outer openings plugged
     outside_regions: int  # interior-looking regions dropped as reached only from outside
+    #: Outdoor floor walled on most sides (a room behind an opening wider than MAX_DOORWAY_WIDTH, or
+    #: a courtyard reached only from outside): (area m^2, (row, col) centre) per patch, for a warning.
+    enclosed_outdoors: list = field(default_factory=list)
 
 
 def classify(occupied: np.ndarray, resolution: float) -> Outline:
@@ -113,7 +121,59 @@ def classify(occupied: np.ndarray, resolution: float) -> Outline:
     walls = np.isin(solid, np.flatnonzero(touches_house) + 1)
     building = ndimage.binary_fill_holes(inside | kept_plugs | walls)
     crop = (slice(_PAD, -_PAD), slice(_PAD, -_PAD))
-    return Outline(inside[crop], kept_plugs[crop], building[crop], openings, dropped)
+    enclosed = enclosed_patches(occ, free & ~inside & ~kept_plugs, resolution)
+    enclosed = [(area, (r - _PAD, c - _PAD)) for area, (r, c) in enclosed]
+    return Outline(inside[crop], kept_plugs[crop], building[crop], openings, dropped, enclosed)
+
+
+def enclosed_patches(occupied: np.ndarray, outdoor: np.ndarray, resolution: float) -> list:
+    """Patches of `outdoor` (at least MIN_FREE_AREA) where rays in ENCLOSURE_RAYS directions mostly
+    (ENCLOSED_FRACTION) hit structure within ENCLOSURE_RANGE: floor walled on most sides, unlike a yard
+    or the notch of an L-shaped house. Sampled on a lattice of ENCLOSURE_STEP. Returns (area, (row, col))."""
+    step = max(1, int(round(ENCLOSURE_STEP / resolution)))
+    rows, cols = np.nonzero(outdoor[::step, ::step])
+    if len(rows) == 0:
+        return []
+    angles = np.arange(ENCLOSURE_RAYS) * (2 * np.pi / ENCLOSURE_RAYS)
+    dirs = np.stack([np.sin(angles), np.cos(angles)], axis=1)
+    hit = _ray_hits(
+        np.ascontiguousarray(occupied, dtype=np.bool_),
+        (rows * step).astype(np.int64),
+        (cols * step).astype(np.int64),
+        dirs,
+        int(round(ENCLOSURE_RANGE / resolution)),
+    )
+    lattice = np.zeros(outdoor[::step, ::step].shape, dtype=bool)
+    lattice[rows, cols] = hit >= ENCLOSED_FRACTION
+    labels, n = ndimage.label(lattice, structure=_SQUARE)
+    out = []
+    for k in range(1, n + 1):
+        cells = np.argwhere(labels == k)
+        area = len(cells) * (step * resolution) ** 2
+        if area >= MIN_FREE_AREA:
+            r, c = cells.mean(axis=0) * step
+            out.append((float(area), (float(r), float(c))))
+    return out
+
+
+@numba.njit(cache=True)
+def _ray_hits(occ, rows, cols, dirs, max_steps):
+    # Fraction of rays from each sample that meet an occupied cell before max_steps or the grid edge.
+    h, w = occ.shape
+    out = np.zeros(len(rows))
+    for s in range(len(rows)):
+        hits = 0
+        for d in range(dirs.shape[0]):
+            for k in range(1, max_steps + 1):
+                r = int(np.floor(rows[s] + k * dirs[d, 0] + 0.5))
+                c = int(np.floor(cols[s] + k * dirs[d, 1] + 0.5))
+                if r < 0 or r >= h or c < 0 or c >= w:
+                    break
+                if occ[r, c]:
+                    hits += 1
+                    break
+        out[s] = hits / dirs.shape[0]
+    return out
 
 
 def _touching(labels: np.ndarray, n: int, mask: np.ndarray, structure=_CROSS) -> np.ndarray:

@@ -75,3 +75,21 @@ def slab_with_table() -> trimesh.Trimesh:
     table = trimesh.creation.box([1.2, 0.8, 0.75])
     table.apply_translation([5, 4, 0.1 + 0.375])
     return trimesh.util.concatenate([slab, table])
+
+
+def patio_house(opening=2.5) -> trimesh.Trimesh:
+    """The 12 x 8 m house with a partition (1 m doorway) and, instead of a front door, an `opening` m
+    wide gap in the east room's south wall (a missing patio door)."""
+    walls = wall_ring(0, 0, 12, 8).difference(sbox(7, -1, 7 + opening, 1))
+    walls = unary_union([walls, sbox(3.9, 0, 4.1, 2), sbox(3.9, 3, 4.1, 8)])
+    return extrude(walls)
+
+
+def l_house() -> trimesh.Trimesh:
+    """An L-shaped 12 x 10 m house (the 6 x 5 m north-east notch is outdoors), front door in the
+    south wall, and a garden wall 3 m east of it so the notch lies inside the mesh bounds."""
+    outline = Polygon([(0, 0), (12, 0), (12, 5), (6, 5), (6, 10), (0, 10)])
+    walls = outline.difference(outline.buffer(-WALL, join_style=2))
+    walls = walls.difference(sbox(2, -1, 3, 1))
+    walls = unary_union([walls, sbox(14.8, 0, 15, 10)])
+    return extrude(walls)

@@ -317,3 +317,41 @@ def test_detected_doors_match_a_generated_plan(tmp_path, seed, extra):
     for door in truth:
         gaps = [math.dist(door["center"], f["center"]) for f in found]
         assert min(gaps) < 0.3, (door, found)
+
+
+def test_room_behind_a_wide_opening_is_outdoors_with_a_warning(tmp_path):
+    """A 2.5 m gap (wider than any door) leaves the room behind it outdoors: said in a warning, not
+    silently (before this warning the house quietly shrank to the room behind the inner door)."""
+    from scenes.importer import SceneWarning
+
+    path = tmp_path / "patio.obj"
+    plans.patio_house().export(str(path))
+    with pytest.warns(SceneWarning, match=r"walled on most sides but open to the outside"):
+        build_scenes(tmp_path / "s", from_mesh=[path], workers=1, progress=False)
+    meta = json.loads((tmp_path / "s" / "import_patio" / "meta.json").read_text())
+    assert "walled on most sides" in meta["warnings"][0]
+    # With a 1.2 m opening instead it is a door: closed, the whole house kept, no warning.
+    plans.patio_house(opening=1.2).export(str(path))
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", SceneWarning)
+        build_scenes(tmp_path / "s", from_mesh=[path], workers=1, progress=False)
+    meta = json.loads((tmp_path / "s" / "import_patio" / "meta.json").read_text())
+    assert meta["free_area"] > 65.0 and meta["outline"]["outer_doors_closed"] == 1
+
+
+def test_l_shaped_house_notch_is_outdoors_without_a_warning(tmp_path):
+    from scenes.importer import SceneWarning
+
+    path = tmp_path / "ell.obj"
+    plans.l_house().export(str(path))
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", SceneWarning)
+        build_scenes(tmp_path / "s", from_mesh=[path], workers=1, progress=False)
+    scene = load_scene(tmp_path / "s" / "import_ell")
+    assert _free(scene.navgrid, (9.0, 7.5), (13.5, 5.0)) == [False, False]  # notch, strip by the wall
+    assert _free(scene.navgrid, (3.0, 7.5), (9.0, 2.5)) == [True, True]
+    assert scene.meta["area"] == pytest.approx(12 * 10 - 6 * 5, abs=0.5)
