@@ -33,11 +33,11 @@ from scipy import ndimage
 from scenes.config import (
     CHORD_DIRECTIONS,
     DOORWAY_DEPTH,
-    HEAD_ON_ANGLE,
     ENCLOSED_FRACTION,
     ENCLOSURE_RANGE,
     ENCLOSURE_RAYS,
     ENCLOSURE_STEP,
+    HEAD_ON_ANGLE,
     MAX_DOORWAY_WIDTH,
     MIN_FREE_AREA,
     MIN_ROOM_AREA,
