@@ -24,7 +24,12 @@ Waypoints: the target waypoint advances when within ``cfg.waypoint_tolerance`` o
 it is directly reachable: RVO2's visibility query against the boxes as a cheap pre-filter (it rejects
 segments that cross a box; its radius test is partial), then the nav grid's segment test.
 Stuck (no ``waypoint_tolerance`` of path progress for ``cfg.human_stuck_time``): re-plan to the same
-goal once, then draw a new goal.
+goal once, then draw a new goal. The planner does not see the robot or the other humans, so a human
+stuck against one of them (a robot parked in a doorway, two people meeting in one) would be sent
+straight back into it, and ORCA, a local method, holds it there: a parked robot pinned humans for whole
+episodes (issue 7). So neither the re-plan nor the new goal may lead into a disc the stuck human is in
+contact with; if both would, the human walks off to the farthest visible free point that leads away
+from it (then draws goals as usual; it may come back once the way is clear).
 
 Speed: the per-step rules run in two numba kernels over per-human state rows (``_prefer``: waypoints,
 shortcuts, stuck test, preferred velocity; ``_move``: safety layer, integration, heading); Python only
@@ -66,6 +71,10 @@ _FAR = 1.0e6
 _PATH_CAPACITY = 64
 #: |x*x - x**2| is at most a few ulps: a pair gate this close (m^2) to its threshold is decided in Python.
 _GATE_SLACK = 1e-12
+#: A stuck human counts the robot or another human as pressing against it within this much (m) of contact.
+_CONTACT_SLACK = 0.05
+#: A path that starts at contact and leaves must not count as pushing in because of rounding (m).
+_APPROACH_SLACK = 1e-3
 
 # Per-human state rows (one array each for floats and ints, so a kernel call passes few arguments).
 # Floats F[i]: position, velocity, yaw, best remaining path length (stuck test), goal, preferred
@@ -493,6 +502,8 @@ class HumanCrowd:
         prm[_P_HMIN] = float(cfg.human_heading_min_speed)
         self._prm = prm
         self._polys = box_obstacles(boxes)
+        corners = np.array(self._polys, dtype=np.float64).reshape(-1, 4, 2)
+        self._box_lo, self._box_hi = corners.min(axis=1), corners.max(axis=1)
         # Nearest free cell of every cell: a start that ORCA pushed just off the free grid is snapped
         # onto it for planning (the real position is kept as the path's first point).
         _, idx = ndimage.distance_transform_edt(~navgrid.free, return_indices=True)
@@ -553,6 +564,7 @@ class HumanCrowd:
         if not isinstance(rng, np.random.Generator):
             raise TypeError(f"rng must be a numpy.random.Generator (got {type(rng).__name__})")
         self._n, self._rng, self._t = n, rng, 0
+        self._robot_xy: tuple[float, float] | None = None  # known from the first step on
         F = self._F = np.zeros((n, _NF))
         F[:, _PX], F[:, _PY] = pos[:, 0], pos[:, 1]
         F[:, _YAW] = [_wrap(a) for a in yaw.tolist()]
@@ -680,6 +692,85 @@ class HumanCrowd:
         self._set_path(i, [start, start], [0.0, 0.0])
         self._IS[i, _IDLE] = 1
 
+    # --- being stuck ---------------------------------------------------------------------------------
+    def _unstick(self, i: int) -> None:
+        """Human i made no progress for human_stuck_time: re-plan once, then a new goal, then walk off."""
+        IS = self._IS
+        blockers = self._blockers(i)
+        goal = (float(self._F[i, _GX]), float(self._F[i, _GY]))
+        if not IS[i, _REPLANNED] and self._plan(i, goal) and not self._pushes_into(i, blockers):
+            IS[i, _REPLANNED] = 1
+            return
+        self._new_goal(i)
+        if blockers and not IS[i, _IDLE] and self._pushes_into(i, blockers):
+            # ORCA also holds the human off the walls it touches: the way off must leave those too
+            self._walk_off(i, blockers + self._wall_contacts(i))
+
+    def _blockers(self, i: int) -> list[tuple[float, float, float]]:
+        """(x, y, contact distance) of the discs human i is pressed against: the robot (unless i ignores
+        it) and other humans, within _CONTACT_SLACK of contact."""
+        F = self._F
+        px, py = float(F[i, _PX]), float(F[i, _PY])
+        out = []
+        if self._robot_xy is not None and not self._ign[i]:
+            rx, ry = self._robot_xy
+            clear = self._r + self._robot_r
+            if math.hypot(px - rx, py - ry) <= clear + _CONTACT_SLACK:
+                out.append((rx, ry, clear))
+        for j, (qx, qy) in enumerate(F[:, _PX : _PY + 1].tolist()):
+            if j != i and math.hypot(px - qx, py - qy) <= 2.0 * self._r + _CONTACT_SLACK:
+                out.append((qx, qy, 2.0 * self._r))
+        return out
+
+    def _wall_contacts(self, i: int) -> list[tuple[float, float, float]]:
+        """(x, y, human radius) of the nearest point of each box footprint human i touches."""
+        p = self._F[i, _PX : _PY + 1]
+        near = np.clip(p, self._box_lo, self._box_hi)
+        touching = np.linalg.norm(near - p, axis=1) <= self._r + _CONTACT_SLACK
+        return [(x, y, self._r) for x, y in near[touching].tolist()]
+
+    def _pushes_into(self, i: int, blockers: list, pts: np.ndarray | None = None) -> bool:
+        """True when the path (default: human i's current one) comes closer to a blocker than the human
+        is now, inside the blocker's contact distance: walking it means pushing into that disc."""
+        if not blockers:
+            return False
+        if pts is None:
+            pts = self._WP[i, : self._IS[i, _LEN], _WX : _WY + 1]
+        a, ab = pts[:-1], pts[1:] - pts[:-1]
+        length2 = np.maximum((ab * ab).sum(axis=1), 1e-18)
+        for cx, cy, clear in blockers:
+            c = np.array([cx, cy])
+            u = np.clip(((c - a) * ab).sum(axis=1) / length2, 0.0, 1.0)
+            closest = float(np.linalg.norm(a + ab * u[:, None] - c, axis=1).min())
+            if closest < min(float(np.linalg.norm(pts[0] - c)), clear) - _APPROACH_SLACK:
+                return True
+        return False
+
+    def _walk_off(self, i: int, blockers: list) -> None:
+        """Goal = the farthest of the drawn candidates that is visible in a straight free line and leads
+        away from the blockers; none in _PLAN_TRIES draws: stand and try again after human_stuck_time."""
+        F, IS = self._F, self._IS
+        start = (float(F[i, _PX]), float(F[i, _PY]))
+        sx, sy = (float(v) for v in self._snap(start))
+        for _ in range(_PLAN_TRIES):
+            pick = self._free_cells[self._rng.integers(0, len(self._free_cells), size=_GOAL_CANDIDATES)]
+            jitter = self._rng.uniform(-0.5, 0.5, size=(_GOAL_CANDIDATES, 2)) * self.navgrid.resolution
+            cand = self.navgrid.cell_to_world(pick) + jitter
+            d = np.linalg.norm(cand - np.array(start), axis=1)
+            for k in np.argsort(-d, kind="stable").tolist():
+                if d[k] <= self._prm[_P_TOL]:
+                    break
+                gx, gy = float(cand[k, 0]), float(cand[k, 1])
+                leg = np.array([start, (gx, gy)])
+                if self._grid_segment_free(sx, sy, gx, gy) and not self._pushes_into(i, blockers, leg):
+                    F[i, _GX], F[i, _GY] = gx, gy
+                    self._set_path(i, [start, (gx, gy)], [math.hypot(gx - start[0], gy - start[1]), 0.0])
+                    IS[i, _REPLANNED] = IS[i, _IDLE] = 0
+                    return
+        F[i, _GX], F[i, _GY] = start
+        self._set_path(i, [start, start], [0.0, 0.0])
+        IS[i, _IDLE] = 1
+
     def _grid_segment_free(self, ax: float, ay: float, bx: float, by: float) -> bool:
         """NavGrid.segment_free (every cell the segment crosses is free, sampled at <= res/2), fast."""
         return bool(_grid_free(self._clearance, self._prm, ax, ay, bx, by))
@@ -709,10 +800,7 @@ class HumanCrowd:
                     self._new_goal(i)
                     IS[i, _PHASE] = _ADVANCE
                 elif phase == _STUCK:
-                    if not IS[i, _REPLANNED] and self._plan(i, (float(F[i, _GX]), float(F[i, _GY]))):
-                        IS[i, _REPLANNED] = 1
-                    else:
-                        self._new_goal(i)
+                    self._unstick(i)
                     IS[i, _PHASE] = _DIRECT
                 elif phase == _IDLE_OVER:
                     self._new_goal(i)
@@ -733,9 +821,10 @@ class HumanCrowd:
                 "HumanCrowd.step() before reset(): call reset(positions, yaws, rng, ignore_robot)"
             )
         n = self._n
+        rx, ry = float(robot_xy[0]), float(robot_xy[1])
+        self._robot_xy = (rx, ry)
         self._preferred()
         F = self._F
-        rx, ry = float(robot_xy[0]), float(robot_xy[1])
         state = F.tolist()
         for with_robot, sim in self._active:
             set_p, set_v, set_pref = (

@@ -594,3 +594,32 @@ def test_pair_gate_within_rounding_is_decided_in_python():
     assert h._move(F, IS, WP, crowd._prm, 100.0, 100.0, 0) == h._MOVED
     F[1, h._PX] += 1.0  # far apart: decided in the kernel
     assert h._move(F, IS, WP, crowd._prm, 100.0, 100.0, -1) == h._MOVED
+
+
+def test_a_parked_robot_does_not_pin_a_human():
+    """Issue 7: a robot parked in the doorway of a small room held the human in it pressed against the
+    robot for most of the episode (ORCA stops it at contact; the stuck rule re-planned the same path,
+    then drew goals that are nearly all behind the robot). Now it walks off and keeps drawing goals."""
+    X, Y = 9.0, 4.0
+    boxes = [_wall(0, 0, X, 0), _wall(0, Y, X, Y), _wall(0, 0, 0, Y), _wall(X, 0, X, Y)]
+    boxes += [_wall(2, 0, 2, 1.5), _wall(2, 2.5, 2, Y)]  # a 2 m room; its 1 m doorway at x = 2
+    nav = _grid(boxes, X, Y)
+    crowd = HumanCrowd(nav, _planner(nav), boxes, CFG)
+    robot = np.array([2.15, 2.0])  # parked in the doorway
+    clear = CFG.human_radius + CFG.robot_radius + CFG.human_robot_clearance
+    stuck_steps = round(CFG.human_stuck_time / CFG.control_timestep)
+    for seed in range(3):
+        crowd.reset(np.array([[1.0, 1.0]]), np.zeros(1), np.random.default_rng(seed), np.zeros(1, bool))
+        crowd.set_goal(0, np.array([6.0, 2.0]))  # behind the robot
+        run = longest = 0
+        for _ in range(600):
+            crowd.step(robot, np.zeros(2))
+            pinned = (
+                np.linalg.norm(crowd.positions[0] - robot) <= clear + 0.05
+                and np.linalg.norm(crowd.velocities[0]) < 0.1
+            )
+            run = run + 1 if pinned else 0
+            longest = max(longest, run)
+        # today: held for at most one stuck time (it walks off when it gives up); before: 200+ steps
+        assert longest <= 2 * stuck_steps, (seed, longest)
+        assert crowd.goals_reached[0] >= 3, (seed, crowd.goals_reached)
