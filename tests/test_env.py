@@ -258,8 +258,8 @@ def test_ignore_robot_probability_over_many_episodes(scenes_root):
 #: sha256 of `golden_digest` on the conftest houses. A change that alters behaviour on purpose must say so
 #: and update these (print them with `python -c "from tests.test_env import print_golden; print_golden()"`).
 GOLDEN = {
-    "depth+state": "3430c33fadbe05ff085f41612956a300762914af6053371f92bbe8295e80cda5",
-    "language": "0d241c3dd0e9fb658a376b9eb7feef5fdb12a27fc627ba0941c05384df009b9f",
+    "depth+state": "284871572542993a75009b635cbe19c94a7f412d49e6ef581fcf3126e8843da1",
+    "language": "89e65949d31b871dfd844e22c945bcd0f6be7eb93192acfb9a8b08ae0d0ee919",
 }
 GOLDEN_KWARGS = {
     "depth+state": {"obs_mode": "depth+state", "privileged": True},

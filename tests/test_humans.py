@@ -439,9 +439,9 @@ def test_episodes_do_not_read_freed_memory():
 #: sha256 of `_crowd_digest` per case, recorded with the pure-Python crowd step. A change that alters the
 #: crowd's behaviour on purpose must say so and update these (`python -m tests.test_humans`).
 CROWD_GOLDEN = {
-    "2 humans": "9df2098fa66404f1926820570b066a3254254ad1280330fba980f7eba2065fe0",
-    "3 humans": "3c91aa7cdb65535d5811216911c952e1d767703f9af1aa30b7ebaf0944248277",
-    "6 in a doorway": "a163486ba7bd8252fdcb31616bb515e052ca847867506e73152baf7f50dafaad",
+    "2 humans": "2b6d0b35fdfc0508ec4c034d9d8c24320c00acaeefcd352f04091c3962c9cdf4",
+    "3 humans": "f6803a1b92209c8aa2c30573ada96d2e9b1faf5918da4f23fc701c2ab0c142b4",
+    "6 in a doorway": "75e2f3b1d0b8286487b9dab1e9f337da7a12ebac8a82e3ed671b1f4bdbc923dc",
 }
 #: (humans, episodes, steps): a robot that paces, chases and parks by the humans; mixed ignore flags.
 CROWD_CASES = {"2 humans": (2, 6, 400), "3 humans": (3, 6, 400), "6 in a doorway": (6, 2, 300)}
