@@ -57,8 +57,6 @@ MIN_AGENT_SEPARATION = 1.0
 SNAP_DISTANCE_CELLS = 1.5
 #: Path corners sit this far (cells) inside free space from the obstacle vertex they wrap around.
 CORNER_INSET_CELLS = 1e-3
-#: Grid cells whose visible-corner sets one geodesic service keeps (LRU; about 2 KB each).
-GEODESIC_CELL_CACHE = 16_384
 
 # --- where houses live ------------------------------------------------------------------------------
 DEFAULT_SCENES_DIR = "data/scenes"

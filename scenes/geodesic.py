@@ -1,68 +1,67 @@
-"""Geodesic (shortest collision-free path) distances on a navigation grid.
+"""Geodesic (shortest collision-free path) distances on a navigation grid, compiled with numba.
 
-Domain and semantics
---------------------
-The domain is the union of the free cells of a `NavGrid` that is already inflated by the agent radius
-(a free cell is where an agent centre may be). Two points are connected when they lie in the same
-**4-connected** free region: that is the connectivity of paths made of free straight segments. (Cells
-that touch only diagonally meet at a single point; `NavGrid.largest_component` counts them as joined,
-this service does not.) A segment is free when every cell it touches is free (exact cell traversal,
-not sampling), so every segment this module calls free also passes `NavGrid.segment_free`.
+Domain and free-space convention
+--------------------------------
+The domain is the free space of a `NavGrid` that is already inflated by the agent radius (a free cell
+is where an agent centre may be). **Blocked cells are closed, free space is open**: a point on an edge
+or a vertex of a blocked cell (or of the grid border) is not free, and a segment is free only when it
+touches no blocked cell at all, not even along an edge or at a vertex. Two diagonal free cells that meet
+at one vertex are therefore not joined, so connectivity is exactly 4-connected (`NavGrid.largest_component`
+counts such cells as joined, this service does not). Every segment this module calls free also passes
+`NavGrid.segment_free`.
 
-A query point inside an occupied cell but within `SNAP_DISTANCE_CELLS` cells of free space (agents
-touch the inflated boundary) is moved to the nearest point of the nearest free cell; farther points,
-and points outside the grid, have distance `math.inf`. Points in different regions are `inf` apart.
+Every query point is snapped first, the same way for `distance`, `line_of_sight`, `path` and
+`DistanceField`: a point closer than `CORNER_INSET_CELLS` (L-infinity, in cells) to a blocked cell is
+moved the shortest way out to that margin inside its own free cell. This covers points exactly on a cell
+edge next to blocked cells, where an agent sliding along a wall sits (wall faces plus the inflation radius
+land on the grid lines), and points a rounding error either side of it: both sides now give the same
+answer. A point inside a blocked cell (or outside the grid) but within `SNAP_DISTANCE_CELLS` cells of
+free space (agents touch the inflated boundary) moves to the nearest free cell, clamped that margin
+inside it; farther points have distance `math.inf`. Points in different regions are `inf` apart.
 
-Method (exact any-angle shortest paths)
----------------------------------------
+Method (exact any-angle shortest paths, no cache)
+-------------------------------------------------
 Shortest paths in a polygonal domain bend only at convex obstacle corners. At build time the service
-finds every convex corner of the occupied region (inset by `CORNER_INSET_CELLS` into free space),
-links corner pairs that see each other and are tangent at both ends, and runs all-pairs Dijkstra
-(`scipy.sparse.csgraph`). A query is then exact: `|a - b|` if the segment is free, else
-``min over u visible from a, v visible from b of |a - u| + D[u, v] + |v - b|``.
-
-Visible-corner sets are cached per grid cell: for the cell centre the service stores which corners
-are visible and, from the *shadow segments* (the boundary of each corner's visibility region), which
-of them keep that status for every point of the cell. Only the few corners whose shadow edge crosses
-the cell are re-checked per query, so a warm query costs a handful of small numpy operations while
-staying exact. A new cell is derived from a cached neighbour (statuses carry over while the move is
-shorter than the shadow-edge distance). Cache size is bounded (LRU); concurrent queries from several
-threads are safe.
+finds every convex corner of the blocked region (inset by `CORNER_INSET_CELLS` into free space, so corners
+and snapped points keep the same margin), links corner pairs that see each other and are tangent at both
+ends, and runs all-pairs Dijkstra (`scipy.sparse.csgraph`) into an n x n table. A query is then exact:
+``|a - b|`` if the segment is free, else ``min over u visible from a, v visible from b of
+|a - u| + D[u, v] + |v - b|``. The visible corners of each endpoint are found per query by exact
+line-of-sight walks (sphere tracing on a clearance map far from obstacles, a cell-by-cell walk near them)
+in numba-compiled code (`cache=True`, `nogil=True`), so the service holds no per-query state: its memory
+is fixed at build time (grid arrays plus the corner table) and threads may share one service.
 
 Accuracy: exact for the grid domain up to the inset (paths pass 1e-3 cells, 5e-5 m at 0.05 m cells,
 inside the corners they wrap). `tests/test_geodesic.py` checks it against an exact polygon
-visibility-graph reference (shapely) and a 16-connected Dijkstra on a 2x finer grid.
+visibility-graph reference (shapely) on random points, points on cell edges and vertices, and
+wall-sliding trajectories, and against a 16-connected Dijkstra on a 2x finer grid.
+
+Compile cost: the first use after installation compiles the kernels (a few seconds, once); later
+processes load them from numba's cache (`__pycache__`, or numba's user cache dir when that is read-only).
 """
 
 from __future__ import annotations
 
-import contextlib
 import math
 import time
-from collections import OrderedDict
 
+import numba
 import numpy as np
 from scipy import ndimage
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import dijkstra
 
-from scenes.config import CORNER_INSET_CELLS, GEODESIC_CELL_CACHE, SNAP_DISTANCE_CELLS
+from scenes.config import CORNER_INSET_CELLS, SNAP_DISTANCE_CELLS
 from scenes.navgrid import NavGrid
 
-_HALF_DIAG = math.sqrt(0.5)  # half the diagonal of a cell, in cells
 _SQRT2 = math.sqrt(2.0)
 #: Below this clearance bound (cells) sphere tracing hands over to the exact cell walk.
 _TRACE_MIN_STEP = 0.75
-#: Step (cells) of the build-time shadow-ray march once the clearance bound is exhausted.
-_RAY_STEP = 0.25
-#: Up to this many corners to (re)classify, scalar code is cheaper than the vectorised traversal.
-_SCALAR_BATCH = 12
-#: Cell offsets (row, col, distance) searched for a cached cell to derive a new cell's entry from.
-_NEIGHBOURS = sorted(
-    ((dr, dc, math.hypot(dr, dc)) for dr in range(-2, 3) for dc in range(-2, 3) if dr or dc),
-    key=lambda o: o[2],
-)
-_MAX_STEP = _NEIGHBOURS[-1][2]
+#: Clearance bounds are shrunk by this much (cells) so a sphere-tracing jump never lands on a blocked
+#: cell's boundary (the bound is tight on diagonals).
+_CLEAR_SAFETY = 1e-9
+
+_jit = numba.njit(cache=True, nogil=True)
 
 
 def _drop_collinear(pts: np.ndarray) -> np.ndarray:
@@ -75,11 +74,293 @@ def _drop_collinear(pts: np.ndarray) -> np.ndarray:
     return pts[np.concatenate([[True], ~straight, [True]])]
 
 
+# ---------------------------------------------------------------------------------- compiled kernels
+# Grid arrays are padded by one blocked ring and flattened: cell (row, col) is index (row + 1) * wp + col + 1.
+# `lab` holds the 4-connected region label (0 = blocked), `clear` a lower bound (cells) on the distance
+# from any point of the cell to the nearest blocked cell. Corners: x, y, sxy (the product of the signs
+# pointing from the corner to its blocked cell) and region label, as separate arrays.
+
+
+@_jit
+def _los(lab, clear, wp, px, py, qx, qy):
+    """Exact: does segment p-q (grid coordinates, endpoints free) touch no blocked cell?"""
+    col, row = math.floor(px), math.floor(py)
+    qcol, qrow = math.floor(qx), math.floor(qy)
+    dx, dy = qx - px, qy - py
+    if dy == 0.0 and py == row:
+        # Along a horizontal grid line: the cells on both sides are touched.
+        for c in range(min(col, qcol), max(col, qcol) + 1):
+            i = (row + 1) * wp + c + 1
+            if lab[i] == 0 or lab[i - wp] == 0:
+                return False
+        return True
+    if dx == 0.0 and px == col:
+        for r in range(min(row, qrow), max(row, qrow) + 1):
+            i = (r + 1) * wp + col + 1
+            if lab[i] == 0 or lab[i - 1] == 0:
+                return False
+        return True
+    if col == qcol and row == qrow:
+        return True  # one convex free cell
+    length = math.hypot(dx, dy)
+    ux, uy = dx / length, dy / length
+    sx = 1 if ux > 0 else -1
+    sy = 1 if uy > 0 else -1
+    t = 0.0
+    # Each pass enters a new cell or jumps >= _TRACE_MIN_STEP: a generous bound, never reached.
+    for _ in range(4 * (int(abs(dx) + abs(dy)) + 8)):
+        i = (row + 1) * wp + col + 1
+        c = clear[i]
+        if c >= _TRACE_MIN_STEP:
+            if length - t <= c:
+                return True
+            t += c
+            col, row = math.floor(px + t * ux), math.floor(py + t * uy)
+            continue
+        tx = ((col + (1 if sx > 0 else 0)) - px) / ux if ux != 0.0 else math.inf
+        ty = ((row + (1 if sy > 0 else 0)) - py) / uy if uy != 0.0 else math.inf
+        t = tx if tx < ty else ty
+        if t >= length:
+            return True  # q lies in the current (free) cell
+        if tx < ty:
+            col += sx
+        elif ty < tx:
+            row += sy
+        else:  # through a vertex: it touches both side cells
+            if lab[i + sx] == 0 or lab[i + sy * wp] == 0:
+                return False
+            col += sx
+            row += sy
+        if lab[(row + 1) * wp + col + 1] == 0:
+            return False
+    return False
+
+
+@_jit
+def _snap(lab, wp, h, w, gx, gy, margin, snap_cells):
+    """Grid point -> (found, x, y, padded cell index) in free space (see the module docstring)."""
+    if not (math.isfinite(gx) and math.isfinite(gy)):
+        return False, 0.0, 0.0, -1
+    col, row = math.floor(gx), math.floor(gy)
+    reach = math.ceil(snap_cells)
+    if not (-reach <= col < w + reach and -reach <= row < h + reach):
+        return False, 0.0, 0.0, -1
+    if 0 <= col < w and 0 <= row < h and lab[(row + 1) * wp + col + 1] > 0:
+        i = (row + 1) * wp + col + 1
+        x, y = gx, gy
+        # Within the margin of a blocked side neighbour: out to the margin.
+        if x - col < margin and lab[i - 1] == 0:
+            x = col + margin
+        elif col + 1 - x < margin and lab[i + 1] == 0:
+            x = col + 1 - margin
+        if y - row < margin and lab[i - wp] == 0:
+            y = row + margin
+        elif row + 1 - y < margin and lab[i + wp] == 0:
+            y = row + 1 - margin
+        # Within the margin of a blocked diagonal neighbour's vertex: along the shorter axis.
+        for ex in (0, 1):
+            for ey in (0, 1):
+                fx = x - col if ex == 0 else col + 1 - x
+                fy = y - row if ey == 0 else row + 1 - y
+                if fx < margin and fy < margin and lab[i + (2 * ex - 1) + (2 * ey - 1) * wp] == 0:
+                    if fx >= fy:
+                        x = col + margin if ex == 0 else col + 1 - margin
+                    else:
+                        y = row + margin if ey == 0 else row + 1 - margin
+        return True, x, y, i
+    # Inside a blocked cell or off the grid: the nearest point of the nearest free cell (a small window).
+    best_r, best_c, best_d2 = -1, -1, snap_cells * snap_cells
+    for r in range(max(row - reach, 0), min(row + reach, h - 1) + 1):
+        for c in range(max(col - reach, 0), min(col + reach, w - 1) + 1):
+            if lab[(r + 1) * wp + c + 1] > 0:
+                ddx = max(c - gx, 0.0, gx - c - 1.0)
+                ddy = max(r - gy, 0.0, gy - r - 1.0)
+                if ddx * ddx + ddy * ddy <= best_d2:
+                    best_r, best_c, best_d2 = r, c, ddx * ddx + ddy * ddy
+    if best_r < 0:
+        return False, 0.0, 0.0, -1
+    x = min(max(gx, best_c + margin), best_c + 1 - margin)
+    y = min(max(gy, best_r + margin), best_r + 1 - margin)
+    return True, x, y, (best_r + 1) * wp + best_c + 1
+
+
+@_jit
+def _visible(lab, clear, wp, cx, cy, csxy, clab, label, px, py, ids, dist):
+    """Fill ids/dist with the tangent-admissible corners of `label` visible from p; returns the count."""
+    k = 0
+    for u in range(len(cx)):
+        if clab[u] != label:
+            continue
+        dx, dy = cx[u] - px, cy[u] - py
+        # A shortest path through a corner never heads into its blocked quadrant.
+        if csxy[u] * dx * dy > 0.0:
+            continue
+        if _los(lab, clear, wp, px, py, cx[u], cy[u]):
+            ids[k] = u
+            dist[k] = math.hypot(dx, dy)
+            k += 1
+    return k
+
+
+@_jit
+def _pair(lab, clear, wp, cx, cy, csxy, clab, D, ax, ay, la, bx, by, lb):
+    """(distance in cells, first corner, last corner) between two snapped points.
+
+    Corners are -1 for a straight segment; the distance is inf with corners -1 when the regions differ,
+    and inf with corners -2 when the corner graph finds no route inside one region (the caller's
+    grid fallback). Straight distances are recomputed by the callers with Python's `math.hypot` (it
+    rounds differently from the C library's), to keep the former service's values to the last bit.
+    """
+    if la != lb:
+        return math.inf, -1, -1
+    if _los(lab, clear, wp, ax, ay, bx, by):
+        return math.hypot(bx - ax, by - ay), -1, -1
+    n = len(cx)
+    ia, da = np.empty(n, np.int64), np.empty(n)
+    ib, db = np.empty(n, np.int64), np.empty(n)
+    kb = _visible(lab, clear, wp, cx, cy, csxy, clab, la, bx, by, ib, db)
+    ka = _visible(lab, clear, wp, cx, cy, csxy, clab, la, ax, ay, ia, da) if kb else 0
+    best, bu, bv = math.inf, -2, -2
+    for i in range(ka):
+        u, du = ia[i], da[i]
+        for j in range(kb):
+            val = du + D[u, ib[j]] + db[j]
+            if val < best:
+                best, bu, bv = val, u, ib[j]
+    return best, bu, bv
+
+
+@_jit
+def _distance(lab, clear, wp, h, w, cx, cy, csxy, clab, D, margin, snap_cells, ax, ay, bx, by):
+    """(cells, first corner, last corner, b - a after snapping) between grid points a and b (`_pair`)."""
+    oka, ax, ay, ca = _snap(lab, wp, h, w, ax, ay, margin, snap_cells)
+    okb, bx, by, cb = _snap(lab, wp, h, w, bx, by, margin, snap_cells)
+    if not (oka and okb):
+        return math.inf, -1, -1, 0.0, 0.0
+    d, u, v = _pair(lab, clear, wp, cx, cy, csxy, clab, D, ax, ay, lab[ca], bx, by, lab[cb])
+    return d, u, v, bx - ax, by - ay
+
+
+@_jit
+def _batch(lab, clear, wp, h, w, cx, cy, csxy, clab, D, margin, snap_cells, a, b, out, corner, delta):
+    for k in range(len(a)):
+        out[k], corner[k], _, delta[k, 0], delta[k, 1] = _distance(
+            lab,
+            clear,
+            wp,
+            h,
+            w,
+            cx,
+            cy,
+            csxy,
+            clab,
+            D,
+            margin,
+            snap_cells,
+            a[k, 0],
+            a[k, 1],
+            b[k, 0],
+            b[k, 1],
+        )
+
+
+@_jit
+def _source_table(lab, clear, wp, cx, cy, csxy, clab, D, label, px, py):
+    """Geodesic (cells) from a snapped source point to every corner (inf where unreachable)."""
+    n = len(cx)
+    ids, dist = np.empty(n, np.int64), np.empty(n)
+    k = _visible(lab, clear, wp, cx, cy, csxy, clab, label, px, py, ids, dist)
+    g = np.full(n, math.inf)
+    for i in range(k):
+        row = D[ids[i]]
+        di = dist[i]
+        for u in range(n):
+            val = di + row[u]
+            if val < g[u]:
+                g[u] = val
+    return g
+
+
+@_jit
+def _field_at(
+    lab, clear, wp, h, w, cx, cy, csxy, clab, g, margin, snap_cells, label, sx, sy, pts, out, aux, code
+):
+    """Distances (cells) from a fixed snapped source into `out`.
+
+    `code[k]` 1: in straight sight, out[k], aux[k] hold p - source (the caller takes `math.hypot`, see
+    `_pair`); 2: no corner route in the region, the grid fallback must answer.
+
+    Candidate corners are taken in order of their would-be distance ``g[v] + |v - p|``: the first visible
+    one is the answer, so most queries need only a few sight tests.
+    """
+    n = len(cx)
+    key, order = np.empty(n), np.empty(n, np.int64)
+    for k in range(len(pts)):
+        out[k] = math.inf
+        code[k] = 0
+        ok, px, py, cell = _snap(lab, wp, h, w, pts[k, 0], pts[k, 1], margin, snap_cells)
+        if not ok or lab[cell] != label:
+            continue
+        if _los(lab, clear, wp, sx, sy, px, py):
+            out[k], aux[k], code[k] = px - sx, py - sy, 1
+            continue
+        m = 0
+        for u in range(n):
+            if clab[u] != label or not g[u] < math.inf:
+                continue
+            dx, dy = cx[u] - px, cy[u] - py
+            if csxy[u] * dx * dy > 0.0:
+                continue
+            key[m] = g[u] + math.hypot(dx, dy)
+            order[m] = u
+            m += 1
+        rank = np.argsort(key[:m], kind="mergesort")
+        for r in range(m):
+            u = order[rank[r]]
+            if _los(lab, clear, wp, px, py, cx[u], cy[u]):
+                out[k] = key[rank[r]]
+                break
+        if not out[k] < math.inf:
+            code[k] = 2
+
+
+@_jit
+def _corner_edges(lab, clear, wp, cx, cy, csxy, clab):
+    """Corner pairs (i < j) in one region that see each other and are tangent at both ends."""
+    n = len(cx)
+    ii, jj = [], []
+    for i in range(n):
+        for j in range(i + 1, n):
+            if clab[i] != clab[j]:
+                continue
+            dxy = (cx[j] - cx[i]) * (cy[j] - cy[i])
+            # A shortest path through a corner never heads into or straight away from its blocked
+            # quadrant, so only such pairs can be consecutive path corners.
+            if csxy[i] * dxy > 0.0 or csxy[j] * dxy > 0.0:
+                continue
+            if _los(lab, clear, wp, cx[i], cy[i], cx[j], cy[j]):
+                ii.append(i)
+                jj.append(j)
+    out = np.empty((len(ii), 2), np.int64)
+    for k in range(len(ii)):
+        out[k, 0], out[k, 1] = ii[k], jj[k]
+    return out
+
+
+@_jit
+def _los_world(lab, clear, wp, h, w, margin, snap_cells, ax, ay, bx, by):
+    oka, ax, ay, ca = _snap(lab, wp, h, w, ax, ay, margin, snap_cells)
+    okb, bx, by, cb = _snap(lab, wp, h, w, bx, by, margin, snap_cells)
+    return oka and okb and _los(lab, clear, wp, ax, ay, bx, by)
+
+
+# ---------------------------------------------------------------------------------- Python API
 class DistanceField:
     """Geodesic distances from one fixed source: `at(points)` answers many queries cheaply.
 
-    Built by `GeodesicService.distances_from`; the geodesic to every corner is precomputed, so a query
-    is one line-of-sight test plus a lookup in the query cell's cached visible-corner set.
+    Built by `GeodesicService.distances_from`: the geodesic from the source to every corner is computed
+    once, so a query is one line-of-sight test plus sight tests to the corners in order of the distance
+    they would give (usually a handful). Its memory is one float per corner.
     """
 
     def __init__(self, service: GeodesicService, source: np.ndarray):
@@ -90,47 +371,42 @@ class DistanceField:
         if snapped is None:
             self._g = None
             return
-        gp, cell = snapped
-        self._label = service._label[cell]
-        ids, dist = service._visible_corners(gp, cell)
-        g = np.full(service.n_corners, np.inf)
-        if len(ids):
-            # d(source, u) = min over corners v visible from the source of |source - v| + D[v, u].
-            g = (dist[:, None] + service._D[ids]).min(axis=0)
-        self._g = g
+        (x, y), cell = snapped
+        self._label = int(service._lab[cell])
+        self._g = _source_table(*service._kernel_grid, service._D, self._label, x, y)
 
-    def __call__(self, point: np.ndarray) -> float:
+    def __call__(self, point) -> float:
         return float(self.at(np.asarray(point, dtype=np.float64).reshape(1, 2))[0])
 
     def at(self, points: np.ndarray) -> np.ndarray:
         """(N, 2) world points -> (N,) geodesic metres from the source (`inf` where unreachable)."""
         svc = self._svc
         pts = np.asarray(points, dtype=np.float64).reshape(-1, 2)
-        out = np.full(len(pts), np.inf)
+        out = np.full(len(pts), math.inf)
         if self._src is None:
             return out
-        src_gp = self._src[0]
-        for k, point in enumerate(pts):
-            snapped = svc._locate(point)
-            if snapped is None:
-                continue
-            gp, cell = snapped
-            if svc._label[cell] != self._label:
-                continue
-            if svc._los(src_gp, gp):
-                out[k] = math.hypot(gp[0] - src_gp[0], gp[1] - src_gp[1])
-                continue
-            ids, dist = svc._visible_corners(gp, cell)
-            best = float((self._g[ids] + dist).min()) if len(ids) else math.inf
-            # Same region but no corner route: the pathological case `_distance` answers by grid route.
-            out[k] = best if math.isfinite(best) else svc._distance(self._src, snapped)[0]
+        grid = (pts - svc._origin) / svc.resolution
+        aux = np.empty(len(pts))
+        code = np.empty(len(pts), dtype=np.int8)
+        (sx, sy), _ = self._src
+        lab, clear, wp, cx, cy, csxy, clab = svc._kernel_grid
+        h, w = svc._h, svc._w
+        m, s = _SNAP
+        _field_at(
+            lab, clear, wp, h, w, cx, cy, csxy, clab, self._g, m, s, self._label, sx, sy, grid, out, aux, code
+        )
+        for k in np.flatnonzero(code).tolist():
+            if code[k] == 1:
+                out[k] = math.hypot(out[k], aux[k])
+            else:  # same region but no corner route: the pathological case the grid fallback answers
+                out[k] = svc._distance(self._src, svc._locate(pts[k]))[0]
         return out * svc.resolution
 
 
 class GeodesicService:
     """Exact geodesic distances and taut paths on an inflated `NavGrid` (see the module docstring)."""
 
-    def __init__(self, navgrid: NavGrid, cache_cells: int = GEODESIC_CELL_CACHE):
+    def __init__(self, navgrid: NavGrid):
         t0 = time.perf_counter()
         free = np.asarray(navgrid.free, dtype=bool)
         if free.ndim != 2 or free.size == 0:
@@ -142,29 +418,31 @@ class GeodesicService:
         self._origin = np.asarray(navgrid.origin, dtype=np.float64)
         self._ox, self._oy = float(self._origin[0]), float(self._origin[1])
         self._h, self._w = free.shape
-        self._cache_cells = int(cache_cells)
-        self._cells: OrderedDict[int, tuple] = OrderedDict()
-        self.cache_hits = 0
-        self.cache_misses = 0
         self.fallbacks = 0  # queries answered by the grid fallback (see _distance)
         self._grid_graph = None
+        self._free = free
 
-        # Padded by one occupied ring so traversals never index outside; flat index = row * wp + col.
+        # Padded by one blocked ring so walks never index outside.
         pad = np.pad(free, 1, constant_values=False)
         self._wp = self._w + 2
-        self._free_flat = pad.ravel()
-        self._free_list = self._free_flat.tolist()
-        self._free = free
-        # 4-connected regions (label 0 = occupied).
-        self._label = ndimage.label(free)[0].ravel()
-        # Conservative clearance (cells) of any point of a cell from the occupied region, for sphere
-        # tracing: centre-to-centre distance minus sqrt(2) bounds point-to-square distance from below.
-        edt = ndimage.distance_transform_edt(pad)[1:-1, 1:-1]
-        self._clear = np.maximum(edt - _SQRT2, 0.0).ravel().tolist()
+        label = ndimage.label(pad)[0]  # 4-connected regions, 0 = blocked
+        self._lab = np.ascontiguousarray(label.ravel(), dtype=np.int32)
+        # Conservative clearance of any point of a cell from the blocked region (sphere tracing):
+        # centre-to-centre distance minus sqrt(2) bounds point-to-square distance from below.
+        edt = ndimage.distance_transform_edt(pad)
+        self._clear = np.maximum(edt - _SQRT2 - _CLEAR_SAFETY, 0.0).ravel()
 
         self._build_corners(pad)
+        self._kernel_grid = (
+            self._lab,
+            self._clear,
+            self._wp,
+            self._cx,
+            self._cy,
+            self._sxy,
+            self._corner_label,
+        )
         self._build_graph()
-        self._build_shadows()
         self.build_seconds = time.perf_counter() - t0
 
     # ------------------------------------------------------------------ public API
@@ -177,29 +455,36 @@ class GeodesicService:
         """(n, 2) world positions of the (inset) convex corners paths bend at."""
         return self._corners * self.resolution + self._origin
 
-    def snap(self, point: np.ndarray) -> np.ndarray | None:
+    def nbytes(self) -> int:
+        """Bytes of the arrays the service holds (fixed at build: nothing grows with queries)."""
+        arrays = [self._lab, self._clear, self._corners, self._D, self._pred, self._edges, self._free]
+        return int(sum(a.nbytes for a in arrays))
+
+    def snap(self, point) -> np.ndarray | None:
         """The point moved into free space as queries see it, or None if it is too far from it."""
         s = self._locate(point)
         return None if s is None else np.asarray(s[0]) * self.resolution + self._origin
 
-    def reachable(self, a: np.ndarray, b: np.ndarray) -> bool:
+    def reachable(self, a, b) -> bool:
         sa, sb = self._locate(a), self._locate(b)
-        return sa is not None and sb is not None and self._label[sa[1]] == self._label[sb[1]]
+        return sa is not None and sb is not None and self._lab[sa[1]] == self._lab[sb[1]]
 
-    def line_of_sight(self, a: np.ndarray, b: np.ndarray) -> bool:
+    def line_of_sight(self, a, b) -> bool:
         """True when the straight segment a-b (after snapping) is free."""
-        sa, sb = self._locate(a), self._locate(b)
-        return sa is not None and sb is not None and self._los(sa[0], sb[0])
+        ax, ay = self._grid(a)
+        bx, by = self._grid(b)
+        return bool(_los_world(self._lab, self._clear, self._wp, self._h, self._w, *_SNAP, ax, ay, bx, by))
 
-    def distance(self, a: np.ndarray, b: np.ndarray) -> float:
+    def distance(self, a, b) -> float:
         """Geodesic distance in metres between world points a and b; `math.inf` if unreachable."""
-        sa = self._locate(a)
-        if sa is None:
-            return math.inf
-        sb = self._locate(b)
-        if sb is None:
-            return math.inf
-        return self._distance(sa, sb, route=False)[0] * self.resolution
+        ax, ay = self._grid(a)
+        bx, by = self._grid(b)
+        d, u, _, dx, dy = _distance(*self._kernel_args, ax, ay, bx, by)
+        if u == -1 and d < math.inf:
+            return math.hypot(dx, dy) * self.resolution
+        if u == -2:
+            return self._distance(self._locate(a), self._locate(b))[0] * self.resolution
+        return d * self.resolution
 
     def batch_distance(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
         """(N, 2), (N, 2) world points -> (N,) geodesic metres (row-wise pairs)."""
@@ -207,13 +492,20 @@ class GeodesicService:
         b = np.asarray(b, dtype=np.float64).reshape(-1, 2)
         if a.shape != b.shape:
             raise ValueError(f"batch_distance needs equal-length point arrays (got {a.shape} and {b.shape})")
-        return np.array([self.distance(p, q) for p, q in zip(a, b, strict=True)], dtype=np.float64)
+        out, corner, delta = np.empty(len(a)), np.empty(len(a), dtype=np.int64), np.empty((len(a), 2))
+        ga, gb = (a - self._origin) / self.resolution, (b - self._origin) / self.resolution
+        _batch(*self._kernel_args, ga, gb, out, corner, delta)
+        for k in np.flatnonzero((corner == -1) & (out < math.inf)).tolist():
+            out[k] = math.hypot(delta[k, 0], delta[k, 1])
+        for k in np.flatnonzero(corner == -2).tolist():
+            out[k] = self._distance(self._locate(a[k]), self._locate(b[k]))[0]
+        return out * self.resolution
 
-    def distances_from(self, source: np.ndarray) -> DistanceField:
+    def distances_from(self, source) -> DistanceField:
         """A `DistanceField` for many queries against one fixed source."""
         return DistanceField(self, source)
 
-    def path(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    def path(self, a, b) -> np.ndarray:
         """(K, 2) world waypoints of a shortest path, first = a, last = b, every segment free.
 
         Raises ValueError when b cannot be reached from a (check `distance` or `reachable` first).
@@ -222,7 +514,7 @@ class GeodesicService:
         a = np.asarray(a, dtype=np.float64)[:2]
         b = np.asarray(b, dtype=np.float64)[:2]
         sa, sb = self._locate(a), self._locate(b)
-        if sa is None or sb is None or self._label[sa[1]] != self._label[sb[1]]:
+        if sa is None or sb is None or self._lab[sa[1]] != self._lab[sb[1]]:
             raise ValueError(
                 f"no path from {a.tolist()} to {b.tolist()}: a point is off the free space or in a "
                 "disconnected region (check GeodesicService.distance(...) < inf first)"
@@ -241,437 +533,90 @@ class GeodesicService:
         return np.array([*head, *inner[1:-1], *tail])
 
     def cache_info(self) -> dict:
-        return {
-            "cells": len(self._cells),
-            "capacity": self._cache_cells,
-            "hits": self.cache_hits,
-            "misses": self.cache_misses,
-            "fallbacks": self.fallbacks,
-        }
+        """Kept for callers of the former cached service: there is no cache (every count is zero)."""
+        return {"cells": 0, "capacity": 0, "hits": 0, "misses": 0, "fallbacks": self.fallbacks}
 
     # ------------------------------------------------------------------ build
     def _build_corners(self, pad: np.ndarray) -> None:
         ll, lr, ul, ur = pad[:-1, :-1], pad[:-1, 1:], pad[1:, :-1], pad[1:, 1:]
         n_occ = (~ll).astype(np.int8) + ~lr + ~ul + ~ur
-        # A convex corner of the occupied region: exactly one of the four cells around a vertex is
-        # occupied. Vertex (i, j) of these arrays sits at grid coordinates x = j, y = i (cell units).
+        # A convex corner of the blocked region: exactly one of the four cells around a vertex is
+        # blocked. Vertex (i, j) of these arrays sits at grid coordinates x = j, y = i (cell units).
         vi, vj = np.nonzero(n_occ == 1)
-        sx = np.where(~lr[vi, vj] | ~ur[vi, vj], 1.0, -1.0)  # +1: the occupied cell is to the right
-        sy = np.where(~ul[vi, vj] | ~ur[vi, vj], 1.0, -1.0)  # +1: the occupied cell is above
+        sx = np.where(~lr[vi, vj] | ~ur[vi, vj], 1.0, -1.0)  # +1: the blocked cell is to the right
+        sy = np.where(~ul[vi, vj] | ~ur[vi, vj], 1.0, -1.0)  # +1: the blocked cell is above
         self._vertex = np.stack([vj, vi], axis=1).astype(np.float64)
         self._sign = np.stack([sx, sy], axis=1)
-        self._sxy = sx * sy
-        # Inset diagonally away from the occupied cell so the corner lies strictly inside free space.
+        self._sxy = np.ascontiguousarray(sx * sy)
+        # Inset diagonally away from the blocked cell so the corner lies strictly inside free space.
         self._corners = self._vertex - CORNER_INSET_CELLS * self._sign
-        self._cx, self._cy = self._corners[:, 0].tolist(), self._corners[:, 1].tolist()
-        self._sxy_list = self._sxy.tolist()
+        self._cx = np.ascontiguousarray(self._corners[:, 0])
+        self._cy = np.ascontiguousarray(self._corners[:, 1])
         cell = np.floor(self._corners).astype(np.int64)
-        self._corner_label = self._label[cell[:, 1] * self._w + cell[:, 0]]
-        # Per region: the corners in it, their coordinates and quadrant signs (cell-entry inputs).
-        self._by_label = {}
-        for lab in np.unique(self._corner_label).tolist():
-            ids = np.nonzero(self._corner_label == lab)[0]
-            self._by_label[lab] = (ids, self._corners[ids, 0], self._corners[ids, 1], self._sxy[ids])
-        self._no_corners = (np.zeros(0, dtype=np.int64), np.zeros(0), np.zeros(0), np.zeros(0))
+        self._corner_label = np.ascontiguousarray(self._lab[(cell[:, 1] + 1) * self._wp + cell[:, 0] + 1])
 
     def _build_graph(self) -> None:
         n = self.n_corners
         self._D = np.zeros((n, n))
         self._pred = np.full((n, n), -9999, dtype=np.int32)
         self._edges = np.zeros((0, 2), dtype=np.int64)
+        self._kernel_args = (
+            *self._kernel_grid[:3],
+            self._h,
+            self._w,
+            *self._kernel_grid[3:],
+            self._D,
+            *_SNAP,
+        )
         if n == 0:
             return
-        i, j = np.triu_indices(n, 1)
-        same = self._corner_label[i] == self._corner_label[j]
-        i, j = i[same], j[same]
-        d = self._corners[j] - self._corners[i]
-        dxy = d[:, 0] * d[:, 1]
-        # Tangent at both ends: a shortest path through a corner never heads into or straight away
-        # from its occupied quadrant, so only those pairs can be consecutive path corners.
-        keep = (self._sxy[i] * dxy <= 0) & (self._sxy[j] * dxy <= 0)
-        i, j = i[keep], j[keep]
-        vis = self._segments_free(self._corners[i], self._corners[j])
-        i, j = i[vis], j[vis]
-        self._edges = np.stack([i, j], axis=1)
+        self._edges = _corner_edges(*self._kernel_grid)
+        i, j = self._edges[:, 0], self._edges[:, 1]
         w = np.linalg.norm(self._corners[j] - self._corners[i], axis=1)
         graph = coo_matrix((w, (i, j)), shape=(n, n)).tocsr()
         self._D, self._pred = dijkstra(graph, directed=False, return_predecessors=True)
-
-    def _build_shadows(self) -> None:
-        """Shadow segments: where each corner's visibility region ends behind another corner.
-
-        For a visible tangent pair (u, w) the ray from u grazing w's vertex continues past w until it
-        hits the occupied region; it separates points that see u from points that do not. The march
-        may overshoot the true hit point, which only makes the stability radii more conservative.
-        """
-        e = self._edges
-        n = self.n_corners
-        owner = np.concatenate([e[:, 0], e[:, 1]])
-        other = np.concatenate([e[:, 1], e[:, 0]])
-        start = self._vertex[other]
-        direction = start - self._corners[owner]
-        direction /= np.maximum(np.linalg.norm(direction, axis=1, keepdims=True), 1e-12)
-        end = self._march(start, direction)
-        order = np.argsort(owner, kind="stable")
-        owner = owner[order]
-        self._sh_a = start[order]
-        self._sh_ab = (end - start)[order]
-        self._sh_len2 = np.maximum((self._sh_ab**2).sum(axis=1), 1e-18)
-        self._sh_count = np.bincount(owner, minlength=n)
-        self._sh_first = np.cumsum(self._sh_count) - self._sh_count
-        self._sh_owners = np.nonzero(self._sh_count)[0]
-        rows = np.column_stack([self._sh_a, self._sh_ab, self._sh_len2]).tolist()
-        firsts, counts = self._sh_first.tolist(), self._sh_count.tolist()
-        self._sh_rows = [rows[f : f + c] for f, c in zip(firsts, counts, strict=True)]
-
-    def _march(self, start: np.ndarray, direction: np.ndarray) -> np.ndarray:
-        """Vectorised ray march from `start` along unit `direction` to the first occupied sample."""
-        clear = np.asarray(self._clear)
-        t = np.full(len(start), _RAY_STEP)
-        end = start.copy()
-        active = np.arange(len(start))
-        limit = float(self._h + self._w + 4)
-        while len(active):
-            p = start[active] + t[active, None] * direction[active]
-            c = np.floor(p).astype(np.int64)
-            inside = (c[:, 0] >= 0) & (c[:, 0] < self._w) & (c[:, 1] >= 0) & (c[:, 1] < self._h)
-            flat = np.where(inside, c[:, 1] * self._w + c[:, 0], 0)
-            hit = ~inside | ~self._free.ravel()[flat] | (t[active] > limit)
-            end[active[hit]] = p[hit]
-            keep = ~hit
-            active = active[keep]
-            t[active] += np.maximum(clear[flat[keep]], _RAY_STEP)
-        return end
-
-    # ------------------------------------------------------------------ internals
-    def _locate(self, point) -> tuple[tuple[float, float], int] | None:
-        """World point (x, y[, z]) -> snapped (grid point, flat cell index), or None."""
-        return self._snap(
-            ((float(point[0]) - self._ox) / self.resolution, (float(point[1]) - self._oy) / self.resolution)
+        self._kernel_args = (
+            *self._kernel_grid[:3],
+            self._h,
+            self._w,
+            *self._kernel_grid[3:],
+            self._D,
+            *_SNAP,
         )
 
-    def _snap(self, gp) -> tuple[tuple[float, float], int] | None:
-        """Grid point -> (grid point in free space, flat cell index), or None."""
-        x, y = float(gp[0]), float(gp[1])
-        if not (math.isfinite(x) and math.isfinite(y)):
-            return None
-        col, row = math.floor(x), math.floor(y)
-        reach = math.ceil(SNAP_DISTANCE_CELLS)
-        if not (-reach <= col < self._w + reach and -reach <= row < self._h + reach):
-            return None
-        if 0 <= col < self._w and 0 <= row < self._h and self._label[row * self._w + col]:
-            return (x, y), row * self._w + col
-        # Agents touch the inflated boundary, so a point just inside it is moved to the nearest point
-        # of the nearest free cell (rare: a small window search).
-        best, best_d2 = None, SNAP_DISTANCE_CELLS**2
-        for r in range(max(row - reach, 0), min(row + reach, self._h - 1) + 1):
-            for c in range(max(col - reach, 0), min(col + reach, self._w - 1) + 1):
-                if self._label[r * self._w + c]:
-                    ddx = max(c - x, 0.0, x - c - 1.0)
-                    ddy = max(r - y, 0.0, y - r - 1.0)
-                    if ddx * ddx + ddy * ddy <= best_d2:
-                        best, best_d2 = (r, c), ddx * ddx + ddy * ddy
-        if best is None:
-            return None
-        r, c = best
-        m = CORNER_INSET_CELLS
-        return (min(max(x, c + m), c + 1 - m), min(max(y, r + m), r + 1 - m)), r * self._w + c
+    # ------------------------------------------------------------------ internals
+    def _grid(self, point) -> tuple[float, float]:
+        return (float(point[0]) - self._ox) / self.resolution, (float(point[1]) - self._oy) / self.resolution
+
+    def _locate(self, point) -> tuple[tuple[float, float], int] | None:
+        """World point (x, y[, z]) -> snapped (grid point, padded cell index), or None."""
+        gx, gy = self._grid(point)
+        ok, x, y, cell = _snap(self._lab, self._wp, self._h, self._w, gx, gy, *_SNAP)
+        return ((x, y), int(cell)) if ok else None
 
     def _los(self, p, q) -> bool:
-        """Exact: is segment p-q (grid coordinates, both in free cells) free?
+        """Is segment p-q (grid coordinates, both free) free?"""
+        return bool(
+            _los(self._lab, self._clear, self._wp, float(p[0]), float(p[1]), float(q[0]), float(q[1]))
+        )
 
-        Sphere tracing where the clearance bound is large (a disc of radius `clear` around any point
-        of a cell is free), and an exact cell-by-cell walk (Amanatides-Woo) near obstacles.
-        """
-        px, py = float(p[0]), float(p[1])
-        dx, dy = float(q[0]) - px, float(q[1]) - py
-        length = math.hypot(dx, dy)
-        col, row = math.floor(px), math.floor(py)
-        if col == math.floor(q[0]) and row == math.floor(q[1]):
-            return True  # one convex cell
-        ux, uy = dx / length, dy / length
-        sx, sy = (1 if ux > 0 else -1), (1 if uy > 0 else -1)
-        clear, free, w, wp = self._clear, self._free_list, self._w, self._wp
-        t = 0.0
-        while True:
-            c = clear[row * w + col]
-            if c >= _TRACE_MIN_STEP:
-                if length - t <= c:
-                    return True
-                t += c
-                col, row = math.floor(px + t * ux), math.floor(py + t * uy)
-                continue
-            tx = ((col + (sx > 0)) - px) / ux if ux != 0.0 else math.inf
-            ty = ((row + (sy > 0)) - py) / uy if uy != 0.0 else math.inf
-            t = tx if tx < ty else ty
-            if t >= length:
-                return True  # q lies in the current (free) cell
-            if tx < ty:
-                col += sx
-            elif ty < tx:
-                row += sy
-            else:  # through a vertex: both side cells count as touched (conservative)
-                if not (free[(row + 1) * wp + col + 1 + sx] and free[(row + 1 + sy) * wp + col + 1]):
-                    return False
-                col, row = col + sx, row + sy
-            if not free[(row + 1) * wp + col + 1]:
-                return False
+    def _distance(self, sa: tuple, sb: tuple) -> tuple:
+        """(distance in cells, first corner, last corner, fallback polyline or None) of snapped points.
 
-    def _segments_free(self, p: np.ndarray, q: np.ndarray) -> np.ndarray:
-        """Exact, vectorised: for each segment p[k]-q[k] (grid coords), are all touched cells free?
-
-        Walks the major axis one column at a time; within a column a segment of slope <= 1 spans at
-        most two cells of the minor axis, and both are tested, so no touched cell is missed.
-        """
-        k = len(p)
-        if k == 0:
-            return np.zeros(0, dtype=bool)
-        lim_x, lim_y = self._w + 2 - 1e-9, self._h + 2 - 1e-9
-        p = np.column_stack([np.clip(p[:, 0] + 1.0, 0, lim_x), np.clip(p[:, 1] + 1.0, 0, lim_y)])
-        q = np.column_stack([np.clip(q[:, 0] + 1.0, 0, lim_x), np.clip(q[:, 1] + 1.0, 0, lim_y)])
-        steep = np.abs(q[:, 1] - p[:, 1]) > np.abs(q[:, 0] - p[:, 0])
-        pm = np.where(steep, p[:, 1], p[:, 0])
-        pn = np.where(steep, p[:, 0], p[:, 1])
-        qm = np.where(steep, q[:, 1], q[:, 0])
-        qn = np.where(steep, q[:, 0], q[:, 1])
-        flip = pm > qm
-        lo_m, hi_m = np.where(flip, qm, pm), np.where(flip, pm, qm)
-        lo_n, hi_n = np.where(flip, qn, pn), np.where(flip, pn, qn)
-        span = hi_m - lo_m
-        slope = np.divide(hi_n - lo_n, span, out=np.zeros(k), where=span > 0)
-        m0 = np.floor(lo_m).astype(np.int64)
-        cnt = np.floor(hi_m).astype(np.int64) - m0 + 1
-        offsets = np.cumsum(cnt) - cnt
-        seg = np.repeat(np.arange(k), cnt)
-        major = m0[seg] + (np.arange(len(seg)) - offsets[seg])
-        lo_ms, lo_ns, slope_s = lo_m[seg], lo_n[seg], slope[seg]
-        n0 = lo_ns + (np.maximum(major, lo_ms) - lo_ms) * slope_s
-        n1 = lo_ns + (np.minimum(major + 1.0, hi_m[seg]) - lo_ms) * slope_s
-        r0 = np.floor(np.minimum(n0, n1)).astype(np.int64)
-        r1 = np.floor(np.maximum(n0, n1)).astype(np.int64)
-        st = steep[seg]
-        wp = self._wp
-        major_stride = np.where(st, wp, 1)
-        minor_stride = np.where(st, 1, wp)
-        base = major * major_stride
-        free = self._free_flat
-        ok = free[base + r0 * minor_stride] & free[base + r1 * minor_stride]
-        return np.logical_and.reduceat(ok, offsets)
-
-    def _cell_entry(self, cell: int) -> tuple:
-        """Visible-corner summary of one cell, exact for every point in it.
-
-        Returns (ids, xs, ys, extra, cx, cy, cand, radius). `ids` (coordinates xs, ys) are corners
-        that every point of the cell sees and may path through (visible, tangent-admissible). `extra`
-        holds (corner, r, cut) triples decided per query: r is the signed distance (+ visible /
-        - hidden at the centre cx, cy) to the corner's nearest shadow edge, which comes inside the
-        cell (None: not admissible); cut is None, or which of the corner's axis lines cut a sliver
-        off the cell (see `_band_extras`). `cand` / `radius` are the signed distances for every
-        admissible corner, kept so that a neighbouring cell can be derived from this one.
-        """
-        entry = self._cells.get(cell)
-        if entry is not None:
-            try:
-                self._cells.move_to_end(cell)
-            except KeyError:  # evicted by another thread meanwhile: harmless, answers stay exact
-                pass
-            self.cache_hits += 1
-            return entry
-        self.cache_misses += 1
-        row, col = divmod(cell, self._w)
-        cx, cy = col + 0.5, row + 0.5
-        label = int(self._label[cell])
-        every, ux, uy, usxy = self._by_label.get(label, self._no_corners)
-        dx, dy = ux - cx, uy - cy
-        band = (np.abs(dx) < 0.5 + 1e-9) | (np.abs(dy) < 0.5 + 1e-9)
-        sel = np.nonzero((usxy * dx * dy <= 0) & ~band)[0]
-        cand = every[sel]
-        base, step = self._cached_neighbour(row, col, label)
-        if base is not None:
-            # The status of a corner is the same at both centres when the straight move between them
-            # is shorter than the corner's shadow-edge distance and does not cross its axis lines; the
-            # shadow-edge distance shrinks by at most the move.
-            base_cand, base_radius = base[6], base[7]
-            if len(base_cand):
-                at = np.minimum(np.searchsorted(base_cand, cand), len(base_cand) - 1)
-                prev = np.where(base_cand[at] == cand, base_radius[at], 0.0)  # 0: not a candidate there
-            else:
-                prev = np.zeros(len(cand))
-            mag = np.abs(prev) - step
-            # Same quadrant of the corner at both centres (quadrants are convex, so the whole move is).
-            bx, by = base[4], base[5]
-            ux_s, uy_s = ux[sel], uy[sel]
-            known = (mag > 0) & ((ux_s - bx) * dx[sel] > 0) & ((uy_s - by) * dy[sel] > 0)
-            radius = np.where(known, np.copysign(mag, prev), 0.0)
-            todo = np.nonzero(~known)[0]
-            # Refresh distances that decayed below one neighbour step, or the next derivation would
-            # have to re-test those corners' sight.
-            for i in np.nonzero(known & (mag <= _MAX_STEP))[0].tolist():
-                radius[i] = math.copysign(self._shadow_radius_one(cx, cy, int(cand[i])), prev[i])
-        else:
-            radius = np.zeros(len(cand))
-            todo = np.arange(len(cand))
-        if len(todo) > _SCALAR_BATCH:
-            ids = cand[todo]
-            vis = self._segments_free(np.broadcast_to((cx, cy), (len(ids), 2)), self._corners[ids])
-            rad = self._shadow_radius((cx, cy), ids)
-            radius[todo] = np.where(vis, rad, -rad)
-        else:
-            # A few corners: scalar code beats the fixed cost of a dozen numpy calls.
-            for i in todo.tolist():
-                k = int(cand[i])
-                rad = self._shadow_radius_one(cx, cy, k)
-                radius[i] = rad if self._los((cx, cy), (self._cx[k], self._cy[k])) else -rad
-        # The status can change only across a shadow edge, so it is constant in the cell unless the
-        # nearest one comes within the cell's half diagonal of the centre.
-        stable = np.abs(radius) > _HALF_DIAG + 1e-6
-        ids = cand[stable & (radius > 0)]
-        unsure = ~stable
-        extra = [(k, r, None) for k, r in zip(cand[unsure].tolist(), radius[unsure].tolist(), strict=True)]
-        if band.any():
-            extra += self._band_extras(np.nonzero(band)[0], every, dx, dy, cx, cy)
-        # float32 rounded towards zero keeps the stored shadow distances conservative.
-        radius = (radius * (1.0 - 1e-6)).astype(np.float32)
-        xs, ys = self._corners[ids, 0], self._corners[ids, 1]
-        entry = (ids, xs, ys, extra, cx, cy, cand.astype(np.int32), radius)
-        self._cells[cell] = entry
-        while len(self._cells) > self._cache_cells:
-            with contextlib.suppress(KeyError):
-                self._cells.popitem(last=False)
-        return entry
-
-    def _band_extras(self, which, every, dx, dy, cx: float, cy: float) -> list[tuple]:
-        """Extras for corners whose axis lines cross the cell.
-
-        Corner axis lines lie `CORNER_INSET_CELLS` from grid lines, so they cut a sliver off the cell;
-        the rest (the part holding the centre) lies in one quadrant of the corner and is classified
-        like any cell. Queries in a sliver test admissibility and sight directly.
-        """
-        out = []
-        for i in which.tolist():
-            k = int(every[i])
-            cut_x, cut_y = abs(dx[i]) < 0.5 + 1e-9, abs(dy[i]) < 0.5 + 1e-9
-            if self._sxy_list[k] * dx[i] * dy[i] > 0:
-                r = None  # the main part cannot path through this corner
-            else:
-                rad = self._shadow_radius_one(cx, cy, k)
-                r = rad if self._los((cx, cy), (self._cx[k], self._cy[k])) else -rad
-            out.append((k, r, (cut_x, cut_y)))
-        return out
-
-    def _cached_neighbour(self, row: int, col: int, label: int) -> tuple[tuple | None, float]:
-        """The nearest cached cell within two cells in straight free sight, and its distance."""
-        for dr, dc, step in _NEIGHBOURS:
-            r, c = row + dr, col + dc
-            if 0 <= r < self._h and 0 <= c < self._w:
-                other = r * self._w + c
-                entry = self._cells.get(other)
-                if entry is not None and self._label[other] == label:
-                    if self._los((c + 0.5, r + 0.5), (col + 0.5, row + 0.5)):
-                        return entry, step
-        return None, 0.0
-
-    def _shadow_radius(self, c: tuple[float, float], ids: np.ndarray) -> np.ndarray:
-        """Distance from point c to the nearest shadow segment of each corner in ids (inf if none)."""
-        out = np.full(len(ids), np.inf)
-        has = self._sh_count[ids] > 0
-        if not has.any():
-            return out
-        own = ids[has]
-        counts = self._sh_count[own]
-        if len(own) * 4 > self.n_corners:
-            seg = None  # most corners: all segments at once is cheaper than gathering
-        else:
-            first = self._sh_first[own]
-            offsets = np.cumsum(counts) - counts
-            seg = np.repeat(first - offsets, counts) + np.arange(counts.sum())
-        if seg is None:
-            a, ab, len2 = self._sh_a, self._sh_ab, self._sh_len2
-        else:
-            a, ab, len2 = self._sh_a[seg], self._sh_ab[seg], self._sh_len2[seg]
-        rel = np.asarray(c) - a
-        t = np.clip((rel[:, 0] * ab[:, 0] + rel[:, 1] * ab[:, 1]) / len2, 0.0, 1.0)
-        gx, gy = rel[:, 0] - t * ab[:, 0], rel[:, 1] - t * ab[:, 1]
-        d2 = gx * gx + gy * gy
-        if seg is None:
-            dense = np.empty(self.n_corners)
-            dense[self._sh_owners] = np.minimum.reduceat(d2, self._sh_first[self._sh_owners])
-            out[has] = np.sqrt(dense[own])
-        else:
-            out[has] = np.sqrt(np.minimum.reduceat(d2, np.cumsum(counts) - counts))
-        return out
-
-    def _shadow_radius_one(self, x: float, y: float, k: int) -> float:
-        """Scalar `_shadow_radius` for one corner."""
-        best = math.inf
-        for ax, ay, bx, by, len2 in self._sh_rows[k]:
-            rx, ry = x - ax, y - ay
-            t = (rx * bx + ry * by) / len2
-            t = 0.0 if t < 0.0 else (1.0 if t > 1.0 else t)
-            gx, gy = rx - t * bx, ry - t * by
-            d2 = gx * gx + gy * gy
-            if d2 < best:
-                best = d2
-        return math.sqrt(best)
-
-    def _visible_corners(self, gp: np.ndarray, cell: int) -> tuple[np.ndarray, np.ndarray]:
-        """Tangent-admissible corners visible from grid point gp and their distances (cells)."""
-        ids, xs, ys, extra, cx, cy = self._cell_entry(cell)[:6]
-        x, y = float(gp[0]), float(gp[1])
-        if extra:
-            cxl, cyl, sxy = self._cx, self._cy, self._sxy_list
-            off2 = (x - cx) ** 2 + (y - cy) ** 2
-            add = []
-            for k, r, cut in extra:
-                ex, ey = cxl[k], cyl[k]
-                if cut is not None and (
-                    (cut[0] and (ex - x) * (ex - cx) < 0) or (cut[1] and (ey - y) * (ey - cy) < 0)
-                ):
-                    # In the sliver beyond the corner's axis line: decide directly.
-                    if sxy[k] * (ex - x) * (ey - y) <= 0 and self._los((x, y), (ex, ey)):
-                        add.append(k)
-                    continue
-                if r is None:
-                    continue
-                if r * r > off2:  # nearer the centre than the shadow edge: the centre's status holds
-                    if r > 0:
-                        add.append(k)
-                elif self._los((x, y), (ex, ey)):
-                    add.append(k)
-            if add:
-                ids = np.concatenate([ids, np.array(add, dtype=ids.dtype)])
-                xs, ys = self._corners[ids, 0], self._corners[ids, 1]
-        return ids, np.hypot(xs - x, ys - y)
-
-    def _distance(self, sa: tuple, sb: tuple, route: bool = True) -> tuple:
-        """(distance in cells, first corner, last corner, fallback polyline or None).
-
-        Corners are -1 for a straight segment (or when `route` is False: distance only). The polyline
-        (grid coordinates) is set only when the corner graph finds no route inside one region, which a
-        pathological grid can cause.
+        Corners are -1 for a straight segment. The polyline (grid coordinates) is set only when the
+        corner graph finds no route inside one region, which a pathological grid can cause.
         """
         (pa, ca), (pb, cb) = sa, sb
-        if self._label[ca] != self._label[cb]:
-            return math.inf, -1, -1, None
-        if self._los(pa, pb):
+        lab, clear, wp, cx, cy, csxy, clab = self._kernel_grid
+        d, u, v = _pair(lab, clear, wp, cx, cy, csxy, clab, self._D, *pa, int(lab[ca]), *pb, int(lab[cb]))
+        if u == -1 and d < math.inf:
             return math.hypot(pb[0] - pa[0], pb[1] - pa[1]), -1, -1, None
-        ia, da = self._visible_corners(pa, ca)
-        ib, db = self._visible_corners(pb, cb)
-        if len(ia) and len(ib):
-            total = da[:, None] + self._D[ia[:, None], ib] + db
-            if not route:
-                best = float(total.min())
-                if best < math.inf:
-                    return best, -1, -1, None
-            else:
-                k = int(np.argmin(total))
-                if math.isfinite(total.flat[k]):
-                    u, v = divmod(k, len(ib))
-                    return float(total.flat[k]), int(ia[u]), int(ib[v]), None
+        if u != -2:
+            return d, int(u), int(v), None
         poly = self._grid_route(pa, ca, pb, cb)
         return float(np.linalg.norm(np.diff(poly, axis=0), axis=1).sum()), -1, -1, poly
 
-    def _grid_route(self, pa: np.ndarray, ca: int, pb: np.ndarray, cb: int) -> np.ndarray:
+    def _grid_route(self, pa, ca: int, pb, cb: int) -> np.ndarray:
         """Fallback: 4-connected cell-centre route (always free), pulled taut greedily."""
         self.fallbacks += 1
         if self._grid_graph is None:
@@ -683,9 +628,15 @@ class GeodesicService:
             dst = np.concatenate([idx[:, 1:][right], idx[1:, :][up]])
             n = self._h * self._w
             self._grid_graph = coo_matrix((np.ones(len(src)), (src, dst)), shape=(n, n)).tocsr()
-        _, pred = dijkstra(self._grid_graph, directed=False, indices=ca, return_predecessors=True)
-        cells = [cb]
-        while cells[-1] != ca:
+
+        def unpadded(c: int) -> int:
+            r, col = divmod(c, self._wp)
+            return (r - 1) * self._w + col - 1
+
+        start, goal = unpadded(ca), unpadded(cb)
+        _, pred = dijkstra(self._grid_graph, directed=False, indices=start, return_predecessors=True)
+        cells = [goal]
+        while cells[-1] != start:
             cells.append(int(pred[cells[-1]]))
         rows, cols = np.divmod(np.array(cells[::-1]), self._w)
         pts = [pa, *np.column_stack([cols + 0.5, rows + 0.5]), pb]
@@ -704,3 +655,7 @@ class GeodesicService:
         while chain[-1] != u:
             chain.append(int(self._pred[u, chain[-1]]))
         return chain[::-1]
+
+
+#: (margin, snap reach) in cells, as the kernels take them.
+_SNAP = (float(CORNER_INSET_CELLS), float(SNAP_DISTANCE_CELLS))
