@@ -8,6 +8,7 @@ furniture), so the benchmark runs without generated scenes.
 from __future__ import annotations
 
 import math
+import os
 import time
 from pathlib import Path
 
@@ -108,23 +109,85 @@ def _walk(svc: GeodesicService, rng: np.random.Generator, steps: int, step: floa
     return np.array(out)
 
 
-def _per_call_us(fn, items) -> float:
-    t0 = time.perf_counter()
-    for item in items:
-        fn(*item)
-    return (time.perf_counter() - t0) / max(len(items), 1) * 1e6
+def _per_call_us(fn, items, repeat: int = 3) -> float:
+    """CPU µs per call (process time, best of `repeat` passes: other load on the machine stays out)."""
+    best = math.inf
+    for _ in range(repeat):
+        t0 = time.process_time()
+        for item in items:
+            fn(*item)
+        best = min(best, time.process_time() - t0)
+    return best / max(len(items), 1) * 1e6
+
+
+def _rss_bytes() -> int:
+    """Resident set size of this process (Linux /proc; 0 elsewhere)."""
+    try:
+        with open("/proc/self/statm") as f:
+            return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
+    except (OSError, ValueError):
+        return 0
+
+
+_JIT_PROBE = """
+import time
+t0 = time.process_time()
+import numpy as np
+import scenes.geodesic as g
+from scenes.bench import synthetic_house_grid
+t1 = time.process_time()
+grid = synthetic_house_grid(size=(9.0, 7.0))
+a, b = grid.sample_free(np.random.default_rng(0), 2)
+def use():
+    s = g.GeodesicService(grid)
+    f = s.distances_from(a); f(b); f.at([a, b])
+    s.distance(a, b); s.batch_distance([a], [b]); s.line_of_sight(a, b); s.path(a, b)
+t2 = time.process_time(); use(); t3 = time.process_time(); use(); t4 = time.process_time()
+print(t1 - t0, (t3 - t2) - (t4 - t3))
+"""
+
+
+def jit_costs() -> dict:
+    """CPU seconds to compile the kernels with an empty numba cache, and to load them from the cache, each
+    in a fresh process (the first use of every API minus a second, warm use); plus the module import."""
+    import subprocess
+    import sys
+    import tempfile
+
+    root = str(Path(__file__).resolve().parents[1])
+    out = {}
+    with tempfile.TemporaryDirectory() as cache:
+        env = {**os.environ, "NUMBA_CACHE_DIR": cache, "PYTHONPATH": root}
+        for key in ("compile_s", "cached_load_s"):
+            run = subprocess.run(
+                [sys.executable, "-c", _JIT_PROBE],
+                capture_output=True,
+                text=True,
+                env=env,
+                cwd=root,
+                check=True,
+            )
+            imp, cost = map(float, run.stdout.split())
+            out[key] = cost
+            out["import_s"] = imp
+    return out
 
 
 def bench_geodesic(
-    source: NavGrid | str | Path | None = None, n_queries: int = 500, seed: int = 0, console=None
+    source: NavGrid | str | Path | None = None,
+    n_queries: int = 500,
+    seed: int = 0,
+    console=None,
+    jit: bool = True,
 ) -> dict:
-    """Time the geodesic service; prints a rich table and returns the figures (µs unless noted).
+    """Time the geodesic service; prints a rich table and returns the figures (CPU µs unless noted).
 
-    Keys: build_s, corners, los_us, nonlos_cold_us, nonlos_warm_us (random pairs with / without line
-    of sight), moving_cold_us, moving_warm_us (one robot-target query per step, both moving
-    `STEP_LENGTH` along shortest paths; first and second pass over the same trajectories),
-    moving_los_share, field_build_us, field_at_us (one point per call along the target's
-    trajectory, the oracle's use), path_us, and cache (the moving-pair service's counters).
+    Keys: build_s, corners, nbytes (the service's arrays), los_us, nonlos_us (random pairs with /
+    without line of sight), moving_us (one robot-target query per step, both moving `STEP_LENGTH` along
+    shortest paths), moving_los_share, batch_us (per pair), field_build_us, field_call_us and
+    field_at_us (one point per call along the target's walk: the oracle's use), path_us,
+    rss_growth_bytes (resident memory after 20 x the moving workload minus before), and with `jit`
+    the JIT costs of `jit_costs` (compile_s, cached_load_s, import_s).
     """
     from rich.console import Console
     from rich.table import Table
@@ -136,9 +199,8 @@ def bench_geodesic(
         t0 = time.perf_counter()
         svc = GeodesicService(grid)
         builds.append(time.perf_counter() - t0)
-    probe = GeodesicService(grid)  # untimed: sorts random pairs into sight / no sight
     a, b = grid.sample_free(rng, 4 * n_queries), grid.sample_free(rng, 4 * n_queries)
-    seen = np.array([probe.line_of_sight(p, q) for p, q in zip(a, b, strict=True)])
+    seen = np.array([svc.line_of_sight(p, q) for p, q in zip(a, b, strict=True)])
     los = list(zip(a[seen], b[seen], strict=True))[:n_queries]
     hidden = list(zip(a[~seen], b[~seen], strict=True))[:n_queries]
     out: dict = {
@@ -146,49 +208,64 @@ def bench_geodesic(
         "shape": list(grid.free.shape),
         "build_s": min(builds),
         "corners": svc.n_corners,
+        "nbytes": svc.nbytes(),
     }
     out["los_us"] = _per_call_us(svc.distance, los)
-    out["nonlos_cold_us"] = _per_call_us(svc.distance, hidden)
-    out["nonlos_warm_us"] = _per_call_us(svc.distance, hidden)
+    out["nonlos_us"] = _per_call_us(svc.distance, hidden)
     steps = max(n_queries, 200)
-    robot, target = _walk(probe, rng, steps, STEP_LENGTH), _walk(probe, rng, steps, STEP_LENGTH)
-    fresh = GeodesicService(grid)
+    robot, target = _walk(svc, rng, steps, STEP_LENGTH), _walk(svc, rng, steps, STEP_LENGTH)
     pairs = list(zip(robot, target, strict=True))
-    out["moving_cold_us"] = _per_call_us(fresh.distance, pairs)
-    out["moving_warm_us"] = _per_call_us(fresh.distance, pairs)
-    out["moving_los_share"] = float(np.mean([probe.line_of_sight(p, q) for p, q in pairs]))
+    out["moving_us"] = _per_call_us(svc.distance, pairs)
+    out["moving_los_share"] = float(np.mean([svc.line_of_sight(p, q) for p, q in pairs]))
+    ha, hb = np.array([p for p, _ in hidden]), np.array([q for _, q in hidden])
+    out["batch_us"] = _per_call_us(svc.batch_distance, [(ha, hb)]) / max(len(hidden), 1)
     sources = grid.sample_free(rng, 20)
     out["field_build_us"] = _per_call_us(svc.distances_from, [(s,) for s in sources])
-    field = fresh.distances_from(robot[0])  # the oracle's use: fixed start, moving target
+    field = svc.distances_from(robot[0])  # the oracle's use: fixed start, moving target
+    out["field_call_us"] = _per_call_us(field, [(p,) for p in target])
     out["field_at_us"] = _per_call_us(lambda p: field.at(p[None]), [(p,) for p in target])
     out["path_us"] = _per_call_us(svc.path, hidden[: max(len(hidden) // 4, 1)])
-    out["cache"] = fresh.cache_info()
-    # Machine-speed reference: these figures are dominated by small-array numpy and Python overhead.
+    # Memory: nothing is cached, so resident memory must not grow with queries.
+    rss0 = _rss_bytes()
+    for _ in range(20):
+        for p, q in pairs:
+            svc.distance(p, q)
+            field(q)
+    out["rss_growth_bytes"] = _rss_bytes() - rss0
+    out["queries_for_rss"] = 20 * len(pairs)
+    if jit:
+        out.update(jit_costs())
+    # Machine-speed reference: the Python-side figures include call overhead of this size.
     tiny = np.arange(8.0)
-    t0 = time.perf_counter()
+    t0 = time.process_time()
     for _ in range(20_000):
         tiny + tiny  # noqa: B018
-    out["numpy_add_us"] = (time.perf_counter() - t0) / 20_000 * 1e6
+    out["numpy_add_us"] = (time.process_time() - t0) / 20_000 * 1e6
 
     table = Table(title=f"geodesic service: {name}, grid {grid.free.shape[1]}x{grid.free.shape[0]}")
-    table.add_column("measurement")
+    table.add_column("measurement (CPU time per call)")
     table.add_column("value", justify="right")
     table.add_row("build (s, best of 3)", f"{out['build_s']:.3f}")
-    table.add_row("convex corners", str(out["corners"]))
+    table.add_row("convex corners / service arrays", f"{out['corners']} / {out['nbytes'] / 1e6:.2f} MB")
     table.add_row(f"distance, line of sight ({len(los)} pairs)", f"{out['los_us']:.1f} µs")
+    table.add_row(f"distance, no line of sight ({len(hidden)} pairs)", f"{out['nonlos_us']:.1f} µs")
     table.add_row(
-        f"distance, no line of sight, cold cache ({len(hidden)})", f"{out['nonlos_cold_us']:.1f} µs"
+        f"moving pair ({steps} steps of {STEP_LENGTH:.3f} m, {100 * out['moving_los_share']:.0f}% in sight)",
+        f"{out['moving_us']:.1f} µs",
     )
-    table.add_row("distance, no line of sight, warm cache", f"{out['nonlos_warm_us']:.1f} µs")
-    table.add_row(
-        f"moving pair ({steps} steps of {STEP_LENGTH:.3f} m, "
-        f"{100 * out['moving_los_share']:.0f}% in sight), first pass",
-        f"{out['moving_cold_us']:.1f} µs",
-    )
-    table.add_row("moving pair, second pass (warm)", f"{out['moving_warm_us']:.1f} µs")
+    table.add_row("batch_distance, no line of sight, per pair", f"{out['batch_us']:.1f} µs")
     table.add_row("distances_from(source) build", f"{out['field_build_us']:.1f} µs")
+    table.add_row("DistanceField(point) along the target's walk", f"{out['field_call_us']:.1f} µs")
     table.add_row("DistanceField.at(one point) along the target's walk", f"{out['field_at_us']:.1f} µs")
     table.add_row("path(a, b), no line of sight", f"{out['path_us']:.1f} µs")
+    table.add_row(
+        f"resident memory growth over {out['queries_for_rss']} queries",
+        f"{out['rss_growth_bytes'] / 1e6:.2f} MB",
+    )
+    if jit:
+        table.add_row("JIT: compile, empty cache, new process (s)", f"{out['compile_s']:.2f}")
+        table.add_row("JIT: load from the cache, new process (s)", f"{out['cached_load_s']:.3f}")
+        table.add_row("import scenes.geodesic (numba included, s)", f"{out['import_s']:.2f}")
     table.add_row("reference: one 8-element numpy add", f"{out['numpy_add_us']:.2f} µs")
     (console or Console()).print(table)
     return out

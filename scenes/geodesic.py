@@ -216,17 +216,34 @@ def _pair(lab, clear, wp, cx, cy, csxy, clab, D, ax, ay, la, bx, by, lb):
     if _los(lab, clear, wp, ax, ay, bx, by):
         return math.hypot(bx - ax, by - ay), -1, -1
     n = len(cx)
-    ia, da = np.empty(n, np.int64), np.empty(n)
     ib, db = np.empty(n, np.int64), np.empty(n)
     kb = _visible(lab, clear, wp, cx, cy, csxy, clab, la, bx, by, ib, db)
-    ka = _visible(lab, clear, wp, cx, cy, csxy, clab, la, ax, ay, ia, da) if kb else 0
-    best, bu, bv = math.inf, -2, -2
-    for i in range(ka):
-        u, du = ia[i], da[i]
+    # Every corner admissible from a, keyed by the best route through it if it is visible from a; in
+    # increasing key order, the first corner a sees gives the answer (usually after a few sight tests).
+    key, cand, via = np.empty(n), np.empty(n, np.int64), np.empty(n, np.int64)
+    m = 0
+    for u in range(n if kb else 0):
+        if clab[u] != la:
+            continue
+        dx, dy = cx[u] - ax, cy[u] - ay
+        if csxy[u] * dx * dy > 0.0:
+            continue
+        du = math.hypot(dx, dy)
+        best, v = math.inf, -2
         for j in range(kb):
             val = du + D[u, ib[j]] + db[j]
             if val < best:
-                best, bu, bv = val, u, ib[j]
+                best, v = val, ib[j]
+        if best < math.inf:
+            key[m], cand[m], via[m] = best, u, v
+            m += 1
+    rank = np.argsort(key[:m], kind="mergesort")
+    best, bu, bv = math.inf, -2, -2
+    for r in range(m):
+        k = rank[r]
+        if _los(lab, clear, wp, ax, ay, cx[cand[k]], cy[cand[k]]):
+            best, bu, bv = key[k], cand[k], via[k]
+            break
     return best, bu, bv
 
 
@@ -282,46 +299,64 @@ def _source_table(lab, clear, wp, cx, cy, csxy, clab, D, label, px, py):
 
 
 @_jit
+def _field_point(lab, clear, wp, h, w, cx, cy, csxy, clab, g, margin, snap_cells, label, sx, sy, x, y):
+    """(value, code, aux): geodesic (cells) from a fixed snapped source to grid point (x, y).
+
+    code 0: value is the distance (inf where unreachable); 1: in straight sight, (value, aux) is
+    p - source (the caller takes `math.hypot`, see `_pair`); 2: no corner route in the region, the grid
+    fallback must answer. Candidate corners are taken in order of the distance they would give,
+    ``g[v] + |v - p|``: the first visible one is the answer, so most queries need a few sight tests.
+    """
+    ok, px, py, cell = _snap(lab, wp, h, w, x, y, margin, snap_cells)
+    if not ok or lab[cell] != label:
+        return math.inf, 0, 0.0
+    if _los(lab, clear, wp, sx, sy, px, py):
+        return px - sx, 1, py - sy
+    n = len(cx)
+    key, order = np.empty(n), np.empty(n, np.int64)
+    m = 0
+    for u in range(n):
+        if clab[u] != label or not g[u] < math.inf:
+            continue
+        dx, dy = cx[u] - px, cy[u] - py
+        if csxy[u] * dx * dy > 0.0:
+            continue
+        key[m] = g[u] + math.hypot(dx, dy)
+        order[m] = u
+        m += 1
+    rank = np.argsort(key[:m], kind="mergesort")
+    for r in range(m):
+        u = order[rank[r]]
+        if _los(lab, clear, wp, px, py, cx[u], cy[u]):
+            return key[rank[r]], 0, 0.0
+    return math.inf, 2, 0.0
+
+
+@_jit
 def _field_at(
     lab, clear, wp, h, w, cx, cy, csxy, clab, g, margin, snap_cells, label, sx, sy, pts, out, aux, code
 ):
-    """Distances (cells) from a fixed snapped source into `out`.
-
-    `code[k]` 1: in straight sight, out[k], aux[k] hold p - source (the caller takes `math.hypot`, see
-    `_pair`); 2: no corner route in the region, the grid fallback must answer.
-
-    Candidate corners are taken in order of their would-be distance ``g[v] + |v - p|``: the first visible
-    one is the answer, so most queries need only a few sight tests.
-    """
-    n = len(cx)
-    key, order = np.empty(n), np.empty(n, np.int64)
+    """`_field_point` for each row of pts, into out / code / aux."""
     for k in range(len(pts)):
-        out[k] = math.inf
-        code[k] = 0
-        ok, px, py, cell = _snap(lab, wp, h, w, pts[k, 0], pts[k, 1], margin, snap_cells)
-        if not ok or lab[cell] != label:
-            continue
-        if _los(lab, clear, wp, sx, sy, px, py):
-            out[k], aux[k], code[k] = px - sx, py - sy, 1
-            continue
-        m = 0
-        for u in range(n):
-            if clab[u] != label or not g[u] < math.inf:
-                continue
-            dx, dy = cx[u] - px, cy[u] - py
-            if csxy[u] * dx * dy > 0.0:
-                continue
-            key[m] = g[u] + math.hypot(dx, dy)
-            order[m] = u
-            m += 1
-        rank = np.argsort(key[:m], kind="mergesort")
-        for r in range(m):
-            u = order[rank[r]]
-            if _los(lab, clear, wp, px, py, cx[u], cy[u]):
-                out[k] = key[rank[r]]
-                break
-        if not out[k] < math.inf:
-            code[k] = 2
+        out[k], code[k], aux[k] = _field_point(
+            lab,
+            clear,
+            wp,
+            h,
+            w,
+            cx,
+            cy,
+            csxy,
+            clab,
+            g,
+            margin,
+            snap_cells,
+            label,
+            sx,
+            sy,
+            pts[k, 0],
+            pts[k, 1],
+        )
 
 
 @_jit
@@ -376,7 +411,22 @@ class DistanceField:
         self._g = _source_table(*service._kernel_grid, service._D, self._label, x, y)
 
     def __call__(self, point) -> float:
-        return float(self.at(np.asarray(point, dtype=np.float64).reshape(1, 2))[0])
+        """Geodesic metres from the source to one world point (the oracle's per-step query)."""
+        if self._src is None:
+            return math.inf
+        svc = self._svc
+        gx, gy = svc._grid(point)
+        (sx, sy), _ = self._src
+        lab, clear, wp, cx, cy, csxy, clab = svc._kernel_grid
+        m, s = _SNAP
+        d, code, aux = _field_point(
+            lab, clear, wp, svc._h, svc._w, cx, cy, csxy, clab, self._g, m, s, self._label, sx, sy, gx, gy
+        )
+        if code == 1:
+            return math.hypot(d, aux) * svc.resolution
+        if code == 2:
+            return svc._distance(self._src, svc._locate(point))[0] * svc.resolution
+        return d * svc.resolution
 
     def at(self, points: np.ndarray) -> np.ndarray:
         """(N, 2) world points -> (N,) geodesic metres from the source (`inf` where unreachable)."""
@@ -526,10 +576,10 @@ class GeodesicService:
             chain = [] if u < 0 else self._corner_chain(u, v)
             inner = _drop_collinear(np.array([sa[0], *(self._corners[k] for k in chain), sb[0]]))
         inner = inner * self.resolution + self._origin
-        # A snapped endpoint keeps a short leg from the given point (inside an occupied cell, so that
-        # one leg cannot pass segment_free); every other segment was proven free by exact traversal.
-        head = [a] if np.allclose(inner[0], a, rtol=0, atol=1e-12) else [a, inner[0]]
-        tail = [b] if np.allclose(inner[-1], b, rtol=0, atol=1e-12) else [inner[-1], b]
+        # A snapped endpoint keeps a short leg from the given point (from inside a blocked cell that leg
+        # cannot pass segment_free); every other segment was proven free by exact traversal.
+        head = [a] if np.abs(inner[0] - a).max() <= 1e-12 else [a, inner[0]]
+        tail = [b] if np.abs(inner[-1] - b).max() <= 1e-12 else [inner[-1], b]
         return np.array([*head, *inner[1:-1], *tail])
 
     def cache_info(self) -> dict:
