@@ -55,7 +55,8 @@ MIN_AGENT_SEPARATION = 1.0
 # --- geodesic service (scenes/geodesic.py) ----------------------------------------------------------
 #: A query point in an occupied cell at most this many cells from free space is snapped into it.
 SNAP_DISTANCE_CELLS = 1.5
-#: Path corners sit this far (cells) inside free space from the obstacle vertex they wrap around.
+#: Path corners sit this far (cells) inside free space from the obstacle vertex they wrap around, and query
+#: points closer than this to a blocked cell are moved out to it.
 CORNER_INSET_CELLS = 1e-3
 
 # --- where houses live ------------------------------------------------------------------------------
