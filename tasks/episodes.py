@@ -335,7 +335,8 @@ def _own_set(root, path, split, names, num_humans, count, hashes, log) -> dict:
         out=path,
     )
     if log:
-        log(f"built episode set {path} ({max(count, DEFAULT_EPISODE_COUNT)} episodes in {len(names)} houses)")
+        n = max(count, DEFAULT_EPISODE_COUNT)
+        log(f"built episode set {path} ({n} episodes in {len(names)} house(s))")
     return load_episode_set(path)
 
 

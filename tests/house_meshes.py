@@ -17,7 +17,7 @@ import trimesh
 WIDTH, DEPTH, WALL, HEIGHT = 12.0, 8.0, 0.2, 2.5
 FRONT_DOOR = (5.0, 6.0)  # x range of the gap in the south wall
 STOREROOM = (WIDTH - 4.5, DEPTH - 4.5, WIDTH, DEPTH)
-COURTYARD = (4.5, 2.5, 7.5, 5.5)
+COURTYARD = (6.0, 2.5, 9.0, 5.5)
 
 
 def _box(x0: float, y0: float, x1: float, y1: float, h: float = HEIGHT) -> trimesh.Trimesh:
@@ -72,3 +72,10 @@ def write_meshes(folder: Path) -> dict[str, Path]:
 def inside_footprint(x: float, y: float) -> bool:
     """Inside the outer walls and not in the storeroom (where a flat's episodes may start)."""
     return WALL < x < WIDTH - WALL and WALL < y < DEPTH - WALL
+
+
+if __name__ == "__main__":  # `python tests/house_meshes.py FOLDER`: the README's "Your own house" plans
+    import sys
+
+    for path in write_meshes(Path(sys.argv[1] if len(sys.argv) > 1 else ".")).values():
+        print(f"wrote {path}")
