@@ -840,8 +840,9 @@ class HumanCrowd:
             if with_robot:
                 rv = (float(robot_velocity_xy[0]), float(robot_velocity_xy[1]))
                 sim.set_agent_position(self._robot_id, (rx, ry))
+                # (its preferred velocity is not set: RVO2 computes every new velocity from the current
+                # ones before it moves anybody, and the robot agent's own new velocity is overwritten)
                 sim.set_agent_velocity(self._robot_id, rv)
-                sim.set_agent_pref_velocity(self._robot_id, rv)
             sim.do_step()
         for i, sim in enumerate(self._sim_of):
             v = sim.get_agent_velocity(i)
