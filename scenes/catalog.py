@@ -150,10 +150,13 @@ def build_scenes(
     if failed:
         if len(failed) == 1 and len(jobs) == 1:
             raise SceneError(failed[0]["error"])
-        kept = f"; the {len(done)} others are built and listed in {out / MANIFEST}" if done else ""
+        kept = f" (the other {len(done)} are built and in {out / MANIFEST})" if done else ""
         raise SceneError(
             f"{len(failed)} of {len(jobs)} houses failed{kept}: "
-            + "; ".join(f"{r['name']}: {r['error']}" for r in failed)
+            + "; ".join(
+                r["error"] if r["error"].startswith(r["name"]) else f"{r['name']}: {r['error']}"
+                for r in failed
+            )
         )
     manifest = dict(manifest)
     manifest["built"] = sorted(r["name"] for r in results if r["status"] == "built")

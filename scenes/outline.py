@@ -199,17 +199,22 @@ def chord_runs(occupied: np.ndarray, max_width_cells: float, head_on: bool = Fal
     the chord meets the obstacle face at both ends within HEAD_ON_ANGLE of square (a doorway's chord
     ends on the jambs' end faces; a chord slanting from a jamb to a corridor's far wall does not)."""
     occ = np.ascontiguousarray(occupied, dtype=np.bool_)
-    if head_on and occ.any() and (~occ).any():
-        _, (near_r, near_c) = ndimage.distance_transform_edt(~occ, return_indices=True)
+    if occ.any() and (~occ).any():
+        dist, (near_r, near_c) = ndimage.distance_transform_edt(~occ, return_indices=True)
     else:
+        dist = np.full(occ.shape, np.inf)
         near_r = near_c = np.zeros((1, 1), dtype=np.int64)
+    # A run of at most max cells has an end within max / 2 of every cell on it: farther cells (open
+    # floor, the yard) are long without marching.
+    near = np.ascontiguousarray(dist <= 0.5 * max_width_cells + 2.0)  # + 2: nearest-cell marching
     runs, square = _chord_runs(
         occ,
+        near,
         chord_directions(),
         float(max_width_cells),
         np.ascontiguousarray(near_r, dtype=np.int64),
         np.ascontiguousarray(near_c, dtype=np.int64),
-        bool(head_on and near_r.shape == occ.shape),
+        bool(head_on and near_r.shape == occ.shape and occ.any()),
         float(np.cos(np.radians(HEAD_ON_ANGLE))),
     )
     return (runs, square) if head_on else runs
@@ -225,7 +230,7 @@ _EPS = 1e-9
 
 
 @numba.njit(cache=True)
-def _chord_runs(occ, dirs, max_cells, near_r, near_c, check_head_on, min_cos):
+def _chord_runs(occ, near, dirs, max_cells, near_r, near_c, check_head_on, min_cos):
     # Per free cell and direction: march both ways (one cell per step, nearest cell) to the first
     # occupied cell; the run is steps + steps - 1 cells. Marches stop once the run cannot fit
     # max_cells, and a march leaving the grid finds nothing. Numba: a per-cell early-exit loop numpy
@@ -237,6 +242,10 @@ def _chord_runs(occ, dirs, max_cells, near_r, near_c, check_head_on, min_cos):
     for i in range(h):
         for j in range(w):
             if occ[i, j]:
+                continue
+            if not near[i, j]:
+                for d in range(dirs.shape[0]):
+                    out[d, i, j] = limit + 1
                 continue
             for d in range(dirs.shape[0]):
                 dr, dc = dirs[d, 0], dirs[d, 1]
