@@ -623,3 +623,31 @@ def test_a_parked_robot_does_not_pin_a_human():
         # today: held for at most one stuck time (it walks off when it gives up); before: 200+ steps
         assert longest <= 2 * stuck_steps, (seed, longest)
         assert crowd.goals_reached[0] >= 3, (seed, crowd.goals_reached)
+
+
+def test_a_path_longer_than_the_waypoint_slots_is_followed():
+    """Waypoints live in fixed per-human slots (64 at reset) that grow when a longer path comes."""
+    boxes, nav = corridor()
+
+    class Dense:  # once asked, 150 collinear waypoints along the corridor (straight segments, all free)
+        count = 3
+
+        def path(self, a, b):
+            return np.linspace(a, b, self.count)
+
+        def distance(self, a, b):
+            return float(np.linalg.norm(np.subtract(b, a)))
+
+    planner = Dense()
+    crowd = HumanCrowd(nav, planner, boxes, CFG)
+    crowd.reset(np.array([[1.0, 0.75], [9.0, 0.4]]), np.zeros(2), np.random.default_rng(0), np.zeros(2, bool))
+    other = crowd.paths[1].copy()
+    planner.count = 150
+    crowd.set_goal(0, np.array([8.5, 0.75]))
+    np.testing.assert_array_equal(crowd.paths[0], np.linspace([1.0, 0.75], [8.5, 0.75], 150)[1:])
+    np.testing.assert_array_equal(crowd.paths[1], other)  # the other human's path survived the growth
+    for _ in range(200):
+        crowd.step(np.array([-100.0, -100.0]), np.zeros(2))
+        if crowd.goals_reached[0]:
+            break
+    assert crowd.goals_reached[0] == 1
