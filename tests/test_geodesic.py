@@ -478,6 +478,58 @@ def test_shared_service_across_threads(house, house_svc):
         np.testing.assert_array_equal(got[k], want[k::4])
 
 
+def test_line_of_sight_is_exact_against_closed_blocked_cells(small_house):
+    """The sight kernel against shapely: a segment is free iff it misses every closed blocked cell.
+
+    Random segments between free points, and segments built to touch blocked cells exactly: along grid
+    lines, through grid vertices, and from points on the margin along a wall face."""
+    grid = small_house
+    svc = GeodesicService(grid)
+    blocked = []
+    for r, row in enumerate(~grid.free):
+        edges = np.flatnonzero(np.diff(np.concatenate([[0], row.astype(np.int8), [0]])))
+        blocked += [shapely.box(c0, r, c1, r + 1) for c0, c1 in zip(edges[::2], edges[1::2], strict=True)]
+    h, w = grid.free.shape
+    walls = shapely.union_all([*blocked, shapely.box(-1, -1, w + 1, 0), shapely.box(-1, h, w + 1, h + 1)])
+    walls = shapely.union_all([walls, shapely.box(-1, -1, 0, h + 1), shapely.box(w, -1, w + 1, h + 1)])
+    shapely.prepare(walls)
+    rng = np.random.default_rng(21)
+    m = CORNER_INSET_CELLS
+    pts = [svc._locate(p)[0] for p in grid.sample_free(rng, 400)]
+    segs = [(pts[k], pts[k + 1]) for k in range(0, 398, 2)]
+    for _ in range(300):  # endpoints on grid lines and vertices, and at the margin beside cell edges
+        r, c = rng.integers(1, h - 1), rng.integers(1, w - 1)
+        dr, dc = rng.integers(-6, 7, size=2)
+        segs += [
+            ((float(c), r + 0.5), (float(c), r + 0.5 + dr)),
+            ((c + 0.5, float(r)), (c + 0.5 + dc, float(r))),
+        ]
+        segs += [((c - 0.5 * dc, r - 0.5 * dr), (c + 0.5 * dc, r + 0.5 * dr))]  # through vertex (c, r)
+        segs += [((c + m, r + 0.5), (c + m + dc, r + 0.5 + dr))]
+    # Touching only: through a convex blocked corner's vertex along its anti-diagonal, and along the
+    # whole top / bottom edge of a blocked run (and left / right, via columns) between free end points.
+    for (vx, vy), (sx, sy) in zip(svc._vertex, svc._sign, strict=True):
+        t = rng.uniform(0.2, 3.0, size=2)
+        segs.append(((vx - t[0] * sx, vy + t[0] * sy), (vx + t[1] * sx, vy - t[1] * sy)))
+    for free, flip in ((grid.free, False), (grid.free.T, True)):
+        for r in range(1, free.shape[0] - 1):
+            edges = np.flatnonzero(np.diff(np.concatenate([[0], (~free[r]).astype(np.int8), [0]])))
+            for c0, c1 in zip(edges[::2], edges[1::2], strict=True):
+                for line in (r, r + 1):
+                    p, q = (c0 - 1.5, float(line)), (c1 + 1.5, float(line))
+                    segs.append((p[::-1], q[::-1]) if flip else (p, q))
+    n_touch = n_free = 0
+    for p, q in segs:
+        ends_free = not walls.intersects(shapely.MultiPoint([p, q]))
+        if not ends_free or not (0 <= p[0] <= w and 0 <= q[0] <= w and 0 <= p[1] <= h and 0 <= q[1] <= h):
+            continue  # the kernel's precondition: both endpoints free
+        want = not walls.intersects(shapely.LineString([p, q]))
+        assert svc._los(p, q) == want, (p, q)
+        n_free += want
+        n_touch += bool(walls.touches(shapely.LineString([p, q])))  # meets blocked cells only on their edges
+    assert n_free > 100 and n_touch > 20
+
+
 def test_exact_traversal_implies_segment_free(house, house_svc):
     rng = np.random.default_rng(6)
     a = house.sample_free(rng, 2000)
