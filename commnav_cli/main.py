@@ -283,13 +283,13 @@ def bench_geodesic_cmd(
 @user_errors
 def bench_env_cmd(
     steps: int = typer.Option(2000),
-    backend: list[str] = typer.Option(["raycast", "gl"]),
+    backend: list[str] = typer.Option(["column", "raycast"], help="depth backends; raycast is always added"),
     scenes: Path = SCENES_OPT,
     episode_set: Path = typer.Option(None, "--episode-set", help="benchmark in this set's houses"),
     house: list[str] = HOUSE_OPT,
     num_envs: int = typer.Option(8),
 ):
-    """Env steps/s on 1 core and all cores, with a per-phase breakdown."""
+    """Env steps/s on 1 core and all cores (ratios to the raycast backend), per-phase costs, memory."""
     from tasks.bench import bench_env
 
     bench_env(

@@ -1,22 +1,28 @@
-"""`commnav bench env`: environment steps per second and where the time goes.
+"""`commnav bench env`: environment steps per second, where the time goes, and memory.
 
 Protocol: steady state inside episodes. Each measurement resets into an episode (seeded, so a given
-house), runs `warmup` steps (the house is compiled at the reset and its geodesic cell cache starts
-filling), then times `steps` steps with random actions; an episode that ends early (a collision) is
-restarted in the same house, so no house is compiled inside a timed window. House compiles and
-resets are timed separately. Per depth backend:
-1. one env in this process, over `EPISODES` episodes (houses): plain `env.step` steps/s (the 1-core
-   figure), then the same protocol split into phases (humans/ORCA, physics, communication, evaluate,
-   depth sensor, other observations, the rest = Python overhead), with the geodesic cache hit rate;
-2. `cores` independent processes, one env each, stepping at the same time with no communication:
-   the most this machine gives for env steps on all cores (the scaling ceiling);
-3. `ProcessVectorEnv` (tasks.vector) with `num_envs` envs on `cores` workers and gymnasium's
-   `AsyncVectorEnv` (one env per core, `shared_memory=True`): what a lock-step vector env delivers;
-4. a `ThreadedVectorEnv` in one process (GIL-bound);
-5. one env with obs_mode="state" (what scripted policies in evaluation use);
-6. the cost of an episode reset, in a compiled house and in a new one.
-Timings on a shared or virtualised machine move by tens of percent between runs: read ratios from one
-run, and repeat.
+house), runs `warmup` steps (the house is compiled at the reset), then times `steps` steps with random
+actions; an episode that ends early (a collision) is restarted in the same house, so no house is
+compiled inside a timed window. House compiles and resets are timed separately.
+
+Every depth backend asked for (default: `column`, the default backend, and `raycast`, the reference)
+is measured in the same run, and speeds are printed as ratios against `raycast`: on a shared or
+virtualised machine absolute timings move by tens of percent between runs, ratios from one run much
+less. Single-env windows of the backends are interleaved in chunks over the same episodes.
+1. one env per backend in this process (default config: 2 humans), over `EPISODES` episodes: plain
+   `env.step` steps/s (the 1-core figure) and its ratio to raycast;
+2. where the time goes, per phase (humans/ORCA, physics, communication, evaluate/geodesic, depth
+   cast, other observations, the rest = Python overhead), for each backend with 2 humans, and for the
+   default backend with 3 humans and in an imported house (a mesh built with trimesh, through the
+   same `scenes.builder` as `commnav scenes build --from-mesh`);
+3. `cores` independent processes, one env each (default backend), stepping at the same time: the
+   most this machine gives for env steps on all cores (the scaling ceiling);
+4. `ProcessVectorEnv` (tasks.vector) with `num_envs` envs on `cores` workers, per backend; gymnasium's
+   `AsyncVectorEnv` (one env per core) and a `ThreadedVectorEnv` in one process, default backend;
+5. one env with obs_mode="state" (what scripted policies in evaluation use) and obs_mode="scan";
+6. the cost of an episode reset, in a compiled house and in a new one;
+7. memory: the resident set of one env (in a fresh process) after visiting every train house;
+8. the numba JIT: loading the compiled column caster from its on-disk cache in this process.
 """
 
 from __future__ import annotations
@@ -24,6 +30,7 @@ from __future__ import annotations
 import multiprocessing as mp
 import os
 import platform
+import sys
 import time
 from collections import defaultdict
 
@@ -35,17 +42,21 @@ DEFAULT_WARMUP_STEPS = 300
 EPISODES = 3
 
 
-def _make_env(depth_backend: str, scenes_root, obs_mode: str = "depth", scene_names=None):
+#: The reference backend every speed is compared with.
+REFERENCE_BACKEND = "raycast"
+#: Chunks each single-env timed window is cut into, alternating between the backends.
+INTERLEAVE_CHUNKS = 4
+#: Steps the memory probe runs in each train house.
+RSS_STEPS_PER_HOUSE = 200
+
+
+def _make_env(depth_backend: str, scenes_root, obs_mode: str = "depth", **kwargs):
     import gymnasium as gym
 
     import tasks  # noqa: F401
 
     return gym.make(
-        "CommNav-v0",
-        depth_backend=depth_backend,
-        obs_mode=obs_mode,
-        scenes_root=scenes_root,
-        scene_names=scene_names,
+        "CommNav-v0", depth_backend=depth_backend, obs_mode=obs_mode, scenes_root=scenes_root, **kwargs
     ).unwrapped
 
 
@@ -85,6 +96,28 @@ def time_one_env(
             step()
         elapsed += time.perf_counter() - start
     return steps * episodes / elapsed
+
+
+def time_interleaved(
+    envs: dict, steps: int, warmup: int = DEFAULT_WARMUP_STEPS, episodes: int = EPISODES, seed: int = 0
+) -> dict:
+    """Steady-state steps/s of several envs (e.g. one per depth backend) on the same episodes, their
+    timed windows cut into `INTERLEAVE_CHUNKS` chunks that alternate between the envs, so a change in
+    machine load hits all of them alike."""
+    first = next(iter(envs.values()))
+    warmup, steps = _window(steps, warmup, first.cfg.max_episode_steps)
+    elapsed = dict.fromkeys(envs, 0.0)
+    chunk = max(1, steps // INTERLEAVE_CHUNKS)
+    for k in range(episodes):
+        stepping = {name: _episode(env, seed + k, warmup) for name, env in envs.items()}
+        for _ in range(steps // chunk):
+            for name, step in stepping.items():
+                start = time.perf_counter()
+                for _ in range(chunk):
+                    step()
+                elapsed[name] += time.perf_counter() - start
+    n = (steps // chunk) * chunk * episodes
+    return {name: n / t for name, t in elapsed.items()}
 
 
 class _Timed:
@@ -129,7 +162,8 @@ def profile_phases(
             setattr(env if name in ("evaluate", "_get_obs") else world, name, timer)
         if depth is not None:
             builder.depth = timed = _Timed(depth)
-        cache0 = dict(world.geodesic.cache_info())
+        cache_info = getattr(world.geodesic, "cache_info", None)  # a cached geodesic service only
+        cache0 = dict(cache_info()) if cache_info else {"hits": 0, "misses": 0}
         start = time.perf_counter()
         try:
             for _ in range(steps):
@@ -145,7 +179,7 @@ def profile_phases(
             t[label] += timers[name].total
         t["evaluate (geodesic, metrics)"] += timers["evaluate"].total
         t["observations"] += timers["_get_obs"].total
-        info1 = world.geodesic.cache_info()
+        info1 = cache_info() if cache_info else cache0
         hits += info1["hits"] - cache0["hits"]
         misses += info1["misses"] - cache0["misses"]
     n = steps * episodes
@@ -161,7 +195,7 @@ def profile_phases(
     return {
         "steps_per_s": n / total,
         "us_per_step": phases,
-        "geodesic_cache_hit_rate": hits / max(hits + misses, 1),
+        "geodesic_cache_hit_rate": hits / (hits + misses) if hits + misses else None,
     }
 
 
@@ -275,9 +309,97 @@ def time_vector(
         venv.close()
 
 
+# --- an imported house ---------------------------------------------------------------------------------
+def sample_import_mesh():
+    """A 10 x 8 m floorplan mesh as a user would import one: outer walls, a partition with a doorway,
+    a round table (a 24-sided cylinder) and an L-shaped counter."""
+    import trimesh
+    from shapely.geometry import box
+
+    from scenes.config import WALL_HEIGHT
+
+    wall = 0.2
+    outer = box(0, 0, 10, 8).difference(box(wall, wall, 10 - wall, 8 - wall))
+    partition = box(5.0, wall, 5.2, 3.5).union(box(5.0, 4.6, 5.2, 8 - wall))
+    table = trimesh.creation.cylinder(radius=0.6, height=0.75, sections=24)
+    table.apply_translation([2.5, 4.0, 0.375])
+    counter = box(7.0, 6.0, 9.8, 6.6).union(box(9.2, 4.0, 9.8, 6.6))
+    return trimesh.util.concatenate(
+        [
+            trimesh.creation.extrude_polygon(outer.union(partition), WALL_HEIGHT),
+            table,
+            trimesh.creation.extrude_polygon(counter, 0.95),
+        ]
+    )
+
+
+def build_import_house(root) -> str:
+    """Build `sample_import_mesh()` into the folder `root` (as `commnav scenes build --from-mesh`
+    would); returns the house name."""
+    from pathlib import Path
+
+    from scenes.builder import build_house
+
+    name = "import_bench"
+    build_house(sample_import_mesh(), Path(root) / name, name=name, split="import")
+    return name
+
+
+# --- memory --------------------------------------------------------------------------------------------
+def _rss_mb() -> tuple[float, float]:
+    """(resident set, peak resident set) of this process in MB (Linux /proc; else the peak twice)."""
+    try:
+        with open("/proc/self/status") as f:
+            fields = dict(line.split(":", 1) for line in f)
+        return int(fields["VmRSS"].split()[0]) / 1024, int(fields["VmHWM"].split()[0]) / 1024
+    except OSError:
+        import resource
+
+        peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+        return peak, peak
+
+
+def _rss_worker(depth_backend: str, scenes_root: str, steps: int, scene_names, results) -> None:
+    env = _make_env(depth_backend, scenes_root, scene_names=scene_names)
+    rng = np.random.default_rng(0)
+    names = list(env._scene_names)
+    first = None
+    for i, name in enumerate(names):
+        env.reset(seed=i, options={"scene": name})
+        for _ in range(steps):
+            _, _, term, trunc, _ = env.step(rng.uniform(-1, 1, size=2))
+            if term or trunc:
+                env.reset(options={"scene": name})
+        if first is None:
+            first = _rss_mb()[0]
+    rss, peak = _rss_mb()
+    results.put({"houses": len(names), "rss_one_house_mb": first, "rss_mb": rss, "peak_mb": peak})
+    env.close()
+
+
+def rss_after_houses(
+    depth_backend: str, scenes_root, steps: int = RSS_STEPS_PER_HOUSE, scene_names=None
+) -> dict:
+    """Resident memory of one env in a fresh process after `steps` steps in each of its houses (the
+    train split unless `scene_names`)."""
+    ctx = mp.get_context("spawn")
+    results = ctx.Queue()
+    args = (depth_backend, str(scenes_root), steps, scene_names, results)
+    proc = ctx.Process(target=_rss_worker, args=args, daemon=True)
+    proc.start()
+    out = results.get()
+    proc.join()
+    return out
+
+
+# --- the command ---------------------------------------------------------------------------------------
+def _ratio(value: float, reference: float | None) -> str:
+    return f"{value / reference:.2f}x" if reference else "-"
+
+
 def bench_env(
     steps: int = 2000,
-    backends: tuple[str, ...] = ("raycast", "gl"),
+    backends: tuple[str, ...] = ("column", REFERENCE_BACKEND),
     scenes_root=None,
     num_envs: int = 8,
     warmup: int = DEFAULT_WARMUP_STEPS,
@@ -286,94 +408,154 @@ def bench_env(
 ) -> dict:
     """Run the measurements of the module docstring and print them; `steps` = timed steps per window
     (at most an episode minus the warm-up). Houses: `tasks.episodes.bench_houses` (the train split,
-    the houses of `episode_set`, the named `houses`, or every house of a folder of imports)."""
+    the houses of `episode_set`, the named `houses`, or every house of a folder of imports). The first
+    backend is the one measured in depth (3 humans, imported house, all cores, memory); speeds are
+    compared with `raycast` (added if missing)."""
+    import tempfile
+
     from rich.console import Console
     from rich.table import Table
 
     from scenes.catalog import default_scenes_root
     from tasks.episodes import bench_houses
+    from tasks.sensors import DEPTH_BACKENDS
 
+    unknown = [b for b in backends if b not in DEPTH_BACKENDS]
+    if unknown:
+        raise ValueError(f"unknown depth backend(s) {unknown}: choose from {list(DEPTH_BACKENDS)}")
+    backends = tuple(dict.fromkeys((*backends, REFERENCE_BACKEND)))  # the reference is always there
+    main = backends[0]
+    if "gl" in backends:
+        os.environ.setdefault("MUJOCO_GL", "egl")
     scenes_root = scenes_root or default_scenes_root()
     names = bench_houses(scenes_root, episode_set, houses)
     cores = os.cpu_count() or 1
-    console = Console()
+    console = Console(width=None if sys.stdout.isatty() else 150)  # wide tables when piped to a file
+
+    from tasks.column_cast import cast_columns
+    from tasks.sensors import warm_up_column_caster
+
+    jit_s = warm_up_column_caster()  # loaded from numba's cache (or compiled, the first time)
+    jit_cached = bool(cast_columns.stats.cache_hits)
     results: dict = {
         "machine": f"{platform.processor() or platform.machine()}, {cores} cores",
         "python": platform.python_version(),
         "warmup": warmup,
-        "backends": {},
+        "steps": steps,
+        "main_backend": main,
+        "jit_load_s": jit_s,
+        "jit_from_cache": jit_cached,
+        "backends": {b: {} for b in backends},
     }
-    for backend in backends:
-        if backend == "gl":
-            os.environ.setdefault("MUJOCO_GL", "egl")
-        env = _make_env(backend, scenes_root, scene_names=names)
-        warm, timed = _window(steps, warmup, env.cfg.max_episode_steps)
-        plain = time_one_env(env, steps, warmup)
-        prof = profile_phases(env, steps, warmup, seed=100)  # other episodes: their own cache misses
-        resets = time_resets(env)
+    envs = {b: _make_env(b, scenes_root, scene_names=names) for b in backends}
+    warm, timed = _window(steps, warmup, envs[main].cfg.max_episode_steps)
+
+    # 1. one env, one process
+    rates = time_interleaved(envs, steps, warmup)
+    ref = rates[REFERENCE_BACKEND]
+    table = Table(
+        title=f"commnav bench env — 1 env, 1 process, default config (2 humans, obs_mode=depth); "
+        f"{timed} timed steps x {EPISODES} episodes after {warm} warm-up steps, backends interleaved"
+    )
+    for col in ("depth backend", "steps/s", "µs/step", f"vs {REFERENCE_BACKEND}"):
+        table.add_column(col, justify="left" if col == "depth backend" else "right")
+    for b, r in rates.items():
+        results["backends"][b]["one_env_steps_per_s"] = r
+        table.add_row(b, f"{r:,.0f}", f"{1e6 / r:,.0f}", _ratio(r, ref))
+    console.print(table)
+
+    # 2. where the time goes
+    profiles = {f"{b}, 2 humans": profile_phases(env, steps, warmup, seed=100) for b, env in envs.items()}
+    resets = time_resets(envs[main])
+    for env in envs.values():
         env.close()
-        state_env = _make_env(backend, scenes_root, obs_mode="state", scene_names=names)
-        state = time_one_env(state_env, steps, warmup)
-        state_env.close()
-        independent = time_independent(cores, steps, backend, scenes_root, warmup=warmup, scene_names=names)
-        vec_steps = max(50, timed // 4)
-        vec = {"scene_names": names}
-        procs = time_vector(
-            "processes", num_envs, vec_steps, backend, scenes_root, warmup, workers=cores, **vec
-        )
-        async_ = time_vector("async", cores, vec_steps, backend, scenes_root, warmup, **vec)
-        threads = time_vector("threads", num_envs, vec_steps, backend, scenes_root, warmup, **vec)
-        agg = sum(independent)
-        results["backends"][backend] = {
-            "one_env_steps_per_s": plain,
-            "state_steps_per_s": state,
-            "independent_processes_steps_per_s": agg,
-            "independent_per_process": independent,
-            "process_vector_steps_per_s": procs,
-            "async_vector_steps_per_s": async_,
-            "threads_steps_per_s": threads,
-            "processes": cores,
-            "num_envs": num_envs,
-            "phases_us_per_step": prof["us_per_step"],
-            "geodesic_cache_hit_rate": prof["geodesic_cache_hit_rate"],
-            **resets,
-        }
-        table = Table(
-            title=f"commnav bench env — depth_backend={backend}, {cores} cores; {timed} timed steps "
-            f"per episode after {warm} warm-up steps"
-        )
-        table.add_column("measurement")
-        table.add_column("steps/s", justify="right")
-        table.add_column("vs 1 env", justify="right")
-        table.add_row(f"1 env, 1 core ({EPISODES} episodes)", f"{plain:,.0f}", "1.00x")
-        each = ", ".join(f"{r:,.0f}" for r in independent)
-        table.add_row(
-            f"{cores} independent processes, 1 env each (the ceiling; each {each})",
-            f"{agg:,.0f}",
-            f"{agg / plain:.2f}x",
-        )
-        table.add_row(
-            f"ProcessVectorEnv, {num_envs} envs on {cores} workers", f"{procs:,.0f}", f"{procs / plain:.2f}x"
-        )
-        table.add_row(
-            f"gymnasium AsyncVectorEnv, {cores} processes (shared memory)",
-            f"{async_:,.0f}",
-            f"{async_ / plain:.2f}x",
-        )
-        table.add_row(
-            f"ThreadedVectorEnv, {num_envs} envs, 1 process", f"{threads:,.0f}", f"{threads / plain:.2f}x"
-        )
-        table.add_row('1 env, 1 core, obs_mode="state"', f"{state:,.0f}", f"{state / plain:.2f}x")
-        console.print(table)
-        phases = Table(
-            title=f"one step (1 env, depth_backend={backend}; geodesic cache hit rate "
-            f"{prof['geodesic_cache_hit_rate']:.0%}); reset {resets['reset_ms']:.1f} ms, "
-            f"first reset in a new house {resets['new_house_reset_ms']:.0f} ms"
-        )
-        phases.add_column("phase")
-        phases.add_column("µs/step", justify="right")
-        for phase, us in prof["us_per_step"].items():
-            phases.add_row(phase, f"{us:,.1f}")
-        phases.add_row("total", f"{sum(prof['us_per_step'].values()):,.1f}")
-        console.print(phases)
+    env3 = _make_env(main, scenes_root, num_humans=3, scene_names=names)
+    profiles[f"{main}, 3 humans"] = profile_phases(env3, steps, warmup, seed=100)
+    env3.close()
+    with tempfile.TemporaryDirectory() as tmp:
+        name = build_import_house(tmp)
+        env_imp = _make_env(main, tmp, scene_names=[name])
+        profiles[f"{main}, imported house"] = profile_phases(env_imp, steps, warmup, seed=100)
+        env_imp.close()
+    results["phases_us_per_step"] = {k: p["us_per_step"] for k, p in profiles.items()}
+    results["geodesic_cache_hit_rate"] = {k: p["geodesic_cache_hit_rate"] for k, p in profiles.items()}
+    results.update(resets)
+    phases = Table(
+        title=f"one step, µs per phase (1 env); reset {resets['reset_ms']:.1f} ms, first reset in a new "
+        f"house {resets['new_house_reset_ms']:.0f} ms ({main})"
+    )
+    phases.add_column("phase")
+    for key in profiles:
+        phases.add_column(key, justify="right")
+    keys = list(dict.fromkeys(k for p in profiles.values() for k in p["us_per_step"]))
+    for k in keys:
+        phases.add_row(k, *(f"{p['us_per_step'].get(k, 0.0):,.1f}" for p in profiles.values()))
+    phases.add_row("total", *(f"{sum(p['us_per_step'].values()):,.1f}" for p in profiles.values()))
+    phases.add_row(
+        "steps/s (timed with the phase timers)", *(f"{p['steps_per_s']:,.0f}" for p in profiles.values())
+    )
+    hit = [p["geodesic_cache_hit_rate"] for p in profiles.values()]
+    if any(h is not None for h in hit):
+        phases.add_row("geodesic cache hit rate", *("-" if h is None else f"{h:.0%}" for h in hit))
+    console.print(phases)
+
+    # 3-5. all cores, vector envs, other modes
+    vec_steps = max(50, timed // 4)
+    independent = time_independent(cores, steps, main, scenes_root, warmup=warmup, scene_names=names)
+    vec = {"scene_names": names}
+    procs = {
+        b: time_vector("processes", num_envs, vec_steps, b, scenes_root, warmup, workers=cores, **vec)
+        for b in backends
+    }
+    async_ = time_vector("async", cores, vec_steps, main, scenes_root, warmup, **vec)
+    threads = time_vector("threads", num_envs, vec_steps, main, scenes_root, warmup, **vec)
+    modes = {}
+    for obs_mode in ("state", "scan"):
+        env = _make_env(main, scenes_root, obs_mode=obs_mode, scene_names=names)
+        modes[obs_mode] = time_one_env(env, steps, warmup)
+        env.close()
+    agg = sum(independent)
+    one = rates[main]
+    results["backends"][main].update(
+        independent_processes_steps_per_s=agg,
+        independent_per_process=independent,
+        async_vector_steps_per_s=async_,
+        threads_steps_per_s=threads,
+        state_steps_per_s=modes["state"],
+        scan_steps_per_s=modes["scan"],
+    )
+    for b, r in procs.items():
+        results["backends"][b]["process_vector_steps_per_s"] = r
+    results.update(processes=cores, num_envs=num_envs)
+    table = Table(title=f"all {cores} cores and other modes (depth_backend={main} unless named)")
+    for col in ("measurement", "steps/s", f"vs 1 env ({main})", f"vs {REFERENCE_BACKEND} same setup"):
+        table.add_column(col, justify="left" if col == "measurement" else "right")
+    each = ", ".join(f"{r:,.0f}" for r in independent)
+    label = f"{cores} independent processes, 1 env each (the ceiling; each {each})"
+    table.add_row(label, f"{agg:,.0f}", _ratio(agg, one), "")
+    for b, r in procs.items():
+        label = f"ProcessVectorEnv, {num_envs} envs on {cores} workers, {b}"
+        table.add_row(label, f"{r:,.0f}", _ratio(r, one), _ratio(r, procs[REFERENCE_BACKEND]))
+    table.add_row(f"gymnasium AsyncVectorEnv, {cores} processes", f"{async_:,.0f}", _ratio(async_, one), "")
+    table.add_row(
+        f"ThreadedVectorEnv, {num_envs} envs, 1 process", f"{threads:,.0f}", _ratio(threads, one), ""
+    )
+    table.add_row(
+        '1 env, obs_mode="state" (no images)', f"{modes['state']:,.0f}", _ratio(modes["state"], one), ""
+    )
+    table.add_row('1 env, obs_mode="scan"', f"{modes['scan']:,.0f}", _ratio(modes["scan"], one), "")
+    console.print(table)
+
+    # 7-8. memory, JIT
+    rss = rss_after_houses(main, scenes_root, scene_names=names)
+    results["memory"] = rss
+    console.print(
+        f"memory ({main}): one env in a fresh process, RSS {rss['rss_one_house_mb']:,.0f} MB after one "
+        f"house, {rss['rss_mb']:,.0f} MB (peak {rss['peak_mb']:,.0f} MB) after {RSS_STEPS_PER_HOUSE} "
+        f"steps in each of its {rss['houses']} houses"
+    )
+    how = (
+        "loaded from numba's on-disk cache" if jit_cached else "compiled (first run here: cached from now on)"
+    )
+    console.print(f"numba JIT: the column caster {how} in {jit_s:.2f} s in this process")
     return results

@@ -18,7 +18,7 @@ from tasks import metrics as metrics_lib
 from tasks.config import TaskConfig
 from tasks.entities import HouseArena, Humanoid, Robot
 from tasks.episodes import sample_episode
-from tasks.observations import ObservationBuilder
+from tasks.observations import DEPTH_BACKENDS, ObservationBuilder
 from tasks.world import CommNavWorld, Episode
 
 #: dm_env cannot carry strings: in language mode the composer observable holds the utterance as
@@ -36,7 +36,7 @@ class CommNavTask(composer.Task):
         episodes: list[Episode] | None = None,
         obs_mode: str = "depth",
         comm_mode: str = "structured",
-        depth_backend: str = "raycast",
+        depth_backend: str = DEPTH_BACKENDS[0],
         privileged: bool = False,
         mask: frozenset = frozenset(),
         reward_mode: str = "dense",
@@ -81,6 +81,8 @@ class CommNavTask(composer.Task):
         keys = ["gps_compass", "prev_action", "target_identified"]
         if "depth" in self._obs_args["obs_mode"]:
             keys += ["depth", "detector"]
+        if "scan" in self._obs_args["obs_mode"]:
+            keys += ["scan_depth", "scan_detector"]
         if "state" in self._obs_args["obs_mode"]:
             keys.append("humans")
         if self._obs_args["comm_mode"] != "none":

@@ -44,7 +44,7 @@ class CommNavEnv(gym.Env):
         obs_mode: str = "depth",
         reward_mode: str = "dense",
         comm_mode: str | None = None,
-        depth_backend: str = "raycast",
+        depth_backend: str = DEPTH_BACKENDS[0],
         privileged: bool = False,
         mask: str | frozenset = "",
         split: str = "train",

@@ -5,6 +5,9 @@ exposes each entry as a `Generic` observable. Modes are plain strings (ManiSkill
 - obs_mode "depth": egocentric `depth` + aligned `detector` images (Habitat style);
 - obs_mode "state": no images; `humans` lists what the robot sees of each human (a perfect detector);
 - obs_mode "depth+state": both;
+- obs_mode "scan": the 1-D scan of the same depth image instead of the images: `scan_depth` (W,), the
+  nearest normalised depth per column, and `scan_detector` (W,), the detector class per column (max over
+  the column: 0 none, 1 a human, 2 the identified target); "scan+state" adds `humans`;
 - comm_mode "none" | "structured" (`comm`: the S vector, spec 5-6) | "language" (`comm`: an utterance).
 Every mode also has `gps_compass`, `prev_action` and `target_identified`; `privileged=True` adds
 `humans_history` (every human's last 20 poses) and `target_pose` (for SDA and oracles).
@@ -20,12 +23,11 @@ import numpy as np
 
 from scenes import config as scene_cfg
 from tasks import comm as comm_lib
-from tasks.sensors import make_depth_sensor, visible_humans
+from tasks.sensors import DEPTH_BACKENDS, make_depth_sensor, visible_humans
 from tasks.verbalise import make_verbaliser
 
-OBS_MODES = ("depth", "state", "depth+state")
+OBS_MODES = ("depth", "state", "depth+state", "scan", "scan+state")
 COMM_MODES = ("none", "structured", "language")
-DEPTH_BACKENDS = ("raycast", "gl")
 #: Longest utterance the language channel carries (characters).
 MAX_UTTERANCE_CHARS = 512
 UTTERANCE_CHARSET = string.printable
@@ -63,7 +65,7 @@ class ObservationBuilder:
         world,
         obs_mode: str = "depth",
         comm_mode: str = "structured",
-        depth_backend: str = "raycast",
+        depth_backend: str = DEPTH_BACKENDS[0],
         privileged: bool = False,
         mask: frozenset = frozenset(),
         verbaliser: str = "template",
@@ -75,9 +77,10 @@ class ObservationBuilder:
         self.obs_mode, self.comm_mode, self.privileged, self.mask = obs_mode, comm_mode, privileged, mask
         cfg = world.cfg
         self.wants_depth = "depth" in obs_mode
+        self.wants_scan = "scan" in obs_mode
         self.wants_state = "state" in obs_mode
         self.depth = None
-        if self.wants_depth:
+        if self.wants_depth or self.wants_scan:
             self.depth = make_depth_sensor(
                 depth_backend,
                 world.model,
@@ -107,6 +110,9 @@ class ObservationBuilder:
             shape = (cfg.depth_height, cfg.depth_width, 1)
             spaces["depth"] = gym.spaces.Box(0.0, 1.0, shape, f32)
             spaces["detector"] = gym.spaces.Box(0, 2, shape, np.uint8)
+        if self.wants_scan:
+            spaces["scan_depth"] = gym.spaces.Box(0.0, 1.0, (cfg.depth_width,), f32)
+            spaces["scan_detector"] = gym.spaces.Box(0, 2, (cfg.depth_width,), np.uint8)
         if self.wants_state:
             spaces["humans"] = gym.spaces.Box(-np.inf, np.inf, (n, HUMAN_ROW), f32)
         spaces["gps_compass"] = gym.spaces.Box(-np.inf, np.inf, (3,), f32)
@@ -132,6 +138,11 @@ class ObservationBuilder:
             depth, detector = self.depth(w.data, target_index=target)
             obs["depth"] = depth[..., None]
             obs["detector"] = detector[..., None]
+        if self.wants_scan:
+            target = w.episode.target_index if w.identified else None
+            scan_depth, scan_detector = self.depth.scan(w.data, target_index=target)
+            obs["scan_depth"] = scan_depth.copy()  # the sensor's buffers; callers may keep observations
+            obs["scan_detector"] = scan_detector.copy()
         if self.wants_state:
             obs["humans"] = self._humans_rows(pose)
         start = tuple(float(v) for v in w.episode.robot_start)

@@ -1,17 +1,22 @@
 """Egocentric depth + humanoid detector (TASK_SPEC 7), and cheap visibility tests for scripted agents.
 
-Two depth backends with one output contract, selected by `make_depth_sensor`:
+Three depth backends with one output contract, selected by `make_depth_sensor`:
 
-- `RaycastDepth` (default, GL-free): one `mj_multiRay` per image. The hit geom ids give the detector
-  for free through a precomputed geom -> human table. The call releases the GIL, so a thread pool of
-  environments (one MjData each) runs in parallel.
+- `ColumnDepth` (backend "column", the default; kernels in `tasks.column_cast`): a compiled 2.5D caster
+  that gives exactly `RaycastDepth`'s images (bit for bit) about 5-8x faster; it needs a level camera
+  and primitive geoms (no meshes) in the sensor groups, else it says to use "raycast".
+- `RaycastDepth` ("raycast", GL-free, the reference): one `mj_multiRay` per image. The hit geom ids give
+  the detector for free through a precomputed geom -> human table. The call releases the GIL, so a
+  thread pool of environments (one MjData each) runs in parallel.
 - `GLDepth`: OpenGL offscreen rendering (MuJoCo's classic renderer; EGL or OSMesa headless). One
   segmentation render gives both the geom ids (colour buffer) and the depth buffer.
 
-Output contract (both): ``depth`` float32 (H, W) = camera-plane depth / max_range clipped to [0, 1],
+Output contract (all): ``depth`` float32 (H, W) = camera-plane depth / max_range clipped to [0, 1],
 1.0 where nothing is hit within range; ``detector`` uint8 (H, W): 0 = no human, 1 = a human,
 2 = the target (only when ``target_index`` is given, i.e. once identified). A human surface beyond
 max_range (plane depth) is not detected. Row 0 is the top of the image, column 0 its left.
+``scan(data, target_index)`` gives the 1-D scan of the same image: per column the nearest depth (min
+over the rows) and the detector class (max over the rows), float32 (W,) and uint8 (W,).
 
 Shared intrinsics: an ideal pinhole with square pixels, horizontal FOV ``hfov_deg`` across the image
 width, so ``tan(vfov/2) = tan(hfov/2) * H / W``; pixel (r, c) samples through its centre. The
@@ -37,12 +42,14 @@ from __future__ import annotations
 
 import math
 import os
+import time
 from collections.abc import Sequence
 
 import mujoco
 import numpy as np
 
 from scenes import config as scene_cfg
+from tasks import column_cast
 from tasks.config import TaskConfig
 
 _DEFAULTS = TaskConfig()
@@ -222,6 +229,25 @@ class _SensorBase:
             raise ValueError(f"target_index {target_index} out of range [0, {self.num_humans})")
         return self._det_tables[target_index + 1]
 
+    def scan(self, data: mujoco.MjData, target_index: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """(nearest depth float32 (W,), detector class uint8 (W,)) per image column, from the image.
+
+        Internal buffers, overwritten by the next call. (`ColumnDepth` accumulates them while casting.)
+        """
+        if not hasattr(self, "_scan_buffers"):
+            self._scan_buffers = (
+                np.empty(self.shape, dtype=np.float32),
+                np.empty(self.shape, dtype=np.uint8),
+                np.empty(self.width, dtype=np.float32),
+                np.empty(self.width, dtype=np.uint8),
+            )
+        depth, detector, scan_depth, scan_det = self._scan_buffers
+        self(data, target_index, depth_out=depth, detector_out=detector)
+        np.min(depth, axis=0, out=scan_depth)
+        scan_depth += 0.0  # -0.0 (a hit at distance 0, inside a geom) reads +0.0, as in ColumnDepth
+        np.max(detector, axis=0, out=scan_det)
+        return scan_depth, scan_det
+
     def _finish_detector(self, human: np.ndarray, target_index: int | None, detector: np.ndarray) -> None:
         """human: int (H*W,) human index + 1 (0 = none) -> detector image and pixel counts."""
         np.take(self._detector_row(target_index), human, out=detector.reshape(-1))
@@ -317,6 +343,140 @@ class RaycastDepth(_SensorBase):
         np.copyto(depth.reshape(-1), d, casting="same_kind")
         self._finish_detector(self._human, target_index, detector)
         return depth, detector
+
+
+# --------------------------------------------------------------------------------------------------
+# column backend (the default)
+
+
+class ColumnDepth(RaycastDepth):
+    """Depth + detector bit-identical to `RaycastDepth`, by the compiled 2.5D column caster of
+    `tasks.column_cast` (how and why it is exact: that module's docstring).
+
+    Also gives the per-column scan (`scan`). One instance per MjData / thread (scratch buffers); the
+    compiled cast releases the GIL, so a thread pool of environments casts in parallel.
+    """
+
+    def __init__(
+        self,
+        model: mujoco.MjModel,
+        camera: str | int = "robot_camera",
+        width: int = _DEFAULTS.depth_width,
+        height: int = _DEFAULTS.depth_height,
+        hfov_deg: float = _DEFAULTS.depth_hfov_deg,
+        max_range: float = _DEFAULTS.depth_max_range,
+        human_body_ids: Sequence[int] | None = None,
+        exclude_body: int | None = None,
+    ) -> None:
+        super().__init__(model, camera, width, height, hfov_deg, max_range, human_body_ids, exclude_body)
+        geo = column_cast.column_geometry(model, _SENSOR_MASK, self.exclude_body)
+        # Per ray, for culling only (rotation about z keeps them): horizontal metres per unit of ray
+        # length and rise per horizontal metre, from the camera-frame directions (level camera).
+        dirs = self._dirs_cam
+        self._ray_kh = np.hypot(dirs[:, 0], dirs[:, 2])
+        self._ray_slope = dirs[:, 1] / self._ray_kh
+        self._planes, self._zbox_gid, self._zbox_geo = geo["planes"], geo["zbox_gid"], geo["zbox_geo"]
+        self._circ_gid, self._geom_type = geo["circ_gid"], geo["geom_type"]
+        self._geom_size, self._geom_rbound = geo["geom_size"], geo["geom_rbound"]
+        w, nb, nc = self.width, len(self._zbox_gid), len(self._circ_gid)
+        ncand = max(1, nb + nc)
+        self._near_idx = np.empty(max(1, nb), dtype=np.int64)
+        self._near_col = np.empty((max(1, nb), 2), dtype=np.int64)  # first and last column it may cover
+        self._circ_col = np.empty((max(1, nc), 2), dtype=np.int64)
+        self._tan_half = math.tan(math.radians(self.hfov_deg) / 2.0)
+        # per column: candidate geom ids, and (entry, exit) along the 2-D ray, (z_lo, z_hi) widened
+        self._cand_gid = np.empty((w, ncand), dtype=np.int32)
+        # (+ the entry face for the fast path: distance, axis, side, and the top it must stay below)
+        self._cand_s = np.empty((w, ncand, 8), dtype=np.float64)
+        self._circ_sel = np.empty(max(1, nc), dtype=np.int32)
+        self._circ_geo = np.empty((max(1, nc), 5), dtype=np.float64)  # cx, cy, r, z_lo, z_hi
+        self._depth_flat = np.empty(w * self.height, dtype=np.float32)
+        self._det_flat = np.empty(w * self.height, dtype=np.uint8)
+        self._scan_depth = np.empty(w, dtype=np.float32)
+        self._scan_det = np.empty(w, dtype=np.uint8)
+
+    def _run(self, data: mujoco.MjData, target_index: int | None, depth: np.ndarray, det: np.ndarray) -> None:
+        cid = self.camera_id
+        xmat = data.cam_xmat[cid]
+        # Level camera: its right (x) and viewing (-z) axes horizontal, so every column is vertical.
+        if abs(xmat[6]) > column_cast.LEVEL_TOLERANCE or abs(xmat[8]) > column_cast.LEVEL_TOLERANCE:
+            raise ValueError(
+                f"depth_backend 'column' needs a level camera, but camera {cid} is rolled or pitched "
+                f"(axis z components {xmat[6]:.3g}, {xmat[8]:.3g}): use depth_backend='raycast'"
+            )
+        row = self._detector_row(target_index)
+        # The ray directions exactly as RaycastDepth computes them (same numpy call: same doubles).
+        np.matmul(self._dirs_cam, xmat.reshape(3, 3).T, out=self._vec)
+        column_cast.cast_columns(
+            data.cam_xpos[cid],
+            self._vec,
+            self.width,
+            self.height,
+            data.geom_xpos,
+            data.geom_xmat,
+            self._geom_size,
+            self._geom_type,
+            self._geom_rbound,
+            self._planes,
+            self._zbox_gid,
+            self._zbox_geo,
+            self._circ_gid,
+            self._geom_human,
+            self._cos_over_range,
+            self._ray_kh,
+            self._ray_slope,
+            row,
+            self.cutoff,
+            column_cast.CULL_MARGIN,
+            xmat,
+            self._tan_half,
+            self._near_idx,
+            self._near_col,
+            self._circ_col,
+            self._cand_gid,
+            self._cand_s,
+            self._circ_sel,
+            self._circ_geo,
+            depth.reshape(-1),
+            det.reshape(-1),
+            self._pixel_counts,
+            self._scan_depth,
+            self._scan_det,
+        )
+
+    def __call__(
+        self,
+        data: mujoco.MjData,
+        target_index: int | None = None,
+        depth_out: np.ndarray | None = None,
+        detector_out: np.ndarray | None = None,
+    ) -> tuple[np.ndarray, np.ndarray]:
+        depth = _check_out(depth_out, self.shape, np.float32, "depth_out")
+        detector = _check_out(detector_out, self.shape, np.uint8, "detector_out")
+        self._run(data, target_index, depth, detector)
+        return depth, detector
+
+    def scan(self, data: mujoco.MjData, target_index: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """(nearest depth float32 (W,), detector class uint8 (W,)) per column: internal buffers."""
+        self._run(data, target_index, self._depth_flat, self._det_flat)
+        return self._scan_depth, self._scan_det
+
+
+def warm_up_column_caster() -> float:
+    """Compile the column caster (or load it from numba's on-disk cache) on a tiny scene; returns the
+    seconds it took."""
+    start = time.perf_counter()
+    spec = mujoco.MjSpec()
+    body = spec.worldbody.add_body(name="eye")
+    body.add_camera(name="eye", xyaxes=[0, -1, 0, 0, 0, 1])
+    spec.worldbody.add_geom(type=mujoco.mjtGeom.mjGEOM_PLANE, size=[5, 5, 0.1], group=0)
+    spec.worldbody.add_geom(type=mujoco.mjtGeom.mjGEOM_BOX, pos=[3, 0, 1], size=[0.1, 2, 1], group=1)
+    spec.worldbody.add_geom(type=mujoco.mjtGeom.mjGEOM_SPHERE, pos=[2, 1, 1], size=[0.2, 0, 0], group=3)
+    model = spec.compile()
+    data = mujoco.MjData(model)
+    mujoco.mj_forward(model, data)
+    ColumnDepth(model, camera="eye", width=4, height=3, human_body_ids=[])(data)
+    return time.perf_counter() - start
 
 
 # --------------------------------------------------------------------------------------------------
@@ -534,14 +694,19 @@ class GLDepth(_SensorBase):
 # --------------------------------------------------------------------------------------------------
 # factory
 
-DEPTH_BACKENDS = ("raycast", "gl")
+#: Depth backends, the default first.
+DEPTH_BACKENDS = ("column", "raycast", "gl")
 
 
 def make_depth_sensor(backend: str, model: mujoco.MjModel, **kwargs) -> RaycastDepth | GLDepth:
-    """`RaycastDepth` (backend "raycast") or `GLDepth` ("gl"); kwargs go to the constructor.
+    """`ColumnDepth` (backend "column"), `RaycastDepth` ("raycast") or `GLDepth` ("gl"); kwargs go to
+    the constructor.
 
-    Raises ValueError for an unknown backend and GLUnavailableError when "gl" cannot get a context.
+    Raises ValueError for an unknown backend or a model "column" cannot cast (meshes in the sensor
+    groups), and GLUnavailableError when "gl" cannot get a context.
     """
+    if backend == "column":
+        return ColumnDepth(model, **kwargs)
     if backend == "raycast":
         return RaycastDepth(model, **kwargs)
     if backend == "gl":

@@ -67,7 +67,7 @@ def gl_available(model):
     return True
 
 
-@pytest.fixture(params=["raycast", "gl"])
+@pytest.fixture(params=["column", "raycast", "gl"])
 def make(request, model):
     """make(**kwargs) -> sensor of the parametrised backend (GL instances closed afterwards)."""
     if request.param == "gl":
@@ -366,3 +366,15 @@ def test_gl_does_not_change_camera_intrinsics_in_model(model, gl_available):
     with GLDepth(model, hfov_deg=60.0, width=16, height=16):
         pass
     assert float(model.cam_fovy[0]) == fovy
+
+
+def test_scan_is_the_column_min_depth_and_max_class(make, model, data):
+    sensor = make()
+    for pose in ((0.0, 0.0, 0.0), (0.4, 0.3, 0.5), (0.2, -0.4, -0.6)):
+        ss.set_robot_pose(model, data, *pose)
+        depth, det = (a.copy() for a in sensor(data, target_index=1))
+        scan_depth, scan_det = sensor.scan(data, target_index=1)
+        assert scan_depth.shape == (W,) and scan_depth.dtype == np.float32 and scan_det.dtype == np.uint8
+        np.testing.assert_array_equal(scan_depth, depth.min(axis=0))
+        np.testing.assert_array_equal(scan_det, det.max(axis=0))
+    assert set(np.unique(scan_det)) <= {0, 1, 2}
