@@ -149,3 +149,13 @@ def test_scene_constant_values_match():
             checked += 1
     assert checked >= 15, checked
     assert not bad, bad
+
+
+def test_metric_table_lists_every_episode_metric():
+    from tasks.metrics import EPISODE_METRIC_KEYS
+
+    text = _text()
+    section = text[text.index("## 9. ") : text.index("## 10. ")]
+    documented = re.findall(r"^\| `(\w+)`(?: \(m\))? \|", section, flags=re.M)
+    documented = [k for k in documented if k not in {f.name for f in dataclasses.fields(TaskConfig)}]
+    assert sorted(documented) == sorted(EPISODE_METRIC_KEYS)
