@@ -158,8 +158,13 @@ def episodes_build(
     out: Path = typer.Option(
         None, help="file to write (default: <scenes>/episodes/episodes_<split>_...json)"
     ),
+    set_: list[str] = typer.Option(
+        None, "--set", help="sampling constant, key=value (repeatable), e.g. ignore_robot_prob=0.5"
+    ),
+    config: Path = CONFIG_OPT,
 ):
     """Sample a fixed episode set over the houses of a split (or the named --house ones)."""
+    from eval.overrides import sampling_config
     from tasks.episodes import build_episode_set_file
 
     path = build_episode_set_file(
@@ -170,6 +175,7 @@ def episodes_build(
         scenes_root=scenes,
         out=out,
         houses=house or None,
+        cfg=sampling_config(num_humans, config, set_ or ()),
     )
     typer.echo(f"wrote {path}")
 

@@ -17,7 +17,7 @@ from eval.runner import run_evaluation
 from eval.spec import EvalSpec
 from policies import SCRIPTED, make_policy
 from policies.base import MapView
-from tasks.episodes import DEFAULT_EPISODE_COUNT, resolve_episode_set, scene_hashes
+from tasks.episodes import DEFAULT_EPISODE_COUNT, SAMPLING_FIELDS, resolve_episode_set, scene_hashes
 
 
 def policy_class(name: str):
@@ -110,6 +110,13 @@ def evaluate(
     scenes_root = Path(scenes_root or default_scenes_root())
     mask_names = sorted(parse_mask(mask))
     task = task_overrides(config_file, set_items)
+    baked = sorted(set(task) & set(SAMPLING_FIELDS))
+    if baked:
+        raise ValueError(
+            f"{baked[0]} is fixed by each episode of a set (it decides the episodes' ignore_robot flags), "
+            f"so --set/--config cannot change it here: build a set with `commnav episodes build --set "
+            f"{baked[0]}=...` and pass it with --episode-set"
+        )
     num_humans = _one_value("num_humans", num_humans, task, "--num-humans", 2)
     human_speed = _one_value("human_speed_scale", human_speed, task, "--human-speed", 1.0)
     eps, set_path = resolve_episode_set(

@@ -170,3 +170,13 @@ def task_overrides(config_file: Path | str | None = None, set_items: typing.Iter
     except (TypeError, ValueError) as exc:
         raise OverrideError(f"bad task config: {str(exc).splitlines()[0]}") from None
     return out
+
+
+def sampling_config(num_humans: int, config_file=None, set_items: typing.Iterable[str] = ()) -> TaskConfig:
+    """The TaskConfig `commnav episodes build` samples with (`--set ignore_robot_prob=0.5` ...)."""
+    overrides = task_overrides(config_file, set_items)
+    if overrides.setdefault("num_humans", num_humans) != num_humans:
+        raise OverrideError(
+            f"--num-humans {num_humans} and num_humans={overrides['num_humans']} disagree: set it once"
+        )
+    return TaskConfig.from_overrides(**overrides)

@@ -29,6 +29,9 @@ SHIPPED_DIR = Path(__file__).parent / "data"
 DEFAULT_EPISODE_COUNT = 400
 #: Own episode sets live in this folder of the scene folder they were sampled in.
 EPISODES_SUBDIR = "episodes"
+#: TaskConfig fields that only shape how episodes are sampled: a fixed set has them baked in (each
+#: episode fixes who ignores the robot), so changing them means building another set.
+SAMPLING_FIELDS = ("ignore_robot_prob",)
 
 
 class EpisodeSetError(ValueError):

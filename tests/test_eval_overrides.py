@@ -164,3 +164,29 @@ def test_study_axes_are_set_once(built_scenes_root, episode_set, tmp_path):
             episode_set=episode_set,
         )
     assert not (tmp_path / "x").exists()
+
+
+def test_sampling_constants_go_into_the_episode_set(built_scenes_root, episode_set, tmp_path):
+    """ignore_robot_prob only shapes sampling: a fixed set bakes it into each episode's ignore_robot
+    flags, so eval refuses it (it would silently do nothing) and `episodes build --set` takes it."""
+    from typer.testing import CliRunner
+
+    from commnav_cli.main import app
+
+    with pytest.raises(ValueError, match="ignore_robot_prob is fixed by each episode of a set"):
+        evaluate(
+            "explorer",
+            tmp_path / "x",
+            episodes=1,
+            set_items=["ignore_robot_prob=1.0"],
+            scenes_root=built_scenes_root,
+            episode_set=episode_set,
+        )
+    out = tmp_path / "all_ignore.json"
+    args = ["episodes", "build", "--scenes", str(built_scenes_root), "--count", "3", "--out", str(out)]
+    result = CliRunner().invoke(app, [*args, "--set", "ignore_robot_prob=1.0"])
+    assert result.exit_code == 0, result.output
+    episodes = json.loads(out.read_text())["episodes"]
+    assert all(all(ep["ignore_robot"]) for ep in episodes)
+    result = CliRunner().invoke(app, [*args, "--set", "ignore_robot_prob=2"])
+    assert result.exit_code == 2 and "ignore_robot_prob" in result.stderr
