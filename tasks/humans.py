@@ -34,12 +34,13 @@ from it (then draws goals as usual; it may come back once the way is clear).
 Speed: the per-step rules run in two numba kernels over per-human state rows (``_prefer``: waypoints,
 shortcuts, stuck test, preferred velocity; ``_move``: safety layer, integration, heading); Python only
 talks to RVO2 and the planner. RVO2's visibility query (C++) is asked before the kernel for each
-human's current next waypoint (a pure query, so asking when the answer is not needed changes nothing);
-the kernel hands a human back to Python only for another query, a new goal or a re-plan. The kernels
-reproduce the former pure-Python step bit for bit: CPython's ``math.hypot`` (its own correctly rounded
-algorithm, not libm's ``hypot``) is ported as ``_py_hypot``, and the one ``x ** 2`` (libm ``pow``, which
-differs from ``x * x`` in the last bit for ~0.1% of inputs) is re-evaluated in Python when the kernel's
-``x * x`` lies within rounding of the threshold.
+human's current next waypoint unless the grid vetoed that shortcut within the last steps (a pure query,
+so asking when the answer is not needed changes nothing); the kernel hands a human back to Python only
+for another query, a new goal or a re-plan. The kernels reproduce the former pure-Python step bit for
+bit: CPython's ``math.hypot`` (its own correctly rounded algorithm, not libm's ``hypot``) is ported as
+``_py_hypot``, and the one ``x ** 2`` (libm ``pow``, which differs from ``x * x`` in the last bit for
+~0.1% of inputs) is re-evaluated in Python when the kernel's ``x * x`` lies within rounding of the
+threshold.
 """
 
 from __future__ import annotations
@@ -326,12 +327,13 @@ def _prefer(F, IS, WP, clear, prm, t: int, fresh: bool) -> int:
             ask = False
             while k < last:
                 if d > tol:  # not at the waypoint: skip it only if the next one is directly reachable
+                    # (the grid's recent veto first: then RVO2's answer is not needed, so not asked)
+                    if IS[i, _VETO_K] == k and t - IS[i, _VETO_T] < recheck:
+                        break
                     if IS[i, _VIS_K] != k:
                         ask = True
                         break
                     if IS[i, _VIS] == 0:
-                        break
-                    if IS[i, _VETO_K] == k and t - IS[i, _VETO_T] < recheck:
                         break
                     if not _grid_free(clear, prm, px, py, WP[i, k + 1, 0], WP[i, k + 1, 1]):
                         IS[i, _VETO_K], IS[i, _VETO_T] = k, t
@@ -367,11 +369,15 @@ def _prefer(F, IS, WP, clear, prm, t: int, fresh: bool) -> int:
 
 
 @numba.njit(cache=True)
-def _fill_queries(F, IS, WP) -> None:
-    """Q: the RVO2 visibility query each human's next step will probably need (its next waypoint)."""
+def _fill_queries(F, IS, WP, prm, t_next: int) -> None:
+    """The RVO2 visibility query each human's step t_next will probably need (its next waypoint), unless
+    the grid vetoed that shortcut recently (the kernel then does not read the answer)."""
+    recheck = prm[_P_RECHECK]
     for i in range(F.shape[0]):
         k = IS[i, _K]
         ask = IS[i, _IDLE] == 0 and k < IS[i, _LEN] - 1
+        if ask and IS[i, _VETO_K] == k and t_next - IS[i, _VETO_T] < recheck:
+            ask = False
         F[i, _QASK] = 1.0 if ask else 0.0
         if ask:
             F[i, _QAX], F[i, _QAY] = F[i, _PX], F[i, _PY]
@@ -380,7 +386,7 @@ def _fill_queries(F, IS, WP) -> None:
 
 
 @numba.njit(cache=True)
-def _move(F, IS, WP, prm, rx: float, ry: float, gate: int) -> int:
+def _move(F, IS, WP, prm, rx: float, ry: float, gate: int, t_next: int) -> int:
     """ORCA velocities (F[:, _OVX:_OVY]) through the safety layer; integrate, turn, refresh the queries.
 
     gate: -1 = decide whether any pair ends within contact here, 0/1 = Python decided it; returns
@@ -417,7 +423,7 @@ def _move(F, IS, WP, prm, rx: float, ry: float, gate: int) -> int:
         if _py_hypot(vx, vy) > hmin:
             yaw = F[i, _YAW]
             F[i, _YAW] = _nb_wrap(yaw + alpha * _nb_wrap(math.atan2(vy, vx) - yaw))
-    _fill_queries(F, IS, WP)
+    _fill_queries(F, IS, WP, prm, t_next)
     return _MOVED
 
 
@@ -604,7 +610,7 @@ class HumanCrowd:
         self._pairs = [(i, j) for i in range(n) for j in range(i + 1, n)]
         for i in range(n):
             self._new_goal(i)
-        _fill_queries(F, IS, self._WP)
+        _fill_queries(F, IS, self._WP, self._prm, self._t)
         self._publish()
 
     def set_goal(self, i: int, goal: np.ndarray) -> None:
@@ -623,7 +629,7 @@ class HumanCrowd:
                 f"no path from human {i} at {self._F[i, _PX]:.2f},{self._F[i, _PY]:.2f} to goal {g.tolist()}"
             )
         self._IS[i, _REPLANNED] = self._IS[i, _IDLE] = 0
-        _fill_queries(self._F, self._IS, self._WP)
+        _fill_queries(self._F, self._IS, self._WP, self._prm, self._t)
         self._publish()
 
     # --- planning ------------------------------------------------------------------------------
@@ -847,12 +853,12 @@ class HumanCrowd:
         for i, sim in enumerate(self._sim_of):
             v = sim.get_agent_velocity(i)
             F[i, _OVX], F[i, _OVY] = v.x, v.y
-        if _move(F, self._IS, self._WP, self._prm, rx, ry, -1) == _ASK_GATE:
+        if _move(F, self._IS, self._WP, self._prm, rx, ry, -1, self._t + 1) == _ASK_GATE:
             # A pair ends within rounding of contact: decide with the reference expression (libm pow).
             ex, ey = F[:, _SEX].tolist(), F[:, _SEY].tolist()
             limit = self._pair_limit_sq
             gate = any((ex[i] - ex[j]) ** 2 + (ey[i] - ey[j]) ** 2 < limit for i, j in self._pairs)
-            _move(F, self._IS, self._WP, self._prm, rx, ry, int(gate))
+            _move(F, self._IS, self._WP, self._prm, rx, ry, int(gate), self._t + 1)
         self._t += 1
         self._publish()
 

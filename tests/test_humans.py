@@ -589,11 +589,11 @@ def test_pair_gate_within_rounding_is_decided_in_python():
     d2 = (F[1, h._PX] - F[0, h._PX]) ** 2
     assert abs(d2 - crowd._pair_limit_sq) <= h._GATE_SLACK
     before = F.copy()
-    assert h._move(F, IS, WP, crowd._prm, 100.0, 100.0, -1) == h._ASK_GATE
+    assert h._move(F, IS, WP, crowd._prm, 100.0, 100.0, -1, 1) == h._ASK_GATE
     np.testing.assert_array_equal(F[:, : h._UY + 1], before[:, : h._UY + 1])  # nothing moved yet
-    assert h._move(F, IS, WP, crowd._prm, 100.0, 100.0, 0) == h._MOVED
+    assert h._move(F, IS, WP, crowd._prm, 100.0, 100.0, 0, 1) == h._MOVED
     F[1, h._PX] += 1.0  # far apart: decided in the kernel
-    assert h._move(F, IS, WP, crowd._prm, 100.0, 100.0, -1) == h._MOVED
+    assert h._move(F, IS, WP, crowd._prm, 100.0, 100.0, -1, 1) == h._MOVED
 
 
 def test_a_parked_robot_does_not_pin_a_human():
