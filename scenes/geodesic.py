@@ -64,14 +64,19 @@ _CLEAR_SAFETY = 1e-9
 _jit = numba.njit(cache=True, nogil=True)
 
 
-def _drop_collinear(pts: np.ndarray) -> np.ndarray:
+def _drop_collinear(pts: list) -> list:
     """Remove waypoints in the middle of a straight run (corners along a 45-degree staircase)."""
     if len(pts) < 3:
         return pts
-    u, v = pts[1:-1] - pts[:-2], pts[2:] - pts[1:-1]
-    cross = np.abs(u[:, 0] * v[:, 1] - u[:, 1] * v[:, 0])
-    straight = (cross <= 1e-9 * np.linalg.norm(u, axis=1) * np.linalg.norm(v, axis=1)) & ((u * v).sum(1) > 0)
-    return pts[np.concatenate([[True], ~straight, [True]])]
+    out = [pts[0]]
+    for (x0, y0), (x1, y1), (x2, y2) in zip(pts[:-2], pts[1:-1], pts[2:], strict=True):
+        ux, uy, vx, vy = x1 - x0, y1 - y0, x2 - x1, y2 - y1
+        cross = abs(ux * vy - uy * vx)
+        bound = 1e-9 * math.sqrt(ux * ux + uy * uy) * math.sqrt(vx * vx + vy * vy)
+        if not (cross <= bound and ux * vx + uy * vy > 0):
+            out.append((x1, y1))
+    out.append(pts[-1])
+    return out
 
 
 # ---------------------------------------------------------------------------------- compiled kernels
@@ -571,15 +576,19 @@ class GeodesicService:
             )
         _, u, v, poly = self._distance(sa, sb)
         if poly is not None:
-            inner = poly
+            inner = poly.tolist()
         else:
             chain = [] if u < 0 else self._corner_chain(u, v)
-            inner = _drop_collinear(np.array([sa[0], *(self._corners[k] for k in chain), sb[0]]))
-        inner = inner * self.resolution + self._origin
+            cx, cy = self._cx_list, self._cy_list
+            inner = _drop_collinear([sa[0], *((cx[k], cy[k]) for k in chain), sb[0]])
+        res, ox, oy = self.resolution, self._ox, self._oy
+        inner = [(x * res + ox, y * res + oy) for x, y in inner]
         # A snapped endpoint keeps a short leg from the given point (from inside a blocked cell that leg
         # cannot pass segment_free); every other segment was proven free by exact traversal.
-        head = [a] if np.abs(inner[0] - a).max() <= 1e-12 else [a, inner[0]]
-        tail = [b] if np.abs(inner[-1] - b).max() <= 1e-12 else [inner[-1], b]
+        (ax, ay), (bx, by) = a.tolist(), b.tolist()
+        (fx, fy), (lx, ly) = inner[0], inner[-1]
+        head = [(ax, ay)] if max(abs(fx - ax), abs(fy - ay)) <= 1e-12 else [(ax, ay), inner[0]]
+        tail = [(bx, by)] if max(abs(lx - bx), abs(ly - by)) <= 1e-12 else [inner[-1], (bx, by)]
         return np.array([*head, *inner[1:-1], *tail])
 
     def cache_info(self) -> dict:
@@ -602,6 +611,7 @@ class GeodesicService:
         self._corners = self._vertex - CORNER_INSET_CELLS * self._sign
         self._cx = np.ascontiguousarray(self._corners[:, 0])
         self._cy = np.ascontiguousarray(self._corners[:, 1])
+        self._cx_list, self._cy_list = self._cx.tolist(), self._cy.tolist()
         cell = np.floor(self._corners).astype(np.int64)
         self._corner_label = np.ascontiguousarray(self._lab[(cell[:, 1] + 1) * self._wp + cell[:, 0] + 1])
 
