@@ -31,13 +31,16 @@ line-of-sight walks (sphere tracing on a clearance map far from obstacles, a cel
 in numba-compiled code (`cache=True`, `nogil=True`), so the service holds no per-query state: its memory
 is fixed at build time (grid arrays plus the corner table) and threads may share one service.
 
-Accuracy: exact for the grid domain up to the inset (paths pass 1e-3 cells, 5e-5 m at 0.05 m cells,
-inside the corners they wrap). `tests/test_geodesic.py` checks it against an exact polygon
-visibility-graph reference (shapely) on random points, points on cell edges and vertices, and
-wall-sliding trajectories, and against a 16-connected Dijkstra on a 2x finer grid.
+Accuracy: between snapped points the answer is the exact shortest path in the free space eroded by the
+margin (where corners and snapped points live); against the open free space it is longer by at most
+about the margin per corner wrapped (1e-3 cells, 5e-5 m at 0.05 m cells). `tests/test_geodesic.py` checks
+it against an exact shapely visibility-graph reference of that eroded domain (random points agree to
+~1e-15 m; points on cell edges, vertices and wall-sliding positions to one margin, from the snapping rule
+for points inside blocked cells) and against a 16-connected Dijkstra on a 2x finer grid.
 
-Compile cost: the first use after installation compiles the kernels (a few seconds, once); later
-processes load them from numba's cache (`__pycache__`, or numba's user cache dir when that is read-only).
+Compile cost: the first use after installation compiles the kernels (about 6 s of CPU, once); later
+processes load them from numba's cache in about 0.2 s (`__pycache__`, or numba's user cache dir when the
+package is read-only). `scenes.bench.jit_costs` measures both.
 """
 
 from __future__ import annotations
