@@ -308,8 +308,10 @@ class CommNavWorld:
             self.after_substep()
 
     def after_substep(self) -> None:
-        """Hold the commanded heading and record this substep's contacts (composer: `after_substep`): no
-        touch is missed. mj_step leaves in `d.contact` the contacts of the state it started from."""
+        """Hold the commanded heading and record the contacts mj_step found (composer: `after_substep`).
+
+        mj_step leaves in `d.contact` the contacts of the state it started from; `end_step` adds those of
+        the final state, so every state of the step is checked and no touch is missed."""
         if self.data.ncon:
             self._qpos[self._iqyaw] = self._yaw_next  # bit-identical to mj_step's own result without contact
             self.scan_contacts()
@@ -321,6 +323,12 @@ class CommNavWorld:
         # cameras see where everything is now.
         mujoco.mj_kinematics(self.model, self.data)
         mujoco.mj_camlight(self.model, self.data)
+        # mj_step finds the contacts of the state it starts from, so those of the final state would show
+        # only at the next step's first substep, after the humans moved (a graze could vanish): collide
+        # the final state too (~4 us), so a touch counts in the step that made it.
+        mujoco.mj_collision(self.model, self.data)
+        if self.data.ncon:
+            self.scan_contacts()
         self.step_count += 1
         self.new_wall_collision = self.step_wall_contact and not self.wall_contact_prev
         self.wall_contact_prev = self.step_wall_contact

@@ -544,3 +544,45 @@ def test_walls_stop_the_robot_and_it_slides_along_them(scenes_root):
     assert len(slides) >= 5
     assert np.all(np.array(slides[1:]) > 0.8 * STEP * math.cos(math.pi / 4))
     assert abs(math.remainder(w.robot_pose[2] - start[2], 2 * math.pi)) < 1e-9  # contacts do not turn it
+
+
+def final_state_touches_a_human(world) -> bool:
+    """Independently of the task: does the state a step ends in have a robot-human contact?"""
+    import mujoco
+
+    data = mujoco.MjData(world.model)
+    data.qpos[:], data.mocap_pos[:], data.mocap_quat[:] = (
+        world.data.qpos,
+        world.data.mocap_pos,
+        world.data.mocap_quat,
+    )
+    mujoco.mj_kinematics(world.model, data)
+    mujoco.mj_collision(world.model, data)
+    geoms = data.contact.geom[: data.ncon]
+    robot = world.geom_is_robot[geoms]
+    other = np.where(robot[:, 0], geoms[:, 1], geoms[:, 0])[robot.any(axis=1)]
+    return bool((world.geom_human[other] >= 0).any())
+
+
+def test_a_touch_counts_in_the_step_that_made_it(scenes_root):
+    """A contact in the state a step ends in is that step's collision (not the next one's, after the
+    humans moved): drive into a human from several distances, so the touch falls on every substep."""
+    env = make(scenes_root, obs_mode="state").unwrapped
+    env.reset(seed=0)
+    base = env.world.episode.to_dict()
+    x, y, yaw = base["robot_start"]
+    target = base["target_index"]
+    checked = 0
+    for gap in np.linspace(0.60, 0.70, 11):
+        ep = json.loads(json.dumps(base))
+        ep["human_starts"][target] = [x + gap * math.cos(yaw), y + gap * math.sin(yaw), yaw]
+        ep["ignore_robot"] = [True] * len(ep["ignore_robot"])
+        env.reset(options={"episode": Episode.from_dict(ep)})
+        for _ in range(10):
+            _, _, term, _, info = env.step(np.array([1.0, 0.0]))
+            if final_state_touches_a_human(env.world):
+                assert info["fail"], f"gap {gap:.2f}: the step ended touching a human but no collision"
+                checked += 1
+            if term:
+                break
+    assert checked >= 5
