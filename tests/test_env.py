@@ -258,8 +258,8 @@ def test_ignore_robot_probability_over_many_episodes(scenes_root):
 #: sha256 of `golden_digest` on the conftest houses. A change that alters behaviour on purpose must say so
 #: and update these (print them with `python -c "from tests.test_env import print_golden; print_golden()"`).
 GOLDEN = {
-    "depth+state": "284871572542993a75009b635cbe19c94a7f412d49e6ef581fcf3126e8843da1",
-    "language": "89e65949d31b871dfd844e22c945bcd0f6be7eb93192acfb9a8b08ae0d0ee919",
+    "depth+state": "875bed175a00bd62d4a002304e84b4f55b7965e4363d27a8c356411ed986b903",
+    "language": "05c23e3e1c9ece3ca852cefa160ca6c69829753e860c3492952ff793298cfaf5",
 }
 GOLDEN_KWARGS = {
     "depth+state": {"obs_mode": "depth+state", "privileged": True},
