@@ -651,3 +651,27 @@ def test_a_path_longer_than_the_waypoint_slots_is_followed():
         if crowd.goals_reached[0]:
             break
     assert crowd.goals_reached[0] == 1
+
+
+def test_walking_off_with_no_way_out_stands_and_retries(scene):
+    """Pressed on all four sides (every straight leg closes in on one disc): the human stands, as with no
+    reachable goal, and draws a goal again after human_stuck_time."""
+    import tasks.humans as h
+
+    boxes, nav, planner = scene
+    crowd = HumanCrowd(nav, planner, boxes, CFG)
+    rng = np.random.default_rng(5)
+    start = _starts(nav, rng, 1, boxes)
+    crowd.reset(start, np.zeros(1), rng, np.zeros(1, bool))
+    x, y = start[0]
+    ring = [(x + dx, y + dy, 0.6) for dx, dy in ((0.6, 0.0), (-0.6, 0.0), (0.0, 0.6), (0.0, -0.6))]
+    crowd._walk_off(0, ring)
+    assert crowd._IS[0, h._IDLE] == 1
+    np.testing.assert_array_equal(crowd.goals[0], start[0])
+    stuck_steps = round(CFG.human_stuck_time / CFG.control_timestep)
+    for _ in range(stuck_steps - 1):
+        crowd.step(np.array([-100.0, -100.0]), np.zeros(2))
+        np.testing.assert_array_equal(crowd.positions[0], start[0])  # stands
+    for _ in range(3):
+        crowd.step(np.array([-100.0, -100.0]), np.zeros(2))
+    assert crowd._IS[0, h._IDLE] == 0 and np.linalg.norm(crowd.goals[0] - start[0]) > 1.0  # retried
