@@ -17,6 +17,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from tasks.frames import to_world_xy, wrap_angle
+
 
 @dataclass
 class MapView:
@@ -28,11 +30,8 @@ class MapView:
 
     def robot_world_pose(self, gps_compass: np.ndarray) -> np.ndarray:
         """World pose from the gps_compass observation (pose relative to the start)."""
-        x0, y0, t0 = self.robot_start
-        c, s = math.cos(t0), math.sin(t0)
         dx, dy, dyaw = gps_compass
-        yaw = (t0 + dyaw + math.pi) % (2 * math.pi) - math.pi
-        return np.array([x0 + c * dx - s * dy, y0 + s * dx + c * dy, yaw])
+        return np.array([*to_world_xy(dx, dy, self.robot_start), wrap_angle(self.robot_start[2] + dyaw)])
 
 
 class Policy:
@@ -52,8 +51,7 @@ class Policy:
 def drive_towards(robot_pose: np.ndarray, goal_xy: np.ndarray, slow_radius: float = 0.5) -> np.ndarray:
     """Turn-then-drive controller: (linear, angular) in [-1, 1] heading for a world point."""
     dx, dy = goal_xy[0] - robot_pose[0], goal_xy[1] - robot_pose[1]
-    bearing = math.atan2(dy, dx) - robot_pose[2]
-    bearing = (bearing + math.pi) % (2 * math.pi) - math.pi
+    bearing = wrap_angle(math.atan2(dy, dx) - robot_pose[2])
     angular = float(np.clip(bearing / (1.0 / 12.0 * 2.0), -1.0, 1.0))
     dist = math.hypot(dx, dy)
     # Drive only when roughly facing the goal, so the robot does not sweep arcs into walls.

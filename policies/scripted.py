@@ -20,6 +20,7 @@ import numpy as np
 from policies.base import MapView, Policy, drive_towards, face_and_hold
 from tasks import comm as comm_lib
 from tasks.config import TaskConfig
+from tasks.frames import rotate_from_frame, to_world_xy, wrap_angle
 
 #: Follow distance in the middle of the 1-2 m band.
 FOLLOW_DISTANCE = 1.5
@@ -41,11 +42,6 @@ ANCHOR_RADIUS = 5.0
 PATH_CLEAR_RADIUS = 1.5
 #: Humans closer than this (m) with the facing condition count as checked (trigger range is 2 m).
 CHECK_DISTANCE = 1.6
-
-
-def _world_of(rel_xy: np.ndarray, robot: np.ndarray) -> np.ndarray:
-    c, s = math.cos(robot[2]), math.sin(robot[2])
-    return np.array([robot[0] + c * rel_xy[0] - s * rel_xy[1], robot[1] + s * rel_xy[0] + c * rel_xy[1]])
 
 
 class PathFollower:
@@ -101,7 +97,7 @@ class OraclePolicy(Policy):
     def act(self, obs: dict, info: dict) -> np.ndarray:
         robot = self.map_view.robot_world_pose(obs["gps_compass"])
         rel = obs["target_pose"][:2]
-        target = _world_of(rel, robot)
+        target = to_world_xy(*rel, robot)
         dist = math.hypot(rel[0], rel[1])
         others = [
             h[-1, :2] for k, h in enumerate(obs["humans_history"]) if np.hypot(*(h[-1, :2] - rel)) > 1e-6
@@ -131,8 +127,7 @@ class SeenMap:
     def update(self, robot: np.ndarray) -> None:
         offset = self.cells - robot[:2]
         dist = np.hypot(offset[:, 0], offset[:, 1])
-        bearing = np.arctan2(offset[:, 1], offset[:, 0]) - robot[2]
-        bearing = (bearing + math.pi) % (2 * math.pi) - math.pi
+        bearing = wrap_angle(np.arctan2(offset[:, 1], offset[:, 0]) - robot[2])
         half = math.radians(self.cfg.depth_hfov_deg) / 2
         candidates = np.flatnonzero(~self.seen & (dist < self.cfg.depth_max_range) & (np.abs(bearing) < half))
         if len(candidates):
@@ -198,7 +193,7 @@ class ExplorerPolicy(Policy):
 
         if self.target_index is not None and self.target_index in visible:  # follow
             rel = rows[self.target_index, 1:3]
-            self.target_last_seen = _world_of(rel, robot)
+            self.target_last_seen = to_world_xy(*rel, robot)
             return avoid_bystanders(face_and_hold(rel, FOLLOW_DISTANCE), others)
         if self.target_index is not None and self.target_last_seen is not None:  # lost it: last seen spot
             if not self.follower.reached(robot, 0.7) or self.follower.goal is None:
@@ -212,7 +207,7 @@ class ExplorerPolicy(Policy):
             rel = rows[k, 1:3]
             if rows[k, 3] < 2.5:
                 return face_and_hold(rel, 1.2)
-            self.follower.set_goal(_world_of(rel, robot), robot, tolerance=0.5)
+            self.follower.set_goal(to_world_xy(*rel, robot), robot, tolerance=0.5)
             return self.follower.action(robot)
         if self.estimate is not None:  # a bystander's hint
             if self.follower.reached(robot, 1.0):
@@ -249,21 +244,20 @@ class ExplorerPolicy(Policy):
         if age != 0:
             return  # not new
         sx, sy, syaw = msg[L["speaker_pose"]]
-        speaker = np.array([*_world_of(np.array([sx, sy]), robot), robot[2] + syaw])
+        speaker = np.array([*to_world_xy(sx, sy, robot), robot[2] + syaw])
         if msg[L["x_h"]][0] < 1:
             # "I haven't seen them" (over my last path_length steps): where the speaker walked is
             # unlikely to hold the target, so the sweep skips it. A masked (zero) path says nothing.
             path = msg[L["x_p"]].reshape(-1, 3)[:, :2]
             path = path[np.any(path != 0.0, axis=1)]
             if len(path):
-                self.seen.mark_near(np.array([_world_of(p, speaker) for p in path]), PATH_CLEAR_RADIUS)
+                self.seen.mark_near(np.array([to_world_xy(*p, speaker) for p in path]), PATH_CLEAR_RADIUS)
             return
         x_t = float(msg[L["x_t"]][0])
         x_l = msg[L["x_l"]]
         x_d = msg[L["x_d"]]
-        seen_at = self._snap(_world_of(x_l[:2], speaker))
-        c, s = math.cos(speaker[2]), math.sin(speaker[2])
-        heading = np.array([c * x_d[0] - s * x_d[1], s * x_d[0] + c * x_d[1]])
+        seen_at = self._snap(to_world_xy(*x_l[:2], speaker))
+        heading = np.array(rotate_from_frame(x_d[0], x_d[1], speaker[2]))
         self.estimate = self._carry_forward(
             seen_at, heading, x_t * self.cfg.walking_speed * self.cfg.control_timestep
         )

@@ -20,6 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from tasks.config import TaskConfig
+from tasks.frames import facing_cos, to_egocentric, to_world, wrap_angle  # re-exported: comm's API
 
 __all__ = [
     "MASK_NAMES",
@@ -43,49 +44,6 @@ __all__ = [
 
 # Numerical slack for the inclusive "within +-FOV" edge (cos of exactly 90 deg is 6e-17, not 0).
 _EDGE_EPS = 1e-9
-
-
-# --- frames ---------------------------------------------------------------------------------------
-def wrap_angle(angle: float) -> float:
-    """Angle wrapped to [-pi, pi)."""
-    return (angle + math.pi) % (2.0 * math.pi) - math.pi
-
-
-def to_egocentric(points_world, origin_xy, yaw: float) -> np.ndarray:
-    """World points (..., 3) -> the frame at ``origin_xy`` heading ``yaw``. z is unchanged.
-
-    For direction vectors pass ``origin_xy = (0, 0)`` (rotation only).
-    """
-    p = np.asarray(points_world, dtype=np.float64)
-    c, s = math.cos(yaw), math.sin(yaw)
-    dx = p[..., 0] - origin_xy[0]
-    dy = p[..., 1] - origin_xy[1]
-    out = np.empty(p.shape, dtype=np.float64)
-    out[..., 0] = c * dx + s * dy
-    out[..., 1] = c * dy - s * dx
-    out[..., 2] = p[..., 2]
-    return out
-
-
-def to_world(points_ego, origin_xy, yaw: float) -> np.ndarray:
-    """Inverse of :func:`to_egocentric`: egocentric points (..., 3) -> world."""
-    p = np.asarray(points_ego, dtype=np.float64)
-    c, s = math.cos(yaw), math.sin(yaw)
-    out = np.empty(p.shape, dtype=np.float64)
-    out[..., 0] = origin_xy[0] + c * p[..., 0] - s * p[..., 1]
-    out[..., 1] = origin_xy[1] + s * p[..., 0] + c * p[..., 1]
-    out[..., 2] = p[..., 2]
-    return out
-
-
-def facing_cos(agent_xy, agent_yaw: float, point_xy) -> float:
-    """Cosine of the angle between the agent's heading and the agent->point vector (0 if coincident)."""
-    dx = float(point_xy[0]) - float(agent_xy[0])
-    dy = float(point_xy[1]) - float(agent_xy[1])
-    dist = math.hypot(dx, dy)
-    if dist == 0.0:
-        return 0.0
-    return (math.cos(agent_yaw) * dx + math.sin(agent_yaw) * dy) / dist
 
 
 # --- the message ----------------------------------------------------------------------------------

@@ -56,6 +56,7 @@ from scipy import ndimage
 from scenes.config import SLICE_HEIGHTS
 from scenes.navgrid import NavGrid
 from tasks.config import TaskConfig
+from tasks.frames import wrap_angle
 
 #: Goal candidates drawn at once (the first >= human_goal_min_distance away wins, else the farthest),
 #: and goals tried when the planner finds no path before the human stands for human_stuck_time:
@@ -147,10 +148,6 @@ def box_obstacles(boxes: list[dict]) -> list[list[tuple[float, float]]]:
     return polys
 
 
-def _wrap(a: float) -> float:
-    return (a + math.pi) % (2.0 * math.pi) - math.pi
-
-
 # --- compiled kernels ---------------------------------------------------------------------------------
 @numba.njit(cache=True, inline="always")
 def _py_hypot(a: float, b: float) -> float:
@@ -221,9 +218,8 @@ def _nb_hypot_many(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return out
 
 
-@numba.njit(cache=True, inline="always")
-def _nb_wrap(a: float) -> float:
-    return (a + math.pi) % (2.0 * math.pi) - math.pi
+#: tasks.frames.wrap_angle compiled for the kernels (one definition of angle wrapping).
+_nb_wrap = numba.njit(cache=True, inline="always")(wrap_angle)
 
 
 @numba.njit(cache=True)
@@ -573,7 +569,7 @@ class HumanCrowd:
         self._robot_xy: tuple[float, float] | None = None  # known from the first step on
         F = self._F = np.zeros((n, _NF))
         F[:, _PX], F[:, _PY] = pos[:, 0], pos[:, 1]
-        F[:, _YAW] = [_wrap(a) for a in yaw.tolist()]
+        F[:, _YAW] = [wrap_angle(a) for a in yaw.tolist()]
         F[:, _BEST] = math.inf
         IS = self._IS = np.zeros((n, _NI), dtype=np.int64)
         IS[:, _IGNORE] = ign

@@ -15,7 +15,6 @@ Every mode also has `gps_compass`, `prev_action` and `target_identified`; `privi
 
 from __future__ import annotations
 
-import math
 import string
 
 import gymnasium as gym
@@ -23,6 +22,7 @@ import numpy as np
 
 from scenes import config as scene_cfg
 from tasks import comm as comm_lib
+from tasks.frames import relative_pose, relative_pose_floats, rotate_to_frame
 from tasks.sensors import DEPTH_BACKENDS, make_depth_sensor, visible_humans
 from tasks.verbalise import make_verbaliser
 
@@ -40,23 +40,6 @@ COMM_META_DIM = 5
 def check_mode(name: str, value: str, allowed: tuple[str, ...]) -> None:
     if value not in allowed:
         raise ValueError(f"unknown {name} {value!r}: choose one of {', '.join(allowed)}")
-
-
-def relative_pose(pose: np.ndarray, frame: np.ndarray) -> np.ndarray:
-    """(x, y, yaw) poses (..., 3) expressed in the frame of pose `frame` (3,)."""
-    c, s = math.cos(frame[2]), math.sin(frame[2])
-    dx, dy = pose[..., 0] - frame[0], pose[..., 1] - frame[1]
-    yaw = (pose[..., 2] - frame[2] + math.pi) % (2 * math.pi) - math.pi
-    return np.stack([c * dx + s * dy, -s * dx + c * dy, yaw], axis=-1)
-
-
-def relative_pose_floats(pose, frame) -> tuple[float, float, float]:
-    """`relative_pose` for one pose, on plain floats (same operations, so the same values)."""
-    x, y, yaw = pose
-    fx, fy, fyaw = frame
-    c, s = math.cos(fyaw), math.sin(fyaw)
-    dx, dy = x - fx, y - fy
-    return c * dx + s * dy, -s * dx + c * dy, (yaw - fyaw + math.pi) % (2 * math.pi) - math.pi
 
 
 class ObservationBuilder:
@@ -180,11 +163,9 @@ class ObservationBuilder:
         rows = np.zeros((len(pos), HUMAN_ROW), dtype=np.float32)
         rows[:, 0] = seen
         # Plain floats for the few seen humans: relative_pose's operations, without its arrays.
-        c, s = math.cos(yaw), math.sin(yaw)
         for k in np.flatnonzero(seen).tolist():
             hx, hy = pos[k].tolist()
-            dx, dy = hx - x, hy - y
-            rx, ry = c * dx + s * dy, -s * dx + c * dy
+            rx, ry = rotate_to_frame(hx - x, hy - y, yaw)
             rows[k, 1:4] = (rx, ry, np.hypot(rx, ry))
         if w.identified:
             rows[w.episode.target_index, 4] = float(seen[w.episode.target_index])

@@ -51,6 +51,7 @@ import numpy as np
 from scenes import config as scene_cfg
 from tasks import column_cast
 from tasks.config import TaskConfig
+from tasks.frames import wrap_angle
 
 _DEFAULTS = TaskConfig()
 
@@ -769,7 +770,7 @@ def visible_humans(
         dx, dy = hx - ex, hy - ey
         if math.hypot(dx, dy) > max_range:
             continue
-        off_axis = abs((math.atan2(dy, dx) - yaw + math.pi) % (2.0 * math.pi) - math.pi)
+        off_axis = abs(wrap_angle(math.atan2(dy, dx) - yaw))
         if off_axis > half_fov:
             continue
         vec[:] = (dx, dy, hz - ez)

@@ -20,12 +20,9 @@ from scenes.geodesic import GeodesicService
 from tasks import comm as comm_lib
 from tasks import metrics as metrics_lib
 from tasks.config import TaskConfig
+from tasks.frames import wrap_angle
 from tasks.humans import HumanCrowd
 from tasks.sensors import line_of_sight
-
-
-def wrap_angle(a: float) -> float:
-    return (a + math.pi) % (2 * math.pi) - math.pi
 
 
 @dataclass

@@ -62,6 +62,51 @@ def test_egocentric_frame_axes_and_inverse():
     )
 
 
+def test_angle_wrapping_and_pose_transforms_have_one_home():
+    """tasks/frames.py is the only place that wraps angles (issue 7 section 3): no inline copies."""
+    import re
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    pattern = re.compile(r"%\s*\(\s*2(\.0)?\s*\*\s*(math|np)\.pi\s*\)|def _?wrap(_angle)?\(")
+    copies = [
+        f"{path.relative_to(root)}:{n}"
+        for package in ("tasks", "policies", "eval", "scenes", "commnav_cli")
+        for path in sorted((root / package).rglob("*.py"))
+        if path.name != "frames.py" or path.parent.name != "tasks"
+        for n, line in enumerate(path.read_text(encoding="utf-8").splitlines(), 1)
+        if pattern.search(line)
+    ]
+    assert not copies, f"angle wrapping outside tasks/frames.py: {copies}"
+
+
+def test_frame_helpers_keep_the_replaced_arithmetic_bit_for_bit():
+    from tasks import frames
+
+    rng = np.random.default_rng(1)
+    for _ in range(200):
+        x, y, yaw = rng.normal(size=3) * 5
+        fx, fy, fyaw = rng.normal(size=3) * 5
+        c, s = math.cos(fyaw), math.sin(fyaw)
+        dx, dy = x - fx, y - fy
+        assert frames.relative_pose_floats((x, y, yaw), (fx, fy, fyaw)) == (
+            c * dx + s * dy,
+            -s * dx + c * dy,
+            (yaw - fyaw + math.pi) % (2 * math.pi) - math.pi,
+        )
+        ex, ey = np.float32(x), np.float32(y)  # float32 observations stay float32 in the products
+        frame = np.array([fx, fy, fyaw])
+        c, s = math.cos(frame[2]), math.sin(frame[2])
+        want = np.array([frame[0] + c * ex - s * ey, frame[1] + s * ex + c * ey])
+        assert frames.to_world_xy(ex, ey, frame).tobytes() == want.tobytes()
+        assert frames.rotate_from_frame(ex, ey, fyaw) == (c * ex - s * ey, s * ex + c * ey)
+    poses = rng.normal(size=(4, 20, 3))
+    frame = rng.normal(size=3)
+    np.testing.assert_array_equal(
+        frames.relative_pose(poses, frame)[..., :2], frames.to_egocentric(poses, frame[:2], frame[2])[..., :2]
+    )
+
+
 def test_facing_cos():
     assert facing_cos((0, 0), 0.0, (2, 0)) == pytest.approx(1.0)
     assert facing_cos((0, 0), 0.0, (0, 2)) == pytest.approx(0.0, abs=1e-12)
