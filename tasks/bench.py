@@ -229,7 +229,7 @@ def _independent_worker(
 ) -> None:
     if depth_backend == "gl":
         os.environ.setdefault("MUJOCO_GL", "egl")
-    env = _make_env(depth_backend, scenes_root, obs_mode, scene_names)
+    env = _make_env(depth_backend, scenes_root, obs_mode, scene_names=scene_names)
     warmup, steps = _window(steps, warmup, env.cfg.max_episode_steps)
     step = _episode(env, seed, warmup)
     barrier.wait()  # all processes time the same wall-clock window
@@ -238,6 +238,22 @@ def _independent_worker(
         step()
     results.put(steps / (time.perf_counter() - start))
     env.close()
+
+
+def _get_result(results, procs, poll_s: float = 2.0):
+    """The next result a worker process puts on `results`; raises (instead of waiting forever) when a
+    worker died without one."""
+    import queue
+
+    while True:
+        try:
+            return results.get(timeout=poll_s)
+        except queue.Empty:
+            dead = [p for p in procs if p.exitcode not in (None, 0)]
+            if dead:
+                raise RuntimeError(
+                    f"bench worker {dead[0].name} exited with code {dead[0].exitcode}: see its traceback"
+                ) from None
 
 
 def time_independent(
@@ -264,7 +280,7 @@ def time_independent(
     ]
     for p in procs:
         p.start()
-    rates = [results.get() for _ in procs]
+    rates = [_get_result(results, procs) for _ in procs]
     for p in procs:
         p.join()
     return rates
@@ -387,7 +403,7 @@ def rss_after_houses(
     args = (depth_backend, str(scenes_root), steps, scene_names, results)
     proc = ctx.Process(target=_rss_worker, args=args, daemon=True)
     proc.start()
-    out = results.get()
+    out = _get_result(results, [proc])
     proc.join()
     return out
 

@@ -279,3 +279,19 @@ def test_compiled_caster_is_loaded_from_the_cache_in_a_new_process():
     ]
     _, hits, misses = (float(v) for v in runs[1].stdout.split())
     assert hits >= 1 and misses == 0, runs[1].stdout
+
+
+# --- commnav bench env pieces ----------------------------------------------------------------------------
+
+
+def test_bench_worker_processes_run_and_a_dead_worker_is_an_error(scenes_root, monkeypatch):
+    """The independent-process and memory probes of `commnav bench env` run in spawned workers: they
+    must start (a positional-argument slip crashed every worker and the bench then waited forever)."""
+    from tasks import bench
+
+    rates = bench.time_independent(1, 3, "column", scenes_root, warmup=1, scene_names=["train_000"])
+    assert len(rates) == 1 and rates[0] > 0
+    rss = bench.rss_after_houses("column", scenes_root, steps=2, scene_names=["train_000", "test_000"])
+    assert rss["houses"] == 2 and rss["rss_mb"] >= rss["rss_one_house_mb"] > 0
+    with pytest.raises(RuntimeError, match="exited with code"):
+        bench.time_independent(1, 3, "column", scenes_root / "nowhere", warmup=1)
