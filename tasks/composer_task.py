@@ -39,6 +39,7 @@ class CommNavTask(composer.Task):
         depth_backend: str = DEPTH_BACKENDS[0],
         privileged: bool = False,
         mask: frozenset = frozenset(),
+        verbaliser: str = "template",
         reward_mode: str = "dense",
         geodesic=None,
     ):
@@ -53,6 +54,7 @@ class CommNavTask(composer.Task):
             depth_backend=depth_backend,
             privileged=privileged,
             mask=mask,
+            verbaliser=verbaliser,
         )
         self.reward_mode = reward_mode
         self._geodesic = geodesic

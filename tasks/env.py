@@ -22,6 +22,7 @@ from tasks.composer_task import CommNavTask
 from tasks.config import TaskConfig
 from tasks.episodes import sample_episode
 from tasks.observations import COMM_MODES, DEPTH_BACKENDS, OBS_MODES, check_mode
+from tasks.verbalise import check_env_verbaliser
 from tasks.world import Episode
 
 REWARD_MODES = ("dense", "sparse", "none")
@@ -47,6 +48,7 @@ class CommNavEnv(gym.Env):
         depth_backend: str = DEPTH_BACKENDS[0],
         privileged: bool = False,
         mask: str | frozenset = "",
+        verbaliser: str | None = None,
         split: str = "train",
         scenes_root: str | Path | None = None,
         scene_names: list[str] | None = None,
@@ -59,6 +61,14 @@ class CommNavEnv(gym.Env):
         check_mode("reward_mode", reward_mode, REWARD_MODES)
         check_mode("comm_mode", comm_mode, COMM_MODES)
         check_mode("depth_backend", depth_backend, DEPTH_BACKENDS)
+        if verbaliser is not None and comm_mode != "language":
+            raise ValueError(
+                f"verbaliser={verbaliser!r} given with comm_mode {comm_mode!r}: verbalisers speak only in "
+                "comm_mode='language'"
+            )
+        self.verbaliser = "template" if verbaliser is None else verbaliser
+        if comm_mode == "language":
+            check_env_verbaliser(self.verbaliser)
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"unknown render_mode {render_mode!r}: choose rgb_array or None")
         overrides = {**(task_overrides or {}), **config_overrides}
@@ -95,6 +105,7 @@ class CommNavEnv(gym.Env):
                 depth_backend=self.depth_backend,
                 privileged=self.privileged,
                 mask=self.mask,
+                verbaliser=self.verbaliser,
                 reward_mode=self.reward_mode,
                 geodesic=GeodesicService(scene.navgrid),
             )

@@ -24,7 +24,7 @@ from scenes import config as scene_cfg
 from tasks import comm as comm_lib
 from tasks.frames import relative_pose, relative_pose_floats, rotate_to_frame
 from tasks.sensors import DEPTH_BACKENDS, make_depth_sensor, visible_humans
-from tasks.verbalise import make_verbaliser
+from tasks.verbalise import check_env_verbaliser, make_verbaliser, message_rng
 
 OBS_MODES = ("depth", "state", "depth+state", "scan", "scan+state")
 COMM_MODES = ("none", "structured", "language")
@@ -75,7 +75,10 @@ class ObservationBuilder:
                 human_body_ids=world.human_body_ids,
                 exclude_body=world.robot_body,
             )
-        self.verbaliser = make_verbaliser(verbaliser, cfg=cfg) if comm_mode == "language" else None
+        self.verbaliser = None
+        if comm_mode == "language":
+            check_env_verbaliser(verbaliser)
+            self.verbaliser = make_verbaliser(verbaliser, cfg=cfg)
         # (message, utterance): keyed on the message object itself, not on its step, which repeats
         # across episodes (a new episode's message at the same step must not reuse the old sentence).
         self._utterance_cache: tuple = (None, "")
@@ -202,7 +205,9 @@ class ObservationBuilder:
         if msg is None:
             return ""
         if self._utterance_cache[0] is not msg:  # verbalise once per message, not once per step
-            text = self.verbaliser(comm_lib.apply_mask(msg, self.mask))
+            masked = comm_lib.apply_mask(msg, self.mask)
+            # Phrasing seeded by the message itself: the same episode says the same sentences.
+            text = self.verbaliser(masked, message_rng(masked))
             self._utterance_cache = (msg, text[:MAX_UTTERANCE_CHARS])
         return self._utterance_cache[1]
 

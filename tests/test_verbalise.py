@@ -1,4 +1,4 @@
-"""Template verbaliser: S -> utterance (tasks/verbalise.py)."""
+"""Template verbaliser: S -> utterance (tasks/verbalise/template.py)."""
 
 from __future__ import annotations
 
@@ -180,7 +180,7 @@ def test_deterministic_and_from_comm_state():
 
 
 def test_registry_errors():
-    assert set(VERBALISERS) == {"template"}
+    assert "template" in VERBALISERS
     with pytest.raises(ValueError, match="choose one of"):
         make_verbaliser("qwen")
     with pytest.raises(ValueError, match="precision"):

@@ -1,4 +1,4 @@
-"""S -> utterance (spec 6, language mode): a pluggable :class:`Verbaliser` and a template one.
+"""The template verbaliser (the first one CommNav shipped; kept as the env's default).
 
 The paper uses an instruction-following LLM; :class:`TemplateVerbaliser` is its deterministic
 stand-in: same content (distance, egocentric bearing, time, heading, where the speaker came from),
@@ -13,28 +13,19 @@ instead of being verbalised as zeros.
 from __future__ import annotations
 
 import math
-from typing import Protocol
 
-import numpy as np
-
-from tasks.comm import Message, kept_path
 from tasks.config import TaskConfig
+from tasks.verbalise.fields import half_up as _half_up
+from tasks.verbalise.fields import read_fields
 
 __all__ = [
     "BEARING_TABLES",
     "DISTANCE_TABLES",
     "HEADING_TABLES",
-    "VERBALISERS",
     "TIME_TABLES",
     "TemplateVerbaliser",
-    "Verbaliser",
-    "make_verbaliser",
     "table_phrases",
 ]
-
-
-class Verbaliser(Protocol):
-    def __call__(self, msg: Message) -> str: ...
 
 
 # Angle tables: (upper bound on |angle| in degrees, phrase); angle = atan2(y, x) in the speaker frame,
@@ -98,8 +89,6 @@ TIME_TABLES: dict[str, tuple[tuple[float, str], ...]] = {
         (math.inf, "a long time ago"),
     ),
 }
-# Below this many metres an xy vector has no meaningful direction (also: a masked, zeroed field).
-_MIN_VECTOR = 1e-6
 
 
 def table_phrases(table: tuple[tuple[float, str], ...]) -> set[str]:
@@ -125,11 +114,6 @@ def _angle_phrase(table: tuple[tuple[float, str], ...], x: float, y: float) -> s
         if abs(deg) <= bound:
             return phrase.format(side="left" if deg > 0 else "right") if "{side}" in phrase else phrase
     return table[-1][1]
-
-
-def _half_up(v: float) -> int:
-    # round() is banker's rounding (2.5 -> 2); people round half up.
-    return int(math.floor(v + 0.5))
 
 
 class TemplateVerbaliser:
@@ -161,49 +145,24 @@ class TemplateVerbaliser:
         return _lookup(self._time, secs).format(s=_half_up(secs), min=_half_up(secs / 60.0))
 
     # --- the utterance -----------------------------------------------------------------------------
-    def __call__(self, msg: Message) -> str:
-        masked = msg.masked
-        loc = None if "x_l" in masked else _xy(msg.x_l)
-        head = None if "x_d" in masked else _xy(msg.x_d)
-        t_known = "x_t" not in masked
-        # A masked x_h is inferred from the other fields exactly as a structured reader could.
-        seen = bool(msg.x_h) or loc is not None or head is not None or (t_known and msg.x_t > 0)
+    def __call__(self, msg, rng=None) -> str:
+        """``msg``: a ``Message`` or a dict of one instance's S arrays; ``rng`` is unused (one phrasing)."""
+        f = read_fields(msg)
         sentences = []
-        if seen:
-            now = t_known and msg.x_t == 0
-            s = "I can see them" if now else "I saw them"
-            if loc is not None:
-                s += " " + self.place(*loc)
-            if now:
+        if f.seen:
+            s = "I can see them" if f.now else "I saw them"
+            if f.loc is not None:
+                s += " " + self.place(*f.loc)
+            if f.now:
                 s += " right now"
-            elif t_known:
-                s += ", " + self.elapsed(msg.x_t)
-            if head is not None:
-                s += f"; they {'are' if now else 'were'} heading {self.heading(*head)}"
+            elif f.x_t is not None:
+                s += ", " + self.elapsed(f.x_t)
+            if f.head is not None:
+                s += f"; they {'are' if f.now else 'were'} heading {self.heading(*f.head)}"
             sentences.append(s + ".")
-        elif "x_h" not in masked:
+        elif f.x_h is not None:
             sentences.append("No, I haven't seen them.")
-        path = kept_path(msg)
-        if len(path):
-            x, y = float(path[0, 0]), float(path[0, 1])
-            near = math.hypot(x, y) < self._distance[0][0]
-            sentences.append("I haven't moved much." if near else f"I came from {self.place(x, y)}.")
+        if f.origin is not None:
+            near = math.hypot(*f.origin) < self._distance[0][0]
+            sentences.append("I haven't moved much." if near else f"I came from {self.place(*f.origin)}.")
         return " ".join(sentences) if sentences else "I don't know."
-
-
-def _xy(v: np.ndarray) -> tuple[float, float] | None:
-    x, y = float(v[0]), float(v[1])
-    return (x, y) if math.hypot(x, y) > _MIN_VECTOR else None
-
-
-#: Registry of verbalisers by CLI name.
-VERBALISERS: dict[str, type] = {"template": TemplateVerbaliser}
-
-
-def make_verbaliser(name: str, **kwargs) -> Verbaliser:
-    """Build a registered verbaliser by name (kwargs go to its constructor)."""
-    try:
-        cls = VERBALISERS[name]
-    except KeyError:
-        raise ValueError(f"unknown verbaliser {name!r}: choose one of {sorted(VERBALISERS)}") from None
-    return cls(**kwargs)
