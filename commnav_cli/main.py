@@ -79,6 +79,9 @@ EPISODE_SET_OPT = typer.Option(
     "in <scenes>/episodes/, built when missing)",
 )
 HOUSE_OPT = typer.Option(None, "--house", help="only this house (repeatable)")
+VERBALISER_OPT = typer.Option(
+    None, "--verbaliser", help="language mode's voice: template (default) | precise | colloquial"
+)
 SPLIT_OPT = typer.Option(
     None, help="train | val | test | import (default: test, or import without test houses)"
 )
@@ -192,6 +195,7 @@ def view_episode(
     episode_set: Path = EPISODE_SET_OPT,
     house: list[str] = HOUSE_OPT,
     comm_mode: str = typer.Option(None, help="none | structured | language (default: the policy's)"),
+    verbaliser: str = VERBALISER_OPT,
     out: Path = typer.Option(Path("runs/episode.rrd"), help=".rrd file to write"),
 ):
     """Run one episode of the fixed set and write a rerun recording (open with `rerun FILE`)."""
@@ -204,6 +208,7 @@ def view_episode(
         num_humans=num_humans,
         scenes_root=scenes,
         comm_mode=comm_mode,
+        verbaliser=verbaliser,
         out=out,
         episode_set=episode_set,
         houses=house or None,
@@ -226,6 +231,7 @@ def eval_cmd(
         None, "--comm-mode", help="structured | language | none (default: the policy's)"
     ),
     mask: str = typer.Option("", help="message components to ablate: x_h,x_t,x_l,x_d,x_p,x_p20,x_p50"),
+    verbaliser: str = VERBALISER_OPT,
     workers: int = typer.Option(2),
     record: int = typer.Option(0, help="write rerun recordings of K episodes"),
     out: Path = typer.Option(None, help="result folder (default runs/eval/<policy>)"),
@@ -250,6 +256,7 @@ def eval_cmd(
         human_speed=human_speed,
         comm_mode=comm_mode,
         mask=mask,
+        verbaliser=verbaliser,
         workers=workers,
         record=record,
         scenes_root=scenes,

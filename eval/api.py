@@ -41,6 +41,7 @@ def make_eval_env(config: dict, scenes_root: str, policy_name: str, with_images:
         obs_mode=obs_mode,
         comm_mode=config["comm_mode"],
         mask=frozenset(config["mask"]),
+        verbaliser=config.get("verbaliser") or None,
         privileged="target_pose" in cls.requires,
         scenes_root=scenes_root,
         split="all",
@@ -82,6 +83,7 @@ def evaluate(
     human_speed: float | None = None,
     comm_mode: str | None = None,
     mask: str = "",
+    verbaliser: str | None = None,
     workers: int = 1,
     record: int = 0,
     scenes_root: Path | None = None,
@@ -138,6 +140,7 @@ def evaluate(
         human_speed_scale=human_speed,
         comm_mode=comm,
         mask=mask_names,
+        verbaliser=verbaliser or "",
         workers=workers,
         record=record,
         task=task,
@@ -146,7 +149,9 @@ def evaluate(
             "set": list(set_items),
         },
         episode_set=set_path.name,
-        label=policy + (f" -{','.join(mask_names)}" if mask_names else ""),
+        label=policy
+        + (f" [{verbaliser}]" if verbaliser else "")
+        + (f" -{','.join(mask_names)}" if mask_names else ""),
     )
     env_factory = functools.partial(
         make_eval_env, scenes_root=str(scenes_root), policy_name=policy, with_images=record > 0

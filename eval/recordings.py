@@ -17,6 +17,7 @@ def record_set_episode(
     num_humans: int = 2,
     scenes_root: Path | None = None,
     comm_mode: str | None = None,
+    verbaliser: str | None = None,
     out: Path = Path("runs/episode.rrd"),
     episode_set: Path | None = None,
     houses: list[str] | None = None,
@@ -41,7 +42,8 @@ def record_set_episode(
     )
     episode = data["episodes"][index]
     task = TaskConfig(num_humans=num_humans).to_dict()
-    config = {"task": task, "comm_mode": comm_mode or policy_class(policy).comm_mode, "mask": []}
+    comm = comm_mode or policy_class(policy).comm_mode
+    config = {"task": task, "comm_mode": comm, "mask": [], "verbaliser": verbaliser}
     env = make_eval_env(config, str(scenes_root), policy, with_images=True)
     try:
         agent = make_eval_policy(policy, env)

@@ -18,6 +18,7 @@ from pathlib import Path
 from tasks.comm import MASK_NAMES
 from tasks.config import TaskConfig
 from tasks.observations import COMM_MODES
+from tasks.verbalise import check_env_verbaliser
 
 #: Components of S that can be masked at test time (paper Table II), in the paper's row order.
 PAPER_MASKS = tuple(MASK_NAMES)
@@ -43,6 +44,8 @@ class EvalSpec:
     comm_mode: str = "structured"
     #: Names of S components masked at test time (paper Table II).
     mask: list[str] = field(default_factory=list)
+    #: Language mode's voice (tasks.verbalise.ENV_VERBALISERS); "" = the env's default (template).
+    verbaliser: str = ""
     workers: int = 1
     #: Record the first K episodes (canonical order: seed, then episode) to rerun files.
     record: int = 0
@@ -82,6 +85,7 @@ class EvalSpec:
             "task": self.task_config().to_dict(),
             "comm_mode": self.comm_mode,
             "mask": list(self.mask),
+            "verbaliser": self.verbaliser,
         }
 
     def jobs(self) -> list[tuple[int, dict]]:
@@ -101,6 +105,8 @@ class EvalSpec:
             "human_speed_scale": self.human_speed_scale,
             "comm_mode": self.comm_mode,
             "mask": list(self.mask),
+            # Only when chosen, so runs without one keep their config hash.
+            **({"verbaliser": self.verbaliser} if self.verbaliser else {}),
             "task_overrides": dict(self.task),
             "task_sources": dict(self.task_sources),
             "workers": self.workers,
@@ -144,6 +150,16 @@ class EvalSpec:
                 f"mask {self.mask} given with comm_mode 'none': masks apply to messages; "
                 "pick a comm_mode or drop the mask"
             )
+        if self.verbaliser:
+            if self.comm_mode != "language":
+                raise EvalConfigError(
+                    f"verbaliser {self.verbaliser!r} given with comm_mode {self.comm_mode!r}: verbalisers "
+                    "speak only in --comm-mode language"
+                )
+            try:
+                check_env_verbaliser(self.verbaliser)
+            except ValueError as exc:
+                raise EvalConfigError(str(exc)) from None
         if not isinstance(self.workers, int) or self.workers < 1:
             raise EvalConfigError(f"workers must be an integer >= 1 (got {self.workers!r})")
         if not isinstance(self.record, int) or self.record < 0:

@@ -487,3 +487,36 @@ def test_verbalise_split_bad_input(tmp_path):
         verbalise_split(ds, "train", Dies(after=3), 10, 0, tmp_path / "b.jsonl")
     with pytest.raises(ValueError, match="was started with .*seed=0"):
         verbalise_split(ds, "train", PreciseVerbaliser(), 10, 1, tmp_path / "b.jsonl")
+
+
+# --- CLI and eval plumbing -----------------------------------------------------------------------------
+def test_eval_cli_verbaliser_errors(built_scenes_root, tmp_path):
+    from tasks.episodes import build_episode_set_file
+    from tests.test_cli import one_line_error
+
+    eps = build_episode_set_file(
+        split="test", count=1, scenes_root=built_scenes_root, out=tmp_path / "e.json"
+    )
+    common = ["--scenes", str(built_scenes_root), "--episode-set", str(eps), "--out", str(tmp_path / "r")]
+    common += ["--episodes", "1"]
+    ev = ["eval", "--policy", "explorer", "--workers", "1", *common]
+    one_line_error([*ev, "--comm-mode", "language", "--verbaliser", "llm"], "offline only")
+    one_line_error([*ev, "--comm-mode", "language", "--verbaliser", "shouty"], "unknown verbaliser 'shouty'")
+    one_line_error([*ev, "--comm-mode", "structured", "--verbaliser", "precise"], "--comm-mode language")
+
+
+def test_eval_spec_records_the_verbaliser_only_when_chosen(built_scenes_root):
+    from eval.api import make_eval_env
+    from eval.spec import EvalSpec
+
+    eps = [{"episode_id": "e0", "scene": "test_000"}]
+    plain = EvalSpec(policy="explorer", episodes=eps, comm_mode="language")
+    spoken = EvalSpec(policy="explorer", episodes=eps, comm_mode="language", verbaliser="colloquial")
+    assert "verbaliser" not in plain.to_dict()  # runs without one keep their config hash
+    assert spoken.to_dict()["verbaliser"] == "colloquial"
+    assert plain.config_hash({}) != spoken.config_hash({})
+    env = make_eval_env(spoken.env_config(), str(built_scenes_root), "explorer")
+    try:
+        assert isinstance(env.unwrapped.task.obs_builder.verbaliser, ColloquialVerbaliser)
+    finally:
+        env.close()
