@@ -121,7 +121,10 @@ def test_precise_examples_from_the_paper():
     unseen = {v(inst(x_h=0, origin=(-4.5, 4.5)), np.random.default_rng(s)) for s in range(40)}
     assert any(t.startswith("No. I haven't seen them.") for t in unseen)
     assert any("6 m behind and from my left." in t for t in unseen)  # Ex. 2's "6 m behind and from my left"
-    assert any(t.endswith("I approached from behind on my left.") or "approached from" in t for t in unseen)
+    assert any(
+        t.endswith(("I approached from behind on my left.", "I approached from the back left."))
+        for t in unseen
+    )
 
 
 def test_precise_is_deterministic_given_the_rng():
