@@ -6,7 +6,10 @@ ray is tested with MuJoCo's own ray-geom arithmetic (`engine_ray.c` of MuJoCo 4.
 operation for operation below: `ray_map`, `ray_quad`, `ray_plane`, `ray_sphere`, `ray_capsule`,
 `ray_cylinder`, `ray_ellipsoid`, `ray_box`), against the same geoms `mj_multiRay` keeps (same group
 mask, body exclusion and alpha rule), keeping the nearest hit with MuJoCo's tie rule (the lowest geom
-id). The true 3-D shapes are tested per ray (sphere heads, capsule end caps, the humans'
+id). The ray vectors themselves are RaycastDepth's `np.matmul` doubles: numpy's BLAS kernel here
+computes them as fma(a2, b2, fma(a1, b1, a0 b0)), which `ray_vectors` reproduces inside the kernel;
+`matmul_matches_numpy` checks that on each machine (BLAS kernels differ between CPUs), else the sensor
+keeps calling np.matmul. The true 3-D shapes are tested per ray (sphere heads, capsule end caps, the humans'
 yawed and flipped capsule frames), so nothing is approximated; what is 2.5D is only the culling that
 makes it fast:
 
@@ -48,7 +51,9 @@ import math
 
 import mujoco
 import numpy as np
-from numba import njit
+from llvmlite import ir
+from numba import njit, types
+from numba.extending import intrinsic
 
 #: MuJoCo's mjMINVAL (mjmodel.h): the threshold its ray functions compare against.
 MJMINVAL = 1e-15
@@ -76,6 +81,46 @@ _SUPPORTED = {_G_PLANE, _G_SPHERE, _G_CAPSULE, _G_ELLIPSOID, _G_CYLINDER, _G_BOX
 # (no zero-division checks; every division here has a non-zero divisor, as in engine_ray.c).
 _JIT = {"cache": True, "error_model": "numpy", "nogil": True}
 _INLINE = {**_JIT, "inline": "always"}
+
+
+@intrinsic
+def _fma(typingctx, a, b, c):
+    """x * y + z rounded once (LLVM's llvm.fma: the hardware instruction, or an exact fallback)."""
+    sig = types.float64(types.float64, types.float64, types.float64)
+
+    def codegen(context, builder, signature, args):
+        d = ir.DoubleType()
+        return builder.call(
+            builder.module.declare_intrinsic("llvm.fma", [d], ir.FunctionType(d, [d, d, d])), args
+        )
+
+    return sig, codegen
+
+
+@njit(**_JIT)
+def ray_vectors(dirs, xmat, out):
+    """World ray directions dirs @ xmat.reshape(3, 3).T, with the operations numpy's matmul uses here
+    (OpenBLAS's dgemm kernel: fma(a2, b2, fma(a1, b1, a0 * b0))), so the doubles are the same; whether
+    they are on this machine is checked by `matmul_matches_numpy`, else the caller uses numpy."""
+    for i in range(dirs.shape[0]):
+        a0, a1, a2 = dirs[i, 0], dirs[i, 1], dirs[i, 2]
+        for j in range(3):
+            out[i, j] = _fma(a2, xmat[3 * j + 2], _fma(a1, xmat[3 * j + 1], a0 * xmat[3 * j]))
+
+
+def matmul_matches_numpy(dirs: np.ndarray, trials: int = 16) -> bool:
+    """True when `ray_vectors` gives np.matmul's exact doubles for these directions (random rotations;
+    numpy's BLAS kernel depends on the machine)."""
+    rng = np.random.default_rng(0)
+    ref, out, mat = np.empty_like(dirs), np.empty_like(dirs), np.zeros(9)
+    for _ in range(trials):
+        q = rng.normal(size=4)
+        mujoco.mju_quat2Mat(mat, q / np.linalg.norm(q))
+        np.matmul(dirs, mat.reshape(3, 3).T, out=ref)
+        ray_vectors(dirs, mat, out)
+        if not np.array_equal(ref.view(np.uint64), out.view(np.uint64)):
+            return False
+    return True
 
 
 @njit(**_INLINE)
@@ -364,6 +409,8 @@ def cast_columns(
     cutoff,
     margin,
     cam_xmat,
+    fill_vec,
+    dirs,
     tan_half,
     near_idx,
     near_col,
@@ -378,6 +425,8 @@ def cast_columns(
     scan_depth,
     scan_det,
 ):
+    if fill_vec:  # else the caller filled vec with np.matmul
+        ray_vectors(dirs, cam_xmat, vec)
     px, py, pz = pnt[0], pnt[1], pnt[2]
     reach = cutoff + margin
     for k in range(counts.shape[0]):

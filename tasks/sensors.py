@@ -385,6 +385,7 @@ class ColumnDepth(RaycastDepth):
         self._near_col = np.empty((max(1, nb), 2), dtype=np.int64)  # first and last column it may cover
         self._circ_col = np.empty((max(1, nc), 2), dtype=np.int64)
         self._tan_half = math.tan(math.radians(self.hfov_deg) / 2.0)
+        self._kernel_vec = column_cast.matmul_matches_numpy(self._dirs_cam)
         # per column: candidate geom ids, and (entry, exit) along the 2-D ray, (z_lo, z_hi) widened
         self._cand_gid = np.empty((w, ncand), dtype=np.int32)
         # (+ the entry face for the fast path: distance, axis, side, and the top it must stay below)
@@ -406,8 +407,10 @@ class ColumnDepth(RaycastDepth):
                 f"(axis z components {xmat[6]:.3g}, {xmat[8]:.3g}): use depth_backend='raycast'"
             )
         row = self._detector_row(target_index)
-        # The ray directions exactly as RaycastDepth computes them (same numpy call: same doubles).
-        np.matmul(self._dirs_cam, xmat.reshape(3, 3).T, out=self._vec)
+        # The ray directions with RaycastDepth's exact doubles: computed in the kernel where that is
+        # checked to equal np.matmul here, else by the same numpy call.
+        if not self._kernel_vec:
+            np.matmul(self._dirs_cam, xmat.reshape(3, 3).T, out=self._vec)
         column_cast.cast_columns(
             data.cam_xpos[cid],
             self._vec,
@@ -430,6 +433,8 @@ class ColumnDepth(RaycastDepth):
             self.cutoff,
             column_cast.CULL_MARGIN,
             xmat,
+            self._kernel_vec,
+            self._dirs_cam,
             self._tan_half,
             self._near_idx,
             self._near_col,

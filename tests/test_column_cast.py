@@ -295,3 +295,33 @@ def test_bench_worker_processes_run_and_a_dead_worker_is_an_error(scenes_root, m
     assert rss["houses"] == 2 and rss["rss_mb"] >= rss["rss_one_house_mb"] > 0
     with pytest.raises(RuntimeError, match="exited with code"):
         bench.time_independent(1, 3, "column", scenes_root / "nowhere", warmup=1)
+
+
+def test_ray_vectors_kernel_and_numpy_fallback_agree():
+    """The kernel's ray directions reproduce np.matmul's doubles where `matmul_matches_numpy` says so
+    (numpy's BLAS kernel depends on the machine); either way the images equal raycast's."""
+    from tasks import column_cast
+    from tasks.sensors import camera_ray_directions
+
+    dirs = camera_ray_directions(32, 24, 90.0)
+    if column_cast.matmul_matches_numpy(dirs):
+        mat, out = np.zeros(9), np.empty_like(dirs)
+        mujoco.mju_axisAngle2Quat(q := np.zeros(4), np.array([0.3, -0.2, 1.0]), 2.1)
+        mujoco.mju_quat2Mat(mat, q)
+        column_cast.ray_vectors(dirs, mat, out)
+        np.testing.assert_array_equal(out.view(np.uint64), (dirs @ mat.reshape(3, 3).T).view(np.uint64))
+    model = ss.build_sensor_model()
+    data = mujoco.MjData(model)
+    ids = ss.human_body_ids(model)
+    ref, kernel, fallback = (
+        RaycastDepth(model, human_body_ids=ids),
+        *(ColumnDepth(model, human_body_ids=ids) for _ in "ab"),
+    )
+    fallback._kernel_vec = False
+    rng = np.random.default_rng(5)
+    for _ in range(100):
+        ss.set_robot_pose(
+            model, data, rng.uniform(-1.5, 1.0), rng.uniform(-2.0, 2.0), rng.uniform(-np.pi, np.pi)
+        )
+        _assert_same(ref, kernel, data, None)
+        _assert_same(ref, fallback, data, 1)
