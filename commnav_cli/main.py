@@ -269,6 +269,75 @@ def eval_cmd(
     typer.echo((out / "summary.md").read_text())
 
 
+# --- communication data ----------------------------------------------------------------------------------
+@app.command("collect")
+@user_errors
+def collect_cmd(
+    out: Path = typer.Option(..., help="dataset folder, e.g. data/comm/<name>"),
+    mode: str = typer.Option(
+        "sampled", help="sampled (crowd-only, fast) | encounters (a policy drives the robot)"
+    ),
+    instances: int = typer.Option(100_000, help="instances in all (train + validation)"),
+    every: int = typer.Option(None, help="sampled mode: sample every k steps (default 5)"),
+    policy: str = typer.Option("explorer", help="encounters mode: explorer | random"),
+    split: str = typer.Option("train", help="scene split to draw houses from: train | val (test: never)"),
+    val_houses: float = typer.Option(
+        None,
+        "--val-houses",
+        help="houses held out for validation: a count K or a fraction < 1 (default 0.125)",
+    ),
+    workers: int = typer.Option(1, help="worker processes (one shard per worker and chunk)"),
+    chunk_size: int = typer.Option(None, "--chunk-size", help="instances per chunk/shard (default 20000)"),
+    seed: int = typer.Option(0),
+    resume: bool = typer.Option(False, help="continue an interrupted collection (same options)"),
+    verbalise: str = typer.Option(
+        None, help="also write the language subset language/<name>.jsonl: precise | colloquial | llm"
+    ),
+    scenes: Path = SCENES_OPT,
+    set_: list[str] = SET_OPT,
+    config: Path = CONFIG_OPT,
+    progress: bool = typer.Option(True, help="show the progress bar"),
+):
+    """Collect the communication dataset (S + the target's true position) into memory-mappable shards."""
+    from eval.collect import (
+        DEFAULT_CHUNK,
+        DEFAULT_EVERY,
+        DEFAULT_VAL_HOUSES,
+        CollectOptions,
+        collect,
+        write_language,
+    )
+    from eval.overrides import task_overrides
+
+    if verbalise is not None and verbalise not in ("precise", "colloquial", "llm"):
+        raise ValueError(f"unknown --verbalise {verbalise!r}: use precise, colloquial or llm")
+    res = collect(
+        CollectOptions(
+            out=out,
+            mode=mode,
+            instances=instances,
+            every=DEFAULT_EVERY if every is None else every,
+            split=split,
+            val_houses=DEFAULT_VAL_HOUSES if val_houses is None else val_houses,
+            policy=policy,
+            seed=seed,
+            workers=workers,
+            chunk_size=DEFAULT_CHUNK if chunk_size is None else chunk_size,
+            scenes_root=scenes,
+            task=task_overrides(config, set_ or ()),
+            resume=resume,
+            progress=progress,
+        )
+    )
+    typer.echo(
+        f"{res['splits']['train']} train + {res['splits']['val']} val instances in {out} "
+        f"({res['made']} new, {res['wall_s']:.1f} s, {res['rate']:,.0f} instances/s)"
+    )
+    if verbalise is not None:
+        for path in write_language(out, verbalise, seed=seed):
+            typer.echo(f"wrote {path}")
+
+
 @app.command("report")
 @user_errors
 def report_cmd(result_dirs: list[Path], out: Path = typer.Option(Path("runs/report"))):
@@ -313,6 +382,20 @@ def bench_env_cmd(
         episode_set=episode_set,
         houses=house or None,
     )
+
+
+@bench_app.command("collect")
+@user_errors
+def bench_collect_cmd(
+    instances: int = typer.Option(200_000),
+    workers: int = typer.Option(None, help="worker processes (default: all cores)"),
+    every: int = typer.Option(None, help="sample every k steps (default 5)"),
+    scenes: Path = SCENES_OPT,
+):
+    """Sampled-mode collection speed: instances/s over all workers, and a one-process profile."""
+    from eval.collect import DEFAULT_EVERY, bench_collect
+
+    bench_collect(instances, workers, DEFAULT_EVERY if every is None else every, scenes)
 
 
 def main() -> None:

@@ -18,6 +18,7 @@ from scenes import config as scene_cfg
 from scenes.catalog import default_scenes_root, list_scenes
 from scenes.geodesic import GeodesicService
 from tasks import comm as comm_lib
+from tasks.comm_data import message_instance
 from tasks.composer_task import CommNavTask
 from tasks.config import TaskConfig
 from tasks.episodes import sample_episode
@@ -176,6 +177,10 @@ class CommNavEnv(gym.Env):
         task = self._task
         task.world.step(action)  # the one step path (composer.Environment runs the same pieces)
         info = self.evaluate()
+        if info["message_received"]:
+            # The received message as a communication-dataset instance (S + the target's true position,
+            # speaker frame; tasks.comm_data): how `commnav collect` and vector envs read it.
+            info["comm_instance"] = message_instance(task.world, task.world.last_message.speaker)
         task.last_info = info
         obs = self._get_obs(info)
         reward = self.get_reward(obs, action, info)

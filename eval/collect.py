@@ -1,0 +1,852 @@
+"""`commnav collect`: the communication dataset (issue 9; format and reader: `tasks.comm_data`).
+
+Two ways to make instances:
+
+- ``sampled``: a crowd-only simulation per house (`tasks.humans.HumanCrowd` on the house's nav grid and
+  geodesic, no robot, no sensors, no physics). Every ``every`` steps, every human's S about every other
+  human taken as the target: N humans give N (N - 1) instances per sample. The communication rules
+  (`tasks.comm.CommState.update`/`message`, docs/TASK.md §5) and the line of sight (MuJoCo's `mj_ray`
+  against the structure geoms at eye height, `tasks.sensors.line_of_sight`) are compiled below with the
+  same arithmetic, so an instance equals what the env's robot would have received (checked by
+  `tasks.comm_data.replay_instance`). There is no robot, so every human ignores it (a replay in the
+  real env parks the robot and gets the same crowd: humans that ignore the robot never see it).
+- ``encounters``: the real `CommNavEnv` driven by a behaviour policy (``explorer`` or ``random``); each
+  message the robot receives is an instance (the env's ``info["comm_instance"]``), as in the paper.
+
+Splits: houses of one scene split (``train`` by default; ``test`` never) are divided by house into the
+data's train and validation parts (``val_houses``: the last K houses in name order, K given or as a
+fraction), so no house is in both.
+
+Work is cut into chunks of ``chunk_size`` instances. A chunk's content depends only on (seed, data split,
+chunk index): its episodes' seeds come from ``numpy.random.SeedSequence((seed, split, chunk, e))``, so
+any number of workers, and a run resumed after a kill, give the same instances as one uninterrupted run.
+Worker w of W takes the chunks c with c % W == w and writes one shard per chunk.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import multiprocessing as mp
+import os
+import queue
+import shutil
+import time
+import traceback
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numba
+import numpy as np
+
+from tasks import comm_data as cd
+
+MODES = ("sampled", "encounters")
+POLICIES = ("explorer", "random")
+#: Default sampling interval (steps) in sampled mode: 0.5 s (a walking speaker moves ~0.5 m, 5 of its 100
+#: path points are new). Denser than needed for variety, chosen for throughput (2.4 M instances in minutes).
+DEFAULT_EVERY = 5
+#: Instances per chunk (and shard): ~26 MB of x_p at path_length 100, a few seconds of one worker.
+DEFAULT_CHUNK = 20_000
+#: Default share of the scene split's houses held out for validation (4 of the 32 train houses).
+DEFAULT_VAL_HOUSES = 0.125
+_SPLIT_CODE = {"train": 0, "val": 1}
+#: Where the crowd-only simulation "parks" the robot: every human ignores it, so it is never read.
+_NO_ROBOT = (1.0e6, 1.0e6)
+
+
+class CollectError(ValueError):
+    """Bad collect options or an output folder that does not fit them (one line, with the fix)."""
+
+
+@dataclass
+class CollectOptions:
+    out: Path
+    mode: str = "sampled"
+    instances: int = 100_000
+    every: int = DEFAULT_EVERY
+    split: str = "train"
+    val_houses: float = DEFAULT_VAL_HOUSES
+    policy: str = "explorer"
+    seed: int = 0
+    workers: int = 1
+    chunk_size: int = DEFAULT_CHUNK
+    scenes_root: Path | None = None
+    task: dict = field(default_factory=dict)
+    resume: bool = False
+    progress: bool = True
+
+    def config(self, cfg) -> dict:
+        """What the manifest records and a resume must match (workers and progress do not matter)."""
+        return {
+            "mode": self.mode,
+            "instances": int(self.instances),
+            "every": int(self.every) if self.mode == "sampled" else None,
+            "split": self.split,
+            "val_houses": self.val_houses,
+            "policy": self.policy if self.mode == "encounters" else None,
+            "seed": int(self.seed),
+            "chunk_size": int(self.chunk_size),
+            "task": cfg.to_dict(),
+        }
+
+
+# --- seeds and plan --------------------------------------------------------------------------------------
+def episode_seed(seed: int, split: str, chunk: int, e: int) -> int:
+    """The seed of episode e of a chunk (stored as the instance's ``episode``; rebuilds the episode)."""
+    state = np.random.SeedSequence((seed, _SPLIT_CODE[split], chunk, e)).generate_state(1, np.uint64)[0]
+    return int(state >> np.uint64(1))  # fits int64
+
+
+def chunk_house(houses: list[str], chunk: int) -> str:
+    """A chunk's episodes all run in one house (a worker builds only the houses of its chunks): chunk c of a
+    split uses its c % H-th house, so every house gets the same share."""
+    return houses[chunk % len(houses)]
+
+
+def check_options(opt: CollectOptions) -> None:
+    if opt.mode not in MODES:
+        raise CollectError(f"unknown --mode {opt.mode!r}: use sampled or encounters")
+    if opt.mode == "encounters" and opt.policy not in POLICIES:
+        raise CollectError(
+            f"unknown --policy {opt.policy!r}: use explorer or random (learned checkpoints as behaviour "
+            "policies come with the training issue)"
+        )
+    if opt.instances < 1:
+        raise CollectError(f"--instances must be >= 1 (got {opt.instances})")
+    if opt.every < 1:
+        raise CollectError(f"--every must be >= 1 step (got {opt.every})")
+    if opt.workers < 1:
+        raise CollectError(f"--workers must be >= 1 (got {opt.workers})")
+    if opt.chunk_size < 1:
+        raise CollectError(f"--chunk-size must be >= 1 (got {opt.chunk_size})")
+    if opt.split == "test":
+        raise CollectError(
+            "--split test: test houses are never used for communication data; use train or val"
+        )
+    if opt.split not in ("train", "val"):
+        raise CollectError(f"unknown --split {opt.split!r}: use train (default) or val")
+    if not (opt.val_houses >= 0 and math.isfinite(opt.val_houses)):
+        raise CollectError(
+            f"--val-houses must be a count >= 0 or a fraction in (0, 1) (got {opt.val_houses})"
+        )
+
+
+def split_houses(names: list[str], split: str, val_houses: float) -> dict[str, list[str]]:
+    """Data split -> house names: from scene split train, the last K (name order) go to validation."""
+    names = sorted(names)
+    if split == "val":
+        return {"train": [], "val": names}
+    if 0 < val_houses < 1:
+        k = max(1, round(val_houses * len(names)))
+    else:
+        if val_houses != int(val_houses):
+            raise CollectError(f"--val-houses {val_houses}: give a whole number of houses or a fraction < 1")
+        k = int(val_houses)
+    if k >= len(names):
+        raise CollectError(
+            f"--val-houses {val_houses} leaves no training house ({len(names)} houses in split {split}): "
+            "hold out fewer"
+        )
+    return {"train": names[: len(names) - k], "val": names[len(names) - k :]}
+
+
+def plan_chunks(counts: dict[str, int], chunk_size: int) -> list[tuple[str, int, int]]:
+    """(data split, chunk index, instances) for every chunk, train first."""
+    out = []
+    for split in cd.DATA_SPLITS:
+        n = counts.get(split, 0)
+        for c in range(math.ceil(n / chunk_size)):
+            out.append((split, c, min(chunk_size, n - c * chunk_size)))
+    return out
+
+
+def split_counts(houses: dict[str, list[str]], instances: int) -> dict[str, int]:
+    """Instances per data split, in proportion to its houses."""
+    total = sum(len(v) for v in houses.values())
+    n_val = round(instances * len(houses["val"]) / total) if houses["val"] else 0
+    if houses["train"] and n_val >= instances:
+        n_val = instances - 1
+    return {"train": instances - n_val, "val": n_val}
+
+
+# --- the compiled communication rules (sampled mode) ------------------------------------------------------
+from tasks.column_cast import _ray_geom  # noqa: E402 - MuJoCo's ray-geom arithmetic, transcribed there
+
+# The crowd's own state rows are read in place: its published copies (positions, yaws) cost 15% of a
+# sampled step. Same float64 values.
+from tasks.humans import _PX, _PY, _YAW  # noqa: E402
+
+
+@numba.njit(cache=True, nogil=True)
+def _los(gtype, xpos, xmat, size, ax, ay, bx, by, z):
+    """`tasks.sensors.line_of_sight` (mj_ray, structure geoms) for a level segment at height z."""
+    w0, w1 = bx - ax, by - ay
+    if w0 == 0.0 and w1 == 0.0:
+        return True
+    for g in range(gtype.shape[0]):
+        x = _ray_geom(gtype[g], xpos, xmat, size, g, ax, ay, z, w0, w1, 0.0)
+        if 0.0 <= x < 1.0:
+            return False
+    return True
+
+
+@numba.njit(cache=True, nogil=True)
+def _comm_update(F, path, head, seen, x_t, loc, dirs, range2, cos_fov, edge_eps, geo, eye):
+    """`CommState.update` for every (speaker i, target t) pair at once; returns the new ring head.
+
+    F: the crowd's state rows (positions and yaws at columns _PX, _PY, _YAW of tasks.humans)."""
+    gtype, xpos, xmat, size = geo
+    n, plen = path.shape[0], path.shape[1]
+    pos = F[:, _PX : _PY + 1]
+    yaw = F[:, _YAW]
+    head = (head + 1) % plen
+    for i in range(n):
+        path[i, head, 0] = pos[i, 0]
+        path[i, head, 1] = pos[i, 1]
+        path[i, head, 2] = 0.0
+    for t in range(n):
+        tx, ty = pos[t, 0], pos[t, 1]
+        hx, hy = math.cos(yaw[t]), math.sin(yaw[t])
+        for i in range(n):
+            if i == t:
+                continue
+            dx, dy = tx - pos[i, 0], ty - pos[i, 1]
+            d2 = dx * dx + dy * dy
+            if d2 <= range2:
+                yi = yaw[i]
+                ahead = math.cos(yi) * dx + math.sin(yi) * dy
+                if ahead >= math.sqrt(d2) * cos_fov - edge_eps and _los(
+                    gtype, xpos, xmat, size, pos[i, 0], pos[i, 1], tx, ty, eye
+                ):
+                    seen[i, t] = 1
+                    x_t[i, t] = 0
+                    loc[i, t, 0], loc[i, t, 1], loc[i, t, 2] = tx, ty, 0.0
+                    dirs[i, t, 0], dirs[i, t, 1], dirs[i, t, 2] = hx, hy, 0.0
+                    continue
+            if seen[i, t]:
+                x_t[i, t] += 1
+    return head
+
+
+@numba.njit(cache=True, nogil=True)
+def _emit(F, path, head, seen, x_t, loc, dirs, step, out, at, limit):
+    """`CommState.message` + the true target, every (speaker, target) pair, into rows at.. of out."""
+    pos = F[:, _PX : _PY + 1]
+    yaw = F[:, _YAW]
+    o_h, o_t, o_l, o_d, o_p, o_tg, o_step, o_spk, o_tid, o_sp, o_tp = out
+    n, plen = path.shape[0], path.shape[1]
+    for t in range(n):
+        for i in range(n):
+            if i == t:
+                continue
+            if at >= limit:
+                return at
+            ox, oy, yi = path[i, head, 0], path[i, head, 1], yaw[i]
+            c, s = math.cos(yi), math.sin(yi)
+            o_h[at] = seen[i, t]
+            o_t[at] = x_t[i, t]
+            if seen[i, t]:
+                dx, dy = loc[i, t, 0] - ox, loc[i, t, 1] - oy
+                o_l[at, 0], o_l[at, 1], o_l[at, 2] = c * dx + s * dy, c * dy - s * dx, loc[i, t, 2]
+                dx, dy = dirs[i, t, 0] - 0.0, dirs[i, t, 1] - 0.0
+                o_d[at, 0], o_d[at, 1], o_d[at, 2] = c * dx + s * dy, c * dy - s * dx, dirs[i, t, 2]
+            else:
+                for k in range(3):
+                    o_l[at, k] = 0.0
+                    o_d[at, k] = 0.0
+            for j in range(plen):
+                q = (head + 1 + j) % plen
+                dx, dy = path[i, q, 0] - ox, path[i, q, 1] - oy
+                o_p[at, j, 0], o_p[at, j, 1], o_p[at, j, 2] = c * dx + s * dy, c * dy - s * dx, path[i, q, 2]
+            dx, dy = pos[t, 0] - ox, pos[t, 1] - oy
+            o_tg[at, 0], o_tg[at, 1], o_tg[at, 2] = c * dx + s * dy, c * dy - s * dx, 0.0
+            o_step[at] = step
+            o_spk[at] = i
+            o_tid[at] = t
+            o_sp[at, 0], o_sp[at, 1], o_sp[at, 2] = ox, oy, yi
+            o_tp[at, 0], o_tp[at, 1], o_tp[at, 2] = pos[t, 0], pos[t, 1], yaw[t]
+            at += 1
+    return at
+
+
+def structure_geometry(scene) -> tuple[np.ndarray, ...]:
+    """(type, xpos, xmat, size) of the geoms `line_of_sight` tests (structure group, mj_ray's rules),
+    from the house's arena alone (house.xml: the robot and humans are never structure)."""
+    import mujoco
+
+    from tasks.column_cast import _ray_excluded
+    from tasks.sensors import _STRUCTURE_MASK
+
+    model = mujoco.MjModel.from_xml_path(str(scene.house_xml_path))
+    data = mujoco.MjData(model)
+    mujoco.mj_kinematics(model, data)
+    keep = [g for g in range(model.ngeom) if not _ray_excluded(model, g, _STRUCTURE_MASK, -1)]
+    return (
+        np.ascontiguousarray(model.geom_type[keep], dtype=np.int32),
+        np.ascontiguousarray(data.geom_xpos[keep], dtype=np.float64),
+        np.ascontiguousarray(data.geom_xmat[keep], dtype=np.float64),
+        np.ascontiguousarray(model.geom_size[keep], dtype=np.float64),
+    )
+
+
+sampled_episode = cd.sampled_episode
+
+
+class CrowdOnly:
+    """Sampled mode in one house: the crowd, the compiled comm rules, no robot."""
+
+    def __init__(self, scene, cfg):
+        from scenes.geodesic import GeodesicService
+        from tasks.humans import HumanCrowd
+
+        self.scene, self.cfg = scene, cfg
+        self.geodesic = GeodesicService(scene.navgrid)
+        self.crowd = HumanCrowd(scene.navgrid, self.geodesic, scene.boxes, cfg)
+        self.geo = structure_geometry(scene)
+        n, plen = cfg.num_humans, cfg.path_length
+        self.path = np.zeros((n, plen, 3))
+        self.seen = np.zeros((n, n), dtype=np.uint8)
+        self.x_t = np.zeros((n, n), dtype=np.int64)
+        self.loc = np.zeros((n, n, 3))
+        self.dirs = np.zeros((n, n, 3))
+        self.range2 = cfg.sight_range**2  # as CommState computes them
+        self.cos_fov = math.cos(math.radians(cfg.sight_half_fov_deg))
+        from scenes import config as scene_cfg
+        from tasks.comm import _EDGE_EPS
+
+        self.eye, self.edge_eps = float(scene_cfg.HUMAN_EYE_HEIGHT), float(_EDGE_EPS)
+
+    def run(self, seed: int, every: int, arrays: dict, at: int, limit: int, house: int, timer=None) -> int:
+        """Simulate episode ``seed`` and write its instances into arrays[at:limit]; returns the new at."""
+        cfg = self.cfg
+        ep = sampled_episode(self.scene, self.geodesic, cfg, seed)
+        starts = np.array(ep.human_starts, dtype=np.float64)
+        self.crowd.reset(
+            starts[:, :2],
+            starts[:, 2],
+            np.random.default_rng(ep.human_seed),
+            np.ones(len(starts), dtype=bool),
+        )
+        self.path[:] = 0.0
+        self.path[:, :, :2] = starts[:, None, :2]
+        head = cfg.path_length - 1
+        self.seen[:] = 0
+        self.x_t[:] = 0
+        self.loc[:] = 0.0
+        self.dirs[:] = 0.0
+        out = tuple(
+            arrays[k]
+            for k in ("x_h", "x_t", "x_l", "x_d", "x_p", "target", "step", "speaker", "target_id")
+            + ("speaker_pose", "target_pose")
+        )
+        first = at
+        crowd = self.crowd
+        for t in range(1, cfg.max_episode_steps + 1):
+            if at >= limit:
+                break
+            crowd.step(_NO_ROBOT, (0.0, 0.0))
+            head = _comm_update(
+                crowd._F,  # noqa: SLF001 - see the import of _PX above
+                self.path,
+                head,
+                self.seen,
+                self.x_t,
+                self.loc,
+                self.dirs,
+                self.range2,
+                self.cos_fov,
+                self.edge_eps,
+                self.geo,
+                self.eye,
+            )
+            if t % every == 0:
+                at = _emit(
+                    crowd._F, self.path, head, self.seen, self.x_t, self.loc, self.dirs, t, out, at, limit
+                )  # noqa: SLF001
+        arrays["house"][first:at] = house
+        arrays["episode"][first:at] = seed
+        return at
+
+
+# --- encounters mode ---------------------------------------------------------------------------------------
+def make_behaviour_policy(name: str, cfg):
+    from policies import make_policy
+
+    if name not in POLICIES:
+        raise CollectError(
+            f"unknown --policy {name!r}: use explorer or random (checkpoints come with the training issue)"
+        )
+    return make_policy(name, cfg)
+
+
+def encounter_env(cfg, scenes_root, houses: list[str], policy):
+    from tasks.env import CommNavEnv
+
+    task = cfg.to_dict()
+    num_humans = task.pop("num_humans")
+    return CommNavEnv(
+        num_humans=num_humans,
+        obs_mode=policy.obs_mode,
+        comm_mode="structured",  # the bystanders must answer, whatever the behaviour policy reads
+        privileged="target_pose" in policy.requires,
+        scenes_root=scenes_root,
+        split="all",
+        scene_names=houses,
+        reward_mode="none",
+        task_overrides=task,
+    )
+
+
+def run_encounters(env, policy, house: str, seed: int, stop_step: int | None = None):
+    """Drive episode ``seed`` in ``house`` with the policy; yield each received message's instance (the env's
+    info["comm_instance"]). With ``stop_step``, stop after that step (replay)."""
+    from policies.base import MapView
+    from tasks.episodes import sample_episode
+
+    u = env.unwrapped
+    u._load_scene({"scene": house})  # noqa: SLF001 - compile (cached) the house to sample in it
+    world = u.world
+    ep = sample_episode(
+        u.task.scene,
+        world.geodesic,
+        u.cfg.num_humans,
+        np.random.default_rng(seed),
+        u.cfg,
+        episode_id=str(seed),
+    )
+    obs, info = env.reset(seed=seed % 2**31, options={"episode": ep})
+    world = u.world
+    if hasattr(policy, "seed"):
+        policy.seed(seed % 2**31)
+    map_view = None
+    if "map" in policy.requires:
+        map_view = MapView(world.scene.navgrid, world.geodesic, np.array(world.episode.robot_start))
+    policy.reset(map_view)
+    while True:
+        obs, _, terminated, truncated, info = env.step(policy.act(obs, info))
+        if "comm_instance" in info:
+            yield info["comm_instance"]
+        if terminated or truncated or (stop_step is not None and world.step_count >= stop_step):
+            return
+
+
+class Encounters:
+    def __init__(self, cfg, scenes_root, houses: list[str], policy_name: str):
+        self.policy = make_behaviour_policy(policy_name, cfg)
+        self.env = encounter_env(cfg, scenes_root, houses, self.policy)
+
+    def run(self, seed: int, arrays: dict, at: int, limit: int, house: int, house_name: str) -> int:
+        for inst in run_encounters(self.env, self.policy, house_name, seed):
+            if at >= limit:
+                break
+            for k in cd.FIELDS:
+                if k not in ("house", "episode"):
+                    arrays[k][at] = inst[k]
+            arrays["house"][at] = house
+            arrays["episode"][at] = seed
+            at += 1
+        return at
+
+
+# --- one chunk ----------------------------------------------------------------------------------------------
+class ChunkMaker:
+    """Builds chunks for one worker; houses (sims, envs) are built once, on first use."""
+
+    def __init__(self, config: dict, house_index: dict[str, int], houses: dict[str, list[str]], scenes_root):
+        from tasks.config import TaskConfig
+
+        self.config = config
+        self.cfg = TaskConfig.from_overrides(**config["task"])
+        self.house_index, self.houses, self.scenes_root = house_index, houses, Path(scenes_root)
+        self._sims: dict[str, CrowdOnly] = {}
+        self._enc: Encounters | None = None
+
+    def _sim(self, name: str) -> CrowdOnly:
+        if name not in self._sims:
+            from scenes.catalog import load_scene
+
+            self._sims[name] = CrowdOnly(load_scene(self.scenes_root / name), self.cfg)
+        return self._sims[name]
+
+    def make(self, split: str, chunk: int, count: int, progress=None) -> dict[str, np.ndarray]:
+        c = self.config
+        arrays = cd.empty_arrays(count, self.cfg.path_length)
+        name = chunk_house(self.houses[split], chunk)
+        at, e = 0, 0
+        while at < count:
+            seed = episode_seed(c["seed"], split, chunk, e)
+            before = at
+            if c["mode"] == "sampled":
+                at = self._sim(name).run(seed, c["every"], arrays, at, count, self.house_index[name])
+            else:
+                if self._enc is None:
+                    self._enc = Encounters(self.cfg, self.scenes_root, [name], c["policy"])
+                at = self._enc.run(seed, arrays, at, count, self.house_index[name], name)
+            e += 1
+            if progress is not None and at > before:
+                progress(at - before)
+            if c["mode"] == "encounters" and e > 1000 + 100 * count:
+                raise CollectError(
+                    f"policy {c['policy']!r} received {at} messages in {e} episodes: it meets nobody; "
+                    "use another policy or --mode sampled"
+                )
+        return arrays
+
+
+def _worker(
+    w: int, config: dict, house_index, houses, scenes_root, chunks, root: str, q, parent: int
+) -> None:
+    """Worker process: make, write and report each of its chunks; stop when the parent is gone."""
+    try:
+        maker = ChunkMaker(config, house_index, houses, scenes_root)
+        for split, chunk, count in chunks:
+            if os.getppid() != parent:
+                return  # the collector was killed: leave the rest to --resume
+            arrays = maker.make(split, chunk, count, progress=lambda n: q.put(("progress", n)))
+            if os.getppid() != parent:
+                return
+            q.put(("shard", cd.write_shard(root, split, w, chunk, arrays)))
+        q.put(("done", w))
+    except BaseException:  # noqa: BLE001 - reported by the parent, which stops the run
+        q.put(("error", traceback.format_exc()))
+
+
+# --- the run ------------------------------------------------------------------------------------------------
+class _Progress:
+    def __init__(self, enabled: bool, total: int, done: int):
+        self.enabled, self.total, self.done = enabled, total, done
+        self.t0, self.new = time.perf_counter(), 0
+        self.bar = None
+
+    def __enter__(self):
+        if self.enabled:
+            from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
+            self.bar = Progress(
+                TextColumn("[bold]instances"),
+                BarColumn(),
+                MofNCompleteColumn(),
+                TextColumn("{task.fields[rate]}"),
+                TimeRemainingColumn(),
+            )
+            self.bar.start()
+            self.task = self.bar.add_task("", total=self.total, completed=self.done, rate="")
+        return self
+
+    def advance(self, n: int) -> None:
+        self.new += n
+        if self.bar is not None:
+            rate = self.new / max(time.perf_counter() - self.t0, 1e-9)
+            self.bar.update(self.task, advance=n, rate=f"{rate:,.0f} inst/s")
+
+    def __exit__(self, *exc):
+        if self.bar is not None:
+            self.bar.stop()
+        return False
+
+
+def _prepare(opt: CollectOptions):
+    from scenes.catalog import default_scenes_root, list_scenes
+    from tasks.config import TaskConfig
+
+    check_options(opt)
+    scenes_root = Path(opt.scenes_root or default_scenes_root())
+    cfg = TaskConfig.from_overrides(**opt.task)
+    cfg.validate()
+    scenes = {s.name: s for s in list_scenes(scenes_root, opt.split, load=True)}
+    if not scenes:
+        raise CollectError(f"no {opt.split} houses in {scenes_root}: run `commnav scenes build`")
+    houses = split_houses(list(scenes), opt.split, opt.val_houses)
+    listed = [(n, s) for s in cd.DATA_SPLITS for n in houses[s]]
+    manifest_houses = [{"name": n, "split": s, "content_hash": scenes[n].content_hash} for n, s in listed]
+    house_index = {h["name"]: i for i, h in enumerate(manifest_houses)}
+    return scenes_root, cfg, houses, manifest_houses, house_index
+
+
+def _versions() -> dict:
+    import numpy
+
+    from scenes import config as scene_cfg
+
+    return {"numpy": numpy.__version__, "numba": numba.__version__, "generator": scene_cfg.GENERATOR_VERSION}
+
+
+def collect(opt: CollectOptions) -> dict:
+    """Run (or resume) a collection into ``opt.out``; returns the manifest plus ``wall_s`` and ``rate``."""
+    scenes_root, cfg, houses, manifest_houses, house_index = _prepare(opt)
+    root = Path(opt.out)
+    config = json.loads(json.dumps(opt.config(cfg)))  # as the manifest holds it (tuples -> lists)
+    chunks = plan_chunks(split_counts(houses, opt.instances), opt.chunk_size)
+    manifest = {"format": cd.FORMAT, "config": config, "versions": _versions(), "houses": manifest_houses}
+    done_shards: list[dict] = []
+    if (root / cd.MANIFEST).exists():
+        if not opt.resume:
+            raise CollectError(
+                f"{root} already holds a dataset: pass --resume to continue it or choose another --out"
+            )
+        old = cd.CommDataset(root).manifest
+        if old["config"] != config or old["houses"] != manifest_houses:
+            diff = sorted(k for k in config if old["config"].get(k) != config[k])
+            raise CollectError(
+                f"{root} was collected with other options ({', '.join(diff) or 'houses'} differ): "
+                "resume with "
+                "the same options, or choose another --out"
+            )
+        done_shards = list(old["shards"])
+    elif root.exists() and any(root.iterdir()) and not opt.resume:
+        raise CollectError(f"{root} exists and is not a communication dataset: choose another --out")
+    root.mkdir(parents=True, exist_ok=True)
+    # Leftovers of an interrupted run: temp dirs and shards the manifest does not list are redone.
+    listed = {s["name"] for s in done_shards}
+    for d in (root / cd.SHARDS).glob("*/*") if (root / cd.SHARDS).is_dir() else []:
+        if f"{d.parent.name}/{d.name}" not in listed:
+            shutil.rmtree(d, ignore_errors=True)
+    have = {(s["split"], s["chunk"]) for s in done_shards}
+    todo = [c for c in chunks if (c[0], c[1]) not in have]
+    manifest["shards"] = done_shards
+    cd.write_manifest(root, manifest)
+    done = sum(s["count"] for s in done_shards)
+    total = sum(c[2] for c in chunks)
+    workers = max(1, min(opt.workers, len(todo)))
+    t0 = time.perf_counter()
+    with _Progress(opt.progress, total, done) as bar:
+        if workers == 1:
+            maker = ChunkMaker(config, house_index, houses, scenes_root)
+            for split, chunk, count in todo:
+                arrays = maker.make(split, chunk, count, progress=bar.advance)
+                manifest["shards"].append(cd.write_shard(root, split, 0, chunk, arrays))
+                cd.write_manifest(root, manifest)
+        else:
+            _run_workers(workers, todo, config, house_index, houses, scenes_root, root, manifest, bar)
+    wall = time.perf_counter() - t0
+    made = total - done
+    manifest = cd.CommDataset(root).manifest
+    return {**manifest, "wall_s": wall, "rate": made / wall if wall > 0 else 0.0, "made": made}
+
+
+def _worker_of(chunk: tuple[str, int, int], houses: dict[str, list[str]], workers: int) -> int:
+    """Worker of a chunk: by its house, so each worker builds about H / W houses."""
+    split, c, _ = chunk
+    names = [h for s in cd.DATA_SPLITS for h in houses[s]]
+    return names.index(chunk_house(houses[split], c)) % workers
+
+
+def _run_workers(workers, todo, config, house_index, houses, scenes_root, root, manifest, bar) -> None:
+    ctx = mp.get_context("spawn")
+    q = ctx.Queue()
+    procs = []
+    for w in range(workers):
+        mine = [c for c in todo if _worker_of(c, houses, workers) == w]
+        p = ctx.Process(
+            target=_worker,
+            args=(w, config, house_index, houses, str(scenes_root), mine, str(root), q, os.getpid()),
+            daemon=True,
+        )
+        p.start()
+        procs.append(p)
+    finished = 0
+    try:
+        while finished < workers:
+            try:
+                kind, payload = q.get(timeout=1.0)
+            except queue.Empty:
+                dead = [p for p in procs if not p.is_alive() and p.exitcode not in (0, None)]
+                if dead:
+                    raise RuntimeError(f"a collect worker died (exit code {dead[0].exitcode})") from None
+                continue
+            if kind == "progress":
+                bar.advance(payload)
+            elif kind == "shard":
+                manifest["shards"].append(payload)
+                cd.write_manifest(root, manifest)
+            elif kind == "done":
+                finished += 1
+            else:
+                raise RuntimeError(f"a collect worker failed:\n{payload}")
+    finally:
+        for p in procs:
+            if p.is_alive() and finished < workers:
+                p.terminate()
+            p.join(timeout=10)
+
+
+# --- replay -------------------------------------------------------------------------------------------------
+def replay_in_env(manifest: dict, stored: dict, scenes_root=None) -> dict:
+    """`message_instance` in the env at a stored instance's step, in either mode."""
+    from scenes.catalog import default_scenes_root
+    from tasks.config import TaskConfig
+
+    config = manifest["config"]
+    if config["mode"] == "sampled":
+        return cd.replay_sampled(manifest, stored, scenes_root)
+    cfg = TaskConfig.from_overrides(**config["task"])
+    house, seed, step, speaker = (
+        stored["house"],
+        int(stored["episode"]),
+        int(stored["step"]),
+        int(stored["speaker"]),
+    )
+    policy = make_behaviour_policy(config["policy"], cfg)
+    env = encounter_env(cfg, Path(scenes_root or default_scenes_root()), [house], policy)
+    try:
+        out = None
+        for inst in run_encounters(env, policy, house, seed, stop_step=step):
+            if int(inst["step"]) == step and int(inst["speaker"]) == speaker:
+                out = inst
+        if out is None:
+            raise cd.CommDataError(
+                f"replay of episode {seed} in {house}: no message from {speaker} at step {step}"
+            )
+    finally:
+        env.close()
+    return {**out, "episode": np.int64(seed)}
+
+
+def replay_instance(dataset: cd.CommDataset, split: str, index: int, scenes_root=None) -> dict:
+    """`tasks.comm_data.replay_instance` for both modes (encounters: the behaviour policy drives again)."""
+    stored = dataset.instance(split, index)
+    return cd.replay_result(stored, replay_in_env(dataset.manifest, stored, scenes_root))
+
+
+# --- language subset ----------------------------------------------------------------------------------------
+def write_language(
+    root: Path, name: str, seed: int = 0, n: int | None = None, progress: bool = False
+) -> list[Path]:
+    """language/<name>.jsonl of each split: the contract's rows, through the verbaliser library."""
+    from tasks import verbalise
+
+    ds = cd.CommDataset(root)
+    paths = []
+    for split in cd.DATA_SPLITS:
+        count = ds.count(split) if n is None else min(n, ds.count(split))
+        if count == 0:
+            continue
+        out = Path(root) / "language" / (f"{name}.jsonl" if split == "train" else f"{name}.{split}.jsonl")
+        if hasattr(verbalise, "verbalise_split"):  # the verbaliser library (helper voices)
+            v = verbalise.make_verbaliser(name)
+            verbalise.verbalise_split(ds, split, v, count, seed, out)
+        else:
+            _template_language(ds, split, name, count, seed, out)
+        paths.append(out)
+    return paths
+
+
+def _template_language(ds: cd.CommDataset, split: str, name: str, count: int, seed: int, out: Path) -> None:
+    """Stand-in until the verbaliser library lands: tasks.verbalise.TemplateVerbaliser, same rows."""
+    import json
+
+    from tasks.comm import Message
+    from tasks.verbalise import TemplateVerbaliser
+
+    precision = {"precise": "precise", "colloquial": "coarse"}.get(name)
+    if precision is None:
+        raise CollectError(f"verbaliser {name!r} is not available yet: use precise or colloquial")
+    v = TemplateVerbaliser(precision)
+    data = ds.load(split, max_instances=count)
+    names = ds.house_names()
+    lines = []
+    for i in range(count):
+        msg = Message(
+            speaker=int(data["speaker"][i]),
+            step=int(data["step"][i]),
+            speaker_pose=tuple(float(x) for x in data["speaker_pose"][i]),
+            x_h=int(data["x_h"][i]),
+            x_t=int(data["x_t"][i]),
+            x_l=data["x_l"][i].astype(np.float64),
+            x_d=data["x_d"][i].astype(np.float64),
+            x_p=data["x_p"][i].astype(np.float64),
+        )
+        row = {
+            "index": i,
+            "split": split,
+            "house": names[int(data["house"][i])],
+            "verbaliser": name,
+            "seed": seed,
+            "utterance": v(msg),
+            "x_h": int(data["x_h"][i]),
+            "target": [float(x) for x in data["target"][i]],
+        }
+        lines.append(json.dumps(row))
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(f".{out.name}.tmp")
+    tmp.write_text("\n".join(lines) + "\n")
+    os.replace(tmp, out)
+
+
+# --- bench --------------------------------------------------------------------------------------------------
+def bench_collect(
+    instances: int = 200_000,
+    workers: int | None = None,
+    every: int = DEFAULT_EVERY,
+    scenes_root=None,
+    out=None,
+) -> dict:
+    """Sampled-mode instances/s (all workers, wall clock incl. start-up and writing) and a one-process
+    profile of where an instance's time goes."""
+    import tempfile
+
+    from scenes.catalog import default_scenes_root, list_scenes
+    from tasks.config import TaskConfig
+
+    workers = workers or os.cpu_count() or 1
+    scenes_root = Path(scenes_root or default_scenes_root())
+    # Profile: one house, one episode, phase by phase (same process; JIT already loaded).
+    cfg = TaskConfig()
+    scene = list_scenes(scenes_root, "train", load=True)[0]
+    sim = CrowdOnly(scene, cfg)
+    arrays = cd.empty_arrays(cfg.max_episode_steps * cfg.num_humans**2 // every + 8, cfg.path_length)
+    sim.run(1, every, arrays, 0, len(arrays["x_h"]), 0)  # JIT load / warm-up
+    t0 = time.perf_counter()
+    n = sim.run(2, every, arrays, 0, len(arrays["x_h"]), 0)
+    t_episode = time.perf_counter() - t0
+    sim.crowd.reset(
+        sim.crowd.positions.copy(),
+        sim.crowd.yaws.copy(),
+        np.random.default_rng(0),
+        np.ones(cfg.num_humans, bool),
+    )
+    t0 = time.perf_counter()
+    for _ in range(cfg.max_episode_steps):
+        sim.crowd.step(_NO_ROBOT, (0.0, 0.0))
+    t_crowd = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    with tempfile.TemporaryDirectory() as tmp:
+        cd.write_shard(tmp, "train", 0, 0, {k: v[:n] for k, v in arrays.items()})
+    t_write = time.perf_counter() - t0
+    steps = cfg.max_episode_steps
+    print(
+        f"one process, {scene.name}, {cfg.num_humans} humans, every {every}: "
+        f"episode {t_episode * 1e3:.0f} ms "
+        f"-> {n} instances ({n / t_episode:,.0f} inst/s); crowd step {t_crowd / steps * 1e6:.1f} us "
+        f"({t_crowd / t_episode:.0%}), comm rules + emit {(t_episode - t_crowd) / steps * 1e6:.1f} us/step; "
+        f"shard write {t_write / n * 1e6:.2f} us/instance"
+    )
+    with tempfile.TemporaryDirectory() as tmp:
+        target = Path(out) if out else Path(tmp) / "bench"
+        res = collect(
+            CollectOptions(
+                out=target,
+                instances=instances,
+                every=every,
+                workers=workers,
+                scenes_root=scenes_root,
+                progress=False,
+            )
+        )
+    print(
+        f"collect --mode sampled --instances {instances} --every {every} --workers {workers}: "
+        f"{res['wall_s']:.1f} s wall, {res['rate']:,.0f} instances/s (goal >= 20,000)"
+    )
+    return {"rate": res["rate"], "wall_s": res["wall_s"], "profile_rate": n / t_episode}
+
+
+__all__ = [
+    "CollectError",
+    "CollectOptions",
+    "bench_collect",
+    "collect",
+    "replay_in_env",
+    "replay_instance",
+    "write_language",
+]
