@@ -293,6 +293,8 @@ def collect_cmd(
     verbalise: str = typer.Option(
         None, help="also write the language subset language/<name>.jsonl: precise | colloquial | llm"
     ),
+    llm_url: str = typer.Option(None, "--llm-url", help="--verbalise llm: the chat-completions endpoint"),
+    llm_model: str = typer.Option(None, "--llm-model", help="--verbalise llm: the model name"),
     scenes: Path = SCENES_OPT,
     set_: list[str] = SET_OPT,
     config: Path = CONFIG_OPT,
@@ -334,7 +336,10 @@ def collect_cmd(
         f"({res['made']} new, {res['wall_s']:.1f} s, {res['rate']:,.0f} instances/s)"
     )
     if verbalise is not None:
-        for path in write_language(out, verbalise, seed=seed):
+        kw = {"url": llm_url, "model": llm_model} if verbalise == "llm" else {}
+        for path in write_language(
+            out, verbalise, seed=seed, verbaliser_kwargs={k: v for k, v in kw.items() if v}
+        ):
             typer.echo(f"wrote {path}")
 
 

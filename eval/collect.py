@@ -711,67 +711,25 @@ def replay_instance(dataset: cd.CommDataset, split: str, index: int, scenes_root
 
 # --- language subset ----------------------------------------------------------------------------------------
 def write_language(
-    root: Path, name: str, seed: int = 0, n: int | None = None, progress: bool = False
+    root: Path, name: str, seed: int = 0, n: int | None = None, verbaliser_kwargs: dict | None = None
 ) -> list[Path]:
-    """language/<name>.jsonl of each split: the contract's rows, through the verbaliser library."""
-    from tasks import verbalise
+    """language/<name>.jsonl (train) and language/<name>.val.jsonl: ``n`` seeded instances of each split
+    (all when None) verbalised by `tasks.verbalise.verbalise_split` (the contract's rows; resumable)."""
+    from tasks.config import TaskConfig
+    from tasks.verbalise import make_verbaliser, verbalise_split
 
     ds = cd.CommDataset(root)
+    cfg = TaskConfig.from_overrides(**ds.manifest["config"]["task"])
+    v = make_verbaliser(name, cfg=cfg, **(verbaliser_kwargs or {}))
     paths = []
     for split in cd.DATA_SPLITS:
-        count = ds.count(split) if n is None else min(n, ds.count(split))
+        count = ds.count(split)
         if count == 0:
             continue
         out = Path(root) / "language" / (f"{name}.jsonl" if split == "train" else f"{name}.{split}.jsonl")
-        if hasattr(verbalise, "verbalise_split"):  # the verbaliser library (helper voices)
-            v = verbalise.make_verbaliser(name)
-            verbalise.verbalise_split(ds, split, v, count, seed, out)
-        else:
-            _template_language(ds, split, name, count, seed, out)
+        verbalise_split(ds, split, v, count if n is None else min(n, count), seed, out)
         paths.append(out)
     return paths
-
-
-def _template_language(ds: cd.CommDataset, split: str, name: str, count: int, seed: int, out: Path) -> None:
-    """Stand-in until the verbaliser library lands: tasks.verbalise.TemplateVerbaliser, same rows."""
-    import json
-
-    from tasks.comm import Message
-    from tasks.verbalise import TemplateVerbaliser
-
-    precision = {"precise": "precise", "colloquial": "coarse"}.get(name)
-    if precision is None:
-        raise CollectError(f"verbaliser {name!r} is not available yet: use precise or colloquial")
-    v = TemplateVerbaliser(precision)
-    data = ds.load(split, max_instances=count)
-    names = ds.house_names()
-    lines = []
-    for i in range(count):
-        msg = Message(
-            speaker=int(data["speaker"][i]),
-            step=int(data["step"][i]),
-            speaker_pose=tuple(float(x) for x in data["speaker_pose"][i]),
-            x_h=int(data["x_h"][i]),
-            x_t=int(data["x_t"][i]),
-            x_l=data["x_l"][i].astype(np.float64),
-            x_d=data["x_d"][i].astype(np.float64),
-            x_p=data["x_p"][i].astype(np.float64),
-        )
-        row = {
-            "index": i,
-            "split": split,
-            "house": names[int(data["house"][i])],
-            "verbaliser": name,
-            "seed": seed,
-            "utterance": v(msg),
-            "x_h": int(data["x_h"][i]),
-            "target": [float(x) for x in data["target"][i]],
-        }
-        lines.append(json.dumps(row))
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(f".{out.name}.tmp")
-    tmp.write_text("\n".join(lines) + "\n")
-    os.replace(tmp, out)
 
 
 # --- bench --------------------------------------------------------------------------------------------------

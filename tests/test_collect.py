@@ -327,11 +327,14 @@ def test_language_subset_rows(sampled, tmp_path):
     out = tmp_path / "lang"
     shutil.copytree(sampled, out)
     paths = write_language(out, "precise", seed=3, n=20)
+    assert [p.name for p in paths] == ["precise.jsonl", "precise.val.jsonl"]
     rows = [json.loads(line) for line in paths[0].read_text().splitlines()]
     assert len(rows) == 20
-    d = cd.CommDataset(out).load("train", max_instances=20)
-    for i, row in enumerate(rows):
+    d = cd.CommDataset(out).load("train")
+    for row in rows:
         assert set(row) == {"index", "split", "house", "verbaliser", "seed", "utterance", "x_h", "target"}
-        assert row["index"] == i and row["split"] == "train" and row["verbaliser"] == "precise"
+        i = row["index"]
+        assert row["split"] == "train" and row["verbaliser"] == "precise" and row["seed"] == 3
         assert row["x_h"] == int(d["x_h"][i]) and row["utterance"]
+        assert row["house"] == cd.CommDataset(out).houses[int(d["house"][i])]["name"]
         np.testing.assert_allclose(row["target"], d["target"][i])
