@@ -92,7 +92,9 @@ def expected_sector(bounds, deg):
 
 
 UNIT = r"(?:m|metres?|meters?)"
-PLACE_RE = re.compile(rf"(?:about|roughly|around) (\d+) {UNIT} ({alternation(BEARINGS)})(?=[,;.]| right now)")
+PLACE_RE = re.compile(
+    rf"(?:about|roughly|around) (\d+) {UNIT} ({alternation(BEARINGS)})(?=[,;.]| right now| at the moment)"
+)
 HEAD_RE = re.compile(rf"\b(?:heading|walking|going|moving) ({alternation(HEADINGS)})\.")
 PATH_RE = re.compile(rf"from (?:about|roughly|around) (\d+) {UNIT} ({alternation(PATH_BEARINGS)})\.$")
 SHORT_RE = re.compile(rf"I approached from ({alternation(PATH_SHORT)})\.$")
@@ -190,7 +192,9 @@ def test_precise_numbers_and_directions_parse_back_to_s():
         checked["head"] += 1
         secs = float(x["x_t"]) * DT
         if x["x_t"] == 0:
-            assert "right now" in sight and re.search(r"\b(can see|see them)\b", sight), text
+            assert re.search(r"(right now|at the moment)", sight) and re.search(
+                r"\b(can see|see them)\b", sight
+            ), text
             checked["now"] += 1
         elif (mm := re.search(r"(\d+) minutes ago", sight)) is not None:
             assert secs >= 90 and abs(int(mm.group(1)) * 60 - secs) <= 30 + 1e-6, text
@@ -523,3 +527,21 @@ def test_eval_spec_records_the_verbaliser_only_when_chosen(built_scenes_root):
         assert isinstance(env.unwrapped.task.obs_builder.verbaliser, ColloquialVerbaliser)
     finally:
         env.close()
+
+
+def test_no_doubled_words_and_one_pronoun():
+    """Regressions seen in samples: "on my right right now"; "I met him ... They were going left"."""
+    pv, cv = PreciseVerbaliser(), ColloquialVerbaliser()
+    rng = np.random.default_rng(21)
+    items = [random_inst(rng) for _ in range(600)]
+    him = 0
+    for i, x in enumerate(items):
+        p = pv(x, np.random.default_rng(i))
+        assert not re.search(r"\b(\w+) \1\b", p), p
+        c = cv(x, np.random.default_rng(i))
+        if "him" in c:
+            him += 1
+            assert not re.search(r"\b(they|They)\b", c), c
+    now_right = inst(x_t=0, loc=polar(3.0, -90.0))
+    assert any("to my right at the moment" in pv(now_right, np.random.default_rng(s)) for s in range(30))
+    assert him > 10

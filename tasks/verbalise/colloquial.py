@@ -107,6 +107,7 @@ class ColloquialVerbaliser:
         place = None if f.loc is None or self._skip("place", rng) else self.place(f.loc, rng)
         when = None if now or f.x_t is None or self._skip("time", rng) else self.when(f.x_t, rng)
         head = None if f.head is None or self._skip("heading", rng) else _coarse(_HEADING, f.head, rng)
+        he = False  # "I met him ... he was going left": one pronoun per answer
         if now:
             s = _pick(rng, _NOW) + (f", {place}" if place else "")
         elif when and f.loc is not None and dist(f.loc) < 1.5 and f.x_t * self.cfg.control_timestep < 3.0:
@@ -114,6 +115,7 @@ class ColloquialVerbaliser:
             place = None
         else:
             s = _pick(rng, _YES)
+            he = s.endswith("him")
             if rng.random() < 0.2:
                 s = s.replace("I ", "I think I ", 1) if "I " in s else s
             parts = [p for p in (place, when) if p]
@@ -122,14 +124,18 @@ class ColloquialVerbaliser:
             if parts:
                 s += " " + ", ".join(parts)
         if head:
-            style = int(rng.integers(3))
+            # "now he's going right" only for a recent sighting (the study's "... 2 seconds ago, now he
+            # moved towards my right"); an old one is told in the past.
+            recent = now or (f.x_t is not None and f.x_t * self.cfg.control_timestep < 15.0)
+            style = int(rng.integers(3 if recent else 2))
             if style == 0:
-                s += f". {'They are' if now else 'They were'} {head}"
+                verb = ("is" if he else "are") if now else ("was" if he else "were")
+                s += f". {'He' if he else 'They'} {verb} {head}"
             elif style == 1:
                 s += f", {head}"  # "behind me, going left"
             else:
-                s += f", now they're {head}"  # "now he moved towards my right"
-        if rng.random() < 0.25:
+                s += f", now {'he is' if he else 'they are'} {head}"
+        if rng.random() < 0.25 and not s.startswith("Oh"):
             hedge = _pick(rng, _HEDGE_START)
             s = hedge + (s if s.startswith("I ") else s[0].lower() + s[1:])
         if rng.random() < 0.12:

@@ -161,8 +161,8 @@ class PreciseVerbaliser:
             )
         else:
             s = opener + (f" {place}" if place else "")
-            if now:
-                s += " right now"
+            if now:  # not "on my right right now"
+                s += " at the moment" if s.endswith("right") else " right now"
             elif when is not None:
                 s += f", {when}"
         if head is None:
