@@ -545,3 +545,24 @@ def test_no_doubled_words_and_one_pronoun():
     now_right = inst(x_t=0, loc=polar(3.0, -90.0))
     assert any("to my right at the moment" in pv(now_right, np.random.default_rng(s)) for s in range(30))
     assert him > 10
+
+
+class FakeCommDataset:
+    """The contract's reader interface (.manifest, .load(split, fields=...)), recording each load."""
+
+    def __init__(self, ds):
+        self.ds, self.manifest, self.loads = ds, ds["manifest"], []
+
+    def load(self, split, fields=None, max_instances=None, verify=True):
+        self.loads.append(tuple(fields))
+        return {k: self.ds[split][k] for k in fields}
+
+
+def test_verbalise_split_reads_a_dataset_one_field_at_a_time(tmp_path):
+    ds = dataset(n=60)
+    fake = FakeCommDataset(ds)
+    verbalise_split(fake, "val", PreciseVerbaliser(), 12, 5, tmp_path / "a.jsonl")
+    verbalise_split(ds, "val", PreciseVerbaliser(), 12, 5, tmp_path / "b.jsonl")
+    assert (tmp_path / "a.jsonl").read_bytes() == (tmp_path / "b.jsonl").read_bytes()
+    assert all(len(f) == 1 for f in fake.loads)  # never the whole split's fields at once
+    assert {f[0] for f in fake.loads} == {"x_h", "x_t", "x_l", "x_d", "x_p", "target", "house"}

@@ -28,9 +28,23 @@ _ROW_FIELDS = (*S_FIELDS, "target", "house")
 _BATCH = 64
 
 
-def _arrays_and_manifest(dataset, split: str) -> tuple[dict, dict]:
+class _Fields:
+    """A CommDataset split read one field at a time (``load`` copies the whole split into memory, and a
+    2.4 M-instance split's x_p alone is 2.9 GB; the sample needs a few thousand rows of it)."""
+
+    def __init__(self, dataset, split: str):
+        self.dataset, self.split = dataset, split
+
+    def __contains__(self, key) -> bool:
+        return key in _ROW_FIELDS
+
+    def __getitem__(self, key):
+        return self.dataset.load(self.split, fields=[key])[key]
+
+
+def _arrays_and_manifest(dataset, split: str) -> tuple:
     if hasattr(dataset, "load"):  # tasks.comm_data.CommDataset
-        return dataset.load(split, fields=list(_ROW_FIELDS)), dict(getattr(dataset, "manifest", {}) or {})
+        return _Fields(dataset, split), dict(getattr(dataset, "manifest", {}) or {})
     if isinstance(dataset, Mapping):  # {"manifest": {...} (optional), "train": {field: array}, ...}
         if split not in dataset:
             known = sorted(k for k in dataset if k != "manifest")
@@ -99,6 +113,9 @@ def verbalise_split(dataset, split: str, verbaliser, n: int, seed: int, out_path
     if total == 0:
         raise ValueError(f"split {split!r} has no instances: collect some first (`commnav collect`)")
     chosen = np.sort(np.random.default_rng(seed).choice(total, size=min(int(n), total), replace=False))
+    # Only the sampled rows, one field at a time; row i of the file is still index chosen[i].
+    arrays = {k: np.asarray(arrays[k])[chosen] for k in _ROW_FIELDS}
+    pos = {int(i): r for r, i in enumerate(chosen)}
 
     out_path = Path(out_path)
     out_path.parent.mkdir(parents=True, exist_ok=True)
@@ -121,9 +138,10 @@ def verbalise_split(dataset, split: str, verbaliser, n: int, seed: int, out_path
     todo = chosen[len(done) :].tolist()
 
     def row(i: int) -> str:
-        fields = {k: arrays[k][i] for k in S_FIELDS}
+        r = pos[i]
+        fields = {k: arrays[k][r] for k in S_FIELDS}
         text = verbaliser(fields, np.random.default_rng([seed, i]))
-        h = int(arrays["house"][i])
+        h = int(arrays["house"][r])
         return json.dumps(
             {
                 "index": i,
@@ -132,8 +150,8 @@ def verbalise_split(dataset, split: str, verbaliser, n: int, seed: int, out_path
                 "verbaliser": name,
                 "seed": seed,
                 "utterance": text,
-                "x_h": int(round(float(arrays["x_h"][i]))),
-                "target": [float(v) for v in arrays["target"][i]],
+                "x_h": int(round(float(arrays["x_h"][r]))),
+                "target": [float(v) for v in arrays["target"][r]],
             }
         )
 
