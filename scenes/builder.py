@@ -3,8 +3,9 @@
 Pipeline (`build_house`):
 1. Slice the Z-up metre mesh at SLICE_HEIGHTS and rasterise each section at GRID_RESOLUTION (closed
    surfaces by even-odd scanline fill of the raw section segments, open surfaces such as
-   single-sided walls as lines). A cell is *occupied* if any slice covers it; occupied at every
-   height = wall, otherwise furniture.
+   single-sided walls as lines), plus the horizontal faces between the slices (table tops on legs,
+   low beds). A cell is *occupied* if any slice covers it; occupied at every height = wall,
+   otherwise furniture.
 2. Free space = inside the house and not occupied, decided from the building's outline
    (`scenes.outline`): outer openings up to MAX_DOORWAY_WIDTH (a front door) are closed by door
    boxes, the yard and courtyards reached only from outside are dropped, sealed pockets stay.
@@ -55,6 +56,7 @@ from scenes.config import (
     SLICE_HEIGHTS,
     SPAWN_CLEARANCE,
     STRUCTURE_KINDS,
+    SURFACE_MIN_HEIGHT,
     WALL_HEIGHT,
     WALL_THICKNESS,
 )
@@ -101,7 +103,8 @@ _RGBA_DOOR = (0.45, 0.30, 0.20, 1.0)
 # --- footprint -------------------------------------------------------------------------------------
 @dataclass
 class Footprint:
-    """Rasterised slices of a mesh: which cells each slice height covers."""
+    """Rasterised slices of a mesh: which cells each slice height covers (horizontal faces between the
+    slices included: `add_horizontal_surfaces`)."""
 
     origin: tuple[float, float]
     resolution: float
@@ -154,7 +157,48 @@ def slice_footprint(
         thin = np.concatenate([seg[solid][open_], seg[~solid]])
         if len(thin):
             slices[k] |= rasterise_lines(list(thin), origin, shape, resolution)
+    add_horizontal_surfaces(mesh, heights, slices, origin, resolution)
     return Footprint(origin, resolution, slices, tuple(float(h) for h in heights))
+
+
+def add_horizontal_surfaces(
+    mesh: trimesh.Trimesh,
+    heights: tuple[float, ...],
+    slices: np.ndarray,
+    origin: tuple[float, float],
+    resolution: float,
+) -> None:
+    """Mark the cells under every horizontal face between SURFACE_MIN_HEIGHT and the top slice as
+    occupied at the highest slice at or below the face (the lowest slice for a face below it).
+
+    A table top (0.72-0.76 m on thin legs), a desk, a bench or a low bed lies between the slice heights,
+    so slicing alone sees only the legs and lets walkers through the top. Boxes standing on the floor
+    (generated furniture) are unchanged: their tops lie over cells their own slices already cover.
+    Each face is rasterised like a section (cell centres, half-open rows) on its own bounding window,
+    so overlapping faces (a top over its underside) cannot cancel."""
+    if len(mesh.faces) == 0:
+        return
+    tri = np.asarray(mesh.triangles, dtype=np.float64)
+    z = tri[:, :, 2]
+    flat = (
+        (z.max(axis=1) - z.min(axis=1) <= _EPS) & (z[:, 0] >= SURFACE_MIN_HEIGHT) & (z[:, 0] <= heights[-1])
+    )
+    if not flat.any():
+        return
+    hs = np.asarray(heights, dtype=np.float64)
+    level = np.maximum(np.searchsorted(hs, z[flat, 0] + _EPS, side="right") - 1, 0)
+    shape = slices.shape[1:]
+    for t, k in zip(tri[flat], level, strict=True):
+        xy = t[:, :2]
+        c0 = max(int(math.floor((xy[:, 0].min() - origin[0]) / resolution)) - 1, 0)
+        r0 = max(int(math.floor((xy[:, 1].min() - origin[1]) / resolution)) - 1, 0)
+        c1 = min(int(math.ceil((xy[:, 0].max() - origin[0]) / resolution)) + 1, shape[1])
+        r1 = min(int(math.ceil((xy[:, 1].max() - origin[1]) / resolution)) + 1, shape[0])
+        if c1 <= c0 or r1 <= r0:
+            continue
+        seg = np.stack([xy, np.roll(xy, -1, axis=0)], axis=1)  # the triangle's three edges
+        sub = (origin[0] + c0 * resolution, origin[1] + r0 * resolution)
+        slices[k, r0:r1, c0:c1] |= rasterise_closed(seg, sub, (r1 - r0, c1 - c0), resolution)
 
 
 def closed_surface_faces(mesh: trimesh.Trimesh) -> np.ndarray:

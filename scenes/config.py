@@ -31,6 +31,9 @@ HOUSE_Y_RANGE = (6.0, 12.0)
 ROOM_COUNT_RANGE = (4, 8)
 #: Heights (m) at which a floorplan mesh is sliced to find the occupied footprint.
 SLICE_HEIGHTS = (0.3, 0.9, 1.5)
+#: Horizontal faces from this height (m) up to the top slice are obstacles too (a table top between the
+#: slices, a low bed below the first); lower ones (rugs, thresholds, the floor) are walked over.
+SURFACE_MIN_HEIGHT = 0.1
 
 # --- agents (spec 3-4) ---------------------------------------------------------------------------
 ROBOT_RADIUS = 0.25

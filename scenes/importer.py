@@ -25,6 +25,10 @@ SUPPORTED_FORMATS = {".obj": "z", ".stl": "z", ".ply": "z", ".glb": "y", ".gltf"
 UP_AXES = ("auto", "y", "z")
 #: A house taller than this (m) after scaling is probably in other units.
 _SUSPICIOUS_HEIGHT = 20.0
+#: The floor surface is looked for this high (m) above the mesh's lowest point (slabs, foundations).
+_FLOOR_SEARCH_HEIGHT = 1.0
+#: A floor level's horizontal faces cover at least this fraction of the plan's bounding box.
+_FLOOR_MIN_COVER = 0.25
 #: Taller than this (m), a mesh is checked for other units (one storey with its roof fits under it).
 _MAX_STOREY_HEIGHT = 6.0
 #: Height range (m) of a plausible one-storey plan when guessing a fix: for another up axis, for
@@ -50,7 +54,7 @@ class SceneWarning(UserWarning):
 
 
 def load_floorplan_mesh(path: str | Path, scale: float = 1.0, up_axis: str = "auto") -> trimesh.Trimesh:
-    """Read a floorplan mesh and return it Z-up, in metres (times `scale`), with its lowest point at z = 0.
+    """Read a floorplan mesh and return it Z-up, in metres (times `scale`), floor surface at z = 0.
 
     up_axis: "auto" (Y for GLB/glTF, Z otherwise), "y" or "z".
     """
@@ -127,14 +131,20 @@ def check_floorplan_path(path: str | Path) -> None:
 
 
 def canonical_mesh(mesh: trimesh.Trimesh) -> trimesh.Trimesh:
-    """Quantise vertices to MESH_QUANTUM (floor at z = 0), merge equal ones, drop degenerate and
-    repeated faces, and sort: one bit-exact mesh whatever format or unit the geometry came in."""
+    """Quantise vertices to MESH_QUANTUM (floor surface at z = 0: see `_floor_level`), merge equal ones,
+    drop degenerate and repeated faces, and sort: one bit-exact mesh whatever format or unit the geometry
+    came in."""
     q = np.round(np.asarray(mesh.vertices, dtype=np.float64) / MESH_QUANTUM).astype(np.int64)
     q[:, 2] -= q[:, 2].min()
     unique, inverse = np.unique(q, axis=0, return_inverse=True)
     faces = inverse.reshape(-1)[np.asarray(mesh.faces, dtype=np.int64)]
     a, b, c = (unique[faces[:, k]] for k in range(3))
-    faces = faces[np.cross(b - a, c - a).any(axis=1)]  # exact in integers: zero area -> dropped
+    cross = np.cross(b - a, c - a)
+    keep = cross.any(axis=1)  # exact in integers: zero area -> dropped
+    faces, a, b, c, cross = faces[keep], a[keep], b[keep], c[keep], cross[keep]
+    floor = _floor_level(a, b, c, cross, unique)
+    if floor:
+        unique = unique - np.array([0, 0, floor], dtype=np.int64)  # a uniform shift keeps the sort
     # Rotate each face to start at its smallest index (winding kept), then sort and deduplicate.
     first = np.argmin(faces, axis=1)[:, None]
     faces = np.unique(np.take_along_axis(faces, (first + np.arange(3)) % 3, axis=1), axis=0)
@@ -142,6 +152,24 @@ def canonical_mesh(mesh: trimesh.Trimesh) -> trimesh.Trimesh:
     return trimesh.Trimesh(
         vertices=unique[used] * MESH_QUANTUM, faces=faces.reshape(-1, 3).astype(np.int64), process=False
     )
+
+
+def _floor_level(a, b, c, cross, vertices) -> int:
+    """The floor's height (quantised units above the lowest point): the highest horizontal level within
+    _FLOOR_SEARCH_HEIGHT of the bottom whose faces cover at least _FLOOR_MIN_COVER of the plan's
+    bounding box (a floor slab's top, not its underside), else 0 (no floor: walls start at the bottom).
+
+    The slice heights and obstacle heights count from the floor, so a 0.5 m slab or foundation under
+    the floor must not be sliced as if it were furniture filling the whole house."""
+    flat = (a[:, 2] == b[:, 2]) & (b[:, 2] == c[:, 2])
+    flat &= a[:, 2] <= round(_FLOOR_SEARCH_HEIGHT / MESH_QUANTUM)
+    if not flat.any():
+        return 0
+    span = vertices[:, :2].max(axis=0) - vertices[:, :2].min(axis=0)
+    levels, where = np.unique(a[flat, 2], return_inverse=True)
+    area2 = np.bincount(where, weights=np.abs(cross[flat, 2]).astype(np.float64))  # twice the area
+    covering = levels[area2 >= 2.0 * _FLOOR_MIN_COVER * float(span[0]) * float(span[1])]
+    return int(covering.max()) if len(covering) else 0
 
 
 def check_orientation_and_units(mesh: trimesh.Trimesh, name: str, axis: str, scale: float) -> None:

@@ -117,7 +117,7 @@ def _bad_inputs(tmp_path):
     cases["flat"] = (_write(flat, tmp_path / "flat.ply"), "flat")
     cases["no_walls"] = (
         _write(_ring((0, 0, 8, 6), height=0.2), tmp_path / "low.stl"),
-        "no walls at the slice heights",
+        "no walls",  # its 0.2 m top is an obstacle (a low bed would be), but nothing is wall-high
     )
     cases["too_small"] = (_write(_ring((0, 0, 1.6, 1.6)), tmp_path / "closet.obj"), "free space")
     two = trimesh.util.concatenate([_ring((0, 0, 5, 5)), _ring((5.5, 0, 10.5, 5))])

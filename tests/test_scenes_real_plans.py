@@ -355,3 +355,53 @@ def test_l_shaped_house_notch_is_outdoors_without_a_warning(tmp_path):
     assert _free(scene.navgrid, (9.0, 7.5), (13.5, 5.0)) == [False, False]  # notch, strip by the wall
     assert _free(scene.navgrid, (3.0, 7.5), (9.0, 2.5)) == [True, True]
     assert scene.meta["area"] == pytest.approx(12 * 10 - 6 * 5, abs=0.5)
+
+
+# --- furniture between the slices, floor slabs ---------------------------------------------------------
+def _solid(x0, y0, x1, y1, z0, z1) -> trimesh.Trimesh:
+    return plans.extrude(plans.sbox(x0, y0, x1, y1), height=z1 - z0, z0=z0)
+
+
+def _table_and_bed() -> list[trimesh.Trimesh]:
+    """A 1.2 x 0.8 m table (top 0.72-0.76 m on four 5 cm legs) in the west room, a 0.25 m bed in the east."""
+    x0, y0, x1, y1 = 1.5, 5.0, 2.7, 5.8
+    legs = [_solid(x, y, x + 0.05, y + 0.05, 0.0, 0.72) for x in (x0, x1 - 0.05) for y in (y0, y1 - 0.05)]
+    return [_solid(x0, y0, x1, y1, 0.72, 0.76), *legs, _solid(9.0, 0.6, 11.0, 2.4, 0.0, 0.25)]
+
+
+def _box_top_at(meta, x, y) -> float:
+    tops = [
+        b["pos"][2] + b["size"][2]
+        for b in meta["boxes"]
+        if abs(x - b["pos"][0]) <= b["size"][0] and abs(y - b["pos"][1]) <= b["size"][1]
+    ]
+    return max(tops, default=0.0)
+
+
+def test_table_on_legs_and_low_bed_are_obstacles(tmp_path):
+    """Before (review R1): slicing at 0.3/0.9/1.5 m saw only the table's legs (its top lies between the
+    slices) and nothing of a 0.25 m bed: walkers went through both, and the depth camera saw four posts."""
+    house = trimesh.util.concatenate([plans.front_door_house("storeroom", yard=False), *_table_and_bed()])
+    scene = _built(tmp_path, house)
+    assert _free(scene.occupancy, (2.1, 5.4), (10.0, 1.5)) == [False, False]
+    assert _free(scene.navgrid, (2.1, 5.4), (10.0, 1.5)) == [False, False]
+    assert _free(scene.occupancy, (2.1, 4.5), (10.0, 3.0)) == [True, True]  # beside them: floor
+    assert _box_top_at(scene.meta, 2.1, 5.4) == pytest.approx(0.76, abs=0.02)  # a table-high block
+    assert 0.2 < _box_top_at(scene.meta, 10.0, 1.5) < 0.35
+
+
+@pytest.mark.parametrize("slab", [0.05, 0.3, 0.5])
+def test_floor_slab_thickness_does_not_change_the_house(tmp_path, slab):
+    """Before (review R2): heights counted from the mesh's lowest point, so a floor slab shifted every
+    slice: a 0.5 m slab (or foundation) put the 0.3 m slice inside it and the house was rejected ("the
+    walls enclose no interior"); a 0.1 m slab's top would read as furniture filling every room."""
+    (tmp_path / "ref").mkdir()
+    (tmp_path / "slab").mkdir()
+    house = plans.front_door_house("storeroom", yard=False)
+    ref = _built(tmp_path / "ref", house)
+    scene = _built(
+        tmp_path / "slab", trimesh.util.concatenate([house, _solid(0.0, 0.0, 12.0, 8.0, -slab, 0.0)])
+    )
+    assert np.array_equal(scene.occupancy.free, ref.occupancy.free)
+    assert np.array_equal(scene.navgrid.free, ref.navgrid.free)
+    assert scene.meta["boxes"] == ref.meta["boxes"]
