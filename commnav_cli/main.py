@@ -333,7 +333,8 @@ def collect_cmd(
     )
     typer.echo(
         f"{res['splits']['train']} train + {res['splits']['val']} val instances in {out} "
-        f"({res['made']} new, {res['wall_s']:.1f} s, {res['rate']:,.0f} instances/s)"
+        f"({res['made']} new, {res['wall_s']:.1f} s, {res['rate']:,.0f} instances/s; "
+        f"{res['cpu_rate']:,.0f} per CPU-second)"
     )
     if verbalise is not None:
         kw = {"url": llm_url, "model": llm_model} if verbalise == "llm" else {}

@@ -507,7 +507,7 @@ def _worker(
             if os.getppid() != parent:
                 return
             q.put(("shard", cd.write_shard(root, split, w, chunk, arrays)))
-        q.put(("done", w))
+        q.put(("done", time.process_time()))  # this worker's CPU seconds (the rate on a busy machine)
     except BaseException:  # noqa: BLE001 - reported by the parent, which stops the run
         q.put(("error", traceback.format_exc()))
 
@@ -609,7 +609,8 @@ def collect(opt: CollectOptions) -> dict:
     done = sum(s["count"] for s in done_shards)
     total = sum(c[2] for c in chunks)
     workers = max(1, min(opt.workers, len(todo)))
-    t0 = time.perf_counter()
+    t0, cpu0 = time.perf_counter(), time.process_time()
+    cpu = [0.0]
     with _Progress(opt.progress, total, done) as bar:
         if workers == 1:
             maker = ChunkMaker(config, house_index, houses, scenes_root)
@@ -617,12 +618,24 @@ def collect(opt: CollectOptions) -> dict:
                 arrays = maker.make(split, chunk, count, progress=bar.advance)
                 manifest["shards"].append(cd.write_shard(root, split, 0, chunk, arrays))
                 cd.write_manifest(root, manifest)
+            cpu[0] = time.process_time() - cpu0
         else:
-            _run_workers(workers, todo, config, house_index, houses, scenes_root, root, manifest, bar)
+            cpu[0] = _run_workers(
+                workers, todo, config, house_index, houses, scenes_root, root, manifest, bar
+            )
     wall = time.perf_counter() - t0
     made = total - done
     manifest = cd.CommDataset(root).manifest
-    return {**manifest, "wall_s": wall, "rate": made / wall if wall > 0 else 0.0, "made": made}
+    return {
+        **manifest,
+        "wall_s": wall,
+        "rate": made / wall if wall > 0 else 0.0,
+        "made": made,
+        # CPU seconds of the work (the workers' own): on a shared machine, instances per CPU-second times
+        # the cores is what the same run gets on idle cores.
+        "cpu_s": cpu[0],
+        "cpu_rate": made / cpu[0] if cpu[0] > 0 else 0.0,
+    }
 
 
 def _worker_of(chunk: tuple[str, int, int], houses: dict[str, list[str]], workers: int) -> int:
@@ -632,7 +645,8 @@ def _worker_of(chunk: tuple[str, int, int], houses: dict[str, list[str]], worker
     return names.index(chunk_house(houses[split], c)) % workers
 
 
-def _run_workers(workers, todo, config, house_index, houses, scenes_root, root, manifest, bar) -> None:
+def _run_workers(workers, todo, config, house_index, houses, scenes_root, root, manifest, bar) -> float:
+    """Run the chunks in worker processes; returns the CPU seconds they used."""
     ctx = mp.get_context("spawn")
     q = ctx.Queue()
     procs = []
@@ -645,7 +659,7 @@ def _run_workers(workers, todo, config, house_index, houses, scenes_root, root, 
         )
         p.start()
         procs.append(p)
-    finished = 0
+    finished, cpu = 0, 0.0
     try:
         while finished < workers:
             try:
@@ -662,6 +676,7 @@ def _run_workers(workers, todo, config, house_index, houses, scenes_root, root, 
                 cd.write_manifest(root, manifest)
             elif kind == "done":
                 finished += 1
+                cpu += payload
             else:
                 raise RuntimeError(f"a collect worker failed:\n{payload}")
     finally:
@@ -669,6 +684,7 @@ def _run_workers(workers, todo, config, house_index, houses, scenes_root, root, 
             if p.is_alive() and finished < workers:
                 p.terminate()
             p.join(timeout=10)
+    return cpu
 
 
 # --- replay -------------------------------------------------------------------------------------------------
@@ -768,10 +784,12 @@ def bench_collect(
     for _ in range(cfg.max_episode_steps):
         sim.crowd.step(_NO_ROBOT, (0.0, 0.0))
     t_crowd = time.perf_counter() - t0
+    # A full chunk's shard (the episode's rows repeated): fsync and checksums included.
+    big = {k: np.resize(v[:n], (DEFAULT_CHUNK, *v.shape[1:])) for k, v in arrays.items()}
     t0 = time.perf_counter()
     with tempfile.TemporaryDirectory() as tmp:
-        cd.write_shard(tmp, "train", 0, 0, {k: v[:n] for k, v in arrays.items()})
-    t_write = time.perf_counter() - t0
+        cd.write_shard(tmp, "train", 0, 0, big)
+    t_write = (time.perf_counter() - t0) * n / DEFAULT_CHUNK
     steps = cfg.max_episode_steps
     print(
         f"one process, {scene.name}, {cfg.num_humans} humans, every {every}: "
@@ -794,9 +812,12 @@ def bench_collect(
         )
     print(
         f"collect --mode sampled --instances {instances} --every {every} --workers {workers}: "
-        f"{res['wall_s']:.1f} s wall, {res['rate']:,.0f} instances/s (goal >= 20,000)"
+        f"{res['wall_s']:.1f} s wall, {res['rate']:,.0f} instances/s (goal >= 20,000); "
+        f"{res['cpu_rate']:,.0f} instances per CPU-second ({res['cpu_s']:.1f} CPU s in the workers, "
+        f"incl. start-up), i.e. ~{res['cpu_rate'] * workers:,.0f} instances/s on {workers} idle cores; "
+        f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores"
     )
-    return {"rate": res["rate"], "wall_s": res["wall_s"], "profile_rate": n / t_episode}
+    return {**{k: res[k] for k in ("rate", "wall_s", "cpu_s", "cpu_rate")}, "profile_rate": n / t_episode}
 
 
 __all__ = [

@@ -30,6 +30,7 @@ Public API: `message_instance` (the one way to read an instance from a running w
 from __future__ import annotations
 
 import hashlib
+import io
 import json
 import math
 import os
@@ -123,6 +124,21 @@ def _sha256(path: Path) -> str:
     return h.hexdigest()
 
 
+def _save_npy(path: Path, a: np.ndarray) -> str:
+    """np.save's bytes (format 1.0 header, C order), hashed while written (no second read); fsynced."""
+    head = io.BytesIO()
+    np.lib.format.write_array_header_1_0(head, np.lib.format.header_data_from_array_1_0(a))
+    h = hashlib.sha256(head.getvalue())
+    data = memoryview(a).cast("B")
+    h.update(data)
+    with open(path, "wb") as f:
+        f.write(head.getvalue())
+        f.write(data)
+        f.flush()
+        os.fsync(f.fileno())
+    return h.hexdigest()
+
+
 def shard_name(split: str, worker: int, chunk: int) -> str:
     """``<split>/wWW_cCCCC``: the shard's directory under ``shards/`` and its name in the manifest."""
     return f"{split}/w{worker:02d}_c{chunk:04d}"
@@ -145,12 +161,7 @@ def write_shard(root: Path | str, split: str, worker: int, chunk: int, arrays: d
             a = np.ascontiguousarray(arrays[k], dtype=dt)
             if len(a) != n:
                 raise ValueError(f"shard {name}: field {k} has {len(a)} rows, x_h has {n}")
-            path = tmp / f"{k}.npy"
-            with open(path, "wb") as f:
-                np.save(f, a)
-                f.flush()
-                os.fsync(f.fileno())
-            files[f"{k}.npy"] = _sha256(path)
+            files[f"{k}.npy"] = _save_npy(tmp / f"{k}.npy", a)
         if final.exists():  # a complete shard the manifest did not list (killed before the manifest write)
             shutil.rmtree(final)
         os.rename(tmp, final)

@@ -338,3 +338,34 @@ def test_language_subset_rows(sampled, tmp_path):
         assert row["x_h"] == int(d["x_h"][i]) and row["utterance"]
         assert row["house"] == cd.CommDataset(out).houses[int(d["house"][i])]["name"]
         np.testing.assert_allclose(row["target"], d["target"][i])
+
+
+def test_process_vector_env_passes_the_instance(built_scenes_root):
+    """The received message's instance comes back through ProcessVectorEnv as infos["per_env"][i]."""
+    from tasks.vector import make_vector_env
+
+    venv = make_vector_env(
+        1,
+        mode="processes",
+        workers=1,
+        scenes_root=str(built_scenes_root),
+        scene_names=["train_000"],
+        obs_mode="state",
+        num_humans=4,
+        query_range=4.0,
+        reencounter_range=5.0,
+    )  # fmt: skip  (a wide query range: messages in a few random steps)
+    try:
+        venv.reset(seed=0)
+        rng = np.random.default_rng(0)
+        got = None
+        for _ in range(600):
+            _, _, _, _, infos = venv.step(rng.uniform(-1, 1, (1, 2)))
+            info = infos["per_env"][0]
+            if info["message_received"]:
+                got = info["comm_instance"]
+                break
+        assert got is not None
+        assert set(cd.FIELDS) - {"episode"} <= set(got) and got["x_p"].shape == (100, 3)
+    finally:
+        venv.close()
