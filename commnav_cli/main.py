@@ -6,6 +6,7 @@ from __future__ import annotations
 import functools
 import json
 import sys
+import warnings
 from pathlib import Path
 
 import typer
@@ -54,6 +55,20 @@ def is_user_error(exc: BaseException) -> bool:
     return isinstance(exc, USER_VALUE_ERRORS) and raised_by_commnav(exc)
 
 
+def _show_warning(message, category, filename, lineno, file=None, line=None) -> None:
+    """CommNav's own warnings (about the user's input: a house's disconnected regions, an opening left
+    outdoors) as one line, `warning: ...`; Python's format named a CLI source line and printed its code."""
+    from scenes.importer import SceneWarning
+
+    if issubclass(category, SceneWarning):
+        typer.echo(f"warning: {message}", err=True)
+    else:
+        _PYTHON_SHOWWARNING(message, category, filename, lineno, file, line)
+
+
+_PYTHON_SHOWWARNING = warnings.showwarning
+
+
 def user_errors(fn):
     """Bad input becomes one clear line and exit code 2; everything else (RuntimeErrors from torch or
     NCCL, a failed episode, a library's own ValueError) propagates with its traceback (exit code 1)."""
@@ -61,7 +76,9 @@ def user_errors(fn):
     @functools.wraps(fn)
     def wrapper(*args, **kwargs):
         try:
-            return fn(*args, **kwargs)
+            with warnings.catch_warnings():
+                warnings.showwarning = _show_warning
+                return fn(*args, **kwargs)
         except (*USER_VALUE_ERRORS, *USER_PATH_ERRORS) as e:
             if not is_user_error(e):
                 raise

@@ -67,7 +67,9 @@ def _from_text(key: str, text: str, where: str):
         parts = text.strip().strip("()[]").split(",")
         args = typing.get_args(kind)
         if len(parts) != len(args):
-            example = ",".join(["1.0"] * len(args))
+            # The field's default as the example: a placeholder such as 1.0,1.0 can itself be invalid.
+            default = getattr(TaskConfig(), key)
+            example = ",".join(repr(float(v)) for v in default)
             raise OverrideError(
                 f"{key} ({where}) takes {len(args)} comma-separated values "
                 f"(e.g. {key}={example}), not {text!r}"

@@ -186,3 +186,19 @@ def test_python_dash_m_runs_the_cli(tmp_path):
     assert bad.stderr.strip().splitlines() == [
         "error: unknown policy 'teleport': choose one of oracle, explorer, explorer-comm, random, still"
     ]
+
+
+def test_scene_warnings_are_one_line(tmp_path):
+    """Before (review R5): a house warning printed Python's format, naming a CLI source line and echoing
+    its code ("/.../commnav_cli/main.py:118: SceneWarning: ... \\n  build_scenes(")."""
+    from tests import plans
+
+    mesh = tmp_path / "flat.obj"
+    plans.front_door_house("storeroom").export(str(mesh))
+    result = runner.invoke(
+        app, ["scenes", "build", str(mesh), "--out", str(tmp_path / "s"), "--workers", "1"]
+    )
+    assert result.exit_code == 0, result.output
+    warned = [line for line in result.stderr.splitlines() if "disconnected free regions" in line]
+    assert len(warned) == 1 and warned[0].startswith("warning: import_flat: "), result.stderr
+    assert "main.py" not in result.stderr and "build_scenes(" not in result.stderr, result.stderr

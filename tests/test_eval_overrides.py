@@ -51,7 +51,7 @@ def test_values_are_typed_by_the_field():
         ("sight_range=inf", "must be a finite number"),
         ("max_episode_steps=1.5", "must be an integer"),
         ("end_on_success=maybe", "must be true or false"),
-        ("follow_band=1.0", "takes 2 comma-separated values (e.g. follow_band=1.0,1.0)"),
+        ("follow_band=1.0", "takes 2 comma-separated values (e.g. follow_band=1.0,2.0)"),
         ("extras=[1]", "must be a JSON object"),
     ],
 )
@@ -190,3 +190,13 @@ def test_sampling_constants_go_into_the_episode_set(built_scenes_root, episode_s
     assert all(all(ep["ignore_robot"]) for ep in episodes)
     result = CliRunner().invoke(app, [*args, "--set", "ignore_robot_prob=2"])
     assert result.exit_code == 2 and "ignore_robot_prob" in result.stderr
+
+
+def test_a_tuple_error_suggests_a_valid_value():
+    """Before (review R4): the suggestion was follow_band=1.0,1.0, an empty band TaskConfig rejects."""
+    with pytest.raises(OverrideError) as info:
+        parse_set_items(["follow_band=1.0"])
+    example = str(info.value).split("(e.g. ")[1].split(")")[0]
+    from tasks.config import TaskConfig
+
+    TaskConfig.from_overrides(**parse_set_items([example]))  # must not raise
