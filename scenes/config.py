@@ -12,7 +12,7 @@ from __future__ import annotations
 GENERATOR_VERSION = "1"
 #: Bumped whenever imported houses change for the same file (recorded in their meta.json "source", so
 #: houses imported by an older importer are rebuilt rather than skipped).
-IMPORTER_VERSION = "2"
+IMPORTER_VERSION = "3"  # 3: floor surface at z = 0, horizontal faces between the slices
 
 # --- time (spec 1) -------------------------------------------------------------------------------
 #: One environment step in seconds *(ours)*.
