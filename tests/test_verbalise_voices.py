@@ -558,11 +558,36 @@ class FakeCommDataset:
         return {k: self.ds[split][k] for k in fields}
 
 
-def test_verbalise_split_reads_a_dataset_one_field_at_a_time(tmp_path):
+class ShardedDataset:
+    """Plus commdata's .count and .iter_shards (memory-mapped shard by shard)."""
+
+    def __init__(self, ds, sizes):
+        self.ds, self.manifest, self.sizes, self.loads = ds, ds["manifest"], sizes, []
+
+    def load(self, split, fields=None, max_instances=None, verify=True):
+        self.loads.append(tuple(fields))
+        return {k: self.ds[split][k] for k in fields}
+
+    def count(self, split):
+        return len(self.ds[split]["x_h"])
+
+    def iter_shards(self, split, fields=None, verify=True):
+        at = 0
+        for size in self.sizes:
+            yield {"count": size}, {k: self.ds[split][k][at : at + size] for k in fields}
+            at += size
+
+
+def test_verbalise_split_reads_a_dataset_without_loading_the_whole_split(tmp_path):
     ds = dataset(n=60)
-    fake = FakeCommDataset(ds)
-    verbalise_split(fake, "val", PreciseVerbaliser(), 12, 5, tmp_path / "a.jsonl")
-    verbalise_split(ds, "val", PreciseVerbaliser(), 12, 5, tmp_path / "b.jsonl")
-    assert (tmp_path / "a.jsonl").read_bytes() == (tmp_path / "b.jsonl").read_bytes()
-    assert all(len(f) == 1 for f in fake.loads)  # never the whole split's fields at once
-    assert {f[0] for f in fake.loads} == {"x_h", "x_t", "x_l", "x_d", "x_p", "target", "house"}
+    ref = tmp_path / "ref.jsonl"
+    verbalise_split(ds, "val", PreciseVerbaliser(), 12, 5, ref)
+    plain = FakeCommDataset(ds)
+    verbalise_split(plain, "val", PreciseVerbaliser(), 12, 5, tmp_path / "a.jsonl")
+    assert (tmp_path / "a.jsonl").read_bytes() == ref.read_bytes()
+    assert all(len(f) == 1 for f in plain.loads)  # one field at a time
+    assert {f[0] for f in plain.loads} == {"x_h", "x_t", "x_l", "x_d", "x_p", "target", "house"}
+    sharded = ShardedDataset(ds, [25, 0, 30, 5])
+    verbalise_split(sharded, "val", PreciseVerbaliser(), 12, 5, tmp_path / "b.jsonl")
+    assert (tmp_path / "b.jsonl").read_bytes() == ref.read_bytes()
+    assert sharded.loads == []  # shard by shard, never a whole-split load

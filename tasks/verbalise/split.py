@@ -29,8 +29,9 @@ _BATCH = 64
 
 
 class _Fields:
-    """A CommDataset split read one field at a time (``load`` copies the whole split into memory, and a
-    2.4 M-instance split's x_p alone is 2.9 GB; the sample needs a few thousand rows of it)."""
+    """A CommDataset split, read so that only the sampled rows are kept: shard by shard (memory-mapped)
+    where the reader has ``iter_shards``, else one field at a time (``load`` copies a whole split into
+    memory, and a 2.4 M-instance split's x_p alone is 2.9 GB; the sample needs a few thousand rows)."""
 
     def __init__(self, dataset, split: str):
         self.dataset, self.split = dataset, split
@@ -38,8 +39,23 @@ class _Fields:
     def __contains__(self, key) -> bool:
         return key in _ROW_FIELDS
 
-    def __getitem__(self, key):
-        return self.dataset.load(self.split, fields=[key])[key]
+    def __len__(self) -> int:
+        if hasattr(self.dataset, "count"):
+            return int(self.dataset.count(self.split))
+        return len(self.dataset.load(self.split, fields=["x_h"])["x_h"])
+
+    def take(self, chosen: np.ndarray) -> dict:
+        if not hasattr(self.dataset, "iter_shards"):
+            return {k: self.dataset.load(self.split, fields=[k])[k][chosen] for k in _ROW_FIELDS}
+        parts: dict[str, list] = {k: [] for k in _ROW_FIELDS}
+        at = 0
+        for _, arrays in self.dataset.iter_shards(self.split, list(_ROW_FIELDS)):
+            count = len(arrays["x_h"])
+            local = chosen[(chosen >= at) & (chosen < at + count)] - at
+            for k in _ROW_FIELDS:
+                parts[k].append(np.asarray(arrays[k][local]))
+            at += count
+        return {k: np.concatenate(v) for k, v in parts.items()}
 
 
 def _arrays_and_manifest(dataset, split: str) -> tuple:
@@ -109,12 +125,14 @@ def verbalise_split(dataset, split: str, verbaliser, n: int, seed: int, out_path
             "make_verbaliser(name, cfg=<the dataset's TaskConfig>)"
         )
     houses = [h["name"] if isinstance(h, Mapping) else str(h) for h in manifest.get("houses", [])]
-    total = len(arrays["x_h"])
+    total = len(arrays) if isinstance(arrays, _Fields) else len(arrays["x_h"])
     if total == 0:
         raise ValueError(f"split {split!r} has no instances: collect some first (`commnav collect`)")
     chosen = np.sort(np.random.default_rng(seed).choice(total, size=min(int(n), total), replace=False))
     # Only the sampled rows, one field at a time; row i of the file is still index chosen[i].
-    arrays = {k: np.asarray(arrays[k])[chosen] for k in _ROW_FIELDS}
+    arrays = (
+        arrays.take(chosen) if isinstance(arrays, _Fields) else {k: arrays[k][chosen] for k in _ROW_FIELDS}
+    )
     pos = {int(i): r for r, i in enumerate(chosen)}
 
     out_path = Path(out_path)
