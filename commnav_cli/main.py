@@ -364,11 +364,88 @@ def collect_cmd(
 @app.command("report")
 @user_errors
 def report_cmd(result_dirs: list[Path], out: Path = typer.Option(Path("runs/report"))):
-    """Combine result folders into the paper's tables (markdown) and bar charts."""
-    from eval.report import build_report
+    """Combine result folders into the paper's tables (markdown) and bar charts. `commnav pretrain-comm`
+    run folders (holding comm_run.json) go into the COMM error report (comm_report.md) instead."""
+    from eval.comm_report import build_comm_report, is_comm_run
 
-    path = build_report(result_dirs, out)
-    typer.echo(Path(path).read_text())
+    comm_runs = [d for d in result_dirs if is_comm_run(d)]
+    eval_runs = [d for d in result_dirs if not is_comm_run(d)]
+    if comm_runs:
+        typer.echo(Path(build_comm_report(comm_runs, out)).read_text())
+    if eval_runs or not comm_runs:
+        from eval.report import build_report
+
+        path = build_report(eval_runs, out)
+        typer.echo(Path(path).read_text())
+
+
+# --- COMM pretraining -------------------------------------------------------------------------------------
+@app.command("pretrain-comm")
+@user_errors
+def pretrain_comm_cmd(
+    data: Path = typer.Option(
+        ..., "--data", help="dataset folder written by `commnav collect` (data/comm/NAME)"
+    ),
+    out: Path = typer.Option(None, "--out", help="run folder (default runs/comm/<encoder or language>)"),
+    traj_encoder: str = typer.Option("st-mlp", "--traj-encoder", help="COMM: st-mlp | tcn | transformer"),
+    language: str = typer.Option(
+        None,
+        "--language",
+        help="train COMM_L on <data>/language/NAME.jsonl (precise | colloquial | FILE.jsonl)",
+    ),
+    text_encoder: str = typer.Option(
+        None, "--text-encoder", help="COMM_L: local Hugging Face model folder (default: the shipped MiniLM)"
+    ),
+    epochs: int = typer.Option(None, help="most epochs (default 5 for COMM, 300 for COMM_L)"),
+    patience: int = typer.Option(None, help="early stopping: epochs without a better val error (3 / 30)"),
+    batch_size: int = typer.Option(None, "--batch-size", help="minibatch (default 1024 / 256)"),
+    lr: float = typer.Option(2e-3, help="AdamW learning rate (cosine decay)"),
+    loss: str = typer.Option("huber", help="huber (delta 1 m) | l2"),
+    max_instances: int = typer.Option(None, "--max-instances", help="use only the first N train instances"),
+    max_val: int = typer.Option(None, "--max-val", help="use only the first N validation instances"),
+    seed: int = typer.Option(0),
+    threads: int = typer.Option(None, help="torch threads (default: cores, at most 2)"),
+    resume: bool = typer.Option(False, help="continue the run in --out from its last.pt"),
+    force: bool = typer.Option(False, help="start over in an --out holding another run"),
+    label: str = typer.Option(None, help="name in the report"),
+):
+    """Pretrain COMM (structured S) or COMM_L (--language) to regress the target's position; writes
+    best.pt / last.pt, comm_run.json and the error report (comm_report.md, .json, comm_errors.png)."""
+    from eval.comm_report import build_comm_report
+    from policies.pretrain_comm import NonFiniteLossError, PretrainArgs, pretrain_comm
+
+    name = traj_encoder if language is None else f"comm_l_{Path(language).stem}"
+    args = PretrainArgs(
+        data=data,
+        out=out or Path("runs/comm") / name,
+        traj_encoder=traj_encoder,
+        language=language,
+        text_encoder=text_encoder,
+        epochs=epochs,
+        patience=patience,
+        batch_size=batch_size,
+        lr=lr,
+        loss=loss,
+        max_instances=max_instances,
+        max_val=max_val,
+        seed=seed,
+        threads=threads,
+        resume=resume,
+        force=force,
+        label=label,
+        progress=sys.stderr.isatty(),
+    )
+    try:
+        summary = pretrain_comm(args)
+    except NonFiniteLossError as e:
+        typer.echo(f"error: {e}", err=True)
+        raise typer.Exit(1) from None
+    typer.echo(
+        f"{summary['label']}: best val error {summary['best_val_mean_error_m']:.3f} m at epoch "
+        f"{summary['best_epoch']} ({summary['stopped']}); {summary['samples_per_s']:,.0f} samples/s; "
+        f"{summary['checkpoint']}"
+    )
+    typer.echo(Path(build_comm_report([args.out], args.out)).read_text())
 
 
 # --- benchmarks --------------------------------------------------------------------------------------------
