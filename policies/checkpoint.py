@@ -2,8 +2,8 @@
 
 A checkpoint is a ``torch.save`` dict:
 ``{"format", "kind", "config", "versions", "data": {"manifest_sha256", ...}, "normalisation",
-"model" (state_dict), "optimizer", "scheduler", "rng", "train" (epoch, best score, ...)}``.
-``optimizer``/``scheduler``/``rng``/``train`` are only in resumable checkpoints (``last.pt``); a shipped
+"model" (state_dict), "optimizer", "rng", "train" (epoch, best score, history ...)}``.
+``optimizer``/``rng``/``train`` are only in resumable checkpoints (``last.pt``); a shipped
 checkpoint keeps the weights and what is needed to use them (a few hundred kB).
 
 Writes go through a temp file + rename (``scenes.fileio.atomic_write_bytes``), so a kill mid-save leaves

@@ -421,7 +421,6 @@ def pretrain_comm(args: PretrainArgs) -> dict:
     stats = normalisation(train, args.kind)
     model.set_normalisation(stats)
     opt = torch.optim.AdamW(model.parameters(), lr=args.lr, weight_decay=args.weight_decay)
-    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda e: _lr_factor(e, args.epochs))
     state = {"epoch": 0, "best": math.inf, "best_epoch": -1, "bad_epochs": 0, "history": [], "train_s": 0.0}
     payload_common = {
         "kind": CHECKPOINT_KIND,
@@ -439,7 +438,6 @@ def pretrain_comm(args: PretrainArgs) -> dict:
             )
         model.load_state_dict(ckpt["model"])
         opt.load_state_dict(ckpt["optimizer"])
-        sched.load_state_dict(ckpt["scheduler"])
         restore_rng(ckpt["rng"])
         state = dict(ckpt["train"])
         state["history"] = list(state["history"])
@@ -456,6 +454,10 @@ def pretrain_comm(args: PretrainArgs) -> dict:
         while state["epoch"] < args.epochs and stop != "early":
             epoch = state["epoch"]
             model.train()
+            # The schedule is a function of (epoch, epochs), set here: a resumed run, even with more
+            # --epochs, continues on the same curve as an uninterrupted one.
+            for group in opt.param_groups:
+                group["lr"] = args.lr * _lr_factor(epoch, args.epochs)
             perm = torch.randperm(n, generator=torch.Generator().manual_seed(args.seed * 100003 + epoch))
             t0 = time.perf_counter()
             loss_sum = 0.0
@@ -477,7 +479,6 @@ def pretrain_comm(args: PretrainArgs) -> dict:
                     description=f"{label} epoch {epoch + 1}/{args.epochs}",
                     rate=f"{done / max(time.perf_counter() - t0, 1e-9):,.0f}",
                 )
-            sched.step()
             train_s = time.perf_counter() - t0
             err = ground_error(predict(model, val), val.target.numpy())
             val_mean = float(err.mean())
@@ -512,7 +513,6 @@ def pretrain_comm(args: PretrainArgs) -> dict:
                     **payload_common,
                     "model": model.state_dict(),
                     "optimizer": opt.state_dict(),
-                    "scheduler": sched.state_dict(),
                     "rng": capture_rng(),
                     "train": state,
                 },
