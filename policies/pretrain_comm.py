@@ -47,11 +47,7 @@ from policies.comm_net import (
     scalar_features,
 )
 from scenes.fileio import atomic_write_bytes
-
-try:
-    from tasks.comm_data import CommDataset
-except ImportError:  # TEMPORARY: until commdata's reader (tasks/comm_data.py) is on main
-    CommDataset = None
+from tasks.comm_data import CommDataset
 from tasks.config import TaskConfig
 
 __all__ = ["LOSSES", "RUN_FILE", "PREDICTIONS_FILE", "NonFiniteLossError", "PretrainArgs", "pretrain_comm"]
@@ -374,7 +370,7 @@ def pretrain_comm(args: PretrainArgs) -> dict:
     torch.set_num_threads(args.threads)
 
     # Data.
-    ds = (CommDataset or _ContractReader)(args.data)
+    ds = CommDataset(args.data)
     manifest_sha = _sha256_file(ds.root / "manifest.json")
     task_cfg = TaskConfig.from_overrides(**ds.manifest["config"]["task"])
     path_length = int(task_cfg.path_length)
@@ -591,31 +587,3 @@ def _nonfinite_msg(what: str, value: float, epoch: int, step: int | None, out: P
         f"{what} became {value} at {where}: stopped; {kept}. Lower --lr (or use --loss huber) and "
         f"continue with --resume"
     )
-
-
-class _ContractReader:
-    """TEMPORARY minimal reader of the COMM_DATA_CONTRACT layout, used only while tasks.comm_data is not
-    on main (no checksum verification)."""
-
-    def __init__(self, root):
-        self.root = Path(root)
-        path = self.root / "manifest.json"
-        if not path.is_file():
-            raise FileNotFoundError(
-                f"no manifest.json in {self.root}: collect the dataset with `commnav collect`"
-            )
-        self.manifest = json.loads(path.read_text())
-
-    def load(self, split, fields=None, max_instances=None, verify=True):
-        parts: dict[str, list] = {k: [] for k in fields}
-        left = max_instances if max_instances is not None else 1 << 62
-        for shard in self.manifest["shards"]:
-            if shard["split"] != split or left <= 0:
-                continue
-            take = min(left, shard["count"])
-            for k in fields:
-                parts[k].append(
-                    np.load(self.root / "shards" / shard["name"] / f"{k}.npy", mmap_mode="r")[:take]
-                )
-            left -= take
-        return {k: np.concatenate(v) if v else np.zeros((0,)) for k, v in parts.items()}

@@ -1,32 +1,17 @@
-"""A small synthetic communication dataset in the exact layout of `commnav collect` (the issue-9 data
-contract: manifest.json + shards/<split>/wWW_cCCCC/*.npy), with a learnable S -> target relation, and
+"""A small synthetic communication dataset in the layout of `commnav collect` (written by tasks.comm_data's
+own writers), with a learnable S -> target relation, and
 a language JSONL beside it. For the COMM pretraining tests: seconds to write, seconds to train on."""
 
 from __future__ import annotations
 
-import hashlib
 import json
 import math
 from pathlib import Path
 
 import numpy as np
 
+from tasks.comm_data import empty_arrays, write_manifest, write_shard
 from tasks.config import TaskConfig
-
-DTYPES = {
-    "x_h": np.float32,
-    "x_t": np.float32,
-    "x_l": np.float32,
-    "x_d": np.float32,
-    "x_p": np.float32,
-    "target": np.float32,
-    "house": np.int32,
-    "episode": np.int64,
-    "step": np.int32,
-    "speaker": np.int16,
-    "speaker_pose": np.float64,
-    "target_pose": np.float64,
-}
 
 
 def synth_arrays(n: int, path_length: int, rng: np.random.Generator, speed: float) -> dict[str, np.ndarray]:
@@ -66,48 +51,30 @@ def synth_arrays(n: int, path_length: int, rng: np.random.Generator, speed: floa
     }
 
 
-def _sha(path: Path) -> str:
-    return hashlib.sha256(path.read_bytes()).hexdigest()
-
-
 def write_synthetic_dataset(
     root: Path, n_train: int = 1200, n_val: int = 400, path_length: int = 100, seed: int = 0, shard: int = 500
 ) -> Path:
+    """Shards and manifest written with tasks.comm_data's own writers (the collector's layout)."""
     root = Path(root)
     cfg = TaskConfig(path_length=path_length)
     speed = cfg.walking_speed * cfg.control_timestep
     rng = np.random.default_rng(seed)
     shards = []
+    chunk = 0
     for split, n in (("train", n_train), ("val", n_val)):
         arrays = synth_arrays(n, path_length, rng, speed)
-        for c, start in enumerate(range(0, n, shard)):
-            name = f"{split}/w00_c{c:04d}"
-            folder = root / "shards" / name
-            folder.mkdir(parents=True, exist_ok=True)
-            files = {}
-            for k, dt in DTYPES.items():
-                np.save(folder / f"{k}.npy", np.ascontiguousarray(arrays[k][start : start + shard], dtype=dt))
-                files[f"{k}.npy"] = _sha(folder / f"{k}.npy")
-            shards.append(
-                {
-                    "name": name,
-                    "split": split,
-                    "count": len(arrays["x_h"][start : start + shard]),
-                    "files": files,
-                }
-            )
-    manifest = {
-        "format": "commnav-comm-v1",
-        "config": {"mode": "synthetic", "seed": seed, "task": cfg.to_dict()},
-        "versions": {},
-        "houses": [
-            {"name": "train_000", "split": "train", "content_hash": "x"},
-            {"name": "val_000", "split": "val", "content_hash": "y"},
-        ],
-        "splits": {"train": n_train, "val": n_val},
-        "shards": shards,
-    }
-    (root / "manifest.json").write_text(json.dumps(manifest, indent=1))
+        for start in range(0, n, shard):
+            part = empty_arrays(min(shard, n - start), path_length)
+            for k in part:
+                if k in arrays:
+                    part[k][:] = arrays[k][start : start + shard]
+            part["house"][:] = 0 if split == "train" else 1
+            shards.append(write_shard(root, split, 0, chunk, part))
+            chunk += 1
+    houses = [{"name": "train_000", "split": "train", "content_hash": "x"}]
+    houses.append({"name": "val_000", "split": "val", "content_hash": "y"})
+    manifest = {"config": {"mode": "synthetic", "seed": seed, "task": cfg.to_dict()}, "versions": {}}
+    write_manifest(root, {**manifest, "houses": houses, "shards": shards})
     return root
 
 

@@ -3,6 +3,7 @@ resume, the NaN guard, checkpoint errors, the offline text encoder, encoder shap
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import subprocess
@@ -69,7 +70,7 @@ def test_pretrain_end_to_end_and_estimator(tmp_path, data):
     assert ckpt["data"]["manifest_sha256"] and ckpt["versions"]["torch"] and "target" in ckpt["normalisation"]
     assert "optimizer" not in ckpt  # the shippable file: weights + what is needed to use them
     est = load_comm(tmp_path / "run" / "best.pt")
-    ds = pc._ContractReader(data) if pc.CommDataset is None else pc.CommDataset(data)
+    ds = pc.CommDataset(data)
     val = ds.load("val", fields=["x_h", "x_t", "x_l", "x_d", "x_p", "target"], max_instances=50)
     batch = est.estimate(val)
     assert batch.shape == (50, 3) and batch.dtype == np.float32
@@ -129,12 +130,10 @@ def test_nan_in_data_is_refused(tmp_path):
     a = np.load(shard)
     a[7] = np.nan
     np.save(shard, a)
-    if pc.CommDataset is not None:  # the real reader refuses it already (checksum)
-        import hashlib
-
-        m = json.loads((root / "manifest.json").read_text())
-        m["shards"][0]["files"]["x_t.npy"] = hashlib.sha256(shard.read_bytes()).hexdigest()
-        (root / "manifest.json").write_text(json.dumps(m))
+    # A NaN written by the collector itself (checksum matching): the reader passes it, training must not.
+    m = json.loads((root / "manifest.json").read_text())
+    m["shards"][0]["files"]["x_t.npy"] = hashlib.sha256(shard.read_bytes()).hexdigest()
+    (root / "manifest.json").write_text(json.dumps(m))
     with pytest.raises(ValueError, match="field x_t has a NaN/inf \\(first at row 7\\)"):
         pc.pretrain_comm(args(root, tmp_path / "r"))
 
