@@ -194,18 +194,18 @@ def load_structured(ds: CommDataset, split: str, limit: int | None) -> Split:
     )
 
 
-def language_file(data: Path, language: str) -> Path:
+def language_files(data: Path, language: str) -> list[Path]:
+    """The language subset's files: ``<name>.jsonl`` and, when there, ``<name>.val.jsonl`` beside it
+    (`commnav collect --verbalise` writes the validation rows there); rows carry their split."""
     p = Path(language)
-    if p.suffix == ".jsonl":
-        path = p
-    else:
-        path = data / "language" / f"{language}.jsonl"
+    path = p if p.suffix == ".jsonl" else data / "language" / f"{language}.jsonl"
     if not path.is_file():
         raise FileNotFoundError(
             f"no language file {path}: write it with `commnav collect --out {data} --verbalise "
             f"{p.stem} --instances 7000` (or pass --language FILE.jsonl)"
         )
-    return path
+    val = path.with_name(f"{path.stem}.val.jsonl")
+    return [path, val] if val.is_file() else [path]
 
 
 def read_language(path: Path) -> list[dict]:
@@ -247,9 +247,14 @@ def embed_cached(path: Path, texts: list[str], encoder: TextEncoder) -> np.ndarr
     return emb
 
 
-def load_language(path: Path, encoder: TextEncoder) -> tuple[Split, Split, str]:
-    rows = read_language(path)
-    emb = embed_cached(path, [r["utterance"] for r in rows], encoder)
+def load_language(paths: list[Path], encoder: TextEncoder) -> tuple[Split, Split, str]:
+    rows, embs = [], []
+    for path in paths:
+        file_rows = read_language(path)
+        rows += file_rows
+        embs.append(embed_cached(path, [r["utterance"] for r in file_rows], encoder))
+    emb = np.concatenate(embs)
+    path = paths[0]
     names = sorted({r.get("verbaliser", path.stem) for r in rows})
     splits = []
     for split in ("train", "val"):
@@ -382,15 +387,17 @@ def pretrain_comm(args: PretrainArgs) -> dict:
         model_cfg = CommConfig(kind="structured", traj_encoder=args.traj_encoder, path_length=path_length)
         label = args.label or f"COMM ({args.traj_encoder})"
     else:
-        lang_path = language_file(ds.root, args.language)
+        lang_paths = language_files(ds.root, args.language)
         encoder = TextEncoder(args.text_encoder)
-        train, val, verbaliser = load_language(lang_path, encoder)
+        train, val, verbaliser = load_language(lang_paths, encoder)
         if args.max_instances:
             train = _head(train, args.max_instances)
         if args.max_val:
             val = _head(val, args.max_val)
         data_info.update(
-            language_file=str(lang_path), language_sha256=_sha256_file(lang_path), verbaliser=verbaliser
+            language_files=[str(p) for p in lang_paths],
+            language_sha256=[_sha256_file(p) for p in lang_paths],
+            verbaliser=verbaliser,
         )
         model_cfg = CommConfig(
             kind="language",
@@ -455,7 +462,7 @@ def pretrain_comm(args: PretrainArgs) -> dict:
             for group in opt.param_groups:
                 group["lr"] = args.lr * _lr_factor(epoch, args.epochs)
             perm = torch.randperm(n, generator=torch.Generator().manual_seed(args.seed * 100003 + epoch))
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             loss_sum = 0.0
             for step in range(steps_per_epoch):
                 idx = perm[step * bs : (step + 1) * bs]
@@ -475,7 +482,7 @@ def pretrain_comm(args: PretrainArgs) -> dict:
                     description=f"{label} epoch {epoch + 1}/{args.epochs}",
                     rate=f"{done / max(time.perf_counter() - t0, 1e-9):,.0f}",
                 )
-            train_s = time.perf_counter() - t0
+            train_s, cpu_s = time.perf_counter() - t0, time.process_time() - c0
             err = ground_error(predict(model, val), val.target.numpy())
             val_mean = float(err.mean())
             if not math.isfinite(val_mean):
@@ -491,6 +498,8 @@ def pretrain_comm(args: PretrainArgs) -> dict:
                     "val_mean_error_m": val_mean,
                     "train_s": round(train_s, 2),
                     "samples_per_s": round(n / train_s, 1),
+                    # CPU time of all threads: on a shared machine this, not wall time, is the cost.
+                    "samples_per_cpu_s": round(n / max(cpu_s, 1e-9), 1),
                 }
             )
             improved = val_mean < state["best"]
@@ -557,7 +566,11 @@ def pretrain_comm(args: PretrainArgs) -> dict:
         "stopped": stop,
         "train_s": round(state["train_s"], 1),
         "samples_per_s": round(sum(h["samples_per_s"] for h in hist) / len(hist), 1) if hist else None,
+        "samples_per_cpu_s": round(sum(h["samples_per_cpu_s"] for h in hist) / len(hist), 1)
+        if hist
+        else None,
         "threads": args.threads,
+        "load_average": list(os.getloadavg()),
         "checkpoint": str(out / BEST),
     }
     _write_json(out / RUN_FILE, summary)

@@ -118,7 +118,10 @@ def write_language(root: Path, style: str, n: int = 300, seed: int = 0) -> Path:
                     **row,
                 }
             )
+    # As `commnav collect --verbalise` does: train rows in <style>.jsonl, validation in <style>.val.jsonl.
     path = root / "language" / f"{style}.jsonl"
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text("".join(json.dumps(r) + "\n" for r in rows))
+    path.write_text("".join(json.dumps(r) + "\n" for r in rows if r["split"] == "train"))
+    val = "".join(json.dumps(r) + "\n" for r in rows if r["split"] == "val")
+    path.with_name(f"{style}.val.jsonl").write_text(val)
     return path

@@ -249,8 +249,8 @@ def test_comm_l_and_report(tmp_path, data):
             and s["label"] == f"COMM_L ({style})"
         )
         runs.append(tmp_path / style)
-    cache = list((data / "language" / ".embeddings").glob("precise.*.npy"))
-    assert len(cache) == 1
+    cache = sorted(p.name.split(".")[1] for p in (data / "language" / ".embeddings").glob("precise.*.npy"))
+    assert len(cache) == 2 and cache[1] == "val"  # one per file: <name>.jsonl and <name>.val.jsonl
     est = load_comm(tmp_path / "precise" / "best.pt")
     assert est.estimate_text(["I saw them about 3 m behind me and to my left."]).shape == (1, 3)
     assert est.estimate_text("no").shape == (3,)
