@@ -312,6 +312,7 @@ def collect_cmd(
     ),
     llm_url: str = typer.Option(None, "--llm-url", help="--verbalise llm: the chat-completions endpoint"),
     llm_model: str = typer.Option(None, "--llm-model", help="--verbalise llm: the model name"),
+    llm_timeout: float = typer.Option(None, "--llm-timeout", help="--verbalise llm: seconds per request"),
     scenes: Path = SCENES_OPT,
     set_: list[str] = SET_OPT,
     config: Path = CONFIG_OPT,
@@ -354,7 +355,7 @@ def collect_cmd(
         f"{res['cpu_rate']:,.0f} per CPU-second)"
     )
     if verbalise is not None:
-        kw = {"url": llm_url, "model": llm_model} if verbalise == "llm" else {}
+        kw = {"url": llm_url, "model": llm_model, "timeout": llm_timeout} if verbalise == "llm" else {}
         for path in write_language(
             out, verbalise, seed=seed, verbaliser_kwargs={k: v for k, v in kw.items() if v}
         ):

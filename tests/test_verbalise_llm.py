@@ -197,3 +197,17 @@ def test_verbalise_split_with_the_llm(server, tmp_path):
     again = client(server.url, tmp_path)
     verbalise_split(ds, "train", again, 20, 0, tmp_path / "llm2.jsonl")
     assert again.requests == 0
+
+
+def test_cli_reports_an_llm_failure_as_one_line(tmp_path):
+    """`commnav collect --verbalise llm` with the server down: 'error: ...' and exit code 2, not a
+    traceback (LLMError is a user error: the fix is the URL, the server, the key or the timeout)."""
+    from commnav_cli.main import is_user_error
+
+    sock = socket.socket()
+    sock.bind(("127.0.0.1", 0))
+    port = sock.getsockname()[1]
+    sock.close()
+    with pytest.raises(LLMError) as info:
+        client(f"http://127.0.0.1:{port}/v1", tmp_path, retries=0)(inst(), np.random.default_rng(0))
+    assert is_user_error(info.value)

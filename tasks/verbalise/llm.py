@@ -42,8 +42,9 @@ DEFAULT_CACHE_DIR = Path("data/comm/llm_cache")
 _THINK = re.compile(r"<think>.*?</think>", re.DOTALL)  # Qwen3's reasoning block, not part of the answer
 
 
-class LLMError(RuntimeError):
-    """A failed LLM call (one line: what happened, at which URL, and the fix)."""
+class LLMError(ValueError):
+    """A failed LLM call (one line: what happened, at which URL, and the fix). A ValueError: the fix is
+    always the user's (URL, server, key, model, timeout), so the CLI prints it as one line, exit code 2."""
 
 
 def _where(xy) -> str:
