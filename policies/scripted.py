@@ -44,6 +44,12 @@ PATH_CLEAR_RADIUS = 1.5
 CHECK_DISTANCE = 1.6
 
 
+def nearest_free_point(navgrid, robot: np.ndarray) -> np.ndarray:
+    """World centre of the free navigation-grid cell nearest to the robot."""
+    cells = navgrid.cell_to_world(np.argwhere(navgrid.free))
+    return cells[int(np.argmin(np.hypot(*(cells - robot[:2]).T)))]
+
+
 class PathFollower:
     """Follows geodesic paths to a goal, re-planning when the goal moves or every few steps."""
 
@@ -215,6 +221,20 @@ class ExplorerPolicy(Policy):
             else:
                 self.follower.set_goal(self.estimate, robot)
                 return avoid_bystanders(self.follower.action(robot), others)
+        goal = self.search_goal(robot)
+        if goal is None:  # off the navigation grid: nothing is reachable, head back onto free space
+            return avoid_bystanders(
+                drive_towards(robot, nearest_free_point(self.map_view.navgrid, robot)), others
+            )
+        self.follower.set_goal(goal, robot, tolerance=0.6)
+        return avoid_bystanders(self.follower.action(robot), others)
+
+    def search_goal(self, robot: np.ndarray) -> np.ndarray | None:
+        """The next unseen place to look at, or None when the robot is off the navigation grid.
+
+        The grid is inflated by the human radius, so the (narrower) robot can drive into gaps people
+        cannot pass (between furniture and a wall): from there every geodesic is infinite.
+        """
         goal = self.seen.frontier(robot, self.map_view.geodesic, prefer=self.anchor)
         if goal is not None and self.anchor is not None and np.hypot(*(goal - self.anchor)) > ANCHOR_RADIUS:
             self.anchor = None  # the hinted area is searched: back to the nearest frontier
@@ -222,8 +242,7 @@ class ExplorerPolicy(Policy):
         if goal is None:  # everything seen: start the sweep again
             self.seen.seen[:] = False
             goal = self.seen.frontier(robot, self.map_view.geodesic)
-        self.follower.set_goal(goal, robot, tolerance=0.6)
-        return avoid_bystanders(self.follower.action(robot), others)
+        return goal
 
     def _mark_checked(self, rows: np.ndarray, visible: list[int]) -> None:
         for k in visible:

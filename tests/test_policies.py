@@ -224,3 +224,33 @@ def test_path_length_50_end_to_end(built_scenes_root, episode_set):
     wrong.reset(agent.policy.map_view)
     with pytest.raises(ValueError, match="encoded with path_length 50"):
         wrong.act(obs, info)
+
+
+@pytest.mark.parametrize("name", ["explorer", "explorer-comm"])
+def test_explorer_off_the_navigation_grid_heads_back_onto_it(built_scenes_root, name):
+    """Regression: the grid is inflated by the human radius, so the robot can stand where every geodesic
+    is infinite (a gap people cannot pass); the explorer crashed there (set_goal(None)) in an eval run."""
+    from scenes.catalog import load_scene
+    from scenes.geodesic import GeodesicService
+    from tasks.comm import message_layout
+
+    scene = load_scene(built_scenes_root / "test_000")
+    grid = scene.navgrid
+    wall = next(b for b in scene.boxes if b["kind"] == "wall" and min(b["size"][:2]) < 0.1)
+    off = np.array([wall["pos"][0], wall["pos"][1], 0.0])  # a wall's centre line: 0.375 m from free space
+    assert not grid.is_free(off[None, :2])[0]
+    policy = make_policy(name)
+    policy.reset(MapView(grid, GeodesicService(grid), off))
+    cfg = TaskConfig()
+    obs = {
+        "gps_compass": np.zeros(3, dtype=np.float32),
+        "humans": np.zeros((cfg.num_humans, 5), dtype=np.float32),
+        "target_identified": np.zeros(1, dtype=np.float32),
+        "comm": np.zeros(message_layout(cfg).dim, dtype=np.float32),
+    }
+    action = policy.act(obs, {})
+    assert np.all(np.isfinite(action)) and np.all(np.abs(action) <= 1.0)
+    nearest = grid.cell_to_world(np.argwhere(grid.free))
+    goal = nearest[np.argmin(np.hypot(*(nearest - off[:2]).T))]
+    bearing = math.atan2(goal[1] - off[1], goal[0] - off[0])
+    assert action[1] == pytest.approx(np.clip(bearing / (2.0 / 12.0), -1, 1), abs=1e-5)  # turning towards it
