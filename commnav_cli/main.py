@@ -304,7 +304,11 @@ def collect_cmd(
         help="houses held out for validation: a count K or a fraction < 1 (default 0.125)",
     ),
     workers: int = typer.Option(1, help="worker processes (one shard per worker and chunk)"),
-    chunk_size: int = typer.Option(None, "--chunk-size", help="instances per chunk/shard (default 20000)"),
+    chunk_size: int = typer.Option(
+        None,
+        "--chunk-size",
+        help="instances per chunk/shard (default 20000, less when a split has fewer than 20000 per house)",
+    ),
     seed: int = typer.Option(0),
     resume: bool = typer.Option(False, help="continue an interrupted collection (same options)"),
     verbalise: str = typer.Option(
@@ -320,7 +324,6 @@ def collect_cmd(
 ):
     """Collect the communication dataset (S + the target's true position) into memory-mappable shards."""
     from eval.collect import (
-        DEFAULT_CHUNK,
         DEFAULT_EVERY,
         DEFAULT_VAL_HOUSES,
         CollectOptions,
@@ -342,7 +345,7 @@ def collect_cmd(
             policy=policy,
             seed=seed,
             workers=workers,
-            chunk_size=DEFAULT_CHUNK if chunk_size is None else chunk_size,
+            chunk_size=chunk_size,
             scenes_root=scenes,
             task=task_overrides(config, set_ or ()),
             resume=resume,

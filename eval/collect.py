@@ -33,7 +33,7 @@ import queue
 import shutil
 import time
 import traceback
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numba
@@ -70,7 +70,8 @@ class CollectOptions:
     policy: str = "explorer"
     seed: int = 0
     workers: int = 1
-    chunk_size: int = DEFAULT_CHUNK
+    #: None: DEFAULT_CHUNK, smaller when needed for every house to get a chunk (`resolve_chunk_size`).
+    chunk_size: int | None = None
     scenes_root: Path | None = None
     task: dict = field(default_factory=dict)
     resume: bool = False
@@ -118,7 +119,7 @@ def check_options(opt: CollectOptions) -> None:
         raise CollectError(f"--every must be >= 1 step (got {opt.every})")
     if opt.workers < 1:
         raise CollectError(f"--workers must be >= 1 (got {opt.workers})")
-    if opt.chunk_size < 1:
+    if opt.chunk_size is not None and opt.chunk_size < 1:
         raise CollectError(f"--chunk-size must be >= 1 (got {opt.chunk_size})")
     if opt.split == "test":
         raise CollectError(
@@ -149,6 +150,15 @@ def split_houses(names: list[str], split: str, val_houses: float) -> dict[str, l
             "hold out fewer"
         )
     return {"train": names[: len(names) - k], "val": names[len(names) - k :]}
+
+
+def resolve_chunk_size(chunk_size: int | None, counts: dict[str, int], houses: dict[str, list[str]]) -> int:
+    """The chunk size: as given, else DEFAULT_CHUNK or less, so that every house of a split gets a chunk (a
+    chunk runs in one house: 7,000 instances in one 20,000-instance chunk would all come from one)."""
+    if chunk_size is not None:
+        return int(chunk_size)
+    per_house = [math.ceil(counts[s] / len(houses[s])) for s in cd.DATA_SPLITS if houses[s] and counts[s]]
+    return max(1, min([DEFAULT_CHUNK, *per_house]))
 
 
 def plan_chunks(counts: dict[str, int], chunk_size: int) -> list[tuple[str, int, int]]:
@@ -576,8 +586,10 @@ def collect(opt: CollectOptions) -> dict:
     """Run (or resume) a collection into ``opt.out``; returns the manifest plus ``wall_s`` and ``rate``."""
     scenes_root, cfg, houses, manifest_houses, house_index = _prepare(opt)
     root = Path(opt.out)
+    counts = split_counts(houses, opt.instances)
+    opt = replace(opt, chunk_size=resolve_chunk_size(opt.chunk_size, counts, houses))
     config = json.loads(json.dumps(opt.config(cfg)))  # as the manifest holds it (tuples -> lists)
-    chunks = plan_chunks(split_counts(houses, opt.instances), opt.chunk_size)
+    chunks = plan_chunks(counts, opt.chunk_size)
     manifest = {"format": cd.FORMAT, "config": config, "versions": _versions(), "houses": manifest_houses}
     done_shards: list[dict] = []
     if (root / cd.MANIFEST).exists():

@@ -369,3 +369,19 @@ def test_process_vector_env_passes_the_instance(built_scenes_root):
         assert set(cd.FIELDS) - {"episode"} <= set(got) and got["x_p"].shape == (100, 3)
     finally:
         venv.close()
+
+
+def test_small_collection_uses_every_house(three_houses, tmp_path):
+    """Without --chunk-size, a collection smaller than a default chunk per house still visits every house
+    (a chunk runs in one house: before, 240 train instances all came from train_000)."""
+    out = tmp_path / "small"
+    res = collect(
+        CollectOptions(
+            out=out, instances=360, val_houses=1, scenes_root=three_houses, task=SHORT, progress=False
+        )
+    )
+    ds = cd.CommDataset(out)
+    names = ds.house_names()
+    houses = {names[i] for i in np.unique(ds.load("train", fields=["house"])["house"])}
+    assert houses == {"train_000", "train_001"}
+    assert res["config"]["chunk_size"] == 120
