@@ -1,4 +1,4 @@
-"""Per-episode rows -> per-metric aggregates (TASK_SPEC section 9).
+"""Per-episode rows -> per-metric aggregates (docs/TASK.md §9).
 
 Statistics, for each metric (NaN / None = "not defined for this episode", e.g. `comm_error_mean` with
 no message; such episodes are left out of that metric only):

@@ -283,8 +283,8 @@ class ExplorerPolicy(Policy):
         self.anchor = self.estimate
 
     def _carry_forward(self, start: np.ndarray, heading: np.ndarray, length: float) -> np.ndarray:
-        """The spec's dead reckoning (last seen + direction x time x speed), stopped at the first wall:
-        people turn at walls, so the free point before the wall is the better guess."""
+        """The dead reckoning of docs/TASK.md §6 (last seen + direction x time x speed), stopped at the
+        first wall: people turn at walls, so the free point before the wall is the better guess."""
         norm = float(np.hypot(*heading))
         if norm == 0 or length <= 0:
             return start

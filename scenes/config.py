@@ -1,4 +1,4 @@
-"""Scene-level constants: one place for each (TASK_SPEC sections 1-4).
+"""Scene-level constants: one place for each (docs/TASK.md §1-4).
 
 Everything geometric that both the scene builder and the task need lives here; the task's own
 constants live in `tasks/config.py`. Values marked *(ours)* are CommNav choices where neither the
@@ -14,13 +14,13 @@ GENERATOR_VERSION = "1"
 #: houses imported by an older importer are rebuilt rather than skipped).
 IMPORTER_VERSION = "3"  # 3: floor surface at z = 0, horizontal faces between the slices
 
-# --- time (spec 1) -------------------------------------------------------------------------------
+# --- time (docs/TASK.md §1) ----------------------------------------------------------------------
 #: One environment step in seconds *(ours)*.
 CONTROL_TIMESTEP = 0.1
 #: Physics timestep written into every scene.xml; CONTROL_TIMESTEP must be a multiple of it.
 PHYSICS_TIMESTEP = 0.02
 
-# --- house geometry (spec 2) ----------------------------------------------------------------------
+# --- house geometry (docs/TASK.md §2.1) -----------------------------------------------------------
 WALL_HEIGHT = 2.5
 WALL_THICKNESS = 0.15
 #: Clear doorway width: passes a 0.3 m-radius human and the robot (>= 0.9 m) *(ours)*.
@@ -35,7 +35,7 @@ SLICE_HEIGHTS = (0.3, 0.9, 1.5)
 #: slices, a low bed below the first); lower ones (rugs, thresholds, the floor) are walked over.
 SURFACE_MIN_HEIGHT = 0.1
 
-# --- agents (spec 3-4) ---------------------------------------------------------------------------
+# --- agents (docs/TASK.md §3-4) ------------------------------------------------------------------
 ROBOT_RADIUS = 0.25
 ROBOT_CAMERA_HEIGHT = 1.2
 HUMAN_RADIUS = 0.3
@@ -51,7 +51,7 @@ SCENE_HUMANS = 3
 GRID_RESOLUTION = 0.05
 #: Occupancy is inflated by this radius to get the navigation grid (the larger agent).
 NAV_INFLATION_RADIUS = HUMAN_RADIUS
-#: Start constraints (spec 2, Habitat).
+#: Start constraints (docs/TASK.md §2.4, Habitat).
 MIN_ROBOT_TARGET_GEODESIC = 5.0
 MIN_AGENT_SEPARATION = 1.0
 
@@ -67,7 +67,7 @@ DEFAULT_SCENES_DIR = "data/scenes"
 #: Environment variable that overrides DEFAULT_SCENES_DIR.
 SCENES_ENV_VAR = "COMMNAV_SCENES"
 
-# --- splits (spec 2) --------------------------------------------------------------------------------
+# --- splits (docs/TASK.md §2.3) ---------------------------------------------------------------------
 DEFAULT_SPLIT_COUNTS = {"train": 32, "val": 4, "test": 12}
 #: Disjoint seed ranges per split: seed of house i of split s is SPLIT_SEED_BASE[s] + base_seed * 1000 + i.
 SPLIT_SEED_BASE = {"train": 0, "val": 500_000, "test": 1_000_000}
@@ -101,7 +101,7 @@ GROUP_VISUAL_MESH = 2  # the floorplan mesh, visual only (contype = conaffinity 
 GROUP_HUMAN = 3
 GROUP_ROBOT = 4
 
-# --- procedural generator (spec 2, all *(ours)*) ----------------------------------------------------
+# --- procedural generator (docs/TASK.md §2.1, all *(ours)*) -----------------------------------------
 #: Shortest side of a generated room, between wall centre lines (m).
 ROOM_MIN_SIDE = 2.2
 #: Width of the generated circulation strip (between wall centre lines): a corridor or an open hall.
@@ -118,7 +118,7 @@ FURNITURE_COUNT_RANGE = (3, 7)
 #: A room counts as reachable when at least this fraction of its floor is navigable and connected.
 MIN_ROOM_NAVIGABLE_FRACTION = 0.25
 
-# --- scene building (spec 2) -------------------------------------------------------------------------
+# --- scene building (docs/TASK.md §2.1) --------------------------------------------------------------
 #: Navigable space (m^2) below which a floorplan is rejected: too small for a 5 m robot-target start.
 MIN_FREE_AREA = 8.0
 #: Navigable pockets smaller than this (m^2), e.g. behind furniture, are dropped without a warning.
@@ -151,7 +151,7 @@ OUTER_DOOR_PLUG_DEPTH = 0.2
 #: Agents placed at the spawn mount points keep this clearance (m) from any obstacle when possible.
 SPAWN_CLEARANCE = 0.5
 
-# --- robot actuation (spec 3) --------------------------------------------------------------------------
+# --- robot actuation (docs/TASK.md §3) -----------------------------------------------------------------
 #: A full linear command moves the robot this far per control step (Habitat 3.0: speed 10 at 120 Hz);
 #: TaskConfig.max_linear_per_step defaults to it, and scene-level tools (bench) read it from here.
 ROBOT_STEP_LENGTH = 1.0 / 12.0

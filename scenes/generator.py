@@ -1,4 +1,4 @@
-"""Seeded procedural floorplans (TASK_SPEC 2): rooms around a corridor or an open hall.
+"""Seeded procedural floorplans (docs/TASK.md §2.1): rooms around a corridor or an open hall.
 
 Layout (all in metres, Z up, the outer wall's outside face at x = 0 and y = 0):
 

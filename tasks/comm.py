@@ -1,4 +1,4 @@
-"""Communication state S, sighting, the query trigger and the message encoding (TASK_SPEC 5-6).
+"""Communication state S, sighting, the query trigger and the message encoding (docs/TASK.md §5-6).
 
 Pure numpy: anything that needs the simulator (line of sight) is passed in as a callable, so every
 rule here can be unit-tested on scripted trajectories.
@@ -6,7 +6,7 @@ rule here can be unit-tested on scripted trajectories.
 Frames: an agent's egocentric frame has its origin at the agent's ground position, +x along its
 heading, +y to its left, +z up. World z is kept as is (the floor is z = 0). ``CommState`` stores
 everything in WORLD coordinates and re-expresses it in the speaker's frame only when a message is
-read, which is equivalent to re-expressing S every step (spec 5) but costs nothing per step.
+read, which is equivalent to re-expressing S every step (docs/TASK.md §5) but costs nothing per step.
 """
 
 from __future__ import annotations
@@ -82,7 +82,7 @@ def _frozen(a: np.ndarray) -> np.ndarray:
 
 # --- communication state S -------------------------------------------------------------------------
 class CommState:
-    """S = (x_h, x_t, x_l, x_d, x_p) for every human except the target (spec 5, paper Sec. III-B).
+    """S = (x_h, x_t, x_l, x_d, x_p) for every human except the target (docs/TASK.md §5, paper Sec. III-B).
 
     Call :meth:`reset` at episode start and :meth:`update` once per env step after the humans moved.
     """
@@ -215,7 +215,7 @@ class CommState:
 
 # --- query trigger -----------------------------------------------------------------------------------
 class QueryTrigger:
-    """Who answers the robot this step (spec 6): near, faced, visible, once per encounter.
+    """Who answers the robot this step (docs/TASK.md §6): near, faced, visible, once per encounter.
 
     A human that answered is disarmed until the robot has been farther than
     ``cfg.reencounter_range`` from it. The env runs the same trigger on the target to identify it.

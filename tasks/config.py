@@ -1,4 +1,4 @@
-"""Task constants (TASK_SPEC sections 1, 3-9): one place for each, as one dataclass.
+"""Task constants (docs/TASK.md §1, 3-9): one place for each, as one dataclass.
 
 Every field is a documented configuration value; `TaskConfig.from_overrides` takes CLI/config-file
 overrides and every results file records `asdict(cfg)`. Scene geometry (radii, heights, timesteps)
@@ -18,19 +18,19 @@ from scenes import config as scene_cfg
 
 @dataclass(frozen=True)
 class TaskConfig:
-    # --- time (spec 1) --------------------------------------------------------------------------
+    # --- time (docs/TASK.md §1) -----------------------------------------------------------------
     control_timestep: float = scene_cfg.CONTROL_TIMESTEP
     physics_timestep: float = scene_cfg.PHYSICS_TIMESTEP
     max_episode_steps: int = 1500  # Habitat 3.0
 
-    # --- robot (spec 3) --------------------------------------------------------------------------
+    # --- robot (docs/TASK.md §3) -----------------------------------------------------------------
     #: A full command moves 1/12 m and 1/12 rad per step (Habitat 3.0: speed 10 at 120 Hz).
     max_linear_per_step: float = scene_cfg.ROBOT_STEP_LENGTH
     max_angular_per_step: float = 1.0 / 12.0
     robot_radius: float = scene_cfg.ROBOT_RADIUS
     camera_height: float = scene_cfg.ROBOT_CAMERA_HEIGHT
 
-    # --- humans (spec 4) -------------------------------------------------------------------------
+    # --- humans (docs/TASK.md §4) ----------------------------------------------------------------
     num_humans: int = 2
     human_radius: float = scene_cfg.HUMAN_RADIUS
     #: Preferred walking speed in m/s = the robot's top speed (1/12 m per 0.1 s step).
@@ -58,25 +58,25 @@ class TaskConfig:
     #: Below this speed (m/s) a human keeps its heading instead of following its velocity *(ours)*.
     human_heading_min_speed: float = 0.1
 
-    # --- communication state S (spec 5) ---------------------------------------------------------
+    # --- communication state S (docs/TASK.md §5) ------------------------------------------------
     path_length: int = 100  # x_p: the speaker's last 100 positions
     sight_range: float = 5.0  # *(ours)*
     sight_half_fov_deg: float = 90.0  # *(ours)*
 
-    # --- talking and identifying (spec 6) --------------------------------------------------------
+    # --- talking and identifying (docs/TASK.md §6) -----------------------------------------------
     query_range: float = 2.0
     query_cos: float = 0.5
     #: A bystander answers again only after the robot was farther than this *(ours)*.
     reencounter_range: float = 3.0
 
-    # --- sensors (spec 7) ------------------------------------------------------------------------
+    # --- sensors (docs/TASK.md §7) ---------------------------------------------------------------
     depth_width: int = 32
     depth_height: int = 24
     depth_hfov_deg: float = 90.0
     depth_max_range: float = 5.0  # *(ours)*
     privileged_history: int = 20  # every human's last 20 poses
 
-    # --- reward (spec 8, Habitat 3.0 social-nav) --------------------------------------------------
+    # --- reward (docs/TASK.md §8, Habitat 3.0 social-nav) -----------------------------------------
     slack_reward: float = -0.1
     follow_band: tuple[float, float] = (1.0, 2.0)
     band_reward: float = 2.0
@@ -87,7 +87,7 @@ class TaskConfig:
     success_reward: float = 10.0
     end_on_success: bool = False
 
-    # --- metrics (spec 9) ------------------------------------------------------------------------
+    # --- metrics (docs/TASK.md §9) ---------------------------------------------------------------
     found_cos: float = 0.5
     episode_success_steps: int = 400
 

@@ -1,4 +1,4 @@
-"""Episodes: random ones for training, fixed versioned sets for evaluation (spec 2).
+"""Episodes: random ones for training, fixed versioned sets for evaluation (docs/TASK.md §2.4).
 
 An episode fixes the house, the robot start pose, the human start poses, which human is the target,
 which humans ignore the robot and the seed of the humans' waypoint choices. A set records the content

@@ -1,4 +1,4 @@
-"""Scripted humans (TASK_SPEC 4): global shortest paths to random goals + ORCA local avoidance.
+"""Scripted humans (docs/TASK.md §4): global shortest paths to random goals + ORCA local avoidance.
 
 Each human walks along ``planner.path(position, goal)`` to a uniformly random free point of the
 navigation grid, then draws the next goal, for the whole episode. Local motion is ORCA (RVO2 via

@@ -1,4 +1,4 @@
-"""Reward terms (TASK_SPEC 8) and per-episode metrics (TASK_SPEC 9). Pure Python, no simulator.
+"""Reward terms (docs/TASK.md §8) and per-episode metrics (docs/TASK.md §9). Pure Python, no simulator.
 
 Step convention: ``step`` / ``t`` is the env's elapsed step count after the step (1 for the first
 env step; the oracle may also be fed t = 0 at reset). Distances are geodesic metres from the caller.
@@ -22,7 +22,7 @@ __all__ = [
     "turn_then_move_steps",
 ]
 
-#: The spec-9 metrics in the order of the paper's tables.
+#: The metrics of docs/TASK.md §9, in the order of the paper's tables.
 PAPER_METRICS = ("S", "S_steps", "SPS", "F", "CR", "CR_T", "ES")
 #: Every key of :meth:`EpisodeMetrics.finalize` (= `info["episode_metrics"]`), in its order: the one
 #: list the evaluation harness checks episodes against and the results files are laid out by.
@@ -149,7 +149,7 @@ def turn_then_move_steps(path, start_yaw: float, target_xy, cfg: TaskConfig) -> 
 
 
 class OracleMinimum:
-    """Online oracle minimum steps m (spec 9), turn-aware as Habitat 3.0 computes it.
+    """Online oracle minimum steps m (docs/TASK.md §9), turn-aware as Habitat 3.0 computes it.
 
     m = the first step t >= 1 at which a turn-then-move robot leaving the robot's start pose could be
     found by the target standing where it is at t (in the follow band AND facing it):
@@ -203,7 +203,8 @@ class OracleMinimum:
 
 
 class EpisodeMetrics:
-    """Accumulates one episode's spec-9 metrics; call :meth:`update` every step, then :meth:`finalize`."""
+    """Accumulates one episode's metrics (docs/TASK.md §9); call :meth:`update` every step, then
+    :meth:`finalize`."""
 
     def __init__(self, cfg: TaskConfig, start_pose=None, path_from_start=None):
         """``start_pose`` (robot's world x, y, yaw) and ``path_from_start`` feed the oracle minimum m

@@ -1,4 +1,4 @@
-"""Policy observations (spec 7), built from a `CommNavWorld` for a given obs/comm mode.
+"""Policy observations (docs/TASK.md §7), built from a `CommNavWorld` for a given obs/comm mode.
 
 One builder serves both front ends: the gymnasium env returns `build()`'s dict, the composer task
 exposes each entry as a `Generic` observable. Modes are plain strings (ManiSkill style):
@@ -8,7 +8,8 @@ exposes each entry as a `Generic` observable. Modes are plain strings (ManiSkill
 - obs_mode "scan": the 1-D scan of the same depth image instead of the images: `scan_depth` (W,), the
   nearest normalised depth per column, and `scan_detector` (W,), the detector class per column (max over
   the column: 0 none, 1 a human, 2 the identified target); "scan+state" adds `humans`;
-- comm_mode "none" | "structured" (`comm`: the S vector, spec 5-6) | "language" (`comm`: an utterance).
+- comm_mode "none" | "structured" (`comm`: the S vector, docs/TASK.md §5-6) | "language" (`comm`: an
+  utterance).
 Every mode also has `gps_compass`, `prev_action` and `target_identified`; `privileged=True` adds
 `humans_history` (every human's last 20 poses) and `target_pose` (for SDA and oracles).
 """

@@ -1,4 +1,4 @@
-"""Egocentric depth + humanoid detector (TASK_SPEC 7), and cheap visibility tests for scripted agents.
+"""Egocentric depth + humanoid detector (docs/TASK.md §7), and cheap visibility tests for scripted agents.
 
 Three depth backends with one output contract, selected by `make_depth_sensor`:
 

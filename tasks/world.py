@@ -27,7 +27,7 @@ from tasks.sensors import line_of_sight
 
 @dataclass
 class Episode:
-    """Everything that fixes an episode (spec 2), so every method is scored on identical episodes."""
+    """Everything that fixes an episode (docs/TASK.md §2.4): every method is scored on identical episodes."""
 
     episode_id: str
     scene: str
@@ -268,7 +268,7 @@ class CommNavWorld:
         """Set the base's joint velocities to the command, in the world frame (composer: `before_substep`).
 
         Kinematic base, as Habitat's base-velocity action: a full command moves exactly 1/12 m or rad
-        per control step from any previous velocity (TASK_SPEC 3; a velocity servo lagged: 0.048 m in
+        per control step from any previous velocity (docs/TASK.md §3; a velocity servo lagged: 0.048 m in
         the first step from rest). Setting qvel before every mj_step, rather than teleporting qpos, keeps
         MuJoCo's contact solver in the loop: with no contact nothing accelerates the planar joints (no
         gravity along them) and mj_step integrates the commanded velocity exactly; against a wall the
@@ -379,7 +379,7 @@ class CommNavWorld:
 
     # --- measurements for evaluate() -------------------------------------------------------------
     def measure(self, oracle: bool = True) -> dict:
-        """The per-step quantities that reward, termination and metrics read (spec 8-9).
+        """The per-step quantities that reward, termination and metrics read (docs/TASK.md §8-9).
 
         ``oracle=False`` skips the geodesic from the robot's start to the target (`oracle_distance` is
         then NaN): the task asks for it only until the oracle minimum is known.

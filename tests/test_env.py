@@ -441,7 +441,7 @@ def test_gym_make_max_episode_steps_sets_the_task_horizon(scenes_root):
         make(scenes_root, obs_mode="state", max_episode_steps=25)
 
 
-# --- robot motion (TASK_SPEC 3): exact per control step, walls stop it and it slides along them ---------
+# --- robot motion (docs/TASK.md §3): exact per control step, walls stop it and it slides along them -----
 STEP = TaskConfig().max_linear_per_step
 
 

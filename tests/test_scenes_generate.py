@@ -1,4 +1,4 @@
-"""Procedural floorplans (scenes/generator.py): determinism, the spec's size/shape, doors, furniture."""
+"""Procedural floorplans (scenes/generator): determinism, size/shape (docs/TASK.md §2.1), doors, furniture."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""S -> utterance (spec 6, language mode): the bystander's voices.
+"""S -> utterance (docs/TASK.md §6, language mode): the bystander's voices.
 
 A verbaliser is a callable ``v(fields, rng) -> str``: ``fields`` is a ``tasks.comm.Message`` (the env)
 or a dict of one instance's S arrays (a dataset row, issue 9 data contract); ``rng`` a numpy
