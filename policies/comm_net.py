@@ -1,4 +1,4 @@
-"""COMM and COMM_L (TASK_SPEC §10, the paper's "Communication Module"): a bystander's message S -> an
+"""COMM and COMM_L (docs/TASK.md §10, the paper's "Communication Module"): a bystander's message S -> an
 estimate of where the target is NOW, in the speaker's egocentric frame (+x heading, +y left, +z up;
 docs/COMM_DATA contract, tasks/comm.py).
 

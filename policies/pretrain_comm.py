@@ -1,5 +1,5 @@
 """`commnav pretrain-comm`: supervised pretraining of COMM (structured S) or COMM_L (utterances) to regress
-the target's current position in the speaker's frame (TASK_SPEC §10; the paper's pretext task).
+the target's current position in the speaker's frame (docs/TASK.md §10; the paper's pretext task).
 
 Read top to bottom: options (``PretrainArgs``) -> data (a `commnav collect` dataset; for COMM_L its
 language JSONL, embedded once by the frozen text encoder and cached on disk) -> normalisation from the
