@@ -408,7 +408,7 @@ def pretrain_comm_cmd(
     max_instances: int = typer.Option(None, "--max-instances", help="use only the first N train instances"),
     max_val: int = typer.Option(None, "--max-val", help="use only the first N validation instances"),
     seed: int = typer.Option(0),
-    threads: int = typer.Option(None, help="torch threads (default: cores, at most 2)"),
+    threads: int = typer.Option(None, help="torch threads (default: idle cores by the load average, 1-2)"),
     resume: bool = typer.Option(False, help="continue the run in --out from its last.pt"),
     force: bool = typer.Option(False, help="start over in an --out holding another run"),
     label: str = typer.Option(None, help="name in the report"),

@@ -27,6 +27,7 @@ import io
 import json
 import math
 import os
+import sys
 import time
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
@@ -98,7 +99,7 @@ class PretrainArgs:
     """use only the first N validation instances"""
     seed: int = 0
     threads: int | None = None
-    """torch threads (default: the machine's cores, at most 2)"""
+    """torch threads (default: the cores left idle by the load average, 1 or 2; see default_threads)"""
     resume: bool = False
     """continue the run in `out` from its last.pt"""
     force: bool = False
@@ -136,7 +137,7 @@ class PretrainArgs:
             epochs=self.epochs or (300 if lang else 5),
             patience=self.patience or (30 if lang else 3),
             batch_size=self.batch_size or (256 if lang else 1024),
-            threads=self.threads or max(1, min(2, os.cpu_count() or 1)),
+            threads=self.threads or default_threads(),
         )
 
     def identity(self) -> dict:
@@ -144,6 +145,15 @@ class PretrainArgs:
         d = {k: v for k, v in asdict(self).items() if k not in ("epochs", "patience", "resume", "force")}
         d.pop("progress"), d.pop("threads"), d.pop("label")
         return {k: str(v) if isinstance(v, Path) else v for k, v in d.items()}
+
+
+def default_threads() -> int:
+    """2 on an idle 2-core machine, 1 when other work holds a core. torch's threads spin-wait for each
+    other: with both cores busy elsewhere, 2 threads trained 5x SLOWER than 1 (400 vs 2,000 samples/s
+    at load 11 on this machine), so only cores the load average leaves free are used."""
+    cores = os.cpu_count() or 1
+    free = cores - os.getloadavg()[0]
+    return max(1, min(2, cores, int(free + 0.5)))
 
 
 # --- data ---------------------------------------------------------------------------------------------
@@ -523,6 +533,14 @@ def pretrain_comm(args: PretrainArgs) -> dict:
                 },
             )
             bar.update(task, description=f"{label} epoch {epoch + 1}: val {val_mean:.3f} m")
+            if not args.progress:  # a log line per epoch where there is no bar (a pipe, a batch job)
+                h = state["history"][-1]
+                print(
+                    f"{label} epoch {epoch + 1}/{args.epochs}: val {val_mean:.3f} m, train loss "
+                    f"{h['train_loss']:.4f}, {h['samples_per_s']:,.0f} samples/s",
+                    file=sys.stderr,
+                    flush=True,
+                )
             if state["bad_epochs"] >= args.patience:
                 stop = "early"
 

@@ -304,3 +304,14 @@ def test_cli_pretrain_and_report(tmp_path, data):
         and r.stderr.startswith("error: no manifest.json in")
         and "commnav collect" in r.stderr
     )
+
+
+def test_default_threads_follow_the_idle_cores(monkeypatch):
+    monkeypatch.setattr(pc.os, "cpu_count", lambda: 2)
+    monkeypatch.setattr(pc.os, "getloadavg", lambda: (0.1, 0.0, 0.0))
+    assert pc.default_threads() == 2
+    monkeypatch.setattr(pc.os, "getloadavg", lambda: (11.0, 11.0, 11.0))
+    assert pc.default_threads() == 1  # spinning torch threads on busy cores: 5x slower than one
+    monkeypatch.setattr(pc.os, "cpu_count", lambda: 16)
+    monkeypatch.setattr(pc.os, "getloadavg", lambda: (0.0, 0.0, 0.0))
+    assert pc.default_threads() == 2
