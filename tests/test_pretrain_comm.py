@@ -315,3 +315,25 @@ def test_default_threads_follow_the_idle_cores(monkeypatch):
     monkeypatch.setattr(pc.os, "cpu_count", lambda: 16)
     monkeypatch.setattr(pc.os, "getloadavg", lambda: (0.0, 0.0, 0.0))
     assert pc.default_threads() == 2
+
+
+def test_shipped_checkpoints_load_and_estimate():
+    """policies/checkpoints/: the COMM and COMM_L weights docs/results/comm.md describes."""
+    from pathlib import Path
+
+    ship = Path(pc.__file__).parent / "checkpoints"
+    comm = load_comm(ship / "comm_st_mlp.pt")
+    assert comm.kind == "structured" and comm.path_length == 100
+    # Seen 3 steps ago 2 m ahead, walking left: the estimate is near there, not at the speaker.
+    one = {
+        "x_h": 1.0,
+        "x_t": 3.0,
+        "x_l": np.array([2.0, 0.0, 0.0], np.float32),
+        "x_d": np.array([0.0, 1.0, 0.0], np.float32),
+        "x_p": np.linspace([-3.0, 0.0, 0.0], [0.0, 0.0, 0.0], 100).astype(np.float32),
+    }
+    est = comm.estimate(one)
+    assert np.hypot(est[0] - 2.0, est[1]) < 1.5
+    for name in ("comm_l_precise.pt", "comm_l_colloquial.pt"):
+        lang = load_comm(ship / name)
+        assert lang.kind == "language" and lang.estimate_text("No, I haven't seen them.").shape == (3,)
