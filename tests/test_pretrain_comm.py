@@ -297,7 +297,10 @@ def test_cli_pretrain_and_report(tmp_path, data):
     assert r.returncode == 0, r.stderr
     assert "COMM target-prediction error" in r.stdout and (tmp_path / "rep" / REPORT_PNG).is_file()
     r = subprocess.run(
-        [*base, "pretrain-comm", "--data", str(tmp_path / "none")], capture_output=True, text=True, env=env
+        [*base, "pretrain-comm", "--data", str(tmp_path / "none"), "--out", str(tmp_path / "r2")],
+        capture_output=True,
+        text=True,
+        env=env,
     )
     assert (
         r.returncode == 2
