@@ -117,6 +117,8 @@ class TaskConfig:
         # JSON (results files, config files) has no tuples: accept a two-item list for the band.
         if isinstance(self.follow_band, list):
             object.__setattr__(self, "follow_band", tuple(self.follow_band))
+        # A config object is valid wherever it exists, not only where an entry point checks it.
+        self.validate()
 
     @classmethod
     def from_overrides(cls, **overrides) -> TaskConfig:

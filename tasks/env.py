@@ -195,9 +195,8 @@ class CommNavEnv(gym.Env):
         steps = int(steps)
         if steps == self.cfg.max_episode_steps:
             return
-        cfg = dataclasses.replace(self.cfg, max_episode_steps=steps)
         try:
-            cfg.validate()
+            cfg = dataclasses.replace(self.cfg, max_episode_steps=steps)  # validates
         except ValueError as e:
             raise ValueError(
                 f"gym.make(max_episode_steps={steps}) sets the task horizon, and then {e}"

@@ -361,7 +361,7 @@ class ColumnDepth(RaycastDepth):
     def __init__(
         self,
         model: mujoco.MjModel,
-        camera: str | int = "robot_camera",
+        camera: str | int = scene_cfg.ROBOT_CAMERA,
         width: int = _DEFAULTS.depth_width,
         height: int = _DEFAULTS.depth_height,
         hfov_deg: float = _DEFAULTS.depth_hfov_deg,

@@ -195,3 +195,12 @@ def test_env_and_task_constructors_refuse_a_bad_config(tmp_path):
         CommNavEnv(scenes_root=tmp_path, ignore_robot_prob=1.5)
     with pytest.raises(ValueError, match="reencounter_range must be >= query_range"):
         CommNavTask(None, TaskConfig(reencounter_range=1.0))  # validated before the scene is read
+
+
+def test_a_config_object_is_validated_when_built():
+    """Review finding R7: `TaskConfig(...)` itself (not only from_overrides and the entry points) rejects
+    nonsense, so a library user holding a config can never run with it."""
+    with pytest.raises(ValueError, match="sight_range"):
+        TaskConfig(sight_range=-5)
+    with pytest.raises(ValueError, match="follow_band"):
+        dataclasses.replace(TaskConfig(), follow_band=(2.0, 1.0))
