@@ -29,6 +29,5 @@ for ep in range(3):
             env.reset(seed=1000 + n)
     cpu += time.process_time() - t0
     wall += time.perf_counter() - w0
-print(
-    f"{label}: {n} steps, CPU {1e6 * cpu / n:.0f} us/step ({n / cpu:.0f} steps/CPU-s), wall {n / wall:.0f} steps/s"
-)
+rate = f"CPU {1e6 * cpu / n:.0f} us/step ({n / cpu:.0f} steps/CPU-s), wall {n / wall:.0f} steps/s"
+print(f"{label}: {n} steps, {rate}")
