@@ -383,6 +383,18 @@ def report_cmd(result_dirs: list[Path], out: Path = typer.Option(Path("runs/repo
         typer.echo(Path(path).read_text())
 
 
+@app.command("plot-training")
+@user_errors
+def plot_training_cmd(
+    runs: list[Path] = typer.Argument(..., help="training run folders (holding train_log.jsonl)"),
+    out: Path = typer.Option(None, "--out", help="PNG path (default RUN/learning_curves.png)"),
+):
+    """Learning curves (S, ES, SPS, losses, steps/s against env steps) of one or more training runs."""
+    from eval.training_plot import plot_training
+
+    typer.echo(f"wrote {plot_training(runs, out)}")
+
+
 # --- COMM pretraining -------------------------------------------------------------------------------------
 @app.command("pretrain-comm")
 @user_errors

@@ -1,0 +1,72 @@
+"""`commnav plot-training RUN [RUN ...]`: learning curves of training runs -> RUN/learning_curves.png.
+
+Reads each run's ``train_log.jsonl`` (policies/train_log.py) and draws, against env steps:
+episode metrics (``S``, ``ES``, ``SPS``: running means over the last episodes), every ``loss/*`` key,
+and steps/s. Several runs are overlaid (labelled by folder name). The PNG embeds no timestamp, so the
+same logs give the same bytes.
+"""
+
+from __future__ import annotations
+
+import io
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402  (the backend must be chosen first)
+
+from policies.train_log import read_train_log  # noqa: E402
+from scenes.fileio import atomic_write_bytes  # noqa: E402
+
+__all__ = ["PLOT_FILE", "plot_training"]
+
+PLOT_FILE = "learning_curves.png"
+EPISODE_KEYS = ("S", "ES", "SPS")
+
+
+def _series(rows: list[dict], key: str) -> tuple[list[float], list[float]]:
+    xs, ys = [], []
+    for r in rows:
+        v = r.get(key)
+        if isinstance(v, int | float) and not isinstance(v, bool) and "steps" in r:
+            xs.append(r["steps"])
+            ys.append(v)
+    return xs, ys
+
+
+def plot_training(run_dirs: list[Path | str], out: Path | str | None = None) -> Path:
+    """Draw the runs' curves; returns the PNG path (default ``run_dirs[0]/learning_curves.png``)."""
+    if not run_dirs:
+        raise ValueError("no run folder given: pass one or more training run folders (runs/train/NAME)")
+    runs = []
+    for d in run_dirs:
+        rows = read_train_log(d)
+        if not rows:
+            raise ValueError(f"{Path(d) / 'train_log.jsonl'} holds no update yet: wait for the first update")
+        runs.append((Path(d).name, rows))
+    loss_keys = sorted({k for _, rows in runs for r in rows for k in r if k.startswith("loss/")})
+    panels = [("episode metrics (running mean)", list(EPISODE_KEYS)), ("losses", loss_keys)]
+    panels.append(("throughput", ["steps_per_s"]))
+    fig, axes = plt.subplots(1, len(panels), figsize=(5.2 * len(panels), 3.8))
+    for ax, (title, keys) in zip(axes, panels, strict=True):
+        for name, rows in runs:
+            for key in keys:
+                xs, ys = _series(rows, key)
+                if xs:
+                    label = key if len(runs) == 1 else f"{name}: {key}"
+                    ax.plot(xs, ys, label=label, linewidth=1.2)
+        ax.set_title(title)
+        ax.set_xlabel("env steps")
+        if title == "losses" and loss_keys:
+            ax.set_yscale("symlog", linthresh=1e-3)
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(fontsize=7)
+        ax.grid(alpha=0.3)
+    fig.tight_layout()
+    path = Path(out) if out is not None else Path(run_dirs[0]) / PLOT_FILE
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=110, metadata={"Software": None})
+    plt.close(fig)
+    atomic_write_bytes(path, buf.getvalue())
+    return path

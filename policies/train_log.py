@@ -1,0 +1,190 @@
+"""Training logs: one JSONL line per update, TensorBoard scalars, a progress bar.
+
+``TrainLog(run_dir, is_main)``:
+- ``log_update(row)`` appends ``row`` (plus wall ``time``) as one line of ``run_dir/train_log.jsonl``
+  and writes its numeric values as TensorBoard scalars under ``run_dir/tb/`` at x = ``row["steps"]``
+  (env steps over all ranks). Keys with a slash group in TensorBoard (``loss/policy``, ``episode/ES``).
+- ``progress(total_steps)`` is a context: a rich bar with steps/s and the running S / ES, advanced by
+  every ``log_update`` (``steps``, ``S``, ``ES``). Where stderr is not a terminal (nohup, a pipe) it
+  prints one plain line every ``print_every_s`` seconds instead.
+- On another rank than 0 (``is_main=False``) every method does nothing: rank 0 logs for all.
+
+Resuming (``resume_update=N``): the lines after update N (written after the checkpoint a killed run
+resumes from) are dropped, and TensorBoard purges its events past that checkpoint's step, so the log
+of a resumed run reads as one uninterrupted run. ``commnav plot-training RUN`` draws the JSONL.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import math
+import sys
+import time
+from pathlib import Path
+
+from scenes.fileio import atomic_write_bytes
+
+__all__ = ["LOG_FILE", "TB_DIR", "TrainLog", "read_train_log"]
+
+LOG_FILE = "train_log.jsonl"
+TB_DIR = "tb"
+
+
+def read_train_log(run_dir: Path | str) -> list[dict]:
+    """The rows of ``run_dir/train_log.jsonl`` (a line cut short by a kill is skipped)."""
+    path = Path(run_dir) / LOG_FILE
+    if not path.is_file():
+        raise FileNotFoundError(f"{path} does not exist: is {run_dir} a training run folder (commnav train)?")
+    rows = []
+    for line in path.read_text().splitlines():
+        try:
+            rows.append(json.loads(line))
+        except json.JSONDecodeError:
+            continue  # only the last line can be partial (a kill mid-write)
+    return rows
+
+
+def _clean(value):
+    """JSON has no NaN/inf: write them as null (the plot skips them)."""
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value
+
+
+class TrainLog:
+    def __init__(
+        self,
+        run_dir: Path | str,
+        is_main: bool = True,
+        *,
+        tensorboard: bool = True,
+        resume_update: int | None = None,
+        print_every_s: float = 30.0,
+        stream=None,
+    ):
+        self.run_dir = Path(run_dir)
+        self.is_main = is_main
+        self.print_every_s = print_every_s
+        self._stream = stream if stream is not None else sys.stderr
+        self._tb = None
+        self._bar = None
+        self._plain = None  # (total, t0, steps0, last print time) when printing plain lines
+        self._file = None
+        if not is_main:
+            return
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        path = self.run_dir / LOG_FILE
+        purge_step = None
+        if resume_update is not None and path.is_file():
+            kept = [r for r in read_train_log(self.run_dir) if r.get("update", -1) <= resume_update]
+            body = "".join(json.dumps(r) + "\n" for r in kept)
+            atomic_write_bytes(path, body.encode())
+            purge_step = int(kept[-1]["steps"]) + 1 if kept and "steps" in kept[-1] else 0
+        elif resume_update is None and path.is_file():
+            path.unlink()  # a fresh run in a reused folder (the caller checked --force)
+        self._file = path.open("a")
+        if tensorboard:
+            from torch.utils.tensorboard import SummaryWriter
+
+            self._tb = SummaryWriter(str(self.run_dir / TB_DIR), purge_step=purge_step)
+
+    # --- per update ---------------------------------------------------------------------------------
+    def log_update(self, row: dict) -> None:
+        if not self.is_main:
+            return
+        row = {**row, "time": time.time()}
+        self._file.write(json.dumps({k: _clean(v) for k, v in row.items()}) + "\n")
+        self._file.flush()
+        step = int(row.get("steps", row.get("update", 0)))
+        if self._tb is not None:
+            for k, v in row.items():
+                if k in ("time", "steps") or isinstance(v, bool) or not isinstance(v, int | float):
+                    continue
+                if math.isfinite(v):
+                    self._tb.add_scalar(k, v, step)
+        self._advance(row)
+
+    def _advance(self, row: dict) -> None:
+        fields = {k: row.get(k) for k in ("S", "ES")}
+        text = "  ".join(
+            f"{k} {v:.2f}" if isinstance(v, int | float) else f"{k} -" for k, v in fields.items()
+        )
+        if self._bar is not None:
+            bar, task = self._bar
+            bar.update(task, completed=row.get("steps", 0), info=text)
+        elif self._plain is not None:
+            total, t0, steps0, last = self._plain
+            now = time.monotonic()
+            if now - last >= self.print_every_s:
+                steps = row.get("steps", 0)
+                rate = (steps - steps0) / max(now - t0, 1e-9)
+                upd = row.get("update", "?")
+                print(
+                    f"update {upd}: {steps:,}/{total:,} steps, {rate:,.0f} steps/s, {text}",
+                    file=self._stream,
+                    flush=True,
+                )
+                self._plain = (total, t0, steps0, now)
+
+    @contextlib.contextmanager
+    def progress(self, total_steps: int, initial_steps: int = 0):
+        """A bar (or plain lines off a terminal) from ``initial_steps`` to ``total_steps``."""
+        if not self.is_main:
+            yield self
+            return
+        if not getattr(self._stream, "isatty", lambda: False)():
+            self._plain = (total_steps, time.monotonic(), initial_steps, time.monotonic())
+            try:
+                yield self
+            finally:
+                self._plain = None
+            return
+        from rich.console import Console
+        from rich.progress import (
+            BarColumn,
+            MofNCompleteColumn,
+            Progress,
+            TextColumn,
+            TimeElapsedColumn,
+            TimeRemainingColumn,
+        )
+
+        class StepsPerSecond(TextColumn):
+            """steps/s since the bar started (rich's speed column averages too short a window)."""
+
+            def __init__(self):
+                super().__init__("")
+                self.t0 = time.monotonic()
+
+            def render(self, task):
+                from rich.text import Text
+
+                rate = (task.completed - initial_steps) / max(time.monotonic() - self.t0, 1e-9)
+                return Text(f"{rate:,.0f} steps/s")
+
+        bar = Progress(
+            TextColumn("train"),
+            BarColumn(),
+            MofNCompleteColumn(),
+            StepsPerSecond(),
+            TextColumn("{task.fields[info]}"),
+            TimeElapsedColumn(),
+            TimeRemainingColumn(),
+            console=Console(file=self._stream),
+        )
+        task = bar.add_task("train", total=total_steps, completed=initial_steps, info="S -  ES -")
+        with bar:
+            self._bar = (bar, task)
+            try:
+                yield self
+            finally:
+                self._bar = None
+
+    def close(self) -> None:
+        if self._file is not None:
+            self._file.close()
+            self._file = None
+        if self._tb is not None:
+            self._tb.close()
+            self._tb = None
