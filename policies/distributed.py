@@ -17,17 +17,35 @@ from __future__ import annotations
 
 import datetime
 import os
+import random
 
+import numpy as np
 import torch
 import torch.distributed as tdist
 
-__all__ = ["RANK_SEED_STRIDE", "Dist", "DistError"]
+__all__ = ["RANK_SEED_STRIDE", "Dist", "DistError", "seed_all", "sync_seed"]
 
 # Seeds of rank r are seed + r * RANK_SEED_STRIDE; each rank seeds its N envs with consecutive seeds
 # (tasks/vector.py: env i gets s + i), so ranks never share an env seed while N < the stride.
 RANK_SEED_STRIDE = 100_003
 # How long a rank waits for the others (a crashed peer otherwise hangs the rest forever).
 DEFAULT_TIMEOUT_S = 600.0
+
+
+def sync_seed(seed: int, rank: int, index: int) -> int:
+    """The seed of a sync point (TRAIN_CONTRACT item 7): a function of (run seed, rank, update index)
+    only, so an uninterrupted run and one resumed from the checkpoint at ``index`` re-seed alike.
+
+    A 31-bit value less a margin, so ``seed + i`` for every env i of a vector env stays a valid seed."""
+    state = np.random.SeedSequence([int(seed), int(rank), int(index)]).generate_state(1, dtype=np.uint32)
+    return int(state[0]) % (2**31 - 2**20)
+
+
+def seed_all(seed: int) -> None:
+    """Seed python, numpy's legacy global and torch (CPU and CUDA) from one integer."""
+    random.seed(seed)
+    np.random.seed(seed % 2**32)
+    torch.manual_seed(seed)
 
 
 class DistError(ValueError):

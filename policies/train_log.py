@@ -9,9 +9,11 @@
   prints one plain line every ``print_every_s`` seconds instead.
 - On another rank than 0 (``is_main=False``) every method does nothing: rank 0 logs for all.
 
-Resuming (``resume_update=N``): the lines after update N (written after the checkpoint a killed run
-resumes from) are dropped, and TensorBoard purges its events past that checkpoint's step, so the log
-of a resumed run reads as one uninterrupted run. ``commnav plot-training RUN`` draws the JSONL.
+Resuming (``TrainLog(..., resume=True)`` keeps the old lines; the trainer then calls
+``rewind(update, steps)`` once it has read the checkpoint): the lines after that checkpoint (written by
+the killed run after its last save) are dropped, and TensorBoard purges its events past the
+checkpoint's step, so the log of a resumed run reads as one uninterrupted run.
+``commnav plot-training RUN`` draws the JSONL.
 """
 
 from __future__ import annotations
@@ -59,7 +61,7 @@ class TrainLog:
         is_main: bool = True,
         *,
         tensorboard: bool = True,
-        resume_update: int | None = None,
+        resume: bool = False,
         print_every_s: float = 30.0,
         stream=None,
     ):
@@ -67,6 +69,8 @@ class TrainLog:
         self.is_main = is_main
         self.print_every_s = print_every_s
         self._stream = stream if stream is not None else sys.stderr
+        self._want_tb = tensorboard
+        self._purge_step = None
         self._tb = None
         self._bar = None
         self._plain = None  # (total, t0, steps0, last print time) when printing plain lines
@@ -75,19 +79,38 @@ class TrainLog:
             return
         self.run_dir.mkdir(parents=True, exist_ok=True)
         path = self.run_dir / LOG_FILE
-        purge_step = None
-        if resume_update is not None and path.is_file():
-            kept = [r for r in read_train_log(self.run_dir) if r.get("update", -1) <= resume_update]
-            body = "".join(json.dumps(r) + "\n" for r in kept)
-            atomic_write_bytes(path, body.encode())
-            purge_step = int(kept[-1]["steps"]) + 1 if kept and "steps" in kept[-1] else 0
-        elif resume_update is None and path.is_file():
+        if not resume and path.is_file():
             path.unlink()  # a fresh run in a reused folder (the caller checked --force)
         self._file = path.open("a")
-        if tensorboard:
+
+    def rewind(self, update: int, steps: int, phase: str | None = None) -> None:
+        """Resuming from the checkpoint taken after ``update`` updates (``steps`` env steps): drop the
+        rows logged after it (of ``phase`` only, when given: another phase's rows stay), and purge
+        TensorBoard's events past ``steps``, so the resumed run's log reads as one run."""
+        if not self.is_main:
+            return
+        self._file.close()
+        path = self.run_dir / LOG_FILE
+
+        def keep(r: dict) -> bool:
+            if phase is not None and r.get("phase") != phase:
+                return True
+            return r.get("update", -1) <= update
+
+        body = "".join(json.dumps(r) + "\n" for r in read_train_log(self.run_dir) if keep(r))
+        atomic_write_bytes(path, body.encode())
+        self._file = path.open("a")
+        if self._tb is not None:
+            self._tb.close()
+            self._tb = None
+        self._purge_step = int(steps) + 1
+
+    def _writer(self):
+        if self._tb is None and self._want_tb:
             from torch.utils.tensorboard import SummaryWriter
 
-            self._tb = SummaryWriter(str(self.run_dir / TB_DIR), purge_step=purge_step)
+            self._tb = SummaryWriter(str(self.run_dir / TB_DIR), purge_step=self._purge_step)
+        return self._tb
 
     # --- per update ---------------------------------------------------------------------------------
     def log_update(self, row: dict) -> None:
@@ -97,7 +120,7 @@ class TrainLog:
         self._file.write(json.dumps({k: _clean(v) for k, v in row.items()}) + "\n")
         self._file.flush()
         step = int(row.get("steps", row.get("update", 0)))
-        if self._tb is not None:
+        if self._writer() is not None:
             for k, v in row.items():
                 if k in ("time", "steps") or isinstance(v, bool) or not isinstance(v, int | float):
                     continue

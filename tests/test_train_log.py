@@ -51,11 +51,51 @@ def test_resume_drops_lines_after_the_checkpoint(tmp_path):
     log.close()
     with (tmp_path / LOG_FILE).open("a") as f:
         f.write('{"update": 4, "ste')  # a kill mid-write
-    log = TrainLog(tmp_path, tensorboard=False, resume_update=1)
+    log = TrainLog(tmp_path, tensorboard=False, resume=True)
+    log.rewind(update=1, steps=512)
     for r in rows(4, start=2):
         log.log_update(r)
     log.close()
     assert [r["update"] for r in read_train_log(tmp_path)] == [0, 1, 2, 3]
+
+
+def test_rewind_purges_tensorboard_events_past_the_checkpoint(tmp_path):
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    log = TrainLog(tmp_path)
+    for r in rows(4):
+        log.log_update({**r, "ES": 1.0})
+    log.close()
+    log = TrainLog(tmp_path, resume=True)
+    log.rewind(update=1, steps=512)
+    for r in rows(4, start=2):
+        log.log_update({**r, "ES": 2.0})
+    log.close()
+    acc = EventAccumulator(str(tmp_path / TB_DIR))
+    acc.Reload()
+    assert [(e.step, e.value) for e in acc.Scalars("ES")] == [(256, 1.0), (512, 1.0), (768, 2.0), (1024, 2.0)]
+
+
+def test_rewind_of_one_phase_keeps_the_other_phases_rows(tmp_path):
+    log = TrainLog(tmp_path, tensorboard=False)
+    for r in rows(3):
+        log.log_update({**r, "phase": "dagger"})
+    for r in rows(3):
+        log.log_update({**r, "phase": "ppo"})
+    log.close()
+    log = TrainLog(tmp_path, tensorboard=False, resume=True)
+    log.rewind(update=0, steps=256, phase="ppo")
+    log.close()
+    got = [(r["phase"], r["update"]) for r in read_train_log(tmp_path)]
+    assert got == [("dagger", 0), ("dagger", 1), ("dagger", 2), ("ppo", 0)]
+
+
+def test_a_fresh_run_replaces_an_old_log(tmp_path):
+    for _ in range(2):
+        log = TrainLog(tmp_path, tensorboard=False)
+        log.log_update(rows(1)[0])
+        log.close()
+    assert len(read_train_log(tmp_path)) == 1
 
 
 def test_other_ranks_write_nothing(tmp_path):
