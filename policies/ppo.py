@@ -1,0 +1,587 @@
+"""PPO and DD-PPO for CommNav's learned policies, readable top to bottom (CleanRL style, one file).
+
+Algorithm: PPO (Schulman et al. 2017) with GAE, a clipped value loss and recurrent minibatches;
+distributed as DD-PPO (Wijmans et al. 2020): K synchronous ranks (``torchrun --nproc-per-node K``),
+each with its own envs and seeds, gradients averaged across ranks after every ``backward()``
+(policies/distributed.py). Single-process it is the same code with a no-op ``Dist``.
+
+One update:
+1. Rollout: ``rollout`` steps of every env of this rank (tasks/vector.py, auto-reset), the policy acting
+   on one torch thread (env workers hold the cores; two torch threads collapse 10-70x on this machine).
+   A time-limit truncation is bootstrapped with the critic's value of the final observation.
+2. GAE(gamma, lambda) advantages and returns; advantages normalised over the whole rollout of all ranks.
+3. ``epochs`` passes over ``minibatches`` recurrent minibatches: the envs are split into groups and each
+   group's whole sequences are replayed from their stored initial hidden states (``evaluate_actions``),
+   resetting the state at episode starts. Clipped surrogate + clipped value loss - entropy bonus;
+   gradients all-reduced, clipped to ``max_grad_norm``, Adam. Optional bf16 autocast here only.
+
+Resume (TRAIN_CONTRACT item 7): every ``save_every`` updates is a sync point. There the checkpoint is
+written (model, optimizer, update index, episode window, RNG), then every RNG is re-seeded and every env
+re-seeded and reset from (seed, rank, update index) alone, truncating the episodes in flight (the last
+rollout before it bootstraps them with the critic, as every rollout does). A run resumed from that
+checkpoint therefore does exactly what the uninterrupted run did after it: bit-for-bit.
+
+NaN/inf in a loss or in the gradient norm (on any rank) stops training with
+:class:`NonFiniteLossError`, before the bad step is applied; ``last.pt`` stays the last good checkpoint.
+
+Defaults are Habitat's DD-PPO settings (docs/TASK.md §11): lr 2.5e-4, clip 0.2, rollout 128, gamma 0.99,
+GAE 0.95, value coef 0.5, entropy 1e-4, max grad norm 0.2; epochs 2 and minibatches 2 as Habitat's
+ddppo_pointnav config. Choices beyond them (README "Choices and deviations"): advantages normalised
+over the rollout (Habitat's ``use_normalized_advantage`` is off by default), and truncated episodes
+bootstrapped (Habitat treats the time limit as terminal).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from collections import deque
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+from policies.checkpoint import CheckpointError, capture_rng, load_checkpoint, restore_rng, save_checkpoint
+from policies.distributed import Dist, seed_all, sync_seed
+from policies.train_log import TrainLog
+
+__all__ = [
+    "EPISODE_METRICS",
+    "LAST_CHECKPOINT",
+    "NonFiniteLossError",
+    "PPOArgs",
+    "compute_gae",
+    "run_ppo",
+]
+
+LAST_CHECKPOINT = "last.pt"
+#: Episode metrics averaged over the last ``log_window`` episodes in the log (docs/TASK.md §9), plus the
+#: episode's length and undiscounted return.
+EPISODE_METRICS = ("S", "SPS", "F", "CR", "ES", "ep_steps", "ep_return")
+
+
+@dataclass
+class PPOArgs:
+    """PPO / DD-PPO settings; each is a CLI option of ``commnav train`` (the field name, dashed)."""
+
+    total_steps: int = 10_000_000
+    """Env steps to train for, over all ranks (the run stops at the first update reaching it)."""
+    num_envs: int = 8
+    """Envs per rank, stepped together (each update uses rollout * num_envs * world_size steps)."""
+    workers: int = 2
+    """Env worker processes per rank (vector mode "processes")."""
+    vector_mode: str = "processes"
+    """tasks.vector mode: processes (training default) | threads | sync (one process, tests)."""
+    rollout: int = 128
+    """Steps per env per update (Habitat num_steps 128)."""
+    lr: float = 2.5e-4
+    """Adam learning rate (Habitat 2.5e-4)."""
+    adam_eps: float = 1e-5
+    """Adam epsilon (Habitat 1e-5)."""
+    anneal_lr: bool = False
+    """Decay the learning rate linearly to 0 over total_steps (Habitat: off)."""
+    gamma: float = 0.99
+    """Discount (Habitat 0.99)."""
+    gae_lambda: float = 0.95
+    """GAE lambda (Habitat tau 0.95)."""
+    clip: float = 0.2
+    """PPO clip range for the ratio and the value (Habitat 0.2)."""
+    clip_value: bool = True
+    """Clipped value loss (Habitat use_clipped_value_loss)."""
+    value_coef: float = 0.5
+    """Value loss coefficient (Habitat 0.5)."""
+    entropy_coef: float = 1e-4
+    """Entropy bonus coefficient (the paper's 1e-4)."""
+    max_grad_norm: float = 0.2
+    """Gradient norm clip, after the all-reduce (Habitat 0.2)."""
+    epochs: int = 2
+    """PPO epochs per update (Habitat DD-PPO ppo_epoch 2)."""
+    minibatches: int = 2
+    """Recurrent minibatches per epoch: the envs are split into this many groups (Habitat 2)."""
+    norm_adv: bool = True
+    """Normalise advantages over the whole rollout of all ranks (a choice: Habitat's default is off)."""
+    seed: int = 0
+    """Run seed: every sync point re-seeds envs and RNGs from (seed, rank, update index)."""
+    save_every: int = 100
+    """Updates between checkpoints (= sync points, where episodes in flight are truncated)."""
+    critic_warmup: int = 0
+    """Updates at the start that train only the critic head (warm start from DAgger: fit the value
+    first, so the first policy steps do not follow a random critic)."""
+    log_std: float | None = None
+    """Set the Gaussian head's log-std to this at the start (warm start: a narrower policy explores
+    less far from the BC behaviour). None keeps the model's."""
+    bf16: bool = False
+    """bf16 autocast for the update only (faster on this CPU; slower for batch-16 inference)."""
+    device: str = "cpu"
+    """cpu | cuda (cuda:LOCAL_RANK under torchrun). One code path."""
+    threads: int = 1
+    """torch threads while envs step (1: two collapse 10-70x when env workers hold the cores)."""
+    update_threads: int | None = None
+    """torch threads during the update phase, when the env workers wait (None: = threads)."""
+    log_window: int = 100
+    """Episodes in the running means of S, ES ... that the log and the progress bar show."""
+    info_keys: tuple[str, ...] = field(default=())
+    """Extra per-step info keys to ask the vector env for (PPO itself needs none)."""
+
+    def __post_init__(self) -> None:
+        positive = ("total_steps", "num_envs", "workers", "rollout", "epochs", "minibatches", "save_every")
+        for name in positive:
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"--{name.replace('_', '-')} must be >= 1 (got {getattr(self, name)})")
+        for name in ("lr", "gamma", "gae_lambda", "clip", "max_grad_norm"):
+            if not float(getattr(self, name)) > 0:
+                raise ValueError(f"--{name.replace('_', '-')} must be > 0 (got {getattr(self, name)})")
+        if not 0 < self.gamma <= 1 or not 0 < self.gae_lambda <= 1:
+            raise ValueError(
+                f"--gamma and --gae-lambda must be in (0, 1] (got {self.gamma}, {self.gae_lambda})"
+            )
+        if self.minibatches > self.num_envs:
+            raise ValueError(
+                f"--minibatches {self.minibatches} > --num-envs {self.num_envs}: recurrent minibatches "
+                "split the envs, so use at most one per env"
+            )
+        if self.vector_mode not in ("processes", "threads", "sync"):
+            raise ValueError(f"--vector-mode {self.vector_mode!r}: choose processes, threads or sync")
+        self.info_keys = tuple(self.info_keys)
+
+    def to_dict(self) -> dict:
+        d = dataclasses.asdict(self)
+        d["info_keys"] = list(self.info_keys)
+        return d
+
+    #: Fields that may differ between a run and its --resume (they do not change what is computed).
+    RESUMABLE_CHANGES = ("total_steps", "save_every", "log_window", "threads", "update_threads", "workers")
+
+    def identity(self) -> dict:
+        return {k: v for k, v in self.to_dict().items() if k not in self.RESUMABLE_CHANGES}
+
+
+class NonFiniteLossError(RuntimeError):
+    """A NaN/inf loss or gradient: training stopped before applying it; last.pt is the last good one."""
+
+
+# --- GAE ---------------------------------------------------------------------------------------------------
+def compute_gae(
+    rewards: torch.Tensor,
+    values: torch.Tensor,
+    starts: torch.Tensor,
+    next_value: torch.Tensor,
+    next_start: torch.Tensor,
+    gamma: float,
+    lam: float,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """GAE(gamma, lambda) over a rollout (T, N). ``starts[t]`` is true where obs t began an episode
+    (so the step before it ended one); ``next_*`` are those of the observation after the rollout.
+    Returns (advantages, returns), both (T, N)."""
+    T = rewards.shape[0]
+    adv = torch.zeros_like(rewards)
+    last = torch.zeros_like(next_value)
+    for t in reversed(range(T)):
+        nv, ns = (next_value, next_start) if t == T - 1 else (values[t + 1], starts[t + 1])
+        nonterminal = 1.0 - ns.float()
+        delta = rewards[t] + gamma * nv * nonterminal - values[t]
+        last = delta + gamma * lam * nonterminal * last
+        adv[t] = last
+    return adv, adv + values
+
+
+# --- vector env ----------------------------------------------------------------------------------------
+def make_envs(env_fns: Sequence[Callable], args: PPOArgs, seed: int):
+    """The rank's vector env (tasks.vector contract: dict-of-arrays infos, final_info with "metrics",
+    final_obs, reset(seed=s) seeding env i with s + i)."""
+    import inspect
+
+    from tasks import vector
+
+    if "env_fns" not in inspect.signature(vector.make_vector_env).parameters:
+        # Before the vector-env contract lands (TRAIN_CONTRACT item 1): the old classes. Temporary.
+        if args.vector_mode == "processes":
+            return vector.ProcessVectorEnv(list(env_fns), min(args.workers, len(env_fns)))
+        return vector.ThreadedVectorEnv(list(env_fns))
+    return vector.make_vector_env(
+        env_fns=list(env_fns),
+        mode=args.vector_mode,
+        workers=min(args.workers, len(env_fns)) if args.vector_mode == "processes" else None,
+        info_keys=args.info_keys,
+        seed=seed,
+    )
+
+
+def _obs_tensors(model: nn.Module, obs: dict, device: torch.device) -> dict[str, torch.Tensor]:
+    from policies.nets import obs_to_tensors
+
+    return obs_to_tensors(obs, getattr(model, "keys", None), device)
+
+
+# --- episode statistics --------------------------------------------------------------------------------
+class EpisodeWindow:
+    """Running means of the episode metrics over about the last ``size`` episodes of all ranks.
+
+    Per update the ranks' sums and counts are all-reduced and kept as one entry; the oldest entries are
+    dropped while the rest still hold ``size`` episodes (a list of plain floats: it goes in checkpoints)."""
+
+    def __init__(self, size: int, entries: list | None = None):
+        self.size = size
+        self.entries: deque = deque(entries or [])
+
+    def add(self, totals: dict[str, float]) -> None:
+        if totals["n"] > 0:
+            self.entries.append(totals)
+        while len(self.entries) > 1 and sum(e["n"] for e in list(self.entries)[1:]) >= self.size:
+            self.entries.popleft()
+
+    def means(self) -> dict[str, float]:
+        out = {}
+        for k in EPISODE_METRICS:
+            n = sum(e[f"n_{k}"] for e in self.entries)
+            out[k] = sum(e[f"sum_{k}"] for e in self.entries) / n if n else math.nan
+        return out
+
+
+def _episode_totals(finished: list[dict]) -> dict[str, float]:
+    """Sums and counts of this rank's episodes that ended in this update (NaN values not counted)."""
+    totals = {"n": float(len(finished))}
+    for k in EPISODE_METRICS:
+        vals = [float(m[k]) for m in finished if k in m and m[k] is not None and math.isfinite(float(m[k]))]
+        totals[f"sum_{k}"], totals[f"n_{k}"] = float(sum(vals)), float(len(vals))
+    return totals
+
+
+# --- the training loop ---------------------------------------------------------------------------------
+def run_ppo(
+    args: PPOArgs,
+    model: nn.Module,
+    make_env_fns: Sequence[Callable],
+    run_dir: Path | str,
+    dist: Dist | None = None,
+    log: TrainLog | None = None,
+    start_checkpoint: Path | str | None = None,
+    *,
+    config: dict | None = None,
+    after_update: Callable[[int, nn.Module], None] | None = None,
+) -> Path:
+    """Train ``model`` with PPO on the envs ``make_env_fns`` build (this rank's: ``args.num_envs``
+    picklable factories); checkpoints in ``run_dir`` (rank 0 writes them). Returns the last checkpoint.
+
+    ``start_checkpoint``: a ``last.pt`` of a PPO run (resume: model, optimizer, update index, episode
+    window) or of another phase (DAgger: only its weights are loaded; the caller may equally load them
+    into ``model`` itself). ``config``: what the checkpoint records beyond the PPO args (policy name,
+    NetConfig, task config, recipe ...). ``after_update(update, model)``: a test hook, called after each
+    update is done and (at a sync point) saved.
+    """
+    dist = dist or Dist()
+    run_dir = Path(run_dir)
+    device = dist.device
+    if len(make_env_fns) != args.num_envs:
+        raise ValueError(
+            f"{len(make_env_fns)} env factories for --num-envs {args.num_envs}: give one per env"
+        )
+    torch.set_num_threads(args.threads)
+    model.to(device)
+    steps_per_update = args.rollout * args.num_envs * dist.world_size
+    total_updates = math.ceil(args.total_steps / steps_per_update)
+    optimizer = torch.optim.Adam(model.parameters(), lr=args.lr, eps=args.adam_eps)
+    window = EpisodeWindow(args.log_window)
+    update = 0
+    ckpt_config = {**(config or {}), "ppo": args.to_dict(), "world_size": dist.world_size}
+    ckpt_config.setdefault("recipe", "ppo")
+
+    # --- start: fresh, resumed, or warm-started ---
+    resumed = False
+    if start_checkpoint is not None:
+        ckpt = load_checkpoint(start_checkpoint, kind="policy", fix="pass a training checkpoint (last.pt)")
+        train_state = ckpt.get("train", {})
+        if train_state.get("phase") == "ppo":
+            _check_resumable(ckpt, args, dist, start_checkpoint)
+            model.load_state_dict(ckpt["model"])
+            optimizer.load_state_dict(ckpt["optimizer"])
+            update = int(train_state["update"])
+            window = EpisodeWindow(args.log_window, train_state["episode_window"])
+            restore_rng(ckpt["rng"])  # re-seeded at the sync point below anyway (item 7)
+            resumed = True
+            if log is not None:
+                log.rewind(update, update * steps_per_update, phase="ppo")
+        else:
+            model.load_state_dict(ckpt["model"])
+    if not resumed:
+        if args.log_std is not None:
+            with torch.no_grad():
+                model.log_std.fill_(float(args.log_std))
+        dist.broadcast_module(model)
+    critic_params = list(model.critic.parameters())
+    critic_opt = torch.optim.Adam(critic_params, lr=args.lr, eps=args.adam_eps)
+    last_path = run_dir / LAST_CHECKPOINT
+
+    def save(at_update: int) -> None:
+        if dist.is_main:
+            save_checkpoint(
+                last_path,
+                {
+                    "kind": "policy",
+                    "config": ckpt_config,
+                    "model": model.state_dict(),
+                    "optimizer": optimizer.state_dict(),
+                    "rng": capture_rng(),
+                    "train": {
+                        "phase": "ppo",
+                        "update": at_update,
+                        "env_steps": at_update * steps_per_update,
+                        "episode_window": list(window.entries),
+                    },
+                },
+            )
+        dist.barrier()  # no rank runs ahead of a checkpoint another might resume from
+
+    envs = make_envs(make_env_fns, args, sync_seed(args.seed, dist.rank, update))
+    T, N = args.rollout, args.num_envs
+    bar = log.progress(args.total_steps, update * steps_per_update) if log is not None else _null()
+    try:
+        with bar:
+            first = True
+            while update < total_updates:
+                # --- sync point: checkpoint, then re-seed and reset everything (module doc) ---
+                # (also the first update of a run resumed from a final checkpoint off the grid)
+                if first or update % args.save_every == 0:
+                    first = False
+                    seed_all(sync_seed(args.seed, dist.rank, update))
+                    next_obs, _ = envs.reset(seed=sync_seed(args.seed, dist.rank, update))
+                    state = model.initial_state(N)
+                    next_start = torch.ones(N, dtype=torch.bool, device=device)
+                    returns_run = np.zeros(N)
+                if args.anneal_lr:
+                    for g in optimizer.param_groups:
+                        g["lr"] = args.lr * (1.0 - update / total_updates)
+                t_start = time.perf_counter()
+                t_env = t_inf = 0.0
+                finished: list[dict] = []
+                reward_sum = 0.0  # the env's rewards (buf.rewards also holds the truncation bootstraps)
+                model.eval()
+
+                # --- 1. rollout ---
+                state0 = state.detach().clone()
+                buf = None
+                for t in range(T):
+                    t0 = time.perf_counter()
+                    obs_t = _obs_tensors(model, next_obs, device)
+                    with torch.no_grad():
+                        action, logp, value, state = model.act(obs_t, state, next_start)
+                    if buf is None:
+                        buf = _Buffer(obs_t, T, N, device)
+                    buf.store(t, obs_t, next_start, action, logp, value)
+                    actions_np = action.clamp(-1.0, 1.0).cpu().numpy()
+                    t1 = time.perf_counter()
+                    next_obs, reward, terminated, truncated, infos = envs.step(actions_np)
+                    t2 = time.perf_counter()
+                    reward_np = np.asarray(reward, dtype=np.float32)
+                    returns_run += reward_np
+                    reward_sum += float(reward_np.sum())
+                    reward = torch.as_tensor(reward_np, device=device)
+                    bootstrap = np.flatnonzero(np.asarray(truncated) & ~np.asarray(terminated))
+                    if bootstrap.size:
+                        # A time limit is not a terminal state: add gamma * V(final obs) (SB3's fix).
+                        final = {k: np.stack([infos["final_obs"][i][k] for i in bootstrap]) for k in next_obs}
+                        with torch.no_grad():
+                            idx = torch.as_tensor(bootstrap, device=device)
+                            v_final = model.act(
+                                _obs_tensors(model, final, device),
+                                state[idx],
+                                torch.zeros(len(bootstrap), dtype=torch.bool, device=device),
+                                deterministic=True,
+                            )[2]
+                        reward[idx] += args.gamma * v_final
+                    buf.rewards[t] = reward
+                    done = np.asarray(terminated) | np.asarray(truncated)
+                    for i in np.flatnonzero(done):
+                        fin = infos["final_info"][i] or {}
+                        metrics = dict(fin.get("metrics") or fin.get("episode_metrics") or {})
+                        metrics["ep_steps"] = metrics.get("steps")
+                        metrics["ep_return"] = float(returns_run[i])
+                        returns_run[i] = 0.0
+                        finished.append(metrics)
+                    next_start = torch.as_tensor(done, device=device)
+                    t_inf += (t1 - t0) + (time.perf_counter() - t2)
+                    t_env += t2 - t1
+
+                # --- 2. advantages ---
+                t3 = time.perf_counter()
+                with torch.no_grad():
+                    next_value = model.act(
+                        _obs_tensors(model, next_obs, device), state, next_start, deterministic=True
+                    )[2]
+                adv, returns = compute_gae(
+                    buf.rewards, buf.values, buf.starts, next_value, next_start, args.gamma, args.gae_lambda
+                )
+                if args.norm_adv:
+                    moments = dist.allreduce_mean({"m": adv.mean().item(), "sq": (adv**2).mean().item()})
+                    std = math.sqrt(max(moments["sq"] - moments["m"] ** 2, 0.0))
+                    adv = (adv - moments["m"]) / (std + 1e-8)
+
+                # --- 3. PPO epochs over recurrent minibatches ---
+                if args.update_threads:
+                    torch.set_num_threads(args.update_threads)
+                model.train()
+                warmup = update < args.critic_warmup
+                opt = critic_opt if warmup else optimizer
+                stats: dict[str, list[float]] = {}
+                for _epoch in range(args.epochs):
+                    for idx in torch.randperm(N).chunk(args.minibatches):
+                        idx = idx.to(device)
+                        with torch.autocast(device.type, dtype=torch.bfloat16, enabled=args.bf16):
+                            logp, entropy, value = model.evaluate_actions(
+                                {k: v[:, idx] for k, v in buf.obs.items()},
+                                state0[idx],
+                                buf.starts[:, idx],
+                                buf.actions[:, idx],
+                            )
+                        logp, entropy, value = logp.float(), entropy.float(), value.float()
+                        log_ratio = logp - buf.logp[:, idx]
+                        ratio = log_ratio.exp()
+                        mb_adv = adv[:, idx]
+                        pg_loss = torch.max(
+                            -mb_adv * ratio, -mb_adv * ratio.clamp(1 - args.clip, 1 + args.clip)
+                        ).mean()
+                        old_v, mb_ret = buf.values[:, idx], returns[:, idx]
+                        if args.clip_value:
+                            v_clipped = old_v + (value - old_v).clamp(-args.clip, args.clip)
+                            v_loss = 0.5 * torch.max((value - mb_ret) ** 2, (v_clipped - mb_ret) ** 2).mean()
+                        else:
+                            v_loss = 0.5 * ((value - mb_ret) ** 2).mean()
+                        ent = entropy.mean()
+                        if warmup:
+                            loss = args.value_coef * v_loss
+                        else:
+                            loss = pg_loss - args.entropy_coef * ent + args.value_coef * v_loss
+                        _check_finite(
+                            dist,
+                            {"loss": loss, "policy loss": pg_loss, "value loss": v_loss},
+                            update,
+                            steps_per_update,
+                            last_path,
+                        )
+                        opt.zero_grad(set_to_none=True)
+                        loss.backward()
+                        dist.allreduce_grads(model)
+                        params = critic_params if warmup else list(model.parameters())
+                        grad_norm = nn.utils.clip_grad_norm_(params, args.max_grad_norm)
+                        _check_finite(dist, {"gradient norm": grad_norm}, update, steps_per_update, last_path)
+                        opt.step()
+                        with torch.no_grad():
+                            approx_kl = ((ratio - 1) - log_ratio).mean()
+                            clip_frac = ((ratio - 1).abs() > args.clip).float().mean()
+                        for k, v in (
+                            ("loss/policy", pg_loss),
+                            ("loss/value", v_loss),
+                            ("loss/entropy", ent),
+                            ("approx_kl", approx_kl),
+                            ("clip_frac", clip_frac),
+                            ("grad_norm", grad_norm),
+                        ):
+                            stats.setdefault(k, []).append(float(v.detach()))
+                if args.update_threads:
+                    torch.set_num_threads(args.threads)
+                t_update = time.perf_counter() - t3
+                update += 1
+
+                # --- log (means over ranks), then the checkpoint of a sync point ---
+                totals = dist.allreduce_sum(_episode_totals(finished))
+                window.add(totals)
+                row = dist.allreduce_mean({k: float(np.mean(v)) for k, v in stats.items()})
+                wall = time.perf_counter() - t_start
+                with torch.no_grad():
+                    ev = _explained_variance(buf.values, returns)
+                row.update(
+                    {
+                        "phase": "ppo",
+                        "update": update,
+                        "steps": update * steps_per_update,
+                        "steps_per_s": steps_per_update / wall,
+                        "lr": opt.param_groups[0]["lr"],
+                        "critic_only": warmup,
+                        "log_std": float(model.log_std.detach().mean()),
+                        "value_mean": float(buf.values.mean()),
+                        "reward_mean": reward_sum / (T * N),
+                        "explained_variance": ev,
+                        "episodes": int(totals["n"]),
+                        "time/env_s": t_env,
+                        "time/inference_s": t_inf,
+                        "time/update_s": t_update,
+                        **window.means(),
+                    }
+                )
+                if log is not None:
+                    log.log_update(row)
+                if update % args.save_every == 0 or update == total_updates:
+                    save(update)
+                if after_update is not None:
+                    after_update(update, model)
+    finally:
+        envs.close()
+    return last_path
+
+
+class _null:
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        return False
+
+
+class _Buffer:
+    """One rollout of this rank: (T, N, ...) tensors."""
+
+    def __init__(self, obs_t: dict[str, torch.Tensor], T: int, N: int, device: torch.device):
+        self.obs = {k: torch.zeros((T, *v.shape), dtype=v.dtype, device=device) for k, v in obs_t.items()}
+        self.starts = torch.zeros((T, N), dtype=torch.bool, device=device)
+        self.actions = torch.zeros((T, N, 2), device=device)
+        self.logp = torch.zeros((T, N), device=device)
+        self.values = torch.zeros((T, N), device=device)
+        self.rewards = torch.zeros((T, N), device=device)
+
+    def store(self, t, obs_t, start, action, logp, value) -> None:
+        for k, v in obs_t.items():
+            self.obs[k][t].copy_(v)  # a copy: process envs' obs are views of shared memory
+        self.starts[t], self.actions[t], self.logp[t], self.values[t] = start, action, logp, value
+
+
+def _explained_variance(values: torch.Tensor, returns: torch.Tensor) -> float:
+    var = returns.var().item()
+    return math.nan if var == 0 else 1.0 - (returns - values).var().item() / var
+
+
+def _check_finite(
+    dist: Dist, values: dict[str, torch.Tensor], update: int, steps_per_update: int, last: Path
+):
+    bad = {k: float(v.detach()) for k, v in values.items() if not torch.isfinite(v).all()}
+    if dist.any(bool(bad)):
+        what = ", ".join(f"{k} {v}" for k, v in bad.items()) or "a non-finite value on another rank"
+        keep = (
+            f"{last} (the last good checkpoint) is kept"
+            if last.is_file()
+            else "no checkpoint was written yet"
+        )
+        raise NonFiniteLossError(
+            f"{what} in update {update + 1} (env step {update * steps_per_update:,}): training stopped "
+            f"before applying it; {keep}: lower --lr or --max-grad-norm and resume with --resume"
+        )
+
+
+def _check_resumable(ckpt: dict, args: PPOArgs, dist: Dist, path) -> None:
+    saved = ckpt["config"]
+    if saved.get("world_size") != dist.world_size:
+        raise CheckpointError(
+            f"{path} was trained on {saved.get('world_size')} ranks, this launch has {dist.world_size}: "
+            "resume with the same --nproc-per-node x --nnodes (a bit-for-bit resume needs the same ranks)"
+        )
+    old = PPOArgs(**{**saved["ppo"], "info_keys": tuple(saved["ppo"].get("info_keys", ()))}).identity()
+    diff = sorted(k for k, v in args.identity().items() if old.get(k) != v)
+    if diff:
+        changes = ", ".join(f"--{k.replace('_', '-')} {old.get(k)!r} -> {args.identity()[k]!r}" for k in diff)
+        raise CheckpointError(
+            f"{path} was trained with other settings ({changes}): resume with the run's settings, "
+            "or start a new run (another --out)"
+        )

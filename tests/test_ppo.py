@@ -1,0 +1,94 @@
+"""policies.ppo: GAE, learning a toy task, critic warm-up, the NaN guard, 2-rank DD-PPO."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from policies.checkpoint import load_checkpoint
+from policies.ppo import NonFiniteLossError, PPOArgs, compute_gae, run_ppo
+from policies.train_log import TrainLog, read_train_log
+from tests.ppo_toy import toy_env_fns, toy_model
+from tests.test_distributed import ROOT, torchrun
+
+
+def toy_args(**kw) -> PPOArgs:
+    base = dict(num_envs=4, rollout=16, vector_mode="sync", save_every=2, total_steps=4 * 16 * 4)
+    return PPOArgs(**{**base, **kw})
+
+
+def test_gae_matches_the_recurrence_by_hand():
+    r = torch.tensor([[1.0], [2.0], [3.0]])
+    v = torch.tensor([[0.5], [0.4], [0.3]])
+    starts = torch.tensor([[False], [False], [True]])  # obs 2 began a new episode
+    adv, ret = compute_gae(r, v, starts, torch.tensor([0.2]), torch.tensor([False]), 0.9, 0.8)
+    a2 = 3.0 + 0.9 * 0.2 - 0.3
+    a1 = 2.0 - 0.4  # the episode ended after step 1: no bootstrap, no carry
+    a0 = (1.0 + 0.9 * 0.4 - 0.5) + 0.9 * 0.8 * a1
+    torch.testing.assert_close(adv[:, 0], torch.tensor([a0, a1, a2]))
+    torch.testing.assert_close(ret, adv + v)
+
+
+def test_ppo_learns_the_toy_task(tmp_path):
+    log = TrainLog(tmp_path, tensorboard=False)
+    args = toy_args(total_steps=4 * 16 * 40, lr=3e-3, save_every=50, gamma=0.5)
+    run_ppo(args, toy_model(), toy_env_fns(4), tmp_path, log=log)
+    log.close()
+    rows = read_train_log(tmp_path)
+    assert len(rows) == 40 and rows[-1]["steps"] == 4 * 16 * 40
+    first = sum(r["reward_mean"] for r in rows[:5]) / 5
+    last = sum(r["reward_mean"] for r in rows[-5:]) / 5
+    assert last > first + 0.25, (first, last)  # from about -0.9 (random) towards -0.27 (the std's floor)
+    assert rows[-1]["S"] is not None and rows[-1]["episodes"] >= 0
+    ckpt = load_checkpoint(tmp_path / "last.pt", kind="policy")
+    assert ckpt["train"]["update"] == 40 and "optimizer" in ckpt and ckpt["config"]["recipe"] == "ppo"
+
+
+def test_critic_warmup_trains_only_the_critic_and_log_std_is_set(tmp_path):
+    model = toy_model()
+    before = {k: v.clone() for k, v in model.state_dict().items()}
+    run_ppo(toy_args(total_steps=4 * 16 * 2, critic_warmup=2, log_std=-1.6), model, toy_env_fns(4), tmp_path)
+    after = model.state_dict()
+    changed = {k for k in before if not torch.equal(before[k], after[k])}
+    assert changed == {"critic.weight", "critic.bias", "log_std"}
+    assert torch.equal(after["log_std"], torch.full((2,), -1.6))
+
+
+def test_nan_in_a_loss_stops_with_one_line_and_keeps_the_last_good_checkpoint(tmp_path):
+    # 4 envs x 16 steps per update; save at 2 updates; env 0 returns a NaN reward in update 3.
+    fns = toy_env_fns(1, nan_reward_at=16 * 2 + 5) + toy_env_fns(3)
+    log = TrainLog(tmp_path, tensorboard=False)
+    with pytest.raises(NonFiniteLossError) as err:
+        run_ppo(toy_args(total_steps=4 * 16 * 6), toy_model(), fns, tmp_path, log=log)
+    log.close()
+    msg = str(err.value)
+    assert "\n" not in msg and "in update 3" in msg and "last good checkpoint) is kept" in msg, msg
+    ckpt = load_checkpoint(tmp_path / "last.pt", kind="policy")
+    assert ckpt["train"]["update"] == 2
+    assert all(torch.isfinite(v).all() for v in ckpt["model"].values())
+    assert [r["update"] for r in read_train_log(tmp_path)] == [1, 2]
+
+
+def test_bad_args_are_one_clear_error():
+    with pytest.raises(ValueError, match="--minibatches 3 > --num-envs 2"):
+        PPOArgs(num_envs=2, minibatches=3)
+    with pytest.raises(ValueError, match="--rollout must be >= 1"):
+        PPOArgs(rollout=0)
+    with pytest.raises(ValueError, match="1 env factories for --num-envs 4"):
+        run_ppo(toy_args(), toy_model(), toy_env_fns(1), "unused")
+
+
+def test_two_ranks_train_identical_weights(tmp_path):
+    """DD-PPO on 2 gloo ranks (torchrun): both end with the same weights, which differ from what one
+    rank alone learns (the second rank's rollouts count)."""
+    torchrun([str(ROOT / "tests" / "ppo_dist_worker.py"), str(tmp_path)], timeout=180)
+    r0, r1 = (torch.load(tmp_path / f"rank{r}.pt", weights_only=True) for r in range(2))
+    assert all(torch.equal(r0[k], r1[k]) for k in r0)
+    single = toy_model()
+    run_ppo(toy_args(total_steps=4 * 16 * 4 * 2), single, toy_env_fns(4), tmp_path / "single")
+    assert not all(torch.equal(r0[k], single.state_dict()[k]) for k in r0)
+    rows = read_train_log(tmp_path / "run")
+    assert [r["steps"] for r in rows] == [2 * 64 * u for u in range(1, 5)]  # steps count both ranks
+    assert not math.isnan(rows[-1]["loss/value"])
