@@ -92,3 +92,19 @@ def test_two_ranks_train_identical_weights(tmp_path):
     rows = read_train_log(tmp_path / "run")
     assert [r["steps"] for r in rows] == [2 * 64 * u for u in range(1, 5)]  # steps count both ranks
     assert not math.isnan(rows[-1]["loss/value"])
+
+
+def test_bf16_update_runs_and_stays_finite(tmp_path):
+    log = TrainLog(tmp_path, tensorboard=False)
+    run_ppo(
+        toy_args(total_steps=4 * 16 * 2, bf16=True, update_threads=1),
+        toy_model(),
+        toy_env_fns(4),
+        tmp_path,
+        log=log,
+    )
+    log.close()
+    rows = read_train_log(tmp_path)
+    assert len(rows) == 2 and all(
+        math.isfinite(r["loss/value"]) and math.isfinite(r["loss/policy"]) for r in rows
+    )
