@@ -137,6 +137,12 @@ class CommNavWorld:
         self.geom_human = owner[m.geom_bodyid]  # -1 when the geom is not a human's
         self.geom_is_robot = robot_bodies[m.geom_bodyid]
         self.geom_is_structure = m.geom_group == scene_cfg.GROUP_STRUCTURE
+        # The same tables as Python lists for `scan_contacts`, which runs up to 6 times a step while the
+        # robot touches anything (a wall it drives along, the floor): a loop over the 1-4 contacts on
+        # lists costs ~1 us, numpy's fancy indexing ~8 us.
+        self._geom_is_robot_list = self.geom_is_robot.tolist()
+        self._geom_human_list = self.geom_human.tolist()
+        self._geom_is_structure_list = self.geom_is_structure.tolist()
         self.human_body_ids = [int(b) for b in self.human_bodies]
         self._mocap_pos = np.zeros((len(humans), 3))
         self._mocap_quat = np.zeros((len(humans), 4))
@@ -297,12 +303,29 @@ class CommNavWorld:
         self._write_mocap()
 
     def run_physics(self) -> None:
-        """The physics substeps of one control step (composer.Environment runs the same loop)."""
+        """The physics substeps of one control step (composer.Environment runs the same loop).
+
+        `set_base_velocity` and `after_substep` inlined, on local names (the loop runs 5 times a step;
+        the method calls and attribute lookups cost about as much as the writes): the same arithmetic
+        and the same MuJoCo calls in the same order, so both front ends stay bit-identical
+        (tests/test_frontends.py)."""
         m, d, step = self.model, self.data, mujoco.mj_step
+        v, w = self._command
+        qpos, qvel, ctrl = self._qpos, self._qvel, self._ctrl
+        iqyaw, ivx, ivy, ivyaw = self._iqyaw, self._ivx, self._ivy, self._ivyaw
+        iax, iay, iaw = self._iax, self._iay, self._iaw
+        turn = w * self._physics_dt
+        cos, sin = math.cos, math.sin
         for _ in range(self._substeps):
-            self.set_base_velocity()
+            yaw = float(qpos[iqyaw])
+            yaw_next = self._yaw_next = yaw + turn
+            vx, vy = v * cos(yaw), v * sin(yaw)
+            qvel[ivx], qvel[ivy], qvel[ivyaw] = vx, vy, w
+            ctrl[iax], ctrl[iay], ctrl[iaw] = vx, vy, w
             step(m, d)
-            self.after_substep()
+            if d.ncon:
+                qpos[iqyaw] = yaw_next
+                self.scan_contacts()
 
     def after_substep(self) -> None:
         """Hold the commanded heading and record the contacts mj_step found (composer: `after_substep`).
@@ -431,16 +454,23 @@ class CommNavWorld:
     def scan_contacts(self) -> None:
         """Record robot-human and robot-wall contacts of the current physics state."""
         d = self.data
-        if d.ncon == 0:
+        ncon = d.ncon
+        if ncon == 0:
             return
-        geoms = d.contact.geom[: d.ncon]
-        robot_side = self.geom_is_robot[geoms]
-        involves_robot = robot_side.any(axis=1)
-        if not involves_robot.any():
-            return
-        other = np.where(robot_side[:, 0], geoms[:, 1], geoms[:, 0])[involves_robot]
-        humans = self.geom_human[other]
-        if (humans >= 0).any() and self.collided_human < 0:
-            self.collided_human = int(humans[humans >= 0][0])
-        if self.geom_is_structure[other].any():
-            self.step_wall_contact = True
+        is_robot, human_of, is_structure = (
+            self._geom_is_robot_list,
+            self._geom_human_list,
+            self._geom_is_structure_list,
+        )
+        for g0, g1 in d.contact.geom[:ncon].tolist():
+            if is_robot[g0]:
+                other = g1
+            elif is_robot[g1]:
+                other = g0
+            else:
+                continue
+            # The first human in contact order (as before), and only if none is recorded this step.
+            if self.collided_human < 0 and human_of[other] >= 0:
+                self.collided_human = human_of[other]
+            if is_structure[other]:
+                self.step_wall_contact = True
