@@ -22,7 +22,7 @@ from tasks import metrics as metrics_lib
 from tasks.config import TaskConfig
 from tasks.frames import wrap_angle
 from tasks.humans import HumanCrowd
-from tasks.sensors import line_of_sight
+from tasks.sensors import _STRUCTURE_MASK
 
 
 @dataclass
@@ -144,8 +144,10 @@ class CommNavWorld:
         self._geom_human_list = self.geom_human.tolist()
         self._geom_is_structure_list = self.geom_is_structure.tolist()
         self.human_body_ids = [int(b) for b in self.human_bodies]
+        self._ray_pnt, self._ray_vec = np.zeros(3), np.zeros(3)  # `_line_of_sight`'s mj_ray arguments
         self._mocap_pos = np.zeros((len(humans), 3))
         self._mocap_quat = np.zeros((len(humans), 4))
+        self._half_yaw = np.zeros(len(humans))
         # Per-step hot paths use plain ints and persistent views of MjData's buffers (they survive
         # mj_resetData): numpy fancy indexing costs more than the reads and writes themselves.
         d = self.data
@@ -355,28 +357,42 @@ class CommNavWorld:
         positions = self._human_xyz()
         yaws = self.crowd.yaws
         target = self.episode.target_index
-        heading = np.array([math.cos(yaws[target]), math.sin(yaws[target]), 0.0])
+        yaw_t = yaws[target]
+        heading = (math.cos(yaw_t), math.sin(yaw_t), 0.0)
         eye = scene_cfg.HUMAN_EYE_HEIGHT
+        rows = positions.tolist()
+        tx, ty = rows[target][0], rows[target][1]
+        los = self._line_of_sight
 
         def human_sees_target(k: int) -> bool:
-            a = np.array([positions[k, 0], positions[k, 1], eye])
-            b = np.array([positions[target, 0], positions[target, 1], eye])
-            return line_of_sight(self.model, self.data, a, b)
+            return los(rows[k][0], rows[k][1], eye, tx, ty, eye)
 
         self.comm.update(positions, yaws, heading, human_sees_target)
-        self._handle_queries(positions)
+        self._handle_queries(positions, rows)
         h = self._history_head = (self._history_head + 1) % self._history.shape[1]
         self._history[:, h, :2] = self.crowd.positions
         self._history[:, h, 2] = yaws
 
-    def _handle_queries(self, positions: np.ndarray) -> None:
+    def _line_of_sight(self, ax: float, ay: float, az: float, bx: float, by: float, bz: float) -> bool:
+        """`tasks.sensors.line_of_sight(model, data, a, b)` (structure only) on plain floats: the same
+        `mj_ray` on the same doubles, through two preallocated vectors instead of four new arrays."""
+        vx, vy, vz = bx - ax, by - ay, bz - az
+        if vx == 0.0 and vy == 0.0 and vz == 0.0:  # line_of_sight's `not vec.any()`
+            return True
+        a, v = self._ray_pnt, self._ray_vec
+        a[0], a[1], a[2] = ax, ay, az
+        v[0], v[1], v[2] = vx, vy, vz
+        x = mujoco.mj_ray(self.model, self.data, a, v, _STRUCTURE_MASK, 1, -1, None)
+        return not 0.0 <= x < 1.0
+
+    def _handle_queries(self, positions: np.ndarray, rows: list | None = None) -> None:
         x, y, yaw = self.robot_pose_tuple()
         cam = self.cfg.camera_height
+        rows = positions.tolist() if rows is None else rows
+        los = self._line_of_sight
 
         def robot_sees(k: int) -> bool:
-            a = np.array([x, y, cam])
-            b = np.array([positions[k, 0], positions[k, 1], cam])
-            return line_of_sight(self.model, self.data, a, b)
+            return los(x, y, cam, rows[k][0], rows[k][1], cam)
 
         self.new_message = False
         for k in self.trigger.check((x, y), yaw, positions, robot_sees):
@@ -442,11 +458,11 @@ class CommNavWorld:
     def _write_mocap(self) -> None:
         # Preallocated (N, 3) / (N, 4) buffers: this runs every step and numpy's stacking helpers cost
         # more than the writes themselves.
-        pos, half = self._mocap_pos, self._mocap_quat
+        pos, half, half_yaw = self._mocap_pos, self._mocap_quat, self._half_yaw
         pos[:, :2] = self.crowd.positions
-        yaws = self.crowd.yaws
-        half[:, 0] = np.cos(0.5 * yaws)
-        half[:, 3] = np.sin(0.5 * yaws)
+        np.multiply(self.crowd.yaws, 0.5, out=half_yaw)
+        np.cos(half_yaw, out=half[:, 0])
+        np.sin(half_yaw, out=half[:, 3])
         d, rows = self.data, self._mocap_rows
         d.mocap_pos[rows] = pos
         d.mocap_quat[rows] = half
