@@ -314,6 +314,23 @@ def collect_cmd(
     verbalise: str = typer.Option(
         None, help="also write the language subset language/<name>.jsonl: precise | colloquial | llm"
     ),
+    verbalise_instances: int = typer.Option(
+        None,
+        "--verbalise-instances",
+        help="--verbalise: training instances to phrase (default 7000, the paper's language subset; "
+        "never every instance unless the dataset is that small)",
+    ),
+    verbalise_val: int = typer.Option(
+        None,
+        "--verbalise-val",
+        help="--verbalise: validation instances to phrase (default: in proportion to the validation houses)",
+    ),
+    xh0_share: float = typer.Option(
+        None,
+        "--xh0-share",
+        help="sampled mode: share of x_h = 0 instances (target never seen) in every chunk, e.g. 0.25 "
+        "(default: as they come, ~3-6%)",
+    ),
     llm_url: str = typer.Option(None, "--llm-url", help="--verbalise llm: the chat-completions endpoint"),
     llm_model: str = typer.Option(None, "--llm-model", help="--verbalise llm: the model name"),
     llm_timeout: float = typer.Option(None, "--llm-timeout", help="--verbalise llm: seconds per request"),
@@ -325,6 +342,7 @@ def collect_cmd(
     """Collect the communication dataset (S + the target's true position) into memory-mappable shards."""
     from eval.collect import (
         DEFAULT_EVERY,
+        DEFAULT_LANGUAGE_INSTANCES,
         DEFAULT_VAL_HOUSES,
         CollectOptions,
         collect,
@@ -350,17 +368,29 @@ def collect_cmd(
             task=task_overrides(config, set_ or ()),
             resume=resume,
             progress=progress,
+            xh0_share=xh0_share,
         )
     )
+    xh0 = res.get("xh0")
+    unseen = f"; x_h = 0: {xh0['train']} train, {xh0['val']} val" if xh0 else ""
     typer.echo(
         f"{res['splits']['train']} train + {res['splits']['val']} val instances in {out} "
         f"({res['made']} new, {res['wall_s']:.1f} s, {res['rate']:,.0f} instances/s; "
-        f"{res['cpu_rate']:,.0f} per CPU-second)"
+        f"{res['cpu_rate']:,.0f} per CPU-second{unseen})"
     )
     if verbalise is not None:
         kw = {"url": llm_url, "model": llm_model, "timeout": llm_timeout} if verbalise == "llm" else {}
+        n = DEFAULT_LANGUAGE_INSTANCES if verbalise_instances is None else verbalise_instances
+        if verbalise_val is None:  # the structured data's own train : val proportion (houses)
+            s = res["splits"]
+            verbalise_val = round(n * s["val"] / s["train"]) if s["train"] else n
         for path in write_language(
-            out, verbalise, seed=seed, verbaliser_kwargs={k: v for k, v in kw.items() if v}
+            out,
+            verbalise,
+            seed=seed,
+            n=n,
+            n_val=verbalise_val,
+            verbaliser_kwargs={k: v for k, v in kw.items() if v},
         ):
             typer.echo(f"wrote {path}")
 

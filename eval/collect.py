@@ -51,6 +51,9 @@ DEFAULT_CHUNK = 20_000
 #: Default share of the scene split's houses held out for validation (4 of the 32 train houses).
 DEFAULT_VAL_HOUSES = 0.125
 _SPLIT_CODE = {"train": 0, "val": 1}
+#: --xh0-share: a chunk that needs more episodes than this per instance gives up (a house where everybody
+#: sees everybody at once has no x_h = 0 instance to give).
+_MAX_EPISODES_PER_INSTANCE = 1
 #: Where the crowd-only simulation "parks" the robot: every human ignores it, so it is never read.
 _NO_ROBOT = (1.0e6, 1.0e6)
 
@@ -76,10 +79,14 @@ class CollectOptions:
     task: dict = field(default_factory=dict)
     resume: bool = False
     progress: bool = True
+    #: Sampled mode: the share of x_h = 0 instances in every chunk (None: as they come, ~3-6%).
+    xh0_share: float | None = None
 
     def config(self, cfg) -> dict:
         """What the manifest records and a resume must match (workers and progress do not matter)."""
+        extra = {} if self.xh0_share is None else {"xh0_share": float(self.xh0_share)}
         return {
+            **extra,  # only when set: a dataset collected before the option resumes unchanged
             "mode": self.mode,
             "instances": int(self.instances),
             "every": int(self.every) if self.mode == "sampled" else None,
@@ -127,6 +134,13 @@ def check_options(opt: CollectOptions) -> None:
         )
     if opt.split not in ("train", "val"):
         raise CollectError(f"unknown --split {opt.split!r}: use train (default) or val")
+    if opt.xh0_share is not None:
+        if opt.mode != "sampled":
+            raise CollectError(
+                "--xh0-share works in sampled mode only (encounters mode keeps what the robot receives)"
+            )
+        if not 0.0 <= opt.xh0_share <= 1.0:
+            raise CollectError(f"--xh0-share must be a fraction in [0, 1] (got {opt.xh0_share})")
     if not (opt.val_houses >= 0 and math.isfinite(opt.val_houses)):
         raise CollectError(
             f"--val-houses must be a count >= 0 or a fraction in (0, 1) (got {opt.val_houses})"
@@ -187,6 +201,10 @@ from tasks.column_cast import _ray_geom  # noqa: E402 - MuJoCo's ray-geom arithm
 # sampled step. Same float64 values.
 from tasks.humans import _PX, _PY, _YAW  # noqa: E402
 
+#: Crowd state columns recorded per step (positions and yaw are the first of them) and steps per kernel call.
+_REC = max(_PX, _PY, _YAW) + 1
+_BLOCK = 100
+
 
 @numba.njit(cache=True, nogil=True)
 def _los(gtype, xpos, xmat, size, ax, ay, bx, by, z):
@@ -240,8 +258,9 @@ def _comm_update(F, path, head, seen, x_t, loc, dirs, range2, cos_fov, edge_eps,
 
 
 @numba.njit(cache=True, nogil=True)
-def _emit(F, path, head, seen, x_t, loc, dirs, step, out, at, limit):
-    """`CommState.message` + the true target, every (speaker, target) pair, into rows at.. of out."""
+def _emit(F, path, head, seen, x_t, loc, dirs, step, out, at, limit, quota):
+    """`CommState.message` + the true target, every (speaker, target) pair, into rows at.. of out; a pair
+    whose class (x_h) has no ``quota`` left is skipped."""
     pos = F[:, _PX : _PY + 1]
     yaw = F[:, _YAW]
     o_h, o_t, o_l, o_d, o_p, o_tg, o_step, o_spk, o_tid, o_sp, o_tp = out
@@ -252,6 +271,9 @@ def _emit(F, path, head, seen, x_t, loc, dirs, step, out, at, limit):
                 continue
             if at >= limit:
                 return at
+            if quota[seen[i, t]] <= 0:
+                continue
+            quota[seen[i, t]] -= 1
             ox, oy, yi = path[i, head, 0], path[i, head, 1], yaw[i]
             c, s = math.cos(yi), math.sin(yi)
             o_h[at] = seen[i, t]
@@ -278,6 +300,34 @@ def _emit(F, path, head, seen, x_t, loc, dirs, step, out, at, limit):
             o_tp[at, 0], o_tp[at, 1], o_tp[at, 2] = pos[t, 0], pos[t, 1], yaw[t]
             at += 1
     return at
+
+
+@numba.njit(cache=True, nogil=True)
+def _comm_block(
+    rec, block, t0, every, path, head, seen, x_t, loc, dirs, range2, cos_fov, edge_eps, geo, eye, out, at,
+    limit, quota,
+):  # fmt: skip
+    """Steps t0 + 1 .. t0 + block of an episode: rec[b] holds the crowd's state rows (the first _REC
+    columns) after step t0 + 1 + b; the comm rules of each step, and the instances of every sample step.
+    ``head`` (1-element array) is the path ring's head, carried between blocks."""
+    h = head[0]
+    for b in range(block):
+        t = t0 + 1 + b
+        h = _comm_update(rec[b], path, h, seen, x_t, loc, dirs, range2, cos_fov, edge_eps, geo, eye)
+        if t % every == 0:
+            at = _emit(rec[b], path, h, seen, x_t, loc, dirs, t, out, at, limit, quota)
+    head[0] = h
+    return at
+
+
+@numba.njit(cache=True, nogil=True)
+def _all_seen(seen) -> bool:
+    n = seen.shape[0]
+    for i in range(n):
+        for t in range(n):
+            if i != t and seen[i, t] == 0:
+                return False
+    return True
 
 
 def structure_geometry(scene) -> tuple[np.ndarray, ...]:
@@ -320,6 +370,7 @@ class CrowdOnly:
         self.x_t = np.zeros((n, n), dtype=np.int64)
         self.loc = np.zeros((n, n, 3))
         self.dirs = np.zeros((n, n, 3))
+        self.rec = np.zeros((_BLOCK, n, _REC))  # the crowd's recorded state rows, one block of steps
         self.range2 = cfg.sight_range**2  # as CommState computes them
         self.cos_fov = math.cos(math.radians(cfg.sight_half_fov_deg))
         from scenes import config as scene_cfg
@@ -327,9 +378,14 @@ class CrowdOnly:
 
         self.eye, self.edge_eps = float(scene_cfg.HUMAN_EYE_HEIGHT), float(_EDGE_EPS)
 
-    def run(self, seed: int, every: int, arrays: dict, at: int, limit: int, house: int, timer=None) -> int:
-        """Simulate episode ``seed`` and write its instances into arrays[at:limit]; returns the new at."""
+    def run(self, seed: int, every: int, arrays: dict, at: int, limit: int, house: int, quota=None) -> int:
+        """Simulate episode ``seed`` and write its instances into arrays[at:limit]; returns the new at.
+
+        ``quota`` (int64 [x_h = 0 slots, x_h = 1 slots] left in the chunk, decremented) keeps only the
+        instances of a class with slots left (``--xh0-share``); None: every instance, in order.
+        """
         cfg = self.cfg
+        n = cfg.num_humans
         ep = sampled_episode(self.scene, self.geodesic, cfg, seed)
         starts = np.array(ep.human_starts, dtype=np.float64)
         self.crowd.reset(
@@ -340,7 +396,7 @@ class CrowdOnly:
         )
         self.path[:] = 0.0
         self.path[:, :, :2] = starts[:, None, :2]
-        head = cfg.path_length - 1
+        head = np.array([cfg.path_length - 1], dtype=np.int64)
         self.seen[:] = 0
         self.x_t[:] = 0
         self.loc[:] = 0.0
@@ -350,30 +406,33 @@ class CrowdOnly:
             for k in ("x_h", "x_t", "x_l", "x_d", "x_p", "target", "step", "speaker", "target_id")
             + ("speaker_pose", "target_pose")
         )
+        unlimited = quota is None
+        if unlimited:
+            quota = np.array([limit, limit], dtype=np.int64)
+            # Every sample gives all n (n - 1) pairs: the steps this chunk still needs are known.
+            last = min(cfg.max_episode_steps, every * -(-(limit - at) // (n * (n - 1))))
+        else:
+            last = cfg.max_episode_steps
         first = at
         crowd = self.crowd
-        for t in range(1, cfg.max_episode_steps + 1):
-            if at >= limit:
-                break
-            crowd.step(_NO_ROBOT, (0.0, 0.0))
-            head = _comm_update(
-                crowd._F,  # noqa: SLF001 - see the import of _PX above
-                self.path,
-                head,
-                self.seen,
-                self.x_t,
-                self.loc,
-                self.dirs,
-                self.range2,
-                self.cos_fov,
-                self.edge_eps,
-                self.geo,
-                self.eye,
-            )
-            if t % every == 0:
-                at = _emit(
-                    crowd._F, self.path, head, self.seen, self.x_t, self.loc, self.dirs, t, out, at, limit
-                )  # noqa: SLF001
+        F = crowd._F  # noqa: SLF001 - the crowd's state rows (see the import of _PX above)
+        rec = self.rec
+        step = crowd.step
+        t = 0
+        # The crowd steps in Python (RVO2); its poses are recorded and the comm rules run compiled over a
+        # block of steps at once (a kernel call per step cost more than the rules themselves).
+        while t < last and at < limit:
+            block = min(_BLOCK, last - t)
+            for b in range(block):
+                step(_NO_ROBOT, (0.0, 0.0))
+                rec[b] = F[:, :_REC]
+            at = _comm_block(
+                rec, block, t, every, self.path, head, self.seen, self.x_t, self.loc, self.dirs,
+                self.range2, self.cos_fov, self.edge_eps, self.geo, self.eye, out, at, limit, quota,
+            )  # fmt: skip
+            t += block
+            if not unlimited and quota[1] <= 0 and _all_seen(self.seen):
+                break  # every pair has met: this episode has no x_h = 0 instance left
         arrays["house"][first:at] = house
         arrays["episode"][first:at] = seed
         return at
@@ -484,11 +543,15 @@ class ChunkMaker:
         arrays = cd.empty_arrays(count, self.cfg.path_length)
         name = chunk_house(self.houses[split], chunk)
         at, e = 0, 0
+        quota = None
+        if c.get("xh0_share") is not None:  # exact per chunk: x_h = 0 slots, x_h = 1 slots
+            n0 = round(c["xh0_share"] * count)
+            quota = np.array([n0, count - n0], dtype=np.int64)
         while at < count:
             seed = episode_seed(c["seed"], split, chunk, e)
             before = at
             if c["mode"] == "sampled":
-                at = self._sim(name).run(seed, c["every"], arrays, at, count, self.house_index[name])
+                at = self._sim(name).run(seed, c["every"], arrays, at, count, self.house_index[name], quota)
             else:
                 if self._enc is None:
                     self._enc = Encounters(self.cfg, self.scenes_root, [name], c["policy"])
@@ -496,6 +559,11 @@ class ChunkMaker:
             e += 1
             if progress is not None and at > before:
                 progress(at - before)
+            if quota is not None and e > _MAX_EPISODES_PER_INSTANCE * count + 1000:
+                raise CollectError(
+                    f"--xh0-share {c['xh0_share']}: {e} episodes in {name} gave {at} of {count} instances "
+                    f"({int(quota[0])} x_h = 0 slots left): its bystanders meet at once; lower --xh0-share"
+                )
             if c["mode"] == "encounters" and e > 1000 + 100 * count:
                 raise CollectError(
                     f"policy {c['policy']!r} received {at} messages in {e} episodes: it meets nobody; "
@@ -510,16 +578,50 @@ def _worker(
     """Worker process: make, write and report each of its chunks; stop when the parent is gone."""
     try:
         maker = ChunkMaker(config, house_index, houses, scenes_root)
-        for split, chunk, count in chunks:
-            if os.getppid() != parent:
-                return  # the collector was killed: leave the rest to --resume
-            arrays = maker.make(split, chunk, count, progress=lambda n: q.put(("progress", n)))
-            if os.getppid() != parent:
-                return
-            q.put(("shard", cd.write_shard(root, split, w, chunk, arrays)))
+        with _ShardWriter(root, w, lambda entry: q.put(("shard", entry))) as writer:
+            for split, chunk, count in chunks:
+                if os.getppid() != parent:
+                    return  # the collector was killed: leave the rest to --resume
+                arrays = maker.make(split, chunk, count, progress=lambda n: q.put(("progress", n)))
+                if os.getppid() != parent:
+                    return
+                writer.submit(split, chunk, arrays)
         q.put(("done", time.process_time()))  # this worker's CPU seconds (the rate on a busy machine)
     except BaseException:  # noqa: BLE001 - reported by the parent, which stops the run
         q.put(("error", traceback.format_exc()))
+
+
+class _ShardWriter:
+    """Writes each finished chunk's shard in a background thread while the next chunk is simulated (the
+    write is mostly fsync and sha256, both outside the GIL); one write in flight. ``done(entry)`` is
+    called, in chunk order, once a shard is on disk; leaving the block waits for the last write."""
+
+    def __init__(self, root, worker: int, done):
+        from concurrent.futures import ThreadPoolExecutor
+
+        self.root, self.worker, self.done = root, worker, done
+        self.pool = ThreadPoolExecutor(1, thread_name_prefix="shard-writer")
+        self.pending = None
+
+    def _finish(self) -> None:
+        if self.pending is not None:
+            entry, self.pending = self.pending.result(), None  # a failed write raises here
+            self.done(entry)
+
+    def submit(self, split: str, chunk: int, arrays: dict) -> None:
+        self._finish()
+        self.pending = self.pool.submit(cd.write_shard, self.root, split, self.worker, chunk, arrays)
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, exc_type, *exc):
+        try:
+            if exc_type is None:
+                self._finish()
+        finally:
+            self.pool.shutdown(wait=True)
+        return False
 
 
 # --- the run ------------------------------------------------------------------------------------------------
@@ -564,6 +666,11 @@ def _prepare(opt: CollectOptions):
     scenes_root = Path(opt.scenes_root or default_scenes_root())
     cfg = TaskConfig.from_overrides(**opt.task)
     cfg.validate()
+    if opt.mode == "sampled" and cfg.num_humans < 2:
+        raise CollectError(
+            f"sampled mode needs num_humans >= 2 (got {cfg.num_humans}): a bystander talks about another "
+            "human; raise num_humans"
+        )
     scenes = {s.name: s for s in list_scenes(scenes_root, opt.split, load=True)}
     if not scenes:
         raise CollectError(f"no {opt.split} houses in {scenes_root}: run `commnav scenes build`")
@@ -626,10 +733,14 @@ def collect(opt: CollectOptions) -> dict:
     with _Progress(opt.progress, total, done) as bar:
         if workers == 1:
             maker = ChunkMaker(config, house_index, houses, scenes_root)
-            for split, chunk, count in todo:
-                arrays = maker.make(split, chunk, count, progress=bar.advance)
-                manifest["shards"].append(cd.write_shard(root, split, 0, chunk, arrays))
+
+            def listed(entry):
+                manifest["shards"].append(entry)
                 cd.write_manifest(root, manifest)
+
+            with _ShardWriter(root, 0, listed) as writer:
+                for split, chunk, count in todo:
+                    writer.submit(split, chunk, maker.make(split, chunk, count, progress=bar.advance))
             cpu[0] = time.process_time() - cpu0
         else:
             cpu[0] = _run_workers(
@@ -738,24 +849,44 @@ def replay_instance(dataset: cd.CommDataset, split: str, index: int, scenes_root
 
 
 # --- language subset ----------------------------------------------------------------------------------------
+#: Default training rows of a language subset: the paper's 7,000 verbalised instances.
+DEFAULT_LANGUAGE_INSTANCES = 7000
+
+
+def language_counts(counts: dict[str, int], n: int | None, n_val: int | None = None) -> dict[str, int]:
+    """Rows of a language subset per data split: ``n`` train rows and ``n_val`` validation rows (None:
+    as many as ``n``; ``n`` None: every instance), each capped at the split's size."""
+    for flag, v in (("--verbalise-instances", n), ("--verbalise-val", n_val)):
+        if v is not None and v < 0:
+            raise CollectError(f"{flag} must be >= 0 (got {v})")
+    want = {"train": n, "val": n if n_val is None else n_val}
+    return {s: counts.get(s, 0) if want[s] is None else min(int(want[s]), counts.get(s, 0)) for s in want}
+
+
 def write_language(
-    root: Path, name: str, seed: int = 0, n: int | None = None, verbaliser_kwargs: dict | None = None
+    root: Path,
+    name: str,
+    seed: int = 0,
+    n: int | None = None,
+    verbaliser_kwargs: dict | None = None,
+    n_val: int | None = None,
 ) -> list[Path]:
-    """language/<name>.jsonl (train) and language/<name>.val.jsonl: ``n`` seeded instances of each split
-    (all when None) verbalised by `tasks.verbalise.verbalise_split` (the contract's rows; resumable)."""
+    """language/<name>.jsonl (train) and language/<name>.val.jsonl: ``n`` seeded train instances and
+    ``n_val`` validation ones (`language_counts`), verbalised by `tasks.verbalise.verbalise_split` (the
+    contract's rows; resumable). Only the subset is phrased, never the whole dataset."""
     from tasks.config import TaskConfig
     from tasks.verbalise import make_verbaliser, verbalise_split
 
     ds = cd.CommDataset(root)
     cfg = TaskConfig.from_overrides(**ds.manifest["config"]["task"])
+    rows = language_counts({s: ds.count(s) for s in cd.DATA_SPLITS}, n, n_val)
     v = make_verbaliser(name, cfg=cfg, **(verbaliser_kwargs or {}))
     paths = []
     for split in cd.DATA_SPLITS:
-        count = ds.count(split)
-        if count == 0:
+        if rows[split] == 0:
             continue
         out = Path(root) / "language" / (f"{name}.jsonl" if split == "train" else f"{name}.{split}.jsonl")
-        verbalise_split(ds, split, v, count if n is None else min(n, count), seed, out)
+        verbalise_split(ds, split, v, rows[split], seed, out)
         paths.append(out)
     return paths
 

@@ -168,7 +168,8 @@ def write_shard(root: Path | str, split: str, worker: int, chunk: int, arrays: d
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
-    return {"name": name, "split": split, "chunk": int(chunk), "count": int(n), "files": files}
+    xh0 = int(np.count_nonzero(np.asarray(arrays["x_h"]) == 0))
+    return {"name": name, "split": split, "chunk": int(chunk), "count": int(n), "xh0": xh0, "files": files}
 
 
 def write_json_atomic(path: Path, obj) -> None:
@@ -193,6 +194,11 @@ def write_manifest(root: Path | str, manifest: dict) -> None:
     shards = sorted(manifest["shards"], key=lambda s: (DATA_SPLITS.index(s["split"]), s["chunk"]))
     manifest = {**manifest, "format": FORMAT, "shards": shards}
     manifest["splits"] = {s: sum(x["count"] for x in shards if x["split"] == s) for s in DATA_SPLITS}
+    # x_h = 0 instances per split (the unseen-target case; shards written before this count carry none)
+    if all("xh0" in x for x in shards):
+        manifest["xh0"] = {s: sum(x["xh0"] for x in shards if x["split"] == s) for s in DATA_SPLITS}
+    else:
+        manifest.pop("xh0", None)
     write_json_atomic(Path(root) / MANIFEST, manifest)
 
 

@@ -385,3 +385,115 @@ def test_small_collection_uses_every_house(three_houses, tmp_path):
     houses = {names[i] for i in np.unique(ds.load("train", fields=["house"])["house"])}
     assert houses == {"train_000", "train_001"}
     assert res["config"]["chunk_size"] == 120
+
+
+def _reference_episode(sim, seed: int, every: int, n_out: int) -> dict:
+    """The crowd-only episode the way collect ran it before the block kernel: the comm rules and the
+    emission called once per step (issue 9's first version, kept here as the reference)."""
+    from eval.collect import _NO_ROBOT, _comm_update, _emit, sampled_episode
+
+    cfg = sim.cfg
+    arrays = cd.empty_arrays(n_out, cfg.path_length)
+    ep = sampled_episode(sim.scene, sim.geodesic, cfg, seed)
+    starts = np.array(ep.human_starts, dtype=np.float64)
+    sim.crowd.reset(
+        starts[:, :2], starts[:, 2], np.random.default_rng(ep.human_seed), np.ones(len(starts), bool)
+    )
+    n = cfg.num_humans
+    path = np.zeros((n, cfg.path_length, 3))
+    path[:, :, :2] = starts[:, None, :2]
+    seen, x_t = np.zeros((n, n), np.uint8), np.zeros((n, n), np.int64)
+    loc, dirs = np.zeros((n, n, 3)), np.zeros((n, n, 3))
+    head, at = cfg.path_length - 1, 0
+    keys = ("x_h", "x_t", "x_l", "x_d", "x_p", "target", "step", "speaker", "target_id")
+    out = tuple(arrays[k] for k in (*keys, "speaker_pose", "target_pose"))
+    quota = np.array([n_out, n_out], dtype=np.int64)
+    for t in range(1, cfg.max_episode_steps + 1):
+        if at >= n_out:
+            break
+        sim.crowd.step(_NO_ROBOT, (0.0, 0.0))
+        F = sim.crowd._F
+        head = _comm_update(
+            F, path, head, seen, x_t, loc, dirs, sim.range2, sim.cos_fov, sim.edge_eps, sim.geo, sim.eye
+        )
+        if t % every == 0:
+            at = _emit(F, path, head, seen, x_t, loc, dirs, t, out, at, n_out, quota)
+    return {k: v[:at] for k, v in arrays.items()}
+
+
+def test_block_kernel_equals_the_per_step_reference(three_houses):
+    """CrowdOnly.run (crowd recorded, comm rules over blocks of steps, early stop when the chunk is full)
+    gives bit for bit the per-step loop's instances, whole episodes and one cut off mid-way."""
+    from eval.collect import CrowdOnly
+    from scenes.catalog import load_scene
+    from tasks.config import TaskConfig
+
+    cfg = TaskConfig.from_overrides(**SHORT)
+    sim = CrowdOnly(load_scene(three_houses / "train_001"), cfg)
+    per_episode = cfg.max_episode_steps // 3 * 2  # every 3 steps, 2 pairs
+    for seed, limit in ((11, per_episode), (12, 77)):
+        ref = _reference_episode(sim, seed, 3, limit)
+        arrays = cd.empty_arrays(limit + 5, cfg.path_length)
+        at = sim.run(seed, 3, arrays, 5, limit + 5, 2)
+        assert at - 5 == len(ref["x_h"]) == limit
+        for k, v in ref.items():
+            if k not in ("house", "episode"):
+                np.testing.assert_array_equal(arrays[k][5:at], v, err_msg=k)
+        assert (arrays["house"][5:at] == 2).all() and (arrays["episode"][5:at] == seed).all()
+        assert not arrays["x_h"][:5].any() and not arrays["step"][:5].any()  # rows before `at` untouched
+
+
+def test_xh0_share_is_exact_per_chunk_and_replays(three_houses, tmp_path):
+    """--xh0-share: every chunk holds exactly round(share * count) x_h = 0 instances; they are still the
+    simulator's (replayed); the manifest counts them per split; bad values are refused."""
+    out = tmp_path / "balanced"
+    res = collect(_opts(out, three_houses, xh0_share=0.5))
+    ds = cd.CommDataset(out)
+    assert ds.manifest["config"]["xh0_share"] == 0.5
+    for shard, arrays in ds.iter_shards("train"):
+        assert int((arrays["x_h"] == 0).sum()) == round(0.5 * shard["count"]) == shard["xh0"], shard["name"]
+    d = {s: ds.load(s, fields=["x_h"])["x_h"] for s in cd.DATA_SPLITS}
+    assert res["xh0"] == ds.manifest["xh0"] == {s: int((d[s] == 0).sum()) for s in cd.DATA_SPLITS}
+    assert ds.manifest["xh0"]["train"] == 120
+    for i in (int(np.flatnonzero(d["train"] == 0)[-1]), int(np.flatnonzero(d["train"] == 1)[-1])):
+        r = cd.replay_instance(ds, "train", i, scenes_root=three_houses)
+        assert r["match"], (i, {k: v for k, v in r["diff"].items() if v})
+    with pytest.raises(CollectError, match="sampled mode only"):
+        collect(_opts(tmp_path / "e", three_houses, mode="encounters", xh0_share=0.5))
+    with pytest.raises(CollectError, match=r"--xh0-share must be a fraction in \[0, 1\]"):
+        collect(_opts(tmp_path / "f", three_houses, xh0_share=1.5))
+
+
+def test_natural_collection_counts_xh0_in_the_manifest(sampled):
+    ds = cd.CommDataset(sampled)
+    for s in cd.DATA_SPLITS:
+        assert ds.manifest["xh0"][s] == int((ds.load(s, fields=["x_h"])["x_h"] == 0).sum())
+    assert "xh0_share" not in ds.manifest["config"]  # unset: the config of datasets made before the option
+
+
+def test_cli_verbalise_phrases_only_its_own_count(sampled, three_houses, tmp_path):
+    """`collect --verbalise` phrases --verbalise-instances train rows (default 7000) and a validation share
+    in proportion to the houses, never every instance of a big dataset (it did: 2.4 M LLM calls)."""
+    import shutil
+
+    from typer.testing import CliRunner
+
+    from commnav_cli.main import app
+
+    out = tmp_path / "lang"
+    shutil.copytree(sampled, out)
+    cfg = cd.CommDataset(out).manifest["config"]
+    base = ["collect", "--out", str(out), "--resume", "--no-progress", "--instances", str(cfg["instances"])]
+    base += ["--chunk-size", str(cfg["chunk_size"]), "--val-houses", "1", "--scenes", str(three_houses)]
+    base += [f"--set={k}={v}" for k, v in SHORT.items()]
+    r = CliRunner().invoke(app, [*base, "--verbalise", "precise", "--verbalise-instances", "30"])
+    assert r.exit_code == 0, r.output
+    lang = out / "language"
+    rows = {p.name: len(p.read_text().splitlines()) for p in lang.glob("*.jsonl")}
+    assert rows == {"precise.jsonl": 30, "precise.val.jsonl": 15}  # 240 train : 120 val instances
+    r = CliRunner().invoke(
+        app, [*base, "--verbalise", "colloquial", "--verbalise-instances", "8", "--verbalise-val", "3"]
+    )
+    assert r.exit_code == 0, r.output
+    assert len((lang / "colloquial.jsonl").read_text().splitlines()) == 8
+    assert len((lang / "colloquial.val.jsonl").read_text().splitlines()) == 3
