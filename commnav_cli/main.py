@@ -451,6 +451,9 @@ def pretrain_comm_cmd(
     max_val: int = typer.Option(None, "--max-val", help="use only the first N validation instances"),
     seed: int = typer.Option(0),
     threads: int = typer.Option(None, help="torch threads (default: idle cores by the load average, 1-2)"),
+    precision: str = typer.Option(
+        "auto", help="training forward pass: auto (bf16 on CPUs with native bf16) | bf16 | fp32"
+    ),
     resume: bool = typer.Option(False, help="continue the run in --out from its last.pt"),
     force: bool = typer.Option(False, help="start over in an --out holding another run"),
     label: str = typer.Option(None, help="name in the report"),
@@ -476,6 +479,7 @@ def pretrain_comm_cmd(
         max_val=max_val,
         seed=seed,
         threads=threads,
+        precision=precision,
         resume=resume,
         force=force,
         label=label,

@@ -54,6 +54,7 @@ from tasks.config import TaskConfig
 __all__ = ["LOSSES", "RUN_FILE", "PREDICTIONS_FILE", "NonFiniteLossError", "PretrainArgs", "pretrain_comm"]
 
 LOSSES = ("huber", "l2")
+PRECISIONS = ("auto", "bf16", "fp32")
 RUN_FILE = "comm_run.json"
 RUN_FORMAT = "commnav-comm-run-v1"
 PREDICTIONS_FILE = "val_predictions.npz"
@@ -98,6 +99,9 @@ class PretrainArgs:
     max_val: int | None = None
     """use only the first N validation instances"""
     seed: int = 0
+    precision: str = "auto"
+    """training forward pass: bf16 (autocast; 1.7x the samples/s of fp32 with AMX/AVX512-BF16) | fp32 |
+    auto (bf16 where the CPU has native bf16, else fp32); validation and the checkpoint stay fp32"""
     threads: int | None = None
     """torch threads (default: the cores left idle by the load average, 1 or 2; see default_threads)"""
     resume: bool = False
@@ -114,6 +118,8 @@ class PretrainArgs:
             raise ValueError(
                 f"unknown --traj-encoder {self.traj_encoder!r}: use one of {', '.join(TRAJ_ENCODERS)}"
             )
+        if self.precision not in PRECISIONS:
+            raise ValueError(f"unknown --precision {self.precision!r}: use one of {', '.join(PRECISIONS)}")
         if self.loss not in LOSSES:
             raise ValueError(f"unknown --loss {self.loss!r}: use one of {', '.join(LOSSES)}")
         if self.text_encoder is not None and self.language is None:
@@ -138,6 +144,7 @@ class PretrainArgs:
             patience=self.patience or (30 if lang else 3),
             batch_size=self.batch_size or (256 if lang else 1024),
             threads=self.threads or default_threads(),
+            precision=resolve_precision(self.precision),
         )
 
     def identity(self) -> dict:
@@ -145,6 +152,17 @@ class PretrainArgs:
         d = {k: v for k, v in asdict(self).items() if k not in ("epochs", "patience", "resume", "force")}
         d.pop("progress"), d.pop("threads"), d.pop("label")
         return {k: str(v) if isinstance(v, Path) else v for k, v in d.items()}
+
+
+def resolve_precision(precision: str) -> str:
+    """'auto' -> bf16 where oneDNN has native bf16 kernels (emulated bf16 is slower than fp32), else fp32."""
+    if precision != "auto":
+        return precision
+    try:
+        native = bool(torch.backends.mkldnn.is_available() and torch.ops.mkldnn._is_mkldnn_bf16_supported())
+    except (AttributeError, RuntimeError):
+        native = False
+    return "bf16" if native else "fp32"
 
 
 def default_threads() -> int:
@@ -457,6 +475,7 @@ def pretrain_comm(args: PretrainArgs) -> dict:
 
     n = len(train)
     bs = args.batch_size
+    bf16 = args.precision == "bf16"
     steps_per_epoch = math.ceil(n / bs)
     stop = "epochs"
     if state["bad_epochs"] >= args.patience:
@@ -476,7 +495,10 @@ def pretrain_comm(args: PretrainArgs) -> dict:
             loss_sum = 0.0
             for step in range(steps_per_epoch):
                 idx = perm[step * bs : (step + 1) * bs]
-                pred = model.denormalise_target(model(*(x[idx] for x in train.inputs)))
+                # bf16: the matrix products in bf16 (AMX), accumulation, loss and optimizer in fp32.
+                with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+                    out_n = model(*(x[idx] for x in train.inputs))
+                pred = model.denormalise_target(out_n.float())
                 loss = compute_loss(pred, train.target[idx], args.loss)
                 value = float(loss.item())
                 if not math.isfinite(value):
@@ -588,6 +610,7 @@ def pretrain_comm(args: PretrainArgs) -> dict:
         if hist
         else None,
         "threads": args.threads,
+        "precision": args.precision,
         "load_average": list(os.getloadavg()),
         "checkpoint": str(out / BEST),
     }
