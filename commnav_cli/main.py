@@ -447,8 +447,12 @@ def pretrain_comm_cmd(
     batch_size: int = typer.Option(None, "--batch-size", help="minibatch (default 1024 / 256)"),
     lr: float = typer.Option(2e-3, help="AdamW learning rate (cosine decay)"),
     loss: str = typer.Option("huber", help="huber (delta 1 m) | l2"),
-    max_instances: int = typer.Option(None, "--max-instances", help="use only the first N train instances"),
-    max_val: int = typer.Option(None, "--max-val", help="use only the first N validation instances"),
+    max_instances: int = typer.Option(
+        None, "--max-instances", help="use only N train instances (spread over the split: every house)"
+    ),
+    max_val: int = typer.Option(
+        None, "--max-val", help="use only N validation instances (spread over the split: every house)"
+    ),
     seed: int = typer.Option(0),
     threads: int = typer.Option(None, help="torch threads (default: idle cores by the load average, 1-2)"),
     precision: str = typer.Option(

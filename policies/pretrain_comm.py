@@ -95,9 +95,9 @@ class PretrainArgs:
     loss: str = "huber"
     """huber (delta 1 m) | l2"""
     max_instances: int | None = None
-    """use only the first N train instances"""
+    """use only N train instances (spread evenly over the split, so over every house)"""
     max_val: int | None = None
-    """use only the first N validation instances"""
+    """use only N validation instances (spread evenly over the split, so over every house)"""
     seed: int = 0
     precision: str = "auto"
     """training forward pass: bf16 (autocast; 1.7x the samples/s of fp32 with AMX/AVX512-BF16) | fp32 |
@@ -205,8 +205,35 @@ def _check_finite(arrays: dict, where: str, fix: str) -> None:
             raise ValueError(f"{where}: field {k} has a NaN/inf (first at row {bad}): {fix}")
 
 
+def spread_rows(total: int, k: int | None) -> np.ndarray | None:
+    """k rows spread evenly over 0..total-1 (None: all). A split's rows are in chunk order and a chunk
+    is one house, so the first k rows would be the first houses only (20,000 validation instances were
+    one of the four validation houses)."""
+    if k is None or k >= total:
+        return None
+    return (np.arange(k, dtype=np.int64) * total) // k
+
+
+def _load_rows(ds: CommDataset, split: str, rows: np.ndarray | None) -> dict[str, np.ndarray]:
+    if rows is None:
+        return ds.load(split, fields=list(_STRUCT_FIELDS))
+    out = {k: [] for k in _STRUCT_FIELDS}
+    start = 0
+    for shard, arrays in ds.iter_shards(split, fields=list(_STRUCT_FIELDS)):
+        lo, hi = np.searchsorted(rows, [start, start + shard["count"]])
+        if hi > lo:
+            local = rows[lo:hi] - start
+            for k in _STRUCT_FIELDS:
+                out[k].append(np.asarray(arrays[k][local]))  # a gather from the memory map
+        start += shard["count"]
+    return {k: np.concatenate(v) for k, v in out.items()}
+
+
 def load_structured(ds: CommDataset, split: str, limit: int | None) -> Split:
-    arrays = ds.load(split, fields=list(_STRUCT_FIELDS), max_instances=limit)
+    """The split's S fields and targets; with ``limit``, that many instances spread over the whole split
+    (every house), not its first rows."""
+    rows = spread_rows(ds.count(split), limit)
+    arrays = _load_rows(ds, split, rows)
     _check_finite(
         arrays, f"{ds.root} {split} split", f"collect the dataset again (`commnav collect --out {ds.root}`)"
     )
@@ -217,7 +244,7 @@ def load_structured(ds: CommDataset, split: str, limit: int | None) -> Split:
         inputs=(scalars, x_p),
         target=torch.from_numpy(np.ascontiguousarray(arrays["target"], dtype=np.float32)),
         x_h=np.asarray(arrays["x_h"], dtype=np.float32),
-        index=np.arange(n, dtype=np.int64),
+        index=np.arange(n, dtype=np.int64) if rows is None else rows,
         fields={k: arrays[k] for k in ("x_h", "x_t", "x_l", "x_d")},
     )
 

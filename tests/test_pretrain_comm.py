@@ -340,3 +340,18 @@ def test_shipped_checkpoints_load_and_estimate():
     for name in ("comm_l_precise.pt", "comm_l_colloquial.pt"):
         lang = load_comm(ship / name)
         assert lang.kind == "language" and lang.estimate_text("No, I haven't seen them.").shape == (3,)
+
+
+def test_max_val_spreads_over_the_split_not_its_first_shards(tmp_path):
+    """--max-val / --max-instances take rows spread over the whole split (a chunk is one house: the first
+    20,000 validation rows were one of the four validation houses)."""
+    root = write_synthetic_dataset(tmp_path / "d", n_train=300, n_val=300, path_length=P, shard=100)
+    ds = pc.CommDataset(root)
+    full = ds.load("val", fields=["target", "x_p"])
+    part = pc.load_structured(ds, "val", 30)
+    np.testing.assert_array_equal(part.index, np.arange(30) * 10)
+    np.testing.assert_array_equal(part.target.numpy(), full["target"][part.index])
+    np.testing.assert_array_equal(part.inputs[1].numpy(), full["x_p"][part.index])
+    assert pc.spread_rows(300, None) is None and pc.spread_rows(300, 300) is None
+    rows = pc.spread_rows(2_100_000, 200_000)
+    assert len(np.unique(rows)) == 200_000 and rows[-1] > 2_000_000
