@@ -1,0 +1,357 @@
+"""`commnav train` / `commnav finetune` as library functions (the CLI commands are thin over these).
+
+Recipes (every checkpoint records which made it, `config.recipe`):
+- "dagger+ppo" (`--bc-steps N`, the CPU default): DAgger from the scripted teacher (policies.dagger),
+  then PPO (policies.ppo.run_ppo) continues from the student's weights for `--ppo-steps`;
+- "dagger": `--ppo-steps 0`;
+- "ppo": `--bc-steps 0`, pure RL (the paper's recipe);
+- "finetune": `finetune(from_checkpoint, policy="comm"|"comm-l", comm=...)` loads a trained baseline,
+  adds the frozen COMM input (zero-initialised, so the loaded behaviour is unchanged at step 0:
+  policies.nets.transfer_weights) and continues with the same recipe.
+
+Run folder `run_dir`: `dagger/last.pt` (+ its train_log.jsonl, tb/), `ppo/` likewise, and `policy.pt`: the
+final weights without optimiser or RNG (what `commnav eval --policy` and the shipped
+policies/checkpoints/<policy>.pt are). `--resume` continues a killed run where it stopped.
+"""
+
+from __future__ import annotations
+
+import io
+from dataclasses import asdict
+from pathlib import Path
+
+import torch
+
+from policies.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from policies.dagger import CHECKPOINT_KIND, TEACHERS, DAggerArgs, TrainEnvSpec, default_dist, run_dagger
+from policies.nets import POLICY_INPUTS, NetConfig, build_actor_critic, env_requirements, transfer_weights
+
+__all__ = ["COMM_POLICIES", "export_policy", "finetune", "train"]
+
+#: Configs whose input is a COMM estimate, and the COMM kind each needs.
+COMM_POLICIES = {"comm": "structured", "comm-l": "language"}
+POLICY_FILE = "policy.pt"
+#: The COMM checkpoints `--comm` defaults to (shipped).
+DEFAULT_COMM = {
+    "comm": "policies/checkpoints/comm_st_mlp.pt",
+    "comm-l": "policies/checkpoints/comm_l_precise.pt",
+}
+
+
+def _comm_blob(path: str | Path, policy: str) -> dict:
+    """The COMM checkpoint, checked and embedded whole in the policy checkpoint (self-contained)."""
+    from policies.comm_net import load_comm
+
+    est = load_comm(path)
+    if est.kind != COMM_POLICIES[policy]:
+        raise ValueError(
+            f"--comm {path} is a {est.kind} COMM but policy {policy!r} needs a {COMM_POLICIES[policy]} "
+            f"one: pass e.g. {DEFAULT_COMM[policy]}"
+        )
+    return load_checkpoint(path, kind="comm")
+
+
+def _env_fns(policy, net_cfg, n_envs, *, teacher, comm_path, num_humans, scenes_root, task_overrides, verbaliser):
+    req = env_requirements(policy, net_cfg)
+    spec = TrainEnvSpec(
+        obs_mode=req["obs_mode"],
+        comm_mode=req["comm_mode"],
+        privileged=req["privileged"],
+        teacher=teacher,
+        comm_checkpoint=str(comm_path) if comm_path else None,
+        num_humans=num_humans,
+        split="train",
+        scenes_root=str(scenes_root) if scenes_root else None,
+        task_overrides=dict(task_overrides or {}),
+        verbaliser=verbaliser if req["comm_mode"] == "language" else None,
+    )
+    return [spec] * n_envs, spec
+
+
+def _obs_space(spec: TrainEnvSpec, keys) -> tuple[dict, dict, dict]:
+    """The student's observation spaces (one probe env: exact shapes), their shapes, the task config."""
+    from dataclasses import replace
+
+    env = replace(spec, teacher=None)()
+    try:
+        spaces = {k: env.observation_space[k] for k in keys}
+        cfg = env.unwrapped.cfg.to_dict()
+    finally:
+        env.close()
+    return spaces, {k: list(s.shape) for k, s in spaces.items()}, cfg
+
+
+def spaces_from_shapes(shapes: dict) -> dict:
+    import gymnasium as gym
+    import numpy as np
+
+    return {k: gym.spaces.Box(-np.inf, np.inf, tuple(v), np.float32) for k, v in shapes.items()}
+
+
+def _recipe(bc_steps: int, ppo_steps: int, finetune: bool) -> str:
+    base = "+".join(s for s, n in (("dagger", bc_steps), ("ppo", ppo_steps)) if n > 0)
+    return f"finetune({base})" if finetune else base
+
+
+def train(
+    policy: str,
+    run_dir: Path | str,
+    *,
+    bc_steps: int = 1_000_000,
+    ppo_steps: int = 0,
+    net_cfg: NetConfig | None = None,
+    dagger: DAggerArgs | None = None,
+    ppo_args=None,
+    num_envs: int = 4,
+    workers: int = 2,
+    num_humans: int = 2,
+    scenes_root: Path | str | None = None,
+    task_overrides: dict | None = None,
+    comm: str | Path | None = None,
+    verbaliser: str | None = None,
+    resume: bool = False,
+    force: bool = False,
+    device: str = "cpu",
+    log_progress: bool = True,
+    _init_state: dict | None = None,
+    _source: str | None = None,
+    stop_after: int | None = None,
+) -> Path:
+    """Train `policy` into `run_dir`; returns `run_dir/policy.pt`."""
+    if policy not in POLICY_INPUTS:
+        raise ValueError(f"unknown learned policy {policy!r}: choose one of {', '.join(POLICY_INPUTS)}")
+    if bc_steps < 0 or ppo_steps < 0 or bc_steps + ppo_steps == 0:
+        raise ValueError("--bc-steps and --ppo-steps must be >= 0 and not both 0")
+    if num_envs < 1 or workers < 1:
+        raise ValueError(f"--num-envs and --workers must be >= 1 (got {num_envs}, {workers})")
+    if policy in COMM_POLICIES and _init_state is None:
+        raise ValueError(
+            f"policy {policy!r} reads a frozen COMM: train it with `commnav finetune --from CKPT --policy "
+            f"{policy}` (the paper's recipe; a trained ddppo is the start)"
+        )
+    run_dir = Path(run_dir)
+    if run_dir.exists() and any(run_dir.iterdir()) and not (resume or force):
+        raise ValueError(f"{run_dir} already holds a run: pass --resume to continue it or --force to restart")
+    net_cfg = net_cfg or NetConfig()
+    dagger = dagger or DAggerArgs(steps=max(bc_steps, 1))
+    if bc_steps:
+        dagger = DAggerArgs(**{**asdict(dagger), "steps": bc_steps})
+    comm_path = None
+    comm_blob = None
+    if policy in COMM_POLICIES:
+        comm_path = Path(comm or DEFAULT_COMM[policy])
+        comm_blob = _comm_blob(comm_path, policy)
+    dist = default_dist() if device == "cpu" else _cuda_dist(device)
+    fns, spec = _env_fns(
+        policy,
+        net_cfg,
+        num_envs,
+        teacher=TEACHERS[policy] if bc_steps else None,
+        comm_path=comm_path,
+        num_humans=num_humans,
+        scenes_root=scenes_root,
+        task_overrides=task_overrides,
+        verbaliser=verbaliser,
+    )
+    torch.manual_seed(dagger.seed)
+    spaces, shapes, task_cfg = _obs_space(spec, _keys(policy, net_cfg))
+    model = build_actor_critic(policy, spaces, net_cfg)
+    if _init_state is not None:
+        transfer_weights(model, _init_state)
+    meta = {
+        "policy": policy,
+        "net": net_cfg.to_dict(),
+        "obs_shapes": shapes,
+        "env": env_requirements(policy, net_cfg),
+        "task": task_cfg,
+        "num_humans": num_humans,
+        "recipe": _recipe(bc_steps, ppo_steps, _init_state is not None),
+        "teacher": TEACHERS[policy] if bc_steps else None,
+        "finetuned_from": _source,
+        "comm_checkpoint": str(comm_path) if comm_path else None,
+        "verbaliser": verbaliser,
+    }
+    log_cls = _train_log()
+    last = None
+    if bc_steps:
+        stage = run_dir / "dagger"
+        if not resume and force and (stage / "last.pt").exists():
+            (stage / "last.pt").unlink()
+        log = _make_log(log_cls, stage, dist, resume and (stage / "last.pt").is_file())
+        try:
+            with _progress(log, bc_steps, log_progress):
+                last = run_dagger(
+                    dagger,
+                    model,
+                    fns,
+                    stage,
+                    dist,
+                    log,
+                    workers=workers,
+                    meta=meta,
+                    resume=resume and (stage / "last.pt").is_file(),
+                    stop_after=stop_after,
+                )
+        finally:
+            if log is not None:
+                log.close()
+        model.load_state_dict(load_checkpoint(last, kind=CHECKPOINT_KIND)["model"])
+        if stop_after is not None and not load_checkpoint(last, kind=CHECKPOINT_KIND)["train"]["done"]:
+            return last
+    if ppo_steps:
+        last = _run_ppo(policy, model, ppo_args, ppo_steps, fns_no_teacher(spec, num_envs), run_dir, dist, meta, resume)
+    out = export_policy(last, run_dir / POLICY_FILE, comm_blob=comm_blob, meta=meta)
+    return out
+
+
+def _keys(policy, net_cfg):
+    from policies.nets import obs_keys
+
+    return obs_keys(policy, net_cfg)
+
+
+def fns_no_teacher(spec: TrainEnvSpec, n: int) -> list:
+    from dataclasses import replace
+
+    return [replace(spec, teacher=None)] * n
+
+
+def _cuda_dist(device: str):
+    from policies.distributed import Dist
+
+    return Dist.from_env(device=device)
+
+
+def _train_log():
+    try:
+        from policies.train_log import TrainLog
+    except ModuleNotFoundError:  # TEMPORARY until h/ddp merges policies/train_log.py
+        return _JsonlLog
+    return TrainLog
+
+
+class _JsonlLog:  # TEMPORARY stand-in for policies.train_log.TrainLog (same calls)
+    def __init__(self, run_dir, is_main=True, resume_update=None):
+        import json
+        import time
+
+        self._json, self._time = json, time
+        Path(run_dir).mkdir(parents=True, exist_ok=True)
+        self.f = (Path(run_dir) / "train_log.jsonl").open("a")
+        self.last = 0.0
+
+    def log_update(self, row):
+        row = {**row, "time": self._time.time()}
+        self.f.write(self._json.dumps(row) + "\n")
+        self.f.flush()
+        if row["time"] - self.last > 30:
+            self.last = row["time"]
+            print({k: round(v, 3) if isinstance(v, float) else v for k, v in row.items()}, flush=True)
+
+    def progress(self, total):
+        return _NoProgress()
+
+    def close(self):
+        self.f.close()
+
+
+def _make_log(cls, run_dir: Path, dist, resuming: bool):
+    if cls is None:
+        return None
+    resume_update = None
+    if resuming:
+        resume_update = int(load_checkpoint(run_dir / "last.pt", kind=CHECKPOINT_KIND)["train"]["iteration"])
+    return cls(run_dir, dist.is_main, resume_update=resume_update)
+
+
+class _NoProgress:
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *a):
+        return False
+
+
+def _progress(log, total: int, on: bool):
+    if log is None or not on:
+        return _NoProgress()
+    return log.progress(total)
+
+
+def _run_ppo(policy, model, ppo_args, ppo_steps, fns, run_dir, dist, meta, resume) -> Path:
+    try:
+        from policies import ppo
+    except ModuleNotFoundError:
+        raise ValueError("PPO is not available in this checkout (policies/ppo.py): use --ppo-steps 0") from None
+    args = ppo_args or ppo.PPOArgs()
+    args = type(args)(**{**asdict(args), "total_steps": ppo_steps}) if hasattr(args, "total_steps") else args
+    log_cls = _train_log()
+    stage = Path(run_dir) / "ppo"
+    log = _make_log(log_cls, stage, dist, False) if log_cls else None
+    try:
+        return ppo.run_ppo(args, model, lambda: fns, stage, dist, log, start_checkpoint=None)
+    finally:
+        if log is not None:
+            log.close()
+
+
+def export_policy(last: Path | str, out: Path | str, comm_blob: dict | None = None, meta: dict | None = None) -> Path:
+    """A usable checkpoint from a training one: weights + config (+ the embedded COMM), without the
+    optimiser, RNGs and replay buffer (a few hundred kB instead of MBs)."""
+    ck = load_checkpoint(last, kind=CHECKPOINT_KIND, fix="train it again with `commnav train`")
+    config = dict(ck["config"])
+    if meta:
+        config.update(meta)
+    train_state = ck.get("train", {})
+    body = {
+        "kind": CHECKPOINT_KIND,
+        "config": config,
+        "model": {k: v.clone() for k, v in ck["model"].items()},
+        "train_summary": {"env_steps": int(train_state.get("env_steps", 0)), "source": str(last)},
+    }
+    if comm_blob is None and "comm" in ck:
+        comm_blob = ck["comm"]
+    if comm_blob is not None:
+        body["comm"] = comm_blob
+    return save_checkpoint(out, body)
+
+
+def load_policy_checkpoint(path: Path | str) -> dict:
+    ck = load_checkpoint(path, kind=CHECKPOINT_KIND, fix="train one with `commnav train` (or restore the file)")
+    for key in ("policy", "net", "obs_shapes", "env"):
+        if key not in ck.get("config", {}):
+            raise CheckpointError(f"checkpoint {path} lacks config.{key}: it was not written by `commnav train`")
+    return ck
+
+
+def finetune(
+    from_checkpoint: Path | str,
+    run_dir: Path | str,
+    *,
+    policy: str = "comm",
+    comm: str | Path | None = None,
+    **kwargs,
+) -> Path:
+    """Load a trained baseline (`ddppo`), add the frozen COMM input (zero-initialised: the loaded policy
+    acts the same at step 0) and continue with the same recipe; returns `run_dir/policy.pt`."""
+    if policy not in COMM_POLICIES:
+        raise ValueError(f"finetune adds a COMM input: --policy must be one of {', '.join(COMM_POLICIES)}")
+    src = load_policy_checkpoint(from_checkpoint)
+    net_cfg = NetConfig.from_dict(src["config"]["net"])
+    kwargs.setdefault("net_cfg", net_cfg)
+    if kwargs["net_cfg"] != net_cfg:
+        raise ValueError("finetune keeps the source's network: do not pass another --encoder/--core/--hidden")
+    return train(
+        policy,
+        run_dir,
+        comm=comm,
+        _init_state=src["model"],
+        _source=str(from_checkpoint),
+        **kwargs,
+    )
+
+
+def _bytes(obj) -> int:
+    buf = io.BytesIO()
+    torch.save(obj, buf)
+    return buf.tell()
