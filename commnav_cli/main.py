@@ -502,6 +502,187 @@ def pretrain_comm_cmd(
     typer.echo(Path(build_comm_report([args.out], args.out)).read_text())
 
 
+# --- training (issue 10) ---------------------------------------------------------------------------------
+def _train_options(kw: dict) -> dict:
+    """The shared options of `train` / `finetune` -> policies.train.train keyword arguments."""
+    from dataclasses import fields
+
+    from eval.overrides import task_overrides
+    from policies.dagger import DAggerArgs
+
+    dagger = DAggerArgs(
+        steps=max(kw["bc_steps"], 1),
+        rollout=kw["bc_rollout"],
+        lr=kw["bc_lr"],
+        replay=kw["bc_replay"],
+        epochs=kw["bc_epochs"],
+        beta_fraction=kw["bc_beta_fraction"],
+        loss=kw["bc_loss"],
+        save_every=kw["save_every"],
+        seed=kw["seed"],
+    )
+    ppo_args = None
+    if kw["ppo_steps"] or kw["ppo"]:
+        from policies.ppo import PPOArgs
+
+        types = {f.name: f.type for f in fields(PPOArgs)}
+        values = {"seed": kw["seed"]} if "seed" in types else {}
+        for item in kw["ppo"] or []:
+            key, sep, raw = item.partition("=")
+            key = key.strip().replace("-", "_")
+            if not sep or key not in types:
+                raise ValueError(f"--ppo {item!r}: use KEY=VALUE with KEY one of {', '.join(sorted(types))}")
+            values[key] = _parse_value(raw, str(types[key]), f"--ppo {key}")
+        ppo_args = PPOArgs(**values)
+    return {
+        "bc_steps": kw["bc_steps"],
+        "ppo_steps": kw["ppo_steps"],
+        "dagger": dagger,
+        "ppo_args": ppo_args,
+        "num_envs": kw["num_envs"],
+        "workers": kw["workers"],
+        "num_humans": kw["num_humans"],
+        "scenes_root": kw["scenes"],
+        "task_overrides": task_overrides(kw["config"], kw["set_items"] or []),
+        "resume": kw["resume"],
+        "force": kw["force"],
+        "device": kw["device"],
+        "log_progress": True,
+    }
+
+
+def _parse_value(raw: str, annotation: str, name: str):
+    try:
+        if "bool" in annotation:
+            if raw.lower() not in ("true", "false", "1", "0"):
+                raise ValueError
+            return raw.lower() in ("true", "1")
+        if "int" in annotation and "float" not in annotation:
+            return int(raw)
+        if "float" in annotation:
+            return float(raw)
+    except ValueError:
+        raise ValueError(f"{name}={raw!r} is not a valid {annotation}") from None
+    return raw
+
+
+_TRAIN_COMMON = {
+    "bc_steps": typer.Option(1_000_000, "--bc-steps", help="DAgger warm-start steps (0: pure PPO)"),
+    "ppo_steps": typer.Option(0, "--ppo-steps", help="PPO steps after the warm start"),
+    "num_envs": typer.Option(4, "--num-envs", help="envs per rank"),
+    "workers": typer.Option(2, "--workers", help="env worker processes per rank"),
+    "num_humans": typer.Option(2, "--num-humans"),
+    "seed": typer.Option(0, "--seed"),
+    "bc_lr": typer.Option(5e-4, "--bc-lr"),
+    "bc_rollout": typer.Option(128, "--bc-rollout", help="steps per env per DAgger iteration (BPTT length)"),
+    "bc_replay": typer.Option(8, "--bc-replay", help="the last K rollouts are replayed"),
+    "bc_epochs": typer.Option(2, "--bc-epochs", help="passes over the replay per iteration"),
+    "bc_beta_fraction": typer.Option(
+        0.3, "--bc-beta-fraction", help="the teacher drives with probability 1 -> 0 over this fraction"
+    ),
+    "bc_loss": typer.Option("mse", "--bc-loss", help="mse | nll"),
+    "save_every": typer.Option(100, "--save-every", help="DAgger iterations between checkpoints"),
+    "ppo": typer.Option(None, "--ppo", help="a PPO option KEY=VALUE (policies.ppo.PPOArgs; repeatable)"),
+    "resume": typer.Option(False, "--resume", help="continue the run in --out where it stopped"),
+    "force": typer.Option(False, "--force", help="restart a run in a non-empty --out"),
+    "device": typer.Option("cpu", "--device", help="cpu | cuda"),
+    "scenes": SCENES_OPT,
+    "set_items": SET_OPT,
+    "config": CONFIG_OPT,
+}
+
+
+@app.command("train")
+@user_errors
+def train_cmd(
+    policy: str = typer.Option("ddppo", "--policy", help="ddppo | ddppo-int | sda"),
+    out: Path = typer.Option(None, "--out", help="run folder (default runs/train/<policy>)"),
+    encoder: str = typer.Option("scan", "--encoder", help="scan (CPU default) | cnn"),
+    core: str = typer.Option("gru", "--core", help="gru | lstm"),
+    hidden: int = typer.Option(128, "--hidden", help="core width"),
+    bc_steps: int = _TRAIN_COMMON["bc_steps"],
+    ppo_steps: int = _TRAIN_COMMON["ppo_steps"],
+    num_envs: int = _TRAIN_COMMON["num_envs"],
+    workers: int = _TRAIN_COMMON["workers"],
+    num_humans: int = _TRAIN_COMMON["num_humans"],
+    seed: int = _TRAIN_COMMON["seed"],
+    bc_lr: float = _TRAIN_COMMON["bc_lr"],
+    bc_rollout: int = _TRAIN_COMMON["bc_rollout"],
+    bc_replay: int = _TRAIN_COMMON["bc_replay"],
+    bc_epochs: int = _TRAIN_COMMON["bc_epochs"],
+    bc_beta_fraction: float = _TRAIN_COMMON["bc_beta_fraction"],
+    bc_loss: str = _TRAIN_COMMON["bc_loss"],
+    save_every: int = _TRAIN_COMMON["save_every"],
+    ppo: list[str] = _TRAIN_COMMON["ppo"],
+    resume: bool = _TRAIN_COMMON["resume"],
+    force: bool = _TRAIN_COMMON["force"],
+    device: str = _TRAIN_COMMON["device"],
+    scenes: Path = _TRAIN_COMMON["scenes"],
+    set_items: list[str] = _TRAIN_COMMON["set_items"],
+    config: Path = _TRAIN_COMMON["config"],
+):
+    """Train a learned policy: DAgger warm start from the scripted teacher (--bc-steps), then PPO
+    (--ppo-steps); --bc-steps 0 is pure RL. Launch with torchrun for DD-PPO over several ranks."""
+    from policies.nets import NetConfig
+    from policies.train import train
+
+    kw = dict(locals())
+    opts = _train_options(kw)
+    path = train(
+        policy,
+        out or Path("runs/train") / policy,
+        net_cfg=NetConfig(encoder=encoder, core=core, hidden=hidden),
+        **opts,
+    )
+    typer.echo(f"{policy}: {path}")
+
+
+@app.command("finetune")
+@user_errors
+def finetune_cmd(
+    from_: Path = typer.Option(..., "--from", help="a trained policy checkpoint (e.g. a ddppo policy.pt)"),
+    policy: str = typer.Option("comm", "--policy", help="comm | comm-l (also ddppo-int, sda: same start)"),
+    comm: Path = typer.Option(None, "--comm", help="the frozen COMM checkpoint (default: the shipped one)"),
+    out: Path = typer.Option(None, "--out", help="run folder (default runs/train/<policy>-ft)"),
+    verbaliser: str = VERBALISER_OPT,
+    bc_steps: int = _TRAIN_COMMON["bc_steps"],
+    ppo_steps: int = _TRAIN_COMMON["ppo_steps"],
+    num_envs: int = _TRAIN_COMMON["num_envs"],
+    workers: int = _TRAIN_COMMON["workers"],
+    num_humans: int = _TRAIN_COMMON["num_humans"],
+    seed: int = _TRAIN_COMMON["seed"],
+    bc_lr: float = _TRAIN_COMMON["bc_lr"],
+    bc_rollout: int = _TRAIN_COMMON["bc_rollout"],
+    bc_replay: int = _TRAIN_COMMON["bc_replay"],
+    bc_epochs: int = _TRAIN_COMMON["bc_epochs"],
+    bc_beta_fraction: float = _TRAIN_COMMON["bc_beta_fraction"],
+    bc_loss: str = _TRAIN_COMMON["bc_loss"],
+    save_every: int = _TRAIN_COMMON["save_every"],
+    ppo: list[str] = _TRAIN_COMMON["ppo"],
+    resume: bool = _TRAIN_COMMON["resume"],
+    force: bool = _TRAIN_COMMON["force"],
+    device: str = _TRAIN_COMMON["device"],
+    scenes: Path = _TRAIN_COMMON["scenes"],
+    set_items: list[str] = _TRAIN_COMMON["set_items"],
+    config: Path = _TRAIN_COMMON["config"],
+):
+    """Fine-tune a trained baseline with a frozen COMM input (zero-initialised: unchanged at step 0),
+    the paper's recipe; same warm start / PPO options as `train`."""
+    from policies.train import finetune
+
+    kw = dict(locals())
+    opts = _train_options(kw)
+    path = finetune(
+        from_,
+        out or Path("runs/train") / f"{policy}-ft",
+        policy=policy,
+        comm=comm,
+        verbaliser=verbaliser,
+        **opts,
+    )
+    typer.echo(f"{policy}: {path}")
+
+
 # --- benchmarks --------------------------------------------------------------------------------------------
 @bench_app.command("geodesic")
 @user_errors

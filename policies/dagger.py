@@ -46,6 +46,7 @@ import numpy as np
 import torch
 
 from policies.checkpoint import capture_rng, load_checkpoint, restore_rng, save_checkpoint
+from policies.distributed import sync_seed
 from policies.nets import COMM_ESTIMATE_KEY, CommFeature, obs_to_tensors
 
 __all__ = [
@@ -106,7 +107,9 @@ class DAggerArgs:
         ]
         for name, ok in checks:
             if not ok:
-                raise ValueError(f"DAgger {name}={getattr(self, name)!r} is out of range: see `commnav train -h`")
+                raise ValueError(
+                    f"DAgger {name}={getattr(self, name)!r} is out of range: see `commnav train -h`"
+                )
         if self.loss not in ("mse", "nll"):
             raise ValueError(f"unknown DAgger loss {self.loss!r}: choose mse or nll")
 
@@ -305,34 +308,10 @@ def final_metrics(infos: dict) -> list[dict]:
     return out
 
 
-# --- distributed / log fallbacks (until policies.distributed / policies.train_log land) -------------------
 def default_dist():
-    try:
-        from policies.distributed import Dist
-    except ModuleNotFoundError:  # TEMPORARY until h/ddp merges policies/distributed.py (then deleted)
-        return _SingleProcess()
+    from policies.distributed import Dist
+
     return Dist.from_env()
-
-
-class _SingleProcess:
-    rank, world_size, is_main = 0, 1, True
-
-    def broadcast_module(self, model):
-        pass
-
-    def allreduce_grads(self, model):
-        pass
-
-    def allreduce_mean(self, values):
-        return dict(values)
-
-    def barrier(self):
-        pass
-
-
-def sync_seed(seed: int, rank: int, iteration: int) -> int:
-    """The env seed of a sync point: a function of (seed, rank, iteration) only."""
-    return int(np.random.SeedSequence([int(seed), int(rank), int(iteration)]).generate_state(1)[0] % 2**31)
 
 
 # --- the loop ----------------------------------------------------------------------------------------------
@@ -397,6 +376,8 @@ def run_dagger(
         rng.bit_generator.state = st["driver_rng"]
         episodes.extend(st["episodes"])
         replay.extend(_unpack_replay(st["replay"]))
+        if log is not None:
+            log.rewind(start_it, env_steps, phase="dagger")
         if st.get("done"):
             return last
     else:
@@ -484,12 +465,12 @@ def run_dagger(
                     if not torch.isfinite(norm):
                         raise TrainingDiverged(_diverged("gradient norm", norm, it, last))
                     opt.step()
-                    losses.append(float(loss))
+                    losses.append(float(loss.detach()))
             if log is not None:
                 row = {
                     "update": it + 1,
                     "steps": env_steps,
-                    "stage": "dagger",
+                    "phase": "dagger",
                     "beta": beta,
                     "loss/imitation": float(np.mean(losses)),
                     "sps": (env_steps - steps0) / max(time.monotonic() - t0, 1e-9),

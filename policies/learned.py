@@ -49,7 +49,9 @@ class LearnedPolicy(Policy):
 
         ck = load_policy_checkpoint(path)
         cfg = ck["config"]
-        model = build_actor_critic(cfg["policy"], spaces_from_shapes(cfg["obs_shapes"]), NetConfig.from_dict(cfg["net"]))
+        model = build_actor_critic(
+            cfg["policy"], spaces_from_shapes(cfg["obs_shapes"]), NetConfig.from_dict(cfg["net"])
+        )
         model.load_state_dict(ck["model"])
         est = None
         if "comm" in ck:

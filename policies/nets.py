@@ -216,7 +216,16 @@ def _pose_features(gps: torch.Tensor) -> torch.Tensor:
     return torch.cat([gps[:, :2] * DIST_SCALE, torch.cos(gps[:, 2:3]), torch.sin(gps[:, 2:3])], dim=1)
 
 
-class MessageBranch(nn.Module):
+class _Branch(nn.Module):
+    """An extra input: ``self.net`` ends in a linear layer to the core's input width."""
+
+    def zero_init(self) -> None:
+        """Last layer to zero: adding this branch leaves a loaded policy's outputs unchanged (finetune)."""
+        nn.init.zeros_(self.net[-1].weight)
+        nn.init.zeros_(self.net[-1].bias)
+
+
+class MessageBranch(_Branch):
     """`ddppo-int`: the raw encoded message S (tasks.comm.MessageLayout), scaled per field."""
 
     def __init__(self, dim: int, path_length: int, embed: int, out: int):
@@ -240,7 +249,7 @@ class MessageBranch(nn.Module):
         return self.net(x)
 
 
-class SocialBranch(nn.Module):
+class SocialBranch(_Branch):
     """`sda`: every human's last T poses (robot frame) -> MLP (T*4 -> 128 -> 128), mean over humans."""
 
     def __init__(self, history: int, embed: int, out: int):
@@ -253,7 +262,7 @@ class SocialBranch(nn.Module):
         return self.net(x.flatten(2)).mean(dim=1)
 
 
-class CommEstimateBranch(nn.Module):
+class CommEstimateBranch(_Branch):
     """`comm` / `comm-l`: the held COMM estimate (distance, bearing, age, valid), PointGoal-like."""
 
     def __init__(self, embed: int, out: int):
@@ -274,11 +283,6 @@ class CommEstimateBranch(nn.Module):
             dim=1,
         )
         return self.net(x)
-
-    def zero_init(self) -> None:
-        """Last layer to zero: adding this branch leaves a loaded policy's outputs unchanged."""
-        nn.init.zeros_(self.net[-1].weight)
-        nn.init.zeros_(self.net[-1].bias)
 
 
 # --- the actor-critic ----------------------------------------------------------------------------------
@@ -506,7 +510,5 @@ def transfer_weights(model: ActorCritic, state_dict: dict) -> list[str]:
         raise ValueError(f"the source checkpoint lacks {missing[:3]}: it is not a policy of this family")
     model.load_state_dict(state_dict, strict=False)
     for b in new:
-        if not hasattr(model.branches[b], "zero_init"):
-            raise ValueError(f"branch {b!r} cannot be added by fine-tuning (only the COMM estimate can)")
         model.zero_init_branch(b)
     return new

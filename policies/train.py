@@ -31,6 +31,9 @@ __all__ = ["COMM_POLICIES", "export_policy", "finetune", "train"]
 #: Configs whose input is a COMM estimate, and the COMM kind each needs.
 COMM_POLICIES = {"comm": "structured", "comm-l": "language"}
 POLICY_FILE = "policy.pt"
+#: What `finetune` can start from a trained `ddppo`: the paper's COMM recipe (comm, comm-l), and the
+#: message / social baselines from the same start (so comparisons with comm share start, recipe, steps).
+FINETUNE_POLICIES = ("comm", "comm-l", "ddppo-int", "sda")
 #: The COMM checkpoints `--comm` defaults to (shipped).
 DEFAULT_COMM = {
     "comm": "policies/checkpoints/comm_st_mlp.pt",
@@ -51,7 +54,9 @@ def _comm_blob(path: str | Path, policy: str) -> dict:
     return load_checkpoint(path, kind="comm")
 
 
-def _env_fns(policy, net_cfg, n_envs, *, teacher, comm_path, num_humans, scenes_root, task_overrides, verbaliser):
+def _env_fns(
+    policy, net_cfg, n_envs, *, teacher, comm_path, num_humans, scenes_root, task_overrides, verbaliser
+):
     req = env_requirements(policy, net_cfg)
     spec = TrainEnvSpec(
         obs_mode=req["obs_mode"],
@@ -171,35 +176,48 @@ def train(
         "comm_checkpoint": str(comm_path) if comm_path else None,
         "verbaliser": verbaliser,
     }
-    log_cls = _train_log()
     last = None
-    if bc_steps:
-        stage = run_dir / "dagger"
-        if not resume and force and (stage / "last.pt").exists():
-            (stage / "last.pt").unlink()
-        log = _make_log(log_cls, stage, dist, resume and (stage / "last.pt").is_file())
-        try:
-            with _progress(log, bc_steps, log_progress):
+    dagger_last = run_dir / "dagger" / "last.pt"
+    ppo_last = run_dir / "ppo" / "last.pt"
+    if not resume:
+        for p in (dagger_last, ppo_last):
+            p.unlink(missing_ok=True)  # --force: a fresh run in a reused folder
+    log = _make_log(run_dir, dist, resume)
+    try:
+        with _progress(log, bc_steps + ppo_steps, log_progress):
+            if bc_steps:
                 last = run_dagger(
                     dagger,
                     model,
                     fns,
-                    stage,
+                    dagger_last.parent,
                     dist,
                     log,
                     workers=workers,
                     meta=meta,
-                    resume=resume and (stage / "last.pt").is_file(),
+                    resume=resume and dagger_last.is_file(),
                     stop_after=stop_after,
                 )
-        finally:
-            if log is not None:
-                log.close()
-        model.load_state_dict(load_checkpoint(last, kind=CHECKPOINT_KIND)["model"])
-        if stop_after is not None and not load_checkpoint(last, kind=CHECKPOINT_KIND)["train"]["done"]:
-            return last
-    if ppo_steps:
-        last = _run_ppo(policy, model, ppo_args, ppo_steps, fns_no_teacher(spec, num_envs), run_dir, dist, meta, resume)
+                ck = load_checkpoint(last, kind=CHECKPOINT_KIND)
+                model.load_state_dict(ck["model"])
+                if not ck["train"]["done"]:
+                    return last  # stop_after (tests): stopped as if killed
+            if ppo_steps:
+                last = _run_ppo(
+                    model,
+                    ppo_args,
+                    ppo_steps,
+                    num_envs,
+                    workers,
+                    fns_no_teacher(spec, num_envs),
+                    run_dir,
+                    dist,
+                    log,
+                    meta,
+                    resume and ppo_last.is_file(),
+                )
+    finally:
+        log.close()
     out = export_policy(last, run_dir / POLICY_FILE, comm_blob=comm_blob, meta=meta)
     return out
 
@@ -222,46 +240,10 @@ def _cuda_dist(device: str):
     return Dist.from_env(device=device)
 
 
-def _train_log():
-    try:
-        from policies.train_log import TrainLog
-    except ModuleNotFoundError:  # TEMPORARY until h/ddp merges policies/train_log.py
-        return _JsonlLog
-    return TrainLog
+def _make_log(run_dir: Path, dist, resuming: bool):
+    from policies.train_log import TrainLog
 
-
-class _JsonlLog:  # TEMPORARY stand-in for policies.train_log.TrainLog (same calls)
-    def __init__(self, run_dir, is_main=True, resume_update=None):
-        import json
-        import time
-
-        self._json, self._time = json, time
-        Path(run_dir).mkdir(parents=True, exist_ok=True)
-        self.f = (Path(run_dir) / "train_log.jsonl").open("a")
-        self.last = 0.0
-
-    def log_update(self, row):
-        row = {**row, "time": self._time.time()}
-        self.f.write(self._json.dumps(row) + "\n")
-        self.f.flush()
-        if row["time"] - self.last > 30:
-            self.last = row["time"]
-            print({k: round(v, 3) if isinstance(v, float) else v for k, v in row.items()}, flush=True)
-
-    def progress(self, total):
-        return _NoProgress()
-
-    def close(self):
-        self.f.close()
-
-
-def _make_log(cls, run_dir: Path, dist, resuming: bool):
-    if cls is None:
-        return None
-    resume_update = None
-    if resuming:
-        resume_update = int(load_checkpoint(run_dir / "last.pt", kind=CHECKPOINT_KIND)["train"]["iteration"])
-    return cls(run_dir, dist.is_main, resume_update=resume_update)
+    return TrainLog(run_dir, dist.is_main, resume=resuming)
 
 
 class _NoProgress:
@@ -278,24 +260,20 @@ def _progress(log, total: int, on: bool):
     return log.progress(total)
 
 
-def _run_ppo(policy, model, ppo_args, ppo_steps, fns, run_dir, dist, meta, resume) -> Path:
-    try:
-        from policies import ppo
-    except ModuleNotFoundError:
-        raise ValueError("PPO is not available in this checkout (policies/ppo.py): use --ppo-steps 0") from None
-    args = ppo_args or ppo.PPOArgs()
-    args = type(args)(**{**asdict(args), "total_steps": ppo_steps}) if hasattr(args, "total_steps") else args
-    log_cls = _train_log()
+def _run_ppo(model, ppo_args, ppo_steps, num_envs, workers, fns, run_dir, dist, log, meta, resuming) -> Path:
+    from dataclasses import replace
+
+    from policies import ppo
+
+    args = replace(ppo_args or ppo.PPOArgs(), total_steps=ppo_steps, num_envs=num_envs, workers=workers)
     stage = Path(run_dir) / "ppo"
-    log = _make_log(log_cls, stage, dist, False) if log_cls else None
-    try:
-        return ppo.run_ppo(args, model, lambda: fns, stage, dist, log, start_checkpoint=None)
-    finally:
-        if log is not None:
-            log.close()
+    start = stage / "last.pt" if resuming else None
+    return ppo.run_ppo(args, model, fns, stage, dist, log, start_checkpoint=start, config=meta)
 
 
-def export_policy(last: Path | str, out: Path | str, comm_blob: dict | None = None, meta: dict | None = None) -> Path:
+def export_policy(
+    last: Path | str, out: Path | str, comm_blob: dict | None = None, meta: dict | None = None
+) -> Path:
     """A usable checkpoint from a training one: weights + config (+ the embedded COMM), without the
     optimiser, RNGs and replay buffer (a few hundred kB instead of MBs)."""
     ck = load_checkpoint(last, kind=CHECKPOINT_KIND, fix="train it again with `commnav train`")
@@ -317,10 +295,14 @@ def export_policy(last: Path | str, out: Path | str, comm_blob: dict | None = No
 
 
 def load_policy_checkpoint(path: Path | str) -> dict:
-    ck = load_checkpoint(path, kind=CHECKPOINT_KIND, fix="train one with `commnav train` (or restore the file)")
+    ck = load_checkpoint(
+        path, kind=CHECKPOINT_KIND, fix="train one with `commnav train` (or restore the file)"
+    )
     for key in ("policy", "net", "obs_shapes", "env"):
         if key not in ck.get("config", {}):
-            raise CheckpointError(f"checkpoint {path} lacks config.{key}: it was not written by `commnav train`")
+            raise CheckpointError(
+                f"checkpoint {path} lacks config.{key}: it was not written by `commnav train`"
+            )
     return ck
 
 
@@ -334,8 +316,11 @@ def finetune(
 ) -> Path:
     """Load a trained baseline (`ddppo`), add the frozen COMM input (zero-initialised: the loaded policy
     acts the same at step 0) and continue with the same recipe; returns `run_dir/policy.pt`."""
-    if policy not in COMM_POLICIES:
-        raise ValueError(f"finetune adds a COMM input: --policy must be one of {', '.join(COMM_POLICIES)}")
+    if policy not in FINETUNE_POLICIES:
+        raise ValueError(
+            f"finetune adds an input to a trained policy: --policy must be one of "
+            f" {', '.join(FINETUNE_POLICIES)}"
+        )
     src = load_policy_checkpoint(from_checkpoint)
     net_cfg = NetConfig.from_dict(src["config"]["net"])
     kwargs.setdefault("net_cfg", net_cfg)
