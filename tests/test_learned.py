@@ -1,0 +1,129 @@
+"""policies/learned.py (a trained checkpoint behind the Policy protocol) and the train / finetune CLI."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from policies.checkpoint import CheckpointError, load_checkpoint
+from policies.dagger import DAggerArgs
+from policies.learned import LearnedPolicy
+from policies.nets import NetConfig
+
+SMALL = NetConfig(hidden=32, embed=32)
+TINY = DAggerArgs(rollout=8, replay=2, epochs=1, save_every=2)
+
+
+@pytest.fixture(scope="module")
+def trained(built_scenes_root, tmp_path_factory):
+    from policies.train import finetune, train
+
+    root = tmp_path_factory.mktemp("learned")
+    common = dict(
+        dagger=TINY, num_envs=2, workers=1, scenes_root=built_scenes_root, net_cfg=SMALL, log_progress=False
+    )
+    ddppo = train("ddppo", root / "ddppo", bc_steps=16, **common)
+    sda = train("sda", root / "sda", bc_steps=16, **common)
+    comm = finetune(ddppo, root / "comm", policy="comm", bc_steps=16, **common)
+    return {"ddppo": ddppo, "sda": sda, "comm": comm}
+
+
+def run_episode(policy, env, seed, steps=60):
+    obs, info = env.reset(seed=seed)
+    policy.reset(seed, None)
+    actions = []
+    for _ in range(steps):
+        a = policy.act(obs, info)
+        assert a.shape == (2,) and a.dtype == np.float32 and np.all(np.abs(a) <= 1)
+        actions.append(a)
+        obs, _, te, tr, info = env.step(a)
+        if te or tr:
+            break
+    return np.array(actions)
+
+
+@pytest.mark.parametrize("name", ["ddppo", "sda", "comm"])
+def test_learned_policy_reads_its_requirements_and_is_deterministic(trained, built_scenes_root, name):
+    from tasks.env import CommNavEnv
+
+    policy = LearnedPolicy.from_checkpoint(trained[name])
+    expect = {
+        "ddppo": ("scan", "none", False),
+        "sda": ("scan", "none", True),
+        "comm": ("scan", "structured", False),
+    }[name]
+    assert (policy.obs_mode, policy.comm_mode, policy.privileged) == expect
+    assert ("target_pose" in policy.requires) == (name == "sda")
+    env = CommNavEnv(
+        obs_mode=policy.obs_mode,
+        comm_mode=policy.comm_mode,
+        privileged=policy.privileged,
+        scenes_root=built_scenes_root,
+        split="all",
+    )
+    first = run_episode(policy, env, seed=5)
+    again = run_episode(policy, env, seed=5)  # reset() clears the recurrent state (and held estimate)
+    np.testing.assert_array_equal(first, again)
+    env.close()
+
+
+def test_learned_policy_matches_the_trained_network(trained):
+    """The shipped (optimizer-stripped) policy.pt holds the trained weights exactly."""
+    ck = load_checkpoint(trained["ddppo"], kind="policy")
+    last = load_checkpoint(trained["ddppo"].parent / "dagger" / "last.pt", kind="policy")
+    assert "optimizer" not in ck and "rng" not in ck and "optimizer" in last
+    for k, v in last["model"].items():
+        assert torch.equal(v, ck["model"][k])
+    assert ck["config"]["recipe"] == "dagger" and ck["config"]["teacher"] == "explorer"
+    policy = LearnedPolicy.from_checkpoint(trained["ddppo"])
+    for k, v in policy.model.state_dict().items():
+        assert torch.equal(v, last["model"][k])
+
+
+def test_learned_policy_errors(trained, tmp_path):
+    policy = LearnedPolicy.from_checkpoint(trained["ddppo"])
+    policy.reset(0, None)
+    with pytest.raises(KeyError, match="obs_mode='scan'"):
+        policy.act({"gps_compass": np.zeros(3)}, {})
+    bad = tmp_path / "bad.pt"
+    bad.write_bytes(b"not a checkpoint")
+    with pytest.raises(CheckpointError, match="corrupt"):
+        LearnedPolicy.from_checkpoint(bad)
+    with pytest.raises(CheckpointError, match="holds a 'comm' model"):
+        LearnedPolicy.from_checkpoint("policies/checkpoints/comm_st_mlp.pt")
+
+
+def test_cli_train_and_finetune(built_scenes_root, tmp_path):
+    from typer.testing import CliRunner
+
+    from commnav_cli.main import app
+
+    runner = CliRunner()
+    out = tmp_path / "run"
+    base = [
+        "--scenes", str(built_scenes_root), "--num-envs", "2", "--workers", "1", "--bc-rollout", "8",
+        "--save-every", "2", "--bc-replay", "1", "--bc-epochs", "1",
+    ]  # fmt: skip
+    r = runner.invoke(
+        app, ["train", "--policy", "ddppo", "--out", str(out), "--bc-steps", "16", "--hidden", "16", *base]
+    )
+    assert r.exit_code == 0, r.output
+    assert (out / "policy.pt").is_file() and (out / "train_log.jsonl").is_file()
+    r = runner.invoke(app, ["train", "--policy", "ddppo", "--out", str(out), "--bc-steps", "16", *base])
+    assert r.exit_code == 2 and "--resume" in r.output
+    r = runner.invoke(app, ["train", "--policy", "comm", "--out", str(tmp_path / "c"), *base])
+    assert r.exit_code == 2 and "commnav finetune" in r.output
+    r = runner.invoke(
+        app,
+        ["finetune", "--from", str(out / "policy.pt"), "--policy", "comm", "--comm",
+         "policies/checkpoints/comm_l_precise.pt", "--out", str(tmp_path / "ft"), "--bc-steps", "16", *base],
+    )  # fmt: skip
+    assert r.exit_code == 2 and "language COMM" in r.output
+    r = runner.invoke(
+        app,
+        ["finetune", "--from", str(out / "policy.pt"), "--policy", "ddppo-int", "--out",
+         str(tmp_path / "ft"), "--bc-steps", "16", *base],
+    )  # fmt: skip
+    assert r.exit_code == 0, r.output
+    assert load_checkpoint(tmp_path / "ft" / "policy.pt", kind="policy")["config"]["policy"] == "ddppo-int"
