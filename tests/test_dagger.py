@@ -162,3 +162,25 @@ def test_train_then_finetune_comm(built_scenes_root, tmp_path):
         )
     with pytest.raises(ValueError, match="--policy must be one of"):
         finetune(base, tmp_path / "y", policy="ddppo", bc_steps=8, **common)
+
+
+def test_dagger_then_ppo(built_scenes_root, tmp_path):
+    """The default recipe: DAgger, then PPO continues from the student's weights (policies.ppo)."""
+    from policies.ppo import PPOArgs
+    from policies.train import train
+
+    tiny = DAggerArgs(rollout=8, replay=2, epochs=1, save_every=2)
+    ppo = PPOArgs(rollout=8, epochs=1, minibatches=1, save_every=1, vector_mode="sync")
+    out = train(
+        "ddppo", tmp_path, bc_steps=16, ppo_steps=16, dagger=tiny, ppo_args=ppo, num_envs=2, workers=1,
+        scenes_root=built_scenes_root, net_cfg=SMALL, log_progress=False,
+    )  # fmt: skip
+    ck = load_checkpoint(out, kind="policy")
+    assert ck["config"]["recipe"] == "dagger+ppo"
+    student = load_checkpoint(tmp_path / "dagger" / "last.pt", kind="policy")["model"]
+    ppo_last = load_checkpoint(tmp_path / "ppo" / "last.pt", kind="policy")["model"]
+    assert all(torch.equal(ck["model"][k], v) for k, v in ppo_last.items())
+    assert any(not torch.equal(student[k], v) for k, v in ppo_last.items())  # PPO moved the weights
+    from policies.train_log import read_train_log
+
+    assert {r["phase"] for r in read_train_log(tmp_path)} == {"dagger", "ppo"}
