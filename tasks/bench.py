@@ -23,6 +23,11 @@ less. Single-env windows of the backends are interleaved in chunks over the same
 6. the cost of an episode reset, in a compiled house and in a new one;
 7. memory: the resident set of one env (in a fresh process) after visiting every train house;
 8. the numba JIT: loading the compiled column caster from its on-disk cache in this process.
+
+Every speed is printed twice: wall-clock steps/s, and steps per CPU-second (`time.process_time` of the
+stepping process; for vector envs and independent processes the CPU time of every process involved,
+from /proc). On a machine shared with other work the wall-clock figure falls with the load while the
+CPU-time figure mostly does not: it is what one core gives when the env has it to itself.
 """
 
 from __future__ import annotations
@@ -85,39 +90,43 @@ def _episode(env, seed: int, warmup: int):
 
 def time_one_env(
     env, steps: int, warmup: int = DEFAULT_WARMUP_STEPS, episodes: int = EPISODES, seed: int = 0
-) -> float:
-    """Steady-state steps/s of one env: `steps` timed steps in each of `episodes` episodes."""
+) -> tuple[float, float]:
+    """Steady-state (steps/s, steps per CPU-second) of one env: `steps` timed steps in each of
+    `episodes` episodes."""
     warmup, steps = _window(steps, warmup, env.cfg.max_episode_steps)
-    elapsed = 0.0
+    elapsed = cpu = 0.0
     for k in range(episodes):
         step = _episode(env, seed + k, warmup)
-        start = time.perf_counter()
+        start, cpu0 = time.perf_counter(), time.process_time()
         for _ in range(steps):
             step()
         elapsed += time.perf_counter() - start
-    return steps * episodes / elapsed
+        cpu += time.process_time() - cpu0
+    return steps * episodes / elapsed, steps * episodes / cpu
 
 
 def time_interleaved(
     envs: dict, steps: int, warmup: int = DEFAULT_WARMUP_STEPS, episodes: int = EPISODES, seed: int = 0
-) -> dict:
-    """Steady-state steps/s of several envs (e.g. one per depth backend) on the same episodes, their
-    timed windows cut into `INTERLEAVE_CHUNKS` chunks that alternate between the envs, so a change in
-    machine load hits all of them alike."""
+) -> tuple[dict, dict]:
+    """Steady-state steps/s and steps per CPU-second of several envs (e.g. one per depth backend) on the
+    same episodes, their timed windows cut into `INTERLEAVE_CHUNKS` chunks that alternate between the
+    envs, so a change in machine load hits all of them alike."""
     first = next(iter(envs.values()))
     warmup, steps = _window(steps, warmup, first.cfg.max_episode_steps)
     elapsed = dict.fromkeys(envs, 0.0)
+    cpu = dict.fromkeys(envs, 0.0)
     chunk = max(1, steps // INTERLEAVE_CHUNKS)
     for k in range(episodes):
         stepping = {name: _episode(env, seed + k, warmup) for name, env in envs.items()}
         for _ in range(steps // chunk):
             for name, step in stepping.items():
-                start = time.perf_counter()
+                start, cpu0 = time.perf_counter(), time.process_time()
                 for _ in range(chunk):
                     step()
                 elapsed[name] += time.perf_counter() - start
+                cpu[name] += time.process_time() - cpu0
     n = (steps // chunk) * chunk * episodes
-    return {name: n / t for name, t in elapsed.items()}
+    return {name: n / t for name, t in elapsed.items()}, {name: n / t for name, t in cpu.items()}
 
 
 class _Timed:
@@ -150,7 +159,7 @@ def profile_phases(
         "end_step": "comm + queries",
     }
     t = defaultdict(float)
-    sensor = hits = misses = total = 0.0
+    sensor = hits = misses = total = cpu = 0.0
     for k in range(episodes):
         step = _episode(env, seed + k, warmup)
         task, world = env.task, env.world
@@ -164,11 +173,12 @@ def profile_phases(
             builder.depth = timed = _Timed(depth)
         cache_info = getattr(world.geodesic, "cache_info", None)  # a cached geodesic service only
         cache0 = dict(cache_info()) if cache_info else {"hits": 0, "misses": 0}
-        start = time.perf_counter()
+        start, cpu0 = time.perf_counter(), time.process_time()
         try:
             for _ in range(steps):
                 step()  # restarts an early-ended episode in the same house (timed as bookkeeping)
             total += time.perf_counter() - start
+            cpu += time.process_time() - cpu0
         finally:
             for name in timers:
                 delattr(env if name in ("evaluate", "_get_obs") else world, name)
@@ -194,6 +204,7 @@ def profile_phases(
     phases["reward, bookkeeping, loop"] = max(0.0, total / n * 1e6 - sum(phases.values()))
     return {
         "steps_per_s": n / total,
+        "cpu_steps_per_s": n / cpu,
         "us_per_step": phases,
         "geodesic_cache_hit_rate": hits / (hits + misses) if hits + misses else None,
     }
@@ -233,10 +244,10 @@ def _independent_worker(
     warmup, steps = _window(steps, warmup, env.cfg.max_episode_steps)
     step = _episode(env, seed, warmup)
     barrier.wait()  # all processes time the same wall-clock window
-    start = time.perf_counter()
+    start, cpu0 = time.perf_counter(), time.process_time()
     for _ in range(steps):
         step()
-    results.put(steps / (time.perf_counter() - start))
+    results.put((steps / (time.perf_counter() - start), steps / (time.process_time() - cpu0)))
     env.close()
 
 
@@ -265,8 +276,10 @@ def time_independent(
     warmup: int = DEFAULT_WARMUP_STEPS,
     seed: int = 0,
     scene_names=None,
-) -> list[float]:
-    """steps/s of each of `processes` spawned processes stepping their own env at the same time."""
+    with_cpu: bool = False,
+):
+    """steps/s of each of `processes` spawned processes stepping their own env at the same time (with
+    `with_cpu`: that list and the list of each one's steps per CPU-second)."""
     ctx = mp.get_context("spawn")
     barrier, results = ctx.Barrier(processes), ctx.Queue()
     procs = [
@@ -283,7 +296,30 @@ def time_independent(
     rates = [_get_result(results, procs) for _ in procs]
     for p in procs:
         p.join()
-    return rates
+    walls, cpus = [r[0] for r in rates], [r[1] for r in rates]
+    return (walls, cpus) if with_cpu else walls
+
+
+def _tree_cpu_s() -> float | None:
+    """CPU seconds (user + system) of this process and all its live descendants (Linux /proc), or None
+    where /proc does not tell (the vector-env workers' CPU time is then not reported)."""
+    tick = os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") else 100
+    total, todo, seen = 0, [os.getpid()], set()
+    try:
+        while todo:
+            pid = todo.pop()
+            if pid in seen:
+                continue
+            seen.add(pid)
+            with open(f"/proc/{pid}/stat") as f:
+                fields = f.read().rsplit(")", 1)[1].split()
+            total += int(fields[11]) + int(fields[12])  # utime, stime (fields 14 and 15 of stat)
+            for tid in os.listdir(f"/proc/{pid}/task"):
+                with open(f"/proc/{pid}/task/{tid}/children") as f:
+                    todo.extend(int(c) for c in f.read().split())
+    except (OSError, ValueError, IndexError):
+        return None
+    return total / tick
 
 
 def time_vector(
@@ -296,9 +332,11 @@ def time_vector(
     workers: int | None = None,
     seed: int = 0,
     scene_names=None,
-) -> float:
+    with_cpu: bool = False,
+):
     """Aggregate steps/s of a vector env: `steps` timed vector steps after `warmup` vector steps in the
-    episodes of one reset (auto-resets inside the timed window are rare: an early collision)."""
+    episodes of one reset (auto-resets inside the timed window are rare: an early collision). With
+    `with_cpu`: (steps/s, steps per CPU-second of this process and its workers together, or None)."""
     from tasks.config import TaskConfig
     from tasks.vector import make_vector_env
 
@@ -317,10 +355,16 @@ def time_vector(
         venv.reset(seed=seed)
         for _ in range(warmup):
             venv.step(rng.uniform(-1, 1, size=(num_envs, 2)))
-        start = time.perf_counter()
-        for _ in range(steps):
-            venv.step(rng.uniform(-1, 1, size=(num_envs, 2)))
-        return steps * num_envs / (time.perf_counter() - start)
+        actions = [rng.uniform(-1, 1, size=(num_envs, 2)) for _ in range(steps)]
+        start, cpu0 = time.perf_counter(), _tree_cpu_s()
+        for a in actions:
+            venv.step(a)
+        wall, cpu1 = time.perf_counter() - start, _tree_cpu_s()
+        rate = steps * num_envs / wall
+        if not with_cpu:
+            return rate
+        cpu = None if cpu0 is None or cpu1 is None or cpu1 <= cpu0 else steps * num_envs / (cpu1 - cpu0)
+        return rate, cpu
     finally:
         venv.close()
 
@@ -409,6 +453,14 @@ def rss_after_houses(
 
 
 # --- the command ---------------------------------------------------------------------------------------
+def _load() -> str:
+    """The 1-minute load average (`uptime`), printed beside every timing."""
+    try:
+        return f"{os.getloadavg()[0]:.1f}"
+    except OSError:
+        return "?"
+
+
 def _ratio(value: float, reference: float | None) -> str:
     return f"{value / reference:.2f}x" if reference else "-"
 
@@ -467,17 +519,30 @@ def bench_env(
     warm, timed = _window(steps, warmup, envs[main].cfg.max_episode_steps)
 
     # 1. one env, one process
-    rates = time_interleaved(envs, steps, warmup)
-    ref = rates[REFERENCE_BACKEND]
+    load0 = _load()
+    rates, cpu_rates = time_interleaved(envs, steps, warmup)
+    ref, cpu_ref = rates[REFERENCE_BACKEND], cpu_rates[REFERENCE_BACKEND]
     table = Table(
         title=f"commnav bench env — 1 env, 1 process, default config (2 humans, obs_mode=depth); "
-        f"{timed} timed steps x {EPISODES} episodes after {warm} warm-up steps, backends interleaved"
+        f"{timed} timed steps x {EPISODES} episodes after {warm} warm-up steps, backends interleaved; "
+        f"load average {load0} -> {_load()}"
     )
-    for col in ("depth backend", "steps/s", "µs/step", f"vs {REFERENCE_BACKEND}"):
+    cols = ("depth backend", "steps/s", "µs/step", "steps/CPU-s", "CPU µs/step", f"vs {REFERENCE_BACKEND}")
+    for col in (*cols, "(CPU)"):
         table.add_column(col, justify="left" if col == "depth backend" else "right")
     for b, r in rates.items():
+        c = cpu_rates[b]
         results["backends"][b]["one_env_steps_per_s"] = r
-        table.add_row(b, f"{r:,.0f}", f"{1e6 / r:,.0f}", _ratio(r, ref))
+        results["backends"][b]["one_env_steps_per_cpu_s"] = c
+        table.add_row(
+            b,
+            f"{r:,.0f}",
+            f"{1e6 / r:,.0f}",
+            f"{c:,.0f}",
+            f"{1e6 / c:,.0f}",
+            _ratio(r, ref),
+            _ratio(c, cpu_ref),
+        )
     console.print(table)
 
     # 2. where the time goes
@@ -510,6 +575,10 @@ def bench_env(
     phases.add_row(
         "steps/s (timed with the phase timers)", *(f"{p['steps_per_s']:,.0f}" for p in profiles.values())
     )
+    phases.add_row(
+        "steps/CPU-s (timed with the phase timers)",
+        *(f"{p['cpu_steps_per_s']:,.0f}" for p in profiles.values()),
+    )
     hit = [p["geodesic_cache_hit_rate"] for p in profiles.values()]
     if any(h is not None for h in hit):
         phases.add_row("geodesic cache hit rate", *("-" if h is None else f"{h:.0%}" for h in hit))
@@ -517,8 +586,11 @@ def bench_env(
 
     # 3-5. all cores, vector envs, other modes
     vec_steps = max(50, timed // 4)
-    independent = time_independent(cores, steps, main, scenes_root, warmup=warmup, scene_names=names)
-    vec = {"scene_names": names}
+    load0 = _load()
+    independent, independent_cpu = time_independent(
+        cores, steps, main, scenes_root, warmup=warmup, scene_names=names, with_cpu=True
+    )
+    vec = {"scene_names": names, "with_cpu": True}
     procs = {
         b: time_vector("processes", num_envs, vec_steps, b, scenes_root, warmup, workers=cores, **vec)
         for b in backends
@@ -530,36 +602,56 @@ def bench_env(
         env = _make_env(main, scenes_root, obs_mode=obs_mode, scene_names=names)
         modes[obs_mode] = time_one_env(env, steps, warmup)
         env.close()
-    agg = sum(independent)
-    one = rates[main]
+    agg, agg_cpu = sum(independent), sum(independent_cpu)
+    one, one_cpu = rates[main], cpu_rates[main]
     results["backends"][main].update(
         independent_processes_steps_per_s=agg,
         independent_per_process=independent,
-        async_vector_steps_per_s=async_,
-        threads_steps_per_s=threads,
-        state_steps_per_s=modes["state"],
-        scan_steps_per_s=modes["scan"],
+        independent_per_process_cpu=independent_cpu,
+        async_vector_steps_per_s=async_[0],
+        async_vector_steps_per_cpu_s=async_[1],
+        threads_steps_per_s=threads[0],
+        threads_steps_per_cpu_s=threads[1],
+        state_steps_per_s=modes["state"][0],
+        state_steps_per_cpu_s=modes["state"][1],
+        scan_steps_per_s=modes["scan"][0],
+        scan_steps_per_cpu_s=modes["scan"][1],
     )
-    for b, r in procs.items():
+    for b, (r, c) in procs.items():
         results["backends"][b]["process_vector_steps_per_s"] = r
+        results["backends"][b]["process_vector_steps_per_cpu_s"] = c
     results.update(processes=cores, num_envs=num_envs)
-    table = Table(title=f"all {cores} cores and other modes (depth_backend={main} unless named)")
-    for col in ("measurement", "steps/s", f"vs 1 env ({main})", f"vs {REFERENCE_BACKEND} same setup"):
+    table = Table(
+        title=f"all {cores} cores and other modes (depth_backend={main} unless named); load average "
+        f"{load0} -> {_load()}; steps/CPU-s: steps per CPU-second of every process involved"
+    )
+    cols = ("measurement", "steps/s", f"vs 1 env ({main})", f"vs {REFERENCE_BACKEND} same setup")
+    for col in (*cols, "steps/CPU-s", "vs 1 env (CPU)"):
         table.add_column(col, justify="left" if col == "measurement" else "right")
+
+    def cpu_cells(c):
+        return ("-", "-") if c is None else (f"{c:,.0f}", _ratio(c, one_cpu))
+
     each = ", ".join(f"{r:,.0f}" for r in independent)
     label = f"{cores} independent processes, 1 env each (the ceiling; each {each})"
-    table.add_row(label, f"{agg:,.0f}", _ratio(agg, one), "")
-    for b, r in procs.items():
+    table.add_row(
+        label, f"{agg:,.0f}", _ratio(agg, one), "", f"{agg_cpu:,.0f} (sum)", _ratio(agg_cpu, one_cpu)
+    )
+    for b, (r, c) in procs.items():
         label = f"ProcessVectorEnv, {num_envs} envs on {cores} workers, {b}"
-        table.add_row(label, f"{r:,.0f}", _ratio(r, one), _ratio(r, procs[REFERENCE_BACKEND]))
-    table.add_row(f"gymnasium AsyncVectorEnv, {cores} processes", f"{async_:,.0f}", _ratio(async_, one), "")
-    table.add_row(
-        f"ThreadedVectorEnv, {num_envs} envs, 1 process", f"{threads:,.0f}", _ratio(threads, one), ""
-    )
-    table.add_row(
-        '1 env, obs_mode="state" (no images)', f"{modes['state']:,.0f}", _ratio(modes["state"], one), ""
-    )
-    table.add_row('1 env, obs_mode="scan"', f"{modes['scan']:,.0f}", _ratio(modes["scan"], one), "")
+        table.add_row(
+            label, f"{r:,.0f}", _ratio(r, one), _ratio(r, procs[REFERENCE_BACKEND][0]), *cpu_cells(c)
+        )
+    label = f"gymnasium AsyncVectorEnv, {cores} processes"
+    table.add_row(label, f"{async_[0]:,.0f}", _ratio(async_[0], one), "", *cpu_cells(async_[1]))
+    label = f"ThreadedVectorEnv, {num_envs} envs, 1 process"
+    table.add_row(label, f"{threads[0]:,.0f}", _ratio(threads[0], one), "", *cpu_cells(threads[1]))
+    for obs_mode, label in (
+        ("state", '1 env, obs_mode="state" (no images)'),
+        ("scan", '1 env, obs_mode="scan"'),
+    ):
+        r, c = modes[obs_mode]
+        table.add_row(label, f"{r:,.0f}", _ratio(r, one), "", *cpu_cells(c))
     console.print(table)
 
     # 7-8. memory, JIT
