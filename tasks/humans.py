@@ -846,9 +846,8 @@ class HumanCrowd:
                 # ones before it moves anybody, and the robot agent's own new velocity is overwritten)
                 sim.set_agent_velocity(self._robot_id, rv)
             sim.do_step()
-        for i, sim in enumerate(self._sim_of):
-            v = sim.get_agent_velocity(i)
-            F[i, _OVX], F[i, _OVY] = v.x, v.y
+        vel = [sim.get_agent_velocity(i) for i, sim in enumerate(self._sim_of)]
+        F[:, _OVX : _OVY + 1] = [(v.x, v.y) for v in vel]  # one write instead of 2 N element writes
         if _move(F, self._IS, self._WP, self._prm, rx, ry, -1, self._t + 1) == _ASK_GATE:
             # A pair ends within rounding of contact: decide with the reference expression (libm pow).
             ex, ey = F[:, _SEX].tolist(), F[:, _SEY].tolist()

@@ -24,6 +24,10 @@ from tasks.frames import wrap_angle
 from tasks.humans import HumanCrowd
 from tasks.sensors import _STRUCTURE_MASK
 
+#: Slack (m) of the "no human can touch the robot this step" bound (`CommNavWorld._contact_reach`): the
+#: robot moves at most max_linear_per_step (1/12 m) in a step; the rest is margin.
+_REACH_SLACK = 0.5
+
 
 @dataclass
 class Episode:
@@ -168,6 +172,64 @@ class CommNavWorld:
         self._yaw_next = 0.0
         self._linear_scale = (float(self.cfg.max_linear_per_step), float(self.cfg.control_timestep))
         self._angular_scale = (float(self.cfg.max_angular_per_step), float(self.cfg.control_timestep))
+        self._reach = self._contact_reach()
+        self._humans_far: bool | None = None
+
+    def _contact_reach(self) -> float:
+        """A horizontal robot-human distance (m, from the robot's base body to a human's mocap position)
+        beyond which no robot geom can touch that human's geoms during one control step.
+
+        Each side's horizontal reach: the farthest corner of any colliding geom's bounding box
+        (`geom_aabb`, which holds the geom) from its body's origin, plus the geom margin; the robot only
+        yaws and the humans' mocap bodies only yaw, so these reaches hold at every pose (checked at two
+        poses: a model where they do not gets `math.inf`, never skip). Contacts need the geometries
+        within a margin, so none can exist beyond the two reaches plus `_REACH_SLACK` (the robot's
+        motion within a step). Explicit contact pairs (own margins) also get `math.inf`."""
+        m = self.model
+        if m.npair:
+            return math.inf
+        collides = (m.geom_contype != 0) | (m.geom_conaffinity != 0)
+        probe = mujoco.MjData(m)  # a scratch state: the episode's MjData is left alone
+        signs = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], dtype=float)
+
+        def reach(geoms, body) -> float:
+            mujoco.mj_kinematics(m, probe)
+            r = 0.0
+            for g in geoms:
+                if collides[g]:
+                    box = m.geom_aabb[g]
+                    corners = (
+                        probe.geom_xpos[g] + (box[:3] + signs * box[3:]) @ probe.geom_xmat[g].reshape(3, 3).T
+                    )
+                    offset = float(np.hypot(*(corners[:, :2] - probe.xpos[body, :2]).T).max())
+                    r = max(r, offset + float(m.geom_margin[g]))
+            return r
+
+        def both(pose: tuple[float, float, float]) -> float:
+            probe.qpos[self.qpos_adr] = pose
+            half = 0.5 * pose[2]
+            probe.mocap_quat[self.human_mocap] = (math.cos(half), 0.0, 0.0, math.sin(half))
+            robot = reach(np.flatnonzero(self.geom_is_robot), self.robot_body)
+            humans = [
+                reach(np.flatnonzero(self.geom_human == k), b) for k, b in enumerate(self.human_body_ids)
+            ]
+            return robot + max(humans, default=0.0)
+
+        bound = both((0.0, 0.0, 0.0))
+        if abs(both((1.7, -2.3, 1.1)) - bound) > 1e-9:
+            return math.inf  # some geom does not turn rigidly about its body's vertical axis
+        return bound + _REACH_SLACK
+
+    def _no_human_in_reach(self) -> bool:
+        """True when no human can touch the robot during this control step (see `_contact_reach`)."""
+        far = self._humans_far
+        if far is None:
+            rx, ry = self.data.xpos[self.robot_body, :2].tolist()
+            reach = self._reach
+            far = self._humans_far = all(
+                math.hypot(hx - rx, hy - ry) > reach for hx, hy in self.crowd.positions.tolist()
+            )
+        return far
 
     # --- state accessors ----------------------------------------------------------------------
     @property
@@ -271,6 +333,7 @@ class CommNavWorld:
         self.prev_action = np.array([a0, a1], dtype=np.float32)
         self.step_wall_contact = False
         self.collided_human = -1
+        self._humans_far = None  # decided at the first contact scan that needs it
 
     def set_base_velocity(self) -> None:
         """Set the base's joint velocities to the command, in the world frame (composer: `before_substep`).
@@ -470,15 +533,18 @@ class CommNavWorld:
     def scan_contacts(self) -> None:
         """Record robot-human and robot-wall contacts of the current physics state."""
         d = self.data
-        ncon = d.ncon
-        if ncon == 0:
+        if d.ncon == 0:
+            return
+        # Nothing a scan could add: a wall contact is recorded and the human is (or no human can be) too.
+        # The common case is the robot driving along a wall, in contact at every substep.
+        if self.step_wall_contact and (self.collided_human >= 0 or self._no_human_in_reach()):
             return
         is_robot, human_of, is_structure = (
             self._geom_is_robot_list,
             self._geom_human_list,
             self._geom_is_structure_list,
         )
-        for g0, g1 in d.contact.geom[:ncon].tolist():
+        for g0, g1 in d.contact.geom.tolist():  # (MjData.contact holds exactly the ncon contacts)
             if is_robot[g0]:
                 other = g1
             elif is_robot[g1]:
