@@ -733,6 +733,43 @@ def bench_collect_cmd(
     bench_collect(instances, workers, DEFAULT_EVERY if every is None else every, scenes)
 
 
+@bench_app.command("train")
+@user_errors
+def bench_train_cmd(
+    policy: str = typer.Option("ddppo", help="learned policy config"),
+    encoder: str = typer.Option("scan", help="scan | cnn"),
+    core: str = typer.Option("gru", help="gru | lstm"),
+    hidden: int = typer.Option(128, help="recurrent core width"),
+    num_envs: int = typer.Option(8, "--num-envs", help="envs (one rank)"),
+    workers: int = typer.Option(2, help="env worker processes"),
+    rollout: int = typer.Option(128, help="steps per env per update"),
+    updates: int = typer.Option(8, help="timed PPO updates"),
+    warmup: int = typer.Option(2, help="untimed updates first (spawn, compiles, caches)"),
+    bf16: bool = typer.Option(False, help="bf16 autocast in the update"),
+    update_threads: int = typer.Option(None, "--update-threads", help="torch threads in the update phase"),
+    scenes: Path = SCENES_OPT,
+):
+    """End-to-end training env-steps/s (env + inference + update), per phase, with the load average and
+    the ratio to the paper's DD-PPO speed."""
+    from policies.bench_train import bench_train
+
+    bench_train(
+        policy=policy,
+        encoder=encoder,
+        core=core,
+        hidden=hidden,
+        num_envs=num_envs,
+        workers=workers,
+        rollout=rollout,
+        updates=updates,
+        warmup=warmup,
+        bf16=bf16,
+        update_threads=update_threads,
+        scenes_root=scenes,
+        print_fn=typer.echo,
+    )
+
+
 def main() -> None:
     app()
 
