@@ -1,6 +1,7 @@
 """`commnav plot-training RUN [RUN ...]`: learning curves of training runs -> RUN/learning_curves.png.
 
-Reads each run's ``train_log.jsonl`` (policies/train_log.py) and draws, against env steps:
+Reads each run's ``train_log.jsonl`` (policies/train_log.py) and draws, against env steps (over all
+phases: a dotted line where one ends, e.g. DAgger -> PPO):
 episode metrics (``S``, ``ES``, ``SPS``: running means over the last episodes), every ``loss/*`` key,
 and steps/s. Several runs are overlaid (labelled by folder name). The PNG embeds no timestamp, so the
 same logs give the same bytes.
@@ -29,8 +30,9 @@ def _series(rows: list[dict], key: str) -> tuple[list[float], list[float]]:
     xs, ys = [], []
     for r in rows:
         v = r.get(key)
-        if isinstance(v, int | float) and not isinstance(v, bool) and "steps" in r:
-            xs.append(r["steps"])
+        x = r.get("run_steps", r.get("steps"))
+        if isinstance(v, int | float) and not isinstance(v, bool) and x is not None:
+            xs.append(x)
             ys.append(v)
     return xs, ys
 
@@ -56,6 +58,10 @@ def plot_training(run_dirs: list[Path | str], out: Path | str | None = None) -> 
                 if xs:
                     label = key if len(runs) == 1 else f"{name}: {key}"
                     ax.plot(xs, ys, label=label, linewidth=1.2)
+        for _name, rows in runs:
+            for prev, row in zip(rows, rows[1:], strict=False):
+                if row.get("phase") != prev.get("phase"):  # e.g. DAgger -> PPO
+                    ax.axvline(prev.get("run_steps", 0), color="grey", linestyle=":", linewidth=1)
         ax.set_title(title)
         ax.set_xlabel("env steps")
         if title == "losses" and loss_keys:

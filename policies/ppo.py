@@ -116,8 +116,6 @@ class PPOArgs:
     less far from the BC behaviour). None keeps the model's."""
     bf16: bool = False
     """bf16 autocast for the update only (faster on this CPU; slower for batch-16 inference)."""
-    device: str = "cpu"
-    """cpu | cuda (cuda:LOCAL_RANK under torchrun). One code path."""
     threads: int = 1
     """torch threads while envs step (1: two collapse 10-70x when env workers hold the cores)."""
     update_threads: int | None = None
@@ -338,7 +336,8 @@ def run_ppo(
 
     envs = make_envs(make_env_fns, args, sync_seed(args.seed, dist.rank, update))
     T, N = args.rollout, args.num_envs
-    bar = log.progress(args.total_steps, update * steps_per_update) if log is not None else _null()
+    # One bar per run: a caller running several phases (train.py: DAgger, then PPO) opened it already.
+    bar = log.progress(args.total_steps) if log is not None and not log.in_progress else _null()
     try:
         with bar:
             first = True

@@ -1,11 +1,13 @@
 """Training logs: one JSONL line per update, TensorBoard scalars, a progress bar.
 
 ``TrainLog(run_dir, is_main)``:
-- ``log_update(row)`` appends ``row`` (plus wall ``time``) as one line of ``run_dir/train_log.jsonl``
-  and writes its numeric values as TensorBoard scalars under ``run_dir/tb/`` at x = ``row["steps"]``
-  (env steps over all ranks). Keys with a slash group in TensorBoard (``loss/policy``, ``episode/ES``).
+- ``log_update(row)`` appends ``row`` (plus wall ``time`` and ``run_steps``) as one line of
+  ``run_dir/train_log.jsonl`` and writes its numeric values as TensorBoard scalars under ``run_dir/tb/``
+  at x = ``run_steps``: the row's ``steps`` (env steps of its phase, over all ranks) plus the steps of
+  the phases logged before it (a DAgger warm start, then PPO, on one axis). Keys with a slash group in
+  TensorBoard (``loss/policy``).
 - ``progress(total_steps)`` is a context: a rich bar with steps/s and the running S / ES, advanced by
-  every ``log_update`` (``steps``, ``S``, ``ES``). Where stderr is not a terminal (nohup, a pipe) it
+  every ``log_update`` (``run_steps``, ``S``, ``ES``). Where stderr is not a terminal (nohup, a pipe) it
   prints one plain line every ``print_every_s`` seconds instead.
 - On another rank than 0 (``is_main=False``) every method does nothing: rank 0 logs for all.
 
@@ -72,21 +74,41 @@ class TrainLog:
         self._want_tb = tensorboard
         self._purge_step = None
         self._tb = None
-        self._bar = None
-        self._plain = None  # (total, t0, steps0, last print time) when printing plain lines
+        self._bar = None  # (rich Progress, task id) inside progress() on a terminal
+        self._plain = None  # (total, last print time) inside progress() off a terminal
+        self._rate0 = None  # (run_steps, time) of the first row inside progress(): the steps/s baseline
         self._file = None
+        # Phases (DAgger then PPO) count their own steps from 0; `run_steps` adds the steps of the
+        # phases logged before, so TensorBoard, the bar and the plot have one x axis.
+        self._offsets: dict = {}
+        self._run_steps = 0
         if not is_main:
             return
         self.run_dir.mkdir(parents=True, exist_ok=True)
         path = self.run_dir / LOG_FILE
         if not resume and path.is_file():
             path.unlink()  # a fresh run in a reused folder (the caller checked --force)
+        if path.is_file():
+            self._replay(read_train_log(self.run_dir))
         self._file = path.open("a")
+
+    def _replay(self, rows: list[dict]) -> None:
+        self._offsets, self._run_steps = {}, 0
+        for r in rows:
+            self._place(r)
+
+    def _place(self, row: dict) -> int:
+        """The row's position on the run's x axis (env steps since the run's first phase began)."""
+        phase = row.get("phase")
+        if phase not in self._offsets:
+            self._offsets[phase] = self._run_steps
+        self._run_steps = self._offsets[phase] + int(row.get("steps", 0))
+        return self._run_steps
 
     def rewind(self, update: int, steps: int, phase: str | None = None) -> None:
         """Resuming from the checkpoint taken after ``update`` updates (``steps`` env steps): drop the
         rows logged after it (of ``phase`` only, when given: another phase's rows stay), and purge
-        TensorBoard's events past ``steps``, so the resumed run's log reads as one run."""
+        TensorBoard's events past it, so the resumed run's log reads as one run."""
         if not self.is_main:
             return
         self._file.close()
@@ -97,13 +119,16 @@ class TrainLog:
                 return True
             return r.get("update", -1) <= update
 
-        body = "".join(json.dumps(r) + "\n" for r in read_train_log(self.run_dir) if keep(r))
-        atomic_write_bytes(path, body.encode())
+        kept = [r for r in read_train_log(self.run_dir) if keep(r)]
+        atomic_write_bytes(path, "".join(json.dumps(r) + "\n" for r in kept).encode())
         self._file = path.open("a")
+        self._replay(kept)
+        if phase is not None and phase not in self._offsets:
+            self._offsets[phase] = self._run_steps
         if self._tb is not None:
             self._tb.close()
             self._tb = None
-        self._purge_step = int(steps) + 1
+        self._purge_step = self._run_steps + 1 if kept else int(steps) + 1
 
     def _writer(self):
         if self._tb is None and self._want_tb:
@@ -117,86 +142,85 @@ class TrainLog:
         if not self.is_main:
             return
         row = {**row, "time": time.time()}
+        row["run_steps"] = self._place(row)
         self._file.write(json.dumps({k: _clean(v) for k, v in row.items()}) + "\n")
         self._file.flush()
-        step = int(row.get("steps", row.get("update", 0)))
         if self._writer() is not None:
             for k, v in row.items():
-                if k in ("time", "steps") or isinstance(v, bool) or not isinstance(v, int | float):
+                if (
+                    k in ("time", "steps", "run_steps")
+                    or isinstance(v, bool)
+                    or not isinstance(v, int | float)
+                ):
                     continue
                 if math.isfinite(v):
-                    self._tb.add_scalar(k, v, step)
+                    self._tb.add_scalar(k, v, row["run_steps"])
         self._advance(row)
 
+    def _rate(self, row: dict) -> float:
+        now = time.monotonic()
+        if self._rate0 is None:
+            self._rate0 = (row["run_steps"], now)
+            return float(row.get("steps_per_s") or 0.0)
+        steps0, t0 = self._rate0
+        return (row["run_steps"] - steps0) / max(now - t0, 1e-9)
+
     def _advance(self, row: dict) -> None:
+        if self._bar is None and self._plain is None:
+            return
         fields = {k: row.get(k) for k in ("S", "ES")}
         text = "  ".join(
             f"{k} {v:.2f}" if isinstance(v, int | float) else f"{k} -" for k, v in fields.items()
         )
+        rate = self._rate(row)
         if self._bar is not None:
             bar, task = self._bar
-            bar.update(task, completed=row.get("steps", 0), info=text)
-        elif self._plain is not None:
-            total, t0, steps0, last = self._plain
+            bar.update(task, completed=row["run_steps"], info=f"{rate:,.0f} steps/s  {text}")
+        else:
+            total, last = self._plain
             now = time.monotonic()
             if now - last >= self.print_every_s:
-                steps = row.get("steps", 0)
-                rate = (steps - steps0) / max(now - t0, 1e-9)
-                upd = row.get("update", "?")
+                phase = f"{row['phase']} " if row.get("phase") else ""
                 print(
-                    f"update {upd}: {steps:,}/{total:,} steps, {rate:,.0f} steps/s, {text}",
+                    f"{phase}update {row.get('update', '?')}: {row['run_steps']:,}/{total:,} steps, "
+                    f"{rate:,.0f} steps/s, {text}",
                     file=self._stream,
                     flush=True,
                 )
-                self._plain = (total, t0, steps0, now)
+                self._plain = (total, now)
+
+    @property
+    def in_progress(self) -> bool:
+        """Inside a ``progress()`` context already (a caller that runs phases opened one for all)."""
+        return self._bar is not None or self._plain is not None
 
     @contextlib.contextmanager
-    def progress(self, total_steps: int, initial_steps: int = 0):
-        """A bar (or plain lines off a terminal) from ``initial_steps`` to ``total_steps``."""
+    def progress(self, total_steps: int):
+        """A bar to ``total_steps`` env steps over all phases (plain lines off a terminal), advanced by
+        every ``log_update``, showing steps/s since it started and the running S / ES."""
         if not self.is_main:
             yield self
             return
+        self._rate0 = None
         if not getattr(self._stream, "isatty", lambda: False)():
-            self._plain = (total_steps, time.monotonic(), initial_steps, time.monotonic())
+            self._plain = (total_steps, time.monotonic() - self.print_every_s)  # the first row prints
             try:
                 yield self
             finally:
                 self._plain = None
             return
         from rich.console import Console
-        from rich.progress import (
-            BarColumn,
-            MofNCompleteColumn,
-            Progress,
-            TextColumn,
-            TimeElapsedColumn,
-            TimeRemainingColumn,
-        )
-
-        class StepsPerSecond(TextColumn):
-            """steps/s since the bar started (rich's speed column averages too short a window)."""
-
-            def __init__(self):
-                super().__init__("")
-                self.t0 = time.monotonic()
-
-            def render(self, task):
-                from rich.text import Text
-
-                rate = (task.completed - initial_steps) / max(time.monotonic() - self.t0, 1e-9)
-                return Text(f"{rate:,.0f} steps/s")
+        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
         bar = Progress(
             TextColumn("train"),
             BarColumn(),
             MofNCompleteColumn(),
-            StepsPerSecond(),
             TextColumn("{task.fields[info]}"),
             TimeElapsedColumn(),
-            TimeRemainingColumn(),
             console=Console(file=self._stream),
         )
-        task = bar.add_task("train", total=total_steps, completed=initial_steps, info="S -  ES -")
+        task = bar.add_task("train", total=total_steps, completed=self._run_steps, info="S -  ES -")
         with bar:
             self._bar = (bar, task)
             try:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import io
 import math
 
 import pytest
@@ -108,3 +109,20 @@ def test_bf16_update_runs_and_stays_finite(tmp_path):
     assert len(rows) == 2 and all(
         math.isfinite(r["loss/value"]) and math.isfinite(r["loss/policy"]) for r in rows
     )
+
+
+class _Tty(io.StringIO):
+    def isatty(self) -> bool:
+        return True
+
+
+def test_run_ppo_inside_a_callers_progress_bar_uses_that_bar(tmp_path):
+    """train.py opens one bar over DAgger + PPO; run_ppo must not open a second live display."""
+    stream = _Tty()
+    log = TrainLog(tmp_path, tensorboard=False, stream=stream)
+    with log.progress(10_000):
+        run_ppo(toy_args(total_steps=4 * 16 * 2), toy_model(), toy_env_fns(4), tmp_path, log=log)
+    log.close()
+    out = stream.getvalue()
+    assert "128/10000" in out and "128/128" not in out and "steps/s" in out  # one bar: the caller's
+    assert len(read_train_log(tmp_path)) == 2

@@ -90,6 +90,30 @@ def test_rewind_of_one_phase_keeps_the_other_phases_rows(tmp_path):
     assert got == [("dagger", 0), ("dagger", 1), ("dagger", 2), ("ppo", 0)]
 
 
+def test_phases_share_one_step_axis_across_a_resume(tmp_path):
+    """DAgger then PPO (each counting its own steps from 0) -> run_steps continues across the phase
+    change, in the JSONL, in TensorBoard, and after a rewind of the PPO phase."""
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    log = TrainLog(tmp_path)
+    for r in rows(2):
+        log.log_update({**r, "phase": "dagger"})
+    for r in rows(3):
+        log.log_update({**r, "phase": "ppo"})
+    log.close()
+    log = TrainLog(tmp_path, resume=True)
+    log.rewind(update=0, steps=256, phase="ppo")
+    for r in rows(3, start=1):
+        log.log_update({**r, "phase": "ppo"})
+    log.close()
+    got = [(r["phase"], r["run_steps"]) for r in read_train_log(tmp_path)]
+    assert got == [("dagger", 256), ("dagger", 512), ("ppo", 768), ("ppo", 1024), ("ppo", 1280)]
+    acc = EventAccumulator(str(tmp_path / TB_DIR))
+    acc.Reload()
+    assert [e.step for e in acc.Scalars("loss/policy")] == [256, 512, 768, 1024, 1280]
+    assert plot_training([tmp_path]).is_file()
+
+
 def test_a_fresh_run_replaces_an_old_log(tmp_path):
     for _ in range(2):
         log = TrainLog(tmp_path, tensorboard=False)
