@@ -49,7 +49,7 @@ def plot_training(run_dirs: list[Path | str], out: Path | str | None = None) -> 
         runs.append((Path(d).name, rows))
     loss_keys = sorted({k for _, rows in runs for r in rows for k in r if k.startswith("loss/")})
     panels = [("episode metrics (running mean)", list(EPISODE_KEYS)), ("losses", loss_keys)]
-    panels.append(("throughput", ["steps_per_s"]))
+    panels.append(("throughput (env steps/s)", ["steps_per_s", "sps"]))  # ppo.py / dagger.py names
     fig, axes = plt.subplots(1, len(panels), figsize=(5.2 * len(panels), 3.8))
     for ax, (title, keys) in zip(axes, panels, strict=True):
         for name, rows in runs:

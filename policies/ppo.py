@@ -366,7 +366,7 @@ def run_ppo(
                 for t in range(T):
                     t0 = time.perf_counter()
                     obs_t = _obs_tensors(model, next_obs, device)
-                    with torch.no_grad():
+                    with torch.inference_mode():  # cheaper than no_grad; nothing here needs autograd
                         action, logp, value, state = model.act(obs_t, state, next_start)
                     if buf is None:
                         buf = _Buffer(obs_t, T, N, device)
@@ -382,8 +382,9 @@ def run_ppo(
                     bootstrap = np.flatnonzero(np.asarray(truncated) & ~np.asarray(terminated))
                     if bootstrap.size:
                         # A time limit is not a terminal state: add gamma * V(final obs) (SB3's fix).
-                        final = {k: np.stack([infos["final_obs"][i][k] for i in bootstrap]) for k in next_obs}
-                        with torch.no_grad():
+                        keys = getattr(model, "keys", None) or list(next_obs)
+                        final = {k: np.stack([infos["final_obs"][i][k] for i in bootstrap]) for k in keys}
+                        with torch.inference_mode():
                             idx = torch.as_tensor(bootstrap, device=device)
                             v_final = model.act(
                                 _obs_tensors(model, final, device),
@@ -407,7 +408,7 @@ def run_ppo(
 
                 # --- 2. advantages ---
                 t3 = time.perf_counter()
-                with torch.no_grad():
+                with torch.inference_mode():
                     next_value = model.act(
                         _obs_tensors(model, next_obs, device), state, next_start, deterministic=True
                     )[2]
