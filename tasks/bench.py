@@ -338,18 +338,15 @@ def time_vector(
     episodes of one reset (auto-resets inside the timed window are rare: an early collision). With
     `with_cpu`: (steps/s, steps per CPU-second of this process and its workers together, or None)."""
     from tasks.config import TaskConfig
-    from tasks.vector import make_vector_env
+    from tasks.vector import gymnasium_async_vector_env, make_vector_env
 
     warmup, steps = _window(steps, warmup, TaskConfig().max_episode_steps)
-    kwargs = {"workers": workers} if mode == "processes" else {}
-    venv = make_vector_env(
-        num_envs,
-        mode=mode,
-        depth_backend=depth_backend,
-        scenes_root=str(scenes_root),
-        scene_names=scene_names,
-        **kwargs,
-    )
+    env_kwargs = {"depth_backend": depth_backend, "scenes_root": str(scenes_root), "scene_names": scene_names}
+    if mode == "async":  # gymnasium's AsyncVectorEnv, the baseline (not a CommNav vector env mode)
+        venv = gymnasium_async_vector_env(num_envs, **env_kwargs)
+    else:
+        kwargs = {"workers": workers} if mode == "processes" else {}
+        venv = make_vector_env(num_envs, mode=mode, **env_kwargs, **kwargs)
     rng = np.random.default_rng(seed)
     try:
         venv.reset(seed=seed)

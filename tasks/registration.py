@@ -1,4 +1,11 @@
-"""`register_env`, ManiSkill style: one decorator registers a task class with gymnasium."""
+"""`register_env`, ManiSkill style: one decorator registers a task class with gymnasium.
+
+`register_vector_env` registers a CommNav vector env (tasks.vector) as a gymnasium `vector_entry_point`,
+so `gym.make_vec("CommNavVec-v0", num_envs=N)` builds it. It gets an id of its own: gymnasium (1.x)
+refuses `vectorization_mode="vector_entry_point"` for a spec with `additional_wrappers`, and the
+single-env ids need theirs (tasks.env.TaskHorizon makes `gym.make(..., max_episode_steps=N)` the task's
+horizon), so one id cannot serve both.
+"""
 
 from __future__ import annotations
 
@@ -39,3 +46,26 @@ def register_env(
         return entry
 
     return decorator
+
+
+def register_vector_env(
+    uid: str,
+    env_uid: str,
+    vector_entry_point: str = "tasks.vector:make_vec_entry",
+    override: bool = False,
+) -> None:
+    """Register `uid` as the vector form of the registered single env `env_uid`:
+    `gym.make_vec(uid, num_envs=N, mode=..., info_keys=..., **env_kwargs)` calls `vector_entry_point`."""
+    if env_uid not in REGISTERED_ENVS:
+        raise ValueError(
+            f"env {env_uid!r} is not registered: register it (register_env) before its vector form"
+        )
+    if uid in REGISTERED_ENVS and not override:
+        raise ValueError(f"env {uid!r} is already registered: pass override=True to replace it")
+    kwargs = {"env_id": env_uid}
+    gym.register(uid, vector_entry_point=vector_entry_point, kwargs=kwargs, disable_env_checker=True)
+    REGISTERED_ENVS[uid] = {
+        "vector_entry_point": vector_entry_point,
+        "max_episode_steps": None,
+        "kwargs": kwargs,
+    }

@@ -1,32 +1,56 @@
-"""Batched stepping: many houses in one process, or in several.
+"""Batched stepping: many houses in one process, or in several, behind one contract.
 
-`ThreadedVectorEnv` steps N `CommNavEnv`s with a thread pool. MuJoCo's `mj_step` and `mj_multiRay`
-release the GIL, so the physics and ray casting of different houses overlap; the Python parts do not.
-For more cores use processes:
-- `make_vector_env(..., mode="processes", workers=W)`: `ProcessVectorEnv`, W spawned workers each
-  stepping N / W envs in turn, observations and step results in shared memory, one pipe round trip
-  per worker and step. The main process does little per step, so the workers keep the cores.
-- `mode="async"`: gymnasium's AsyncVectorEnv (one env per worker, obs in shared memory). Its main
-  process merges every info dict key by key and deep-copies the observations each step, and each
-  env step is a pipe round trip: on a 2-core machine that per-step overhead is of the order of a
-  whole CommNav step, so it scales poorly (`commnav bench env` prints both).
+`make_vector_env(num_envs, mode=..., info_keys=..., seed=..., env_fns=...)` builds one of:
+- `mode="sync"`: `SyncVectorEnv`, the envs stepped in turn in this process (no threads: the simplest
+  to debug, and what a learner on one core wants);
+- `mode="threads"`: `ThreadedVectorEnv`, one thread per env. MuJoCo's `mj_step` and `mj_multiRay`
+  release the GIL, so the physics and ray casting of different houses overlap; the Python parts do not;
+- `mode="processes"`: `ProcessVectorEnv`, W spawned workers each stepping N / W envs in turn,
+  observations and step results in shared memory, one pipe round trip per worker and step. The main
+  process does little per step, so the workers keep the cores.
+gymnasium's own AsyncVectorEnv (one env per process; its main process merges every info dict key by key
+and deep-copies the observations each step, which on 2 cores costs about a CommNav step) is not a mode:
+`gymnasium_async_vector_env` builds it for `commnav bench env`'s comparison only.
 
-Auto-reset is gymnasium's SAME_STEP mode: a finished sub-env is reset inside the step that ended it;
-its last observation and info are in `infos["final_obs"]` / `infos["final_info"]`. `ThreadedVectorEnv`
-and `ProcessVectorEnv` return per-env infos as `infos["per_env"]` (a list of dicts).
+The contract, the same in every mode (docs/DESIGN.md "Vector envs"; the trainers stand on it):
+- Auto-reset is gymnasium's SAME_STEP mode: an env whose episode ended in a step is reset inside that
+  step; the observation (and the `info_keys` values) returned for it are the new episode's first ones.
+- `infos` holds only the keys named in `info_keys`, gymnasium style: `infos[k]` stacked over envs, shape
+  (N, ...), with `infos["_" + k]` (N,) bool saying which envs' info had the key (a key no env had this
+  step is absent; envs without it get zeros / None). Nothing else of the info dicts crosses a process
+  boundary per step: a CommNav info dict (reward terms, comm instances...) pickled for every env and step
+  would cost more than the step of a fast env.
+- Step infos also hold `final_info` (a list of N: for an env whose episode ended in this step, its last
+  info restricted to `info_keys`, plus "metrics", the episode's metrics (info["episode_metrics"],
+  docs/TASK.md §9); else None), `final_obs` (a list of N: that env's last observation, else None) and
+  `_final_info` (N,) bool.
+- `reset(seed=s)` seeds env i with `s + i` (a list seeds each env), in every mode. The `seed` given to
+  `make_vector_env` is used by the first `reset()` that gets no seed, so a vector env built with a seed
+  is reproducible without one (and two ranks built with different seeds differ).
+- `env_fns` are picklable zero-argument factories (`env_factory(...)`, a functools.partial of a
+  module-level function), so a trainer can wrap each env, e.g. a teacher wrapper adding
+  info["teacher_action"] and asking for `info_keys=("teacher_action",)`.
 """
 
 from __future__ import annotations
 
 import functools
 import multiprocessing as mp
+import os
+import pickle
 import traceback
+from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
 
 import gymnasium as gym
 import numpy as np
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
+
+#: The modes of `make_vector_env`.
+VECTOR_MODES = ("sync", "threads", "processes")
+#: The key of the episode's metrics in `final_info` entries.
+FINAL_METRICS_KEY = "metrics"
 
 
 def _stack(values: list):
@@ -38,100 +62,237 @@ def _stack(values: list):
     return np.stack(values)
 
 
-class ThreadedVectorEnv(VectorEnv):
+# --- the info layout (used on both sides of a process boundary) ---------------------------------------
+def _pick(info: dict, keys: tuple[str, ...]) -> dict:
+    """The part of one env's info that travels: the `info_keys` it has."""
+    return {k: info[k] for k in keys if k in info}
+
+
+def _final_entry(info: dict, keys: tuple[str, ...]) -> dict:
+    entry = _pick(info, keys)
+    entry[FINAL_METRICS_KEY] = info.get("episode_metrics")
+    return entry
+
+
+def _empty_column(sample, n: int) -> np.ndarray:
+    """A zero column for `n` envs shaped like one env's value (gymnasium's rule: numbers and arrays get
+    a numeric column, anything else an object column of None)."""
+    if isinstance(sample, bool | np.bool_):
+        return np.zeros(n, dtype=bool)
+    if isinstance(sample, int | float | np.number):
+        return np.zeros(n, dtype=np.asarray(sample).dtype)
+    if isinstance(sample, np.ndarray):
+        return np.zeros((n, *sample.shape), dtype=sample.dtype)
+    return np.full(n, None, dtype=object)
+
+
+def merge_infos(picked: list[dict], keys: tuple[str, ...]) -> dict:
+    """Per-env picked infos -> {k: (N, ...) column, "_k": (N,) bool mask} for each key some env has."""
+    n = len(picked)
+    out: dict = {}
+    for k in keys:
+        present = np.array([k in p for p in picked], dtype=bool)
+        if not present.any():
+            continue
+        col = _empty_column(picked[int(np.argmax(present))][k], n)
+        for i in np.flatnonzero(present):
+            col[i] = picked[i][k]
+        out[k], out["_" + k] = col, present
+    return out
+
+
+def _step_env(env: gym.Env, action, keys: tuple[str, ...]):
+    """One env's step with SAME_STEP auto-reset: (obs, reward, terminated, truncated, picked info, final)
+    where final is None or (last obs, final_info entry)."""
+    obs, reward, terminated, truncated, info = env.step(action)
+    final = None
+    if terminated or truncated:
+        final = (obs, _final_entry(info, keys))
+        obs, info = env.reset()
+    return obs, float(reward), bool(terminated), bool(truncated), _pick(info, keys), final
+
+
+def _check_info_keys(info_keys) -> tuple[str, ...]:
+    if isinstance(info_keys, str):
+        raise ValueError(
+            f"info_keys={info_keys!r} is a string: pass a tuple of key names, e.g. ({info_keys!r},)"
+        )
+    keys = tuple(info_keys)
+    bad = [k for k in keys if not isinstance(k, str) or not k or k.startswith("_") or k == "final_info"]
+    if bad:
+        raise ValueError(
+            f"info_keys {bad} cannot be info keys: name keys of the env's info dict (no leading '_', "
+            "not final_info)"
+        )
+    return keys
+
+
+class CommNavVectorEnv(VectorEnv):
+    """What every CommNav vector env shares: the seeding rule and the info layout (module doc)."""
+
     metadata = {"autoreset_mode": AutoresetMode.SAME_STEP}
 
-    def __init__(self, env_fns: list):
-        self.num_envs = len(env_fns)
-        # One thread per env, always the same one: an OpenGL context (depth_backend="gl") may only be
-        # current on one thread, and MuJoCo's ray casts and steps release the GIL on any thread.
-        self._threads = [ThreadPoolExecutor(max_workers=1) for _ in env_fns]
+    def _init_contract(self, num_envs: int, info_keys, seed: int | None) -> None:
+        self.num_envs = num_envs
+        self.info_keys = _check_info_keys(info_keys)
+        self._first_seed = seed
+
+    def _seeds(self, seed) -> list:
+        if seed is None and self._first_seed is not None:
+            seed = self._first_seed
+        self._first_seed = None  # later seedless resets continue each env's own RNG (gymnasium's rule)
+        if isinstance(seed, list | tuple):
+            if len(seed) != self.num_envs:
+                raise ValueError(f"reset got {len(seed)} seeds for {self.num_envs} envs: give one per env")
+            return list(seed)
+        if seed is None:
+            return [None] * self.num_envs
+        return [int(seed) + i for i in range(self.num_envs)]
+
+    def _options(self, options) -> list:
+        if isinstance(options, list):
+            if len(options) != self.num_envs:
+                raise ValueError(
+                    f"reset got {len(options)} options for {self.num_envs} envs: give one per env"
+                )
+            return options
+        return [options] * self.num_envs
+
+    def _step_infos(self, picked: list[dict], finals: list) -> dict:
+        infos = merge_infos(picked, self.info_keys)
+        infos["final_obs"] = [f[0] if f is not None else None for f in finals]
+        infos["final_info"] = [f[1] if f is not None else None for f in finals]
+        infos["_final_info"] = np.array([f is not None for f in finals], dtype=bool)
+        return infos
+
+
+class SyncVectorEnv(CommNavVectorEnv):
+    """N envs in this process, stepped in turn (mode="sync"); `ThreadedVectorEnv` adds one thread each."""
+
+    def __init__(self, env_fns: Sequence[Callable], info_keys=(), seed: int | None = None):
+        self._init_contract(len(env_fns), info_keys, seed)
+        if self.num_envs < 1:
+            raise ValueError("a vector env needs at least one env")
         self.envs = self._run([(fn, {}) for fn in env_fns])
         self.single_observation_space = self.envs[0].observation_space
         self.single_action_space = self.envs[0].action_space
         self.observation_space = batch_space(self.single_observation_space, self.num_envs)
         self.action_space = batch_space(self.single_action_space, self.num_envs)
 
+    def _run(self, calls: list) -> list:
+        return [fn(**kwargs) for fn, kwargs in calls]
+
     def reset(self, *, seed: int | list[int] | None = None, options: dict | list[dict] | None = None):
-        seeds = (
-            seed
-            if isinstance(seed, list)
-            else [None if seed is None else seed + i for i in range(self.num_envs)]
+        calls = [
+            (env.reset, {"seed": s, "options": o})
+            for env, s, o in zip(self.envs, self._seeds(seed), self._options(options), strict=True)
+        ]
+        results = self._run(calls)
+        return _stack([r[0] for r in results]), merge_infos(
+            [_pick(r[1], self.info_keys) for r in results], self.info_keys
         )
-        opts = options if isinstance(options, list) else [options] * self.num_envs
-        results = self._run(
-            [(env.reset, {"seed": s, "options": o}) for env, s, o in zip(self.envs, seeds, opts, strict=True)]
-        )
+
+    def step(self, actions: np.ndarray):
+        calls = [
+            (functools.partial(_step_env, env, keys=self.info_keys), {"action": a})
+            for env, a in zip(self.envs, actions, strict=True)
+        ]
+        results = self._run(calls)
         obs = _stack([r[0] for r in results])
-        return obs, {"per_env": [r[1] for r in results]}
+        rewards = np.array([r[1] for r in results], dtype=np.float64)
+        terminated = np.array([r[2] for r in results], dtype=bool)
+        truncated = np.array([r[3] for r in results], dtype=bool)
+        infos = self._step_infos([r[4] for r in results], [r[5] for r in results])
+        return obs, rewards, terminated, truncated, infos
+
+    def close_extras(self, **kwargs):
+        self._run([(env.close, {}) for env in self.envs])
+
+
+class ThreadedVectorEnv(SyncVectorEnv):
+    """N envs in this process, each on its own thread (mode="threads")."""
+
+    def __init__(self, env_fns: Sequence[Callable], info_keys=(), seed: int | None = None):
+        # One thread per env, always the same one: an OpenGL context (depth_backend="gl") may only be
+        # current on one thread, and MuJoCo's ray casts and steps release the GIL on any thread.
+        self._threads = [ThreadPoolExecutor(max_workers=1) for _ in env_fns]
+        super().__init__(env_fns, info_keys, seed)
 
     def _run(self, calls: list) -> list:
         futures = [pool.submit(fn, **kwargs) for pool, (fn, kwargs) in zip(self._threads, calls, strict=True)]
         return [f.result() for f in futures]
 
-    def _step_one(self, env: gym.Env, action: np.ndarray):
-        obs, reward, terminated, truncated, info = env.step(action)
-        final = None
-        if terminated or truncated:
-            final = (obs, info)
-            obs, _ = env.reset()
-        return obs, reward, terminated, truncated, info, final
-
-    def step(self, actions: np.ndarray):
-        results = self._run(
-            [
-                (functools.partial(self._step_one, env), {"action": a})
-                for env, a in zip(self.envs, actions, strict=True)
-            ]
-        )
-        obs = _stack([r[0] for r in results])
-        rewards = np.array([r[1] for r in results], dtype=np.float64)
-        terminated = np.array([r[2] for r in results], dtype=bool)
-        truncated = np.array([r[3] for r in results], dtype=bool)
-        infos: dict = {"per_env": [r[4] for r in results]}
-        done = terminated | truncated
-        if done.any():
-            infos["final_obs"] = np.array([r[5][0] if r[5] else None for r in results], dtype=object)
-            infos["final_info"] = np.array([r[5][1] if r[5] else None for r in results], dtype=object)
-            infos["_final_info"] = done
-        return obs, rewards, terminated, truncated, infos
-
     def close_extras(self, **kwargs):
-        self._run([(env.close, {}) for env in self.envs])
+        super().close_extras(**kwargs)
         for pool in self._threads:
             pool.shutdown(wait=True)
 
 
-def make_single_env(env_id: str, env_kwargs: dict):
-    """Picklable env constructor (spawned workers import `tasks` here, which registers the ids)."""
+# --- env factories ---------------------------------------------------------------------------------------
+def make_single_env(env_id: str, env_kwargs: dict, wrappers: Sequence[Callable] = ()):
+    """Picklable env constructor (spawned workers import `tasks` here, which registers the ids).
+
+    `wrappers`: picklable callables applied in order to the bare env (e.g. a wrapper class)."""
     import tasks  # noqa: F401
 
-    return gym.make(env_id, **env_kwargs).unwrapped
+    env = gym.make(env_id, **env_kwargs).unwrapped
+    for wrap in wrappers:
+        env = wrap(env)
+    return env
+
+
+def env_factory(env_id: str = "CommNav-v0", wrappers: Sequence[Callable] = (), **env_kwargs) -> Callable:
+    """A picklable zero-argument factory of one env (what `make_vector_env(env_fns=...)` takes)."""
+    return functools.partial(make_single_env, env_id, env_kwargs, tuple(wrappers))
 
 
 def make_vector_env(
-    num_envs: int,
+    num_envs: int | None = None,
     env_id: str = "CommNav-v0",
     mode: str = "threads",
-    seed: int = 0,
+    seed: int | None = 0,
     workers: int | None = None,
+    info_keys: Sequence[str] = (),
+    env_fns: Sequence[Callable] | None = None,
     **env_kwargs,
-) -> VectorEnv:
-    """mode: "threads" (ThreadedVectorEnv), "processes" (ProcessVectorEnv, `workers` processes,
-    default min(num_envs, cpu count)), "sync" or "async" (gymnasium's own vector envs)."""
-    fns = [functools.partial(make_single_env, env_id, env_kwargs) for _ in range(num_envs)]
+) -> CommNavVectorEnv:
+    """A CommNav vector env (module doc): `num_envs` copies of `env_id` built with `env_kwargs`, or the
+    envs `env_fns` build. `workers`: processes of mode="processes" (default min(num_envs, cpu count))."""
+    if env_fns is None:
+        if num_envs is None or num_envs < 1:
+            raise ValueError(f"num_envs must be >= 1 (got {num_envs}): how many envs to step together")
+        env_fns = [env_factory(env_id, **env_kwargs) for _ in range(num_envs)]
+    else:
+        if env_kwargs:
+            raise ValueError(
+                f"env kwargs {sorted(env_kwargs)} given with env_fns: the factories build the envs, "
+                "so put the kwargs into them (tasks.vector.env_factory(env_id, **kwargs))"
+            )
+        env_fns = list(env_fns)
+        if num_envs is not None and num_envs != len(env_fns):
+            raise ValueError(f"num_envs={num_envs} but {len(env_fns)} env_fns: give one or make them agree")
     if mode == "threads":
-        return ThreadedVectorEnv(fns)
+        return ThreadedVectorEnv(env_fns, info_keys, seed)
+    if mode == "sync":
+        return SyncVectorEnv(env_fns, info_keys, seed)
     if mode == "processes":
-        return ProcessVectorEnv(fns, workers)
-    if mode in ("sync", "async"):
-        cls = gym.vector.SyncVectorEnv if mode == "sync" else gym.vector.AsyncVectorEnv
-        kwargs = {"autoreset_mode": AutoresetMode.SAME_STEP}
-        if mode == "async":
-            kwargs["context"] = "spawn"
-            kwargs["shared_memory"] = True  # observations through shared memory, not the pipes
-        return cls(fns, **kwargs)
-    raise ValueError(f"unknown vector mode {mode!r}: choose threads, processes, sync or async")
+        return ProcessVectorEnv(env_fns, workers, info_keys, seed)
+    raise ValueError(f"unknown vector mode {mode!r}: choose one of {', '.join(VECTOR_MODES)}")
+
+
+def make_vec_entry(num_envs: int = 1, env_id: str = "CommNav-v0", **kwargs) -> CommNavVectorEnv:
+    """The registered `vector_entry_point` (`gym.make_vec(id, num_envs=N, mode=..., info_keys=..., ...)`):
+    every kwarg goes to `make_vector_env`; gymnasium's `max_episode_steps` is the task horizon."""
+    return make_vector_env(num_envs, env_id, **kwargs)
+
+
+def gymnasium_async_vector_env(num_envs: int, env_id: str = "CommNav-v0", **env_kwargs) -> VectorEnv:
+    """gymnasium's AsyncVectorEnv over CommNav (shared-memory observations, spawn): a benchmark baseline
+    with gymnasium's own info layout, not a CommNav vector env."""
+    fns = [env_factory(env_id, **env_kwargs) for _ in range(num_envs)]
+    return gym.vector.AsyncVectorEnv(
+        fns, autoreset_mode=AutoresetMode.SAME_STEP, context="spawn", shared_memory=True
+    )
 
 
 # --- processes ---------------------------------------------------------------------------------------
@@ -148,7 +309,9 @@ def _views(buffers: dict, space: gym.spaces.Dict, num_envs: int) -> dict[str, np
     }
 
 
-def _process_worker(pipe, env_fns: list, first: int, buffers: dict | None, results, num_envs: int) -> None:
+def _process_worker(
+    pipe, env_fns: list, first: int, buffers: dict, results, num_envs: int, info_keys: tuple[str, ...]
+) -> None:
     """Owns envs first .. first + len(env_fns) - 1; answers ("reset" | "step" | "close", payload)."""
     envs = []
     try:
@@ -173,19 +336,17 @@ def _process_worker(pipe, env_fns: list, first: int, buffers: dict | None, resul
             if command == "step":
                 out = []
                 for i, env in enumerate(envs):
-                    obs, reward, terminated, truncated, info = env.step(actions[first + i])
-                    final = None
-                    if terminated or truncated:
-                        final = (obs, info)
-                        obs, _ = env.reset()
+                    obs, reward, terminated, truncated, picked, final = _step_env(
+                        env, actions[first + i], info_keys
+                    )
                     rewards[first + i], terms[first + i], truncs[first + i] = reward, terminated, truncated
-                    out.append((publish(i, obs), info, final))
+                    out.append((publish(i, obs), picked, final))
                 pipe.send(("ok", out))
             elif command == "reset":
                 out = []
                 for i, env in enumerate(envs):
                     obs, info = env.reset(**payload[i])
-                    out.append((publish(i, obs), info))
+                    out.append((publish(i, obs), _pick(info, info_keys)))
                 pipe.send(("ok", out))
             elif command == "close":
                 break
@@ -198,27 +359,42 @@ def _process_worker(pipe, env_fns: list, first: int, buffers: dict | None, resul
             env.close()
 
 
-class ProcessVectorEnv(VectorEnv):
+def _check_picklable(env_fns: list) -> None:
+    try:
+        pickle.dumps(env_fns)
+    except Exception as exc:
+        raise ValueError(
+            f"env_fns cannot be pickled ({type(exc).__name__}: {exc}): mode='processes' sends them to "
+            "spawned workers; build them with tasks.vector.env_factory (or a functools.partial of a "
+            "module-level function), not a lambda or a local function"
+        ) from None
+
+
+class ProcessVectorEnv(CommNavVectorEnv):
     """N envs in W spawned worker processes (N / W each, stepped in turn), SAME_STEP auto-reset.
 
-    Observations (their Box entries), rewards and flags come back through shared memory; per-env
-    infos, final observations and non-array entries (language-mode utterances) through one pipe
-    message per worker and step. Same return format as `ThreadedVectorEnv`.
+    Observations (their Box entries), rewards and flags come back through shared memory; the
+    `info_keys` values, final observations/infos of finished episodes and non-array observation entries
+    (language-mode utterances) through one pipe message per worker and step.
     """
 
-    metadata = {"autoreset_mode": AutoresetMode.SAME_STEP}
-
-    def __init__(self, env_fns: list, workers: int | None = None):
-        import os
-
-        self.num_envs = len(env_fns)
+    def __init__(
+        self,
+        env_fns: list,
+        workers: int | None = None,
+        info_keys: Sequence[str] = (),
+        seed: int | None = None,
+    ):
+        self._closed = True  # until the workers exist (close() is safe on a half-built env)
+        self._pipes, self._procs = [], []
+        self._init_contract(len(env_fns), info_keys, seed)
         if self.num_envs < 1:
-            raise ValueError("ProcessVectorEnv needs at least one env")
+            raise ValueError("a vector env needs at least one env")
+        _check_picklable(env_fns)
         workers = min(self.num_envs, workers or os.cpu_count() or 1)
         ctx = mp.get_context("spawn")
         # Contiguous blocks of envs per worker.
         bounds = [round(w * self.num_envs / workers) for w in range(workers + 1)]
-        self._pipes, self._procs = [], []
         self._closed = False
         self._results = {
             "reward": ctx.RawArray("b", 8 * self.num_envs),
@@ -248,6 +424,7 @@ class ProcessVectorEnv(VectorEnv):
                         self._buffers,
                         self._results,
                         self.num_envs,
+                        self.info_keys,
                     ),
                 )
                 proc.start()
@@ -285,17 +462,13 @@ class ProcessVectorEnv(VectorEnv):
         return {k: obs[k] for k in self.single_observation_space.spaces}
 
     def reset(self, *, seed: int | list[int] | None = None, options: dict | list[dict] | None = None):
-        seeds = (
-            seed
-            if isinstance(seed, list)
-            else [None if seed is None else seed + i for i in range(self.num_envs)]
-        )
-        opts = options if isinstance(options, list) else [options] * self.num_envs
-        calls = [{"seed": s, "options": o} for s, o in zip(seeds, opts, strict=True)]
+        calls = [
+            {"seed": s, "options": o} for s, o in zip(self._seeds(seed), self._options(options), strict=True)
+        ]
         for w, pipe in enumerate(self._pipes):
             pipe.send(("reset", calls[self._bounds[w] : self._bounds[w + 1]]))
         results = [r for pipe in self._pipes for r in self._receive(pipe)]
-        return self._gather([r[0] for r in results]), {"per_env": [r[1] for r in results]}
+        return self._gather([r[0] for r in results]), merge_infos([r[1] for r in results], self.info_keys)
 
     def step(self, actions: np.ndarray):
         self._actions[:] = np.asarray(actions, dtype=np.float64).reshape(self._actions.shape)
@@ -304,12 +477,7 @@ class ProcessVectorEnv(VectorEnv):
         results = [r for pipe in self._pipes for r in self._receive(pipe)]
         obs = self._gather([r[0] for r in results])
         terminated, truncated = self._terms.copy(), self._truncs.copy()
-        infos: dict = {"per_env": [r[1] for r in results]}
-        done = terminated | truncated
-        if done.any():
-            infos["final_obs"] = np.array([r[2][0] if r[2] else None for r in results], dtype=object)
-            infos["final_info"] = np.array([r[2][1] if r[2] else None for r in results], dtype=object)
-            infos["_final_info"] = done
+        infos = self._step_infos([r[1] for r in results], [r[2] for r in results])
         return obs, self._rewards.copy(), terminated, truncated, infos
 
     def close_extras(self, **kwargs):

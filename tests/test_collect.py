@@ -341,13 +341,15 @@ def test_language_subset_rows(sampled, tmp_path):
 
 
 def test_process_vector_env_passes_the_instance(built_scenes_root):
-    """The received message's instance comes back through ProcessVectorEnv as infos["per_env"][i]."""
+    """The received message's instance comes back through ProcessVectorEnv as infos["comm_instance"][i]
+    when asked for (info_keys)."""
     from tasks.vector import make_vector_env
 
     venv = make_vector_env(
         1,
         mode="processes",
         workers=1,
+        info_keys=("message_received", "comm_instance"),
         scenes_root=str(built_scenes_root),
         scene_names=["train_000"],
         obs_mode="state",
@@ -361,9 +363,8 @@ def test_process_vector_env_passes_the_instance(built_scenes_root):
         got = None
         for _ in range(600):
             _, _, _, _, infos = venv.step(rng.uniform(-1, 1, (1, 2)))
-            info = infos["per_env"][0]
-            if info["message_received"]:
-                got = info["comm_instance"]
+            if infos["message_received"][0]:
+                got = infos["comm_instance"][0]
                 break
         assert got is not None
         assert set(cd.FIELDS) - {"episode"} <= set(got) and got["x_p"].shape == (100, 3)

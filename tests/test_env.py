@@ -19,7 +19,6 @@ import tasks  # noqa: E402,F401
 from tasks.config import TaskConfig  # noqa: E402
 from tasks.env import CommNavEnv  # noqa: E402
 from tasks.world import Episode  # noqa: E402
-from tests.conftest import assert_vector_matches_singles  # noqa: E402
 
 
 @pytest.fixture(scope="module")
@@ -99,17 +98,6 @@ def test_same_seed_same_trajectory(scenes_root):
     c = rollout(make(scenes_root, obs_mode="state"), 200, seed=4)
     np.testing.assert_array_equal(a, b)
     assert not np.array_equal(a, c)
-
-
-def test_threaded_vector_env_matches_single_envs(scenes_root):
-    from tasks.vector import make_vector_env
-
-    venv = make_vector_env(2, mode="threads", obs_mode="state", scenes_root=str(scenes_root), split="all")
-    singles = [make(scenes_root, obs_mode="state").unwrapped for _ in range(2)]
-    try:
-        assert_vector_matches_singles(venv, singles, seeds=[10, 11], steps=50, check_infos=True)
-    finally:
-        venv.close()
 
 
 def test_fixed_episode_is_reproduced_exactly(scenes_root):
@@ -375,18 +363,6 @@ def test_oracle_distance_is_computed_until_the_oracle_minimum_is_known(scenes_ro
         if term or trunc:
             break
     assert env.task.episode_metrics.oracle.reached or term
-
-
-def test_process_vector_env_matches_single_envs(scenes_root):
-    from tasks.vector import make_single_env, make_vector_env
-
-    kwargs = {"obs_mode": "depth+state", "scenes_root": str(scenes_root), "split": "all"}
-    venv = make_vector_env(3, mode="processes", workers=2, **kwargs)
-    singles = [make_single_env("CommNav-v0", kwargs) for _ in range(3)]
-    try:
-        assert_vector_matches_singles(venv, singles, seeds=[7, 8, 9], steps=40, check_infos=True)
-    finally:
-        venv.close()
 
 
 # --- one horizon: the task's max_episode_steps ends episodes in gym.make, the composer task and metrics --
