@@ -238,7 +238,12 @@ def view_episode(
 @app.command("eval")
 @user_errors
 def eval_cmd(
-    policy: str = typer.Option(..., help="oracle | explorer | explorer-comm | random | still"),
+    policy: str = typer.Option(
+        ...,
+        help="oracle | explorer | explorer-comm | random | still, a learned policy name with --checkpoint, "
+        "or a checkpoint PATH.pt",
+    ),
+    checkpoint: Path = typer.Option(None, help="the learned policy's checkpoint (.pt)"),
     episodes: int = typer.Option(400),
     split: str = SPLIT_OPT,
     seeds: int = typer.Option(1),
@@ -262,9 +267,10 @@ def eval_cmd(
     """Evaluate a policy on a fixed episode set; writes results.json, episodes.csv, summary.md."""
     from eval.api import evaluate
 
-    out = out or Path("runs/eval") / policy
+    out = out or Path("runs/eval") / (Path(policy).stem if policy.endswith(".pt") else policy)
     evaluate(
         policy=policy,
+        checkpoint=checkpoint,
         out=out,
         episodes=episodes,
         split=split,

@@ -10,30 +10,40 @@ from __future__ import annotations
 import functools
 from pathlib import Path
 
-import numpy as np
-
 from eval.overrides import task_overrides
 from eval.runner import run_evaluation
-from eval.spec import EvalSpec
-from policies import SCRIPTED, make_policy
-from policies.base import MapView
+from eval.spec import EvalConfigError, EvalSpec
+from policies import is_checkpoint_path, load_policy
+from policies.base import MapView, Policy
+from tasks.config import TaskConfig
 from tasks.episodes import DEFAULT_EPISODE_COUNT, SAMPLING_FIELDS, resolve_episode_set, scene_hashes
 
 
-def policy_class(name: str):
-    """The class a policy name builds (its `requires` / `obs_mode` decide how the env is built)."""
-    return type(make_policy(name))
+def _task_config(config_or_env) -> TaskConfig:
+    """The TaskConfig of an env (its own) or of an env config dict (what the env will be built with)."""
+    if hasattr(config_or_env, "unwrapped"):
+        return config_or_env.unwrapped.cfg
+    return TaskConfig.from_overrides(**config_or_env["task"])
 
 
-def make_eval_env(config: dict, scenes_root: str, policy_name: str, with_images: bool = False):
-    """Env factory for the harness: the env the policy needs (obs mode, privileged inputs).
+def make_eval_policy(policy: str, config_or_env, checkpoint: str | None = None) -> Policy:
+    """Policy factory for the harness: `load_policy` with the run's task config (scripted policies read
+    the message layout from it). Takes the env config dict (the harness builds the policy first, then the
+    env it asks for) or a built env."""
+    return load_policy(policy, checkpoint, cfg=_task_config(config_or_env))
+
+
+def make_eval_env(config: dict, scenes_root: str, policy, with_images: bool = False):
+    """The env `policy` (an instance, or a name / .pt path loaded here to read it) needs: its obs mode,
+    privileged inputs; the comm mode and the task come from `config`.
 
     `with_images` adds the depth/detector images for recordings; the sensors only observe, so the
     episode (and its metrics) is the same either way."""
     from tasks.env import CommNavEnv
 
-    cls = policy_class(policy_name)
-    obs_mode = cls.obs_mode if not with_images or "depth" in cls.obs_mode else "depth+state"
+    if not isinstance(policy, Policy):
+        policy = make_eval_policy(policy, config)
+    obs_mode = policy.obs_mode if not with_images or "depth" in policy.obs_mode else "depth+state"
     task = dict(config["task"])
     num_humans = task.pop("num_humans")
     return CommNavEnv(
@@ -42,40 +52,32 @@ def make_eval_env(config: dict, scenes_root: str, policy_name: str, with_images:
         comm_mode=config["comm_mode"],
         mask=frozenset(config["mask"]),
         verbaliser=config.get("verbaliser") or None,
-        privileged="target_pose" in cls.requires,
+        privileged=policy.privileged,
         scenes_root=scenes_root,
         split="all",
         task_overrides=task,
     )
 
 
-class EvalPolicy:
-    """Adapts a policy to the harness: per-episode reset with the seed and the privileged map view."""
-
-    def __init__(self, policy, env):
-        self.policy = policy
-        self.env = env
-
-    def reset(self, seed: int) -> None:
-        world = self.env.unwrapped.world
-        map_view = None
-        if "map" in self.policy.requires:
-            map_view = MapView(world.scene.navgrid, world.geodesic, np.array(world.episode.robot_start))
-        if hasattr(self.policy, "seed"):
-            self.policy.seed(seed)
-        self.policy.reset(map_view)
-
-    def act(self, obs, info):
-        return self.policy.act(obs, info)
+def harness_env(config: dict, policy: Policy, scenes_root: str, with_images: bool = False):
+    """Env factory for the harness (`env_factory(env_config, policy)`)."""
+    return make_eval_env(config, scenes_root, policy, with_images)
 
 
-def make_eval_policy(name: str, env) -> EvalPolicy:
-    return EvalPolicy(make_policy(name, env.unwrapped.cfg), env)
+def env_map_view(env) -> MapView:
+    """The harness's map view factory: the privileged map of the env's current episode."""
+    return MapView.from_env(env)
+
+
+def reset_policy(policy: Policy, env, seed: int) -> None:
+    """`policy.reset(seed, map_view)` after `env.reset`, with the map view when the policy requires it."""
+    policy.reset(seed, MapView.from_env(env) if "map" in policy.requires else None)
 
 
 def evaluate(
     policy: str,
     out: Path,
+    checkpoint: str | Path | None = None,
     episodes: int = DEFAULT_EPISODE_COUNT,
     split: str | None = None,
     seeds: int = 1,
@@ -94,7 +96,8 @@ def evaluate(
     force: bool = False,
     progress: bool = True,
 ) -> dict:
-    """`commnav eval`: run `policy` on the first `episodes` episodes of the set `resolve_episode_set`
+    """`commnav eval`: run `policy` (a scripted name, a learned name with `checkpoint`, or a .pt path:
+    policies.load_policy) on the first `episodes` episodes of the set `resolve_episode_set`
     picks for `scenes_root` (the shipped benchmark set on the default houses; a set built beside your
     own houses otherwise) and write the results into `out`.
 
@@ -105,8 +108,6 @@ def evaluate(
     from scenes.catalog import default_scenes_root
     from tasks.comm import parse_mask
 
-    if policy not in SCRIPTED:
-        raise ValueError(f"unknown policy {policy!r}: choose one of {', '.join(SCRIPTED)}")
     if episodes < 1:
         raise ValueError(f"--episodes must be >= 1 (got {episodes})")
     scenes_root = Path(scenes_root or default_scenes_root())
@@ -121,6 +122,18 @@ def evaluate(
         )
     num_humans = _one_value("num_humans", num_humans, task, "--num-humans", 2)
     human_speed = _one_value("human_speed_scale", human_speed, task, "--human-speed", 1.0)
+    # Loaded here once, before any house or episode is touched (a bad name or checkpoint fails first):
+    # the instance says which comm mode to default to; the harness loads it again where it runs the
+    # episodes (in each worker).
+    try:
+        cfg = TaskConfig.from_overrides(**task, num_humans=num_humans, human_speed_scale=human_speed)
+    except (TypeError, ValueError) as exc:
+        raise EvalConfigError(f"bad task config: {exc}") from None
+    instance = load_policy(policy, checkpoint, cfg=cfg)
+    if checkpoint is None and is_checkpoint_path(policy):
+        checkpoint, policy = policy, None
+    if checkpoint is not None:  # recorded as (policy name, checkpoint file): both spellings alike
+        policy = (instance.provenance or {}).get("policy") or policy or Path(checkpoint).stem
     eps, set_path = resolve_episode_set(
         scenes_root,
         split,
@@ -131,9 +144,10 @@ def evaluate(
         log=print if progress else None,
     )
     hashes = scene_hashes(scenes_root)
-    comm = comm_mode or policy_class(policy).comm_mode
+    comm = comm_mode or instance.comm_mode
     spec = EvalSpec(
         policy=policy,
+        checkpoint=str(checkpoint) if checkpoint is not None else "",
         episodes=eps["episodes"][:episodes],
         seeds=list(range(seeds)),
         num_humans=num_humans,
@@ -153,14 +167,13 @@ def evaluate(
         + (f" [{verbaliser}]" if verbaliser else "")
         + (f" -{','.join(mask_names)}" if mask_names else ""),
     )
-    env_factory = functools.partial(
-        make_eval_env, scenes_root=str(scenes_root), policy_name=policy, with_images=record > 0
-    )
+    env_factory = functools.partial(harness_env, scenes_root=str(scenes_root), with_images=record > 0)
     return run_evaluation(
         spec,
         Path(out),
         env_factory=env_factory,
-        policy_factory=make_eval_policy,
+        policy_factory=functools.partial(make_eval_policy, checkpoint=spec.checkpoint or None),
+        map_view_factory=env_map_view,
         progress=progress,
         available_scenes=lambda: sorted(hashes),
         force=force,

@@ -486,12 +486,7 @@ def run_encounters(env, policy, house: str, seed: int, stop_step: int | None = N
     )
     obs, info = env.reset(seed=seed % 2**31, options={"episode": ep})
     world = u.world
-    if hasattr(policy, "seed"):
-        policy.seed(seed % 2**31)
-    map_view = None
-    if "map" in policy.requires:
-        map_view = MapView(world.scene.navgrid, world.geodesic, np.array(world.episode.robot_start))
-    policy.reset(map_view)
+    policy.reset(seed % 2**31, MapView.from_env(env) if "map" in policy.requires else None)
     while True:
         obs, _, terminated, truncated, info = env.step(policy.act(obs, info))
         if "comm_instance" in info:

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from eval.api import make_eval_env, make_eval_policy, policy_class
+from eval.api import make_eval_env, make_eval_policy
 from eval.spec import episode_seed
 from tasks.config import TaskConfig
 from tasks.episodes import resolve_episode_set
@@ -22,6 +22,7 @@ def record_set_episode(
     episode_set: Path | None = None,
     houses: list[str] | None = None,
     progress: bool = True,
+    checkpoint: str | None = None,
 ) -> dict:
     """Record episode `index` of the set `resolve_episode_set` picks (the same set `commnav eval` runs
     with the same --scenes / --episode-set / --house / --split), played by `policy`, to `out`."""
@@ -42,11 +43,11 @@ def record_set_episode(
     )
     episode = data["episodes"][index]
     task = TaskConfig(num_humans=num_humans).to_dict()
-    comm = comm_mode or policy_class(policy).comm_mode
+    agent = make_eval_policy(policy, {"task": task}, checkpoint)  # a name or a .pt path (load_policy)
+    comm = comm_mode or agent.comm_mode
     config = {"task": task, "comm_mode": comm, "mask": [], "verbaliser": verbaliser}
-    env = make_eval_env(config, str(scenes_root), policy, with_images=True)
+    env = make_eval_env(config, str(scenes_root), agent, with_images=True)
     try:
-        agent = make_eval_policy(policy, env)
         # The reset seed `commnav eval` gives this episode under its seed 0: the recording is that run.
         seed = episode_seed(0, episode["episode_id"])
         return record_episode(env, agent, Path(out), episode=episode, seed=seed)

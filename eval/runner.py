@@ -1,9 +1,10 @@
 """`run_evaluation`: run a policy on an episode set under several seeds, resumably, in parallel.
 
-Order of work: validate the spec (cheap) -> check the out dir's identity -> build one env and the policy
-in this process (an unknown policy fails here, before any episode) -> run the episodes not yet in
-`episodes.jsonl` -> aggregate every row -> write results. Rows are kept in canonical order (seed, then
-episode-set order) whatever order workers finish in, so the results do not depend on `workers`.
+Order of work: validate the spec (cheap) -> check the out dir's identity -> build the policy, then the
+env it asks for, in this process (an unknown policy fails here, before any episode) -> run the episodes
+not yet in `episodes.jsonl` -> aggregate every row -> write results. Rows are kept in canonical order
+(seed, then episode-set order) whatever order workers finish in, so the results do not depend on
+`workers`.
 """
 
 from __future__ import annotations
@@ -28,7 +29,7 @@ from .aggregate import aggregate
 from .episode_log import EpisodeLog, row_key
 from .results_io import build_results, collect_versions, write_results
 from .spec import PAPER_MASKS, EvalConfigError, EvalSpec, episode_seed
-from .worker import Job, PolicyResetter, RerunRecorder, record_path, run_episode, worker_main
+from .worker import Job, RerunRecorder, record_path, run_episode, worker_main
 
 
 class EvalRunError(RuntimeError):
@@ -47,16 +48,15 @@ def _episode_failed(job: Job | None, where: str, detail: str) -> EvalRunError:
 class InProcessExecutor:
     """workers=1: run in this process on the env/policy built for validation (no spawn cost)."""
 
-    def __init__(self, env, policy, max_steps: int, recorder_factory=None):
+    def __init__(self, env, policy, max_steps: int, recorder_factory=None, map_view_factory=None):
         self.env, self.policy, self.max_steps = env, policy, max_steps
-        self.resetter = PolicyResetter(policy)
-        self.recorder_factory = recorder_factory
+        self.recorder_factory, self.map_view_factory = recorder_factory, map_view_factory
 
     def run(self, jobs: list[Job]) -> Iterator[dict]:
         for job in jobs:
             try:
                 row = run_episode(
-                    self.env, self.policy, job, self.max_steps, self.resetter, self.recorder_factory
+                    self.env, self.policy, job, self.max_steps, self.recorder_factory, self.map_view_factory
                 )
             except Exception as exc:
                 raise _episode_failed(job, "", f"{type(exc).__name__}: {exc}") from exc
@@ -79,9 +79,18 @@ class ProcessExecutor:
         env_config: dict,
         max_steps: int,
         recorder_factory=None,
+        map_view_factory=None,
     ):
         self.workers = workers
-        self.args = (env_factory, policy_factory, policy_name, env_config, max_steps, recorder_factory)
+        self.args = (
+            env_factory,
+            policy_factory,
+            policy_name,
+            env_config,
+            max_steps,
+            recorder_factory,
+            map_view_factory,
+        )
 
     def run(self, jobs: list[Job]) -> Iterator[dict]:
         if not jobs:
@@ -214,17 +223,15 @@ _INPUT_ERRORS = (ValueError, FileNotFoundError)
 
 
 def _build(env_factory, policy_factory, spec: EvalSpec, env_config: dict):
+    """The policy first, then the env that policy instance asks for (its obs/comm modes, privileges)."""
     try:
-        env = env_factory(env_config)
+        policy = policy_factory(spec.policy, env_config)
+    except _INPUT_ERRORS as exc:
+        raise EvalConfigError(f"cannot make policy {spec.policy!r}: {exc}") from exc
+    try:
+        env = env_factory(env_config, policy)
     except _INPUT_ERRORS as exc:
         raise EvalConfigError(f"cannot make the env for this config: {type(exc).__name__}: {exc}") from exc
-    try:
-        policy = policy_factory(spec.policy, env)
-    except BaseException as exc:
-        _close(env)
-        if isinstance(exc, _INPUT_ERRORS):
-            raise EvalConfigError(f"cannot make policy {spec.policy!r}: {exc}") from exc
-        raise
     return env, policy
 
 
@@ -288,10 +295,14 @@ def run_evaluation(
     available_scenes: Iterable[str] | Callable[[], Iterable[str]] | None = None,
     force: bool = False,
     recorder_factory: Callable | None = RerunRecorder,
+    map_view_factory: Callable | None = None,
 ) -> dict:
     """Run `spec` into `out_dir` (resuming what is there) and return the results dict (= results.json).
 
-    env_factory(config: dict) -> gymnasium.Env; policy_factory(spec.policy, env) -> Policy.
+    policy_factory(spec.policy, env_config) -> Policy (built first), env_factory(env_config, policy) ->
+    gymnasium.Env (the env that policy instance needs). Each episode: env.reset, then the one policy
+    reset `policy.reset(reset_seed, map_view)`, map_view = `map_view_factory(env)` for a policy whose
+    `requires` holds "map" (else None).
     `known_masks`: valid mask names; `available_scenes`: names (or a callable listing them) in the scene
     root, checked against the episodes' scenes; `force`: discard a different run held in out_dir;
     `recorder_factory(env, path)`: records the first `spec.record` episodes (see worker.run_episode).
@@ -310,7 +321,10 @@ def run_evaluation(
         raise EvalConfigError(f"record={spec.record} but no recorder_factory: pass one or set record=0")
     if spec.workers > 1:
         _check_picklable(
-            env_factory=env_factory, policy_factory=policy_factory, recorder_factory=recorder_factory
+            env_factory=env_factory,
+            policy_factory=policy_factory,
+            recorder_factory=recorder_factory,
+            map_view_factory=map_view_factory,
         )
 
     t_build = time.perf_counter()
@@ -327,9 +341,12 @@ def run_evaluation(
             env_config,
             task_cfg.max_episode_steps,
             recorder_factory,
+            map_view_factory,
         )
     else:
-        executor = InProcessExecutor(env, policy, task_cfg.max_episode_steps, recorder_factory)
+        executor = InProcessExecutor(
+            env, policy, task_cfg.max_episode_steps, recorder_factory, map_view_factory
+        )
     try:
         done, new_rows, timing, bar = _run_pending(spec, log, executor, all_jobs, progress)
     finally:
@@ -340,6 +357,9 @@ def run_evaluation(
     by_key = {**done, **{row_key(r): r for r in new_rows}}
     rows = [by_key[j.key] for j in all_jobs]
     config = {**spec.to_dict(), "config_hash": config_hash}
+    provenance = getattr(policy, "provenance", None)
+    if provenance:  # a learned policy: which file (path, sha256) and which recipe/config made the numbers
+        config["checkpoint"] = provenance
     results = build_results(config, task_cfg.to_dict(), versions, rows, aggregate(rows), timing)
     paths = write_results(out_dir, results)
     if progress:

@@ -58,6 +58,8 @@ class EvalSpec:
     #: Where `task` came from: {"config_file": path or None, "set": ["key=value", ...]} (recorded only:
     #: the same overrides from a file or from --set are the same run).
     task_sources: dict = field(default_factory=dict)
+    #: A learned policy's checkpoint file ("" for none): its bytes (sha256) are part of the identity.
+    checkpoint: str = ""
 
     # --- derived ---------------------------------------------------------------------------------
     @property
@@ -107,6 +109,7 @@ class EvalSpec:
             "mask": list(self.mask),
             # Only when chosen, so runs without one keep their config hash.
             **({"verbaliser": self.verbaliser} if self.verbaliser else {}),
+            **({"checkpoint": self.checkpoint} if self.checkpoint else {}),
             "task_overrides": dict(self.task),
             "task_sources": dict(self.task_sources),
             "workers": self.workers,
@@ -115,11 +118,14 @@ class EvalSpec:
 
     def identity(self, versions: dict) -> dict:
         """What must match for two runs' episode rows to be interchangeable (see module doc)."""
+        # The checkpoint's path is left out, its bytes are in: a moved file resumes, a retrained one does not.
         ident = {
-            k: v for k, v in self.to_dict().items() if k not in ("workers", "record", "label", "task_sources")
+            k: v
+            for k, v in self.to_dict().items()
+            if k not in ("workers", "record", "label", "task_sources", "checkpoint")
         }
         ident["task"] = _jsonable(self.task_config().to_dict())
-        ident["policy_checkpoint_sha256"] = _file_sha256(self.policy)
+        ident["policy_checkpoint_sha256"] = _file_sha256(self.checkpoint or self.policy)
         ident["versions"] = dict(versions)
         return ident
 

@@ -6,7 +6,6 @@ pickle under the spawn start method (module-level functions or functools.partial
 
 from __future__ import annotations
 
-import inspect
 import math
 import re
 import time
@@ -56,24 +55,6 @@ def _scalar(name: str, v):
     return v
 
 
-class PolicyResetter:
-    """Calls `policy.reset(seed=...)` when the policy takes a seed, else `policy.reset()` (checked once)."""
-
-    def __init__(self, policy):
-        self.policy = policy
-        try:
-            params = inspect.signature(policy.reset).parameters
-        except (TypeError, ValueError):
-            params = {}
-        self.takes_seed = "seed" in params or any(p.kind is p.VAR_KEYWORD for p in params.values())
-
-    def __call__(self, seed: int) -> None:
-        if self.takes_seed:
-            self.policy.reset(seed=seed)
-        else:
-            self.policy.reset()
-
-
 class RerunRecorder:
     """Records an episode with tasks.record.EpisodeRecorder (a CommNavEnv: reads env.unwrapped.world)."""
 
@@ -91,18 +72,24 @@ class RerunRecorder:
         self.rec.close()
 
 
-def run_episode(
-    env, policy, job: Job, max_steps: int, resetter: PolicyResetter | None = None, recorder_factory=None
-) -> dict:
+def reset_policy(policy, env, seed: int, map_view_factory=None) -> None:
+    """The one policy reset protocol (policies/base.py): `policy.reset(seed, map_view)` after the env's
+    reset, with `map_view_factory(env)` when the policy's `requires` holds "map", else None."""
+    wants_map = "map" in getattr(policy, "requires", ()) and map_view_factory is not None
+    policy.reset(seed, map_view_factory(env) if wants_map else None)
+
+
+def run_episode(env, policy, job: Job, max_steps: int, recorder_factory=None, map_view_factory=None) -> dict:
     """Run one episode to its end; return the row (job keys + episode_metrics + return + wall time).
 
     `max_steps` is a guard: an env that never ends an episode is an error, not a hang. When the job has a
     record path, `recorder_factory(env, path)` (after reset) gets every step via `log_step(step, obs,
     info, reward)` and `close()` at the end; recording only observes, so the row is the same.
+    The policy is reset with the job's reset seed (`reset_policy`).
     """
     t0 = time.perf_counter()
     obs, info = env.reset(seed=job.reset_seed, options={"episode": job.episode})
-    (resetter or PolicyResetter(policy))(job.reset_seed)
+    reset_policy(policy, env, job.reset_seed, map_view_factory)
     recorder = None
     if job.record_path is not None and recorder_factory is not None:
         Path(job.record_path).parent.mkdir(parents=True, exist_ok=True)
@@ -152,24 +139,28 @@ def worker_main(
     env_config: dict,
     max_steps: int,
     recorder_factory,
+    map_view_factory,
     conn,
 ) -> None:
-    """Worker process: build once, then run each Job received on `conn` until a None; reply per job.
+    """Worker process: build once (the policy, then the env it asks for), then run each Job received on
+    `conn` until a None; reply per job.
 
     Replies: ("row", row) or ("error", traceback text). A failed build replies ("init_error", text).
     A Connection (not a Queue) because its send is synchronous: nothing is lost if the process dies.
     """
+    env = None
     try:
-        env = env_factory(env_config)
-        policy = policy_factory(policy_name, env)
-        resetter = PolicyResetter(policy)
+        policy = policy_factory(policy_name, env_config)
+        env = env_factory(env_config, policy)
     except BaseException:
         conn.send(("init_error", traceback.format_exc()))
+        if env is not None:
+            env.close()
         return
     try:
         while (job := conn.recv()) is not None:
             try:
-                row = run_episode(env, policy, job, max_steps, resetter, recorder_factory)
+                row = run_episode(env, policy, job, max_steps, recorder_factory, map_view_factory)
             except BaseException:
                 conn.send(("error", traceback.format_exc()))
                 return

@@ -6,8 +6,13 @@ in `requires`:
 - "target_pose": the env is built with `privileged=True` (every human's last poses, the target pose);
 - "map": the policy gets a `MapView` (the house's navigation grid, geodesic planner and the episode's
   start pose), i.e. privileged map knowledge a real robot would need to build itself.
-The evaluation harness reads `requires` / `obs_mode` / `comm_mode` and builds the env to match, so it
-treats every policy alike.
+The evaluation harness reads `requires` / `obs_mode` / `comm_mode` / `privileged` from the policy
+**instance** (a learned policy reads them from its checkpoint) and builds the env to match, so it treats
+every policy alike.
+
+One episode protocol for every policy: `reset(seed, map_view)` after the env's reset (the seed is the
+episode's reset seed, for policies that draw random numbers; `map_view` is a `MapView` when `requires`
+holds "map", else None), then `act(obs, info) -> (2,) action in [-1, 1]` each step.
 """
 
 from __future__ import annotations
@@ -28,6 +33,12 @@ class MapView:
     geodesic: object
     robot_start: np.ndarray  # world (x, y, yaw) of the episode's start pose
 
+    @classmethod
+    def from_env(cls, env) -> MapView:
+        """The map view of a CommNav env's current episode (call after its reset)."""
+        world = env.unwrapped.world
+        return cls(world.scene.navgrid, world.geodesic, np.array(world.episode.robot_start))
+
     def robot_world_pose(self, gps_compass: np.ndarray) -> np.ndarray:
         """World pose from the gps_compass observation (pose relative to the start)."""
         dx, dy, dyaw = gps_compass
@@ -35,13 +46,37 @@ class MapView:
 
 
 class Policy:
+    """Class attributes are defaults: the harness reads the instance's (a learned policy sets its own)."""
+
     #: Privileged inputs this policy needs ("target_pose", "map").
     requires: frozenset[str] = frozenset()
     #: Observation and communication modes the env must be built with.
     obs_mode: str = "state"
     comm_mode: str = "structured"
+    #: Where a learned policy came from (path, sha256, recipe, config; policies.load_policy sets it).
+    provenance: dict | None = None
 
-    def reset(self, map_view: MapView | None = None) -> None:
+    @property
+    def privileged(self) -> bool:
+        """Whether the env is built with privileged=True (every human's poses, the target pose): by
+        default when `requires` holds "target_pose"; a learned policy sets it from its checkpoint."""
+        return getattr(self, "_privileged", "target_pose" in self.requires)
+
+    @privileged.setter
+    def privileged(self, value: bool) -> None:
+        self._privileged = bool(value)
+
+    def reset(self, seed: int, map_view: MapView | None) -> None:
+        """Start an episode (the one reset protocol, module doc). Subclasses call this first."""
+        if isinstance(seed, bool) or not isinstance(seed, int | np.integer):
+            raise TypeError(
+                f"{type(self).__name__}.reset(seed, map_view) got seed={seed!r}: pass the episode's reset "
+                "seed (an int) first, then the MapView (or None)"
+            )
+        if "map" in self.requires and map_view is None:
+            raise ValueError(
+                f"{type(self).__name__} requires 'map': pass reset(seed, MapView.from_env(env)), not None"
+            )
         self.map_view = map_view
 
     def act(self, obs: dict, info: dict) -> np.ndarray:
@@ -80,14 +115,11 @@ class RandomPolicy(Policy):
     """Uniform random commands: a sanity floor."""
 
     def __init__(self, seed: int = 0):
-        self._seed = seed
         self._rng = np.random.default_rng(seed)
 
-    def reset(self, map_view: MapView | None = None) -> None:
-        super().reset(map_view)
-
-    def seed(self, seed: int) -> None:
-        self._rng = np.random.default_rng(seed)
+    def reset(self, seed: int, map_view: MapView | None) -> None:
+        super().reset(seed, map_view)
+        self._rng = np.random.default_rng(seed)  # each episode's draws follow from its reset seed
 
     def act(self, obs: dict, info: dict) -> np.ndarray:
         return self._rng.uniform(-1.0, 1.0, size=2).astype(np.float32)

@@ -96,8 +96,8 @@ class OraclePolicy(Policy):
     obs_mode = "state"
     comm_mode = "none"
 
-    def reset(self, map_view: MapView | None = None) -> None:
-        super().reset(map_view)
+    def reset(self, seed: int, map_view: MapView | None) -> None:
+        super().reset(seed, map_view)
         self.follower = PathFollower(map_view)
 
     def act(self, obs: dict, info: dict) -> np.ndarray:
@@ -171,8 +171,8 @@ class ExplorerPolicy(Policy):
         # The comm vector's layout follows the env's path_length: build the policy with the env's cfg.
         self.layout = comm_lib.message_layout(self.cfg)
 
-    def reset(self, map_view: MapView | None = None) -> None:
-        super().reset(map_view)
+    def reset(self, seed: int, map_view: MapView | None) -> None:
+        super().reset(seed, map_view)
         self.follower = PathFollower(map_view)
         self.seen = SeenMap(map_view, self.cfg)
         self.checked: set[int] = set()

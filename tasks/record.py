@@ -126,11 +126,14 @@ class EpisodeRecorder:
 def record_episode(env, policy, path: Path, episode: dict | None = None, seed: int = 0) -> dict:
     """Run one episode in `env` (a CommNavEnv) and write its recording to `path`.
 
-    `policy` follows the evaluation interface: `reset(seed)` after the env reset, then `act(obs, info)`.
+    `policy` follows the policy protocol (policies/base.py): `reset(seed, map_view)` after the env reset,
+    then `act(obs, info)`.
     """
+    from policies.base import MapView  # policies import tasks: only here, at call time
+
     options = {"episode": episode} if episode is not None else None
     obs, info = env.reset(seed=seed, options=options)
-    policy.reset(seed)
+    policy.reset(seed, MapView.from_env(env) if "map" in policy.requires else None)
     world = env.unwrapped.world
     recorder = EpisodeRecorder(path, env.unwrapped.task.scene, world.episode.episode_id)
     step, done = 0, False

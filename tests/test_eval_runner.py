@@ -97,12 +97,16 @@ class FakeEnv(gym.Env):
 
 
 class FakePolicy:
-    """Seeded by reset(seed=...): its actions (and so the metrics) depend on the seed."""
+    """Seeded by reset(seed, map_view) (the one protocol): its actions (and so the metrics) depend on the
+    seed. `requires` "map" asks the harness for a map view (the fake's is the env it came from)."""
 
-    def __init__(self, bias):
+    def __init__(self, bias, requires=frozenset()):
         self.bias = bias
+        self.requires = requires
 
-    def reset(self, seed=None):
+    def reset(self, seed, map_view):
+        assert ("map" in self.requires) == (map_view is not None)
+        self.map_view = map_view
         self.rng = np.random.default_rng(seed)
 
     def act(self, obs, info):
@@ -122,15 +126,20 @@ class FakeRecorder:
         self.path.write_text(f"{self.env.episode['episode_id']} {len(self.steps)}")
 
 
-def make_env(config, **kw):
+def make_env(config, policy=None, **kw):
     return FakeEnv(config, **kw)
 
 
-def make_policy(name, env):
-    biases = {"good": 0.4, "bad": -0.2}
+def make_policy(name, env_config):
+    assert isinstance(env_config, dict)  # built before the env, from the env config
+    biases = {"good": 0.4, "bad": -0.2, "mapper": 0.4}
     if name not in biases:
         raise ValueError(f"unknown policy {name!r}: choose one of {sorted(biases)}")
-    return FakePolicy(biases[name])
+    return FakePolicy(biases[name], frozenset({"map"}) if name == "mapper" else frozenset())
+
+
+def fake_map_view(env):
+    return ("map of", env.episode["episode_id"])  # the episode just reset: the view is built after it
 
 
 EPISODES = [{"episode_id": f"ep{i}", "scene": f"test_{i % 2:03d}", "difficulty": i / 10} for i in range(5)]
@@ -372,3 +381,13 @@ def test_dead_worker_names_its_episode(tmp_path):
         EvalRunError, match=r"episode 'ep2' .*failed in worker \d: the worker process died \(exit code 3\)"
     ):
         run(tmp_path / "r", spec(workers=2, seeds=[0]), env_factory=dying)
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+def test_a_map_policy_gets_the_map_view_of_each_episode(tmp_path, workers):
+    """The one reset protocol: policy.reset(reset_seed, map_view), the view from map_view_factory(env) after
+    the env's reset, only for a policy requiring "map" (FakePolicy asserts it); same rows as no map."""
+    res = run(tmp_path / "m", spec(policy="mapper", workers=workers), map_view_factory=fake_map_view)
+    plain = run(tmp_path / "g", spec(policy="good"))
+    strip = [{k: v for k, v in r.items() if k != "wall_s"} for r in res["episodes"]]
+    assert strip == [{k: v for k, v in r.items() if k != "wall_s"} for r in plain["episodes"]]

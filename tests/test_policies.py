@@ -8,7 +8,7 @@ import math
 import numpy as np
 import pytest
 
-from eval.api import evaluate, make_eval_env, make_eval_policy
+from eval.api import evaluate, make_eval_env, make_eval_policy, reset_policy
 from policies import SCRIPTED, make_policy
 from policies.base import MapView, drive_towards, face_and_hold
 from tasks.config import TaskConfig
@@ -29,7 +29,7 @@ def run_policy(name, scenes_root, episode, steps=None):
     env = make_eval_env(config, str(scenes_root), name)
     agent = make_eval_policy(name, env)
     obs, info = env.reset(seed=0, options={"episode": episode})
-    agent.reset(0)
+    reset_policy(agent, env, 0)
     for _ in range(steps or env.cfg.max_episode_steps):
         obs, _, term, trunc, info = env.step(agent.act(obs, info))
         if term or trunc:
@@ -86,7 +86,7 @@ def test_explorer_comm_heads_for_the_bystanders_estimate(built_scenes_root, epis
     env = make_eval_env(config, str(built_scenes_root), "explorer-comm")
     agent = make_eval_policy("explorer-comm", env)
     obs, info = env.reset(seed=0, options={"episode": episode})
-    agent.reset(0)
+    reset_policy(agent, env, 0)
     world = env.world
     bystander = next(k for k in range(world.num_humans) if k != world.episode.target_index)
     world.comm._seen[bystander] = True  # the bystander saw the target where it stands now, just now
@@ -99,7 +99,7 @@ def test_explorer_comm_heads_for_the_bystanders_estimate(built_scenes_root, epis
     world.last_message_robot_pose = world.robot_pose
     obs = env.task.obs_builder.build()
     agent.act(obs, info)
-    estimate = agent.policy.estimate
+    estimate = agent.estimate
     assert estimate is not None
     assert np.hypot(*(estimate - target_xyz[:2])) < 0.3  # x_t = 0: the estimate is the sighting itself
 
@@ -202,7 +202,7 @@ def test_path_length_50_end_to_end(built_scenes_root, episode_set):
     read = {"seen": 0, "unseen": 0}
     for episode in load_episode_set(episode_set)["episodes"]:
         obs, info = env.reset(seed=0, options={"episode": episode})
-        agent.reset(0)
+        reset_policy(agent, env, 0)
         for _ in range(200):
             obs, _, term, trunc, info = env.step(agent.act(obs, info))
             if info["message_received"] or term or trunc:
@@ -214,14 +214,14 @@ def test_path_length_50_end_to_end(built_scenes_root, episode_set):
         np.testing.assert_allclose(obs["comm"][layout["x_p"]].reshape(-1, 3), msg.x_p, atol=1e-5)
         agent.act(obs, info)  # the policy reads the message now
         if msg.x_h:
-            assert agent.policy.estimate is not None
+            assert agent.estimate is not None
             read["seen"] += 1
         else:
             read["unseen"] += 1
     assert read["seen"] >= 1, read
     # A policy built for another path_length says so instead of misreading the vector.
     wrong = make_policy("explorer-comm", TaskConfig())
-    wrong.reset(agent.policy.map_view)
+    wrong.reset(0, agent.map_view)
     with pytest.raises(ValueError, match="encoded with path_length 50"):
         wrong.act(obs, info)
 
@@ -240,7 +240,7 @@ def test_explorer_off_the_navigation_grid_heads_back_onto_it(built_scenes_root, 
     off = np.array([wall["pos"][0], wall["pos"][1], 0.0])  # a wall's centre line: 0.375 m from free space
     assert not grid.is_free(off[None, :2])[0]
     policy = make_policy(name)
-    policy.reset(MapView(grid, GeodesicService(grid), off))
+    policy.reset(0, MapView(grid, GeodesicService(grid), off))
     cfg = TaskConfig()
     obs = {
         "gps_compass": np.zeros(3, dtype=np.float32),
