@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from eval.api import make_eval_env, make_eval_policy
+from eval.api import env_map_view, make_eval_env, make_eval_policy
 from eval.spec import episode_seed
 from tasks.config import TaskConfig
 from tasks.episodes import resolve_episode_set
@@ -50,6 +50,8 @@ def record_set_episode(
     try:
         # The reset seed `commnav eval` gives this episode under its seed 0: the recording is that run.
         seed = episode_seed(0, episode["episode_id"])
-        return record_episode(env, agent, Path(out), episode=episode, seed=seed)
+        return record_episode(
+            env, agent, Path(out), episode=episode, seed=seed, map_view_factory=env_map_view
+        )
     finally:
         env.close()

@@ -123,17 +123,19 @@ class EpisodeRecorder:
         return self.path
 
 
-def record_episode(env, policy, path: Path, episode: dict | None = None, seed: int = 0) -> dict:
+def record_episode(
+    env, policy, path: Path, episode: dict | None = None, seed: int = 0, map_view_factory=None
+) -> dict:
     """Run one episode in `env` (a CommNavEnv) and write its recording to `path`.
 
     `policy` follows the policy protocol (policies/base.py): `reset(seed, map_view)` after the env reset,
-    then `act(obs, info)`.
+    then `act(obs, info)`; map_view = `map_view_factory(env)` when the policy requires "map" (else None;
+    a factory, as tasks sit below policies: eval.api.env_map_view).
     """
-    from policies.base import MapView  # policies import tasks: only here, at call time
-
     options = {"episode": episode} if episode is not None else None
     obs, info = env.reset(seed=seed, options=options)
-    policy.reset(seed, MapView.from_env(env) if "map" in policy.requires else None)
+    wants_map = "map" in policy.requires and map_view_factory is not None
+    policy.reset(seed, map_view_factory(env) if wants_map else None)
     world = env.unwrapped.world
     recorder = EpisodeRecorder(path, env.unwrapped.task.scene, world.episode.episode_id)
     step, done = 0, False

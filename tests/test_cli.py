@@ -184,7 +184,8 @@ def test_python_dash_m_runs_the_cli(tmp_path):
     )
     assert bad.returncode == 2
     assert bad.stderr.strip().splitlines() == [
-        "error: unknown policy 'teleport': choose one of oracle, explorer, explorer-comm, random, still"
+        "error: unknown policy 'teleport': choose one of oracle, explorer, explorer-comm, random, still, "
+        "a learned policy name with --checkpoint PATH, or a checkpoint path ending in .pt"
     ]
 
 

@@ -8,7 +8,7 @@ import math
 import numpy as np
 import pytest
 
-from eval.api import evaluate, make_eval_env, make_eval_policy, reset_policy
+from eval.api import env_map_view, evaluate, make_eval_env, make_eval_policy, reset_policy
 from policies import SCRIPTED, make_policy
 from policies.base import MapView, drive_towards, face_and_hold
 from tasks.config import TaskConfig
@@ -177,7 +177,7 @@ def test_recording_an_episode_writes_a_valid_rrd(built_scenes_root, episode_set,
     )
     agent = make_eval_policy("explorer-comm", env)
     episode = load_episode_set(episode_set)["episodes"][0]
-    metrics = record_episode(env, agent, tmp_path / "ep.rrd", episode=episode)
+    metrics = record_episode(env, agent, tmp_path / "ep.rrd", episode=episode, map_view_factory=env_map_view)
     assert metrics["steps"] == 30
     assert (tmp_path / "ep.rrd").stat().st_size > 10_000
     assert not list(tmp_path.glob(".*.tmp"))  # written through a temp file, renamed at the end
