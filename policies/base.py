@@ -66,12 +66,15 @@ class Policy:
     def privileged(self, value: bool) -> None:
         self._privileged = bool(value)
 
-    def reset(self, seed: int, map_view: MapView | None) -> None:
-        """Start an episode (the one reset protocol, module doc). Subclasses call this first."""
-        if isinstance(seed, bool) or not isinstance(seed, int | np.integer):
+    def reset(self, seed: int | None, map_view: MapView | None) -> None:
+        """Start an episode (the one reset protocol, module doc). Subclasses call this first.
+
+        `seed` None (an env auto-reset without a seed, as in a vector env): a seeded policy carries on
+        with its random stream."""
+        if seed is not None and (isinstance(seed, bool) or not isinstance(seed, int | np.integer)):
             raise TypeError(
                 f"{type(self).__name__}.reset(seed, map_view) got seed={seed!r}: pass the episode's reset "
-                "seed (an int) first, then the MapView (or None)"
+                "seed (an int, or None) first, then the MapView (or None)"
             )
         if "map" in self.requires and map_view is None:
             raise ValueError(
@@ -117,9 +120,10 @@ class RandomPolicy(Policy):
     def __init__(self, seed: int = 0):
         self._rng = np.random.default_rng(seed)
 
-    def reset(self, seed: int, map_view: MapView | None) -> None:
+    def reset(self, seed: int | None, map_view: MapView | None) -> None:
         super().reset(seed, map_view)
-        self._rng = np.random.default_rng(seed)  # each episode's draws follow from its reset seed
+        if seed is not None:
+            self._rng = np.random.default_rng(seed)  # each episode's draws follow from its reset seed
 
     def act(self, obs: dict, info: dict) -> np.ndarray:
         return self._rng.uniform(-1.0, 1.0, size=2).astype(np.float32)

@@ -96,7 +96,7 @@ class OraclePolicy(Policy):
     obs_mode = "state"
     comm_mode = "none"
 
-    def reset(self, seed: int, map_view: MapView | None) -> None:
+    def reset(self, seed: int | None, map_view: MapView | None) -> None:
         super().reset(seed, map_view)
         self.follower = PathFollower(map_view)
 
@@ -171,7 +171,7 @@ class ExplorerPolicy(Policy):
         # The comm vector's layout follows the env's path_length: build the policy with the env's cfg.
         self.layout = comm_lib.message_layout(self.cfg)
 
-    def reset(self, seed: int, map_view: MapView | None) -> None:
+    def reset(self, seed: int | None, map_view: MapView | None) -> None:
         super().reset(seed, map_view)
         self.follower = PathFollower(map_view)
         self.seen = SeenMap(map_view, self.cfg)

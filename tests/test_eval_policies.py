@@ -166,9 +166,14 @@ def record_load(path):  # replaced by the test above
 
 
 def test_reset_protocol_is_checked():
+    from policies.base import MapView
+
     policy = load_policy("explorer")
-    with pytest.raises(TypeError, match=r"reset\(seed, map_view\) got seed=None"):
-        policy.reset(None, None)
+    view = MapView(None, None, np.zeros(3))
+    with pytest.raises(TypeError, match="map_view"):
+        policy.reset(view)  # the old reset(map_view)
+    with pytest.raises(TypeError, match=r"reset\(seed, map_view\) got seed=MapView"):
+        policy.reset(view, view)
     with pytest.raises(ValueError, match="requires 'map'"):
         policy.reset(0, None)
     rnd = load_policy("random")
@@ -176,6 +181,8 @@ def test_reset_protocol_is_checked():
     a = rnd.act({}, {})
     rnd.reset(7, None)
     np.testing.assert_array_equal(a, rnd.act({}, {}))  # each episode's draws follow from its seed
+    rnd.reset(None, None)  # a seedless auto-reset: the stream carries on
+    assert not np.array_equal(a, rnd.act({}, {}))
 
 
 # --- evaluation ----------------------------------------------------------------------------------------
@@ -267,3 +274,41 @@ def test_cli_bad_policy_or_checkpoint_is_one_line_exit_2(built_scenes_root, epis
         lines = result.stderr.strip().splitlines()
         assert result.exit_code == 2, (args, result.output, result.exception)
         assert len(lines) == 1 and lines[0].startswith("error: ") and fragment in lines[0], lines
+
+
+def test_cli_evaluates_a_trained_checkpoint(built_scenes_root, episode_set, tmp_path):
+    """The real thing: a tiny `commnav train` checkpoint (policies.learned.LearnedPolicy) evaluated as
+    `--policy PATH.pt` in this process and as `--policy ddppo --checkpoint PATH` on 2 workers: the same
+    rows, and results.json names the file and its recipe."""
+    from policies.dagger import DAggerArgs
+    from policies.nets import NetConfig
+    from policies.train import train
+
+    tiny = DAggerArgs(rollout=8, replay=1, epochs=1, save_every=2)
+    path = train(
+        "ddppo",
+        tmp_path / "ddppo",
+        bc_steps=16,
+        dagger=tiny,
+        num_envs=2,
+        workers=1,
+        scenes_root=built_scenes_root,
+        net_cfg=NetConfig(hidden=16, embed=16),
+        log_progress=False,
+    )
+    common = ["--scenes", str(built_scenes_root), "--episode-set", str(episode_set), "--episodes", "2"]
+    common += SHORT
+    runs = {}
+    for name, args in {
+        "path": ["--policy", str(path), "--workers", "1"],
+        "name": ["--policy", "ddppo", "--checkpoint", str(path), "--workers", "2"],
+    }.items():
+        out = tmp_path / name
+        result = runner.invoke(app, ["eval", *args, *common, "--out", str(out)])
+        assert result.exit_code == 0, (result.output, result.exception)
+        runs[name] = json.loads((out / "results.json").read_text())
+    for res in runs.values():
+        ck = res["config"]["checkpoint"]
+        assert res["config"]["policy"] == "ddppo" and ck["sha256"] == file_sha256(path)
+        assert ck["recipe"] == load_checkpoint(path)["config"]["recipe"] and ck["kind"] == "policy"
+    assert runs["path"]["episodes"] == runs["name"]["episodes"]
