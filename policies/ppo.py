@@ -9,7 +9,8 @@ One update:
 1. Rollout: ``rollout`` steps of every env of this rank (tasks/vector.py, auto-reset), the policy acting
    on one torch thread (env workers hold the cores; two torch threads collapse 10-70x on this machine).
    A time-limit truncation is bootstrapped with the critic's value of the final observation.
-2. GAE(gamma, lambda) advantages and returns; advantages normalised over the whole rollout of all ranks.
+2. Rewards divided by the running std of the discounted return (all ranks), GAE(gamma, lambda)
+   advantages and returns; advantages normalised over the whole rollout of all ranks.
 3. ``epochs`` passes over ``minibatches`` recurrent minibatches: the envs are split into groups and each
    group's whole sequences are replayed from their stored initial hidden states (``evaluate_actions``),
    resetting the state at episode starts. Clipped surrogate + clipped value loss - entropy bonus;
@@ -26,8 +27,10 @@ NaN/inf in a loss or in the gradient norm (on any rank) stops training with
 
 Defaults are Habitat's DD-PPO settings (docs/TASK.md §11): lr 2.5e-4, clip 0.2, rollout 128, gamma 0.99,
 GAE 0.95, value coef 0.5, entropy 1e-4, max grad norm 0.2; epochs 2 and minibatches 2 as Habitat's
-ddppo_pointnav config. Choices beyond them (README "Choices and deviations"): advantages normalised
-over the rollout (Habitat's ``use_normalized_advantage`` is off by default), and truncated episodes
+ddppo_pointnav config. Choices beyond them (README "Choices and deviations"): rewards scaled by the
+running std of the return (``norm_reward``: CommNav's returns are ~20x Habitat PointNav's, and with
+max_grad_norm 0.2 the critic's gradient crowded out the actor's), advantages normalised over the
+rollout (Habitat's ``use_normalized_advantage`` is off by default), and truncated episodes
 bootstrapped (Habitat treats the time limit as terminal).
 """
 
@@ -104,6 +107,12 @@ class PPOArgs:
     """Recurrent minibatches per epoch: the envs are split into this many groups (Habitat 2)."""
     norm_adv: bool = True
     """Normalise advantages over the whole rollout of all ranks (a choice: Habitat's default is off)."""
+    norm_reward: bool = True
+    """Divide rewards by the running std of the discounted return, over all ranks (SB3 VecNormalize's
+    reward scaling; a choice, not Habitat's). CommNav's rewards (+2 per step in the band, +10 success)
+    give returns with a std of ~20: the critic's gradient was ~100x the actor's, and with
+    max_grad_norm 0.2 clipping the sum the actor's share of each step was ~1% (measured at update 40
+    of a pure-RL run)."""
     seed: int = 0
     """Run seed: every sync point re-seeds envs and RNGs from (seed, rank, update index)."""
     save_every: int = 100
@@ -215,6 +224,26 @@ def _obs_tensors(model: nn.Module, obs: dict, device: torch.device) -> dict[str,
     return obs_to_tensors(obs, getattr(model, "keys", None), device)
 
 
+# --- reward normalisation ----------------------------------------------------------------------------
+class RunningMoments:
+    """Running mean / variance of the discounted return over every rollout of every rank so far
+    (Chan et al.'s parallel update, as SB3's RunningMeanStd); three floats, kept in checkpoints."""
+
+    def __init__(self, mean: float = 0.0, var: float = 1.0, count: float = 1e-4):
+        self.mean, self.var, self.count = float(mean), float(var), float(count)
+
+    def update(self, batch: dict[str, float], n_local: int) -> None:
+        """``batch``: the all-ranks mean ``m`` and mean square ``sq`` of ``n_local`` values per rank."""
+        b_mean, b_var = batch["m"], max(batch["sq"] - batch["m"] ** 2, 0.0)
+        n = float(n_local)  # ranks weigh alike; the count only sets how fast the estimate moves
+        delta, total = b_mean - self.mean, self.count + n
+        m2 = self.var * self.count + b_var * n + delta**2 * self.count * n / total
+        self.mean, self.var, self.count = self.mean + delta * n / total, m2 / total, total
+
+    def as_list(self) -> list[float]:
+        return [self.mean, self.var, self.count]
+
+
 # --- episode statistics --------------------------------------------------------------------------------
 class EpisodeWindow:
     """Running means of the episode metrics over about the last ``size`` episodes of all ranks.
@@ -284,6 +313,7 @@ def run_ppo(
     total_updates = math.ceil(args.total_steps / steps_per_update)
     optimizer = torch.optim.Adam(model.parameters(), lr=args.lr, eps=args.adam_eps)
     window = EpisodeWindow(args.log_window)
+    reward_moments = RunningMoments()
     update = 0
     ckpt_config = {**(config or {}), "ppo": args.to_dict(), "world_size": dist.world_size}
     ckpt_config.setdefault("recipe", "ppo")
@@ -299,6 +329,7 @@ def run_ppo(
             optimizer.load_state_dict(ckpt["optimizer"])
             update = int(train_state["update"])
             window = EpisodeWindow(args.log_window, train_state["episode_window"])
+            reward_moments = RunningMoments(*train_state["reward_moments"])
             restore_rng(ckpt["rng"])  # re-seeded at the sync point below anyway (item 7)
             resumed = True
             if log is not None:
@@ -329,6 +360,7 @@ def run_ppo(
                         "update": at_update,
                         "env_steps": at_update * steps_per_update,
                         "episode_window": list(window.entries),
+                        "reward_moments": reward_moments.as_list(),
                     },
                 },
             )
@@ -350,14 +382,15 @@ def run_ppo(
                     next_obs, _ = envs.reset(seed=sync_seed(args.seed, dist.rank, update))
                     state = model.initial_state(N)
                     next_start = torch.ones(N, dtype=torch.bool, device=device)
-                    returns_run = np.zeros(N)
+                    returns_run = np.zeros(N)  # undiscounted, for the log
+                    ret_acc = np.zeros(N)  # discounted, for the reward scale
                 if args.anneal_lr:
                     for g in optimizer.param_groups:
                         g["lr"] = args.lr * (1.0 - update / total_updates)
                 t_start = time.perf_counter()
                 t_env = t_inf = 0.0
                 finished: list[dict] = []
-                reward_sum = 0.0  # the env's rewards (buf.rewards also holds the truncation bootstraps)
+                reward_sum = 0.0  # the env's rewards, for the log
                 model.eval()
 
                 # --- 1. rollout ---
@@ -392,8 +425,12 @@ def run_ppo(
                                 torch.zeros(len(bootstrap), dtype=torch.bool, device=device),
                                 deterministic=True,
                             )[2]
-                        reward[idx] += args.gamma * v_final
+                        buf.bootstrap[t, idx] = args.gamma * v_final
+                    else:
+                        buf.bootstrap[t] = 0.0
                     buf.rewards[t] = reward
+                    ret_acc = ret_acc * args.gamma + reward_np
+                    buf.returns_seen[t] = ret_acc
                     done = np.asarray(terminated) | np.asarray(truncated)
                     for i in np.flatnonzero(done):
                         fin = infos["final_info"][i] or {}
@@ -402,6 +439,7 @@ def run_ppo(
                         metrics["ep_return"] = float(returns_run[i])
                         returns_run[i] = 0.0
                         finished.append(metrics)
+                    ret_acc[done] = 0.0
                     next_start = torch.as_tensor(done, device=device)
                     t_inf += (t1 - t0) + (time.perf_counter() - t2)
                     t_env += t2 - t1
@@ -412,8 +450,15 @@ def run_ppo(
                     next_value = model.act(
                         _obs_tensors(model, next_obs, device), state, next_start, deterministic=True
                     )[2]
+                if args.norm_reward:
+                    g = buf.returns_seen
+                    reward_moments.update(dist.allreduce_mean({"m": g.mean(), "sq": (g**2).mean()}), g.size)
+                    reward_scale = 1.0 / math.sqrt(reward_moments.var + 1e-8)
+                else:
+                    reward_scale = 1.0
+                rewards = buf.rewards * reward_scale + buf.bootstrap  # V is in the scaled units already
                 adv, returns = compute_gae(
-                    buf.rewards, buf.values, buf.starts, next_value, next_start, args.gamma, args.gae_lambda
+                    rewards, buf.values, buf.starts, next_value, next_start, args.gamma, args.gae_lambda
                 )
                 if args.norm_adv:
                     moments = dist.allreduce_mean({"m": adv.mean().item(), "sq": (adv**2).mean().item()})
@@ -504,6 +549,7 @@ def run_ppo(
                         "log_std": float(model.log_std.detach().mean()),
                         "value_mean": float(buf.values.mean()),
                         "reward_mean": reward_sum / (T * N),
+                        "reward_scale": reward_scale,
                         "explained_variance": ev,
                         "episodes": int(totals["n"]),
                         "time/env_s": t_env,
@@ -540,7 +586,9 @@ class _Buffer:
         self.actions = torch.zeros((T, N, 2), device=device)
         self.logp = torch.zeros((T, N), device=device)
         self.values = torch.zeros((T, N), device=device)
-        self.rewards = torch.zeros((T, N), device=device)
+        self.rewards = torch.zeros((T, N), device=device)  # the env's rewards
+        self.bootstrap = torch.zeros((T, N), device=device)  # gamma * V(final obs) at truncations
+        self.returns_seen = np.zeros((T, N))  # the running discounted return (reward normalisation)
 
     def store(self, t, obs_t, start, action, logp, value) -> None:
         for k, v in obs_t.items():

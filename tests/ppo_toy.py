@@ -18,7 +18,7 @@ EPISODE_STEPS = 12
 
 
 class ToyEnv(gym.Env):
-    def __init__(self, nan_reward_at: int | None = None):
+    def __init__(self, nan_reward_at: int | None = None, reward_scale: float = 1.0):
         f32 = np.float32
         self.observation_space = gym.spaces.Dict(
             {
@@ -34,6 +34,7 @@ class ToyEnv(gym.Env):
         self._ret = 0.0
         self._steps = 0  # over the env's life: nan_reward_at counts these
         self.nan_reward_at = nan_reward_at
+        self.reward_scale = reward_scale  # CommNav's returns are ~20x the toy's: test at that scale too
 
     def _obs(self, action):
         self._goal = self.np_random.uniform(0, 1, 2).astype(np.float32)
@@ -53,7 +54,7 @@ class ToyEnv(gym.Env):
         return self._obs(np.zeros(2)), {}
 
     def step(self, action):
-        reward = -float(np.sum((np.asarray(action) - (2 * self._goal - 1)) ** 2))
+        reward = -self.reward_scale * float(np.sum((np.asarray(action) - (2 * self._goal - 1)) ** 2))
         self._t += 1
         self._steps += 1
         if self._steps == self.nan_reward_at:

@@ -47,6 +47,36 @@ def test_ppo_learns_the_toy_task(tmp_path):
     assert ckpt["train"]["update"] == 40 and "optimizer" in ckpt and ckpt["config"]["recipe"] == "ppo"
 
 
+def _learning_gain(tmp_path, scale: float, **kw) -> float:
+    log = TrainLog(tmp_path, tensorboard=False)
+    args = toy_args(total_steps=4 * 16 * 40, lr=3e-3, save_every=50, gamma=0.5, **kw)
+    run_ppo(args, toy_model(), toy_env_fns(4, reward_scale=scale), tmp_path, log=log)
+    log.close()
+    rows = read_train_log(tmp_path)
+    return (sum(r["reward_mean"] for r in rows[-5:]) - sum(r["reward_mean"] for r in rows[:5])) / 5 / scale
+
+
+def test_reward_normalisation_lets_the_actor_learn_at_commnavs_reward_scale(tmp_path):
+    """Rewards 30x larger: without reward normalisation the critic's gradient fills max_grad_norm and
+    the actor barely moves; with it the policy learns as at scale 1 (the defect seen on CommNav)."""
+    assert _learning_gain(tmp_path / "norm", 30.0) > 0.25
+    assert _learning_gain(tmp_path / "raw", 30.0, norm_reward=False) < 0.1
+
+
+def test_running_moments_match_the_pooled_variance():
+    from policies.ppo import RunningMoments
+
+    rng = torch.Generator().manual_seed(0)
+    chunks = [torch.randn(50, generator=rng, dtype=torch.float64) * 3 + 1 for _ in range(4)]
+    m = RunningMoments(0.0, 1.0, 1e-12)
+    for c in chunks:
+        m.update({"m": c.mean().item(), "sq": (c**2).mean().item()}, c.numel())
+    pooled = torch.cat(chunks)
+    assert m.mean == pytest.approx(pooled.mean().item()) and m.var == pytest.approx(
+        pooled.var(unbiased=False).item()
+    )
+
+
 def test_critic_warmup_trains_only_the_critic_and_log_std_is_set(tmp_path):
     model = toy_model()
     before = {k: v.clone() for k, v in model.state_dict().items()}
