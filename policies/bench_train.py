@@ -15,7 +15,6 @@ Printed, over the timed updates:
 
 from __future__ import annotations
 
-import functools
 import multiprocessing as mp
 import os
 import tempfile
@@ -64,7 +63,7 @@ def bench_train(
     from policies.ppo import PPOArgs, run_ppo
     from policies.train_log import TrainLog, read_train_log
     from scenes.catalog import default_scenes_root
-    from tasks.vector import make_single_env
+    from tasks.vector import env_factory
 
     if updates < 1 or warmup < 1:
         raise ValueError(f"--updates and --warmup must be >= 1 (got {updates}, {warmup})")
@@ -73,7 +72,7 @@ def bench_train(
         **env_requirements(policy, net_cfg),
         "scenes_root": str(scenes_root or default_scenes_root()),
     }
-    fns = [functools.partial(make_single_env, "CommNav-v0", env_kwargs) for _ in range(num_envs)]
+    fns = [env_factory("CommNav-v0", **env_kwargs) for _ in range(num_envs)]
     probe = fns[0]()
     model = build_actor_critic(policy, probe.observation_space, net_cfg)
     probe.close()

@@ -51,6 +51,7 @@ from torch import nn
 from policies.checkpoint import CheckpointError, capture_rng, load_checkpoint, restore_rng, save_checkpoint
 from policies.distributed import Dist, seed_all, sync_seed
 from policies.train_log import TrainLog
+from tasks.vector import FINAL_METRICS_KEY
 
 __all__ = [
     "EPISODE_METRICS",
@@ -200,16 +201,9 @@ def compute_gae(
 def make_envs(env_fns: Sequence[Callable], args: PPOArgs, seed: int):
     """The rank's vector env (tasks.vector contract: dict-of-arrays infos, final_info with "metrics",
     final_obs, reset(seed=s) seeding env i with s + i)."""
-    import inspect
+    from tasks.vector import make_vector_env
 
-    from tasks import vector
-
-    if "env_fns" not in inspect.signature(vector.make_vector_env).parameters:
-        # Before the vector-env contract lands (TRAIN_CONTRACT item 1): the old classes. Temporary.
-        if args.vector_mode == "processes":
-            return vector.ProcessVectorEnv(list(env_fns), min(args.workers, len(env_fns)))
-        return vector.ThreadedVectorEnv(list(env_fns))
-    return vector.make_vector_env(
+    return make_vector_env(
         env_fns=list(env_fns),
         mode=args.vector_mode,
         workers=min(args.workers, len(env_fns)) if args.vector_mode == "processes" else None,
@@ -434,7 +428,7 @@ def run_ppo(
                     done = np.asarray(terminated) | np.asarray(truncated)
                     for i in np.flatnonzero(done):
                         fin = infos["final_info"][i] or {}
-                        metrics = dict(fin.get("metrics") or fin.get("episode_metrics") or {})
+                        metrics = dict(fin.get(FINAL_METRICS_KEY) or {})
                         metrics["ep_steps"] = metrics.get("steps")
                         metrics["ep_return"] = float(returns_run[i])
                         returns_run[i] = 0.0

@@ -3,8 +3,6 @@ checkpoint and resumed ends with exactly the weights (and log) of the uninterrup
 
 from __future__ import annotations
 
-import functools
-
 import pytest
 import torch
 
@@ -12,7 +10,7 @@ from policies.checkpoint import CheckpointError, load_checkpoint
 from policies.nets import NetConfig, build_actor_critic, env_requirements
 from policies.ppo import PPOArgs, run_ppo
 from policies.train_log import TrainLog, read_train_log
-from tasks.vector import make_single_env
+from tasks.vector import env_factory
 
 NET = NetConfig(hidden=32, embed=32)
 # 2 envs x 24 steps per update, 5 updates, a sync point every 2: the kill comes after update 3, so
@@ -26,7 +24,7 @@ class Stop(Exception):
 
 def env_fns(scenes_root, n=2):
     kw = {**env_requirements("ddppo", NET), "scenes_root": str(scenes_root), "split": "train"}
-    return [functools.partial(make_single_env, "CommNav-v0", kw) for _ in range(n)]
+    return [env_factory("CommNav-v0", **kw) for _ in range(n)]
 
 
 def model_for(fns, seed):
