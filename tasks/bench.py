@@ -130,20 +130,33 @@ def time_interleaved(
 
 
 class _Timed:
-    """Wraps a callable and adds its run time to `total` (the depth sensor inside `observation()`)."""
+    """Wraps a callable and adds its CPU time (`time.process_time`) to `total`, counting `calls` (the
+    depth sensor inside `observation()`). CPU time, not wall time: on a shared machine a phase's
+    wall-clock time also holds whatever else ran while this process waited for a core."""
 
     def __init__(self, fn):
-        self.fn, self.total = fn, 0.0
+        self.fn, self.total, self.calls = fn, 0.0, 0
 
     def __call__(self, *args, **kwargs):
-        t = time.perf_counter()
+        t = time.process_time()
         try:
             return self.fn(*args, **kwargs)
         finally:
-            self.total += time.perf_counter() - t
+            self.total += time.process_time() - t
+            self.calls += 1
 
     def __getattr__(self, name):
         return getattr(self.fn, name)
+
+
+def _timer_cost(n: int = 5000) -> tuple[float, float]:
+    """(CPU seconds one timed call costs in all, CPU seconds it adds to its own phase) for a no-op: the
+    phase timers subtract these (a CPU-clock read is a system call here, ~0.3-0.7 us)."""
+    timed = _Timed(lambda: None)
+    start = time.process_time()
+    for _ in range(n):
+        timed()
+    return (time.process_time() - start) / n, timed.total / n
 
 
 def profile_phases(
@@ -151,8 +164,10 @@ def profile_phases(
 ) -> dict:
     """Time each phase of `CommNavEnv.step`: the env steps as usual, with timers around its phases (the
     world's step pieces, evaluate, observations; the depth sensor inside them), so the profile measures
-    the one step path itself. The timers' own cost lands in the phases they wrap (well under 1 us)."""
+    the one step path itself. Phases are CPU time; the timers' own cost, calibrated on a no-op
+    (`_timer_cost`), is taken out of the phases and the rest."""
     warmup, steps = _window(steps, warmup, env.cfg.max_episode_steps)
+    whole, inside = _timer_cost()
     phase_of = {
         "begin_step": "humans (ORCA) + action",
         "run_physics": "physics (substeps)",
@@ -160,6 +175,8 @@ def profile_phases(
     }
     t = defaultdict(float)
     sensor = hits = misses = total = cpu = 0.0
+    calls = defaultdict(int)
+    sensor_calls = 0
     for k in range(episodes):
         step = _episode(env, seed + k, warmup)
         task, world = env.task, env.world
@@ -185,23 +202,28 @@ def profile_phases(
             if depth is not None:
                 builder.depth = depth
                 sensor += timed.total
-        for name, label in phase_of.items():
+                sensor_calls += timed.calls
+        labels = {**phase_of, "evaluate": "evaluate (geodesic, metrics)", "_get_obs": "observations"}
+        for name, label in labels.items():
             t[label] += timers[name].total
-        t["evaluate (geodesic, metrics)"] += timers["evaluate"].total
-        t["observations"] += timers["_get_obs"].total
+            calls[label] += timers[name].calls
         info1 = cache_info() if cache_info else cache0
         hits += info1["hits"] - cache0["hits"]
         misses += info1["misses"] - cache0["misses"]
     n = steps * episodes
     phases = {}
     for key, v in t.items():
+        v -= calls[key] * inside
         if key == "observations":
-            if sensor:
+            if sensor_calls:
+                sensor -= sensor_calls * inside
                 phases["depth sensor (ray cast / render)"] = sensor / n * 1e6
-            phases["other observations (comm, pose, humans)"] = (v - sensor) / n * 1e6
+            # (the sensor's timer runs inside this phase: all of its cost comes off)
+            phases["other observations (comm, pose, humans)"] = (v - sensor - sensor_calls * whole) / n * 1e6
         else:
             phases[key] = v / n * 1e6
-    phases["reward, bookkeeping, loop"] = max(0.0, total / n * 1e6 - sum(phases.values()))
+    overhead = (sum(calls.values()) + sensor_calls) * whole / n * 1e6  # every timed call, in full
+    phases["reward, bookkeeping, loop"] = max(0.0, cpu / n * 1e6 - overhead - sum(phases.values()))
     return {
         "steps_per_s": n / total,
         "cpu_steps_per_s": n / cpu,
