@@ -63,6 +63,9 @@ _TRACE_MIN_STEP = 0.75
 #: Clearance bounds are shrunk by this much (cells) so a sphere-tracing jump never lands on a blocked
 #: cell's boundary (the bound is tight on diagonals).
 _CLEAR_SAFETY = 1e-9
+#: `_pair_bounded` keeps a corner unless its ellipse sum exceeds the bound by more than this (cells):
+#: rounding in the sums (~1e-13 cells) must never drop the optimal corner.
+_ELLIPSE_SLACK = 1e-7
 
 _jit = numba.njit(cache=True, nogil=True)
 
@@ -253,6 +256,82 @@ def _pair(lab, clear, wp, cx, cy, csxy, clab, D, ax, ay, la, bx, by, lb):
             best, bu, bv = key[k], cand[k], via[k]
             break
     return best, bu, bv
+
+
+@_jit
+def _pair_bounded(lab, clear, wp, cx, cy, csxy, clab, D, ax, ay, la, bx, by, lb, hu, hv):
+    """`_pair`'s distance (the same float), with fewer sight tests: a route through a hint pair of
+    corners (hu, hv) that a and b still see bounds the answer by `ub`, and a corner c with
+    |a - c| + |c - b| > ub (outside the ellipse with foci a and b) lies on no shorter route, so it is
+    neither sight-tested from b nor ranked from a. The optimal pair always passes (its route is at
+    least that long and at most ub), so the minimum over the kept pairs is the minimum over all pairs,
+    computed by the same expression. The corners returned may differ from `_pair`'s on an exact tie,
+    which is why `path` keeps `_pair`. Returns (distance, first corner, last corner) like `_pair`."""
+    if la != lb:
+        return math.inf, -1, -1
+    if _los(lab, clear, wp, ax, ay, bx, by):
+        return math.hypot(bx - ax, by - ay), -1, -1
+    n = len(cx)
+    ub = math.inf
+    if 0 <= hu < n and 0 <= hv < n and clab[hu] == la and clab[hv] == la:
+        dxa, dya, dxb, dyb = cx[hu] - ax, cy[hu] - ay, cx[hv] - bx, cy[hv] - by
+        if csxy[hu] * dxa * dya <= 0.0 and csxy[hv] * dxb * dyb <= 0.0:
+            if _los(lab, clear, wp, bx, by, cx[hv], cy[hv]) and _los(lab, clear, wp, ax, ay, cx[hu], cy[hu]):
+                ub = math.hypot(dxa, dya) + D[hu, hv] + math.hypot(dxb, dyb)
+    limit = ub + _ELLIPSE_SLACK
+    ib, db = np.empty(n, np.int64), np.empty(n)
+    kb = 0
+    for v in range(n):
+        if clab[v] != la:
+            continue
+        dx, dy = cx[v] - bx, cy[v] - by
+        if csxy[v] * dx * dy > 0.0:
+            continue
+        dv = math.hypot(dx, dy)
+        if dv + math.hypot(cx[v] - ax, cy[v] - ay) > limit:
+            continue
+        if _los(lab, clear, wp, bx, by, cx[v], cy[v]):
+            ib[kb] = v
+            db[kb] = dv
+            kb += 1
+    key, cand, via = np.empty(n), np.empty(n, np.int64), np.empty(n, np.int64)
+    m = 0
+    for u in range(n if kb else 0):
+        if clab[u] != la:
+            continue
+        dx, dy = cx[u] - ax, cy[u] - ay
+        if csxy[u] * dx * dy > 0.0:
+            continue
+        du = math.hypot(dx, dy)
+        if du + math.hypot(cx[u] - bx, cy[u] - by) > limit:
+            continue
+        best, v = math.inf, -2
+        for j in range(kb):
+            val = du + D[u, ib[j]] + db[j]
+            if val < best:
+                best, v = val, ib[j]
+        if best < math.inf:
+            key[m], cand[m], via[m] = best, u, v
+            m += 1
+    rank = np.argsort(key[:m], kind="mergesort")
+    best, bu, bv = math.inf, -2, -2
+    for r in range(m):
+        k = rank[r]
+        if _los(lab, clear, wp, ax, ay, cx[cand[k]], cy[cand[k]]):
+            best, bu, bv = key[k], cand[k], via[k]
+            break
+    return best, bu, bv
+
+
+@_jit
+def _distance_hinted(lab, clear, wp, h, w, cx, cy, csxy, clab, D, margin, snap_cells, ax, ay, bx, by, hu, hv):
+    """`_distance` through `_pair_bounded` (hint corners hu, hv; -1 for none)."""
+    oka, ax, ay, ca = _snap(lab, wp, h, w, ax, ay, margin, snap_cells)
+    okb, bx, by, cb = _snap(lab, wp, h, w, bx, by, margin, snap_cells)
+    if not (oka and okb):
+        return math.inf, -1, -1, 0.0, 0.0
+    d, u, v = _pair_bounded(lab, clear, wp, cx, cy, csxy, clab, D, ax, ay, lab[ca], bx, by, lab[cb], hu, hv)
+    return d, u, v, bx - ax, by - ay
 
 
 @_jit
@@ -477,6 +556,7 @@ class GeodesicService:
         self._ox, self._oy = float(self._origin[0]), float(self._origin[1])
         self._h, self._w = free.shape
         self.fallbacks = 0  # queries answered by the grid fallback (see _distance)
+        self._hint = (-1, -1)  # corner pair of the last `distance` answer (see there)
         self._grid_graph = None
         self._free = free
 
@@ -534,10 +614,18 @@ class GeodesicService:
         return bool(_los_world(self._lab, self._clear, self._wp, self._h, self._w, *_SNAP, ax, ay, bx, by))
 
     def distance(self, a, b) -> float:
-        """Geodesic distance in metres between world points a and b; `math.inf` if unreachable."""
+        """Geodesic distance in metres between world points a and b; `math.inf` if unreachable.
+
+        The corner pair of the previous answer bounds the next one (`_pair_bounded`): consecutive
+        queries of a moving pair (the robot and its target, every step) mostly go round the same
+        corners, so most corners need no sight test. The hint only speeds the search up: every answer
+        is the same float as without it."""
         ax, ay = self._grid(a)
         bx, by = self._grid(b)
-        d, u, _, dx, dy = _distance(*self._kernel_args, ax, ay, bx, by)
+        hu, hv = self._hint
+        d, u, v, dx, dy = _distance_hinted(*self._kernel_args, ax, ay, bx, by, hu, hv)
+        if u >= 0:
+            self._hint = (u, v)  # (one tuple store: threads sharing a service at worst get a worse hint)
         if u == -1 and d < math.inf:
             return math.hypot(dx, dy) * self.resolution
         if u == -2:

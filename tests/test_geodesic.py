@@ -604,3 +604,34 @@ def test_compiled_kernels_load_from_the_cache_in_a_new_process():
         assert out.returncode == 0, out.stderr
     misses, kernels = map(int, out.stdout.split())
     assert kernels >= 8 and misses == 0, f"{misses} kernels recompiled in a fresh process"
+
+
+# --- the hinted distance (the previous answer's corners bound the next search) ---------------------------
+def test_hinted_distance_is_the_same_float_as_the_full_search(house, house_svc, test_000):
+    """`distance` prunes with the previous answer's corner pair; `batch_distance` runs the full search.
+    Moving pairs (the robot and its target every step, sliding along walls), random pairs (stale
+    hints) and random hint pairs must all give bit for bit the same distances."""
+    cases = 0
+    for grid in (house, test_000[0]):
+        svc = house_svc if grid is house else GeodesicService(grid)
+        rng = np.random.default_rng(11)
+        for _ in range(6):  # moving pairs: small random steps, clipped to free space
+            a, b = grid.sample_free(rng, 2)
+            walk_a, walk_b = [], []
+            for _ in range(120):
+                a = a + rng.normal(0, 0.06, 2)
+                b = b + rng.normal(0, 0.04, 2)
+                walk_a.append(a.copy())
+                walk_b.append(b.copy())
+            got = [svc.distance(p, q) for p, q in zip(walk_a, walk_b, strict=True)]
+            np.testing.assert_array_equal(got, svc.batch_distance(np.array(walk_a), np.array(walk_b)))
+            cases += len(got)
+        a, b = grid.sample_free(rng, 300), grid.sample_free(rng, 300)
+        np.testing.assert_array_equal(
+            [svc.distance(p, q) for p, q in zip(a, b, strict=True)], svc.batch_distance(a, b)
+        )
+        for p, q in zip(a[:100], b[:100], strict=True):  # arbitrary (mostly useless) hints
+            svc._hint = tuple(int(k) for k in rng.integers(-1, svc.n_corners, 2))
+            assert svc.distance(p, q) == svc.batch_distance(p[None], q[None])[0]
+        cases += 400
+    assert cases > 1500
