@@ -184,7 +184,10 @@ class TeacherWrapper(gym.Wrapper):
 
     def reset(self, *, seed=None, options=None):
         obs, info = self.env.reset(seed=seed, options=options)
-        reset_policy(self.teacher, seed, self._map_view())
+        # The reset protocol wants an int seed; auto-resets pass None (the scripted teachers are
+        # deterministic, so any fixed value does: the episode counter keeps it reproducible).
+        self._episodes = getattr(self, "_episodes", 0) + 1
+        reset_policy(self.teacher, seed if seed is not None else self._episodes, self._map_view())
         info["teacher_action"] = self._label(obs, info)
         return obs, info
 

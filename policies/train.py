@@ -34,6 +34,9 @@ POLICY_FILE = "policy.pt"
 #: What `finetune` can start from a trained `ddppo`: the paper's COMM recipe (comm, comm-l), and the
 #: message / social baselines from the same start (so comparisons with comm share start, recipe, steps).
 FINETUNE_POLICIES = ("comm", "comm-l", "ddppo-int", "sda")
+#: comm-l's default voice: the shipped COMM_L (comm_l_precise.pt) learned the `precise` verbaliser's
+#: sentences (docs/results/comm.md); eval it with `--verbaliser precise` too.
+DEFAULT_VERBALISER = "precise"
 #: The COMM checkpoints `--comm` defaults to (shipped).
 DEFAULT_COMM = {
     "comm": "policies/checkpoints/comm_st_mlp.pt",
@@ -146,6 +149,8 @@ def train(
     if policy in COMM_POLICIES:
         comm_path = Path(comm or DEFAULT_COMM[policy])
         comm_blob = _comm_blob(comm_path, policy)
+    if policy == "comm-l" and verbaliser is None:
+        verbaliser = DEFAULT_VERBALISER  # the voice the shipped COMM_L was trained on
     dist = default_dist() if device == "cpu" else _cuda_dist(device)
     fns, spec = _env_fns(
         policy,
