@@ -257,49 +257,13 @@ class TrainEnvSpec:
 
 
 # --- the vector env ----------------------------------------------------------------------------------------
-class _PerEnvInfos(gym.vector.VectorWrapper):
-    """The contract's info layout (a dict of arrays for `info_keys` + `final_info`) over the older
-    vector envs that return `{"per_env": [...]}` (until tasks.vector serves it itself)."""
-
-    def __init__(self, env, info_keys):
-        super().__init__(env)
-        self.info_keys = tuple(info_keys)
-
-    def _convert(self, infos: dict, n: int) -> dict:
-        per_env = infos["per_env"]
-        out = {k: np.stack([np.asarray(i[k]) for i in per_env]) for k in self.info_keys}
-        finals = infos.get("final_info")
-        out["final_info"] = [
-            None
-            if finals is None or finals[i] is None
-            else {
-                **{k: finals[i].get(k) for k in self.info_keys},
-                "metrics": finals[i].get("metrics", finals[i].get("episode_metrics")),
-            }
-            for i in range(n)
-        ]
-        return out
-
-    def reset(self, *, seed=None, options=None):
-        obs, infos = self.env.reset(seed=seed, options=options)
-        return obs, self._convert(infos, self.num_envs)
-
-    def step(self, actions):
-        obs, rew, term, trunc, infos = self.env.step(actions)
-        return obs, rew, term, trunc, self._convert(infos, self.num_envs)
-
-
 def make_vector(env_fns: list, workers: int, info_keys: tuple[str, ...] = ("teacher_action",)):
-    """Env workers for training: processes (2 workers on this machine), the contract's info layout."""
-    from tasks import vector
+    """This rank's env workers (tasks.vector: processes, or one process for workers=1), with the
+    teacher's label as an info column."""
+    from tasks.vector import make_vector_env
 
-    params = inspect.signature(vector.make_vector_env).parameters
-    if "info_keys" in params and "env_fns" in params:
-        mode = "processes" if workers > 1 else "sync"
-        return vector.make_vector_env(env_fns=env_fns, mode=mode, workers=workers, info_keys=info_keys)
-    if workers > 1:
-        return _PerEnvInfos(vector.ProcessVectorEnv(env_fns, workers), info_keys)
-    return _PerEnvInfos(vector.ThreadedVectorEnv(env_fns), info_keys)
+    mode = "processes" if workers > 1 else "sync"
+    return make_vector_env(env_fns=env_fns, mode=mode, workers=workers, info_keys=info_keys)
 
 
 def final_metrics(infos: dict) -> list[dict]:

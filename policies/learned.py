@@ -61,7 +61,7 @@ class LearnedPolicy(Policy):
         return cls(model, cfg, est, source=str(path))
 
     def reset(self, seed: int | None = None, map_view: MapView | None = None) -> None:
-        self.map_view = map_view
+        super().reset(seed, map_view)
         self.state = self.model.initial_state(1)
         if self.feature is not None:
             self.feature.reset()
