@@ -7,14 +7,17 @@ Printed, over the timed updates:
 - env-steps/s (wall clock) and the time per 1,000 steps in each phase: env (the learner waits for the
   workers), inference (observations -> actions, on the learner) and update (GAE + PPO epochs);
 - CPU seconds per 1,000 steps of the learner and of the env workers (from /proc), and the steps/s those
-  CPU costs allow on this machine's cores (a bound that a loaded machine does not move much: report it
-  beside the wall figure);
+  CPU costs allow on this machine's cores: with perfect overlap (cores / total), and for this
+  synchronous loop (learner + workers / W in a row). CPU time moves much less than wall time on a
+  loaded machine (it still grows somewhat: shared caches, hyper-threads), so report them beside the
+  wall figure;
 - the load average (other jobs on the machine slow the wall figure: it is printed with it), and the
   ratio to the paper's DD-PPO speed (about 390 steps/s on 4 A100s) with its caveats.
 """
 
 from __future__ import annotations
 
+import io
 import multiprocessing as mp
 import os
 import tempfile
@@ -93,7 +96,7 @@ def bench_train(
 
     load_before = os.getloadavg()
     with tempfile.TemporaryDirectory(prefix="commnav-bench-train-") as tmp:
-        log = TrainLog(tmp, tensorboard=False, print_every_s=1e9)
+        log = TrainLog(tmp, tensorboard=False, print_every_s=1e9, stream=io.StringIO())
         run_ppo(args, model, fns, tmp, log=log, after_update=mark)
         log.close()
         rows = read_train_log(tmp)[warmup:]
@@ -121,6 +124,10 @@ def bench_train(
         "phase_s_per_1k_steps": phases,
         "cpu_s_per_1k_steps": {"learner": learner_cpu, "env_workers": worker_cpu},
         "cpu_bound_steps_per_s": 1000.0 * cores / (learner_cpu + worker_cpu),
+        # The loop is synchronous: the workers step in parallel while the learner waits, then the
+        # learner infers / updates while they wait. On an idle machine with a core per worker a step
+        # then costs about learner + workers / W of CPU time in a row.
+        "sync_estimate_steps_per_s": 1000.0 / (learner_cpu + worker_cpu / max(min(workers, cores), 1)),
         "cores": cores,
         "load_before": load_before,
         "load_after": load_after,
@@ -140,7 +147,9 @@ def bench_train(
     )
     print_fn(
         f"  CPU s per 1,000 steps: learner {learner_cpu:.3f}, env workers {worker_cpu:.3f} -> at most "
-        f"{result['cpu_bound_steps_per_s']:,.0f} steps/s on {cores} cores if nothing else ran"
+        f"{result['cpu_bound_steps_per_s']:,.0f} steps/s on {cores} cores with perfect overlap; "
+        f"~{result['sync_estimate_steps_per_s']:,.0f} steps/s for this synchronous loop on an idle machine "
+        "(learner + workers / W, a model, not a measurement)"
     )
     print_fn(
         f"  load average (1/5/15 min): before {'/'.join(f'{x:.1f}' for x in load_before)}, after "
