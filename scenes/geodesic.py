@@ -28,8 +28,10 @@ ends, and runs all-pairs Dijkstra (`scipy.sparse.csgraph`) into an n x n table. 
 ``|a - b|`` if the segment is free, else ``min over u visible from a, v visible from b of
 |a - u| + D[u, v] + |v - b|``. The visible corners of each endpoint are found per query by exact
 line-of-sight walks (sphere tracing on a clearance map far from obstacles, a cell-by-cell walk near them)
-in numba-compiled code (`cache=True`, `nogil=True`), so the service holds no per-query state: its memory
-is fixed at build time (grid arrays plus the corner table) and threads may share one service.
+in numba-compiled code (`cache=True`, `nogil=True`), so the service holds no per-query state beyond one
+hint (the corner pair of the last `distance` answer, which only bounds the next search and never changes
+an answer): its memory is fixed at build time (grid arrays plus the corner table) and threads may share
+one service.
 
 Accuracy: between snapped points the answer is the exact shortest path in the free space eroded by the
 margin (where corners and snapped points live); against the open free space it is longer by at most

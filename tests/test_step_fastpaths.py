@@ -167,3 +167,27 @@ def test_float_line_of_sight_matches_sensors_line_of_sight(scenes_root):
         assert w._line_of_sight(*a.tolist(), *b.tolist()) == expect
         answers.add(expect)
     assert answers == {True, False}
+
+
+# --- commnav bench env: CPU-time figures -------------------------------------------------------------------
+def test_bench_reports_cpu_time_beside_wall_time(scenes_root):
+    """The phase profile is CPU time with the timers' cost taken out (its phases add up to the window's
+    CPU time per step, less that cost), and the vector-env timing reads its workers' CPU from /proc."""
+    import sys
+
+    from tasks import bench
+
+    env = make(scenes_root, obs_mode="depth")
+    prof = bench.profile_phases(env, 40, 5, episodes=1)
+    total = sum(prof["us_per_step"].values())
+    window = 1e6 / prof["cpu_steps_per_s"]
+    assert 0.5 * window < total <= window + 1e-6, (total, window)
+    wall, cpu = bench.time_one_env(env, 10, 2, episodes=1)
+    assert wall > 0 and cpu > 0
+    env.close()
+    if sys.platform.startswith("linux"):
+        assert bench._tree_cpu_s() > 0
+    rate, cpu = bench.time_vector(
+        "threads", 2, 20, "column", scenes_root, warmup=1, scene_names=["train_000"], with_cpu=True
+    )
+    assert rate > 0 and (cpu is None or cpu > 0)
