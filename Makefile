@@ -23,7 +23,9 @@ demo: setup
 	$(VENV)/bin/commnav scenes build
 	$(VENV)/bin/commnav eval --policy explorer --episodes 400 --workers 2 --out runs/eval/explorer
 	$(VENV)/bin/commnav eval --policy explorer-comm --episodes 400 --workers 2 --out runs/eval/explorer-comm
-	$(VENV)/bin/commnav report runs/eval/explorer runs/eval/explorer-comm --out runs/report
+	# A learned policy: the shipped DAgger-trained ddppo (docs/results/training.md), no privileged input.
+	$(VENV)/bin/commnav eval --policy policies/checkpoints/ddppo.pt --episodes 400 --workers 2 --out runs/eval/ddppo
+	$(VENV)/bin/commnav report runs/eval/explorer runs/eval/explorer-comm runs/eval/ddppo --out runs/report
 
 lint: setup
 	$(VENV)/bin/ruff check .

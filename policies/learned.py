@@ -23,6 +23,9 @@ __all__ = ["LearnedPolicy"]
 
 class LearnedPolicy(Policy):
     def __init__(self, model, config: dict, comm_estimator=None, source: str = ""):
+        # One torch thread: batch-1 inference of a small network never gains from more, and beside
+        # busy env workers two threads ran it ~30x slower here (25 ms instead of <1 ms per step).
+        torch.set_num_threads(1)
         self.model = model.eval()
         self.config = config
         self.name = config["policy"]

@@ -127,3 +127,14 @@ def test_cli_train_and_finetune(built_scenes_root, tmp_path):
     )  # fmt: skip
     assert r.exit_code == 0, r.output
     assert load_checkpoint(tmp_path / "ft" / "policy.pt", kind="policy")["config"]["policy"] == "ddppo-int"
+
+
+def test_learned_policy_runs_torch_on_one_thread(trained):
+    """Eval workers step their env beside the policy: two torch threads for a batch-1 network ran an
+    eval ~30x slower on this machine (found in the first 400-episode eval of ddppo)."""
+    torch.set_num_threads(2)
+    try:
+        LearnedPolicy.from_checkpoint(trained["ddppo"])
+        assert torch.get_num_threads() == 1
+    finally:
+        torch.set_num_threads(1)
