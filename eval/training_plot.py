@@ -2,7 +2,7 @@
 
 Reads each run's ``train_log.jsonl`` (policies/train_log.py) and draws, against env steps (over all
 phases: a dotted line where one ends, e.g. DAgger -> PPO):
-episode metrics (``S``, ``ES``, ``SPS``: running means over the last episodes), every ``loss/*`` key,
+episode metrics (``S``, ``ES``, ``SPS``, ``F``: running means over the last episodes), every ``loss/*`` key,
 and steps/s. Several runs are overlaid (labelled by folder name). The PNG embeds no timestamp, so the
 same logs give the same bytes.
 """
@@ -23,7 +23,7 @@ from scenes.fileio import atomic_write_bytes  # noqa: E402
 __all__ = ["PLOT_FILE", "plot_training"]
 
 PLOT_FILE = "learning_curves.png"
-EPISODE_KEYS = ("S", "ES", "SPS")
+EPISODE_KEYS = ("S", "ES", "SPS", "F")
 
 
 def _series(rows: list[dict], key: str) -> tuple[list[float], list[float]]:
