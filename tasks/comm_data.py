@@ -20,7 +20,9 @@ Storage: numpy ``.npy`` files, one per field, in a shard directory ``shards/<spl
 (`np.load(mmap_mode="r")`: zero-copy, no extra dependency, one file per field so a reader maps only the
 fields it trains on). A shard is written to a temporary directory and renamed into place; then the
 manifest (counts, config, houses, sha256 of every file) is rewritten atomically. The manifest is the
-truth: a shard on disk but not in it is an interrupted write and is redone by ``--resume``.
+truth: a shard on disk but not in it is an interrupted write and is redone by ``--resume``. Shard entries
+also count their x_h = 0 instances (``"xh0"``) and the manifest sums them per split (``"xh0"``), absent
+in datasets written before the count.
 
 Public API: `message_instance` (the one way to read an instance from a running world), `CommDataset` /
 `CommDataError` (the reader), `write_shard` / `write_manifest` (the collector's writers) and
