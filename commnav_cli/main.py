@@ -525,6 +525,7 @@ def _train_options(kw: dict) -> dict:
         beta_fraction=kw["bc_beta_fraction"],
         loss=kw["bc_loss"],
         save_every=kw["save_every"],
+        keep_snapshots=kw["keep_snapshots"],
         seed=kw["seed"],
     )
     ppo_args = None
@@ -588,6 +589,9 @@ _TRAIN_COMMON = {
     ),
     "bc_loss": typer.Option("mse", "--bc-loss", help="mse | nll"),
     "save_every": typer.Option(100, "--save-every", help="DAgger iterations between checkpoints"),
+    "keep_snapshots": typer.Option(
+        False, "--keep-snapshots", help="keep every DAgger checkpoint's weights as dagger/snapshots/it<N>.pt"
+    ),
     "ppo": typer.Option(None, "--ppo", help="a PPO option KEY=VALUE (policies.ppo.PPOArgs; repeatable)"),
     "resume": typer.Option(False, "--resume", help="continue the run in --out where it stopped"),
     "force": typer.Option(False, "--force", help="restart a run in a non-empty --out"),
@@ -619,6 +623,7 @@ def train_cmd(
     bc_beta_fraction: float = _TRAIN_COMMON["bc_beta_fraction"],
     bc_loss: str = _TRAIN_COMMON["bc_loss"],
     save_every: int = _TRAIN_COMMON["save_every"],
+    keep_snapshots: bool = _TRAIN_COMMON["keep_snapshots"],
     ppo: list[str] = _TRAIN_COMMON["ppo"],
     resume: bool = _TRAIN_COMMON["resume"],
     force: bool = _TRAIN_COMMON["force"],
@@ -664,6 +669,7 @@ def finetune_cmd(
     bc_beta_fraction: float = _TRAIN_COMMON["bc_beta_fraction"],
     bc_loss: str = _TRAIN_COMMON["bc_loss"],
     save_every: int = _TRAIN_COMMON["save_every"],
+    keep_snapshots: bool = _TRAIN_COMMON["keep_snapshots"],
     ppo: list[str] = _TRAIN_COMMON["ppo"],
     resume: bool = _TRAIN_COMMON["resume"],
     force: bool = _TRAIN_COMMON["force"],

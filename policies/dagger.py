@@ -91,6 +91,7 @@ class DAggerArgs:
     loss: str = "mse"  #: mse | nll
     max_grad_norm: float = 1.0
     save_every: int = 100  #: iterations between checkpoints (= sync points)
+    keep_snapshots: bool = False  #: also keep each checkpoint's weights as snapshots/it<N>.pt (curves)
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -371,6 +372,16 @@ def run_dagger(
                     },
                 },
             )
+            if args.keep_snapshots:  # the weights only (policy.pt format): evaluate with commnav eval
+                save_checkpoint(
+                    run_dir / "snapshots" / f"it{it:05d}.pt",
+                    {
+                        "kind": CHECKPOINT_KIND,
+                        "config": {**(meta or {}), "dagger": asdict(args), "recipe_stage": "dagger"},
+                        "model": model.state_dict(),
+                        "train_summary": {"env_steps": int(env_steps), "iteration": it},
+                    },
+                )
         dist.barrier()
         return last
 

@@ -106,10 +106,16 @@ def test_cli_train_and_finetune(built_scenes_root, tmp_path):
         "--save-every", "2", "--bc-replay", "1", "--bc-epochs", "1",
     ]  # fmt: skip
     r = runner.invoke(
-        app, ["train", "--policy", "ddppo", "--out", str(out), "--bc-steps", "16", "--hidden", "16", *base]
-    )
+        app,
+        ["train", "--policy", "ddppo", "--out", str(out), "--bc-steps", "16", "--hidden", "16",
+         "--keep-snapshots", *base],
+    )  # fmt: skip
     assert r.exit_code == 0, r.output
     assert (out / "policy.pt").is_file() and (out / "train_log.jsonl").is_file()
+    # --keep-snapshots: the weights at every checkpoint, each a usable policy
+    snaps = sorted((out / "dagger" / "snapshots").glob("it*.pt"))
+    assert [p.name for p in snaps] == ["it00001.pt"]  # 16 steps = 1 iteration, saved at the end
+    assert LearnedPolicy.from_checkpoint(snaps[-1]).name == "ddppo"
     r = runner.invoke(app, ["train", "--policy", "ddppo", "--out", str(out), "--bc-steps", "16", *base])
     assert r.exit_code == 2 and "--resume" in r.output
     r = runner.invoke(app, ["train", "--policy", "comm", "--out", str(tmp_path / "c"), *base])
