@@ -121,6 +121,10 @@ class PPOArgs:
     critic_warmup: int = 0
     """Updates at the start that train only the critic head (warm start from DAgger: fit the value
     first, so the first policy steps do not follow a random critic)."""
+    anchor_coef: float = 0.0
+    """Weight of a behaviour-cloning term that keeps the action mean near the starting policy's:
+    anchor_coef * mean ||mu(s) - mu_start(s)||^2 over the rollout's states (warm start from DAgger:
+    PPO alone drifted away from the student; 0 = off, plain PPO). Costs a second forward/backward."""
     log_std: float | None = None
     """Set the Gaussian head's log-std to this at the start (warm start: a narrower policy explores
     less far from the BC behaviour). None keeps the model's."""
@@ -330,11 +334,21 @@ def run_ppo(
                 log.rewind(update, update * steps_per_update, phase="ppo")
         else:
             model.load_state_dict(ckpt["model"])
+    anchor = None
+    if args.anchor_coef > 0:
+        # The starting policy, frozen (a resumed run's is in its checkpoint: the start, not the resume).
+        import copy
+
+        anchor = copy.deepcopy(model).eval().requires_grad_(False)
+        if resumed:
+            anchor.load_state_dict(ckpt["anchor_model"])
     if not resumed:
         if args.log_std is not None:
             with torch.no_grad():
                 model.log_std.fill_(float(args.log_std))
         dist.broadcast_module(model)
+        if anchor is not None:
+            anchor.load_state_dict(model.state_dict())
     critic_params = list(model.critic.parameters())
     critic_opt = torch.optim.Adam(critic_params, lr=args.lr, eps=args.adam_eps)
     last_path = run_dir / LAST_CHECKPOINT
@@ -349,6 +363,7 @@ def run_ppo(
                     "model": model.state_dict(),
                     "optimizer": optimizer.state_dict(),
                     "rng": capture_rng(),
+                    **({"anchor_model": anchor.state_dict()} if anchor is not None else {}),
                     "train": {
                         "phase": "ppo",
                         "update": at_update,
@@ -451,6 +466,9 @@ def run_ppo(
                 else:
                     reward_scale = 1.0
                 rewards = buf.rewards * reward_scale + buf.bootstrap  # V is in the scaled units already
+                if anchor is not None:
+                    with torch.no_grad():  # the start's action means on this rollout, once
+                        anchor_mean = anchor.action_mean_sequence(buf.obs, state0, buf.starts)
                 adv, returns = compute_gae(
                     rewards, buf.values, buf.starts, next_value, next_start, args.gamma, args.gae_lambda
                 )
@@ -490,10 +508,20 @@ def run_ppo(
                         else:
                             v_loss = 0.5 * ((value - mb_ret) ** 2).mean()
                         ent = entropy.mean()
+                        anchor_loss = torch.zeros(())
+                        if anchor is not None and not warmup:
+                            with torch.autocast(device.type, dtype=torch.bfloat16, enabled=args.bf16):
+                                mean = model.action_mean_sequence(
+                                    {k: v[:, idx] for k, v in buf.obs.items()},
+                                    state0[idx],
+                                    buf.starts[:, idx],
+                                )
+                            anchor_loss = ((mean.float() - anchor_mean[:, idx]) ** 2).sum(-1).mean()
                         if warmup:
                             loss = args.value_coef * v_loss
                         else:
                             loss = pg_loss - args.entropy_coef * ent + args.value_coef * v_loss
+                            loss = loss + args.anchor_coef * anchor_loss
                         _check_finite(
                             dist,
                             {"loss": loss, "policy loss": pg_loss, "value loss": v_loss},
@@ -520,6 +548,8 @@ def run_ppo(
                             ("grad_norm", grad_norm),
                         ):
                             stats.setdefault(k, []).append(float(v.detach()))
+                        if anchor is not None:
+                            stats.setdefault("loss/anchor", []).append(float(anchor_loss.detach()))
                 if args.update_threads:
                     torch.set_num_threads(args.threads)
                 t_update = time.perf_counter() - t3

@@ -156,3 +156,49 @@ def test_run_ppo_inside_a_callers_progress_bar_uses_that_bar(tmp_path):
     out = stream.getvalue()
     assert "128/10000" in out and "128/128" not in out and "steps/s" in out  # one bar: the caller's
     assert len(read_train_log(tmp_path)) == 2
+
+
+def test_anchor_keeps_the_action_means_near_the_start_and_resumes(tmp_path):
+    """anchor_coef: a BC term towards the starting policy. A large one keeps the actor's means far closer
+    to the start's than plain PPO at a high lr; its frozen start survives a resume (checkpoint)."""
+    import copy
+
+    from tests.ppo_toy import ToyEnv
+
+    def mean_shift(model, start) -> float:
+        env = ToyEnv()
+        obs, _ = env.reset(seed=5)
+        x = {k: torch.as_tensor(v[None], dtype=torch.float32) for k, v in obs.items()}
+        with torch.no_grad():
+            a = model.act(x, model.initial_state(1), torch.ones(1, dtype=torch.bool), deterministic=True)[0]
+            b = start.act(x, start.initial_state(1), torch.ones(1, dtype=torch.bool), deterministic=True)[0]
+        return float((a - b).abs().max())
+
+    shifts = {}
+    for coef in (0.0, 100.0):
+        model = toy_model()
+        start = copy.deepcopy(model)
+        log = TrainLog(tmp_path / str(coef), tensorboard=False)
+        run_ppo(
+            toy_args(total_steps=4 * 16 * 8, lr=3e-3, gamma=0.5, anchor_coef=coef),
+            model,
+            toy_env_fns(4),
+            tmp_path / str(coef),
+            log=log,
+        )
+        log.close()
+        shifts[coef] = mean_shift(model, start)
+    assert shifts[100.0] < 0.25 * shifts[0.0], shifts
+    ckpt = load_checkpoint(tmp_path / "100.0" / "last.pt")
+    assert all(torch.equal(ckpt["anchor_model"][k], v) for k, v in toy_model().state_dict().items())
+    assert "loss/anchor" in read_train_log(tmp_path / "100.0")[-1]
+    # resume (longer run): the anchor is read back, not replaced by the resumed weights
+    run_ppo(
+        toy_args(total_steps=4 * 16 * 10, lr=3e-3, gamma=0.5, anchor_coef=100.0),
+        toy_model(seed=9),
+        toy_env_fns(4),
+        tmp_path / "100.0",
+        start_checkpoint=tmp_path / "100.0" / "last.pt",
+    )
+    ckpt = load_checkpoint(tmp_path / "100.0" / "last.pt")
+    assert all(torch.equal(ckpt["anchor_model"][k], v) for k, v in toy_model().state_dict().items())

@@ -16,7 +16,14 @@ from policies.train import export_policy, train
 def main():
     src, out, steps = Path(sys.argv[1]), Path(sys.argv[2]), int(sys.argv[3])
     kv = dict(a.split("=", 1) for a in sys.argv[4:])
-    types = {"lr": float, "critic_warmup": int, "log_std": float, "save_every": int, "entropy_coef": float}
+    types = {
+        "lr": float,
+        "critic_warmup": int,
+        "log_std": float,
+        "save_every": int,
+        "entropy_coef": float,
+        "anchor_coef": float,
+    }
     args = PPOArgs(**{k: types[k](v) for k, v in kv.items()})
     out.mkdir(parents=True, exist_ok=True)
     start = out.parent / "dagger_snapshot_policy.pt"
