@@ -296,6 +296,16 @@ def gymnasium_async_vector_env(num_envs: int, env_id: str = "CommNav-v0", **env_
 
 
 # --- processes ---------------------------------------------------------------------------------------
+#: Shared-memory bytes per env and info key: an `info_keys` value that a numeric column holds and that
+#: fits (a number, a flag, a small array such as a teacher action) travels there; anything else (an
+#: object, a bigger array, a value whose type changed) is pickled through the pipe for that env and step.
+INFO_SLOT_BYTES = 64
+# Where an env's info_keys value went this step (one byte per env and key, in shared memory).
+_ABSENT, _IN_SLOT, _PICKLED = 0, 1, 2
+# Worker -> main message heads: nothing rare this step / a pickled (layouts, rare entries) / a traceback.
+_OK, _PAYLOAD, _ERROR = b"0", b"1", b"E"
+
+
 def _shared_keys(space: gym.spaces.Dict) -> list[str]:
     """Observation keys that travel through shared memory (fixed-shape arrays); others are pickled."""
     return [k for k, sub in space.spaces.items() if isinstance(sub, gym.spaces.Box)]
@@ -309,51 +319,144 @@ def _views(buffers: dict, space: gym.spaces.Dict, num_envs: int) -> dict[str, np
     }
 
 
+def _slot_layout(value) -> tuple | None:
+    """(type, dtype, shape) of an info value that gets a numeric column (gymnasium's rule, `_empty_column`)
+    and fits a slot, else None (pickled)."""
+    if isinstance(value, bool | np.bool_ | int | float | np.number):
+        arr = np.asarray(value)
+    elif isinstance(value, np.ndarray):
+        arr = value
+    else:
+        return None
+    if arr.dtype.hasobject or arr.nbytes > INFO_SLOT_BYTES:
+        return None
+    return type(value), arr.dtype, arr.shape
+
+
+def _fits(value, layout: tuple) -> bool:
+    """Whether `value` is stored exactly by a slot of `layout` (same type, and dtype/shape for arrays)."""
+    kind, dtype, shape = layout
+    if type(value) is not kind:
+        return False
+    if kind is np.ndarray:
+        return value.dtype == dtype and value.shape == shape
+    if kind is int:  # a Python int's dtype depends on its size
+        return -(2**63) <= value < 2**63
+    return True
+
+
+def _typed_slots(slots: np.ndarray, layout: tuple) -> np.ndarray:
+    """(rows, *shape) view of `layout`'s dtype onto (rows, INFO_SLOT_BYTES) uint8 slots."""
+    _, dtype, shape = layout
+    return slots[:, : dtype.itemsize * int(np.prod(shape))].view(dtype).reshape((len(slots), *shape))
+
+
 def _process_worker(
-    pipe, env_fns: list, first: int, buffers: dict, results, num_envs: int, info_keys: tuple[str, ...]
+    pipe,
+    env_fns: list,
+    first: int,
+    buffers: dict,
+    results,
+    info_buffers: dict,
+    num_envs: int,
+    info_keys: tuple[str, ...],
 ) -> None:
-    """Owns envs first .. first + len(env_fns) - 1; answers ("reset" | "step" | "close", payload)."""
+    """Owns envs first .. first + len(env_fns) - 1; answers b"s" (step), b"r" + pickled kwargs (reset),
+    b"c" (close). Step results go to shared memory; the answer is b"0" unless something rare (a finished
+    episode, a pickled info value or observation entry, a new info slot layout) must travel."""
     envs = []
     try:
         envs = [fn() for fn in env_fns]
+        n = len(envs)
         space = envs[0].observation_space
-        pipe.send(("ok", None))  # ready
+        pipe.send_bytes(_OK)  # ready
         obs_views = _views(buffers, space, num_envs)
-        rewards, terms, truncs = (
-            np.frombuffer(results[k], dtype=dt)
-            for k, dt in (("reward", np.float64), ("terminated", np.bool_), ("truncated", np.bool_))
-        )
+        # Per env, its rows of every shared observation array: the step loop only copies into them.
+        obs_rows = [[(k, view[first + i]) for k, view in obs_views.items()] for i in range(n)]
+        pickled_obs = [k for k in space.spaces if k not in obs_views]
+        rewards = np.frombuffer(results["reward"], dtype=np.float64)
+        terms = np.frombuffer(results["terminated"], dtype=np.bool_)
+        truncs = np.frombuffer(results["truncated"], dtype=np.bool_)
         actions = np.frombuffer(results["action"], dtype=np.float64).reshape(num_envs, -1)
-        pickled = [k for k in space.spaces if k not in obs_views]
+        act_rows = [actions[first + i] for i in range(n)]
+        codes = {k: np.frombuffer(info_buffers[k][0], dtype=np.uint8) for k in info_keys}
+        slots = {
+            k: np.frombuffer(info_buffers[k][1], dtype=np.uint8).reshape(num_envs, INFO_SLOT_BYTES)[
+                first : first + n
+            ]
+            for k in info_keys
+        }
+        layouts: dict = {}
+        typed: dict = {}
+        new_layouts: dict = {}
+        rare: list = []
+        dumps, highest = pickle.dumps, pickle.HIGHEST_PROTOCOL
 
-        def publish(i: int, obs: dict) -> dict:
-            for k, view in obs_views.items():
-                view[first + i] = obs[k]
-            return {k: obs[k] for k in pickled}
+        def publish(i: int, obs: dict, info: dict, final) -> None:
+            """Env i's observation and info_keys values into shared memory; rare parts into `rare`."""
+            for k, row in obs_rows[i]:
+                row[...] = obs[k]
+            row_i = first + i
+            picked = None
+            for k in info_keys:
+                code = codes[k]
+                if k not in info:
+                    code[row_i] = _ABSENT
+                    continue
+                value = info[k]
+                layout = layouts.get(k)
+                if layout is None:
+                    layout = _slot_layout(value)
+                    if layout is not None:  # the first slot-able value fixes this worker's layout
+                        layouts[k] = new_layouts[k] = layout
+                        typed[k] = _typed_slots(slots[k], layout)
+                if layout is not None and _fits(value, layout):
+                    typed[k][i] = value
+                    code[row_i] = _IN_SLOT
+                else:
+                    code[row_i] = _PICKLED
+                    if picked is None:
+                        picked = {}
+                    picked[k] = value
+            extra = {k: obs[k] for k in pickled_obs} if pickled_obs else None
+            if picked is not None or extra is not None or final is not None:
+                rare.append((i, extra, picked, final))
+
+        def answer() -> None:
+            if rare or new_layouts:
+                pipe.send_bytes(_PAYLOAD + dumps((dict(new_layouts), rare), protocol=highest))
+                new_layouts.clear()
+                rare.clear()
+            else:
+                pipe.send_bytes(_OK)
 
         while True:
-            command, payload = pipe.recv()
-            if command == "step":
-                out = []
+            message = pipe.recv_bytes()
+            command = message[:1]
+            if command == b"s":
                 for i, env in enumerate(envs):
-                    obs, reward, terminated, truncated, picked, final = _step_env(
-                        env, actions[first + i], info_keys
-                    )
-                    rewards[first + i], terms[first + i], truncs[first + i] = reward, terminated, truncated
-                    out.append((publish(i, obs), picked, final))
-                pipe.send(("ok", out))
-            elif command == "reset":
-                out = []
+                    obs, reward, terminated, truncated, info = env.step(act_rows[i])
+                    final = None
+                    if terminated or truncated:  # SAME_STEP auto-reset (as `_step_env`)
+                        final = (obs, _final_entry(info, info_keys))
+                        obs, info = env.reset()
+                    rewards[first + i] = float(reward)
+                    terms[first + i] = bool(terminated)
+                    truncs[first + i] = bool(truncated)
+                    publish(i, obs, info, final)
+                answer()
+            elif command == b"r":
+                calls = pickle.loads(message[1:])
                 for i, env in enumerate(envs):
-                    obs, info = env.reset(**payload[i])
-                    out.append((publish(i, obs), _pick(info, info_keys)))
-                pipe.send(("ok", out))
-            elif command == "close":
+                    obs, info = env.reset(**calls[i])
+                    publish(i, obs, info, None)
+                answer()
+            elif command == b"c":
                 break
     except (KeyboardInterrupt, EOFError):
         pass
     except Exception:  # noqa: BLE001 - sent to the main process, which raises it there
-        pipe.send(("error", traceback.format_exc()))
+        pipe.send_bytes(_ERROR + traceback.format_exc().encode())
     finally:
         for env in envs:
             env.close()
@@ -373,9 +476,11 @@ def _check_picklable(env_fns: list) -> None:
 class ProcessVectorEnv(CommNavVectorEnv):
     """N envs in W spawned worker processes (N / W each, stepped in turn), SAME_STEP auto-reset.
 
-    Observations (their Box entries), rewards and flags come back through shared memory; the
-    `info_keys` values, final observations/infos of finished episodes and non-array observation entries
-    (language-mode utterances) through one pipe message per worker and step.
+    Observations (their Box entries), rewards, flags and the `info_keys` values that fit a numeric slot
+    (`INFO_SLOT_BYTES`) come back through shared memory; per step each worker gets one 1-byte command and
+    answers 1 byte, plus a pickle only for rare parts: final observations/infos of finished episodes,
+    info values that are not numbers/small arrays, non-array observation entries (language-mode
+    utterances).
     """
 
     def __init__(
@@ -391,24 +496,29 @@ class ProcessVectorEnv(CommNavVectorEnv):
         if self.num_envs < 1:
             raise ValueError("a vector env needs at least one env")
         _check_picklable(env_fns)
-        workers = min(self.num_envs, workers or os.cpu_count() or 1)
+        n = self.num_envs
+        workers = min(n, workers or os.cpu_count() or 1)
         ctx = mp.get_context("spawn")
         # Contiguous blocks of envs per worker.
-        bounds = [round(w * self.num_envs / workers) for w in range(workers + 1)]
+        bounds = [round(w * n / workers) for w in range(workers + 1)]
         self._closed = False
         self._results = {
-            "reward": ctx.RawArray("b", 8 * self.num_envs),
-            "terminated": ctx.RawArray("b", self.num_envs),
-            "truncated": ctx.RawArray("b", self.num_envs),
+            "reward": ctx.RawArray("b", 8 * n),
+            "terminated": ctx.RawArray("b", n),
+            "truncated": ctx.RawArray("b", n),
+        }
+        # Per info key: one "where did it go" byte per env and a slot of INFO_SLOT_BYTES per env.
+        self._info_buffers = {
+            k: (ctx.RawArray("b", n), ctx.RawArray("b", n * INFO_SLOT_BYTES)) for k in self.info_keys
         }
         # The spaces size the shared memory, so one env is built here first (as AsyncVectorEnv does).
         probe = env_fns[0]()
         space, action_space = probe.observation_space, probe.action_space
         probe.close()
         adim = int(np.prod(action_space.shape))
-        self._results["action"] = ctx.RawArray("b", 8 * self.num_envs * adim)
+        self._results["action"] = ctx.RawArray("b", 8 * n * adim)
         self._buffers = {
-            k: ctx.RawArray("b", self.num_envs * int(np.prod(space[k].shape)) * space[k].dtype.itemsize)
+            k: ctx.RawArray("b", n * int(np.prod(space[k].shape)) * space[k].dtype.itemsize)
             for k in _shared_keys(space)
         }
         try:
@@ -423,7 +533,8 @@ class ProcessVectorEnv(CommNavVectorEnv):
                         bounds[w],
                         self._buffers,
                         self._results,
-                        self.num_envs,
+                        self._info_buffers,
+                        n,
                         self.info_keys,
                     ),
                 )
@@ -431,54 +542,132 @@ class ProcessVectorEnv(CommNavVectorEnv):
                 child.close()
                 self._pipes.append(parent)
                 self._procs.append(proc)
-            for pipe in self._pipes:
-                self._receive(pipe)
+            for w in range(workers):
+                self._receive(w)
         except BaseException:
             self.close()
             raise
         self._bounds = bounds
         self.single_observation_space = space
         self.single_action_space = action_space
-        self.observation_space = batch_space(space, self.num_envs)
-        self.action_space = batch_space(action_space, self.num_envs)
-        self._obs = _views(self._buffers, space, self.num_envs)
+        self.observation_space = batch_space(space, n)
+        self.action_space = batch_space(action_space, n)
+        self._obs = _views(self._buffers, space, n)
+        self._obs_order = list(space.spaces)
         self._rewards = np.frombuffer(self._results["reward"], dtype=np.float64)
         self._terms = np.frombuffer(self._results["terminated"], dtype=np.bool_)
         self._truncs = np.frombuffer(self._results["truncated"], dtype=np.bool_)
-        self._actions = np.frombuffer(self._results["action"], dtype=np.float64).reshape(self.num_envs, adim)
+        self._actions = np.frombuffer(self._results["action"], dtype=np.float64).reshape(n, adim)
         self._pickled = [k for k in space.spaces if k not in self._obs]
+        self._codes = {k: np.frombuffer(c, dtype=np.uint8) for k, (c, _) in self._info_buffers.items()}
+        self._slots = {
+            k: np.frombuffer(s, dtype=np.uint8).reshape(n, INFO_SLOT_BYTES)
+            for k, (_, s) in self._info_buffers.items()
+        }
+        # Per worker, per info key: the slot layout it announced, and a typed view of its block's slots.
+        self._layouts: list[dict] = [{} for _ in range(workers)]
+        self._typed: list[dict] = [{} for _ in range(workers)]
+        self._full: dict = {}  # info key -> typed view of all slots, once every worker has one layout
 
-    def _receive(self, pipe):
-        status, payload = pipe.recv()
-        if status == "error":
+    def _receive(self, w: int) -> list | None:
+        """Worker w's answer: None, or its rare entries (local index, obs extra, pickled infos, final)."""
+        message = self._pipes[w].recv_bytes()
+        head = message[:1]
+        if head == _OK:
+            return None
+        if head == _ERROR:
             self.close()
-            raise RuntimeError(f"a ProcessVectorEnv worker failed:\n{payload}")
-        return payload
+            raise RuntimeError(f"a ProcessVectorEnv worker failed:\n{message[1:].decode()}")
+        new_layouts, rare = pickle.loads(message[1:])
+        if new_layouts:
+            a, b = self._bounds[w], self._bounds[w + 1]
+            for k, layout in new_layouts.items():
+                self._layouts[w][k] = layout
+                self._typed[w][k] = _typed_slots(self._slots[k][a:b], layout)
+                if all(lay.get(k) == layout for lay in self._layouts):  # one view over all envs' slots
+                    self._full[k] = _typed_slots(self._slots[k], layout)
+        return rare
 
-    def _gather(self, per_env_extra: list[dict]) -> dict:
-        obs = {k: v.copy() for k, v in self._obs.items()}  # copies: the buffers change next step
-        for k in self._pickled:
-            obs[k] = _stack([extra[k] for extra in per_env_extra])
-        return {k: obs[k] for k in self.single_observation_space.spaces}
+    def _collect(self) -> tuple[dict, dict, list]:
+        """After a command: (observations, info_keys columns + masks, rare entries by global env index)."""
+        rare: dict = {}
+        for w in range(len(self._pipes)):
+            entries = self._receive(w)
+            if entries:
+                a = self._bounds[w]
+                for i, *entry in entries:
+                    rare[a + i] = entry
+        obs = {}
+        for k in self._obs_order:
+            if k in self._obs:
+                obs[k] = self._obs[k].copy()  # a copy: the buffers change next step
+            else:
+                obs[k] = _stack([rare[i][0][k] for i in range(self.num_envs)])
+        return obs, self._columns(rare), rare
+
+    def _columns(self, rare: dict) -> dict:
+        """The info_keys columns (gymnasium's rule, as `merge_infos`) from the slots and pickled values."""
+        n = self.num_envs
+        out: dict = {}
+        for k in self.info_keys:
+            full = self._full.get(k)
+            if full is not None and (self._codes[k] == _IN_SLOT).all():  # the common case: one copy
+                out[k], out["_" + k] = full.copy(), np.ones(n, dtype=bool)
+                continue
+            codes = self._codes[k].copy()
+            present = codes != _ABSENT
+            if not present.any():
+                continue
+            first = int(np.argmax(present))
+            if codes[first] == _IN_SLOT:
+                _, dtype, shape = self._layouts[self._worker_of(first)][k]
+                col = np.zeros((n, *shape), dtype=dtype)
+            else:
+                col = _empty_column(rare[first][1][k], n)
+            for w, typed in enumerate(self._typed):
+                if k not in typed:
+                    continue
+                a, b = self._bounds[w], self._bounds[w + 1]
+                sel = np.flatnonzero(codes[a:b] == _IN_SLOT)
+                if not len(sel):
+                    continue
+                if col.dtype == object:  # a column of objects: each value as the env returned it
+                    kind = self._layouts[w][k][0]
+                    for j in sel:
+                        col[a + j] = np.array(typed[k][j]) if kind is np.ndarray else kind(typed[k][j])
+                else:
+                    col[a + sel] = typed[k][sel]
+            for i in np.flatnonzero(codes == _PICKLED):
+                col[i] = rare[i][1][k]
+            out[k], out["_" + k] = col, present
+        return out
+
+    def _worker_of(self, i: int) -> int:
+        return next(w for w in range(len(self._pipes)) if i < self._bounds[w + 1])
 
     def reset(self, *, seed: int | list[int] | None = None, options: dict | list[dict] | None = None):
         calls = [
             {"seed": s, "options": o} for s, o in zip(self._seeds(seed), self._options(options), strict=True)
         ]
         for w, pipe in enumerate(self._pipes):
-            pipe.send(("reset", calls[self._bounds[w] : self._bounds[w + 1]]))
-        results = [r for pipe in self._pipes for r in self._receive(pipe)]
-        return self._gather([r[0] for r in results]), merge_infos([r[1] for r in results], self.info_keys)
+            pipe.send_bytes(b"r" + pickle.dumps(calls[self._bounds[w] : self._bounds[w + 1]]))
+        obs, infos, _ = self._collect()
+        return obs, infos
 
     def step(self, actions: np.ndarray):
         self._actions[:] = np.asarray(actions, dtype=np.float64).reshape(self._actions.shape)
         for pipe in self._pipes:
-            pipe.send(("step", None))
-        results = [r for pipe in self._pipes for r in self._receive(pipe)]
-        obs = self._gather([r[0] for r in results])
-        terminated, truncated = self._terms.copy(), self._truncs.copy()
-        infos = self._step_infos([r[1] for r in results], [r[2] for r in results])
-        return obs, self._rewards.copy(), terminated, truncated, infos
+            pipe.send_bytes(b"s")
+        obs, infos, rare = self._collect()
+        n = self.num_envs
+        final_obs, final_info = [None] * n, [None] * n
+        ended = np.zeros(n, dtype=bool)
+        for i, (_, _, final) in rare.items():
+            if final is not None:
+                final_obs[i], final_info[i] = final
+                ended[i] = True
+        infos["final_obs"], infos["final_info"], infos["_final_info"] = final_obs, final_info, ended
+        return obs, self._rewards.copy(), self._terms.copy(), self._truncs.copy(), infos
 
     def close_extras(self, **kwargs):
         if self._closed:
@@ -486,7 +675,7 @@ class ProcessVectorEnv(CommNavVectorEnv):
         self._closed = True
         for pipe in self._pipes:
             try:
-                pipe.send(("close", None))
+                pipe.send_bytes(b"c")
             except (BrokenPipeError, OSError):
                 pass
         for proc in self._procs:

@@ -48,6 +48,101 @@ class TeacherInfo(gym.Wrapper):
         return obs, reward, terminated, truncated, {**info, "teacher_action": self._label(obs)}
 
 
+class OddInfos(gym.Wrapper):
+    """Info values of every kind a ProcessVectorEnv must carry exactly (module level: workers unpickle it):
+    numbers, flags, numpy scalars, small and big arrays, strings, a key whose type changes from step to
+    step, a sparse key, and a key that is a string in the first env and a number in the others."""
+
+    first_seed = None
+
+    def _extra(self, obs, info):
+        t = int(info["elapsed_steps"])
+        extra = {
+            "f": float(obs["gps_compass"][0]),
+            "i": t * 3 - 7,
+            "b": t % 2 == 0,
+            "f32": np.float32(t / 3),
+            "arr": obs["gps_compass"][:2].copy(),
+            "big": np.full(100, t, dtype=np.float64),  # over INFO_SLOT_BYTES: pickled
+            "s": f"step{t}",
+            "mix": t if t % 2 else t + 0.5,  # int or float
+            "zero_d": np.array(t, dtype=np.int16),
+            "huge": 2**70 + t,  # a Python int no int64 holds
+            # env 0 (seeded 4 by the test) first: an object column holding the other envs' floats too
+            "either": f"s{t}" if self.first_seed == 4 else float(t),
+        }
+        if t % 3 == 0:
+            extra["sparse"] = np.int32(t)
+        return extra
+
+    def reset(self, **kw):
+        if self.first_seed is None:
+            self.first_seed = kw.get("seed")
+        obs, info = self.env.reset(**kw)
+        return obs, {**info, **self._extra(obs, info)}
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        return obs, reward, terminated, truncated, {**info, **self._extra(obs, info)}
+
+
+ODD_KEYS = ("f", "i", "b", "f32", "arr", "big", "s", "mix", "zero_d", "huge", "either", "sparse")
+
+
+def test_processes_carry_every_info_value_exactly(built_scenes_root):
+    """ProcessVectorEnv passes numeric info values through shared-memory slots and pickles the rest: the
+    columns, masks, dtypes, element types and final infos must equal the in-process (sync) ones."""
+    fns = [env_factory("CommNav-v0", wrappers=(OddInfos,), **kwargs(built_scenes_root)) for _ in range(3)]
+    traces = {}
+    for mode in ("sync", "processes"):
+        venv = make_vector_env(env_fns=fns, mode=mode, workers=2, info_keys=ODD_KEYS)
+        try:
+            traces[mode] = rollout(venv, seed=4, steps=26)
+        finally:
+            venv.close()
+    kinds = set()
+    for a, b in zip(traces["sync"], traces["processes"], strict=True):
+        np.testing.assert_equal(a, b)
+        assert list(a[-1]) == list(b[-1])  # same keys in the same order
+        for k, x in a[-1].items():
+            y = b[-1][k]
+            if isinstance(x, np.ndarray):
+                assert x.dtype == y.dtype and x.shape == y.shape, k
+                if x.dtype == object:
+                    assert [type(e) for e in x] == [type(e) for e in y], k
+                    kinds.update(type(e) for e in x)
+    assert {str, float} <= kinds  # the "either" column mixed strings and slot-carried floats
+    sparse = [t[-1]["_sparse"] for t in traces["sync"] if "_sparse" in t[-1]]
+    assert sparse and len(sparse) < len(traces["sync"])  # the sparse key was absent in some steps
+    assert any(f is not None for t in traces["sync"][1:] for f in t[-1]["final_info"])
+
+
+def test_process_steps_send_nothing_but_a_byte_when_no_episode_ends(built_scenes_root, monkeypatch):
+    """Numeric info_keys travel in shared memory: a step in which no episode ends gets no pickled answer
+    from any worker (the per-step pipe traffic is one byte each way)."""
+    import tasks.vector as vector
+
+    venv = make_vector_env(3, mode="processes", workers=2, info_keys=KEYS, **kwargs(built_scenes_root))
+    answers = []
+    receive = vector.ProcessVectorEnv._receive
+
+    def spy(self, w):
+        answers.append(out := receive(self, w))
+        return out
+
+    monkeypatch.setattr(vector.ProcessVectorEnv, "_receive", spy)
+    try:
+        trace = rollout(venv, seed=2, steps=13)
+    finally:
+        venv.close()
+    steps = [answers[2 * s : 2 * s + 2] for s in range(1, 14)]  # answers[0:2]: the reset's
+    for (*_, infos), answer in zip(trace[1:], steps, strict=True):
+        if not infos["_final_info"].any():
+            assert answer == [None, None]
+        else:
+            assert any(answer)
+
+
 @pytest.mark.parametrize("mode", VECTOR_MODES)
 def test_vector_env_matches_single_envs(built_scenes_root, mode):
     """Each mode against plain envs: obs, rewards, ends, info_keys columns, final_info (with the
