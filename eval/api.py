@@ -145,6 +145,8 @@ def evaluate(
     )
     hashes = scene_hashes(scenes_root)
     comm = comm_mode or instance.comm_mode
+    if comm == "language" and not verbaliser:
+        verbaliser = getattr(instance, "verbaliser", None)  # e.g. a comm-l checkpoint's training voice
     spec = EvalSpec(
         policy=policy,
         checkpoint=str(checkpoint) if checkpoint is not None else "",

@@ -53,6 +53,8 @@ class Policy:
     #: Observation and communication modes the env must be built with.
     obs_mode: str = "state"
     comm_mode: str = "structured"
+    #: Language mode: the verbaliser the policy expects (None: the env's default voice).
+    verbaliser: str | None = None
     #: Where a learned policy came from (path, sha256, recipe, config; policies.load_policy sets it).
     provenance: dict | None = None
 

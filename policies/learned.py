@@ -34,6 +34,8 @@ class LearnedPolicy(Policy):
         self.obs_mode = env["obs_mode"]
         self.comm_mode = env["comm_mode"]
         self.privileged = bool(env["privileged"])
+        # The bystanders' voice the policy was trained with (language mode): eval defaults to it.
+        self.verbaliser = config.get("verbaliser")
         # sda's social encoding reads every human's history: the env's privileged observations.
         self.requires = frozenset({"target_pose"}) if self.privileged else frozenset()
         self.keys = model.keys

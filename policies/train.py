@@ -35,7 +35,7 @@ POLICY_FILE = "policy.pt"
 #: message / social baselines from the same start (so comparisons with comm share start, recipe, steps).
 FINETUNE_POLICIES = ("comm", "comm-l", "ddppo-int", "sda")
 #: comm-l's default voice: the shipped COMM_L (comm_l_precise.pt) learned the `precise` verbaliser's
-#: sentences (docs/results/comm.md); eval it with `--verbaliser precise` too.
+#: sentences (docs/results/comm.md); the checkpoint records it and `commnav eval` defaults to it.
 DEFAULT_VERBALISER = "precise"
 #: The COMM checkpoints `--comm` defaults to (shipped).
 DEFAULT_COMM = {

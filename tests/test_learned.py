@@ -144,3 +144,32 @@ def test_learned_policy_runs_torch_on_one_thread(trained):
         assert torch.get_num_threads() == 1
     finally:
         torch.set_num_threads(1)
+
+
+def test_eval_of_a_language_checkpoint_uses_its_training_voice(built_scenes_root, tmp_path):
+    """A comm-l checkpoint records the verbaliser it learned from; eval defaults to it (a given
+    --verbaliser still wins)."""
+    import json
+
+    from eval.api import evaluate
+    from tasks.episodes import build_episode_set_file
+
+    episode_set = build_episode_set_file(
+        split="test", count=1, scenes_root=built_scenes_root, out=tmp_path / "test_h2.json"
+    )
+    run = dict(
+        episodes=1,
+        scenes_root=built_scenes_root,
+        episode_set=episode_set,
+        set_items=("max_episode_steps=10", "episode_success_steps=10"),
+        progress=False,
+    )
+    ckpt = "policies/checkpoints/comm-l.pt"
+
+    def voice(out):
+        return json.loads((out / "results.json").read_text())["config"]["verbaliser"]
+
+    evaluate(ckpt, tmp_path / "default", **run)
+    assert voice(tmp_path / "default") == "precise"
+    evaluate(ckpt, tmp_path / "given", verbaliser="colloquial", **run)
+    assert voice(tmp_path / "given") == "colloquial"
