@@ -15,6 +15,7 @@ from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from scenes.fileio import file_sha256
 from tasks.comm import MASK_NAMES
 from tasks.config import TaskConfig
 from tasks.observations import COMM_MODES
@@ -243,10 +244,4 @@ def _sha256_json(obj) -> str:
 def _file_sha256(path: str) -> str | None:
     """Checkpoint identity: a policy given as a file path is hashed so a retrained file is a new config."""
     p = Path(path)
-    if not p.is_file():
-        return None
-    h = hashlib.sha256()
-    with p.open("rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
+    return file_sha256(p) if p.is_file() else None

@@ -13,12 +13,12 @@ recipe and config recorded in the checkpoint) so results say which file made the
 
 from __future__ import annotations
 
-import hashlib
 import importlib
 import json
 from pathlib import Path
 
 from policies.base import MapView, Policy, RandomPolicy, StillPolicy
+from scenes.fileio import file_sha256
 
 SCRIPTED = ("oracle", "explorer", "explorer-comm", "random", "still")
 #: Checkpoint kind -> "module:attribute" of the loader (called with the checkpoint path, returns a Policy).
@@ -89,14 +89,6 @@ def learned_names() -> tuple[str, ...]:
     except ImportError:
         return ()
     return tuple(POLICY_INPUTS)
-
-
-def file_sha256(path: str | Path) -> str:
-    h = hashlib.sha256()
-    with Path(path).open("rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
 
 
 def load_learned(path: str | Path, expected: str | None = None) -> Policy:

@@ -22,7 +22,6 @@ those by the CLI.
 
 from __future__ import annotations
 
-import hashlib
 import io
 import json
 import math
@@ -47,7 +46,7 @@ from policies.comm_net import (
     geometric_estimates,
     scalar_features,
 )
-from scenes.fileio import atomic_write_bytes
+from scenes.fileio import atomic_write_bytes, file_sha256
 from tasks.comm_data import CommDataset
 from tasks.config import TaskConfig
 
@@ -190,14 +189,6 @@ class Split:
         return int(self.target.shape[0])
 
 
-def _sha256_file(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
-
-
 def _check_finite(arrays: dict, where: str, fix: str) -> None:
     for k, v in arrays.items():
         if v.dtype.kind == "f" and not np.isfinite(v).all():
@@ -285,7 +276,7 @@ def read_language(path: Path) -> list[dict]:
 
 def embed_cached(path: Path, texts: list[str], encoder: TextEncoder) -> np.ndarray:
     """The utterances' embeddings, computed once per (encoder, file content) and cached beside the file."""
-    key = f"{path.stem}.{encoder.identity}.{_sha256_file(path)[:16]}.npy"
+    key = f"{path.stem}.{encoder.identity}.{file_sha256(path)[:16]}.npy"
     cache = path.parent / ".embeddings" / key
     if cache.is_file():
         try:
@@ -431,7 +422,7 @@ def pretrain_comm(args: PretrainArgs) -> dict:
 
     # Data.
     ds = CommDataset(args.data)
-    manifest_sha = _sha256_file(ds.root / "manifest.json")
+    manifest_sha = file_sha256(ds.root / "manifest.json")
     task_cfg = TaskConfig.from_overrides(**ds.manifest["config"]["task"])
     path_length = int(task_cfg.path_length)
     t_load = time.perf_counter()
@@ -451,7 +442,7 @@ def pretrain_comm(args: PretrainArgs) -> dict:
             val = _head(val, args.max_val)
         data_info.update(
             language_files=[str(p) for p in lang_paths],
-            language_sha256=[_sha256_file(p) for p in lang_paths],
+            language_sha256=[file_sha256(p) for p in lang_paths],
             verbaliser=verbaliser,
         )
         model_cfg = CommConfig(

@@ -1,7 +1,8 @@
-"""File writing shared by every package: one home for atomic writes (temp file + rename)."""
+"""File I/O shared by every package: one home for atomic writes (temp file + rename) and file digests."""
 
 from __future__ import annotations
 
+import hashlib
 import os
 from pathlib import Path
 
@@ -19,3 +20,12 @@ def atomic_write_bytes(path: Path | str, data: bytes) -> None:
     finally:
         if tmp.exists():  # a failed write or rename leaves no stray temp file behind
             tmp.unlink()
+
+
+def file_sha256(path: Path | str) -> str:
+    """Hex sha256 of a file's bytes, read in 1 MiB blocks (shards, manifests, checkpoints)."""
+    h = hashlib.sha256()
+    with Path(path).open("rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()

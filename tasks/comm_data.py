@@ -42,6 +42,7 @@ from pathlib import Path
 
 import numpy as np
 
+from scenes.fileio import file_sha256
 from tasks import comm as comm_lib
 
 FORMAT = "commnav-comm-v1"
@@ -118,14 +119,6 @@ def message_instance(world, speaker: int) -> dict:
 
 
 # --- writing -------------------------------------------------------------------------------------------
-def _sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
-
-
 def _save_npy(path: Path, a: np.ndarray) -> str:
     """np.save's bytes (format 1.0 header, C order), hashed while written (no second read); fsynced."""
     head = io.BytesIO()
@@ -299,7 +292,7 @@ class CommDataset:
                     f"shard {name}: {fname} is truncated or padded ({size} bytes, expected {want}): "
                     f"{self._bad_shard_fix(shard)}"
                 )
-            if verify and _sha256(path) != shard["files"][fname]:
+            if verify and file_sha256(path) != shard["files"][fname]:
                 raise CommDataError(
                     f"shard {name}: {fname} does not match its manifest checksum (corrupt): "
                     f"{self._bad_shard_fix(shard)}"
