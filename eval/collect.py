@@ -628,15 +628,9 @@ class _Progress:
 
     def __enter__(self):
         if self.enabled:
-            from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+            from scenes.progress import progress_bar
 
-            self.bar = Progress(
-                TextColumn("[bold]instances"),
-                BarColumn(),
-                MofNCompleteColumn(),
-                TextColumn("{task.fields[rate]}"),
-                TimeRemainingColumn(),
-            )
+            self.bar = progress_bar("[bold]instances", "rate", elapsed=False)
             self.bar.start()
             self.task = self.bar.add_task("", total=self.total, completed=self.done, rate="")
         return self

@@ -16,14 +16,7 @@ import time
 from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
 
-from rich.progress import (
-    BarColumn,
-    MofNCompleteColumn,
-    Progress,
-    TextColumn,
-    TimeElapsedColumn,
-    TimeRemainingColumn,
-)
+from scenes.progress import progress_bar
 
 from .aggregate import aggregate
 from .episode_log import EpisodeLog, row_key
@@ -166,14 +159,7 @@ class RunProgress:
             self._add(r)
         self._bar = None
         if enabled:
-            self._bar = Progress(
-                TextColumn("[bold]{task.description}"),
-                BarColumn(),
-                MofNCompleteColumn(),
-                TextColumn("{task.fields[means]}"),
-                TimeElapsedColumn(),
-                TimeRemainingColumn(),
-            )
+            self._bar = progress_bar("[bold]{task.description}", "means")
             self._task = self._bar.add_task(label, total=total, completed=self.count, means=self._means())
 
     def _add(self, row: dict) -> None:

@@ -372,24 +372,9 @@ def ground_error(pred: np.ndarray, target) -> np.ndarray:
 
 
 def _progress(enabled: bool):
-    from rich.progress import (
-        BarColumn,
-        MofNCompleteColumn,
-        Progress,
-        TextColumn,
-        TimeElapsedColumn,
-        TimeRemainingColumn,
-    )
+    from scenes.progress import progress_bar
 
-    return Progress(
-        TextColumn("{task.description}"),
-        BarColumn(),
-        MofNCompleteColumn(),
-        TextColumn("{task.fields[rate]} samples/s"),
-        TimeElapsedColumn(),
-        TimeRemainingColumn(),
-        disable=not enabled,
-    )
+    return progress_bar(field="rate", disable=not enabled)
 
 
 def _write_json(path: Path, obj: dict) -> None:
@@ -499,7 +484,7 @@ def pretrain_comm(args: PretrainArgs) -> dict:
     if state["bad_epochs"] >= args.patience:
         stop = "early"
     with _progress(args.progress) as bar:
-        task = bar.add_task("", total=steps_per_epoch * args.epochs, rate="-")
+        task = bar.add_task("", total=steps_per_epoch * args.epochs, rate="- samples/s")
         bar.update(task, completed=steps_per_epoch * state["epoch"])
         while state["epoch"] < args.epochs and stop != "early":
             epoch = state["epoch"]
@@ -530,7 +515,7 @@ def pretrain_comm(args: PretrainArgs) -> dict:
                     task,
                     advance=1,
                     description=f"{label} epoch {epoch + 1}/{args.epochs}",
-                    rate=f"{done / max(time.perf_counter() - t0, 1e-9):,.0f}",
+                    rate=f"{done / max(time.perf_counter() - t0, 1e-9):,.0f} samples/s",
                 )
             train_s, cpu_s = time.perf_counter() - t0, time.process_time() - c0
             err = ground_error(predict(model, val), val.target.numpy())

@@ -31,6 +31,8 @@ __all__ = ["COMM_POLICIES", "export_policy", "finetune", "train"]
 #: Configs whose input is a COMM estimate, and the COMM kind each needs.
 COMM_POLICIES = {"comm": "structured", "comm-l": "language"}
 POLICY_FILE = "policy.pt"
+#: Where `finetune` puts the COMM embedded in a COMM policy it continues (the env workers load a file).
+SOURCE_COMM_FILE = "source_comm.pt"
 #: What `finetune` can start from a trained `ddppo`: the paper's COMM recipe (comm, comm-l), and the
 #: message / social baselines from the same start (so comparisons with comm share start, recipe, steps).
 FINETUNE_POLICIES = ("comm", "comm-l", "ddppo-int", "sda")
@@ -137,9 +139,7 @@ def train(
             f"policy {policy!r} reads a frozen COMM: train it with `commnav finetune --from CKPT --policy "
             f"{policy}` (the paper's recipe; a trained ddppo is the start)"
         )
-    run_dir = Path(run_dir)
-    if run_dir.exists() and any(run_dir.iterdir()) and not (resume or force):
-        raise ValueError(f"{run_dir} already holds a run: pass --resume to continue it or --force to restart")
+    run_dir = _check_run_dir(run_dir, resume, force)
     net_cfg = net_cfg or NetConfig()
     dagger = dagger or DAggerArgs(steps=max(bc_steps, 1))
     if bc_steps:
@@ -225,6 +225,17 @@ def train(
         log.close()
     out = export_policy(last, run_dir / POLICY_FILE, comm_blob=comm_blob, meta=meta)
     return out
+
+
+def _check_run_dir(run_dir: Path | str, resume: bool, force: bool) -> Path:
+    run_dir = Path(run_dir)
+    if (
+        run_dir.exists()
+        and any(p.name != SOURCE_COMM_FILE for p in run_dir.iterdir())
+        and not (resume or force)
+    ):
+        raise ValueError(f"{run_dir} already holds a run: pass --resume to continue it or --force to restart")
+    return run_dir
 
 
 def _keys(policy, net_cfg):
@@ -320,13 +331,20 @@ def finetune(
     **kwargs,
 ) -> Path:
     """Load a trained baseline (`ddppo`), add the frozen COMM input (zero-initialised: the loaded policy
-    acts the same at step 0) and continue with the same recipe; returns `run_dir/policy.pt`."""
-    if policy not in FINETUNE_POLICIES:
-        raise ValueError(
-            f"finetune adds an input to a trained policy: --policy must be one of "
-            f" {', '.join(FINETUNE_POLICIES)}"
-        )
+    acts the same at step 0) and continue with the same recipe; returns `run_dir/policy.pt`.
+
+    `policy` may also be the source's own config: the same network continues under a new recipe (e.g.
+    PPO after a DAgger student, `--bc-steps 0 --ppo-steps N --ppo anchor_coef=10`)."""
     src = load_policy_checkpoint(from_checkpoint)
+    if policy not in FINETUNE_POLICIES and policy != src["config"]["policy"]:
+        raise ValueError(
+            f"finetune adds an input to a trained policy (or continues the source's own, here "
+            f"{src['config']['policy']!r}): --policy must be one of {', '.join(FINETUNE_POLICIES)}"
+        )
+    if comm is None and policy in COMM_POLICIES and policy == src["config"]["policy"] and "comm" in src:
+        # continuing a COMM policy keeps the COMM embedded in it (the shipped default may have changed)
+        _check_run_dir(run_dir, kwargs.get("resume", False), kwargs.get("force", False))
+        comm = save_checkpoint(Path(run_dir) / SOURCE_COMM_FILE, src["comm"])
     net_cfg = NetConfig.from_dict(src["config"]["net"])
     kwargs.setdefault("net_cfg", net_cfg)
     if kwargs["net_cfg"] != net_cfg:

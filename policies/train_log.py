@@ -210,16 +210,10 @@ class TrainLog:
                 self._plain = None
             return
         from rich.console import Console
-        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-        bar = Progress(
-            TextColumn("train"),
-            BarColumn(),
-            MofNCompleteColumn(),
-            TextColumn("{task.fields[info]}"),
-            TimeElapsedColumn(),
-            console=Console(file=self._stream),
-        )
+        from scenes.progress import progress_bar
+
+        bar = progress_bar("train", "info", console=Console(file=self._stream))
         task = bar.add_task("train", total=total_steps, completed=self._run_steps, info="S -  ES -")
         with bar:
             self._bar = (bar, task)

@@ -335,20 +335,14 @@ class _progress_bar:
     def __enter__(self):
         if not self.enabled:
             return lambda result: None
-        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+        from scenes.progress import progress_bar
 
-        self.bar = Progress(
-            TextColumn("[bold]houses"),
-            BarColumn(),
-            MofNCompleteColumn(),
-            TimeElapsedColumn(),
-            TextColumn("{task.description}"),
-        )
+        self.bar = progress_bar("[bold]houses", "house", remaining=False)
         self.bar.start()
-        task = self.bar.add_task("", total=self.total)
+        task = self.bar.add_task("", total=self.total, house="")
 
         def advance(result: dict) -> None:
-            self.bar.update(task, advance=1, description=f"{result['name']} ({result['status']})")
+            self.bar.update(task, advance=1, house=f"{result['name']} ({result['status']})")
 
         return advance
 

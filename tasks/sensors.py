@@ -358,18 +358,10 @@ class ColumnDepth(RaycastDepth):
     compiled cast releases the GIL, so a thread pool of environments casts in parallel.
     """
 
-    def __init__(
-        self,
-        model: mujoco.MjModel,
-        camera: str | int = scene_cfg.ROBOT_CAMERA,
-        width: int = _DEFAULTS.depth_width,
-        height: int = _DEFAULTS.depth_height,
-        hfov_deg: float = _DEFAULTS.depth_hfov_deg,
-        max_range: float = _DEFAULTS.depth_max_range,
-        human_body_ids: Sequence[int] | None = None,
-        exclude_body: int | None = None,
-    ) -> None:
-        super().__init__(model, camera, width, height, hfov_deg, max_range, human_body_ids, exclude_body)
+    def __init__(self, model: mujoco.MjModel, *args, **kwargs) -> None:
+        """The arguments of `RaycastDepth` (camera, width, height, hfov_deg, max_range, human_body_ids,
+        exclude_body): the same rays, cast another way."""
+        super().__init__(model, *args, **kwargs)
         geo = column_cast.column_geometry(model, _SENSOR_MASK, self.exclude_body)
         # Per ray, for culling only (rotation about z keeps them): horizontal metres per unit of ray
         # length and rise per horizontal metre, from the camera-frame directions (level camera).

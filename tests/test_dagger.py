@@ -161,7 +161,29 @@ def test_train_then_finetune_comm(built_scenes_root, tmp_path):
             base, tmp_path / "x", policy="comm", bc_steps=8, **{**common, "net_cfg": NetConfig(hidden=48)}
         )
     with pytest.raises(ValueError, match="--policy must be one of"):
-        finetune(base, tmp_path / "y", policy="ddppo", bc_steps=8, **common)
+        finetune(ft, tmp_path / "y", policy="ddppo", bc_steps=8, **common)  # cannot drop an input
+    again = finetune(ft, tmp_path / "comm2", policy="comm", bc_steps=8, log_progress=False, **common)
+    assert load_checkpoint(again, kind="policy")["config"]["comm_checkpoint"].endswith("source_comm.pt")
+    kept = load_checkpoint(again, kind="policy")["comm"]["model"]  # it keeps the COMM it was trained with
+    assert all(torch.equal(kept[k], v) for k, v in ck["comm"]["model"].items())
+
+
+def test_finetune_continues_the_same_policy_with_ppo(built_scenes_root, tmp_path):
+    """PPO after a DAgger student from its checkpoint: same network, anchored to the start."""
+    from policies.ppo import PPOArgs
+    from policies.train import finetune, train
+
+    tiny = DAggerArgs(rollout=8, replay=2, epochs=1, save_every=2)
+    common = dict(num_envs=2, workers=1, scenes_root=built_scenes_root, net_cfg=SMALL, log_progress=False)
+    base = train("ddppo", tmp_path / "ddppo", bc_steps=16, dagger=tiny, **common)
+    ppo = PPOArgs(rollout=8, epochs=1, minibatches=1, save_every=1, vector_mode="sync", anchor_coef=10.0)
+    out = finetune(base, tmp_path / "ppo", policy="ddppo", bc_steps=0, ppo_steps=16, ppo_args=ppo, **common)
+    ck = load_checkpoint(out, kind="policy")
+    assert ck["config"]["recipe"] == "finetune(ppo)" and ck["config"]["finetuned_from"] == str(base)
+    start = load_checkpoint(base, kind="policy")["model"]
+    anchor = load_checkpoint(tmp_path / "ppo" / "ppo" / "last.pt", kind="policy")["anchor_model"]
+    assert all(torch.equal(anchor[k], v) for k, v in start.items())  # anchored to the loaded student
+    assert any(not torch.equal(start[k], v) for k, v in ck["model"].items())
 
 
 def test_dagger_then_ppo(built_scenes_root, tmp_path):
