@@ -43,7 +43,9 @@ def make_eval_env(config: dict, scenes_root: str, policy, with_images: bool = Fa
 
     if not isinstance(policy, Policy):
         policy = make_eval_policy(policy, config)
-    obs_mode = policy.obs_mode if not with_images or "depth" in policy.obs_mode else "depth+state"
+    obs_mode = policy.obs_mode
+    if with_images and "depth" not in obs_mode:  # a recording adds the images to what the policy reads
+        obs_mode = "depth+scan+state" if "scan" in obs_mode else "depth+state"
     task = dict(config["task"])
     num_humans = task.pop("num_humans")
     return CommNavEnv(

@@ -8,6 +8,8 @@ exposes each entry as a `Generic` observable. Modes are plain strings (ManiSkill
 - obs_mode "scan": the 1-D scan of the same depth image instead of the images: `scan_depth` (W,), the
   nearest normalised depth per column, and `scan_detector` (W,), the detector class per column (max over
   the column: 0 none, 1 a human, 2 the identified target); "scan+state" adds `humans`;
+  "depth+scan+state" has everything (recordings of a scan policy: it acts on the scan, the recording
+  shows the images);
 - comm_mode "none" | "structured" (`comm`: the S vector, docs/TASK.md §5-6) | "language" (`comm`: an
   utterance).
 Every mode also has `gps_compass`, `prev_action` and `target_identified`; `privileged=True` adds
@@ -27,7 +29,7 @@ from tasks.frames import relative_pose, relative_pose_floats, rotate_to_frame
 from tasks.sensors import DEPTH_BACKENDS, make_depth_sensor, visible_humans
 from tasks.verbalise import check_env_verbaliser, make_verbaliser, message_rng
 
-OBS_MODES = ("depth", "state", "depth+state", "scan", "scan+state")
+OBS_MODES = ("depth", "state", "depth+state", "scan", "scan+state", "depth+scan+state")
 COMM_MODES = ("none", "structured", "language")
 #: Longest utterance the language channel carries (characters).
 MAX_UTTERANCE_CHARS = 512

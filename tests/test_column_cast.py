@@ -218,14 +218,17 @@ def test_mesh_in_sensor_groups_and_tilted_camera_refused():
 def test_scan_obs_mode_spaces_and_env_checker(scenes_root):
     from gymnasium.utils.env_checker import check_env
 
-    for obs_mode in ("scan", "scan+state"):
+    for obs_mode in ("scan", "scan+state", "depth+scan+state"):
         env = gym.make("CommNav-v0", scenes_root=str(scenes_root), split="all", obs_mode=obs_mode)
         check_env(env.unwrapped, skip_render_check=True)
         obs, _ = env.reset(seed=0)
         space = env.observation_space
-        assert "depth" not in obs and "detector" not in obs
+        assert ("depth" in obs and "detector" in obs) == obs_mode.startswith("depth")
         assert space["scan_depth"].shape == (32,) and space["scan_detector"].dtype == np.uint8
-        assert ("humans" in obs) == (obs_mode == "scan+state")
+        assert ("humans" in obs) == obs_mode.endswith("state")
+        if obs_mode.startswith("depth"):  # the scan is the image's column min / max
+            np.testing.assert_array_equal(obs["scan_depth"], obs["depth"][..., 0].min(axis=0))
+            np.testing.assert_array_equal(obs["scan_detector"], obs["detector"][..., 0].max(axis=0))
         env.close()
 
 

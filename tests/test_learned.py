@@ -173,3 +173,25 @@ def test_eval_of_a_language_checkpoint_uses_its_training_voice(built_scenes_root
     assert voice(tmp_path / "default") == "precise"
     evaluate(ckpt, tmp_path / "given", verbaliser="colloquial", **run)
     assert voice(tmp_path / "given") == "colloquial"
+
+
+def test_view_episode_of_a_scan_checkpoint_replays_its_eval_episode(built_scenes_root, tmp_path):
+    """`commnav view episode --policy PATH.pt`: the recording adds the images to the scan the policy
+    reads, and plays the same episode as `commnav eval` (same metrics)."""
+    import json
+
+    from eval.api import evaluate
+    from eval.recordings import record_set_episode
+    from tasks.episodes import build_episode_set_file
+
+    episode_set = build_episode_set_file(
+        split="test", count=1, scenes_root=built_scenes_root, out=tmp_path / "test_h2.json"
+    )
+    ckpt = "policies/checkpoints/ddppo.pt"
+    common = dict(scenes_root=built_scenes_root, episode_set=episode_set)
+    evaluate(ckpt, tmp_path / "eval", episodes=1, progress=False, **common)
+    row = json.loads((tmp_path / "eval" / "episodes.jsonl").read_text().splitlines()[0])
+    shown = record_set_episode(ckpt, out=tmp_path / "e.rrd", split="test", progress=False, **common)
+    assert (tmp_path / "e.rrd").stat().st_size > 0
+    for key in ("S", "S_steps", "F", "CR", "ES", "steps"):
+        assert shown[key] == pytest.approx(row[key]), key
