@@ -88,13 +88,16 @@ class ProcessExecutor:
     def run(self, jobs: list[Job]) -> Iterator[dict]:
         if not jobs:
             return
+        from policies import POLICY_LOADERS
+
         ctx = mp.get_context("spawn")
+        loaders = dict(POLICY_LOADERS)  # spawned workers start from the shipped registry: add this run's
         todo = list(reversed(jobs))  # pop() from the end = canonical order
         conns, procs, current = {}, {}, {}
         try:
             for i in range(min(self.workers, len(jobs))):
                 parent, child = ctx.Pipe()
-                procs[i] = ctx.Process(target=worker_main, args=(i, *self.args, child), daemon=True)
+                procs[i] = ctx.Process(target=worker_main, args=(i, *self.args, loaders, child), daemon=True)
                 procs[i].start()
                 child.close()
                 conns[i] = parent

@@ -140,14 +140,18 @@ def worker_main(
     max_steps: int,
     recorder_factory,
     map_view_factory,
+    policy_loaders: dict,
     conn,
 ) -> None:
     """Worker process: build once (the policy, then the env it asks for), then run each Job received on
-    `conn` until a None; reply per job.
+    `conn` until a None; reply per job. `policy_loaders`: the parent's `policies.POLICY_LOADERS`.
 
     Replies: ("row", row) or ("error", traceback text). A failed build replies ("init_error", text).
     A Connection (not a Queue) because its send is synchronous: nothing is lost if the process dies.
     """
+    from policies import POLICY_LOADERS
+
+    POLICY_LOADERS.update(policy_loaders)  # checkpoint kinds the parent registered at run time
     env = None
     try:
         policy = policy_factory(policy_name, env_config)

@@ -207,14 +207,8 @@ def test_eval_of_a_checkpoint_builds_the_env_from_the_instance_and_records_the_f
         short_eval(str(path), tmp_path / "a", built_scenes_root, episode_set, workers=1)
 
 
-def fake_policy_factory(name, env_config, checkpoint=None):
-    """What eval.api.make_eval_policy is, plus the test loader's registration (spawned workers start with
-    the shipped POLICY_LOADERS)."""
-    POLICY_LOADERS.setdefault("test-policy", FAKE_LOADER)
-    return make_eval_policy(name, env_config, checkpoint)
-
-
 def test_workers_load_the_checkpoint_and_match_one_process(built_scenes_root, episode_set, tmp_path):
+    """Spawned workers load the checkpoint with the loader this process registered at run time."""
     import functools
 
     path = write_fake(tmp_path / "fake.pt", comm_mode="structured", privileged=False, obs_mode="state")
@@ -232,7 +226,7 @@ def test_workers_load_the_checkpoint_and_match_one_process(built_scenes_root, ep
             spec,
             tmp_path / f"w{workers}",
             env_factory=functools.partial(harness_env, scenes_root=str(built_scenes_root)),
-            policy_factory=functools.partial(fake_policy_factory, checkpoint=str(path)),
+            policy_factory=functools.partial(make_eval_policy, checkpoint=str(path)),
             progress=False,
         )
         assert res["config"]["checkpoint"]["sha256"] == file_sha256(path)
