@@ -401,6 +401,21 @@ def collect_cmd(
             typer.echo(f"wrote {path}")
 
 
+@app.command("compare")
+@user_errors
+def compare_cmd(
+    run_a: Path = typer.Argument(..., help="an evaluation output folder (A)"),
+    run_b: Path = typer.Argument(..., help="another, on the same episodes (B)"),
+    out: Path = typer.Option(None, help="also write compare.json and compare.md here"),
+):
+    """Paired difference A - B of two evaluation runs over their shared episodes, with 95% CIs (much
+    tighter than comparing the runs' own CIs: the episode is the unit)."""
+    from eval.compare import compare_runs
+
+    _, md = compare_runs(run_a, run_b, out)
+    typer.echo(md)
+
+
 @app.command("report")
 @user_errors
 def report_cmd(result_dirs: list[Path], out: Path = typer.Option(Path("runs/report"))):

@@ -187,3 +187,21 @@ def test_undefined_metric_plots_without_error(tmp_path):
     run = make_run(tmp_path / "ddppo", "DDPPO", comm_mode="none")
     out = build_report([run], tmp_path / "r")
     assert (out.parent / "plots" / "comm_error_mean.png").stat().st_size > 0
+
+
+def test_compare_reads_results_json_as_its_episodes_csv(tmp_path):
+    """`commnav compare` on two eval output folders equals the same on their episodes.csv alone."""
+    import shutil
+
+    from eval.compare import paired_comparison
+
+    a = make_run(tmp_path / "a", "COMM", seeds=(0, 1), s_rate=0.75, comm_mode="structured")
+    b = make_run(tmp_path / "b", "DDPPO", s_rate=0.25, comm_mode="none")
+    for run in (a, b):
+        (tmp_path / "csv" / run.name).mkdir(parents=True)
+        shutil.copy(run / "episodes.csv", tmp_path / "csv" / run.name)
+    full = paired_comparison(a, b)
+    bare = paired_comparison(tmp_path / "csv" / "a", tmp_path / "csv" / "b")
+    assert full["a"]["label"] == "COMM" and full["metrics"]["S"]["diff"] == pytest.approx(0.5)
+    for m, stats in full["metrics"].items():
+        assert stats == pytest.approx(bare["metrics"][m], nan_ok=True), m
