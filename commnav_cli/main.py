@@ -667,7 +667,12 @@ def train_cmd(
 @user_errors
 def finetune_cmd(
     from_: Path = typer.Option(..., "--from", help="a trained policy checkpoint (e.g. a ddppo policy.pt)"),
-    policy: str = typer.Option("comm", "--policy", help="comm | comm-l (also ddppo-int, sda: same start)"),
+    policy: str = typer.Option(
+        "comm",
+        "--policy",
+        help="comm | comm-l (also ddppo-int, sda: same start), or the source's own policy (e.g. ddppo with "
+        "--bc-steps 0 --ppo-steps N: PPO after a DAgger student)",
+    ),
     comm: Path = typer.Option(None, "--comm", help="the frozen COMM checkpoint (default: the shipped one)"),
     out: Path = typer.Option(None, "--out", help="run folder (default runs/train/<policy>-ft)"),
     verbaliser: str = VERBALISER_OPT,
@@ -694,7 +699,8 @@ def finetune_cmd(
     config: Path = _TRAIN_COMMON["config"],
 ):
     """Fine-tune a trained baseline with a frozen COMM input (zero-initialised: unchanged at step 0),
-    the paper's recipe; same warm start / PPO options as `train`."""
+    the paper's recipe, or continue a policy under a new recipe; same warm start / PPO options as
+    `train`."""
     from policies.train import finetune
 
     kw = dict(locals())

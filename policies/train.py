@@ -7,7 +7,9 @@ Recipes (every checkpoint records which made it, `config.recipe`):
 - "ppo": `--bc-steps 0`, pure RL (the paper's recipe);
 - "finetune": `finetune(from_checkpoint, policy="comm"|"comm-l", comm=...)` loads a trained baseline,
   adds the frozen COMM input (zero-initialised, so the loaded behaviour is unchanged at step 0:
-  policies.nets.transfer_weights) and continues with the same recipe.
+  policies.nets.transfer_weights) and continues with the same recipe; with the source's own policy
+  ("finetune(ppo)": `--policy ddppo --bc-steps 0 --ppo-steps N`) it continues the same network, e.g. PPO
+  after a DAgger student.
 
 Run folder `run_dir`: `dagger/last.pt` (+ its train_log.jsonl, tb/), `ppo/` likewise, and `policy.pt`: the
 final weights without optimiser or RNG (what `commnav eval --policy` and the shipped

@@ -16,8 +16,10 @@ from policies.distributed import RANK_SEED_STRIDE, Dist, DistError
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def torchrun(script_args: list[str], nproc: int = 2, timeout: float = 120) -> subprocess.CompletedProcess:
-    """``torchrun --standalone`` (a free local port) in a subprocess with this checkout on the path."""
+def torchrun(script_args: list[str], nproc: int = 2, timeout: float = 600) -> subprocess.CompletedProcess:
+    """``torchrun --standalone`` (a free local port) in a subprocess with this checkout on the path.
+
+    `timeout` guards against a hang only: on a loaded 2-core machine two ranks take minutes."""
     env = {**os.environ, "PYTHONPATH": str(ROOT), "OMP_NUM_THREADS": "1"}
     for var in ("WORLD_SIZE", "RANK", "LOCAL_RANK", "MASTER_ADDR", "MASTER_PORT"):
         env.pop(var, None)

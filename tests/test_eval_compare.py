@@ -78,6 +78,8 @@ def test_cli_compare_prints_and_writes_json_without_nan(tmp_path):
 
 def test_compare_reads_an_eval_output_folder(tmp_path):
     """The shipped docs runs (episodes.csv only) and their published paired ES difference."""
-    res, _ = compare_runs("docs/results/training/eval/comm", "docs/results/training/eval/ddppo-int")
+    res, _ = compare_runs(
+        "docs/results/training/eval/first-round/comm", "docs/results/training/eval/first-round/ddppo-int"
+    )
     assert res["shared_episodes"] == 400
     assert res["metrics"]["ES"]["diff"] == pytest.approx(-0.0675)

@@ -114,7 +114,7 @@ def test_bad_args_are_one_clear_error():
 def test_two_ranks_train_identical_weights(tmp_path):
     """DD-PPO on 2 gloo ranks (torchrun): both end with the same weights, which differ from what one
     rank alone learns (the second rank's rollouts count)."""
-    torchrun([str(ROOT / "tests" / "ppo_dist_worker.py"), str(tmp_path)], timeout=180)
+    torchrun([str(ROOT / "tests" / "ppo_dist_worker.py"), str(tmp_path)])
     r0, r1 = (torch.load(tmp_path / f"rank{r}.pt", weights_only=True) for r in range(2))
     assert all(torch.equal(r0[k], r1[k]) for k in r0)
     single = toy_model()
