@@ -33,7 +33,8 @@ __all__ = ["COMM_POLICIES", "export_policy", "finetune", "train"]
 #: Configs whose input is a COMM estimate, and the COMM kind each needs.
 COMM_POLICIES = {"comm": "structured", "comm-l": "language"}
 POLICY_FILE = "policy.pt"
-#: Where `finetune` puts the COMM embedded in a COMM policy it continues (the env workers load a file).
+#: Where `train` writes a COMM given as checkpoint contents (`finetune` continuing a COMM policy passes
+#: the one embedded in it), since the env workers load a file.
 SOURCE_COMM_FILE = "source_comm.pt"
 #: What `finetune` can start from a trained `ddppo`: the paper's COMM recipe (comm, comm-l), and the
 #: message / social baselines from the same start (so comparisons with comm share start, recipe, steps).
@@ -119,7 +120,7 @@ def train(
     num_humans: int = 2,
     scenes_root: Path | str | None = None,
     task_overrides: dict | None = None,
-    comm: str | Path | None = None,
+    comm: str | Path | dict | None = None,
     verbaliser: str | None = None,
     resume: bool = False,
     force: bool = False,
@@ -141,7 +142,9 @@ def train(
             f"policy {policy!r} reads a frozen COMM: train it with `commnav finetune --from CKPT --policy "
             f"{policy}` (the paper's recipe; a trained ddppo is the start)"
         )
-    run_dir = _check_run_dir(run_dir, resume, force)
+    run_dir = Path(run_dir)
+    if run_dir.exists() and any(run_dir.iterdir()) and not (resume or force):
+        raise ValueError(f"{run_dir} already holds a run: pass --resume to continue it or --force to restart")
     net_cfg = net_cfg or NetConfig()
     dagger = dagger or DAggerArgs(steps=max(bc_steps, 1))
     if bc_steps:
@@ -149,6 +152,8 @@ def train(
     comm_path = None
     comm_blob = None
     if policy in COMM_POLICIES:
+        if isinstance(comm, dict):  # a COMM checkpoint's contents: the env workers load a file
+            comm = save_checkpoint(run_dir / SOURCE_COMM_FILE, comm)
         comm_path = Path(comm or DEFAULT_COMM[policy])
         comm_blob = _comm_blob(comm_path, policy)
     if policy == "comm-l" and verbaliser is None:
@@ -227,17 +232,6 @@ def train(
         log.close()
     out = export_policy(last, run_dir / POLICY_FILE, comm_blob=comm_blob, meta=meta)
     return out
-
-
-def _check_run_dir(run_dir: Path | str, resume: bool, force: bool) -> Path:
-    run_dir = Path(run_dir)
-    if (
-        run_dir.exists()
-        and any(p.name != SOURCE_COMM_FILE for p in run_dir.iterdir())
-        and not (resume or force)
-    ):
-        raise ValueError(f"{run_dir} already holds a run: pass --resume to continue it or --force to restart")
-    return run_dir
 
 
 def _keys(policy, net_cfg):
@@ -344,9 +338,7 @@ def finetune(
             f"{src['config']['policy']!r}): --policy must be one of {', '.join(FINETUNE_POLICIES)}"
         )
     if comm is None and policy in COMM_POLICIES and policy == src["config"]["policy"] and "comm" in src:
-        # continuing a COMM policy keeps the COMM embedded in it (the shipped default may have changed)
-        _check_run_dir(run_dir, kwargs.get("resume", False), kwargs.get("force", False))
-        comm = save_checkpoint(Path(run_dir) / SOURCE_COMM_FILE, src["comm"])
+        comm = src["comm"]  # continuing a COMM policy keeps its embedded COMM (the default may have changed)
     net_cfg = NetConfig.from_dict(src["config"]["net"])
     kwargs.setdefault("net_cfg", net_cfg)
     if kwargs["net_cfg"] != net_cfg:
