@@ -4,6 +4,7 @@ function. Errors a user can fix are printed as one line (`error: ...`) with exit
 from __future__ import annotations
 
 import functools
+import importlib
 import json
 import sys
 import warnings
@@ -32,9 +33,14 @@ USER_VALUE_ERRORS = (ValueError,)
 #: A path the user gave that is missing or unusable: one line wherever it was raised (the message names
 #: the path, and numpy/trimesh raise these for a bad --scene or mesh path as well as CommNav does).
 USER_PATH_ERRORS = (FileNotFoundError, NotADirectoryError, IsADirectoryError, PermissionError)
-_PACKAGES = tuple(
-    Path(__file__).resolve().parent.parent / p for p in ("scenes", "tasks", "policies", "eval", "commnav_cli")
-)
+#: CommNav's own packages: their folders (in the repository scenes/ tasks/ policies/ eval/ commnav/ beside
+#: commnav_cli/; in a wheel site-packages/commnav/...), never a common parent that holds other code too.
+_PACKAGES = ("commnav", "commnav.scenes", "commnav.tasks", "commnav.policies", "commnav.eval", "commnav_cli")
+
+
+@functools.cache
+def _package_folders() -> tuple[Path, ...]:
+    return tuple(Path(importlib.import_module(name).__file__).resolve().parent for name in _PACKAGES)
 
 
 def raised_by_commnav(exc: BaseException) -> bool:
@@ -46,7 +52,7 @@ def raised_by_commnav(exc: BaseException) -> bool:
     while tb.tb_next is not None:
         tb = tb.tb_next
     where = Path(tb.tb_frame.f_code.co_filename).resolve()
-    return any(where.is_relative_to(p) for p in _PACKAGES)
+    return any(where.is_relative_to(p) for p in _package_folders())
 
 
 def is_user_error(exc: BaseException) -> bool:
@@ -58,7 +64,7 @@ def is_user_error(exc: BaseException) -> bool:
 def _show_warning(message, category, filename, lineno, file=None, line=None) -> None:
     """CommNav's own warnings (about the user's input: a house's disconnected regions, an opening left
     outdoors) as one line, `warning: ...`; Python's format named a CLI source line and printed its code."""
-    from scenes.importer import SceneWarning
+    from commnav.scenes.importer import SceneWarning
 
     if issubclass(category, SceneWarning):
         typer.echo(f"warning: {message}", err=True)
@@ -88,7 +94,9 @@ def user_errors(fn):
     return wrapper
 
 
-SCENES_OPT = typer.Option(None, "--scenes", help="scene folder (default data/scenes or $COMMNAV_SCENES)")
+SCENES_OPT = typer.Option(
+    None, "--scenes", help="scene folder (default $COMMNAV_SCENES, else ~/.local/share/commnav/scenes)"
+)
 EPISODE_SET_OPT = typer.Option(
     None,
     "--episode-set",
@@ -114,7 +122,9 @@ def scenes_build(
         None, help="floorplan meshes to import (same as --from-mesh; several may follow one flag)"
     ),
     out: Path = typer.Option(
-        None, "--out", help="scene folder to write (default data/scenes or $COMMNAV_SCENES)"
+        None,
+        "--out",
+        help="scene folder to write (default $COMMNAV_SCENES, else ~/.local/share/commnav/scenes)",
     ),
     split: str = typer.Option("all", help="train | val | test | all (train + test)"),
     count: int = typer.Option(None, help="houses per split (default: 32 train, 12 test, 4 val)"),
@@ -132,7 +142,7 @@ def scenes_build(
 ):
     """Build procedural houses (or import floorplan meshes: `--from-mesh A.obj B.glb` or just
     `A.obj B.glb`) into MJCF scene folders."""
-    from scenes.catalog import build_scenes
+    from commnav.scenes.catalog import build_scenes
 
     # Typer options take one value each: meshes after the flag arrive as positional arguments.
     build_scenes(
@@ -158,7 +168,7 @@ def scenes_show(
     root: Path = typer.Option(None, "--root", hidden=True, help="old name of --scenes"),
 ):
     """Print a house's metadata and write its top-down preview PNG."""
-    from scenes.catalog import show_scene
+    from commnav.scenes.catalog import show_scene
 
     meta, png = show_scene(name, scenes or root)
     typer.echo(json.dumps({k: v for k, v in meta.items() if k != "boxes"}, indent=2))
@@ -184,8 +194,8 @@ def episodes_build(
     config: Path = CONFIG_OPT,
 ):
     """Sample a fixed episode set over the houses of a split (or the named --house ones)."""
-    from eval.overrides import sampling_config
-    from tasks.episodes import build_episode_set_file
+    from commnav.eval.overrides import sampling_config
+    from commnav.tasks.episodes import build_episode_set_file
 
     path = build_episode_set_file(
         split=split,
@@ -216,7 +226,7 @@ def view_episode(
     out: Path = typer.Option(Path("runs/episode.rrd"), help=".rrd file to write"),
 ):
     """Run one episode of the fixed set and write a rerun recording (open with `rerun FILE`)."""
-    from eval.recordings import record_set_episode
+    from commnav.eval.recordings import record_set_episode
 
     metrics = record_set_episode(
         policy=policy,
@@ -265,7 +275,7 @@ def eval_cmd(
     force: bool = typer.Option(False, help="overwrite a result folder holding a different run"),
 ):
     """Evaluate a policy on a fixed episode set; writes results.json, episodes.csv, summary.md."""
-    from eval.api import evaluate
+    from commnav.eval.api import evaluate
 
     out = out or Path("runs/eval") / (Path(policy).stem if policy.endswith(".pt") else policy)
     evaluate(
@@ -346,7 +356,7 @@ def collect_cmd(
     progress: bool = typer.Option(True, help="show the progress bar"),
 ):
     """Collect the communication dataset (S + the target's true position) into memory-mappable shards."""
-    from eval.collect import (
+    from commnav.eval.collect import (
         DEFAULT_EVERY,
         DEFAULT_LANGUAGE_INSTANCES,
         DEFAULT_VAL_HOUSES,
@@ -354,7 +364,7 @@ def collect_cmd(
         collect,
         write_language,
     )
-    from eval.overrides import task_overrides
+    from commnav.eval.overrides import task_overrides
 
     if verbalise is not None and verbalise not in ("precise", "colloquial", "llm"):
         raise ValueError(f"unknown --verbalise {verbalise!r}: use precise, colloquial or llm")
@@ -410,7 +420,7 @@ def compare_cmd(
 ):
     """Paired difference A - B of two evaluation runs over their shared episodes, with 95% CIs (much
     tighter than comparing the runs' own CIs: the episode is the unit)."""
-    from eval.compare import compare_runs
+    from commnav.eval.compare import compare_runs
 
     _, md = compare_runs(run_a, run_b, out)
     typer.echo(md)
@@ -421,14 +431,14 @@ def compare_cmd(
 def report_cmd(result_dirs: list[Path], out: Path = typer.Option(Path("runs/report"))):
     """Combine result folders into the paper's tables (markdown) and bar charts. `commnav pretrain-comm`
     run folders (holding comm_run.json) go into the COMM error report (comm_report.md) instead."""
-    from eval.comm_report import build_comm_report, is_comm_run
+    from commnav.eval.comm_report import build_comm_report, is_comm_run
 
     comm_runs = [d for d in result_dirs if is_comm_run(d)]
     eval_runs = [d for d in result_dirs if not is_comm_run(d)]
     if comm_runs:
         typer.echo(Path(build_comm_report(comm_runs, out)).read_text())
     if eval_runs or not comm_runs:
-        from eval.report import build_report
+        from commnav.eval.report import build_report
 
         path = build_report(eval_runs, out)
         typer.echo(Path(path).read_text())
@@ -441,7 +451,7 @@ def plot_training_cmd(
     out: Path = typer.Option(None, "--out", help="PNG path (default RUN/learning_curves.png)"),
 ):
     """Learning curves (S, ES, SPS, losses, steps/s against env steps) of one or more training runs."""
-    from eval.training_plot import plot_training
+    from commnav.eval.training_plot import plot_training
 
     typer.echo(f"wrote {plot_training(runs, out)}")
 
@@ -485,8 +495,8 @@ def pretrain_comm_cmd(
 ):
     """Pretrain COMM (structured S) or COMM_L (--language) to regress the target's position; writes
     best.pt / last.pt, comm_run.json and the error report (comm_report.md, .json, comm_errors.png)."""
-    from eval.comm_report import build_comm_report
-    from policies.pretrain_comm import NonFiniteLossError, PretrainArgs, pretrain_comm
+    from commnav.eval.comm_report import build_comm_report
+    from commnav.policies.pretrain_comm import NonFiniteLossError, PretrainArgs, pretrain_comm
 
     name = traj_encoder if language is None else f"comm_l_{Path(language).stem}"
     args = PretrainArgs(
@@ -528,8 +538,8 @@ def _train_options(kw: dict) -> dict:
     """The shared options of `train` / `finetune` -> policies.train.train keyword arguments."""
     from dataclasses import fields
 
-    from eval.overrides import task_overrides
-    from policies.dagger import DAggerArgs
+    from commnav.eval.overrides import task_overrides
+    from commnav.policies.dagger import DAggerArgs
 
     dagger = DAggerArgs(
         steps=max(kw["bc_steps"], 1),
@@ -545,7 +555,7 @@ def _train_options(kw: dict) -> dict:
     )
     ppo_args = None
     if kw["ppo_steps"] or kw["ppo"]:
-        from policies.ppo import PPOArgs
+        from commnav.policies.ppo import PPOArgs
 
         types = {f.name: f.type for f in fields(PPOArgs)}
         values = {"seed": kw["seed"]} if "seed" in types else {}
@@ -649,8 +659,8 @@ def train_cmd(
 ):
     """Train a learned policy: DAgger warm start from the scripted teacher (--bc-steps), then PPO
     (--ppo-steps); --bc-steps 0 is pure RL. Launch with torchrun for DD-PPO over several ranks."""
-    from policies.nets import NetConfig
-    from policies.train import train
+    from commnav.policies.nets import NetConfig
+    from commnav.policies.train import train
 
     kw = dict(locals())
     opts = _train_options(kw)
@@ -701,7 +711,7 @@ def finetune_cmd(
     """Fine-tune a trained baseline with a frozen COMM input (zero-initialised: unchanged at step 0),
     the paper's recipe, or continue a policy under a new recipe; same warm start / PPO options as
     `train`."""
-    from policies.train import finetune
+    from commnav.policies.train import finetune
 
     kw = dict(locals())
     opts = _train_options(kw)
@@ -724,7 +734,7 @@ def bench_geodesic_cmd(
     queries: int = typer.Option(2000),
 ):
     """Cost of geodesic distance / path queries."""
-    from scenes.bench import bench_geodesic
+    from commnav.scenes.bench import bench_geodesic
 
     bench_geodesic(scene, queries)
 
@@ -740,7 +750,7 @@ def bench_env_cmd(
     num_envs: int = typer.Option(8),
 ):
     """Env steps/s on 1 core and all cores (ratios to the raycast backend), per-phase costs, memory."""
-    from tasks.bench import bench_env
+    from commnav.tasks.bench import bench_env
 
     bench_env(
         steps=steps,
@@ -761,7 +771,7 @@ def bench_collect_cmd(
     scenes: Path = SCENES_OPT,
 ):
     """Sampled-mode collection speed: instances/s over all workers, and a one-process profile."""
-    from eval.collect import DEFAULT_EVERY, bench_collect
+    from commnav.eval.collect import DEFAULT_EVERY, bench_collect
 
     bench_collect(instances, workers, DEFAULT_EVERY if every is None else every, scenes)
 
@@ -784,7 +794,7 @@ def bench_train_cmd(
 ):
     """End-to-end training env-steps/s (env + inference + update), per phase, with the load average and
     the ratio to the paper's DD-PPO speed."""
-    from policies.bench_train import bench_train
+    from commnav.policies.bench_train import bench_train
 
     bench_train(
         policy=policy,

@@ -18,7 +18,7 @@ import math
 
 import numpy as np
 
-from tasks.metrics import PAPER_METRICS
+from commnav.tasks.metrics import PAPER_METRICS
 
 #: Metric order of the paper's tables, then the communication extras (keys from tasks/metrics.py).
 METRICS = (*PAPER_METRICS, "messages", "any_message", "identified", "comm_error_mean")

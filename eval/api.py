@@ -10,13 +10,13 @@ from __future__ import annotations
 import functools
 from pathlib import Path
 
-from eval.overrides import task_overrides
-from eval.runner import run_evaluation
-from eval.spec import EvalConfigError, EvalSpec
-from policies import is_checkpoint_path, load_policy
-from policies.base import MapView, Policy
-from tasks.config import TaskConfig
-from tasks.episodes import DEFAULT_EPISODE_COUNT, SAMPLING_FIELDS, resolve_episode_set, scene_hashes
+from commnav.eval.overrides import task_overrides
+from commnav.eval.runner import run_evaluation
+from commnav.eval.spec import EvalConfigError, EvalSpec
+from commnav.policies import is_checkpoint_path, load_policy
+from commnav.policies.base import MapView, Policy
+from commnav.tasks.config import TaskConfig
+from commnav.tasks.episodes import DEFAULT_EPISODE_COUNT, SAMPLING_FIELDS, resolve_episode_set, scene_hashes
 
 
 def _task_config(config_or_env) -> TaskConfig:
@@ -39,7 +39,7 @@ def make_eval_env(config: dict, scenes_root: str, policy, with_images: bool = Fa
 
     `with_images` adds the depth/detector images for recordings; the sensors only observe, so the
     episode (and its metrics) is the same either way."""
-    from tasks.env import CommNavEnv
+    from commnav.tasks.env import CommNavEnv
 
     if not isinstance(policy, Policy):
         policy = make_eval_policy(policy, config)
@@ -107,8 +107,8 @@ def evaluate(
     `num_humans` / `human_speed` (the paper's study axes) may come from either or from their own
     arguments (defaults 2 and 1.0), but not from both with different values. Both sources and the
     resolved task config are recorded in results.json."""
-    from scenes.catalog import default_scenes_root
-    from tasks.comm import parse_mask
+    from commnav.scenes.catalog import default_scenes_root
+    from commnav.tasks.comm import parse_mask
 
     if episodes < 1:
         raise ValueError(f"--episodes must be >= 1 (got {episodes})")

@@ -39,7 +39,7 @@ from pathlib import Path
 import numba
 import numpy as np
 
-from tasks import comm_data as cd
+from commnav.tasks import comm_data as cd
 
 MODES = ("sampled", "encounters")
 POLICIES = ("explorer", "random")
@@ -195,11 +195,11 @@ def split_counts(houses: dict[str, list[str]], instances: int) -> dict[str, int]
 
 
 # --- the compiled communication rules (sampled mode) ------------------------------------------------------
-from tasks.column_cast import _ray_geom  # noqa: E402 - MuJoCo's ray-geom arithmetic, transcribed there
+from commnav.tasks.column_cast import _ray_geom  # noqa: E402 - MuJoCo's ray-geom arithmetic, transcribed there
 
 # The crowd's own state rows are read in place: its published copies (positions, yaws) cost 15% of a
 # sampled step. Same float64 values.
-from tasks.humans import _PX, _PY, _YAW  # noqa: E402
+from commnav.tasks.humans import _PX, _PY, _YAW  # noqa: E402
 
 #: Crowd state columns recorded per step (positions and yaw are the first of them) and steps per kernel call.
 _REC = max(_PX, _PY, _YAW) + 1
@@ -335,8 +335,8 @@ def structure_geometry(scene) -> tuple[np.ndarray, ...]:
     from the house's arena alone (house.xml: the robot and humans are never structure)."""
     import mujoco
 
-    from tasks.column_cast import _ray_excluded
-    from tasks.sensors import _STRUCTURE_MASK
+    from commnav.tasks.column_cast import _ray_excluded
+    from commnav.tasks.sensors import _STRUCTURE_MASK
 
     model = mujoco.MjModel.from_xml_path(str(scene.house_xml_path))
     data = mujoco.MjData(model)
@@ -357,8 +357,8 @@ class CrowdOnly:
     """Sampled mode in one house: the crowd, the compiled comm rules, no robot."""
 
     def __init__(self, scene, cfg):
-        from scenes.geodesic import GeodesicService
-        from tasks.humans import HumanCrowd
+        from commnav.scenes.geodesic import GeodesicService
+        from commnav.tasks.humans import HumanCrowd
 
         self.scene, self.cfg = scene, cfg
         self.geodesic = GeodesicService(scene.navgrid)
@@ -373,8 +373,8 @@ class CrowdOnly:
         self.rec = np.zeros((_BLOCK, n, _REC))  # the crowd's recorded state rows, one block of steps
         self.range2 = cfg.sight_range**2  # as CommState computes them
         self.cos_fov = math.cos(math.radians(cfg.sight_half_fov_deg))
-        from scenes import config as scene_cfg
-        from tasks.comm import _EDGE_EPS
+        from commnav.scenes import config as scene_cfg
+        from commnav.tasks.comm import _EDGE_EPS
 
         self.eye, self.edge_eps = float(scene_cfg.HUMAN_EYE_HEIGHT), float(_EDGE_EPS)
 
@@ -440,7 +440,7 @@ class CrowdOnly:
 
 # --- encounters mode ---------------------------------------------------------------------------------------
 def make_behaviour_policy(name: str, cfg):
-    from policies import make_policy
+    from commnav.policies import make_policy
 
     if name not in POLICIES:
         raise CollectError(
@@ -450,7 +450,7 @@ def make_behaviour_policy(name: str, cfg):
 
 
 def encounter_env(cfg, scenes_root, houses: list[str], policy):
-    from tasks.env import CommNavEnv
+    from commnav.tasks.env import CommNavEnv
 
     task = cfg.to_dict()
     num_humans = task.pop("num_humans")
@@ -470,8 +470,8 @@ def encounter_env(cfg, scenes_root, houses: list[str], policy):
 def run_encounters(env, policy, house: str, seed: int, stop_step: int | None = None):
     """Drive episode ``seed`` in ``house`` with the policy; yield each received message's instance (the env's
     info["comm_instance"]). With ``stop_step``, stop after that step (replay)."""
-    from policies.base import MapView
-    from tasks.episodes import sample_episode
+    from commnav.policies.base import MapView
+    from commnav.tasks.episodes import sample_episode
 
     u = env.unwrapped
     u._load_scene({"scene": house})  # noqa: SLF001 - compile (cached) the house to sample in it
@@ -518,7 +518,7 @@ class ChunkMaker:
     """Builds chunks for one worker; houses (sims, envs) are built once, on first use."""
 
     def __init__(self, config: dict, house_index: dict[str, int], houses: dict[str, list[str]], scenes_root):
-        from tasks.config import TaskConfig
+        from commnav.tasks.config import TaskConfig
 
         self.config = config
         self.cfg = TaskConfig.from_overrides(**config["task"])
@@ -528,7 +528,7 @@ class ChunkMaker:
 
     def _sim(self, name: str) -> CrowdOnly:
         if name not in self._sims:
-            from scenes.catalog import load_scene
+            from commnav.scenes.catalog import load_scene
 
             self._sims[name] = CrowdOnly(load_scene(self.scenes_root / name), self.cfg)
         return self._sims[name]
@@ -628,7 +628,7 @@ class _Progress:
 
     def __enter__(self):
         if self.enabled:
-            from scenes.progress import progress_bar
+            from commnav.progress import progress_bar
 
             self.bar = progress_bar("[bold]instances", "rate", elapsed=False)
             self.bar.start()
@@ -648,8 +648,8 @@ class _Progress:
 
 
 def _prepare(opt: CollectOptions):
-    from scenes.catalog import default_scenes_root, list_scenes
-    from tasks.config import TaskConfig
+    from commnav.scenes.catalog import default_scenes_root, list_scenes
+    from commnav.tasks.config import TaskConfig
 
     check_options(opt)
     scenes_root = Path(opt.scenes_root or default_scenes_root())
@@ -673,7 +673,7 @@ def _prepare(opt: CollectOptions):
 def _versions() -> dict:
     import numpy
 
-    from scenes import config as scene_cfg
+    from commnav.scenes import config as scene_cfg
 
     return {"numpy": numpy.__version__, "numba": numba.__version__, "generator": scene_cfg.GENERATOR_VERSION}
 
@@ -802,8 +802,8 @@ def _run_workers(workers, todo, config, house_index, houses, scenes_root, root, 
 # --- replay -------------------------------------------------------------------------------------------------
 def replay_in_env(manifest: dict, stored: dict, scenes_root=None) -> dict:
     """`message_instance` in the env at a stored instance's step, in either mode."""
-    from scenes.catalog import default_scenes_root
-    from tasks.config import TaskConfig
+    from commnav.scenes.catalog import default_scenes_root
+    from commnav.tasks.config import TaskConfig
 
     config = manifest["config"]
     if config["mode"] == "sampled":
@@ -863,8 +863,8 @@ def write_language(
     """language/<name>.jsonl (train) and language/<name>.val.jsonl: ``n`` seeded train instances and
     ``n_val`` validation ones (`language_counts`), verbalised by `tasks.verbalise.verbalise_split` (the
     contract's rows; resumable). Only the subset is phrased, never the whole dataset."""
-    from tasks.config import TaskConfig
-    from tasks.verbalise import make_verbaliser, verbalise_split
+    from commnav.tasks.config import TaskConfig
+    from commnav.tasks.verbalise import make_verbaliser, verbalise_split
 
     ds = cd.CommDataset(root)
     cfg = TaskConfig.from_overrides(**ds.manifest["config"]["task"])
@@ -892,8 +892,8 @@ def bench_collect(
     profile of where an instance's time goes."""
     import tempfile
 
-    from scenes.catalog import default_scenes_root, list_scenes
-    from tasks.config import TaskConfig
+    from commnav.scenes.catalog import default_scenes_root, list_scenes
+    from commnav.tasks.config import TaskConfig
 
     workers = workers or os.cpu_count() or 1
     scenes_root = Path(scenes_root or default_scenes_root())

@@ -29,7 +29,7 @@ import matplotlib.pyplot as plt  # noqa: E402  (the backend must be chosen first
 import numpy as np  # noqa: E402
 from matplotlib.patches import Ellipse  # noqa: E402
 
-from scenes.fileio import atomic_write_bytes  # noqa: E402
+from commnav.fileio import atomic_write_bytes  # noqa: E402
 
 __all__ = ["PAPER_ERRORS_M", "REPORT_JSON", "REPORT_MD", "REPORT_PNG", "build_comm_report", "is_comm_run"]
 

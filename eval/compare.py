@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from scenes.fileio import atomic_write_bytes
+from commnav.fileio import atomic_write_bytes
 
 from .aggregate import TABLE_METRICS, Z95
 from .formatting import HEADERS, fmt, markdown_table

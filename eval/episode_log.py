@@ -13,7 +13,7 @@ import shutil
 import warnings
 from pathlib import Path
 
-from scenes.fileio import atomic_write_bytes
+from commnav.fileio import atomic_write_bytes
 
 from .results_io import EPISODES_CSV, RESULTS_JSON, SUMMARY_MD, jsonable
 from .spec import EvalConfigError

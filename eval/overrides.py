@@ -16,7 +16,7 @@ import tomllib
 import typing
 from pathlib import Path
 
-from tasks.config import TaskConfig
+from commnav.tasks.config import TaskConfig
 
 CONFIG_SUFFIXES = (".json", ".toml")
 _TRUE, _FALSE = ("true", "yes", "on", "1"), ("false", "no", "off", "0")

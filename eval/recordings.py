@@ -4,10 +4,10 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from eval.api import env_map_view, make_eval_env, make_eval_policy
-from eval.spec import episode_seed
-from tasks.config import TaskConfig
-from tasks.episodes import resolve_episode_set
+from commnav.eval.api import env_map_view, make_eval_env, make_eval_policy
+from commnav.eval.spec import episode_seed
+from commnav.tasks.config import TaskConfig
+from commnav.tasks.episodes import resolve_episode_set
 
 
 def record_set_episode(
@@ -26,8 +26,8 @@ def record_set_episode(
 ) -> dict:
     """Record episode `index` of the set `resolve_episode_set` picks (the same set `commnav eval` runs
     with the same --scenes / --episode-set / --house / --split), played by `policy`, to `out`."""
-    from scenes.catalog import default_scenes_root
-    from tasks.record import record_episode
+    from commnav.scenes.catalog import default_scenes_root
+    from commnav.tasks.record import record_episode
 
     if index < 0:
         raise ValueError(f"--index must be >= 0 (got {index})")

@@ -26,7 +26,7 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402  (the backend must be chosen first)
 
-from scenes.fileio import atomic_write_bytes  # noqa: E402
+from commnav.fileio import atomic_write_bytes  # noqa: E402
 
 from .aggregate import METRICS, TABLE_METRICS  # noqa: E402
 from .formatting import HEADERS, fmt, fmt_pm, fmt_speed, markdown_table  # noqa: E402

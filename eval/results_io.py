@@ -16,7 +16,7 @@ import platform
 import tomllib
 from pathlib import Path
 
-from scenes.fileio import atomic_write_bytes
+from commnav.fileio import atomic_write_bytes
 
 from .aggregate import METRICS
 from .formatting import HEADERS, fmt, fmt_ci, fmt_pm, fmt_speed, markdown_table

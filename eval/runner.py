@@ -16,7 +16,7 @@ import time
 from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
 
-from scenes.progress import progress_bar
+from commnav.progress import progress_bar
 
 from .aggregate import aggregate
 from .episode_log import EpisodeLog, row_key
@@ -88,7 +88,7 @@ class ProcessExecutor:
     def run(self, jobs: list[Job]) -> Iterator[dict]:
         if not jobs:
             return
-        from policies import POLICY_LOADERS
+        from commnav.policies import POLICY_LOADERS
 
         ctx = mp.get_context("spawn")
         loaders = dict(POLICY_LOADERS)  # spawned workers start from the shipped registry: add this run's

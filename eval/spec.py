@@ -15,11 +15,11 @@ from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from scenes.fileio import file_sha256
-from tasks.comm import MASK_NAMES
-from tasks.config import TaskConfig
-from tasks.observations import COMM_MODES
-from tasks.verbalise import check_env_verbaliser
+from commnav.fileio import file_sha256
+from commnav.tasks.comm import MASK_NAMES
+from commnav.tasks.config import TaskConfig
+from commnav.tasks.observations import COMM_MODES
+from commnav.tasks.verbalise import check_env_verbaliser
 
 #: Components of S that can be masked at test time (paper Table II), in the paper's row order.
 PAPER_MASKS = tuple(MASK_NAMES)

@@ -17,8 +17,8 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402  (the backend must be chosen first)
 
-from policies.train_log import read_train_log  # noqa: E402
-from scenes.fileio import atomic_write_bytes  # noqa: E402
+from commnav.fileio import atomic_write_bytes  # noqa: E402
+from commnav.policies.train_log import read_train_log  # noqa: E402
 
 __all__ = ["PLOT_FILE", "plot_training"]
 

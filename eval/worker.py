@@ -13,7 +13,7 @@ import traceback
 from dataclasses import dataclass
 from pathlib import Path
 
-from tasks.metrics import EPISODE_METRIC_KEYS  # the keys info["episode_metrics"] must carry
+from commnav.tasks.metrics import EPISODE_METRIC_KEYS  # the keys info["episode_metrics"] must carry
 
 #: Row fields that are timing, never compared or aggregated.
 TIMING_FIELDS = ("wall_s",)
@@ -59,7 +59,7 @@ class RerunRecorder:
     """Records an episode with tasks.record.EpisodeRecorder (a CommNavEnv: reads env.unwrapped.world)."""
 
     def __init__(self, env, path: str):
-        from tasks.record import EpisodeRecorder  # rerun is slow to import: only when recording
+        from commnav.tasks.record import EpisodeRecorder  # rerun is slow to import: only when recording
 
         u = env.unwrapped
         self.world = u.world
@@ -149,7 +149,7 @@ def worker_main(
     Replies: ("row", row) or ("error", traceback text). A failed build replies ("init_error", text).
     A Connection (not a Queue) because its send is synchronous: nothing is lost if the process dies.
     """
-    from policies import POLICY_LOADERS
+    from commnav.policies import POLICY_LOADERS
 
     POLICY_LOADERS.update(policy_loaders)  # checkpoint kinds the parent registered at run time
     env = None

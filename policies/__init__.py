@@ -17,13 +17,13 @@ import importlib
 import json
 from pathlib import Path
 
-from policies.base import MapView, Policy, RandomPolicy, StillPolicy
-from scenes.fileio import file_sha256
+from commnav.fileio import file_sha256
+from commnav.policies.base import MapView, Policy, RandomPolicy, StillPolicy
 
 SCRIPTED = ("oracle", "explorer", "explorer-comm", "random", "still")
 #: Checkpoint kind -> "module:attribute" of the loader (called with the checkpoint path, returns a Policy).
 #: Strings, so importing this module stays cheap (no torch) and spawned workers resolve them alike.
-POLICY_LOADERS: dict[str, str] = {"policy": "policies.learned:LearnedPolicy.from_checkpoint"}
+POLICY_LOADERS: dict[str, str] = {"policy": "commnav.policies.learned:LearnedPolicy.from_checkpoint"}
 #: What a bad checkpoint's error message suggests.
 CHECKPOINT_FIX = "train one with `commnav train` (or pass the path of a policy checkpoint .pt file)"
 
@@ -34,7 +34,7 @@ class PolicySpecError(ValueError):
 
 def make_policy(name: str, cfg=None, seed: int = 0) -> Policy:
     """A scripted policy by name (`load_policy` also takes learned ones)."""
-    from policies import scripted
+    from commnav.policies import scripted
 
     builders = {
         "oracle": lambda: scripted.OraclePolicy(),
@@ -85,7 +85,7 @@ def load_policy(spec: str, checkpoint: str | Path | None = None, cfg=None) -> Po
 def learned_names() -> tuple[str, ...]:
     """The learned policy configs (policies.nets.POLICY_INPUTS), or () where policies.nets is absent."""
     try:
-        from policies.nets import POLICY_INPUTS
+        from commnav.policies.nets import POLICY_INPUTS
     except ImportError:
         return ()
     return tuple(POLICY_INPUTS)
@@ -93,9 +93,9 @@ def learned_names() -> tuple[str, ...]:
 
 def load_learned(path: str | Path, expected: str | None = None) -> Policy:
     """A policy from a checkpoint file (module doc); `expected`: the policy name it must hold."""
-    from policies.checkpoint import load_checkpoint
+    from commnav.policies.checkpoint import load_checkpoint, resolve_checkpoint_path
 
-    path = Path(path)
+    path = resolve_checkpoint_path(path)  # policies/checkpoints/X.pt: the installed copy from any folder
     ckpt = load_checkpoint(path, fix=CHECKPOINT_FIX)
     kind = ckpt.get("kind")
     if kind not in POLICY_LOADERS:

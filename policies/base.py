@@ -22,7 +22,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from tasks.frames import to_world_xy, wrap_angle
+from commnav.tasks.frames import to_world_xy, wrap_angle
 
 
 @dataclass

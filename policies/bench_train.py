@@ -62,11 +62,11 @@ def bench_train(
     print_fn=print,
 ) -> dict:
     """Run the protocol of the module docstring; returns the figures (and prints them)."""
-    from policies.nets import NetConfig, build_actor_critic, env_requirements
-    from policies.ppo import PPOArgs, run_ppo
-    from policies.train_log import TrainLog, read_train_log
-    from scenes.catalog import default_scenes_root
-    from tasks.vector import env_factory
+    from commnav.policies.nets import NetConfig, build_actor_critic, env_requirements
+    from commnav.policies.ppo import PPOArgs, run_ppo
+    from commnav.policies.train_log import TrainLog, read_train_log
+    from commnav.scenes.catalog import default_scenes_root
+    from commnav.tasks.vector import env_factory
 
     if updates < 1 or warmup < 1:
         raise ValueError(f"--updates and --warmup must be >= 1 (got {updates}, {warmup})")

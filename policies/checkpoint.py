@@ -6,7 +6,7 @@ A checkpoint is a ``torch.save`` dict:
 ``optimizer``/``rng``/``train`` are only in resumable checkpoints (``last.pt``); a shipped
 checkpoint keeps the weights and what is needed to use them (a few hundred kB).
 
-Writes go through a temp file + rename (``scenes.fileio.atomic_write_bytes``), so a kill mid-save leaves
+Writes go through a temp file + rename (``commnav.fileio.atomic_write_bytes``), so a kill mid-save leaves
 the previous checkpoint intact. Loads use ``weights_only=True`` (no pickled code runs) and turn a
 missing, truncated or foreign file into a one-line :class:`CheckpointError` naming the fix.
 """
@@ -22,19 +22,24 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from scenes.fileio import atomic_write_bytes
+from commnav.fileio import atomic_write_bytes
 
 __all__ = [
     "CHECKPOINT_FORMAT",
+    "SHIPPED_DIR",
     "CheckpointError",
     "capture_rng",
     "load_checkpoint",
+    "resolve_checkpoint_path",
     "restore_rng",
     "save_checkpoint",
     "versions",
 ]
 
 CHECKPOINT_FORMAT = "commnav-checkpoint-v1"
+#: The checkpoints CommNav ships (package data: installed beside this module, in the repository
+#: policies/checkpoints/).
+SHIPPED_DIR = Path(__file__).resolve().parent / "checkpoints"
 
 
 class CheckpointError(ValueError):
@@ -87,13 +92,24 @@ def save_checkpoint(path: Path | str, payload: dict) -> Path:
     return path
 
 
+def resolve_checkpoint_path(path: Path | str) -> Path:
+    """`path` itself when it exists; else, for a shipped checkpoint named the way the docs name it
+    (``policies/checkpoints/ddppo.pt``), the installed copy: the documented commands then work from any
+    folder, not only the repository root. Anything else is returned unchanged (the loader names it)."""
+    path = Path(path)
+    if path.exists() or path.parent.name != "checkpoints" or path.parent.parent.name not in ("", "policies"):
+        return path
+    shipped = SHIPPED_DIR / path.name
+    return shipped if shipped.is_file() else path
+
+
 def load_checkpoint(path: Path | str, kind: str | None = None, fix: str | None = None) -> dict:
     """Read a checkpoint written by :func:`save_checkpoint`.
 
     ``kind`` (e.g. "comm") is checked when given. ``fix`` is the advice appended to every error
     (default: retrain with ``commnav pretrain-comm``).
     """
-    path = Path(path)
+    path = resolve_checkpoint_path(path)
     fix = fix or "train it again with `commnav pretrain-comm` (or restore the file)"
     if not path.is_file():
         what = "is a directory, not a checkpoint file" if path.is_dir() else "does not exist"

@@ -32,7 +32,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from policies.checkpoint import CheckpointError, load_checkpoint
+from commnav.policies.checkpoint import CheckpointError, load_checkpoint
 
 __all__ = [
     "DEFAULT_TEXT_ENCODER",

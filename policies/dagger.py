@@ -45,9 +45,9 @@ import gymnasium as gym
 import numpy as np
 import torch
 
-from policies.checkpoint import capture_rng, load_checkpoint, restore_rng, save_checkpoint
-from policies.distributed import sync_seed
-from policies.nets import COMM_ESTIMATE_KEY, CommFeature, obs_to_tensors
+from commnav.policies.checkpoint import capture_rng, load_checkpoint, restore_rng, save_checkpoint
+from commnav.policies.distributed import sync_seed
+from commnav.policies.nets import COMM_ESTIMATE_KEY, CommFeature, obs_to_tensors
 
 __all__ = [
     "TEACHERS",
@@ -143,7 +143,7 @@ class TeacherWrapper(gym.Wrapper):
 
     def __init__(self, env: gym.Env, teacher: str):
         super().__init__(env)
-        from policies import make_policy
+        from commnav.policies import make_policy
 
         base = env.unwrapped
         if "state" not in base.obs_mode:
@@ -153,12 +153,12 @@ class TeacherWrapper(gym.Wrapper):
         self.needs_comm = getattr(self.teacher, "uses_messages", False)
         if self.needs_comm and base.comm_mode == "none":
             raise ValueError(f"teacher {teacher!r} reads messages: build the env with a comm_mode")
-        from tasks import comm as comm_lib
+        from commnav.tasks import comm as comm_lib
 
         self._layout = comm_lib.message_layout(base.cfg)
 
     def _map_view(self):
-        from policies.base import MapView
+        from commnav.policies.base import MapView
 
         w = self.env.unwrapped.world
         return MapView(w.scene.navgrid, w.geodesic, np.array(w.episode.robot_start))
@@ -166,7 +166,7 @@ class TeacherWrapper(gym.Wrapper):
     def _teacher_obs(self, obs: dict) -> dict:
         if not self.needs_comm or self.env.unwrapped.comm_mode == "structured":
             return obs
-        from tasks import comm as comm_lib
+        from commnav.tasks import comm as comm_lib
 
         w = self.env.unwrapped.world
         msg = w.last_message
@@ -203,7 +203,7 @@ class CommFeatureWrapper(gym.ObservationWrapper):
 
     def __init__(self, env: gym.Env, comm_checkpoint: str):
         super().__init__(env)
-        from policies.comm_net import load_comm
+        from commnav.policies.comm_net import load_comm
 
         self.feature = CommFeature(load_comm(comm_checkpoint), env.unwrapped.cfg.path_length)
         spaces = dict(env.observation_space.spaces)
@@ -234,8 +234,8 @@ class TrainEnvSpec:
     verbaliser: str | None = None
 
     def __call__(self) -> gym.Env:
-        import tasks  # noqa: F401  (registers the env ids in a spawned worker)
-        from tasks.env import CommNavEnv
+        import commnav.tasks  # noqa: F401  (registers the env ids in a spawned worker)
+        from commnav.tasks.env import CommNavEnv
 
         obs_mode = self.obs_mode
         if self.teacher and "state" not in obs_mode:
@@ -261,7 +261,7 @@ class TrainEnvSpec:
 def make_vector(env_fns: list, workers: int, info_keys: tuple[str, ...] = ("teacher_action",)):
     """This rank's env workers (tasks.vector: processes, or one process for workers=1), with the
     teacher's label as an info column."""
-    from tasks.vector import make_vector_env
+    from commnav.tasks.vector import make_vector_env
 
     mode = "processes" if workers > 1 else "sync"
     return make_vector_env(env_fns=env_fns, mode=mode, workers=workers, info_keys=info_keys)
@@ -277,7 +277,7 @@ def final_metrics(infos: dict) -> list[dict]:
 
 
 def default_dist():
-    from policies.distributed import Dist
+    from commnav.policies.distributed import Dist
 
     return Dist.from_env()
 

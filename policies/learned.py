@@ -15,8 +15,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from policies.base import MapView, Policy
-from policies.nets import COMM_ESTIMATE_KEY, CommFeature, NetConfig, build_actor_critic
+from commnav.policies.base import MapView, Policy
+from commnav.policies.nets import COMM_ESTIMATE_KEY, CommFeature, NetConfig, build_actor_critic
 
 __all__ = ["LearnedPolicy"]
 
@@ -50,7 +50,7 @@ class LearnedPolicy(Policy):
 
     @classmethod
     def from_checkpoint(cls, path: Path | str) -> LearnedPolicy:
-        from policies.train import load_policy_checkpoint, spaces_from_shapes
+        from commnav.policies.train import load_policy_checkpoint, spaces_from_shapes
 
         ck = load_policy_checkpoint(path)
         cfg = ck["config"]
@@ -60,7 +60,7 @@ class LearnedPolicy(Policy):
         model.load_state_dict(ck["model"])
         est = None
         if "comm" in ck:
-            from policies.comm_net import CommEstimator, model_from_checkpoint
+            from commnav.policies.comm_net import CommEstimator, model_from_checkpoint
 
             est = CommEstimator(model_from_checkpoint(ck["comm"]), {"versions": ck["comm"].get("versions")})
         return cls(model, cfg, est, source=str(path))

@@ -37,8 +37,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from tasks import comm as comm_lib
-from tasks.frames import relative_pose_floats, to_world_xy
+from commnav.tasks import comm as comm_lib
+from commnav.tasks.frames import relative_pose_floats, to_world_xy
 
 __all__ = [
     "COMM_ESTIMATE_KEY",
@@ -465,7 +465,7 @@ class CommFeature:
         L = self.layout
         if c[L["valid"]][0] < 0.5 or c[L["age"]][0] != 0:
             return None
-        from policies.comm_net import s_fields_from_comm_obs
+        from commnav.policies.comm_net import s_fields_from_comm_obs
 
         est = self.estimator.estimate(s_fields_from_comm_obs(c, L))
         return est, c[L["speaker_pose"]], float(c[L["x_h"]][0] > 0.5)

@@ -48,10 +48,16 @@ import numpy as np
 import torch
 from torch import nn
 
-from policies.checkpoint import CheckpointError, capture_rng, load_checkpoint, restore_rng, save_checkpoint
-from policies.distributed import Dist, seed_all, sync_seed
-from policies.train_log import TrainLog
-from tasks.vector import FINAL_METRICS_KEY
+from commnav.policies.checkpoint import (
+    CheckpointError,
+    capture_rng,
+    load_checkpoint,
+    restore_rng,
+    save_checkpoint,
+)
+from commnav.policies.distributed import Dist, seed_all, sync_seed
+from commnav.policies.train_log import TrainLog
+from commnav.tasks.vector import FINAL_METRICS_KEY
 
 __all__ = [
     "EPISODE_METRICS",
@@ -205,7 +211,7 @@ def compute_gae(
 def make_envs(env_fns: Sequence[Callable], args: PPOArgs, seed: int):
     """The rank's vector env (tasks.vector contract: dict-of-arrays infos, final_info with "metrics",
     final_obs, reset(seed=s) seeding env i with s + i)."""
-    from tasks.vector import make_vector_env
+    from commnav.tasks.vector import make_vector_env
 
     return make_vector_env(
         env_fns=list(env_fns),
@@ -217,7 +223,7 @@ def make_envs(env_fns: Sequence[Callable], args: PPOArgs, seed: int):
 
 
 def _obs_tensors(model: nn.Module, obs: dict, device: torch.device) -> dict[str, torch.Tensor]:
-    from policies.nets import obs_to_tensors
+    from commnav.policies.nets import obs_to_tensors
 
     return obs_to_tensors(obs, getattr(model, "keys", None), device)
 

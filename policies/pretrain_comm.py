@@ -35,8 +35,9 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from policies.checkpoint import capture_rng, load_checkpoint, restore_rng, save_checkpoint
-from policies.comm_net import (
+from commnav.fileio import atomic_write_bytes, file_sha256
+from commnav.policies.checkpoint import capture_rng, load_checkpoint, restore_rng, save_checkpoint
+from commnav.policies.comm_net import (
     CHECKPOINT_KIND,
     DEFAULT_TEXT_ENCODER,
     TRAJ_ENCODERS,
@@ -46,9 +47,8 @@ from policies.comm_net import (
     geometric_estimates,
     scalar_features,
 )
-from scenes.fileio import atomic_write_bytes, file_sha256
-from tasks.comm_data import CommDataset
-from tasks.config import TaskConfig
+from commnav.tasks.comm_data import CommDataset
+from commnav.tasks.config import TaskConfig
 
 __all__ = ["LOSSES", "RUN_FILE", "PREDICTIONS_FILE", "NonFiniteLossError", "PretrainArgs", "pretrain_comm"]
 
@@ -372,7 +372,7 @@ def ground_error(pred: np.ndarray, target) -> np.ndarray:
 
 
 def _progress(enabled: bool):
-    from scenes.progress import progress_bar
+    from commnav.progress import progress_bar
 
     return progress_bar(field="rate", disable=not enabled)
 

@@ -17,10 +17,10 @@ import math
 
 import numpy as np
 
-from policies.base import MapView, Policy, drive_towards, face_and_hold
-from tasks import comm as comm_lib
-from tasks.config import TaskConfig
-from tasks.frames import rotate_from_frame, to_world_xy, wrap_angle
+from commnav.policies.base import MapView, Policy, drive_towards, face_and_hold
+from commnav.tasks import comm as comm_lib
+from commnav.tasks.config import TaskConfig
+from commnav.tasks.frames import rotate_from_frame, to_world_xy, wrap_angle
 
 #: Follow distance in the middle of the 1-2 m band.
 FOLLOW_DISTANCE = 1.5

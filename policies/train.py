@@ -24,9 +24,22 @@ from pathlib import Path
 
 import torch
 
-from policies.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
-from policies.dagger import CHECKPOINT_KIND, TEACHERS, DAggerArgs, TrainEnvSpec, default_dist, run_dagger
-from policies.nets import POLICY_INPUTS, NetConfig, build_actor_critic, env_requirements, transfer_weights
+from commnav.policies.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from commnav.policies.dagger import (
+    CHECKPOINT_KIND,
+    TEACHERS,
+    DAggerArgs,
+    TrainEnvSpec,
+    default_dist,
+    run_dagger,
+)
+from commnav.policies.nets import (
+    POLICY_INPUTS,
+    NetConfig,
+    build_actor_critic,
+    env_requirements,
+    transfer_weights,
+)
 
 __all__ = ["COMM_POLICIES", "export_policy", "finetune", "train"]
 
@@ -51,7 +64,7 @@ DEFAULT_COMM = {
 
 def _comm_blob(path: str | Path, policy: str) -> dict:
     """The COMM checkpoint, checked and embedded whole in the policy checkpoint (self-contained)."""
-    from policies.comm_net import load_comm
+    from commnav.policies.comm_net import load_comm
 
     est = load_comm(path)
     if est.kind != COMM_POLICIES[policy]:
@@ -235,7 +248,7 @@ def train(
 
 
 def _keys(policy, net_cfg):
-    from policies.nets import obs_keys
+    from commnav.policies.nets import obs_keys
 
     return obs_keys(policy, net_cfg)
 
@@ -247,13 +260,13 @@ def fns_no_teacher(spec: TrainEnvSpec, n: int) -> list:
 
 
 def _cuda_dist(device: str):
-    from policies.distributed import Dist
+    from commnav.policies.distributed import Dist
 
     return Dist.from_env(device=device)
 
 
 def _make_log(run_dir: Path, dist, resuming: bool):
-    from policies.train_log import TrainLog
+    from commnav.policies.train_log import TrainLog
 
     return TrainLog(run_dir, dist.is_main, resume=resuming)
 
@@ -275,7 +288,7 @@ def _progress(log, total: int, on: bool):
 def _run_ppo(model, ppo_args, ppo_steps, num_envs, workers, fns, run_dir, dist, log, meta, resuming) -> Path:
     from dataclasses import replace
 
-    from policies import ppo
+    from commnav.policies import ppo
 
     args = replace(ppo_args or ppo.PPOArgs(), total_steps=ppo_steps, num_envs=num_envs, workers=workers)
     stage = Path(run_dir) / "ppo"

@@ -27,7 +27,7 @@ import sys
 import time
 from pathlib import Path
 
-from scenes.fileio import atomic_write_bytes
+from commnav.fileio import atomic_write_bytes
 
 __all__ = ["LOG_FILE", "TB_DIR", "TrainLog", "read_train_log"]
 
@@ -211,7 +211,7 @@ class TrainLog:
             return
         from rich.console import Console
 
-        from scenes.progress import progress_bar
+        from commnav.progress import progress_bar
 
         bar = progress_bar("train", "info", console=Console(file=self._stream))
         task = bar.add_task("train", total=total_steps, completed=self._run_steps, info="S -  ES -")

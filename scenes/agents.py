@@ -26,7 +26,7 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
-from scenes.config import (
+from commnav.scenes.config import (
     COLLISION_BIT_AGENT,
     COLLISION_BIT_WORLD,
     GROUP_HUMAN,

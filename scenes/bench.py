@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from scenes.config import (
+from commnav.scenes.config import (
     DOOR_WIDTH,
     GRID_RESOLUTION,
     HOUSE_X_RANGE,
@@ -23,8 +23,8 @@ from scenes.config import (
     ROBOT_STEP_LENGTH,
     WALL_THICKNESS,
 )
-from scenes.geodesic import GeodesicService
-from scenes.navgrid import NavGrid
+from commnav.scenes.geodesic import GeodesicService
+from commnav.scenes.navgrid import NavGrid
 
 #: Distance an agent covers per step at top speed (robot and humans alike), for the moving case.
 STEP_LENGTH = ROBOT_STEP_LENGTH
@@ -133,8 +133,8 @@ _JIT_PROBE = """
 import time
 t0 = time.process_time()
 import numpy as np
-import scenes.geodesic as g
-from scenes.bench import synthetic_house_grid
+import commnav.scenes.geodesic as g
+from commnav.scenes.bench import synthetic_house_grid
 t1 = time.process_time()
 grid = synthetic_house_grid(size=(9.0, 7.0))
 a, b = grid.sample_free(np.random.default_rng(0), 2)
@@ -154,17 +154,15 @@ def jit_costs() -> dict:
     import sys
     import tempfile
 
-    root = str(Path(__file__).resolve().parents[1])
     out = {}
     with tempfile.TemporaryDirectory() as cache:
-        env = {**os.environ, "NUMBA_CACHE_DIR": cache, "PYTHONPATH": root}
+        env = {**os.environ, "NUMBA_CACHE_DIR": cache}
         for key in ("compile_s", "cached_load_s"):
             run = subprocess.run(
                 [sys.executable, "-c", _JIT_PROBE],
                 capture_output=True,
                 text=True,
                 env=env,
-                cwd=root,
                 check=True,
             )
             imp, cost = map(float, run.stdout.split())

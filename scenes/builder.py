@@ -40,8 +40,9 @@ from scipy import ndimage
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
-from scenes import agents
-from scenes.config import (
+from commnav.fileio import atomic_write_bytes
+from commnav.scenes import agents
+from commnav.scenes.config import (
     GENERATOR_VERSION,
     GRID_RESOLUTION,
     GROUP_FLOOR,
@@ -60,10 +61,9 @@ from scenes.config import (
     WALL_HEIGHT,
     WALL_THICKNESS,
 )
-from scenes.fileio import atomic_write_bytes
-from scenes.importer import SceneError, SceneWarning
-from scenes.navgrid import NavGrid
-from scenes.outline import Outline, classify, detect_rooms
+from commnav.scenes.importer import SceneError, SceneWarning
+from commnav.scenes.navgrid import NavGrid
+from commnav.scenes.outline import Outline, classify, detect_rooms
 
 #: Files of a house folder, in hashing order (meta.json is hashed without its own hash field).
 HOUSE_FILES = (
@@ -670,7 +670,7 @@ def build_house(
     """Build the house folder `out_dir` (replaced if it exists) from a Z-up metre floorplan mesh with
     the floor at z = 0. `layout` is the generator's description (rooms, doors, furniture) if any.
     Returns meta.json's content. Raises SceneError on unusable input, leaving `out_dir` untouched."""
-    from scenes.preview import render_preview
+    from commnav.scenes.preview import render_preview
 
     out_dir = Path(out_dir)
     meta, files = house_files(

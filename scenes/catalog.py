@@ -21,18 +21,18 @@ import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from scenes.builder import HOUSE_FILES, build_house, content_hash, json_bytes
-from scenes.config import (
-    DEFAULT_SCENES_DIR,
+from commnav.fileio import atomic_write_bytes
+from commnav.scenes.builder import HOUSE_FILES, build_house, content_hash, json_bytes
+from commnav.scenes.config import (
     DEFAULT_SPLIT_COUNTS,
     GENERATOR_VERSION,
     IMPORTER_VERSION,
     SCENES_ENV_VAR,
     SPLIT_SEED_BASE,
+    USER_SCENES_SUBDIR,
 )
-from scenes.fileio import atomic_write_bytes
-from scenes.importer import SceneError, SceneWarning, check_floorplan_path, load_floorplan_mesh
-from scenes.navgrid import NavGrid
+from commnav.scenes.importer import SceneError, SceneWarning, check_floorplan_path, load_floorplan_mesh
+from commnav.scenes.navgrid import NavGrid
 
 SPLITS = tuple(DEFAULT_SPLIT_COUNTS)
 #: What split="all" builds (val only when asked for).
@@ -75,8 +75,21 @@ class SceneAsset:
 
 
 def default_scenes_root() -> Path:
-    """Where houses live unless told: $COMMNAV_SCENES (SCENES_ENV_VAR), else DEFAULT_SCENES_DIR."""
-    return Path(os.environ.get(SCENES_ENV_VAR, DEFAULT_SCENES_DIR))
+    """Where houses live unless told: $COMMNAV_SCENES, else the user data folder
+    ($XDG_DATA_HOME/commnav/scenes, default ~/.local/share/commnav/scenes): the same from any folder, so a
+    script or notebook anywhere finds what `commnav scenes build` wrote."""
+    if os.environ.get(SCENES_ENV_VAR):
+        return Path(os.environ[SCENES_ENV_VAR]).expanduser()
+    data_home = os.environ.get("XDG_DATA_HOME") or str(Path.home() / ".local" / "share")
+    return Path(data_home).expanduser() / USER_SCENES_SUBDIR
+
+
+def missing_scenes_hint(root: Path | str) -> str:
+    """The one-line error for a scene folder that does not exist: where CommNav looked and how to fix it."""
+    return (
+        f"scene folder {root} not found: run `commnav scenes build` (it writes {default_scenes_root()}), "
+        f"or point ${SCENES_ENV_VAR} / --scenes at a folder of built houses"
+    )
 
 
 # --- building --------------------------------------------------------------------------------------
@@ -226,7 +239,7 @@ def _run_job_safely(job: dict) -> dict:
 
 def _run_job(job: dict) -> dict:
     """Build one house (or skip it when already valid); runs in a worker process."""
-    from scenes.generator import generate_floorplan
+    from commnav.scenes.generator import generate_floorplan
 
     folder = Path(job["out"]) / job["name"]
     if job["kind"] == "generated":
@@ -335,7 +348,7 @@ class _progress_bar:
     def __enter__(self):
         if not self.enabled:
             return lambda result: None
-        from scenes.progress import progress_bar
+        from commnav.progress import progress_bar
 
         self.bar = progress_bar("[bold]houses", "house", remaining=False)
         self.bar.start()

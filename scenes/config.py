@@ -63,9 +63,11 @@ SNAP_DISTANCE_CELLS = 1.5
 CORNER_INSET_CELLS = 1e-3
 
 # --- where houses live ------------------------------------------------------------------------------
-DEFAULT_SCENES_DIR = "data/scenes"
-#: Environment variable that overrides DEFAULT_SCENES_DIR.
+#: Environment variable naming the scene folder (`--scenes` / `--out` override it per command).
 SCENES_ENV_VAR = "COMMNAV_SCENES"
+#: Without it, houses live in the user's data folder, the same from every working directory:
+#: $XDG_DATA_HOME/commnav/scenes, by default ~/.local/share/commnav/scenes (scenes.catalog).
+USER_SCENES_SUBDIR = "commnav/scenes"
 
 # --- splits (docs/TASK.md §2.3) ---------------------------------------------------------------------
 DEFAULT_SPLIT_COUNTS = {"train": 32, "val": 4, "test": 12}

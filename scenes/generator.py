@@ -29,8 +29,8 @@ import shapely
 import trimesh
 from shapely.geometry import box as shapely_box
 
-from scenes.builder import grid_frame, navigable_grid, room_navigable_fractions
-from scenes.config import (
+from commnav.scenes.builder import grid_frame, navigable_grid, room_navigable_fractions
+from commnav.scenes.config import (
     CORRIDOR_WIDTH_RANGE,
     DOOR_CLEARANCE,
     DOOR_JAMB_MARGIN,
@@ -50,7 +50,7 @@ from scenes.config import (
     WALL_HEIGHT,
     WALL_THICKNESS,
 )
-from scenes.navgrid import NavGrid
+from commnav.scenes.navgrid import NavGrid
 
 _EPS = 1e-6
 #: Layout attempts per seed before giving up (a failed attempt redraws from the same rng stream).

@@ -56,8 +56,8 @@ from scipy import ndimage
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import dijkstra
 
-from scenes.config import CORNER_INSET_CELLS, SNAP_DISTANCE_CELLS
-from scenes.navgrid import NavGrid
+from commnav.scenes.config import CORNER_INSET_CELLS, SNAP_DISTANCE_CELLS
+from commnav.scenes.navgrid import NavGrid
 
 _SQRT2 = math.sqrt(2.0)
 #: Below this clearance bound (cells) sphere tracing hands over to the exact cell walk.

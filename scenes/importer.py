@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
-from scenes.config import MESH_QUANTUM
+from commnav.scenes.config import MESH_QUANTUM
 
 #: Extensions -> the up axis a file of that format has unless `up_axis` says otherwise.
 SUPPORTED_FORMATS = {".obj": "z", ".stl": "z", ".ply": "z", ".glb": "y", ".gltf": "y"}

@@ -15,8 +15,8 @@ from pathlib import Path
 import numpy as np
 from scipy import ndimage
 
-from scenes.config import GRID_RESOLUTION
-from scenes.fileio import atomic_write_bytes
+from commnav.fileio import atomic_write_bytes
+from commnav.scenes.config import GRID_RESOLUTION
 
 
 @dataclass

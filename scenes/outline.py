@@ -30,7 +30,7 @@ import numba
 import numpy as np
 from scipy import ndimage
 
-from scenes.config import (
+from commnav.scenes.config import (
     CHORD_DIRECTIONS,
     DOORWAY_DEPTH,
     ENCLOSED_FRACTION,

@@ -15,8 +15,8 @@ from pathlib import Path
 import numpy as np
 from PIL import Image, ImageDraw, ImageFont
 
-from scenes.config import HUMAN_RADIUS, ROBOT_RADIUS, WALL_THICKNESS
-from scenes.navgrid import NavGrid
+from commnav.scenes.config import HUMAN_RADIUS, ROBOT_RADIUS, WALL_THICKNESS
+from commnav.scenes.navgrid import NavGrid
 
 #: Preview width the pixel-per-cell factor aims for.
 _TARGET_WIDTH = 800

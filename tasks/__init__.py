@@ -18,14 +18,14 @@ os.environ.setdefault("LP_NUM_THREADS", "0")
 
 from gymnasium.envs.registration import WrapperSpec  # noqa: E402
 
-from tasks.config import TaskConfig  # noqa: E402
-from tasks.registration import REGISTERED_ENVS, register_env, register_vector_env  # noqa: E402
+from commnav.tasks.config import TaskConfig  # noqa: E402
+from commnav.tasks.registration import REGISTERED_ENVS, register_env, register_vector_env  # noqa: E402
 
 # No registered TimeLimit: the task truncates at its own horizon (TaskConfig.max_episode_steps), and
 # `gym.make(..., max_episode_steps=N)` sets that horizon (tasks.env.TaskHorizon), so it is one number.
-_HORIZON = (WrapperSpec("TaskHorizon", "tasks.env:TaskHorizon", {}),)
-register_env("CommNav-v0", additional_wrappers=_HORIZON)("tasks.env:CommNavEnv")
-register_env("SocialNav-v0", additional_wrappers=_HORIZON)("tasks.env:SocialNavEnv")
+_HORIZON = (WrapperSpec("TaskHorizon", "commnav.tasks.env:TaskHorizon", {}),)
+register_env("CommNav-v0", additional_wrappers=_HORIZON)("commnav.tasks.env:CommNavEnv")
+register_env("SocialNav-v0", additional_wrappers=_HORIZON)("commnav.tasks.env:SocialNavEnv")
 # Their vector forms (tasks.vector): `gym.make_vec("CommNavVec-v0", num_envs=N, mode="processes", ...)`.
 register_vector_env("CommNavVec-v0", "CommNav-v0")
 register_vector_env("SocialNavVec-v0", "SocialNav-v0")

@@ -58,7 +58,7 @@ RSS_STEPS_PER_HOUSE = 200
 def _make_env(depth_backend: str, scenes_root, obs_mode: str = "depth", **kwargs):
     import gymnasium as gym
 
-    import tasks  # noqa: F401
+    import commnav.tasks  # noqa: F401
 
     return gym.make(
         "CommNav-v0", depth_backend=depth_backend, obs_mode=obs_mode, scenes_root=scenes_root, **kwargs
@@ -359,8 +359,8 @@ def time_vector(
     """Aggregate steps/s of a vector env: `steps` timed vector steps after `warmup` vector steps in the
     episodes of one reset (auto-resets inside the timed window are rare: an early collision). With
     `with_cpu`: (steps/s, steps per CPU-second of this process and its workers together, or None)."""
-    from tasks.config import TaskConfig
-    from tasks.vector import gymnasium_async_vector_env, make_vector_env
+    from commnav.tasks.config import TaskConfig
+    from commnav.tasks.vector import gymnasium_async_vector_env, make_vector_env
 
     warmup, steps = _window(steps, warmup, TaskConfig().max_episode_steps)
     env_kwargs = {"depth_backend": depth_backend, "scenes_root": str(scenes_root), "scene_names": scene_names}
@@ -395,7 +395,7 @@ def sample_import_mesh():
     import trimesh
     from shapely.geometry import box
 
-    from scenes.config import WALL_HEIGHT
+    from commnav.scenes.config import WALL_HEIGHT
 
     wall = 0.2
     outer = box(0, 0, 10, 8).difference(box(wall, wall, 10 - wall, 8 - wall))
@@ -417,7 +417,7 @@ def build_import_house(root) -> str:
     would); returns the house name."""
     from pathlib import Path
 
-    from scenes.builder import build_house
+    from commnav.scenes.builder import build_house
 
     name = "import_bench"
     build_house(sample_import_mesh(), Path(root) / name, name=name, split="import")
@@ -503,9 +503,9 @@ def bench_env(
     from rich.console import Console
     from rich.table import Table
 
-    from scenes.catalog import default_scenes_root
-    from tasks.episodes import bench_houses
-    from tasks.sensors import DEPTH_BACKENDS
+    from commnav.scenes.catalog import default_scenes_root
+    from commnav.tasks.episodes import bench_houses
+    from commnav.tasks.sensors import DEPTH_BACKENDS
 
     unknown = [b for b in backends if b not in DEPTH_BACKENDS]
     if unknown:
@@ -519,8 +519,8 @@ def bench_env(
     cores = os.cpu_count() or 1
     console = Console(width=None if sys.stdout.isatty() else 150)  # wide tables when piped to a file
 
-    from tasks.column_cast import cast_columns
-    from tasks.sensors import warm_up_column_caster
+    from commnav.tasks.column_cast import cast_columns
+    from commnav.tasks.sensors import warm_up_column_caster
 
     jit_s = warm_up_column_caster()  # loaded from numba's cache (or compiled, the first time)
     jit_cached = bool(cast_columns.stats.cache_hits)

@@ -19,8 +19,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from tasks.config import TaskConfig
-from tasks.frames import facing_cos, to_egocentric, to_world, wrap_angle  # re-exported: comm's API
+from commnav.tasks.config import TaskConfig
+from commnav.tasks.frames import facing_cos, to_egocentric, to_world, wrap_angle  # re-exported: comm's API
 
 __all__ = [
     "MASK_NAMES",

@@ -42,8 +42,8 @@ from pathlib import Path
 
 import numpy as np
 
-from scenes.fileio import file_sha256
-from tasks import comm as comm_lib
+from commnav.fileio import file_sha256
+from commnav.tasks import comm as comm_lib
 
 FORMAT = "commnav-comm-v1"
 MANIFEST = "manifest.json"
@@ -377,7 +377,7 @@ def sampled_episode(scene, geodesic, cfg, seed: int):
     minds the robot (the crowd-only simulation has none)."""
     from dataclasses import replace
 
-    from tasks.episodes import sample_episode
+    from commnav.tasks.episodes import sample_episode
 
     ep = sample_episode(
         scene, geodesic, cfg.num_humans, np.random.default_rng(seed), cfg, episode_id=str(seed)
@@ -393,10 +393,10 @@ def replay_sampled(manifest: dict, stored: dict, scenes_root=None) -> dict:
 
     from dm_control import mjcf
 
-    from scenes.catalog import default_scenes_root, load_scene
-    from scenes.geodesic import GeodesicService
-    from tasks.composer_task import CommNavTask
-    from tasks.config import TaskConfig
+    from commnav.scenes.catalog import default_scenes_root, load_scene
+    from commnav.scenes.geodesic import GeodesicService
+    from commnav.tasks.composer_task import CommNavTask
+    from commnav.tasks.config import TaskConfig
 
     cfg = TaskConfig.from_overrides(**manifest["config"]["task"])
     scene = load_scene(Path(scenes_root or default_scenes_root()) / stored["house"])

@@ -14,12 +14,12 @@ import numpy as np
 from dm_control import composer
 from dm_control.composer.observation import observable
 
-from tasks import metrics as metrics_lib
-from tasks.config import TaskConfig
-from tasks.entities import HouseArena, Humanoid, Robot
-from tasks.episodes import sample_episode
-from tasks.observations import DEPTH_BACKENDS, ObservationBuilder
-from tasks.world import CommNavWorld, Episode
+from commnav.tasks import metrics as metrics_lib
+from commnav.tasks.config import TaskConfig
+from commnav.tasks.entities import HouseArena, Humanoid, Robot
+from commnav.tasks.episodes import sample_episode
+from commnav.tasks.observations import DEPTH_BACKENDS, ObservationBuilder
+from commnav.tasks.world import CommNavWorld, Episode
 
 #: dm_env cannot carry strings: in language mode the composer observable holds the utterance as
 #: UTF-8 bytes, zero padded to this length.

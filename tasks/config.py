@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from scenes import config as scene_cfg
+from commnav.scenes import config as scene_cfg
 
 
 @dataclass(frozen=True)

@@ -9,8 +9,8 @@ from __future__ import annotations
 
 from dm_control import composer, mjcf
 
-from scenes import agents
-from scenes import config as scene_cfg
+from commnav.scenes import agents
+from commnav.scenes import config as scene_cfg
 
 
 class HouseArena(composer.Arena):

@@ -14,17 +14,17 @@ from pathlib import Path
 import gymnasium as gym
 import numpy as np
 
-from scenes import config as scene_cfg
-from scenes.catalog import default_scenes_root, list_scenes
-from scenes.geodesic import GeodesicService
-from tasks import comm as comm_lib
-from tasks.comm_data import message_instance
-from tasks.composer_task import CommNavTask
-from tasks.config import TaskConfig
-from tasks.episodes import sample_episode
-from tasks.observations import COMM_MODES, DEPTH_BACKENDS, OBS_MODES, check_mode
-from tasks.verbalise import check_env_verbaliser
-from tasks.world import Episode
+from commnav.scenes import config as scene_cfg
+from commnav.scenes.catalog import default_scenes_root, list_scenes, missing_scenes_hint
+from commnav.scenes.geodesic import GeodesicService
+from commnav.tasks import comm as comm_lib
+from commnav.tasks.comm_data import message_instance
+from commnav.tasks.composer_task import CommNavTask
+from commnav.tasks.config import TaskConfig
+from commnav.tasks.episodes import sample_episode
+from commnav.tasks.observations import COMM_MODES, DEPTH_BACKENDS, OBS_MODES, check_mode
+from commnav.tasks.verbalise import check_env_verbaliser
+from commnav.tasks.world import Episode
 
 REWARD_MODES = ("dense", "sparse", "none")
 
@@ -95,7 +95,7 @@ class CommNavEnv(gym.Env):
         """Compile (once, then cache) the house the episode needs."""
         name = options.get("scene") or self._scene_names[int(self.np_random.integers(len(self._scene_names)))]
         if name not in self._tasks:
-            from scenes.catalog import load_scene
+            from commnav.scenes.catalog import load_scene
 
             scene = load_scene(self.scenes_root / name)
             task = CommNavTask(
@@ -215,7 +215,7 @@ class CommNavEnv(gym.Env):
     def render(self):
         if self.render_mode != "rgb_array":
             return None
-        from scenes.preview import render_topdown_state
+        from commnav.scenes.preview import render_topdown_state
 
         w = self._task.world
         return render_topdown_state(self._task.scene, w.robot_pose, w.crowd.positions, w.episode.target_index)
@@ -237,9 +237,7 @@ class CommNavEnv(gym.Env):
 
     def _find_scenes(self, scene_names: list[str] | None) -> list[str]:
         if not self.scenes_root.is_dir():
-            raise FileNotFoundError(
-                f"scene folder {self.scenes_root} not found: run `commnav scenes build` (or pass scenes_root)"
-            )
+            raise FileNotFoundError(missing_scenes_hint(self.scenes_root))
         if scene_names:
             return list(scene_names)
         names = list_scenes(self.scenes_root, self.split)  # the one listing (scenes/catalog.py)

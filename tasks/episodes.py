@@ -14,10 +14,10 @@ from pathlib import Path
 
 import numpy as np
 
-from scenes import config as scene_cfg
-from scenes.fileio import atomic_write_bytes
-from tasks.config import TaskConfig
-from tasks.world import Episode
+from commnav.fileio import atomic_write_bytes
+from commnav.scenes import config as scene_cfg
+from commnav.tasks.config import TaskConfig
+from commnav.tasks.world import Episode
 
 #: Bumped whenever the sampling below changes for the same seed.
 EPISODE_SET_VERSION = 1
@@ -158,7 +158,7 @@ def check_scenes_match(episode_set: dict, available: dict[str, str]) -> None:
 # --- which houses, which set: the one resolution `eval`, `view episode` and `bench env` share ----------
 def scene_hashes(scenes_root: Path) -> dict[str, str]:
     """House name -> content hash of every house under `scenes_root` (scenes.catalog.list_scenes)."""
-    from scenes.catalog import list_scenes
+    from commnav.scenes.catalog import list_scenes
 
     out = {}
     for name in list_scenes(scenes_root):
@@ -181,11 +181,11 @@ def select_houses(
 ) -> tuple[str, list[str]]:
     """(split label, house names) an own episode set covers: the named `houses` (any split), else every
     house of `split`, else (split None) the test houses, or the imported ones when there are none."""
-    from scenes.catalog import IMPORT_SPLIT, list_scenes
+    from commnav.scenes.catalog import IMPORT_SPLIT, list_scenes, missing_scenes_hint
 
     root = Path(scenes_root)
     if not root.is_dir():
-        raise EpisodeSetError(f"scene folder {root} not found: run `commnav scenes build` or fix --scenes")
+        raise EpisodeSetError(missing_scenes_hint(root))
     every = list_scenes(root)
     if houses:
         unknown = sorted(set(houses) - set(every))
@@ -259,11 +259,11 @@ def resolve_episode_set(
        it is derived data of the houses, and sampling is prefix-stable, so a longer set starts with the
        episodes of the shorter one. `log(msg)` hears when a set is built.
     """
-    from scenes.catalog import default_scenes_root
+    from commnav.scenes.catalog import default_scenes_root, missing_scenes_hint
 
     root = Path(scenes_root) if scenes_root is not None else default_scenes_root()
     if not root.is_dir():
-        raise EpisodeSetError(f"scene folder {root} not found: run `commnav scenes build` or fix --scenes")
+        raise EpisodeSetError(missing_scenes_hint(root))
     hashes = scene_hashes(root)
     if episode_set is not None:
         path = Path(episode_set)
@@ -296,7 +296,7 @@ def bench_houses(
     """Houses `commnav bench env` steps in: those of `episode_set` (checked against the folder) or the
     named `houses`; else None (the env's default, the train split) when the folder has train houses,
     or every house there (a folder of your own imports)."""
-    from scenes.catalog import list_scenes
+    from commnav.scenes.catalog import list_scenes, missing_scenes_hint
 
     root = Path(scenes_root)
     if episode_set is not None:
@@ -305,7 +305,7 @@ def bench_houses(
     if houses:
         return select_houses(root, None, houses)[1]
     if not root.is_dir():
-        raise EpisodeSetError(f"scene folder {root} not found: run `commnav scenes build` or fix --scenes")
+        raise EpisodeSetError(missing_scenes_hint(root))
     if list_scenes(root, "train"):
         return None
     names = list_scenes(root)
@@ -356,8 +356,8 @@ def build_episode_set_file(
     """`commnav episodes build`: sample a set over the houses `select_houses` picks (every house of
     `split`, or the named `houses`) and write it atomically, by default to `own_episode_set_path`
     under the scene folder (never into the installed package)."""
-    from scenes.catalog import default_scenes_root, load_scene
-    from scenes.geodesic import GeodesicService
+    from commnav.scenes.catalog import default_scenes_root, load_scene
+    from commnav.scenes.geodesic import GeodesicService
 
     if count < 1:
         raise EpisodeSetError(f"--count must be >= 1 (got {count})")

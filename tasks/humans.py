@@ -53,10 +53,10 @@ import numpy as np
 import pyrvo
 from scipy import ndimage
 
-from scenes.config import SLICE_HEIGHTS
-from scenes.navgrid import NavGrid
-from tasks.config import TaskConfig
-from tasks.frames import wrap_angle
+from commnav.scenes.config import SLICE_HEIGHTS
+from commnav.scenes.navgrid import NavGrid
+from commnav.tasks.config import TaskConfig
+from commnav.tasks.frames import wrap_angle
 
 #: Goal candidates drawn at once (the first >= human_goal_min_distance away wins, else the farthest),
 #: and goals tried when the planner finds no path before the human stands for human_stuck_time:

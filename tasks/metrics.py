@@ -8,8 +8,8 @@ from __future__ import annotations
 
 import math
 
-from tasks.config import TaskConfig
-from tasks.frames import wrap_angle
+from commnav.tasks.config import TaskConfig
+from commnav.tasks.frames import wrap_angle
 
 __all__ = [
     "EPISODE_METRIC_KEYS",

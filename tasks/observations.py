@@ -23,11 +23,11 @@ import string
 import gymnasium as gym
 import numpy as np
 
-from scenes import config as scene_cfg
-from tasks import comm as comm_lib
-from tasks.frames import relative_pose, relative_pose_floats, rotate_to_frame
-from tasks.sensors import DEPTH_BACKENDS, make_depth_sensor, visible_humans
-from tasks.verbalise import check_env_verbaliser, make_verbaliser, message_rng
+from commnav.scenes import config as scene_cfg
+from commnav.tasks import comm as comm_lib
+from commnav.tasks.frames import relative_pose, relative_pose_floats, rotate_to_frame
+from commnav.tasks.sensors import DEPTH_BACKENDS, make_depth_sensor, visible_humans
+from commnav.tasks.verbalise import check_env_verbaliser, make_verbaliser, message_rng
 
 OBS_MODES = ("depth", "state", "depth+state", "scan", "scan+state", "depth+scan+state")
 COMM_MODES = ("none", "structured", "language")

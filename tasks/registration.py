@@ -51,7 +51,7 @@ def register_env(
 def register_vector_env(
     uid: str,
     env_uid: str,
-    vector_entry_point: str = "tasks.vector:make_vec_entry",
+    vector_entry_point: str = "commnav.tasks.vector:make_vec_entry",
     override: bool = False,
 ) -> None:
     """Register `uid` as the vector form of the registered single env `env_uid`:

@@ -48,10 +48,10 @@ from collections.abc import Sequence
 import mujoco
 import numpy as np
 
-from scenes import config as scene_cfg
-from tasks import column_cast
-from tasks.config import TaskConfig
-from tasks.frames import wrap_angle
+from commnav.scenes import config as scene_cfg
+from commnav.tasks import column_cast
+from commnav.tasks.config import TaskConfig
+from commnav.tasks.frames import wrap_angle
 
 _DEFAULTS = TaskConfig()
 

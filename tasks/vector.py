@@ -233,7 +233,7 @@ def make_single_env(env_id: str, env_kwargs: dict, wrappers: Sequence[Callable] 
     """Picklable env constructor (spawned workers import `tasks` here, which registers the ids).
 
     `wrappers`: picklable callables applied in order to the bare env (e.g. a wrapper class)."""
-    import tasks  # noqa: F401
+    import commnav.tasks  # noqa: F401
 
     env = gym.make(env_id, **env_kwargs).unwrapped
     for wrap in wrappers:

@@ -15,14 +15,14 @@ import mujoco
 import numpy as np
 from dm_control import mjcf
 
-from scenes import config as scene_cfg
-from scenes.geodesic import GeodesicService
-from tasks import comm as comm_lib
-from tasks import metrics as metrics_lib
-from tasks.config import TaskConfig
-from tasks.frames import wrap_angle
-from tasks.humans import HumanCrowd
-from tasks.sensors import _STRUCTURE_MASK
+from commnav.scenes import config as scene_cfg
+from commnav.scenes.geodesic import GeodesicService
+from commnav.tasks import comm as comm_lib
+from commnav.tasks import metrics as metrics_lib
+from commnav.tasks.config import TaskConfig
+from commnav.tasks.frames import wrap_angle
+from commnav.tasks.humans import HumanCrowd
+from commnav.tasks.sensors import _STRUCTURE_MASK
 
 #: Slack (m) of the "no human can touch the robot this step" bound (`CommNavWorld._contact_reach`): the
 #: robot moves at most max_linear_per_step (1/12 m) in a step; the rest is margin.

@@ -10,8 +10,8 @@ from pathlib import Path
 
 import numpy as np
 
-from tasks.comm_data import empty_arrays, write_manifest, write_shard
-from tasks.config import TaskConfig
+from commnav.tasks.comm_data import empty_arrays, write_manifest, write_shard
+from commnav.tasks.config import TaskConfig
 
 
 def synth_arrays(n: int, path_length: int, rng: np.random.Generator, speed: float) -> dict[str, np.ndarray]:

@@ -19,7 +19,7 @@ BUILT_SCENE_NAMES = ("test_000", "train_000")
 
 @pytest.fixture(scope="session")
 def built_scenes_root(tmp_path_factory) -> Path:
-    from scenes.catalog import build_scenes
+    from commnav.scenes.catalog import build_scenes
 
     root = tmp_path_factory.mktemp("scenes")
     manifest = build_scenes(root, split="all", count=1, seed=0, workers=1, progress=False)

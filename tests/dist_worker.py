@@ -13,7 +13,7 @@ from pathlib import Path
 
 import torch
 
-from policies.distributed import Dist
+from commnav.policies.distributed import Dist
 
 
 def make_model() -> torch.nn.Module:

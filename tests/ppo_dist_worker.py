@@ -9,9 +9,9 @@ from pathlib import Path
 
 import torch
 
-from policies.distributed import Dist
-from policies.ppo import PPOArgs, run_ppo
-from policies.train_log import TrainLog
+from commnav.policies.distributed import Dist
+from commnav.policies.ppo import PPOArgs, run_ppo
+from commnav.policies.train_log import TrainLog
 from tests.ppo_toy import toy_env_fns, toy_model
 
 

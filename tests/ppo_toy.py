@@ -72,7 +72,7 @@ def toy_env_fns(n: int, **kwargs) -> list:
 
 
 def toy_model(seed: int = 0):
-    from policies.nets import NetConfig, build_actor_critic
+    from commnav.policies.nets import NetConfig, build_actor_critic
 
     torch.manual_seed(seed)
     return build_actor_critic("ddppo", ToyEnv().observation_space, NetConfig(hidden=32, embed=32))

@@ -20,7 +20,7 @@ from __future__ import annotations
 import mujoco
 import numpy as np
 
-from scenes import config as scene_cfg
+from commnav.scenes import config as scene_cfg
 
 #: x of the plane of wall_0's near face (m).
 WALL_X = 3.0

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from policies.bench_train import PAPER_STEPS_PER_S, bench_train
+from commnav.policies.bench_train import PAPER_STEPS_PER_S, bench_train
 
 
 def test_bench_train_prints_speed_phases_load_and_the_paper_ratio(built_scenes_root):

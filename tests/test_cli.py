@@ -11,8 +11,8 @@ from pathlib import Path
 import pytest
 from typer.testing import CliRunner
 
+from commnav.tasks.episodes import build_episode_set_file
 from commnav_cli.main import app
-from tasks.episodes import build_episode_set_file
 
 ROOT = Path(__file__).resolve().parent.parent
 runner = CliRunner()
@@ -126,12 +126,12 @@ def test_report_and_scenes_bad_input(tmp_path, monkeypatch):
 def test_library_failures_keep_their_tracebacks(monkeypatch):
     """Not bad input: a RuntimeError (torch, NCCL, a failed episode) or a ValueError that a library
     raised is a bug or a broken setup, so the CLI neither shortens it nor turns it into exit code 2."""
-    import eval.api
+    from commnav.eval import api as eval_api
 
     def nccl(**kwargs):
         raise RuntimeError("NCCL error: unhandled system error (run with NCCL_DEBUG=INFO for details)")
 
-    monkeypatch.setattr(eval.api, "evaluate", nccl)
+    monkeypatch.setattr(eval_api, "evaluate", nccl)
     result = runner.invoke(app, ["eval", "--policy", "explorer"])
     assert result.exit_code == 1 and isinstance(result.exception, RuntimeError)
     assert "error:" not in result.stderr
@@ -139,14 +139,14 @@ def test_library_failures_keep_their_tracebacks(monkeypatch):
     def library_bug(**kwargs):
         json.loads("{broken")  # a ValueError raised inside the json module, not by a CommNav check
 
-    monkeypatch.setattr(eval.api, "evaluate", library_bug)
+    monkeypatch.setattr(eval_api, "evaluate", library_bug)
     result = runner.invoke(app, ["eval", "--policy", "explorer"])
     assert result.exit_code == 1 and isinstance(result.exception, json.JSONDecodeError)
 
 
 def test_user_error_detection_is_by_origin():
+    from commnav.eval.overrides import OverrideError, parse_set_items
     from commnav_cli.main import is_user_error
-    from eval.overrides import OverrideError, parse_set_items
 
     try:
         parse_set_items(["bogus=1"])

@@ -14,8 +14,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from eval.collect import CollectError, CollectOptions, collect, split_houses, write_language
-from tasks import comm_data as cd
+from commnav.eval.collect import CollectError, CollectOptions, collect, split_houses, write_language
+from commnav.tasks import comm_data as cd
 
 #: A short horizon keeps a tiny collection to a fraction of a second per chunk.
 SHORT = {"max_episode_steps": 240, "episode_success_steps": 100}
@@ -25,7 +25,7 @@ ROOT = Path(__file__).resolve().parent.parent
 @pytest.fixture(scope="module")
 def three_houses(tmp_path_factory) -> Path:
     """Three train houses (the split by house needs more than one)."""
-    from scenes.catalog import build_scenes
+    from commnav.scenes.catalog import build_scenes
 
     root = tmp_path_factory.mktemp("scenes3")
     build_scenes(root, split="train", count=3, seed=0, workers=1, progress=False)
@@ -114,7 +114,7 @@ def test_sampled_instances_replay_in_the_env(sampled, three_houses):
         assert res["match"], (i, {k: v for k, v in res["diff"].items() if v})
     # and a changed instance does not match
     stored = ds.instance("train", picks[0])
-    from eval.collect import replay_in_env
+    from commnav.eval.collect import replay_in_env
 
     sim = replay_in_env(ds.manifest, stored, three_houses)
     stored["target"] = stored["target"] + np.float32(0.01)
@@ -123,10 +123,10 @@ def test_sampled_instances_replay_in_the_env(sampled, three_houses):
 
 def test_line_of_sight_kernel_is_mj_ray(built_scenes_root):
     """The compiled sight test == tasks.sensors.line_of_sight in the compiled scene, segment by segment."""
-    from eval.collect import _los, structure_geometry
-    from scenes import config as scene_cfg
-    from tasks.env import CommNavEnv
-    from tasks.sensors import line_of_sight
+    from commnav.eval.collect import _los, structure_geometry
+    from commnav.scenes import config as scene_cfg
+    from commnav.tasks.env import CommNavEnv
+    from commnav.tasks.sensors import line_of_sight
 
     env = CommNavEnv(scenes_root=built_scenes_root, scene_names=["train_000"], obs_mode="state")
     env.reset(seed=0)
@@ -146,8 +146,8 @@ def test_line_of_sight_kernel_is_mj_ray(built_scenes_root):
 
 def test_env_info_carries_the_received_instance(built_scenes_root):
     """info["comm_instance"] is the message the robot received (its comm observation) + the true target."""
-    from tasks.comm import message_layout, to_world
-    from tasks.env import CommNavEnv
+    from commnav.tasks.comm import message_layout, to_world
+    from commnav.tasks.env import CommNavEnv
 
     env = CommNavEnv(scenes_root=built_scenes_root, scene_names=["train_000"], obs_mode="state", num_humans=3)
     layout = message_layout(env.unwrapped.cfg)
@@ -198,7 +198,7 @@ def test_encounters_mode_end_to_end_and_replay(three_houses, tmp_path):
     assert (d["speaker"] != d["target_id"]).all()
     with pytest.raises(cd.CommDataError, match="eval.collect.replay_instance"):
         cd.replay_instance(ds, "train", 3, scenes_root=three_houses)
-    from eval.collect import replay_instance
+    from commnav.eval.collect import replay_instance
 
     res = replay_instance(ds, "train", 3, scenes_root=three_houses)
     assert res["match"], {k: v for k, v in res["diff"].items() if v}
@@ -343,7 +343,7 @@ def test_language_subset_rows(sampled, tmp_path):
 def test_process_vector_env_passes_the_instance(built_scenes_root):
     """The received message's instance comes back through ProcessVectorEnv as infos["comm_instance"][i]
     when asked for (info_keys)."""
-    from tasks.vector import make_vector_env
+    from commnav.tasks.vector import make_vector_env
 
     venv = make_vector_env(
         1,
@@ -391,7 +391,7 @@ def test_small_collection_uses_every_house(three_houses, tmp_path):
 def _reference_episode(sim, seed: int, every: int, n_out: int) -> dict:
     """The crowd-only episode the way collect ran it before the block kernel: the comm rules and the
     emission called once per step (issue 9's first version, kept here as the reference)."""
-    from eval.collect import _NO_ROBOT, _comm_update, _emit, sampled_episode
+    from commnav.eval.collect import _NO_ROBOT, _comm_update, _emit, sampled_episode
 
     cfg = sim.cfg
     arrays = cd.empty_arrays(n_out, cfg.path_length)
@@ -425,9 +425,9 @@ def _reference_episode(sim, seed: int, every: int, n_out: int) -> dict:
 def test_block_kernel_equals_the_per_step_reference(three_houses):
     """CrowdOnly.run (crowd recorded, comm rules over blocks of steps, early stop when the chunk is full)
     gives bit for bit the per-step loop's instances, whole episodes and one cut off mid-way."""
-    from eval.collect import CrowdOnly
-    from scenes.catalog import load_scene
-    from tasks.config import TaskConfig
+    from commnav.eval.collect import CrowdOnly
+    from commnav.scenes.catalog import load_scene
+    from commnav.tasks.config import TaskConfig
 
     cfg = TaskConfig.from_overrides(**SHORT)
     sim = CrowdOnly(load_scene(three_houses / "train_001"), cfg)

@@ -19,10 +19,10 @@ import mujoco
 import numpy as np
 import pytest
 
-import tasks  # noqa: F401
-from scenes.config import HUMAN_RADIUS, ROBOT_RADIUS
-from tasks.env import CommNavEnv
-from tasks.sensors import ColumnDepth, RaycastDepth, make_depth_sensor
+import commnav.tasks  # noqa: F401
+from commnav.scenes.config import HUMAN_RADIUS, ROBOT_RADIUS
+from commnav.tasks.env import CommNavEnv
+from commnav.tasks.sensors import ColumnDepth, RaycastDepth, make_depth_sensor
 from tests import sensor_scene as ss
 
 
@@ -131,8 +131,8 @@ def test_bit_identical_to_raycast_on_generated_houses(scenes_root, num_humans):
 
 def test_bit_identical_on_an_imported_house(tmp_path):
     """A floorplan mesh (walls, a doorway, a 24-sided round table, an L counter) through the builder."""
-    from scenes.catalog import load_scene
-    from tasks.bench import build_import_house
+    from commnav.scenes.catalog import load_scene
+    from commnav.tasks.bench import build_import_house
 
     root = tmp_path / "scenes"
     name = build_import_house(root)
@@ -155,7 +155,7 @@ def test_bit_identical_on_an_imported_house(tmp_path):
 def _odd_shapes_model(mesh_in_structure: bool = False) -> mujoco.MjModel:
     """The sensor test scene plus structure geoms the column culling has no footprint for: a box
     tilted about x, a cylinder, an ellipsoid, a capsule lying down, a sphere, a z-rotated box."""
-    from scenes import config as scene_cfg
+    from commnav.scenes import config as scene_cfg
 
     spec = ss.build_sensor_spec()
     world = spec.worldbody
@@ -270,8 +270,8 @@ def test_compiled_caster_is_loaded_from_the_cache_in_a_new_process():
         """
         import time
         t = time.perf_counter()
-        from tasks.column_cast import cast_columns
-        from tasks.sensors import warm_up_column_caster
+        from commnav.tasks.column_cast import cast_columns
+        from commnav.tasks.sensors import warm_up_column_caster
         warm_up_column_caster()
         stats = cast_columns.stats
         print(time.perf_counter() - t, len(stats.cache_hits), len(stats.cache_misses))
@@ -290,7 +290,7 @@ def test_compiled_caster_is_loaded_from_the_cache_in_a_new_process():
 def test_bench_worker_processes_run_and_a_dead_worker_is_an_error(scenes_root, monkeypatch):
     """The independent-process and memory probes of `commnav bench env` run in spawned workers: they
     must start (a positional-argument slip crashed every worker and the bench then waited forever)."""
-    from tasks import bench
+    from commnav.tasks import bench
 
     rates = bench.time_independent(1, 3, "column", scenes_root, warmup=1, scene_names=["train_000"])
     assert len(rates) == 1 and rates[0] > 0
@@ -303,8 +303,8 @@ def test_bench_worker_processes_run_and_a_dead_worker_is_an_error(scenes_root, m
 def test_ray_vectors_kernel_and_numpy_fallback_agree():
     """The kernel's ray directions reproduce np.matmul's doubles where `matmul_matches_numpy` says so
     (numpy's BLAS kernel depends on the machine); either way the images equal raycast's."""
-    from tasks import column_cast
-    from tasks.sensors import camera_ray_directions
+    from commnav.tasks import column_cast
+    from commnav.tasks.sensors import camera_ray_directions
 
     dirs = camera_ray_directions(32, 24, 90.0)
     if column_cast.matmul_matches_numpy(dirs):

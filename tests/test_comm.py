@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from tasks.comm import (
+from commnav.tasks.comm import (
     MASK_NAMES,
     CommState,
     MessageLayout,
@@ -23,7 +23,7 @@ from tasks.comm import (
     to_egocentric,
     to_world,
 )
-from tasks.config import TaskConfig
+from commnav.tasks.config import TaskConfig
 
 CFG = TaskConfig()
 LAYOUT = message_layout(CFG)
@@ -81,7 +81,7 @@ def test_angle_wrapping_and_pose_transforms_have_one_home():
 
 
 def test_frame_helpers_keep_the_replaced_arithmetic_bit_for_bit():
-    from tasks import frames
+    from commnav.tasks import frames
 
     rng = np.random.default_rng(1)
     for _ in range(200):

@@ -10,7 +10,7 @@ import re
 
 import pytest
 
-from tasks.config import TaskConfig
+from commnav.tasks.config import TaskConfig
 
 FIELDS = [f.name for f in dataclasses.fields(TaskConfig)]
 
@@ -186,8 +186,8 @@ def test_short_horizon_with_a_matching_success_length_is_fine():
 
 
 def test_env_and_task_constructors_refuse_a_bad_config(tmp_path):
-    from tasks.composer_task import CommNavTask
-    from tasks.env import CommNavEnv
+    from commnav.tasks.composer_task import CommNavTask
+    from commnav.tasks.env import CommNavEnv
 
     with pytest.raises(ValueError, match="sight_range must be > 0"):
         CommNavEnv(scenes_root=tmp_path, task_overrides={"sight_range": -5.0})

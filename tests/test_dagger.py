@@ -7,11 +7,11 @@ import numpy as np
 import pytest
 import torch
 
-from policies import dagger as dagger_mod
-from policies.checkpoint import load_checkpoint
-from policies.dagger import DAggerArgs, TeacherWrapper, TrainEnvSpec, TrainingDiverged, run_dagger
-from policies.distributed import Dist
-from policies.nets import NetConfig, build_actor_critic, obs_keys
+from commnav.policies import dagger as dagger_mod
+from commnav.policies.checkpoint import load_checkpoint
+from commnav.policies.dagger import DAggerArgs, TeacherWrapper, TrainEnvSpec, TrainingDiverged, run_dagger
+from commnav.policies.distributed import Dist
+from commnav.policies.nets import NetConfig, build_actor_critic, obs_keys
 
 SMALL = NetConfig(hidden=32, embed=32)
 
@@ -46,10 +46,10 @@ def tiny_model(root, policy="ddppo"):
 def test_teacher_in_the_env_is_the_explorer_on_the_same_trajectory(built_scenes_root):
     """Driven by its own labels, the wrapped teacher acts exactly as the explorer does in eval (same
     privileged map view, fed every step): it follows the actual trajectory."""
-    from policies import make_policy
-    from policies.base import MapView
-    from policies.dagger import reset_policy
-    from tasks.env import CommNavEnv
+    from commnav.policies import make_policy
+    from commnav.policies.base import MapView
+    from commnav.policies.dagger import reset_policy
+    from commnav.tasks.env import CommNavEnv
 
     env = spec(built_scenes_root, teacher="explorer-comm", comm_mode="structured")()
     assert isinstance(env, TeacherWrapper)
@@ -144,8 +144,8 @@ def test_bad_dagger_args_are_clear_errors():
 
 
 def test_train_then_finetune_comm(built_scenes_root, tmp_path):
-    from policies.learned import LearnedPolicy
-    from policies.train import finetune, train
+    from commnav.policies.learned import LearnedPolicy
+    from commnav.policies.train import finetune, train
 
     tiny = DAggerArgs(rollout=8, replay=2, epochs=1, save_every=2)
     common = dict(dagger=tiny, num_envs=2, workers=1, scenes_root=built_scenes_root, net_cfg=SMALL)
@@ -170,8 +170,8 @@ def test_train_then_finetune_comm(built_scenes_root, tmp_path):
 
 def test_finetune_continues_the_same_policy_with_ppo(built_scenes_root, tmp_path):
     """PPO after a DAgger student from its checkpoint: same network, anchored to the start."""
-    from policies.ppo import PPOArgs
-    from policies.train import finetune, train
+    from commnav.policies.ppo import PPOArgs
+    from commnav.policies.train import finetune, train
 
     tiny = DAggerArgs(rollout=8, replay=2, epochs=1, save_every=2)
     common = dict(num_envs=2, workers=1, scenes_root=built_scenes_root, net_cfg=SMALL, log_progress=False)
@@ -188,8 +188,8 @@ def test_finetune_continues_the_same_policy_with_ppo(built_scenes_root, tmp_path
 
 def test_dagger_then_ppo(built_scenes_root, tmp_path):
     """The default recipe: DAgger, then PPO continues from the student's weights (policies.ppo)."""
-    from policies.ppo import PPOArgs
-    from policies.train import train
+    from commnav.policies.ppo import PPOArgs
+    from commnav.policies.train import train
 
     tiny = DAggerArgs(rollout=8, replay=2, epochs=1, save_every=2)
     ppo = PPOArgs(rollout=8, epochs=1, minibatches=1, save_every=1, vector_mode="sync")
@@ -203,6 +203,6 @@ def test_dagger_then_ppo(built_scenes_root, tmp_path):
     ppo_last = load_checkpoint(tmp_path / "ppo" / "last.pt", kind="policy")["model"]
     assert all(torch.equal(ck["model"][k], v) for k, v in ppo_last.items())
     assert any(not torch.equal(student[k], v) for k, v in ppo_last.items())  # PPO moved the weights
-    from policies.train_log import read_train_log
+    from commnav.policies.train_log import read_train_log
 
     assert {r["phase"] for r in read_train_log(tmp_path)} == {"dagger", "ppo"}

@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from policies.distributed import RANK_SEED_STRIDE, Dist, DistError
+from commnav.policies.distributed import RANK_SEED_STRIDE, Dist, DistError
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -15,10 +15,10 @@ import gymnasium as gym  # noqa: E402
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
-import tasks  # noqa: E402,F401
-from tasks.config import TaskConfig  # noqa: E402
-from tasks.env import CommNavEnv  # noqa: E402
-from tasks.world import Episode  # noqa: E402
+import commnav.tasks  # noqa: E402,F401
+from commnav.tasks.config import TaskConfig  # noqa: E402
+from commnav.tasks.env import CommNavEnv  # noqa: E402
+from commnav.tasks.world import Episode  # noqa: E402
 
 
 @pytest.fixture(scope="module")
@@ -228,9 +228,9 @@ def test_depth_backends_agree_on_a_house(scenes_root):
 
 
 def test_ignore_robot_probability_over_many_episodes(scenes_root):
-    from scenes.catalog import load_scene
-    from scenes.geodesic import GeodesicService
-    from tasks.episodes import sample_episode
+    from commnav.scenes.catalog import load_scene
+    from commnav.scenes.geodesic import GeodesicService
+    from commnav.tasks.episodes import sample_episode
 
     name = sorted(p.name for p in scenes_root.iterdir() if (p / "meta.json").exists())[0]
     scene = load_scene(scenes_root / name)
@@ -314,7 +314,7 @@ def print_golden():
     import tempfile
     from pathlib import Path
 
-    from scenes.catalog import build_scenes
+    from commnav.scenes.catalog import build_scenes
 
     with tempfile.TemporaryDirectory() as root:
         build_scenes(root, split="all", count=1, seed=0, workers=1, progress=False)
@@ -342,7 +342,7 @@ def test_privileged_history_holds_the_last_poses_oldest_first(scenes_root):
     n = env.cfg.privileged_history
     np.testing.assert_array_equal(history, np.stack(poses[-n:], axis=1))
     obs = env.task.obs_builder.build()
-    from tasks.observations import relative_pose
+    from commnav.tasks.observations import relative_pose
 
     np.testing.assert_array_equal(
         obs["humans_history"], relative_pose(history, w.robot_pose).astype(np.float32)

@@ -5,7 +5,7 @@ import math
 import numpy as np
 import pytest
 
-from eval.aggregate import METRICS, TABLE_METRICS, Z95, aggregate
+from commnav.eval.aggregate import METRICS, TABLE_METRICS, Z95, aggregate
 
 
 def row(seed, ep, **metrics):
@@ -22,9 +22,9 @@ def test_metric_order_matches_paper_tables():
 def test_metric_keys_have_one_home_and_match_what_an_episode_reports():
     """The harness checks episodes against tasks.metrics.EPISODE_METRIC_KEYS (no second list in eval/),
     and those are exactly the keys EpisodeMetrics.finalize returns, in order."""
-    from eval import worker
-    from tasks.config import TaskConfig
-    from tasks.metrics import EPISODE_METRIC_KEYS, EpisodeMetrics
+    from commnav.eval import worker
+    from commnav.tasks.config import TaskConfig
+    from commnav.tasks.metrics import EPISODE_METRIC_KEYS, EpisodeMetrics
 
     assert worker.EPISODE_METRIC_KEYS is EPISODE_METRIC_KEYS
     assert tuple(EpisodeMetrics(TaskConfig()).finalize(0)) == EPISODE_METRIC_KEYS

@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
+from commnav.eval.compare import compare_runs, paired_comparison
 from commnav_cli.main import app
-from eval.compare import compare_runs, paired_comparison
 
 FIELDS = ["seed", "episode_id", "scene", "reset_seed", "S", "S_steps", "SPS", "F", "CR", "CR_T", "ES"]
 

@@ -9,8 +9,8 @@ import shutil
 
 import pytest
 
-from tasks import episodes as episodes_lib
-from tasks.episodes import (
+from commnav.tasks import episodes as episodes_lib
+from commnav.tasks.episodes import (
     EpisodeSetError,
     bench_houses,
     build_episode_set_file,
@@ -103,7 +103,7 @@ def test_own_set_is_built_once_reused_and_rebuilt_when_stale(built_scenes_root, 
 
 
 def test_a_folder_of_imports_defaults_to_its_imported_houses(tmp_path):
-    from scenes.catalog import build_scenes
+    from commnav.scenes.catalog import build_scenes
     from tests.house_meshes import write_meshes
 
     meshes = write_meshes(tmp_path / "meshes")

@@ -6,9 +6,9 @@ import json
 
 import pytest
 
-from eval.api import evaluate
-from eval.overrides import OverrideError, load_config_file, parse_set_items, task_overrides
-from tasks.episodes import build_episode_set_file
+from commnav.eval.api import evaluate
+from commnav.eval.overrides import OverrideError, load_config_file, parse_set_items, task_overrides
+from commnav.tasks.episodes import build_episode_set_file
 
 
 @pytest.fixture(scope="module")
@@ -64,7 +64,7 @@ def test_bad_items_are_one_line_errors(item, message):
 def test_unknown_key_lists_every_valid_key():
     import dataclasses
 
-    from tasks.config import TaskConfig
+    from commnav.tasks.config import TaskConfig
 
     with pytest.raises(OverrideError) as info:
         parse_set_items(["sightrange=4"])
@@ -197,6 +197,6 @@ def test_a_tuple_error_suggests_a_valid_value():
     with pytest.raises(OverrideError) as info:
         parse_set_items(["follow_band=1.0"])
     example = str(info.value).split("(e.g. ")[1].split(")")[0]
-    from tasks.config import TaskConfig
+    from commnav.tasks.config import TaskConfig
 
     TaskConfig.from_overrides(**parse_set_items([example]))  # must not raise

@@ -16,16 +16,16 @@ import pytest
 import torch
 from typer.testing import CliRunner
 
-import policies
+from commnav import policies
+from commnav.eval.api import evaluate, harness_env, make_eval_policy
+from commnav.eval.runner import run_evaluation
+from commnav.eval.spec import EvalSpec
+from commnav.policies import POLICY_LOADERS, PolicySpecError, file_sha256, load_policy
+from commnav.policies.base import Policy
+from commnav.policies.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from commnav.tasks.config import TaskConfig
+from commnav.tasks.episodes import build_episode_set_file, load_episode_set
 from commnav_cli.main import app
-from eval.api import evaluate, harness_env, make_eval_policy
-from eval.runner import run_evaluation
-from eval.spec import EvalSpec
-from policies import POLICY_LOADERS, PolicySpecError, file_sha256, load_policy
-from policies.base import Policy
-from policies.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
-from tasks.config import TaskConfig
-from tasks.episodes import build_episode_set_file, load_episode_set
 
 FAKE_LOADER = "tests.test_eval_policies:FakeLearned.from_checkpoint"
 SHORT = ["--set", "max_episode_steps=20", "--set", "episode_success_steps=20"]
@@ -149,7 +149,7 @@ def test_learned_kind_dispatches_lazily_to_policies_learned(tmp_path, monkeypatc
     import importlib.util
 
     path = save_checkpoint(tmp_path / "p.pt", {"kind": "policy", "config": {"policy": "ddppo"}, "model": {}})
-    if importlib.util.find_spec("policies.learned") is None:
+    if importlib.util.find_spec("commnav.policies.learned") is None:
         with pytest.raises(PolicySpecError, match="policies.learned is missing"):
             load_policy(str(path))
     calls = []
@@ -166,7 +166,7 @@ def record_load(path):  # replaced by the test above
 
 
 def test_reset_protocol_is_checked():
-    from policies.base import MapView
+    from commnav.policies.base import MapView
 
     policy = load_policy("explorer")
     view = MapView(None, None, np.zeros(3))
@@ -274,9 +274,9 @@ def test_cli_evaluates_a_trained_checkpoint(built_scenes_root, episode_set, tmp_
     """The real thing: a tiny `commnav train` checkpoint (policies.learned.LearnedPolicy) evaluated as
     `--policy PATH.pt` in this process and as `--policy ddppo --checkpoint PATH` on 2 workers: the same
     rows, and results.json names the file and its recipe."""
-    from policies.dagger import DAggerArgs
-    from policies.nets import NetConfig
-    from policies.train import train
+    from commnav.policies.dagger import DAggerArgs
+    from commnav.policies.nets import NetConfig
+    from commnav.policies.train import train
 
     tiny = DAggerArgs(rollout=8, replay=1, epochs=1, save_every=2)
     path = train(

@@ -6,10 +6,10 @@ import json
 
 import pytest
 
-from eval.aggregate import METRICS, aggregate
-from eval.report import build_report
-from eval.results_io import build_results, collect_versions, load_results, write_results
-from eval.spec import EvalSpec
+from commnav.eval.aggregate import METRICS, aggregate
+from commnav.eval.report import build_report
+from commnav.eval.results_io import build_results, collect_versions, load_results, write_results
+from commnav.eval.spec import EvalSpec
 
 EPISODES = [{"episode_id": f"e{i}", "scene": "test_000"} for i in range(4)]
 VERSIONS = {"commnav": "0.1.0", "mujoco": "4.0.1", "python": "3.11.7", "numpy": "2.4.6", "torch": "2.13.0"}
@@ -193,7 +193,7 @@ def test_compare_reads_results_json_as_its_episodes_csv(tmp_path):
     """`commnav compare` on two eval output folders equals the same on their episodes.csv alone."""
     import shutil
 
-    from eval.compare import paired_comparison
+    from commnav.eval.compare import paired_comparison
 
     a = make_run(tmp_path / "a", "COMM", seeds=(0, 1), s_rate=0.75, comm_mode="structured")
     b = make_run(tmp_path / "b", "DDPPO", s_rate=0.25, comm_mode="none")

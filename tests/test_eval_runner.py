@@ -13,9 +13,9 @@ import gymnasium as gym
 import numpy as np
 import pytest
 
-from eval.aggregate import aggregate
-from eval.runner import EvalRunError, run_evaluation
-from eval.spec import EvalConfigError, EvalSpec, episode_seed
+from commnav.eval.aggregate import aggregate
+from commnav.eval.runner import EvalRunError, run_evaluation
+from commnav.eval.spec import EvalConfigError, EvalSpec, episode_seed
 
 MAX_STEPS = 12  # short episodes: the fake env truncates here, and the spec says so via task overrides
 

@@ -14,12 +14,12 @@ import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 from dm_control import composer  # noqa: E402
 
-import tasks  # noqa: E402,F401
-from scenes.catalog import load_scene  # noqa: E402
-from scenes.geodesic import GeodesicService  # noqa: E402
-from tasks.composer_task import CommNavTask  # noqa: E402
-from tasks.config import TaskConfig  # noqa: E402
-from tasks.world import Episode  # noqa: E402
+import commnav.tasks  # noqa: E402,F401
+from commnav.scenes.catalog import load_scene  # noqa: E402
+from commnav.scenes.geodesic import GeodesicService  # noqa: E402
+from commnav.tasks.composer_task import CommNavTask  # noqa: E402
+from commnav.tasks.config import TaskConfig  # noqa: E402
+from commnav.tasks.world import Episode  # noqa: E402
 
 MODES = {"obs_mode": "depth+state", "comm_mode": "structured", "privileged": True}
 

@@ -20,10 +20,10 @@ import shapely
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import dijkstra
 
-from scenes.bench import synthetic_house_grid
-from scenes.config import CORNER_INSET_CELLS, NAV_INFLATION_RADIUS, ROBOT_RADIUS
-from scenes.geodesic import GeodesicService
-from scenes.navgrid import NavGrid
+from commnav.scenes.bench import synthetic_house_grid
+from commnav.scenes.config import CORNER_INSET_CELLS, NAV_INFLATION_RADIUS, ROBOT_RADIUS
+from commnav.scenes.geodesic import GeodesicService
+from commnav.scenes.navgrid import NavGrid
 
 RES = 0.1  # the analytic and reference grids: coarse keeps the polygon reference fast
 REPO = Path(__file__).resolve().parents[1]

@@ -9,11 +9,11 @@ import math
 import numpy as np
 import pytest
 
-from scenes.config import GRID_RESOLUTION, WALL_HEIGHT, WALL_THICKNESS
-from scenes.geodesic import GeodesicService
-from scenes.navgrid import NavGrid
-from tasks.config import TaskConfig
-from tasks.humans import HumanCrowd, box_obstacles, sample_ignore_flags
+from commnav.scenes.config import GRID_RESOLUTION, WALL_HEIGHT, WALL_THICKNESS
+from commnav.scenes.geodesic import GeodesicService
+from commnav.scenes.navgrid import NavGrid
+from commnav.tasks.config import TaskConfig
+from commnav.tasks.humans import HumanCrowd, box_obstacles, sample_ignore_flags
 
 CFG = TaskConfig()
 EPS = 1e-3  # metres: float32 inside RVO2 and one-step discretisation
@@ -392,7 +392,7 @@ def test_a_reused_crowd_behaves_like_a_fresh_one(scene):
 _REUSE_SCRIPT = """
 import hashlib, numpy as np
 import tests.test_humans as t
-from tasks.config import TaskConfig
+from commnav.tasks.config import TaskConfig
 boxes, nav = t.house()
 rng = np.random.default_rng(3)
 crowd = t.HumanCrowd(nav, t._planner(nav), boxes, TaskConfig())
@@ -559,7 +559,7 @@ if __name__ == "__main__":
 def test_compiled_hypot_is_the_interpreters_math_hypot():
     """The kernels' _py_hypot must equal math.hypot bit for bit (libm's hypot differs in ~0.2% of
     cases); a new interpreter whose math.hypot changed (CPython 3.12 rewrote vector_norm) fails here."""
-    from tasks.humans import _nb_hypot_many
+    from commnav.tasks.humans import _nb_hypot_many
 
     rng = np.random.default_rng(0)
     a = np.concatenate([rng.normal(size=20000) * s for s in (1e-9, 0.05, 1.0, 30.0, 1e300)])
@@ -575,7 +575,7 @@ def test_compiled_hypot_is_the_interpreters_math_hypot():
 def test_pair_gate_within_rounding_is_decided_in_python():
     """Two humans whose ends are exactly at the pair threshold: the kernel hands the decision back
     (x*x and CPython's x**2 may differ in the last bit there) and then applies the one it is given."""
-    import tasks.humans as h
+    import commnav.tasks.humans as h
 
     boxes, nav = corridor()
     crowd = HumanCrowd(nav, _planner(nav), boxes, CFG)
@@ -656,7 +656,7 @@ def test_a_path_longer_than_the_waypoint_slots_is_followed():
 def test_walking_off_with_no_way_out_stands_and_retries(scene):
     """Pressed on all four sides (every straight leg closes in on one disc): the human stands, as with no
     reachable goal, and draws a goal again after human_stuck_time."""
-    import tasks.humans as h
+    import commnav.tasks.humans as h
 
     boxes, nav, planner = scene
     crowd = HumanCrowd(nav, planner, boxes, CFG)

@@ -1,7 +1,10 @@
 """Code layout rules (docs: /README "What is where"): packages in layers, one home per shared helper.
 
-Layers, top to bottom: commnav_cli -> eval -> policies -> tasks -> scenes. A module may import its own
-package and the ones below it, never one above (lazy imports inside functions count too).
+Layers, top to bottom: commnav_cli -> commnav.eval -> commnav.policies -> commnav.tasks -> commnav.scenes
+-> commnav (shared utilities). A module may import its own package and the ones below it, never one above
+(lazy imports inside functions count too). The repository keeps the folders scenes/, tasks/, policies/,
+eval/; pyproject.toml installs them under the one name `commnav` so a user's own eval.py or tasks/ cannot
+shadow them.
 """
 
 from __future__ import annotations
@@ -14,7 +17,18 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
-LAYERS = ("scenes", "tasks", "policies", "eval", "commnav_cli")
+#: Import names, bottom to top, and the repository folder each lives in.
+LAYERS = ("commnav", "commnav.scenes", "commnav.tasks", "commnav.policies", "commnav.eval", "commnav_cli")
+FOLDER = {
+    "commnav": "commnav",
+    "commnav.scenes": "scenes",
+    "commnav.tasks": "tasks",
+    "commnav.policies": "policies",
+    "commnav.eval": "eval",
+    "commnav_cli": "commnav_cli",
+}
+#: commnav/__init__.py imports commnav.tasks on purpose: that registers the gymnasium ids on `import commnav`.
+REGISTRATION_IMPORT = ("commnav", "commnav.tasks")
 
 
 def _imports(path: Path) -> list[tuple[int, str]]:
@@ -29,9 +43,23 @@ def _imports(path: Path) -> list[tuple[int, str]]:
 
 
 def _modules(package: str) -> dict[str, Path]:
-    return {
-        ".".join(p.relative_to(ROOT).with_suffix("").parts): p for p in sorted((ROOT / package).rglob("*.py"))
-    }
+    """Import name -> file of every module of a layer (commnav/ holds only the utilities: its sub-packages
+    live in their own folders)."""
+    folder = ROOT / FOLDER[package]
+    out = {}
+    for p in sorted(folder.rglob("*.py")):
+        parts = p.relative_to(folder).with_suffix("").parts
+        name = ".".join((package, *parts))
+        out[name.removesuffix(".__init__")] = p
+    return out
+
+
+def _layer(module: str) -> str | None:
+    """The layer an imported module belongs to (the longest matching prefix), None for third-party."""
+    for package in reversed(LAYERS):
+        if module == package or module.startswith(package + "."):
+            return package
+    return None
 
 
 def test_no_package_imports_a_layer_above_it():
@@ -39,23 +67,36 @@ def test_no_package_imports_a_layer_above_it():
     for package in LAYERS:
         for name, path in _modules(package).items():
             for line, module in _imports(path):
-                top = module.split(".")[0]
-                if top in LAYERS and LAYERS.index(top) > LAYERS.index(package):
+                layer = _layer(module)
+                if (name, module) == REGISTRATION_IMPORT:
+                    continue
+                if layer is not None and LAYERS.index(layer) > LAYERS.index(package):
                     upward.append(f"{name}:{line} imports {module}")
     assert not upward, upward
 
 
+def test_no_module_imports_a_bare_folder_name():
+    """`import tasks` / `from eval import ...` would work only from the repository root (and would pick up
+    a user's own tasks/ or eval.py): everything imports through `commnav.`."""
+    bare = []
+    files = [p for package in LAYERS for p in _modules(package).values()]
+    files += sorted((ROOT / "tests").rglob("*.py")) + sorted((ROOT / "docs").rglob("*.py"))
+    for path in files:
+        for line, module in _imports(path):
+            if module.split(".")[0] in ("scenes", "tasks", "policies", "eval"):
+                bare.append(f"{path.relative_to(ROOT)}:{line} imports {module}")
+    assert not bare, bare
+
+
 def test_tasks_modules_import_no_circle():
     """tasks/ imports form no cycle (there was composer_task -> episodes -> env -> composer_task)."""
-    mods = _modules("tasks")
+    mods = _modules("commnav.tasks")
     graph = {}
     for name, path in mods.items():
         deps = set()
         for _, module in _imports(path):
             if module in mods:
                 deps.add(module)
-            elif module == "tasks":
-                deps.add("tasks.__init__")
         graph[name] = deps - {name}
     state: dict[str, int] = {}  # 1 = on the DFS stack, 2 = done
 
@@ -86,9 +127,9 @@ def _defined_in(name: str) -> list[str]:
 @pytest.mark.parametrize(
     ("function", "home"),
     [
-        ("atomic_write_bytes", "scenes.fileio"),
-        ("default_scenes_root", "scenes.catalog"),
-        ("list_scenes", "scenes.catalog"),
+        ("atomic_write_bytes", "commnav.fileio"),
+        ("default_scenes_root", "commnav.scenes.catalog"),
+        ("list_scenes", "commnav.scenes.catalog"),
     ],
 )
 def test_shared_helpers_have_one_home(function, home):
@@ -96,7 +137,7 @@ def test_shared_helpers_have_one_home(function, home):
 
 
 def test_atomic_write_replaces_whole_files_and_leaves_no_temp(tmp_path):
-    from scenes.fileio import atomic_write_bytes
+    from commnav.fileio import atomic_write_bytes
 
     target = tmp_path / "a.json"
     atomic_write_bytes(target, b"one")
@@ -110,8 +151,8 @@ def test_atomic_write_replaces_whole_files_and_leaves_no_temp(tmp_path):
 def test_env_and_catalog_list_the_same_houses(built_scenes_root, tmp_path):
     """One listing: houses are the folders on disk with their meta.json split, whatever manifest.json
     says (here it is stale: it names a deleted house and misses one) and whatever the folder is named."""
-    from scenes.catalog import list_scenes
-    from tasks.env import CommNavEnv
+    from commnav.scenes.catalog import list_scenes
+    from commnav.tasks.env import CommNavEnv
 
     root = tmp_path / "scenes"
     for name in ("train_000", "test_000"):

@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 import torch
 
-from policies.checkpoint import CheckpointError, load_checkpoint
-from policies.dagger import DAggerArgs
-from policies.learned import LearnedPolicy
-from policies.nets import NetConfig
+from commnav.policies.checkpoint import CheckpointError, load_checkpoint
+from commnav.policies.dagger import DAggerArgs
+from commnav.policies.learned import LearnedPolicy
+from commnav.policies.nets import NetConfig
 
 SMALL = NetConfig(hidden=32, embed=32)
 TINY = DAggerArgs(rollout=8, replay=2, epochs=1, save_every=2)
@@ -17,7 +17,7 @@ TINY = DAggerArgs(rollout=8, replay=2, epochs=1, save_every=2)
 
 @pytest.fixture(scope="module")
 def trained(built_scenes_root, tmp_path_factory):
-    from policies.train import finetune, train
+    from commnav.policies.train import finetune, train
 
     root = tmp_path_factory.mktemp("learned")
     common = dict(
@@ -45,7 +45,7 @@ def run_episode(policy, env, seed, steps=60):
 
 @pytest.mark.parametrize("name", ["ddppo", "sda", "comm"])
 def test_learned_policy_reads_its_requirements_and_is_deterministic(trained, built_scenes_root, name):
-    from tasks.env import CommNavEnv
+    from commnav.tasks.env import CommNavEnv
 
     policy = LearnedPolicy.from_checkpoint(trained[name])
     expect = {
@@ -151,8 +151,8 @@ def test_eval_of_a_language_checkpoint_uses_its_training_voice(built_scenes_root
     --verbaliser still wins)."""
     import json
 
-    from eval.api import evaluate
-    from tasks.episodes import build_episode_set_file
+    from commnav.eval.api import evaluate
+    from commnav.tasks.episodes import build_episode_set_file
 
     episode_set = build_episode_set_file(
         split="test", count=1, scenes_root=built_scenes_root, out=tmp_path / "test_h2.json"
@@ -180,9 +180,9 @@ def test_view_episode_of_a_scan_checkpoint_replays_its_eval_episode(built_scenes
     reads, and plays the same episode as `commnav eval` (same metrics)."""
     import json
 
-    from eval.api import evaluate
-    from eval.recordings import record_set_episode
-    from tasks.episodes import build_episode_set_file
+    from commnav.eval.api import evaluate
+    from commnav.eval.recordings import record_set_episode
+    from commnav.tasks.episodes import build_episode_set_file
 
     episode_set = build_episode_set_file(
         split="test", count=1, scenes_root=built_scenes_root, out=tmp_path / "test_h2.json"

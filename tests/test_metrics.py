@@ -8,8 +8,8 @@ import math
 import numpy as np
 import pytest
 
-from tasks.config import TaskConfig
-from tasks.metrics import REWARD_TERMS, EpisodeMetrics, OracleMinimum, found, reward_terms
+from commnav.tasks.config import TaskConfig
+from commnav.tasks.metrics import REWARD_TERMS, EpisodeMetrics, OracleMinimum, found, reward_terms
 
 CFG = TaskConfig()
 STEP_LEN = CFG.robot_top_speed * CFG.control_timestep  # 1/12 m
@@ -138,7 +138,7 @@ def test_oracle_inside_the_inner_edge_faces_and_backs_off():
 def _simulate_turn_then_move(path, yaw, target, cfg=CFG, limit=2000):
     """Habitat's oracle loop, step by step: turn (at most max_angular_per_step) to face the next
     waypoint, else drive (at most max_linear_per_step) towards it; done once in the band, facing."""
-    from tasks.frames import wrap_angle
+    from commnav.tasks.frames import wrap_angle
 
     pos, k = np.array(path[0], dtype=float), 1
     lo, hi = cfg.follow_band
@@ -167,7 +167,7 @@ def _simulate_turn_then_move(path, yaw, target, cfg=CFG, limit=2000):
 def test_oracle_is_the_minimum_of_the_step_by_step_turn_then_move_robot(seed):
     """Our continuous count (rounded up once) is never above Habitat's discrete loop, and below it by
     at most the rounding of each turn and each leg."""
-    from tasks.metrics import turn_then_move_steps
+    from commnav.tasks.metrics import turn_then_move_steps
 
     rng = np.random.default_rng(seed)
     path = np.cumsum(np.vstack([[0.0, 0.0], rng.uniform(-3, 3, (3, 2))]), axis=0)
@@ -182,7 +182,7 @@ def test_oracle_on_a_real_episode_is_at_least_the_no_turning_bound(built_scenes_
     bound computed from the same per-step oracle distances; trajectories are unchanged by it."""
     import gymnasium as gym
 
-    import tasks  # noqa: F401  (registers the envs)
+    import commnav.tasks  # noqa: F401  (registers the envs)
 
     env = gym.make("CommNav-v0", scenes_root=str(built_scenes_root), split="all", obs_mode="state").unwrapped
     try:

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from policies.nets import (
+from commnav.policies.nets import (
     COMM_ESTIMATE_KEY,
     POLICY_INPUTS,
     CommFeature,
@@ -19,7 +19,7 @@ from policies.nets import (
     obs_to_tensors,
     transfer_weights,
 )
-from tasks import comm as comm_lib
+from commnav.tasks import comm as comm_lib
 
 P = 100
 LAYOUT = comm_lib.message_layout(P)
@@ -219,7 +219,7 @@ def test_comm_feature_holds_the_estimate_and_follows_the_robot():
 
 
 def test_comm_feature_with_the_shipped_comm():
-    from policies.comm_net import load_comm
+    from commnav.policies.comm_net import load_comm
 
     feat = CommFeature(load_comm("policies/checkpoints/comm_st_mlp.pt"))
     f = feat({"gps_compass": np.zeros(3), "comm": message(0)})

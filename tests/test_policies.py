@@ -8,11 +8,11 @@ import math
 import numpy as np
 import pytest
 
-from eval.api import env_map_view, evaluate, make_eval_env, make_eval_policy, reset_policy
-from policies import SCRIPTED, make_policy
-from policies.base import MapView, drive_towards, face_and_hold
-from tasks.config import TaskConfig
-from tasks.episodes import EpisodeSetError, build_episode_set_file, load_episode_set
+from commnav.eval.api import env_map_view, evaluate, make_eval_env, make_eval_policy, reset_policy
+from commnav.policies import SCRIPTED, make_policy
+from commnav.policies.base import MapView, drive_towards, face_and_hold
+from commnav.tasks.config import TaskConfig
+from commnav.tasks.episodes import EpisodeSetError, build_episode_set_file, load_episode_set
 
 
 @pytest.fixture(scope="module")
@@ -166,7 +166,7 @@ def test_recording_an_episode_writes_a_valid_rrd(built_scenes_root, episode_set,
     import sys
     from pathlib import Path
 
-    from tasks.record import record_episode
+    from commnav.tasks.record import record_episode
 
     task = TaskConfig(max_episode_steps=30, episode_success_steps=30).to_dict()
     env = make_eval_env(
@@ -191,7 +191,7 @@ def test_recording_an_episode_writes_a_valid_rrd(built_scenes_root, episode_set,
 def test_path_length_50_end_to_end(built_scenes_root, episode_set):
     """Regression: the message layout was frozen at path_length 100, so any other path_length crashed
     at the first message. The env must step through messages and explorer-comm must read them."""
-    from tasks.comm import message_layout
+    from commnav.tasks.comm import message_layout
 
     cfg = TaskConfig(path_length=50)
     layout = message_layout(cfg)
@@ -230,9 +230,9 @@ def test_path_length_50_end_to_end(built_scenes_root, episode_set):
 def test_explorer_off_the_navigation_grid_heads_back_onto_it(built_scenes_root, name):
     """Regression: the grid is inflated by the human radius, so the robot can stand where every geodesic
     is infinite (a gap people cannot pass); the explorer crashed there (set_goal(None)) in an eval run."""
-    from scenes.catalog import load_scene
-    from scenes.geodesic import GeodesicService
-    from tasks.comm import message_layout
+    from commnav.scenes.catalog import load_scene
+    from commnav.scenes.geodesic import GeodesicService
+    from commnav.tasks.comm import message_layout
 
     scene = load_scene(built_scenes_root / "test_000")
     grid = scene.navgrid

@@ -1,4 +1,4 @@
-"""policies.ppo: GAE, learning a toy task, critic warm-up, the NaN guard, 2-rank DD-PPO."""
+"""commnav.policies.ppo: GAE, learning a toy task, critic warm-up, the NaN guard, 2-rank DD-PPO."""
 
 from __future__ import annotations
 
@@ -8,9 +8,9 @@ import math
 import pytest
 import torch
 
-from policies.checkpoint import load_checkpoint
-from policies.ppo import NonFiniteLossError, PPOArgs, compute_gae, run_ppo
-from policies.train_log import TrainLog, read_train_log
+from commnav.policies.checkpoint import load_checkpoint
+from commnav.policies.ppo import NonFiniteLossError, PPOArgs, compute_gae, run_ppo
+from commnav.policies.train_log import TrainLog, read_train_log
 from tests.ppo_toy import toy_env_fns, toy_model
 from tests.test_distributed import ROOT, torchrun
 
@@ -64,7 +64,7 @@ def test_reward_normalisation_lets_the_actor_learn_at_commnavs_reward_scale(tmp_
 
 
 def test_running_moments_match_the_pooled_variance():
-    from policies.ppo import RunningMoments
+    from commnav.policies.ppo import RunningMoments
 
     rng = torch.Generator().manual_seed(0)
     chunks = [torch.randn(50, generator=rng, dtype=torch.float64) * 3 + 1 for _ in range(4)]

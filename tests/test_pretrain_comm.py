@@ -13,10 +13,10 @@ import numpy as np
 import pytest
 import torch
 
-from eval.comm_report import REPORT_JSON, REPORT_MD, REPORT_PNG, build_comm_report
-from policies import pretrain_comm as pc
-from policies.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
-from policies.comm_net import (
+from commnav.eval.comm_report import REPORT_JSON, REPORT_MD, REPORT_PNG, build_comm_report
+from commnav.policies import pretrain_comm as pc
+from commnav.policies.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from commnav.policies.comm_net import (
     TRAJ_ENCODERS,
     CommConfig,
     TextEncoder,
@@ -25,7 +25,7 @@ from policies.comm_net import (
     load_comm,
     s_fields_from_comm_obs,
 )
-from tasks.comm import Message, encode_message, geometric_estimate, message_layout
+from commnav.tasks.comm import Message, encode_message, geometric_estimate, message_layout
 from tests.comm_synth import write_language, write_synthetic_dataset
 
 P = 20  # a short path keeps the runs fast; the model takes P from the dataset's manifest

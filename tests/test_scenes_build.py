@@ -13,10 +13,10 @@ import pytest
 import trimesh
 from shapely.geometry import box as shapely_box
 
-from scenes import agents
-from scenes.builder import HOUSE_FILES, build_house, cover_rectangles
-from scenes.catalog import SceneAsset, build_scenes, house_seed, list_scenes, load_scene, show_scene
-from scenes.config import (
+from commnav.scenes import agents
+from commnav.scenes.builder import HOUSE_FILES, build_house, cover_rectangles
+from commnav.scenes.catalog import SceneAsset, build_scenes, house_seed, list_scenes, load_scene, show_scene
+from commnav.scenes.config import (
     DEFAULT_SPLIT_COUNTS,
     GROUP_FLOOR,
     GROUP_HUMAN,
@@ -33,7 +33,7 @@ from scenes.config import (
     SCENE_HUMANS,
     WALL_HEIGHT,
 )
-from scenes.importer import SceneError
+from commnav.scenes.importer import SceneError
 
 DEFAULT_NAMES = [f"{s}_{i:03d}" for s in ("train", "test") for i in range(DEFAULT_SPLIT_COUNTS[s])]
 #: The issue's budget for the default build with 2 workers on the 2-core machine.
@@ -78,7 +78,7 @@ def test_default_build_layout_and_speed(default_root):
 @pytest.mark.parametrize("name", DEFAULT_NAMES)
 def test_default_house_is_sound(default_root, name):
     """Compiles, collides with boxes only, one free region, passable doorways, start constraint."""
-    from scenes.geodesic import GeodesicService
+    from commnav.scenes.geodesic import GeodesicService
 
     root = default_root[0]
     scene = load_scene(root / name)
@@ -205,7 +205,7 @@ def test_show_scene_and_preview(built_scenes_root):
     pixels = np.asarray(image.convert("RGB"))
     assert (pixels == (40, 170, 80)).all(axis=-1).any(), "doors are marked"
     assert (pixels == (38, 38, 44)).all(axis=-1).sum() > 1000, "walls are drawn"
-    from scenes.preview import render_topdown_state
+    from commnav.scenes.preview import render_topdown_state
 
     scene = load_scene(built_scenes_root / "train_000")
     rgb = render_topdown_state(

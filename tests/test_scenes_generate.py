@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from scenes.builder import navigable_grid, obj_bytes, room_navigable_fractions, slice_footprint
-from scenes.config import (
+from commnav.scenes.builder import navigable_grid, obj_bytes, room_navigable_fractions, slice_footprint
+from commnav.scenes.config import (
     DOOR_WIDTH,
     FURNITURE_COUNT_RANGE,
     HOUSE_X_RANGE,
@@ -18,7 +18,7 @@ from scenes.config import (
     WALL_HEIGHT,
     WALL_THICKNESS,
 )
-from scenes.generator import Rect, generate_floorplan
+from commnav.scenes.generator import Rect, generate_floorplan
 
 #: Seeds sampled for the layout checks (generation costs ~10 ms a house).
 SAMPLE_SEEDS = list(range(40)) + [500_000, 1_000_000, 1_000_011]

@@ -11,11 +11,11 @@ import pytest
 import trimesh
 from shapely.geometry import box as shapely_box
 
-from scenes.builder import slice_footprint
-from scenes.catalog import build_scenes, load_scene
-from scenes.config import ROBOT_CTRL_LIMIT, ROBOT_RADIUS, WALL_HEIGHT
-from scenes.generator import generate_floorplan
-from scenes.importer import SceneError, SceneWarning, load_floorplan_mesh
+from commnav.scenes.builder import slice_footprint
+from commnav.scenes.catalog import build_scenes, load_scene
+from commnav.scenes.config import ROBOT_CTRL_LIMIT, ROBOT_RADIUS, WALL_HEIGHT
+from commnav.scenes.generator import generate_floorplan
+from commnav.scenes.importer import SceneError, SceneWarning, load_floorplan_mesh
 
 #: Y-up -> Z-up is +90 deg about x; a Z-up mesh is written Y-up with the inverse.
 _Z_TO_Y_UP = trimesh.transformations.rotation_matrix(-np.pi / 2, [1.0, 0.0, 0.0])
@@ -182,7 +182,7 @@ def test_bad_arguments(tmp_path, house_mesh):
 
 def test_pinched_section_curves_fill_exactly():
     """Two squares sharing a corner (a pinch, as where furniture meets a wall corner) plus an open tail."""
-    from scenes.builder import rasterise_closed, split_closed_segments
+    from commnav.scenes.builder import rasterise_closed, split_closed_segments
 
     def square(x0, y0, x1, y1):
         pts = np.array([[x0, y0], [x1, y0], [x1, y1], [x0, y1]])

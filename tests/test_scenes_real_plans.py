@@ -13,10 +13,10 @@ import pytest
 import trimesh
 from typer.testing import CliRunner
 
+from commnav.scenes.catalog import build_scenes, load_scene
+from commnav.scenes.config import GROUP_STRUCTURE, ROBOT_RADIUS, WALL_HEIGHT
+from commnav.scenes.importer import SceneError
 from commnav_cli.main import app
-from scenes.catalog import build_scenes, load_scene
-from scenes.config import GROUP_STRUCTURE, ROBOT_RADIUS, WALL_HEIGHT
-from scenes.importer import SceneError
 from tests import plans
 
 _Z_TO_Y_UP = trimesh.transformations.rotation_matrix(-np.pi / 2, [1.0, 0.0, 0.0])
@@ -125,8 +125,8 @@ def test_open_plan_without_enclosure_is_rejected(tmp_path):
 
 def test_episode_in_an_imported_house_starts_inside_and_the_robot_cannot_leave(tmp_path):
     """Before: a robot could drive out of the front door and leave the map (geodesic inf)."""
-    from tasks.env import CommNavEnv
-    from tasks.world import Episode
+    from commnav.tasks.env import CommNavEnv
+    from commnav.tasks.world import Episode
 
     scene = _built(tmp_path, plans.front_door_house(None, yard=True))
     env = CommNavEnv(split="import", scenes_root=scene.folder.parent, num_humans=2)
@@ -292,7 +292,7 @@ def test_rooms_and_doors_are_detected_on_imports(tmp_path):
     # The preview draws it (door green across the partition's gap).
     from PIL import Image
 
-    from scenes.preview import _COLORS
+    from commnav.scenes.preview import _COLORS
 
     image = np.asarray(Image.open(scene.folder / "preview.png").convert("RGB"))
     occ = scene.occupancy
@@ -306,8 +306,8 @@ def test_rooms_and_doors_are_detected_on_imports(tmp_path):
 def test_detected_doors_match_a_generated_plan(tmp_path, seed, extra):
     """A generated house imported as a mesh: its doors (<= MAX_DOORWAY_WIDTH) are found where the
     generator put them; `extra` false doors allowed (house 0: a pinch beside its 5 m wide opening)."""
-    from scenes.config import MAX_DOORWAY_WIDTH
-    from scenes.generator import generate_floorplan
+    from commnav.scenes.config import MAX_DOORWAY_WIDTH
+    from commnav.scenes.generator import generate_floorplan
 
     plan = generate_floorplan(seed)
     truth = [d for d in plan.to_meta()["doors"] if d["width"] <= MAX_DOORWAY_WIDTH]
@@ -322,7 +322,7 @@ def test_detected_doors_match_a_generated_plan(tmp_path, seed, extra):
 def test_room_behind_a_wide_opening_is_outdoors_with_a_warning(tmp_path):
     """A 2.5 m gap (wider than any door) leaves the room behind it outdoors: said in a warning, not
     silently (before this warning the house quietly shrank to the room behind the inner door)."""
-    from scenes.importer import SceneWarning
+    from commnav.scenes.importer import SceneWarning
 
     path = tmp_path / "patio.obj"
     plans.patio_house().export(str(path))
@@ -342,7 +342,7 @@ def test_room_behind_a_wide_opening_is_outdoors_with_a_warning(tmp_path):
 
 
 def test_l_shaped_house_notch_is_outdoors_without_a_warning(tmp_path):
-    from scenes.importer import SceneWarning
+    from commnav.scenes.importer import SceneWarning
 
     path = tmp_path / "ell.obj"
     plans.l_house().export(str(path))

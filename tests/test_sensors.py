@@ -18,9 +18,9 @@ import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
-from scenes import config as scene_cfg  # noqa: E402
-from tasks.config import TaskConfig  # noqa: E402
-from tasks.sensors import (  # noqa: E402
+from commnav.scenes import config as scene_cfg  # noqa: E402
+from commnav.tasks.config import TaskConfig  # noqa: E402
+from commnav.tasks.sensors import (  # noqa: E402
     GLDepth,
     GLUnavailableError,
     RaycastDepth,

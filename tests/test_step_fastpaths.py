@@ -14,10 +14,10 @@ import mujoco
 import numpy as np
 import pytest
 
-import tasks  # noqa: F401
-from tasks import world as world_lib
-from tasks.sensors import line_of_sight
-from tasks.world import Episode
+import commnav.tasks  # noqa: F401
+from commnav.tasks import world as world_lib
+from commnav.tasks.sensors import line_of_sight
+from commnav.tasks.world import Episode
 
 
 @pytest.fixture(scope="module")
@@ -175,7 +175,7 @@ def test_bench_reports_cpu_time_beside_wall_time(scenes_root):
     CPU time per step, less that cost), and the vector-env timing reads its workers' CPU from /proc."""
     import sys
 
-    from tasks import bench
+    from commnav.tasks import bench
 
     env = make(scenes_root, obs_mode="depth")
     prof = bench.profile_phases(env, 40, 5, episodes=1)

@@ -8,8 +8,8 @@ import math
 import re
 from pathlib import Path
 
-from tasks.comm import message_layout
-from tasks.config import TaskConfig
+from commnav.tasks.comm import message_layout
+from commnav.tasks.config import TaskConfig
 
 ROOT = Path(__file__).resolve().parents[1]
 TASK_MD = ROOT / "docs" / "TASK.md"
@@ -55,9 +55,11 @@ def test_code_citations_point_at_existing_sections():
 
 
 def _resolve(dotted: str):
-    """The object a dotted name such as `tasks.metrics.OracleMinimum` names (ImportError/AttributeError)."""
-    parts = dotted.split(".")
-    for cut in range(len(parts), 0, -1):
+    """The object a dotted name such as `tasks.metrics.OracleMinimum` names (ImportError/AttributeError).
+    The docs name modules by their folder; they install under `commnav.`
+    (tasks.metrics -> commnav.tasks.metrics)."""
+    parts = ["commnav", *dotted.split(".")]
+    for cut in range(len(parts), 1, -1):
         try:
             obj = importlib.import_module(".".join(parts[:cut]))
         except ModuleNotFoundError:
@@ -126,7 +128,7 @@ def test_table_values_match_the_defaults():
 
 def test_scene_constant_values_match():
     """Rows `| scenes.config.NAME[, NAME2] | value[, value2] unit |`: numbers and ranges (lo-hi) agree."""
-    from scenes import config as scene_cfg
+    from commnav.scenes import config as scene_cfg
 
     checked, bad = 0, []
     for first, value in re.findall(r"^\| (`scenes\.config\.[^|]*) \| ([^|]*) \|", _text(), flags=re.M):
@@ -152,7 +154,7 @@ def test_scene_constant_values_match():
 
 
 def test_metric_table_lists_every_episode_metric():
-    from tasks.metrics import EPISODE_METRIC_KEYS
+    from commnav.tasks.metrics import EPISODE_METRIC_KEYS
 
     text = _text()
     section = text[text.index("## 9. ") : text.index("## 10. ")]

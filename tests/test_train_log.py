@@ -7,8 +7,8 @@ import json
 
 import pytest
 
-from eval.training_plot import PLOT_FILE, plot_training
-from policies.train_log import LOG_FILE, TB_DIR, TrainLog, read_train_log
+from commnav.eval.training_plot import PLOT_FILE, plot_training
+from commnav.policies.train_log import LOG_FILE, TB_DIR, TrainLog, read_train_log
 
 
 def rows(n: int, start: int = 0) -> list[dict]:

@@ -6,11 +6,11 @@ from __future__ import annotations
 import pytest
 import torch
 
-from policies.checkpoint import CheckpointError, load_checkpoint
-from policies.nets import NetConfig, build_actor_critic, env_requirements
-from policies.ppo import PPOArgs, run_ppo
-from policies.train_log import TrainLog, read_train_log
-from tasks.vector import env_factory
+from commnav.policies.checkpoint import CheckpointError, load_checkpoint
+from commnav.policies.nets import NetConfig, build_actor_critic, env_requirements
+from commnav.policies.ppo import PPOArgs, run_ppo
+from commnav.policies.train_log import TrainLog, read_train_log
+from commnav.tasks.vector import env_factory
 
 NET = NetConfig(hidden=32, embed=32)
 # 2 envs x 24 steps per update, 5 updates, a sync point every 2: the kill comes after update 3, so

@@ -11,8 +11,8 @@ import gymnasium as gym
 import numpy as np
 import pytest
 
-import tasks  # noqa: F401  (registers the ids)
-from tasks.vector import (
+import commnav.tasks  # noqa: F401  (registers the ids)
+from commnav.tasks.vector import (
     VECTOR_MODES,
     CommNavVectorEnv,
     env_factory,
@@ -120,7 +120,7 @@ def test_processes_carry_every_info_value_exactly(built_scenes_root):
 def test_process_steps_send_nothing_but_a_byte_when_no_episode_ends(built_scenes_root, monkeypatch):
     """Numeric info_keys travel in shared memory: a step in which no episode ends gets no pickled answer
     from any worker (the per-step pipe traffic is one byte each way)."""
-    import tasks.vector as vector
+    import commnav.tasks.vector as vector
 
     venv = make_vector_env(3, mode="processes", workers=2, info_keys=KEYS, **kwargs(built_scenes_root))
     answers = []

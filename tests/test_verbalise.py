@@ -7,9 +7,9 @@ import math
 import numpy as np
 import pytest
 
-from tasks.comm import CommState, Message, apply_mask
-from tasks.config import TaskConfig
-from tasks.verbalise import (
+from commnav.tasks.comm import CommState, Message, apply_mask
+from commnav.tasks.config import TaskConfig
+from commnav.tasks.verbalise import (
     BEARING_TABLES,
     DISTANCE_TABLES,
     HEADING_TABLES,
@@ -193,7 +193,7 @@ def test_language_obs_never_shows_the_previous_episodes_utterance(built_scenes_r
     episode's message at the same step number showed the previous episode's sentence."""
     import gymnasium as gym
 
-    import tasks  # noqa: F401  (registers the envs)
+    import commnav.tasks  # noqa: F401  (registers the envs)
 
     env = gym.make(
         "CommNav-v0", scenes_root=str(built_scenes_root), split="all", obs_mode="state", comm_mode="language"
@@ -218,7 +218,7 @@ def test_language_obs_speaks_in_the_tasks_own_time_step():
     """The verbaliser counts seconds with the task's control_timestep, not the default config's."""
     from types import SimpleNamespace
 
-    from tasks.observations import ObservationBuilder
+    from commnav.tasks.observations import ObservationBuilder
 
     cfg = TaskConfig(control_timestep=0.2, physics_timestep=0.01)
     builder = ObservationBuilder(SimpleNamespace(cfg=cfg), obs_mode="state", comm_mode="language")

@@ -11,7 +11,7 @@ from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 import numpy as np
 import pytest
 
-from tasks.verbalise import LLMError, LLMVerbaliser, make_verbaliser, verbalise_split
+from commnav.tasks.verbalise import LLMError, LLMVerbaliser, make_verbaliser, verbalise_split
 from tests.test_verbalise_voices import dataset, inst
 
 ANSWER = "I saw them about 4 m in front of me and slightly to my right; they were heading left."

@@ -9,9 +9,9 @@ import re
 import numpy as np
 import pytest
 
-from tasks.comm import Message, apply_mask
-from tasks.config import TaskConfig
-from tasks.verbalise import (
+from commnav.tasks.comm import Message, apply_mask
+from commnav.tasks.config import TaskConfig
+from commnav.tasks.verbalise import (
     ENV_VERBALISERS,
     VERBALISERS,
     ColloquialVerbaliser,
@@ -22,7 +22,7 @@ from tasks.verbalise import (
     room_word,
     verbalise_split,
 )
-from tasks.verbalise.precise import BEARINGS, HEADINGS, PATH_BEARINGS, PATH_SHORT
+from commnav.tasks.verbalise.precise import BEARINGS, HEADINGS, PATH_BEARINGS, PATH_SHORT
 
 CFG = TaskConfig()
 P = CFG.path_length
@@ -358,7 +358,7 @@ def test_registry():
 def test_env_refuses_llm_and_a_verbaliser_without_language():
     import gymnasium as gym
 
-    import tasks  # noqa: F401
+    import commnav.tasks  # noqa: F401
 
     with pytest.raises(ValueError, match="offline only"):
         gym.make("CommNav-v0", comm_mode="language", verbaliser="llm")
@@ -369,7 +369,7 @@ def test_env_refuses_llm_and_a_verbaliser_without_language():
 def test_env_speaks_with_the_chosen_voice(built_scenes_root):
     import gymnasium as gym
 
-    import tasks  # noqa: F401
+    import commnav.tasks  # noqa: F401
     from tests.test_verbalise import make_msg
 
     env = gym.make(
@@ -498,7 +498,7 @@ def test_verbalise_split_bad_input(tmp_path):
 
 # --- CLI and eval plumbing -----------------------------------------------------------------------------
 def test_eval_cli_verbaliser_errors(built_scenes_root, tmp_path):
-    from tasks.episodes import build_episode_set_file
+    from commnav.tasks.episodes import build_episode_set_file
     from tests.test_cli import one_line_error
 
     eps = build_episode_set_file(
@@ -513,8 +513,8 @@ def test_eval_cli_verbaliser_errors(built_scenes_root, tmp_path):
 
 
 def test_eval_spec_records_the_verbaliser_only_when_chosen(built_scenes_root):
-    from eval.api import make_eval_env
-    from eval.spec import EvalSpec
+    from commnav.eval.api import make_eval_env
+    from commnav.eval.spec import EvalSpec
 
     eps = [{"episode_id": "e0", "scene": "test_000"}]
     plain = EvalSpec(policy="explorer", episodes=eps, comm_mode="language")

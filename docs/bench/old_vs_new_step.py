@@ -14,7 +14,7 @@ import time
 import gymnasium as gym
 import numpy as np
 
-import tasks  # noqa: F401  (registers CommNav-v0)
+import commnav.tasks  # noqa: F401  (registers CommNav-v0)
 
 label, steps = sys.argv[1], int(sys.argv[2])
 env = gym.make("CommNav-v0", split="train")

@@ -22,12 +22,12 @@ from typing import Protocol
 
 import numpy as np
 
-from tasks.verbalise.colloquial import ColloquialVerbaliser
-from tasks.verbalise.fields import ROOM_WORDS, SFields, read_fields, room_word
-from tasks.verbalise.llm import LLMError, LLMVerbaliser
-from tasks.verbalise.precise import PreciseVerbaliser
-from tasks.verbalise.split import verbalise_split
-from tasks.verbalise.template import (
+from commnav.tasks.verbalise.colloquial import ColloquialVerbaliser
+from commnav.tasks.verbalise.fields import ROOM_WORDS, SFields, read_fields, room_word
+from commnav.tasks.verbalise.llm import LLMError, LLMVerbaliser
+from commnav.tasks.verbalise.precise import PreciseVerbaliser
+from commnav.tasks.verbalise.split import verbalise_split
+from commnav.tasks.verbalise.template import (
     BEARING_TABLES,
     DISTANCE_TABLES,
     HEADING_TABLES,

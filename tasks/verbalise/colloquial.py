@@ -13,8 +13,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from tasks.config import TaskConfig
-from tasks.verbalise.fields import SFields, angle_deg, dist, read_fields, side
+from commnav.tasks.config import TaskConfig
+from commnav.tasks.verbalise.fields import SFields, angle_deg, dist, read_fields, side
 
 __all__ = ["ColloquialVerbaliser", "OMIT"]
 

@@ -15,7 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from tasks.comm import Message, kept_path, parse_mask, path_keep
+from commnav.tasks.comm import Message, kept_path, parse_mask, path_keep
 
 # Below this many metres an xy vector has no meaningful direction (also: a masked, zeroed field).
 MIN_VECTOR = 1e-6

@@ -22,9 +22,9 @@ from pathlib import Path
 
 import numpy as np
 
-from tasks.config import TaskConfig
-from tasks.verbalise.fields import NEAR, SFields, angle_deg, dist, read_fields, room_word, side
-from tasks.verbalise.precise import BEARINGS, HEADINGS, sector
+from commnav.tasks.config import TaskConfig
+from commnav.tasks.verbalise.fields import NEAR, SFields, angle_deg, dist, read_fields, room_word, side
+from commnav.tasks.verbalise.precise import BEARINGS, HEADINGS, sector
 
 __all__ = [
     "DEFAULT_API_KEY_ENV",

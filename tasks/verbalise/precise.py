@@ -13,8 +13,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from tasks.config import TaskConfig
-from tasks.verbalise.fields import NEAR, SFields, angle_deg, dist, half_up, read_fields, side
+from commnav.tasks.config import TaskConfig
+from commnav.tasks.verbalise.fields import NEAR, SFields, angle_deg, dist, half_up, read_fields, side
 
 __all__ = ["BEARINGS", "HEADINGS", "PATH_BEARINGS", "PATH_SHORT", "PreciseVerbaliser", "sector"]
 

@@ -14,9 +14,9 @@ from __future__ import annotations
 
 import math
 
-from tasks.config import TaskConfig
-from tasks.verbalise.fields import half_up as _half_up
-from tasks.verbalise.fields import read_fields
+from commnav.tasks.config import TaskConfig
+from commnav.tasks.verbalise.fields import half_up as _half_up
+from commnav.tasks.verbalise.fields import read_fields
 
 __all__ = [
     "BEARING_TABLES",

@@ -8,9 +8,9 @@ usage: ft_check.py DAGGER_LAST_PT OUT PPO_STEPS [KEY=VALUE PPOArgs ...]
 import sys
 from pathlib import Path
 
-from policies.checkpoint import load_checkpoint
-from policies.ppo import PPOArgs
-from policies.train import export_policy, train
+from commnav.policies.checkpoint import load_checkpoint
+from commnav.policies.ppo import PPOArgs
+from commnav.policies.train import export_policy, train
 
 
 def main():
