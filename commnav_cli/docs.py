@@ -54,7 +54,9 @@ def _section(ctx: typer.Context, command) -> str:
     if getattr(command, "commands", None):
         subs = [(name, sub) for name, sub in command.commands.items() if not sub.hidden]
         lines += ["| command | what |", "|---|---|"]
-        lines += [f"| `{ctx.command_path} {n}` | {_cell(_paragraphs(s.short_help or s.help))} |" for n, s in subs]
+        lines += [
+            f"| `{ctx.command_path} {n}` | {_cell(_paragraphs(s.short_help or s.help))} |" for n, s in subs
+        ]
         return "\n".join(lines) + "\n"
     records = [p.get_help_record(ctx) for p in command.params if not getattr(p, "hidden", False)]
     records = [r for r in records if r is not None]
@@ -78,11 +80,14 @@ def main(argv: list[str]) -> int:
     if argv == ["--check"]:
         current = CLI_REFERENCE.read_text() if CLI_REFERENCE.is_file() else ""
         if current != text:
-            print(f"error: {CLI_REFERENCE} is out of date: regenerate it with `{REGENERATE}`", file=sys.stderr)
+            print(
+                f"error: {CLI_REFERENCE} is out of date: regenerate it with `{REGENERATE}`",
+                file=sys.stderr,
+            )
             return 1
         return 0
     if argv:
-        print(f"error: unknown arguments {argv}: run `{REGENERATE}` or `{REGENERATE} --check`", file=sys.stderr)
+        print(f"error: unknown arguments {argv}: run `{REGENERATE}` or add --check", file=sys.stderr)
         return 2
     atomic_write_bytes(CLI_REFERENCE, text.encode())
     print(f"wrote {CLI_REFERENCE}")
