@@ -1,5 +1,5 @@
 #!/bin/bash
-# The README's quiet-window benchmarks: pause every other python process on the machine (SIGSTOP),
+# The quiet-window benchmarks of docs/BENCHMARKS.md: pause every other python process on the machine (SIGSTOP),
 # run the benches, resume them (also on error or Ctrl-C).
 # Usage, from a checkout with `make setup` done:
 #   OLD=<checkout of 390cff7> COMM_DATA=<a collected set> docs/bench/quiet_bench.sh OUT_DIR
