@@ -129,3 +129,31 @@ def test_walkthrough_runs_as_written(tmp_path):
     assert not (
         tmp_path / "home" / ".local" / "share" / "commnav"
     ).exists()  # the scenes went to $COMMNAV_SCENES
+
+
+#: Docs that the README links and that other work in progress adds; an entry goes once the file is in.
+EXPECTED_ELSEWHERE = ("docs/OWN_HOUSES.md", "docs/TRAINING_SETTINGS.md", "docs/DEVELOPING.md")
+
+
+def _anchors(markdown: str) -> set[str]:
+    """GitHub's heading anchors: lower case, punctuation but - and _ dropped, spaces -> -."""
+    headings = re.findall(r"^#+ (.*)$", re.sub(r"```.*?```", "", markdown, flags=re.S), re.M)
+    return {re.sub(r"[^\w\- ]", "", h.strip().lower()).replace(" ", "-") for h in headings}
+
+
+def test_relative_links_in_readme_and_docs_resolve():
+    files = [README, *sorted((ROOT / "docs").glob("*.md")), *sorted((ROOT / "docs" / "bench").glob("*.md"))]
+    broken = []
+    for doc in files:
+        prose = re.sub(r"```.*?```", "", doc.read_text(), flags=re.S)
+        for link in re.findall(r"\]\(([^)\s]+)\)", prose):
+            if "://" in link:
+                continue
+            path, _, anchor = link.partition("#")
+            target = (doc.parent / path).resolve() if path else doc
+            if not target.exists():
+                if target.relative_to(ROOT).as_posix() not in EXPECTED_ELSEWHERE:
+                    broken.append(f"{doc.relative_to(ROOT)}: {link} (no such file)")
+            elif anchor and target.suffix == ".md" and anchor not in _anchors(target.read_text()):
+                broken.append(f"{doc.relative_to(ROOT)}: {link} (no such heading in {target.name})")
+    assert not broken, "broken links:\n" + "\n".join(broken)
