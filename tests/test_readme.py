@@ -55,6 +55,12 @@ def sandbox_env(tmp_path: Path, scenes: Path) -> dict[str, str]:
     return env
 
 
+def _checkout_status() -> str:
+    """`git status` of the checkout (new or changed files; caches are git-ignored), "" outside git."""
+    done = subprocess.run(["git", "status", "--porcelain"], cwd=ROOT, capture_output=True, text=True)
+    return done.stdout if done.returncode == 0 else ""
+
+
 def test_walkthrough_block_is_one_commnav_pipeline():
     commands = [
         line for line in walkthrough_block(README.read_text()).splitlines() if line.startswith("commnav")
@@ -88,9 +94,8 @@ def test_python_blocks_run_as_written_from_any_folder(tmp_path, built_scenes_roo
             [sys.executable, script.name], cwd=work, env=env, capture_output=True, text=True, timeout=300
         )
         assert done.returncode == 0, f"README python block {i}:\n{block}\n{done.stdout}\n{done.stderr}"
-    assert not (
-        tmp_path / "home" / ".local" / "share" / "commnav"
-    ).exists()  # scenes came from $COMMNAV_SCENES
+    # the scenes came from $COMMNAV_SCENES, not the user data folder
+    assert not (tmp_path / "home" / ".local" / "share" / "commnav").exists()
 
 
 @pytest.mark.slow
@@ -100,6 +105,7 @@ def test_walkthrough_runs_as_written(tmp_path):
     scenes = tmp_path / "scenes"
     script = work / "walkthrough.sh"
     script.write_text(walkthrough_block(README.read_text()))
+    checkout_before = _checkout_status()
     done = subprocess.run(
         ["bash", "-e", "-o", "pipefail", script.name],
         cwd=work,
@@ -126,9 +132,9 @@ def test_walkthrough_runs_as_written(tmp_path):
         assert len(results["episodes"]) == 4 and {r["scene"] for r in results["episodes"]} == {"test_000"}
     assert "ES" in (work / "runs" / "report" / "report.md").read_text()
     assert (work / "runs" / "episode.rrd").stat().st_size > 10_000
-    assert not (
-        tmp_path / "home" / ".local" / "share" / "commnav"
-    ).exists()  # the scenes went to $COMMNAV_SCENES
+    # the scenes went to $COMMNAV_SCENES, not the user data folder; nothing went into the checkout
+    assert not (tmp_path / "home" / ".local" / "share" / "commnav").exists()
+    assert _checkout_status() == checkout_before
 
 
 #: Docs that the README links and that other work in progress adds; an entry goes once the file is in.
