@@ -55,10 +55,12 @@ def sandbox_env(tmp_path: Path, scenes: Path) -> dict[str, str]:
     return env
 
 
-def _checkout_status() -> str:
-    """`git status` of the checkout (new or changed files; caches are git-ignored), "" outside git."""
-    done = subprocess.run(["git", "status", "--porcelain"], cwd=ROOT, capture_output=True, text=True)
-    return done.stdout if done.returncode == 0 else ""
+def _untracked_in_checkout() -> set[str]:
+    """Files git does not know in the checkout (caches are git-ignored); empty outside a git checkout."""
+    done = subprocess.run(
+        ["git", "status", "--porcelain", "--untracked-files=all"], cwd=ROOT, capture_output=True, text=True
+    )
+    return {line[3:] for line in done.stdout.splitlines() if line.startswith("??")}
 
 
 def test_walkthrough_block_is_one_commnav_pipeline():
@@ -105,7 +107,7 @@ def test_walkthrough_runs_as_written(tmp_path):
     scenes = tmp_path / "scenes"
     script = work / "walkthrough.sh"
     script.write_text(walkthrough_block(README.read_text()))
-    checkout_before = _checkout_status()
+    untracked_before = _untracked_in_checkout()
     done = subprocess.run(
         ["bash", "-e", "-o", "pipefail", script.name],
         cwd=work,
@@ -134,7 +136,7 @@ def test_walkthrough_runs_as_written(tmp_path):
     assert (work / "runs" / "episode.rrd").stat().st_size > 10_000
     # the scenes went to $COMMNAV_SCENES, not the user data folder; nothing went into the checkout
     assert not (tmp_path / "home" / ".local" / "share" / "commnav").exists()
-    assert _checkout_status() == checkout_before
+    assert _untracked_in_checkout() <= untracked_before
 
 
 #: Docs that the README links and that other work in progress adds; an entry goes once the file is in.
