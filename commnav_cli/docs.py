@@ -4,6 +4,7 @@
     python -m commnav_cli.docs --check    # exit 1 if docs/CLI.md is out of date
 
 Plain text from click's own help records (no terminal width, no colours), one section per command.
+A tool for a checkout (the editable install `make setup` makes): an installed wheel has no docs/.
 """
 
 from __future__ import annotations
@@ -76,6 +77,13 @@ def cli_reference() -> str:
 
 
 def main(argv: list[str]) -> int:
+    if not CLI_REFERENCE.parent.is_dir():
+        print(
+            f"error: no docs/ folder at {CLI_REFERENCE.parent}: run `{REGENERATE}` from a CommNav checkout "
+            "installed editable (`make setup`), not from an installed wheel",
+            file=sys.stderr,
+        )
+        return 2
     text = cli_reference()
     if argv == ["--check"]:
         current = CLI_REFERENCE.read_text() if CLI_REFERENCE.is_file() else ""

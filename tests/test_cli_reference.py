@@ -40,6 +40,13 @@ def test_check_mode_reports_a_stale_file_with_the_command_to_regenerate(tmp_path
     assert docs.main(["--check"]) == 0
 
 
+def test_outside_a_checkout_it_refuses_instead_of_writing_beside_the_package(tmp_path, monkeypatch, capsys):
+    monkeypatch.setattr(docs, "CLI_REFERENCE", tmp_path / "site-packages" / "docs" / "CLI.md")
+    assert docs.main([]) == 2
+    assert "from a CommNav checkout" in capsys.readouterr().err
+    assert not (tmp_path / "site-packages").exists()
+
+
 def test_reference_does_not_depend_on_the_terminal():
     env = {"COLUMNS": "40", "TERM": "dumb", "NO_COLOR": "1"}
     code = "from commnav_cli import docs; import sys; sys.stdout.write(docs.cli_reference())"
