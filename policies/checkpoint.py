@@ -9,14 +9,25 @@ checkpoint keeps the weights and what is needed to use them (a few hundred kB).
 Writes go through a temp file + rename (``commnav.fileio.atomic_write_bytes``), so a kill mid-save leaves
 the previous checkpoint intact. Loads use ``weights_only=True`` (no pickled code runs) and turn a
 missing, truncated or foreign file into a one-line :class:`CheckpointError` naming the fix.
+
+Integrity (docs/DESIGN.md, "Checkpoint integrity"): every checkpoint written records ``content_sha256``,
+a sha256 over its whole contents in a canonical order (each tensor's key path, dtype, shape and bytes;
+every other value's type and repr), so an embedded COMM checkpoint, the optimizer state and the
+training state are covered with the weights. A load recomputes it: a changed byte (one flipped bit
+changes a weight and still unpickles) is a one-line error naming the file. Loaded weights must be
+finite. A checkpoint written before digests is accepted with a one-line :class:`CheckpointWarning`;
+:func:`add_digest` (``python -m commnav.policies.checkpoint FILE``) records one.
 """
 
 from __future__ import annotations
 
+import hashlib
 import importlib.metadata
 import io
 import platform
 import random
+import sys
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -27,8 +38,12 @@ from commnav.fileio import atomic_write_bytes
 __all__ = [
     "CHECKPOINT_FORMAT",
     "SHIPPED_DIR",
+    "DIGEST_KEY",
     "CheckpointError",
+    "CheckpointWarning",
+    "add_digest",
     "capture_rng",
+    "content_digest",
     "load_checkpoint",
     "resolve_checkpoint_path",
     "restore_rng",
@@ -40,10 +55,25 @@ CHECKPOINT_FORMAT = "commnav-checkpoint-v1"
 #: The checkpoints CommNav ships (package data: installed beside this module, in the repository
 #: policies/checkpoints/).
 SHIPPED_DIR = Path(__file__).resolve().parent / "checkpoints"
+#: The checkpoint entry holding the digest of everything else in it (:func:`content_digest`).
+DIGEST_KEY = "content_sha256"
+#: Hashed first, so a change to the canonical encoding below can never match a digest of the old one.
+_DIGEST_SCHEME = b"commnav-content-sha256-v1"
+#: Entries whose floating tensors are data, not weights, and may hold +-inf by design (the DAgger replay
+#: buffer keeps observations, whose spaces are unbounded); everything else must be finite.
+_NOT_WEIGHTS = ("train", "rng")
+#: Values hashed by type + repr.
+_PLAIN = (str, bytes, bool, int, float, complex, torch.dtype, torch.device)
+_WARNED_UNDIGESTED: set[Path] = set()
 
 
 class CheckpointError(ValueError):
-    """A checkpoint that cannot be used (missing, corrupt, another format or kind): one line with the fix."""
+    """A checkpoint that cannot be used (missing, corrupt, damaged, non-finite, another format or kind):
+    one line with the fix."""
+
+
+class CheckpointWarning(UserWarning):
+    """A checkpoint written before digests: it loads, but a damaged byte in it cannot be detected."""
 
 
 def versions() -> dict:
@@ -81,11 +111,50 @@ def restore_rng(state: dict) -> None:
     random.setstate((3, py, None))
 
 
+def content_digest(body: dict) -> str:
+    """sha256 over every entry of a checkpoint but the digest itself, in a canonical order (module doc)."""
+    h = hashlib.sha256(_DIGEST_SCHEME)
+    _feed(h, "", {k: v for k, v in body.items() if k != DIGEST_KEY})
+    return h.hexdigest()
+
+
+def _feed(h, where: str, obj) -> None:
+    """Hash `obj` at key path `where`: containers by their sorted keys / positions (each item under its own
+    path, so a value cannot move unnoticed), tensors by dtype, shape and raw bytes, scalars by type + repr
+    (a float's repr round-trips exactly)."""
+    if isinstance(obj, torch.Tensor):
+        t = obj.detach().cpu().contiguous()
+        h.update(f"T{where}|{t.dtype}|{tuple(t.shape)}|".encode())
+        h.update(t.reshape(-1).view(torch.uint8).numpy().tobytes())
+    elif isinstance(obj, np.ndarray | np.generic):
+        a = np.ascontiguousarray(obj)
+        h.update(f"A{where}|{a.dtype.str}|{a.shape}|".encode())
+        h.update(a.tobytes())
+    elif isinstance(obj, dict):  # dict, OrderedDict (a state_dict): the same contents, the same digest
+        h.update(f"D{where}|{len(obj)}|".encode())
+        for key, value in sorted(obj.items(), key=lambda kv: (type(kv[0]).__name__, repr(kv[0]))):
+            _feed(h, f"{where}/{type(key).__name__}:{key!r}", value)
+    elif isinstance(obj, list | tuple):  # tuple includes torch.Size
+        h.update(f"{'L' if isinstance(obj, list) else 'U'}{where}|{len(obj)}|".encode())
+        for i, value in enumerate(obj):
+            _feed(h, f"{where}[{i}]", value)
+    elif obj is None or isinstance(
+        obj, str | bytes | bool | int | float | complex | torch.dtype | torch.device
+    ):
+        h.update(f"S{where}|{type(obj).__name__}|{obj!r}|".encode())
+    else:  # a repr may hold a memory address: no stable digest, so no silent one either
+        raise TypeError(
+            f"checkpoint entry {where or '/'} is a {type(obj).__name__}: store tensors or plain values"
+        )
+
+
 def save_checkpoint(path: Path | str, payload: dict) -> Path:
-    """Write ``payload`` (format and versions added) atomically; returns the path."""
+    """Write ``payload`` (format and versions added unless it has them, digest recomputed) atomically;
+    returns the path."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     body = {"format": CHECKPOINT_FORMAT, "versions": versions(), **payload}
+    body[DIGEST_KEY] = content_digest(body)  # replaces a digest `payload` came with (a re-saved checkpoint)
     buf = io.BytesIO()
     torch.save(body, buf)
     atomic_write_bytes(path, buf.getvalue())
@@ -125,4 +194,97 @@ def load_checkpoint(path: Path | str, kind: str | None = None, fix: str | None =
         raise CheckpointError(f"checkpoint {path} has format {got!r}, expected {CHECKPOINT_FORMAT!r}: {fix}")
     if kind is not None and ckpt.get("kind") != kind:
         raise CheckpointError(f"checkpoint {path} holds a {ckpt.get('kind')!r} model, not {kind!r}: {fix}")
+    check_integrity(path, ckpt, fix)
     return ckpt
+
+
+def check_integrity(path: Path, ckpt: dict, fix: str) -> None:
+    """The digest recorded at save matches the contents loaded, and the weights are finite (module doc)."""
+    recorded = ckpt.get(DIGEST_KEY)
+    if recorded is None:
+        if path.resolve() not in _WARNED_UNDIGESTED:  # once per file: a policy load reads its file twice
+            _WARNED_UNDIGESTED.add(path.resolve())
+            warnings.warn(
+                f"checkpoint {path} has no digest (written before CommNav recorded them), so damage to it "
+                f"cannot be detected: record one with `python -m commnav.policies.checkpoint {path}`",
+                CheckpointWarning,
+                stacklevel=3,
+            )
+    else:
+        try:
+            actual = content_digest(ckpt)
+        except TypeError as exc:
+            raise CheckpointError(f"checkpoint {path} is damaged ({exc}): {_restore(path, fix)}") from None
+        if actual != recorded:
+            raise CheckpointError(
+                f"checkpoint {path} is damaged: its contents do not match the sha256 recorded when it was "
+                f"written ({str(recorded)[:12]}... != {actual[:12]}...): {_restore(path, fix)}"
+            )
+    bad = first_non_finite(ckpt)
+    if bad is not None:
+        name, count = bad
+        raise CheckpointError(
+            f"checkpoint {path} holds non-finite weights ({name}: {count} NaN/inf values; a diverged run "
+            f"or a damaged file): use an earlier checkpoint, or {fix}"
+        )
+
+
+def _restore(path: Path, fix: str) -> str:
+    if path.resolve().parent == SHIPPED_DIR:
+        clone = f"git checkout policies/checkpoints/{path.name}"
+        return f"restore the shipped file: reinstall commnav (in a clone of the repository: `{clone}`)"
+    return f"restore the file from a good copy, or {fix}"
+
+
+def first_non_finite(obj, where: str = "") -> tuple[str, int] | None:
+    """(key path, count) of the first floating tensor with a NaN or inf, in the checkpoint's own order;
+    entries in `_NOT_WEIGHTS` are skipped."""
+    if isinstance(obj, torch.Tensor):
+        if obj.is_floating_point() or obj.is_complex():
+            count = int((~torch.isfinite(obj)).sum())
+            if count:
+                return where, count
+        return None
+    if isinstance(obj, dict):
+        items = ((f"{where}.{k}" if where else str(k), v) for k, v in obj.items() if k not in _NOT_WEIGHTS)
+    elif isinstance(obj, list | tuple):
+        items = ((f"{where}[{i}]", v) for i, v in enumerate(obj))
+    else:
+        return None
+    for name, value in items:
+        found = first_non_finite(value, name)
+        if found is not None:
+            return found
+    return None
+
+
+def add_digest(path: Path | str) -> bool:
+    """Record a digest in a checkpoint written before digests (contents otherwise unchanged, its weights
+    checked finite first); True when one was added, False when it already had one (then verified)."""
+    path = Path(path)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", CheckpointWarning)
+        ckpt = load_checkpoint(path, fix="it cannot be given a digest")
+    if DIGEST_KEY in ckpt:
+        return False
+    save_checkpoint(path, ckpt)
+    return True
+
+
+def main(argv: list[str]) -> int:
+    """``python -m commnav.policies.checkpoint FILE...``: :func:`add_digest` on each file."""
+    if not argv:
+        print("usage: python -m commnav.policies.checkpoint CHECKPOINT.pt ...", file=sys.stderr)
+        return 2
+    for name in argv:
+        try:
+            added = add_digest(name)
+        except CheckpointError as exc:
+            print(f"error: {exc}", file=sys.stderr)
+            return 2
+        print(f"{name}: {'digest recorded' if added else 'already has a digest, verified'}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))
