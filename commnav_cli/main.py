@@ -63,10 +63,10 @@ def is_user_error(exc: BaseException) -> bool:
 
 def _show_warning(message, category, filename, lineno, file=None, line=None) -> None:
     """CommNav's own warnings (about the user's input: a house's disconnected regions, an opening left
-    outdoors) as one line, `warning: ...`; Python's format named a CLI source line and printed its code."""
-    from commnav.scenes.importer import SceneWarning
-
-    if issubclass(category, SceneWarning):
+    outdoors, a checkpoint without a digest) as one line, `warning: ...`; Python's format named a CLI
+    source line and printed its code. Told apart by their category's module (no import: a SceneWarning
+    must not load torch to check for a CheckpointWarning)."""
+    if category.__module__.startswith("commnav."):
         typer.echo(f"warning: {message}", err=True)
     else:
         _PYTHON_SHOWWARNING(message, category, filename, lineno, file, line)

@@ -24,6 +24,7 @@ from __future__ import annotations
 import hashlib
 import importlib.metadata
 import io
+import os
 import platform
 import random
 import sys
@@ -64,7 +65,9 @@ _DIGEST_SCHEME = b"commnav-content-sha256-v1"
 _NOT_WEIGHTS = ("train", "rng")
 #: Values hashed by type + repr.
 _PLAIN = (str, bytes, bool, int, float, complex, torch.dtype, torch.device)
-_WARNED_UNDIGESTED: set[Path] = set()
+#: The files already warned about for lacking a digest, in the environment: processes spawned later (eval
+#: and env workers load the same checkpoint) inherit it and do not repeat the warning.
+_WARNED_ENV = "COMMNAV_WARNED_UNDIGESTED"
 
 
 class CheckpointError(ValueError):
@@ -202,8 +205,9 @@ def check_integrity(path: Path, ckpt: dict, fix: str) -> None:
     """The digest recorded at save matches the contents loaded, and the weights are finite (module doc)."""
     recorded = ckpt.get(DIGEST_KEY)
     if recorded is None:
-        if path.resolve() not in _WARNED_UNDIGESTED:  # once per file: a policy load reads its file twice
-            _WARNED_UNDIGESTED.add(path.resolve())
+        warned = os.environ.get(_WARNED_ENV, "").split(os.pathsep)
+        if str(path.resolve()) not in warned:  # once per file (a policy load reads its file twice)
+            os.environ[_WARNED_ENV] = os.pathsep.join([*filter(None, warned), str(path.resolve())])
             warnings.warn(
                 f"checkpoint {path} has no digest (written before CommNav recorded them), so damage to it "
                 f"cannot be detected: record one with `python -m commnav.policies.checkpoint {path}`",
@@ -217,8 +221,8 @@ def check_integrity(path: Path, ckpt: dict, fix: str) -> None:
             raise CheckpointError(f"checkpoint {path} is damaged ({exc}): {_restore(path, fix)}") from None
         if actual != recorded:
             raise CheckpointError(
-                f"checkpoint {path} is damaged: its contents do not match the sha256 recorded when it was "
-                f"written ({str(recorded)[:12]}... != {actual[:12]}...): {_restore(path, fix)}"
+                f"checkpoint {path} is damaged: its contents no longer match the sha256 recorded when it was "
+                f"written (recorded {str(recorded)[:12]}, now {actual[:12]}): {_restore(path, fix)}"
             )
     bad = first_non_finite(ckpt)
     if bad is not None:
@@ -230,10 +234,11 @@ def check_integrity(path: Path, ckpt: dict, fix: str) -> None:
 
 
 def _restore(path: Path, fix: str) -> str:
+    """The fix for a damaged file: a good copy first (the callers' `fix` may already say so)."""
     if path.resolve().parent == SHIPPED_DIR:
         clone = f"git checkout policies/checkpoints/{path.name}"
         return f"restore the shipped file: reinstall commnav (in a clone of the repository: `{clone}`)"
-    return f"restore the file from a good copy, or {fix}"
+    return f"restore it from a good copy, or {fix.removesuffix(' (or restore the file)')}"
 
 
 def first_non_finite(obj, where: str = "") -> tuple[str, int] | None:
