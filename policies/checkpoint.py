@@ -269,7 +269,7 @@ def add_digest(path: Path | str) -> bool:
     path = Path(path)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", CheckpointWarning)
-        ckpt = load_checkpoint(path, fix="it cannot be given a digest")
+        ckpt = load_checkpoint(path, fix="write it again with the command that made it")
     if DIGEST_KEY in ckpt:
         return False
     save_checkpoint(path, ckpt)
