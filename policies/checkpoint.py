@@ -63,7 +63,7 @@ _DIGEST_SCHEME = b"commnav-content-sha256-v1"
 #: Entries whose floating tensors are data, not weights, and may hold +-inf by design (the DAgger replay
 #: buffer keeps observations, whose spaces are unbounded); everything else must be finite.
 _NOT_WEIGHTS = ("train", "rng")
-#: Values hashed by type + repr.
+#: Values hashed by type + repr (all that loads with weights_only besides tensors and containers).
 _PLAIN = (str, bytes, bool, int, float, complex, torch.dtype, torch.device)
 #: The files already warned about for lacking a digest, in the environment: processes spawned later (eval
 #: and env workers load the same checkpoint) inherit it and do not repeat the warning.
@@ -129,10 +129,6 @@ def _feed(h, where: str, obj) -> None:
         t = obj.detach().cpu().contiguous()
         h.update(f"T{where}|{t.dtype}|{tuple(t.shape)}|".encode())
         h.update(t.reshape(-1).view(torch.uint8).numpy().tobytes())
-    elif isinstance(obj, np.ndarray | np.generic):
-        a = np.ascontiguousarray(obj)
-        h.update(f"A{where}|{a.dtype.str}|{a.shape}|".encode())
-        h.update(a.tobytes())
     elif isinstance(obj, dict):  # dict, OrderedDict (a state_dict): the same contents, the same digest
         h.update(f"D{where}|{len(obj)}|".encode())
         for key, value in sorted(obj.items(), key=lambda kv: (type(kv[0]).__name__, repr(kv[0]))):
@@ -141,11 +137,9 @@ def _feed(h, where: str, obj) -> None:
         h.update(f"{'L' if isinstance(obj, list) else 'U'}{where}|{len(obj)}|".encode())
         for i, value in enumerate(obj):
             _feed(h, f"{where}[{i}]", value)
-    elif obj is None or isinstance(
-        obj, str | bytes | bool | int | float | complex | torch.dtype | torch.device
-    ):
+    elif obj is None or isinstance(obj, _PLAIN):
         h.update(f"S{where}|{type(obj).__name__}|{obj!r}|".encode())
-    else:  # a repr may hold a memory address: no stable digest, so no silent one either
+    else:  # numpy values and objects would not load (weights_only), and a repr may hold an address
         raise TypeError(
             f"checkpoint entry {where or '/'} is a {type(obj).__name__}: store tensors or plain values"
         )
