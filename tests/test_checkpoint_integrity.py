@@ -194,16 +194,18 @@ def episode_set(built_scenes_root, tmp_path_factory):
 
 
 @pytest.mark.parametrize("how", DAMAGES)
-def test_eval_refuses_a_damaged_policy(built_scenes_root, episode_set, tmp_path, how):
+def test_eval_and_view_refuse_a_damaged_policy(built_scenes_root, episode_set, tmp_path, how):
     copy = tmp_path / "ddppo.pt"
     damage(SHIPPED_DIR / "ddppo.pt", copy, how)
     out = tmp_path / "r"
+    scenes = ["--scenes", str(built_scenes_root), "--episode-set", str(episode_set)]
     one_line_refusal(
-        ["eval", "--policy", str(copy), "--episodes", "1", "--workers", "1",
-         "--scenes", str(built_scenes_root), "--episode-set", str(episode_set), "--out", str(out)],
-        copy,
-    )  # fmt: skip
+        ["eval", "--policy", str(copy), "--episodes", "1", "--workers", "1", *scenes, "--out", str(out)], copy
+    )
     assert not out.exists()
+    recording = tmp_path / "e.rrd"
+    one_line_refusal(["view", "episode", "--policy", str(copy), *scenes, "--out", str(recording)], copy)
+    assert not recording.exists()
 
 
 #: The smallest fine-tune: 16 DAgger steps on 2 envs in this process's worker.
