@@ -36,7 +36,6 @@ from __future__ import annotations
 
 import inspect
 import math
-import time
 from collections import deque
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -47,12 +46,15 @@ import torch
 
 from commnav.policies.checkpoint import capture_rng, load_checkpoint, restore_rng, save_checkpoint
 from commnav.policies.distributed import sync_seed
+from commnav.policies.divergence import DivergenceGuard, TrainingDiverged
 from commnav.policies.nets import COMM_ESTIMATE_KEY, CommFeature, obs_to_tensors
+from commnav.policies.train_loop import run_loop
 
 __all__ = [
     "TEACHERS",
     "CommFeatureWrapper",
     "DAggerArgs",
+    "DAggerStage",
     "TeacherWrapper",
     "TrainingDiverged",
     "run_dagger",
@@ -71,10 +73,6 @@ CHECKPOINT_KIND = "policy"
 LAST = "last.pt"
 #: Episodes the running S / ES of the log average over.
 EPISODE_WINDOW = 100
-
-
-class TrainingDiverged(RuntimeError):
-    """A non-finite loss or gradient: the run stops, its last good checkpoint is kept."""
 
 
 @dataclass
@@ -323,154 +321,195 @@ def run_dagger(
     ``resume``: continue from ``run_dir/last.pt`` bit for bit. ``stop_after``: stop once iteration
     ``stop_after`` is checkpointed, as if killed right after that save (tests).
     """
-    run_dir = Path(run_dir)
     dist = dist or default_dist()
     torch.set_num_threads(1)  # the envs hold the cores: 2 torch threads collapse 10-70x here
-    n_envs = len(env_fns)
-    per_iter = n_envs * args.rollout * dist.world_size
-    iterations = max(1, math.ceil(args.steps / per_iter))
-    opt = torch.optim.Adam(model.parameters(), lr=args.lr, eps=1e-5)
-    replay: deque = deque(maxlen=args.replay)
-    rng = np.random.default_rng([args.seed, dist.rank])
-    start_it, env_steps, episodes = 0, 0, deque(maxlen=EPISODE_WINDOW)
-    last = run_dir / LAST
+    stage = DAggerStage(args, model, len(env_fns), Path(run_dir), dist, meta)
+    iterations = max(1, math.ceil(args.steps / stage.steps_per_iteration))
+    stage.iterations = iterations
     if resume:
-        ck = load_checkpoint(last, kind=CHECKPOINT_KIND, fix="start without --resume")
-        model.load_state_dict(ck["model"])
-        opt.load_state_dict(ck["optimizer"])
-        restore_rng(ck["rng"])
-        st = ck["train"]
-        start_it, env_steps = st["iteration"], st["env_steps"]
-        rng.bit_generator.state = st["driver_rng"]
-        episodes.extend(st["episodes"])
-        replay.extend(_unpack_replay(st["replay"]))
-        if log is not None:
-            log.rewind(start_it, env_steps, phase="dagger")
-        if st.get("done"):
-            return last
+        if stage.resume(log):
+            return stage.last
     else:
         dist.broadcast_module(model)
-    keys = model.keys
+    guard = DivergenceGuard(dist, "DAgger", stage.last, "lower --bc-lr and resume with --resume")
 
-    def save(it: int, done: bool = False) -> Path:
-        if dist.is_main:
+    def after(done: int) -> bool:
+        return stop_after is not None and done % args.save_every == 0 and done >= stop_after
+
+    stage.envs = make_vector(env_fns, workers)
+    try:
+        return run_loop(
+            stage,
+            start=stage.iteration,
+            total=iterations,
+            save_every=args.save_every,
+            guard=guard,
+            log=log,
+            where=lambda it: f"at iteration {it}",
+            after=after,
+        )
+    finally:
+        stage.envs.close()
+
+
+@dataclass
+class _Chunk:
+    """One DAgger rollout: what the student saw, the teacher's labels, the state it started from."""
+
+    obs: list = field(default_factory=list)
+    starts: list = field(default_factory=list)
+    teacher: list = field(default_factory=list)
+    state0: np.ndarray | None = None
+    beta: float = 1.0
+    bad: str | None = None
+
+
+class DAggerStage:
+    """DAgger's blocks of the shared loop (policies/train_loop.py): sync point, the mixed
+    teacher/student rollout, the imitation update over the replay buffer, the log row, the checkpoint."""
+
+    phase = "dagger"
+
+    def __init__(self, args: DAggerArgs, model, n_envs: int, run_dir: Path, dist, meta: dict | None):
+        self.args, self.model, self.dist, self.meta = args, model, dist, meta or {}
+        self.n_envs = n_envs
+        self.run_dir = run_dir
+        self.last = run_dir / LAST
+        self.steps_per_iteration = n_envs * args.rollout * dist.world_size
+        self.opt = torch.optim.Adam(model.parameters(), lr=args.lr, eps=1e-5)
+        self.optimizers = (self.opt,)
+        self.replay: deque = deque(maxlen=args.replay)
+        self.rng = np.random.default_rng([args.seed, dist.rank])  # the driver's teacher/student draws
+        self.iteration = 0
+        self.episodes: deque = deque(maxlen=EPISODE_WINDOW)
+        self.iterations = 1
+        self.envs = None
+
+    def resume(self, log) -> bool:
+        """Load ``last.pt``; True when that run had finished."""
+        ck = load_checkpoint(self.last, kind=CHECKPOINT_KIND, fix="start without --resume")
+        self.model.load_state_dict(ck["model"])
+        self.opt.load_state_dict(ck["optimizer"])
+        restore_rng(ck["rng"])
+        st = ck["train"]
+        self.iteration = st["iteration"]
+        self.rng.bit_generator.state = st["driver_rng"]
+        self.episodes.extend(st["episodes"])
+        self.replay.extend(_unpack_replay(st["replay"]))
+        if log is not None:
+            log.rewind(self.iteration, st["env_steps"], phase="dagger")
+        return bool(st.get("done"))
+
+    # --- sync point: every env re-seeded from (seed, rank, iteration) and reset ---
+    def sync_point(self, it: int) -> None:
+        self.obs, infos = self.envs.reset(seed=sync_seed(self.args.seed, self.dist.rank, it))
+        self.teacher = infos["teacher_action"].astype(np.float32)
+        self.state = self.model.initial_state(self.n_envs)
+        self.starts = np.ones(self.n_envs, dtype=np.float32)
+
+    # --- 1. rollout: each env executes the teacher's action with probability beta, else the student's ---
+    def rollout(self, it: int) -> _Chunk:
+        model, keys = self.model, self.model.keys
+        chunk = _Chunk(state0=self.state.numpy().copy(), beta=self.args.beta(it, self.iterations))
+        model.eval()
+        for _ in range(self.args.rollout):
+            o = {k: np.asarray(self.obs[k], dtype=np.float32) for k in keys}
+            chunk.obs.append(o)
+            chunk.starts.append(self.starts.copy())
+            chunk.teacher.append(self.teacher)
+            with torch.no_grad():
+                mean, _, self.state, _ = model.forward_step(
+                    obs_to_tensors(o, keys), self.state, torch.from_numpy(self.starts)
+                )
+            student = mean.numpy().clip(-1.0, 1.0)
+            if not np.isfinite(student).all():
+                chunk.bad = "student action is non-finite"  # the guard stops after this rollout
+                student = np.zeros_like(student)
+            use_teacher = self.rng.random(self.n_envs) < chunk.beta
+            action = np.where(use_teacher[:, None], self.teacher, student)
+            self.obs, _, term, trunc, infos = self.envs.step(action)
+            self.teacher = infos["teacher_action"].astype(np.float32)
+            self.starts = (term | trunc).astype(np.float32)
+            for m in final_metrics(infos):
+                self.episodes.append({"S": float(m["S"]), "ES": float(m["ES"]), "steps": int(m["steps"])})
+        self.replay.append(
+            {
+                "obs": {k: np.stack([c[k] for c in chunk.obs]) for k in keys},
+                "starts": np.stack(chunk.starts),
+                "teacher": np.stack(chunk.teacher),
+                "state0": chunk.state0,
+            }
+        )
+        return chunk
+
+    def rollout_bad(self, chunk: _Chunk) -> str | None:
+        return chunk.bad
+
+    # --- 2. update: `epochs` passes over the replay buffer, truncated BPTT per chunk ---
+    def update(self, it: int, chunk: _Chunk, guard: DivergenceGuard) -> dict:
+        model, args = self.model, self.args
+        model.train()
+        losses = []
+        for _ in range(args.epochs):
+            for j in self.rng.permutation(len(self.replay)):
+                loss = _loss(model, self.replay[j], args.loss)
+                guard.check({"loss": loss}, f"at iteration {it}")
+                self.opt.zero_grad(set_to_none=True)
+                loss.backward()
+                self.dist.allreduce_grads(model)
+                norm = torch.nn.utils.clip_grad_norm_(model.parameters(), args.max_grad_norm)
+                guard.check({"gradient norm": norm}, f"at iteration {it}")
+                self.opt.step()
+                losses.append(float(loss.detach()))
+        return {"loss/imitation": float(np.mean(losses))}
+
+    # --- log ---
+    def log_row(self, done: int, chunk: _Chunk, stats: dict) -> dict:
+        row = {"beta": chunk.beta, **stats, "episodes": len(self.episodes)}
+        row.update(self.dist.allreduce_mean(_episode_means(self.episodes)) if self.episodes else {})
+        return row
+
+    # --- checkpoint: model, optimiser, RNGs and the replay buffer, so --resume is bit for bit ---
+    def save(self, done: int, final: bool = False) -> Path:
+        if self.dist.is_main:
+            config = {**self.meta, "dagger": asdict(self.args), "recipe_stage": "dagger"}
             save_checkpoint(
-                last,
+                self.last,
                 {
                     "kind": CHECKPOINT_KIND,
-                    "config": {**(meta or {}), "dagger": asdict(args), "recipe_stage": "dagger"},
-                    "model": model.state_dict(),
-                    "optimizer": opt.state_dict(),
+                    "config": config,
+                    "model": self.model.state_dict(),
+                    "optimizer": self.opt.state_dict(),
                     "rng": capture_rng(),
                     "train": {
-                        "iteration": it,
-                        "env_steps": env_steps,
-                        "driver_rng": _np_rng_state(rng),
-                        "episodes": list(episodes),
-                        "replay": _pack_replay(replay),
-                        "done": done,
+                        "iteration": done,
+                        "env_steps": done * self.steps_per_iteration,
+                        "driver_rng": _np_rng_state(self.rng),
+                        "episodes": list(self.episodes),
+                        "replay": _pack_replay(self.replay),
+                        "done": final,
                     },
                 },
             )
-            if args.keep_snapshots:  # the weights only (policy.pt format): evaluate with commnav eval
+            if self.args.keep_snapshots:  # the weights only (policy.pt format): evaluate with commnav eval
                 save_checkpoint(
-                    run_dir / "snapshots" / f"it{it:05d}.pt",
+                    self.run_dir / "snapshots" / f"it{done:05d}.pt",
                     {
                         "kind": CHECKPOINT_KIND,
-                        "config": {**(meta or {}), "dagger": asdict(args), "recipe_stage": "dagger"},
-                        "model": model.state_dict(),
-                        "train_summary": {"env_steps": int(env_steps), "iteration": it},
+                        "config": config,
+                        "model": self.model.state_dict(),
+                        "train_summary": {
+                            "env_steps": int(done * self.steps_per_iteration),
+                            "iteration": done,
+                        },
                     },
                 )
-        dist.barrier()
-        return last
-
-    envs = make_vector(env_fns, workers)
-    t0, steps0 = time.monotonic(), env_steps
-    try:
-        obs = None
-        for it in range(start_it, iterations):
-            if it % args.save_every == 0 or obs is None:  # sync point (and the start of a resumed run)
-                if it % args.save_every == 0 and it > start_it:
-                    save(it)
-                    if stop_after is not None and it >= stop_after:
-                        return last
-                obs, infos = envs.reset(seed=sync_seed(args.seed, dist.rank, it))
-                teacher = infos["teacher_action"].astype(np.float32)
-                state = model.initial_state(n_envs)
-                starts = np.ones(n_envs, dtype=np.float32)
-            beta = args.beta(it, iterations)
-            chunk_obs, chunk_starts, chunk_teacher = [], [], []
-            state0 = state.numpy().copy()
-            model.eval()
-            for _ in range(args.rollout):
-                o = {k: np.asarray(obs[k], dtype=np.float32) for k in keys}
-                chunk_obs.append(o)
-                chunk_starts.append(starts.copy())
-                chunk_teacher.append(teacher)
-                with torch.no_grad():
-                    mean, _, state, _ = model.forward_step(
-                        obs_to_tensors(o, keys), state, torch.from_numpy(starts)
-                    )
-                student = mean.numpy().clip(-1.0, 1.0)
-                use_teacher = rng.random(n_envs) < beta
-                action = np.where(use_teacher[:, None], teacher, student)
-                obs, _, term, trunc, infos = envs.step(action)
-                teacher = infos["teacher_action"].astype(np.float32)
-                starts = (term | trunc).astype(np.float32)
-                for m in final_metrics(infos):
-                    episodes.append({"S": float(m["S"]), "ES": float(m["ES"]), "steps": int(m["steps"])})
-            env_steps += per_iter
-            replay.append(
-                {
-                    "obs": {k: np.stack([c[k] for c in chunk_obs]) for k in keys},
-                    "starts": np.stack(chunk_starts),
-                    "teacher": np.stack(chunk_teacher),
-                    "state0": state0,
-                }
-            )
-            model.train()
-            losses = []
-            for _ in range(args.epochs):
-                for j in rng.permutation(len(replay)):
-                    loss = _loss(model, replay[j], args.loss)
-                    if not torch.isfinite(loss):
-                        raise TrainingDiverged(_diverged("loss", loss, it, last))
-                    opt.zero_grad(set_to_none=True)
-                    loss.backward()
-                    dist.allreduce_grads(model)
-                    norm = torch.nn.utils.clip_grad_norm_(model.parameters(), args.max_grad_norm)
-                    if not torch.isfinite(norm):
-                        raise TrainingDiverged(_diverged("gradient norm", norm, it, last))
-                    opt.step()
-                    losses.append(float(loss.detach()))
-            if log is not None:
-                row = {
-                    "update": it + 1,
-                    "steps": env_steps,
-                    "phase": "dagger",
-                    "beta": beta,
-                    "loss/imitation": float(np.mean(losses)),
-                    "sps": (env_steps - steps0) / max(time.monotonic() - t0, 1e-9),
-                    "episodes": len(episodes),
-                }
-                row.update(dist.allreduce_mean(_episode_means(episodes)) if episodes else {})
-                log.log_update(row)
-        return save(iterations, done=True)
-    finally:
-        envs.close()
+        self.dist.barrier()
+        return self.last
 
 
 def _episode_means(episodes) -> dict[str, float]:
     return {k: float(np.mean([e[k] for e in episodes])) for k in ("S", "ES")}
-
-
-def _diverged(what: str, value, it: int, last: Path) -> str:
-    keep = f"the last good checkpoint {last} is kept" if last.is_file() else "no checkpoint was written yet"
-    return (
-        f"DAgger {what} is {float(value)} at iteration {it}: training stopped ({keep}); lower --bc-lr "
-        "or --max-grad-norm and resume with --resume"
-    )
 
 
 def _pack_replay(replay) -> list[dict]:

@@ -36,6 +36,7 @@ bootstrapped (Habitat treats the time limit as terminal).
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import math
 import time
@@ -56,7 +57,9 @@ from commnav.policies.checkpoint import (
     save_checkpoint,
 )
 from commnav.policies.distributed import Dist, seed_all, sync_seed
+from commnav.policies.divergence import DivergenceGuard, TrainingDiverged
 from commnav.policies.train_log import TrainLog
+from commnav.policies.train_loop import run_loop
 from commnav.tasks.vector import FINAL_METRICS_KEY
 
 __all__ = [
@@ -64,6 +67,7 @@ __all__ = [
     "LAST_CHECKPOINT",
     "NonFiniteLossError",
     "PPOArgs",
+    "PPOStage",
     "compute_gae",
     "run_ppo",
 ]
@@ -178,8 +182,8 @@ class PPOArgs:
         return {k: v for k, v in self.to_dict().items() if k not in self.RESUMABLE_CHANGES}
 
 
-class NonFiniteLossError(RuntimeError):
-    """A NaN/inf loss or gradient: training stopped before applying it; last.pt is the last good one."""
+#: The divergence error of every training loop (policies/divergence.py), under the name this module had.
+NonFiniteLossError = TrainingDiverged
 
 
 # --- GAE ---------------------------------------------------------------------------------------------------
@@ -305,298 +309,363 @@ def run_ppo(
     update is done and (at a sync point) saved.
     """
     dist = dist or Dist()
-    run_dir = Path(run_dir)
-    device = dist.device
     if len(make_env_fns) != args.num_envs:
         raise ValueError(
             f"{len(make_env_fns)} env factories for --num-envs {args.num_envs}: give one per env"
         )
     torch.set_num_threads(args.threads)
-    model.to(device)
-    steps_per_update = args.rollout * args.num_envs * dist.world_size
-    total_updates = math.ceil(args.total_steps / steps_per_update)
-    optimizer = torch.optim.Adam(model.parameters(), lr=args.lr, eps=args.adam_eps)
-    window = EpisodeWindow(args.log_window)
-    reward_moments = RunningMoments()
-    update = 0
-    ckpt_config = {**(config or {}), "ppo": args.to_dict(), "world_size": dist.world_size}
-    ckpt_config.setdefault("recipe", "ppo")
+    stage = PPOStage(args, model, Path(run_dir), dist, config)
+    stage.start(start_checkpoint, log)
+    total_updates = math.ceil(args.total_steps / stage.steps_per_iteration)
+    stage.total_updates = total_updates
+    guard = DivergenceGuard(
+        dist, "PPO", stage.last, "lower --ppo lr or --ppo max_grad_norm and resume with --resume"
+    )
+    stage.envs = make_envs(make_env_fns, args, sync_seed(args.seed, dist.rank, stage.update_index))
+    # One bar per run: a caller running several phases (train.py: DAgger, then PPO) opened it already.
+    bar = log.progress(args.total_steps) if log is not None and not log.in_progress else _null()
+    after = None if after_update is None else (lambda done: after_update(done, model))
+    try:
+        with bar:
+            return run_loop(
+                stage,
+                start=stage.update_index,
+                total=total_updates,
+                save_every=args.save_every,
+                guard=guard,
+                log=log,
+                where=lambda u: f"in update {u + 1} (env step {u * stage.steps_per_iteration:,})",
+                after=after,
+            )
+    finally:
+        stage.envs.close()
+
+
+class PPOStage:
+    """PPO's blocks of the shared loop (policies/train_loop.py): sync point, rollout, advantages and
+    losses, the log row, the checkpoint. Holds the learner's state: model, optimisers, the frozen
+    anchor, the episode window and the reward moments."""
+
+    phase = "ppo"
+
+    def __init__(self, args: PPOArgs, model: nn.Module, run_dir: Path, dist: Dist, config: dict | None):
+        self.args, self.model, self.dist = args, model, dist
+        self.device = dist.device
+        model.to(self.device)
+        self.steps_per_iteration = args.rollout * args.num_envs * dist.world_size
+        self.optimizer = torch.optim.Adam(model.parameters(), lr=args.lr, eps=args.adam_eps)
+        self.window = EpisodeWindow(args.log_window)
+        self.reward_moments = RunningMoments()
+        self.update_index = 0
+        self.anchor = None
+        self.last = run_dir / LAST_CHECKPOINT
+        self.ckpt_config = {**(config or {}), "ppo": args.to_dict(), "world_size": dist.world_size}
+        self.ckpt_config.setdefault("recipe", "ppo")
+        self.envs = None
+        self.total_updates = 1
+
+    @property
+    def optimizers(self) -> tuple:
+        return (self.optimizer, self.critic_opt)
 
     # --- start: fresh, resumed, or warm-started ---
-    resumed = False
-    if start_checkpoint is not None:
-        ckpt = load_checkpoint(start_checkpoint, kind="policy", fix="pass a training checkpoint (last.pt)")
-        train_state = ckpt.get("train", {})
-        if train_state.get("phase") == "ppo":
-            _check_resumable(ckpt, args, dist, start_checkpoint)
-            model.load_state_dict(ckpt["model"])
-            optimizer.load_state_dict(ckpt["optimizer"])
-            update = int(train_state["update"])
-            window = EpisodeWindow(args.log_window, train_state["episode_window"])
-            reward_moments = RunningMoments(*train_state["reward_moments"])
-            restore_rng(ckpt["rng"])  # re-seeded at the sync point below anyway (item 7)
-            resumed = True
-            if log is not None:
-                log.rewind(update, update * steps_per_update, phase="ppo")
+    def start(self, start_checkpoint: Path | str | None, log: TrainLog | None) -> None:
+        args, model, dist = self.args, self.model, self.dist
+        resumed = False
+        ckpt = None
+        if start_checkpoint is not None:
+            ckpt = load_checkpoint(
+                start_checkpoint, kind="policy", fix="pass a training checkpoint (last.pt)"
+            )
+            train_state = ckpt.get("train", {})
+            if train_state.get("phase") == "ppo":
+                _check_resumable(ckpt, args, dist, start_checkpoint)
+                model.load_state_dict(ckpt["model"])
+                self.optimizer.load_state_dict(ckpt["optimizer"])
+                self.update_index = int(train_state["update"])
+                self.window = EpisodeWindow(args.log_window, train_state["episode_window"])
+                self.reward_moments = RunningMoments(*train_state["reward_moments"])
+                restore_rng(ckpt["rng"])  # re-seeded at the sync point anyway (module doc)
+                resumed = True
+                if log is not None:
+                    log.rewind(self.update_index, self.update_index * self.steps_per_iteration, phase="ppo")
+            else:
+                model.load_state_dict(ckpt["model"])
+        if args.anchor_coef > 0:
+            # The starting policy, frozen (a resumed run's is in its checkpoint: the start, not the resume).
+            self.anchor = copy.deepcopy(model).eval().requires_grad_(False)
+            if resumed:
+                self.anchor.load_state_dict(ckpt["anchor_model"])
+        if not resumed:
+            if args.log_std is not None:
+                with torch.no_grad():
+                    model.log_std.fill_(float(args.log_std))
+            dist.broadcast_module(model)
+            if self.anchor is not None:
+                self.anchor.load_state_dict(model.state_dict())
+        self.critic_params = list(model.critic.parameters())
+        self.critic_opt = torch.optim.Adam(self.critic_params, lr=args.lr, eps=args.adam_eps)
+
+    # --- sync point: re-seed and reset everything (module doc) ---
+    def sync_point(self, update: int) -> None:
+        seed = sync_seed(self.args.seed, self.dist.rank, update)
+        seed_all(seed)
+        self.next_obs, _ = self.envs.reset(seed=seed)
+        N = self.args.num_envs
+        self.state = self.model.initial_state(N)
+        self.next_start = torch.ones(N, dtype=torch.bool, device=self.device)
+        self.returns_run = np.zeros(N)  # undiscounted, for the log
+        self.ret_acc = np.zeros(N)  # discounted, for the reward scale
+
+    # --- 1. rollout ---
+    def rollout(self, update: int) -> _Rollout:
+        args, model, device = self.args, self.model, self.device
+        if args.anneal_lr:
+            for g in self.optimizer.param_groups:
+                g["lr"] = args.lr * (1.0 - update / self.total_updates)
+        T, N = args.rollout, args.num_envs
+        ro = _Rollout(state0=self.state.detach().clone())
+        model.eval()
+        for t in range(T):
+            t0 = time.perf_counter()
+            obs_t = _obs_tensors(model, self.next_obs, device)
+            with torch.inference_mode():  # cheaper than no_grad; nothing here needs autograd
+                action, logp, value, self.state = model.act(obs_t, self.state, self.next_start)
+            if ro.buf is None:
+                ro.buf = _Buffer(obs_t, T, N, device)
+            ro.buf.store(t, obs_t, self.next_start, action, logp, value)
+            if not bool(torch.isfinite(action).all()):
+                # The guard stops the run after this rollout (agreed across ranks); the envs get a
+                # still action meanwhile instead of NaN.
+                ro.bad = "policy action is non-finite"
+                action = torch.zeros_like(action)
+            actions_np = action.clamp(-1.0, 1.0).cpu().numpy()
+            t1 = time.perf_counter()
+            self.next_obs, reward, terminated, truncated, infos = self.envs.step(actions_np)
+            t2 = time.perf_counter()
+            self._record_step(ro, t, reward, terminated, truncated, infos)
+            ro.t_inf += (t1 - t0) + (time.perf_counter() - t2)
+            ro.t_env += t2 - t1
+        return ro
+
+    def _record_step(self, ro: _Rollout, t: int, reward, terminated, truncated, infos) -> None:
+        """Rewards, time-limit bootstraps and finished episodes of one step into the rollout."""
+        args, model, device, buf = self.args, self.model, self.device, ro.buf
+        reward_np = np.asarray(reward, dtype=np.float32)
+        self.returns_run += reward_np
+        ro.reward_sum += float(reward_np.sum())
+        bootstrap = np.flatnonzero(np.asarray(truncated) & ~np.asarray(terminated))
+        if bootstrap.size:
+            # A time limit is not a terminal state: add gamma * V(final obs) (SB3's fix).
+            keys = getattr(model, "keys", None) or list(self.next_obs)
+            final = {k: np.stack([infos["final_obs"][i][k] for i in bootstrap]) for k in keys}
+            with torch.inference_mode():
+                idx = torch.as_tensor(bootstrap, device=device)
+                v_final = model.act(
+                    _obs_tensors(model, final, device),
+                    self.state[idx],
+                    torch.zeros(len(bootstrap), dtype=torch.bool, device=device),
+                    deterministic=True,
+                )[2]
+            buf.bootstrap[t, idx] = args.gamma * v_final
         else:
-            model.load_state_dict(ckpt["model"])
-    anchor = None
-    if args.anchor_coef > 0:
-        # The starting policy, frozen (a resumed run's is in its checkpoint: the start, not the resume).
-        import copy
+            buf.bootstrap[t] = 0.0
+        buf.rewards[t] = torch.as_tensor(reward_np, device=device)
+        self.ret_acc = self.ret_acc * args.gamma + reward_np
+        buf.returns_seen[t] = self.ret_acc
+        done = np.asarray(terminated) | np.asarray(truncated)
+        for i in np.flatnonzero(done):
+            fin = infos["final_info"][i] or {}
+            metrics = dict(fin.get(FINAL_METRICS_KEY) or {})
+            metrics["ep_steps"] = metrics.get("steps")
+            metrics["ep_return"] = float(self.returns_run[i])
+            self.returns_run[i] = 0.0
+            ro.finished.append(metrics)
+        self.ret_acc[done] = 0.0
+        self.next_start = torch.as_tensor(done, device=device)
 
-        anchor = copy.deepcopy(model).eval().requires_grad_(False)
-        if resumed:
-            anchor.load_state_dict(ckpt["anchor_model"])
-    if not resumed:
-        if args.log_std is not None:
-            with torch.no_grad():
-                model.log_std.fill_(float(args.log_std))
-        dist.broadcast_module(model)
-        if anchor is not None:
-            anchor.load_state_dict(model.state_dict())
-    critic_params = list(model.critic.parameters())
-    critic_opt = torch.optim.Adam(critic_params, lr=args.lr, eps=args.adam_eps)
-    last_path = run_dir / LAST_CHECKPOINT
+    def rollout_bad(self, ro: _Rollout) -> str | None:
+        return ro.bad
 
-    def save(at_update: int) -> None:
-        if dist.is_main:
+    # --- 2. advantages ---
+    def advantages(self, ro: _Rollout) -> None:
+        args, model, buf, dist = self.args, self.model, ro.buf, self.dist
+        with torch.inference_mode():
+            next_value = model.act(
+                _obs_tensors(model, self.next_obs, self.device),
+                self.state,
+                self.next_start,
+                deterministic=True,
+            )[2]
+        if args.norm_reward:
+            g = buf.returns_seen
+            self.reward_moments.update(dist.allreduce_mean({"m": g.mean(), "sq": (g**2).mean()}), g.size)
+            ro.reward_scale = 1.0 / math.sqrt(self.reward_moments.var + 1e-8)
+        rewards = buf.rewards * ro.reward_scale + buf.bootstrap  # V is in the scaled units already
+        if self.anchor is not None:
+            with torch.no_grad():  # the start's action means on this rollout, once
+                ro.anchor_mean = self.anchor.action_mean_sequence(buf.obs, ro.state0, buf.starts)
+        adv, ro.returns = compute_gae(
+            rewards, buf.values, buf.starts, next_value, self.next_start, args.gamma, args.gae_lambda
+        )
+        if args.norm_adv:
+            moments = dist.allreduce_mean({"m": adv.mean().item(), "sq": (adv**2).mean().item()})
+            std = math.sqrt(max(moments["sq"] - moments["m"] ** 2, 0.0))
+            adv = (adv - moments["m"]) / (std + 1e-8)
+        ro.adv = adv
+
+    # --- 3. PPO epochs over recurrent minibatches ---
+    def update(self, update: int, ro: _Rollout, guard: DivergenceGuard) -> dict[str, list[float]]:
+        args, model = self.args, self.model
+        t3 = time.perf_counter()
+        self.advantages(ro)
+        if args.update_threads:
+            torch.set_num_threads(args.update_threads)
+        model.train()
+        ro.warmup = warmup = update < args.critic_warmup
+        opt = self.critic_opt if warmup else self.optimizer
+        params = self.critic_params if warmup else list(model.parameters())
+        where = f"in update {update + 1} (env step {update * self.steps_per_iteration:,})"
+        stats: dict[str, list[float]] = {}
+        for _epoch in range(args.epochs):
+            for idx in torch.randperm(args.num_envs).chunk(args.minibatches):
+                idx = idx.to(self.device)
+                loss, terms = self.losses(ro, idx, warmup)
+                guard.check(
+                    {"loss": loss, "policy loss": terms["loss/policy"], "value loss": terms["loss/value"]},
+                    where,
+                )
+                opt.zero_grad(set_to_none=True)
+                loss.backward()
+                self.dist.allreduce_grads(model)
+                grad_norm = nn.utils.clip_grad_norm_(params, args.max_grad_norm)
+                guard.check({"gradient norm": grad_norm}, where)
+                opt.step()
+                terms["grad_norm"] = grad_norm
+                for k, v in terms.items():
+                    stats.setdefault(k, []).append(float(v.detach()))
+        if args.update_threads:
+            torch.set_num_threads(args.threads)
+        ro.t_update = time.perf_counter() - t3
+        return stats
+
+    def losses(self, ro: _Rollout, idx: torch.Tensor, warmup: bool) -> tuple[torch.Tensor, dict]:
+        """The minibatch ``idx`` (env columns) of the rollout: the loss to minimise and its terms."""
+        args, model, buf, device = self.args, self.model, ro.buf, self.device
+        with torch.autocast(device.type, dtype=torch.bfloat16, enabled=args.bf16):
+            logp, entropy, value = model.evaluate_actions(
+                {k: v[:, idx] for k, v in buf.obs.items()},
+                ro.state0[idx],
+                buf.starts[:, idx],
+                buf.actions[:, idx],
+            )
+        logp, entropy, value = logp.float(), entropy.float(), value.float()
+        log_ratio = logp - buf.logp[:, idx]
+        ratio = log_ratio.exp()
+        mb_adv = ro.adv[:, idx]
+        pg_loss = torch.max(-mb_adv * ratio, -mb_adv * ratio.clamp(1 - args.clip, 1 + args.clip)).mean()
+        old_v, mb_ret = buf.values[:, idx], ro.returns[:, idx]
+        if args.clip_value:
+            v_clipped = old_v + (value - old_v).clamp(-args.clip, args.clip)
+            v_loss = 0.5 * torch.max((value - mb_ret) ** 2, (v_clipped - mb_ret) ** 2).mean()
+        else:
+            v_loss = 0.5 * ((value - mb_ret) ** 2).mean()
+        ent = entropy.mean()
+        anchor_loss = torch.zeros(())
+        if self.anchor is not None and not warmup:
+            with torch.autocast(device.type, dtype=torch.bfloat16, enabled=args.bf16):
+                mean = model.action_mean_sequence(
+                    {k: v[:, idx] for k, v in buf.obs.items()}, ro.state0[idx], buf.starts[:, idx]
+                )
+            anchor_loss = ((mean.float() - ro.anchor_mean[:, idx]) ** 2).sum(-1).mean()
+        if warmup:
+            loss = args.value_coef * v_loss
+        else:
+            loss = pg_loss - args.entropy_coef * ent + args.value_coef * v_loss
+            loss = loss + args.anchor_coef * anchor_loss
+        with torch.no_grad():
+            approx_kl = ((ratio - 1) - log_ratio).mean()
+            clip_frac = ((ratio - 1).abs() > args.clip).float().mean()
+        terms = {
+            "loss/policy": pg_loss,
+            "loss/value": v_loss,
+            "loss/entropy": ent,
+            "approx_kl": approx_kl,
+            "clip_frac": clip_frac,
+        }
+        if self.anchor is not None:
+            terms["loss/anchor"] = anchor_loss
+        return loss, terms
+
+    # --- log (means over ranks) ---
+    def log_row(self, done: int, ro: _Rollout, stats: dict) -> dict:
+        args, dist, buf = self.args, self.dist, ro.buf
+        totals = dist.allreduce_sum(_episode_totals(ro.finished))
+        self.window.add(totals)
+        row = dist.allreduce_mean({k: float(np.mean(v)) for k, v in stats.items()})
+        with torch.no_grad():
+            ev = _explained_variance(buf.values, ro.returns)
+        opt = self.critic_opt if ro.warmup else self.optimizer
+        row.update(
+            {
+                "lr": opt.param_groups[0]["lr"],
+                "critic_only": ro.warmup,
+                "log_std": float(self.model.log_std.detach().mean()),
+                "value_mean": float(buf.values.mean()),
+                "reward_mean": ro.reward_sum / (args.rollout * args.num_envs),
+                "reward_scale": ro.reward_scale,
+                "explained_variance": ev,
+                "episodes": int(totals["n"]),
+                "time/env_s": ro.t_env,
+                "time/inference_s": ro.t_inf,
+                "time/update_s": ro.t_update,
+                **self.window.means(),
+            }
+        )
+        return row
+
+    # --- checkpoint (rank 0 writes; every rank waits for it) ---
+    def save(self, done: int, final: bool = False) -> Path:
+        if self.dist.is_main:
             save_checkpoint(
-                last_path,
+                self.last,
                 {
                     "kind": "policy",
-                    "config": ckpt_config,
-                    "model": model.state_dict(),
-                    "optimizer": optimizer.state_dict(),
+                    "config": self.ckpt_config,
+                    "model": self.model.state_dict(),
+                    "optimizer": self.optimizer.state_dict(),
                     "rng": capture_rng(),
-                    **({"anchor_model": anchor.state_dict()} if anchor is not None else {}),
+                    **({"anchor_model": self.anchor.state_dict()} if self.anchor is not None else {}),
                     "train": {
                         "phase": "ppo",
-                        "update": at_update,
-                        "env_steps": at_update * steps_per_update,
-                        "episode_window": list(window.entries),
-                        "reward_moments": reward_moments.as_list(),
+                        "update": done,
+                        "env_steps": done * self.steps_per_iteration,
+                        "episode_window": list(self.window.entries),
+                        "reward_moments": self.reward_moments.as_list(),
                     },
                 },
             )
-        dist.barrier()  # no rank runs ahead of a checkpoint another might resume from
+        self.dist.barrier()  # no rank runs ahead of a checkpoint another might resume from
+        return self.last
 
-    envs = make_envs(make_env_fns, args, sync_seed(args.seed, dist.rank, update))
-    T, N = args.rollout, args.num_envs
-    # One bar per run: a caller running several phases (train.py: DAgger, then PPO) opened it already.
-    bar = log.progress(args.total_steps) if log is not None and not log.in_progress else _null()
-    try:
-        with bar:
-            first = True
-            while update < total_updates:
-                # --- sync point: checkpoint, then re-seed and reset everything (module doc) ---
-                # (also the first update of a run resumed from a final checkpoint off the grid)
-                if first or update % args.save_every == 0:
-                    first = False
-                    seed_all(sync_seed(args.seed, dist.rank, update))
-                    next_obs, _ = envs.reset(seed=sync_seed(args.seed, dist.rank, update))
-                    state = model.initial_state(N)
-                    next_start = torch.ones(N, dtype=torch.bool, device=device)
-                    returns_run = np.zeros(N)  # undiscounted, for the log
-                    ret_acc = np.zeros(N)  # discounted, for the reward scale
-                if args.anneal_lr:
-                    for g in optimizer.param_groups:
-                        g["lr"] = args.lr * (1.0 - update / total_updates)
-                t_start = time.perf_counter()
-                t_env = t_inf = 0.0
-                finished: list[dict] = []
-                reward_sum = 0.0  # the env's rewards, for the log
-                model.eval()
 
-                # --- 1. rollout ---
-                state0 = state.detach().clone()
-                buf = None
-                for t in range(T):
-                    t0 = time.perf_counter()
-                    obs_t = _obs_tensors(model, next_obs, device)
-                    with torch.inference_mode():  # cheaper than no_grad; nothing here needs autograd
-                        action, logp, value, state = model.act(obs_t, state, next_start)
-                    if buf is None:
-                        buf = _Buffer(obs_t, T, N, device)
-                    buf.store(t, obs_t, next_start, action, logp, value)
-                    actions_np = action.clamp(-1.0, 1.0).cpu().numpy()
-                    t1 = time.perf_counter()
-                    next_obs, reward, terminated, truncated, infos = envs.step(actions_np)
-                    t2 = time.perf_counter()
-                    reward_np = np.asarray(reward, dtype=np.float32)
-                    returns_run += reward_np
-                    reward_sum += float(reward_np.sum())
-                    reward = torch.as_tensor(reward_np, device=device)
-                    bootstrap = np.flatnonzero(np.asarray(truncated) & ~np.asarray(terminated))
-                    if bootstrap.size:
-                        # A time limit is not a terminal state: add gamma * V(final obs) (SB3's fix).
-                        keys = getattr(model, "keys", None) or list(next_obs)
-                        final = {k: np.stack([infos["final_obs"][i][k] for i in bootstrap]) for k in keys}
-                        with torch.inference_mode():
-                            idx = torch.as_tensor(bootstrap, device=device)
-                            v_final = model.act(
-                                _obs_tensors(model, final, device),
-                                state[idx],
-                                torch.zeros(len(bootstrap), dtype=torch.bool, device=device),
-                                deterministic=True,
-                            )[2]
-                        buf.bootstrap[t, idx] = args.gamma * v_final
-                    else:
-                        buf.bootstrap[t] = 0.0
-                    buf.rewards[t] = reward
-                    ret_acc = ret_acc * args.gamma + reward_np
-                    buf.returns_seen[t] = ret_acc
-                    done = np.asarray(terminated) | np.asarray(truncated)
-                    for i in np.flatnonzero(done):
-                        fin = infos["final_info"][i] or {}
-                        metrics = dict(fin.get(FINAL_METRICS_KEY) or {})
-                        metrics["ep_steps"] = metrics.get("steps")
-                        metrics["ep_return"] = float(returns_run[i])
-                        returns_run[i] = 0.0
-                        finished.append(metrics)
-                    ret_acc[done] = 0.0
-                    next_start = torch.as_tensor(done, device=device)
-                    t_inf += (t1 - t0) + (time.perf_counter() - t2)
-                    t_env += t2 - t1
+@dataclass
+class _Rollout:
+    """One rollout of this rank and what the update derives from it."""
 
-                # --- 2. advantages ---
-                t3 = time.perf_counter()
-                with torch.inference_mode():
-                    next_value = model.act(
-                        _obs_tensors(model, next_obs, device), state, next_start, deterministic=True
-                    )[2]
-                if args.norm_reward:
-                    g = buf.returns_seen
-                    reward_moments.update(dist.allreduce_mean({"m": g.mean(), "sq": (g**2).mean()}), g.size)
-                    reward_scale = 1.0 / math.sqrt(reward_moments.var + 1e-8)
-                else:
-                    reward_scale = 1.0
-                rewards = buf.rewards * reward_scale + buf.bootstrap  # V is in the scaled units already
-                if anchor is not None:
-                    with torch.no_grad():  # the start's action means on this rollout, once
-                        anchor_mean = anchor.action_mean_sequence(buf.obs, state0, buf.starts)
-                adv, returns = compute_gae(
-                    rewards, buf.values, buf.starts, next_value, next_start, args.gamma, args.gae_lambda
-                )
-                if args.norm_adv:
-                    moments = dist.allreduce_mean({"m": adv.mean().item(), "sq": (adv**2).mean().item()})
-                    std = math.sqrt(max(moments["sq"] - moments["m"] ** 2, 0.0))
-                    adv = (adv - moments["m"]) / (std + 1e-8)
-
-                # --- 3. PPO epochs over recurrent minibatches ---
-                if args.update_threads:
-                    torch.set_num_threads(args.update_threads)
-                model.train()
-                warmup = update < args.critic_warmup
-                opt = critic_opt if warmup else optimizer
-                stats: dict[str, list[float]] = {}
-                for _epoch in range(args.epochs):
-                    for idx in torch.randperm(N).chunk(args.minibatches):
-                        idx = idx.to(device)
-                        with torch.autocast(device.type, dtype=torch.bfloat16, enabled=args.bf16):
-                            logp, entropy, value = model.evaluate_actions(
-                                {k: v[:, idx] for k, v in buf.obs.items()},
-                                state0[idx],
-                                buf.starts[:, idx],
-                                buf.actions[:, idx],
-                            )
-                        logp, entropy, value = logp.float(), entropy.float(), value.float()
-                        log_ratio = logp - buf.logp[:, idx]
-                        ratio = log_ratio.exp()
-                        mb_adv = adv[:, idx]
-                        pg_loss = torch.max(
-                            -mb_adv * ratio, -mb_adv * ratio.clamp(1 - args.clip, 1 + args.clip)
-                        ).mean()
-                        old_v, mb_ret = buf.values[:, idx], returns[:, idx]
-                        if args.clip_value:
-                            v_clipped = old_v + (value - old_v).clamp(-args.clip, args.clip)
-                            v_loss = 0.5 * torch.max((value - mb_ret) ** 2, (v_clipped - mb_ret) ** 2).mean()
-                        else:
-                            v_loss = 0.5 * ((value - mb_ret) ** 2).mean()
-                        ent = entropy.mean()
-                        anchor_loss = torch.zeros(())
-                        if anchor is not None and not warmup:
-                            with torch.autocast(device.type, dtype=torch.bfloat16, enabled=args.bf16):
-                                mean = model.action_mean_sequence(
-                                    {k: v[:, idx] for k, v in buf.obs.items()},
-                                    state0[idx],
-                                    buf.starts[:, idx],
-                                )
-                            anchor_loss = ((mean.float() - anchor_mean[:, idx]) ** 2).sum(-1).mean()
-                        if warmup:
-                            loss = args.value_coef * v_loss
-                        else:
-                            loss = pg_loss - args.entropy_coef * ent + args.value_coef * v_loss
-                            loss = loss + args.anchor_coef * anchor_loss
-                        _check_finite(
-                            dist,
-                            {"loss": loss, "policy loss": pg_loss, "value loss": v_loss},
-                            update,
-                            steps_per_update,
-                            last_path,
-                        )
-                        opt.zero_grad(set_to_none=True)
-                        loss.backward()
-                        dist.allreduce_grads(model)
-                        params = critic_params if warmup else list(model.parameters())
-                        grad_norm = nn.utils.clip_grad_norm_(params, args.max_grad_norm)
-                        _check_finite(dist, {"gradient norm": grad_norm}, update, steps_per_update, last_path)
-                        opt.step()
-                        with torch.no_grad():
-                            approx_kl = ((ratio - 1) - log_ratio).mean()
-                            clip_frac = ((ratio - 1).abs() > args.clip).float().mean()
-                        for k, v in (
-                            ("loss/policy", pg_loss),
-                            ("loss/value", v_loss),
-                            ("loss/entropy", ent),
-                            ("approx_kl", approx_kl),
-                            ("clip_frac", clip_frac),
-                            ("grad_norm", grad_norm),
-                        ):
-                            stats.setdefault(k, []).append(float(v.detach()))
-                        if anchor is not None:
-                            stats.setdefault("loss/anchor", []).append(float(anchor_loss.detach()))
-                if args.update_threads:
-                    torch.set_num_threads(args.threads)
-                t_update = time.perf_counter() - t3
-                update += 1
-
-                # --- log (means over ranks), then the checkpoint of a sync point ---
-                totals = dist.allreduce_sum(_episode_totals(finished))
-                window.add(totals)
-                row = dist.allreduce_mean({k: float(np.mean(v)) for k, v in stats.items()})
-                wall = time.perf_counter() - t_start
-                with torch.no_grad():
-                    ev = _explained_variance(buf.values, returns)
-                row.update(
-                    {
-                        "phase": "ppo",
-                        "update": update,
-                        "steps": update * steps_per_update,
-                        "steps_per_s": steps_per_update / wall,
-                        "lr": opt.param_groups[0]["lr"],
-                        "critic_only": warmup,
-                        "log_std": float(model.log_std.detach().mean()),
-                        "value_mean": float(buf.values.mean()),
-                        "reward_mean": reward_sum / (T * N),
-                        "reward_scale": reward_scale,
-                        "explained_variance": ev,
-                        "episodes": int(totals["n"]),
-                        "time/env_s": t_env,
-                        "time/inference_s": t_inf,
-                        "time/update_s": t_update,
-                        **window.means(),
-                    }
-                )
-                if log is not None:
-                    log.log_update(row)
-                if update % args.save_every == 0 or update == total_updates:
-                    save(update)
-                if after_update is not None:
-                    after_update(update, model)
-    finally:
-        envs.close()
-    return last_path
+    state0: torch.Tensor
+    buf: _Buffer | None = None
+    finished: list = field(default_factory=list)
+    reward_sum: float = 0.0  # the env's rewards, for the log
+    reward_scale: float = 1.0
+    t_env: float = 0.0
+    t_inf: float = 0.0
+    t_update: float = 0.0
+    bad: str | None = None
+    warmup: bool = False
+    adv: torch.Tensor | None = None
+    returns: torch.Tensor | None = None
+    anchor_mean: torch.Tensor | None = None
 
 
 class _null:
@@ -629,23 +698,6 @@ class _Buffer:
 def _explained_variance(values: torch.Tensor, returns: torch.Tensor) -> float:
     var = returns.var().item()
     return math.nan if var == 0 else 1.0 - (returns - values).var().item() / var
-
-
-def _check_finite(
-    dist: Dist, values: dict[str, torch.Tensor], update: int, steps_per_update: int, last: Path
-):
-    bad = {k: float(v.detach()) for k, v in values.items() if not torch.isfinite(v).all()}
-    if dist.any(bool(bad)):
-        what = ", ".join(f"{k} {v}" for k, v in bad.items()) or "a non-finite value on another rank"
-        keep = (
-            f"{last} (the last good checkpoint) is kept"
-            if last.is_file()
-            else "no checkpoint was written yet"
-        )
-        raise NonFiniteLossError(
-            f"{what} in update {update + 1} (env step {update * steps_per_update:,}): training stopped "
-            f"before applying it; {keep}: lower --lr or --max-grad-norm and resume with --resume"
-        )
 
 
 def _check_resumable(ckpt: dict, args: PPOArgs, dist: Dist, path) -> None:
