@@ -459,7 +459,7 @@ class DAggerStage:
                 self.dist.allreduce_grads(model)
                 norm = torch.nn.utils.clip_grad_norm_(model.parameters(), args.max_grad_norm)
                 guard.check({"gradient norm": norm}, f"at iteration {it}")
-                self.opt.step()
+                guard.step(self.opt, f"at iteration {it}")
                 losses.append(float(loss.detach()))
         return {"loss/imitation": float(np.mean(losses))}
 

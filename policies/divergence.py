@@ -16,7 +16,14 @@ from pathlib import Path
 
 import torch
 
-__all__ = ["TrainingDiverged", "DivergenceGuard", "nonfinite"]
+__all__ = [
+    "DivergenceGuard",
+    "TrainingDiverged",
+    "nonfinite",
+    "nonfinite_grads",
+    "nonfinite_state",
+    "try_step",
+]
 
 
 class TrainingDiverged(RuntimeError):
@@ -57,6 +64,27 @@ def nonfinite_state(model: torch.nn.Module, optimizers=()) -> str | None:
     return None
 
 
+def nonfinite_grads(model: torch.nn.Module) -> str | None:
+    """The first parameter whose gradient is not finite, by name, else None."""
+    for name, p in model.named_parameters():
+        if p.grad is not None and not torch.isfinite(p.grad).all():
+            return f"gradient of {name} is non-finite"
+    return None
+
+
+def try_step(optimizer: torch.optim.Optimizer) -> str | None:
+    """``optimizer.step()``; a step too large for float32 (Adam's first step is lr / (1 - beta1), so
+    lr 1e38 overflows inside torch) is returned as a description instead of raised."""
+    try:
+        optimizer.step()
+    except RuntimeError as exc:
+        if "overflow" not in str(exc):
+            raise
+        lr = optimizer.param_groups[0].get("lr")
+        return f"optimizer step overflows float32 (learning rate {lr:g})"
+    return None
+
+
 class DivergenceGuard:
     """Raises :class:`TrainingDiverged` on every rank when any rank saw a non-finite value.
 
@@ -69,6 +97,10 @@ class DivergenceGuard:
     def check(self, values: Mapping, where: str) -> None:
         """Before an optimiser step: the losses and the gradient norm (tensors or floats)."""
         self.agree(nonfinite(values), where)
+
+    def step(self, optimizer: torch.optim.Optimizer, where: str) -> None:
+        """``optimizer.step()``, with an overflow inside it stopping every rank (one line)."""
+        self.agree(try_step(optimizer), where)
 
     def check_state(self, model: torch.nn.Module, optimizers, where: str) -> None:
         """After an update, before its checkpoint: every weight and optimiser moment."""

@@ -540,7 +540,7 @@ class PPOStage:
                 self.dist.allreduce_grads(model)
                 grad_norm = nn.utils.clip_grad_norm_(params, args.max_grad_norm)
                 guard.check({"gradient norm": grad_norm}, where)
-                opt.step()
+                guard.step(opt, where)
                 terms["grad_norm"] = grad_norm
                 for k, v in terms.items():
                     stats.setdefault(k, []).append(float(v.detach()))

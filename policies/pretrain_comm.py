@@ -11,8 +11,9 @@ Loss: Huber (delta 1 m) on the 3D position in metres by default, ``loss="l2"`` f
 Huber because the metric is the mean distance and x_h = 0 targets are far and spread out: the squared
 error lets those few large residuals dominate the gradient (and pulls towards the conditional mean).
 
-A non-finite loss or validation error stops training with :class:`NonFiniteLossError` naming the epoch
-and step; ``best.pt``/``last.pt`` are left as they were (the last good epoch).
+A non-finite loss, gradient, optimiser step, weight, optimiser moment or validation error stops training
+with :class:`NonFiniteLossError` (policies/divergence.py) naming the epoch and step; ``best.pt``/``last.pt``
+are left as they were (the last good epoch).
 
 Writes into ``out``: ``best.pt``, ``last.pt``, ``comm_run.json`` (options, data sizes, history, wall time,
 samples/s) and ``val_predictions.npz`` (for the report: per validation instance the prediction, target,
@@ -47,6 +48,12 @@ from commnav.policies.comm_net import (
     geometric_estimates,
     scalar_features,
 )
+from commnav.policies.divergence import (
+    TrainingDiverged,
+    nonfinite_grads,
+    nonfinite_state,
+    try_step,
+)
 from commnav.tasks.comm_data import CommDataset
 from commnav.tasks.config import TaskConfig
 
@@ -64,8 +71,8 @@ _STRUCT_FIELDS = ("x_h", "x_t", "x_l", "x_d", "x_p", "target")
 _EVAL_BATCH = 8192
 
 
-class NonFiniteLossError(RuntimeError):
-    """Training produced a NaN/inf: the message names where, and the checkpoint that was kept."""
+#: The divergence error of every training loop (policies/divergence.py), under the name this module had.
+NonFiniteLossError = TrainingDiverged
 
 
 @dataclass
@@ -508,7 +515,9 @@ def pretrain_comm(args: PretrainArgs) -> dict:
                     raise NonFiniteLossError(_nonfinite_msg("training loss", value, epoch, step, out, state))
                 opt.zero_grad(set_to_none=True)
                 loss.backward()
-                opt.step()
+                bad = nonfinite_grads(model) or try_step(opt)
+                if bad:
+                    raise NonFiniteLossError(_nonfinite_msg(bad, None, epoch, step, out, state))
                 loss_sum += value
                 done = min((step + 1) * bs, n)
                 bar.update(
@@ -520,9 +529,12 @@ def pretrain_comm(args: PretrainArgs) -> dict:
             train_s, cpu_s = time.perf_counter() - t0, time.process_time() - c0
             err = ground_error(predict(model, val), val.target.numpy())
             val_mean = float(err.mean())
-            if not math.isfinite(val_mean):
+            bad = nonfinite_state(model, (opt,))
+            if bad or not math.isfinite(val_mean):
                 raise NonFiniteLossError(
-                    _nonfinite_msg("validation error", val_mean, epoch, None, out, state)
+                    _nonfinite_msg(
+                        bad or "validation error", None if bad else val_mean, epoch, None, out, state
+                    )
                 )
             state["train_s"] += train_s
             state["epoch"] = epoch + 1
@@ -633,14 +645,17 @@ def _summary_of(state: dict) -> dict:
     }
 
 
-def _nonfinite_msg(what: str, value: float, epoch: int, step: int | None, out: Path, state: dict) -> str:
+def _nonfinite_msg(
+    what: str, value: float | None, epoch: int, step: int | None, out: Path, state: dict
+) -> str:
+    """``what`` became ``value`` (or, with value None, ``what`` says it all: "gradient of x is ...")."""
     where = f"epoch {epoch + 1}" + (f" step {step + 1}" if step is not None else "")
     kept = (
         f"kept the last good checkpoint {out / LAST} (epoch {state['epoch']}, best {out / BEST})"
         if state["epoch"] > 0
         else "no epoch had finished, so no checkpoint was written"
     )
+    became = what if value is None else f"{what} became {value}"
     return (
-        f"{what} became {value} at {where}: stopped; {kept}. Lower --lr (or use --loss huber) and "
-        f"continue with --resume"
+        f"{became} at {where}: stopped; {kept}. Lower --lr (or use --loss huber) and continue with --resume"
     )

@@ -76,3 +76,25 @@ def toy_model(seed: int = 0):
 
     torch.manual_seed(seed)
     return build_actor_critic("ddppo", ToyEnv().observation_space, NetConfig(hidden=32, embed=32))
+
+
+class TeacherToyEnv(ToyEnv):
+    """The toy env with a teacher's label in every info (`teacher_action`: the best action), for DAgger."""
+
+    def reset(self, *, seed=None, options=None):
+        obs, info = super().reset(seed=seed, options=options)
+        return obs, {**info, "teacher_action": (2 * self._goal - 1).astype(np.float32)}
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = super().step(action)
+        return (
+            obs,
+            reward,
+            terminated,
+            truncated,
+            {**info, "teacher_action": (2 * self._goal - 1).astype(np.float32)},
+        )
+
+
+def teacher_toy_env_fns(n: int) -> list:
+    return [TeacherToyEnv for _ in range(n)]

@@ -206,3 +206,52 @@ def test_dagger_then_ppo(built_scenes_root, tmp_path):
     from commnav.policies.train_log import read_train_log
 
     assert {r["phase"] for r in read_train_log(tmp_path)} == {"dagger", "ppo"}
+
+
+# --- divergence (policies/divergence.py): one line, the last good checkpoint kept ---
+def test_an_overflowing_learning_rate_is_a_one_line_stop(built_scenes_root, tmp_path):
+    # --bc-lr 1e38: Adam's first step (lr / 0.1) overflows float32 inside torch (was its traceback).
+    args = DAggerArgs(steps=2 * 8 * 4, rollout=8, lr=1e38, replay=1, epochs=1, save_every=2)
+    with pytest.raises(TrainingDiverged) as err:
+        run(built_scenes_root, tmp_path, args)
+    msg = str(err.value)
+    assert "\n" not in msg and "optimizer step overflows float32" in msg and "--bc-lr" in msg, msg
+
+
+def test_huge_learning_rate_stops_and_keeps_the_last_good_checkpoint(
+    built_scenes_root, tmp_path, monkeypatch
+):
+    real = dagger_mod.DAggerStage.update
+
+    def lr_jumps(self, it, chunk, guard):  # a good start, then lr 1e30 from iteration 2 on
+        if it == 2:
+            for g in self.opt.param_groups:
+                g["lr"] = 1e30
+        return real(self, it, chunk, guard)
+
+    monkeypatch.setattr(dagger_mod.DAggerStage, "update", lr_jumps)
+    args = DAggerArgs(steps=2 * 8 * 6, rollout=8, replay=1, epochs=1, save_every=2)
+    with pytest.raises(TrainingDiverged) as err:
+        run(built_scenes_root, tmp_path, args)
+    assert "\n" not in str(err.value) and "at iteration 3" in str(err.value), err.value
+    ck = load_checkpoint(tmp_path / "last.pt", kind="policy")
+    assert ck["train"]["iteration"] == 2 and all(torch.isfinite(v).all() for v in ck["model"].values())
+
+
+def test_non_finite_weights_are_never_checkpointed(built_scenes_root, tmp_path, monkeypatch):
+    real = dagger_mod.DAggerStage.update
+
+    def poisoned(self, it, chunk, guard):
+        stats = real(self, it, chunk, guard)
+        if it == 1:  # the update of iteration 1 left a NaN weight (finite loss and gradient)
+            with torch.no_grad():
+                self.model.critic.bias.fill_(float("nan"))
+        return stats
+
+    monkeypatch.setattr(dagger_mod.DAggerStage, "update", poisoned)
+    args = DAggerArgs(steps=2 * 8 * 4, rollout=8, replay=1, epochs=1, save_every=2)
+    with pytest.raises(
+        TrainingDiverged, match=r"weight critic.bias is non-finite at iteration 1.*no checkpoint"
+    ):
+        run(built_scenes_root, tmp_path, args)
+    assert not (tmp_path / "last.pt").exists()

@@ -202,3 +202,85 @@ def test_anchor_keeps_the_action_means_near_the_start_and_resumes(tmp_path):
     )
     ckpt = load_checkpoint(tmp_path / "100.0" / "last.pt")
     assert all(torch.equal(ckpt["anchor_model"][k], v) for k, v in toy_model().state_dict().items())
+
+
+# --- divergence: every kind of non-finite value is a one-line stop that keeps the last good checkpoint ---
+def _diverge(tmp_path, args, model=None, fns=None) -> str:
+    with pytest.raises(NonFiniteLossError) as err:
+        run_ppo(args, model or toy_model(), fns or toy_env_fns(4), tmp_path)
+    msg = str(err.value)
+    assert "\n" not in msg and msg.startswith("PPO "), msg
+    return msg
+
+
+def _finite_checkpoint(path, update):
+    ckpt = load_checkpoint(path / "last.pt", kind="policy")
+    assert ckpt["train"]["update"] == update
+    assert all(torch.isfinite(v).all() for v in ckpt["model"].values())
+    for state in ckpt["optimizer"]["state"].values():
+        assert all(torch.isfinite(t).all() for t in state.values() if isinstance(t, torch.Tensor))
+
+
+def test_a_huge_learning_rate_is_a_one_line_stop(tmp_path):
+    # lr 1e30: the first step throws the weights to ~1e30, the next forward pass overflows.
+    msg = _diverge(tmp_path, toy_args(lr=1e30, save_every=1, epochs=1, minibatches=1, total_steps=4 * 16 * 6))
+    assert "lower --ppo lr" in msg and "last good checkpoint) is kept" in msg
+    _finite_checkpoint(tmp_path, 1)
+
+
+def test_an_overflowing_optimizer_step_is_a_one_line_stop(tmp_path):
+    msg = _diverge(tmp_path, toy_args(lr=1e38))  # Adam's first step lr / 0.1 overflows float32 in torch
+    assert "optimizer step overflows" in msg and "no checkpoint was written yet" in msg
+
+
+def test_a_non_finite_gradient_stops_before_the_step(tmp_path):
+    model = toy_model()
+    calls = {"n": 0}
+
+    def poison(grad):
+        calls["n"] += 1
+        return grad * float("nan") if calls["n"] > 8 else grad  # updates 1-2 fine (2 x 2 steps each)
+
+    model.critic.weight.register_hook(poison)
+    msg = _diverge(tmp_path, toy_args(total_steps=4 * 16 * 6), model)
+    assert "gradient norm is nan in update 3" in msg
+    _finite_checkpoint(tmp_path, 2)
+
+
+@pytest.mark.parametrize("where", ["weight", "optimizer state"])
+def test_non_finite_weights_or_optimizer_state_are_never_checkpointed(tmp_path, monkeypatch, where):
+    from commnav.policies.ppo import PPOStage
+
+    real = PPOStage.update
+
+    def poisoned(self, update, ro, guard):
+        stats = real(self, update, ro, guard)
+        if update == 2:  # the third update's step went bad without a bad loss or gradient
+            with torch.no_grad():
+                if where == "weight":
+                    self.model.critic.bias.fill_(float("inf"))
+                else:
+                    next(iter(self.optimizer.state.values()))["exp_avg_sq"].fill_(float("nan"))
+        return stats
+
+    monkeypatch.setattr(PPOStage, "update", poisoned)
+    msg = _diverge(tmp_path, toy_args(total_steps=4 * 16 * 6))
+    assert f"{where} " in msg and "is non-finite in update 3" in msg, msg
+    _finite_checkpoint(tmp_path, 2)
+
+
+def test_two_ranks_stop_together_when_one_diverges(tmp_path):
+    """Only rank 1's env gives a NaN reward (no cross-rank reward or advantage normalisation, so the NaN
+    stays on rank 1): both ranks stop at the same update in one line (a rank-local check left rank 0
+    waiting in the next all-reduce until the timeout)."""
+    torchrun([str(ROOT / "tests" / "ppo_dist_worker.py"), str(tmp_path), "--diverge"], timeout=300)
+    msgs = [(tmp_path / f"rank{r}.txt").read_text() for r in range(2)]
+    assert all("\n" not in m and "in update 3" in m for m in msgs), msgs
+    assert msgs[0].startswith("PPO a non-finite value on another rank in update 3"), msgs[0]
+    assert msgs[1].startswith("PPO loss is nan"), msgs[1]
+    assert "(the last good checkpoint) is kept" in msgs[0]
+    # DAgger's check was rank-local: rank 1 stopped, rank 0 hung in the next gradient all-reduce.
+    msgs = [(tmp_path / f"dagger_rank{r}.txt").read_text() for r in range(2)]
+    assert all("\n" not in m and "at iteration 3" in m for m in msgs), msgs
+    assert msgs[0].startswith("DAgger a non-finite value on another rank"), msgs[0]
+    assert msgs[1].startswith("DAgger loss is nan"), msgs[1]

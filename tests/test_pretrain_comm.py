@@ -355,3 +355,43 @@ def test_max_val_spreads_over_the_split_not_its_first_shards(tmp_path):
     assert pc.spread_rows(300, None) is None and pc.spread_rows(300, 300) is None
     rows = pc.spread_rows(2_100_000, 200_000)
     assert len(np.unique(rows)) == 200_000 and rows[-1] > 2_000_000
+
+
+def test_an_overflowing_learning_rate_is_a_one_line_stop(tmp_path, data):
+    # --lr 1e38: AdamW's first step overflows float32 inside torch (was its traceback).
+    with pytest.raises(pc.NonFiniteLossError) as err:
+        pc.pretrain_comm(args(data, tmp_path / "r", epochs=1, lr=1e38))
+    msg = str(err.value)
+    assert "\n" not in msg and "optimizer step overflows float32" in msg and "epoch 1 step 1" in msg, msg
+
+
+def test_a_non_finite_gradient_or_weight_stops_and_keeps_the_last_good_checkpoint(
+    tmp_path, data, monkeypatch
+):
+    pc.pretrain_comm(args(data, tmp_path / "r", epochs=1))
+    before = (tmp_path / "r" / "last.pt").read_bytes()
+    real_step = pc.try_step
+    calls = {"n": 0}
+
+    def bad_weights(opt):  # epoch 2's last step leaves an inf weight behind (finite loss and gradient)
+        calls["n"] += 1
+        out = real_step(opt)
+        if calls["n"] == -(-1200 // 256):
+            with torch.no_grad():
+                opt.param_groups[0]["params"][0].fill_(float("inf"))
+        return out
+
+    monkeypatch.setattr(pc, "try_step", bad_weights)
+    with pytest.raises(pc.NonFiniteLossError, match=r"weight \S+ is non-finite at epoch 2: stopped; kept"):
+        pc.pretrain_comm(args(data, tmp_path / "r", epochs=2, resume=True))
+    assert (tmp_path / "r" / "last.pt").read_bytes() == before
+    monkeypatch.undo()
+    real_loss = pc.compute_loss
+
+    def nan_gradient(pred, target, kind):  # the value stays finite; d sqrt(u)/du at 0 is inf, x 0 = nan
+        return real_loss(pred, target, kind) + (pred * 0).sqrt().sum() * 0
+
+    monkeypatch.setattr(pc, "compute_loss", nan_gradient)
+    with pytest.raises(pc.NonFiniteLossError, match=r"gradient of \S+ is non-finite at epoch 2 step 1"):
+        pc.pretrain_comm(args(data, tmp_path / "r", epochs=2, resume=True))
+    assert (tmp_path / "r" / "last.pt").read_bytes() == before
