@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import functools
 import importlib
+import inspect
 import json
 import sys
 import warnings
@@ -533,197 +534,213 @@ def pretrain_comm_cmd(
     typer.echo(Path(build_comm_report([args.out], args.out)).read_text())
 
 
-# --- training (issue 10) ---------------------------------------------------------------------------------
-def _train_options(kw: dict) -> dict:
-    """The shared options of `train` / `finetune` -> policies.train.train keyword arguments."""
-    from dataclasses import fields
-
-    from commnav.eval.overrides import task_overrides
-    from commnav.policies.dagger import DAggerArgs
-
-    dagger = DAggerArgs(
-        steps=max(kw["bc_steps"], 1),
-        rollout=kw["bc_rollout"],
-        lr=kw["bc_lr"],
-        replay=kw["bc_replay"],
-        epochs=kw["bc_epochs"],
-        beta_fraction=kw["bc_beta_fraction"],
-        loss=kw["bc_loss"],
-        save_every=kw["save_every"],
-        keep_snapshots=kw["keep_snapshots"],
-        seed=kw["seed"],
-    )
-    ppo_args = None
-    if kw["ppo_steps"] or kw["ppo"]:
-        from commnav.policies.ppo import PPOArgs
-
-        types = {f.name: f.type for f in fields(PPOArgs)}
-        values = {"seed": kw["seed"]} if "seed" in types else {}
-        for item in kw["ppo"] or []:
-            key, sep, raw = item.partition("=")
-            key = key.strip().replace("-", "_")
-            if not sep or key not in types:
-                raise ValueError(f"--ppo {item!r}: use KEY=VALUE with KEY one of {', '.join(sorted(types))}")
-            values[key] = _parse_value(raw, str(types[key]), f"--ppo {key}")
-        ppo_args = PPOArgs(**values)
-    return {
-        "bc_steps": kw["bc_steps"],
-        "ppo_steps": kw["ppo_steps"],
-        "dagger": dagger,
-        "ppo_args": ppo_args,
-        "num_envs": kw["num_envs"],
-        "workers": kw["workers"],
-        "num_humans": kw["num_humans"],
-        "scenes_root": kw["scenes"],
-        "task_overrides": task_overrides(kw["config"], kw["set_items"] or []),
-        "resume": kw["resume"],
-        "force": kw["force"],
-        "device": kw["device"],
-        "log_progress": True,
-    }
-
-
-def _parse_value(raw: str, annotation: str, name: str):
-    try:
-        if "bool" in annotation:
-            if raw.lower() not in ("true", "false", "1", "0"):
-                raise ValueError
-            return raw.lower() in ("true", "1")
-        if "int" in annotation and "float" not in annotation:
-            return int(raw)
-        if "float" in annotation:
-            return float(raw)
-    except ValueError:
-        raise ValueError(f"{name}={raw!r} is not a valid {annotation}") from None
-    return raw
-
-
-_TRAIN_COMMON = {
-    "bc_steps": typer.Option(1_000_000, "--bc-steps", help="DAgger warm-start steps (0: pure PPO)"),
-    "ppo_steps": typer.Option(0, "--ppo-steps", help="PPO steps after the warm start"),
-    "num_envs": typer.Option(4, "--num-envs", help="envs per rank"),
-    "workers": typer.Option(2, "--workers", help="env worker processes per rank"),
-    "num_humans": typer.Option(2, "--num-humans"),
-    "seed": typer.Option(0, "--seed"),
-    "bc_lr": typer.Option(5e-4, "--bc-lr"),
-    "bc_rollout": typer.Option(128, "--bc-rollout", help="steps per env per DAgger iteration (BPTT length)"),
-    "bc_replay": typer.Option(8, "--bc-replay", help="the last K rollouts are replayed"),
-    "bc_epochs": typer.Option(2, "--bc-epochs", help="passes over the replay per iteration"),
-    "bc_beta_fraction": typer.Option(
-        0.3, "--bc-beta-fraction", help="the teacher drives with probability 1 -> 0 over this fraction"
+# --- training ------------------------------------------------------------------------------------------
+#: The options `train` and `finetune` share: name -> (type, typer option, the setting it gives). A flag
+#: left out is "not given" (None), so an experiment file's value stands and a conflict can be seen.
+_TRAIN_OPTIONS = {
+    "bc_steps": (
+        int,
+        typer.Option(None, "--bc-steps", help="DAgger warm-start steps (default 1,000,000; 0: pure PPO)"),
+        "bc_steps",
     ),
-    "bc_loss": typer.Option("mse", "--bc-loss", help="mse | nll"),
-    "save_every": typer.Option(100, "--save-every", help="DAgger iterations between checkpoints"),
-    "keep_snapshots": typer.Option(
-        False, "--keep-snapshots", help="keep every DAgger checkpoint's weights as dagger/snapshots/it<N>.pt"
+    "ppo_steps": (
+        int,
+        typer.Option(None, "--ppo-steps", help="PPO steps after the warm start (default 0)"),
+        "ppo_steps",
     ),
-    "ppo": typer.Option(None, "--ppo", help="a PPO option KEY=VALUE (policies.ppo.PPOArgs; repeatable)"),
-    "resume": typer.Option(False, "--resume", help="continue the run in --out where it stopped"),
-    "force": typer.Option(False, "--force", help="restart a run in a non-empty --out"),
-    "device": typer.Option("cpu", "--device", help="cpu | cuda"),
-    "scenes": SCENES_OPT,
-    "set_items": SET_OPT,
-    "config": CONFIG_OPT,
+    "num_envs": (int, typer.Option(None, "--num-envs", help="envs per rank (default 4)"), "num_envs"),
+    "workers": (
+        int,
+        typer.Option(None, "--workers", help="env worker processes per rank (default 2)"),
+        "workers",
+    ),
+    "num_humans": (
+        int,
+        typer.Option(None, "--num-humans", help="people per episode (default 2)"),
+        "num_humans",
+    ),
+    "seed": (int, typer.Option(None, "--seed", help="the run's one seed (default 0)"), "seed"),
+    "bc_lr": (float, typer.Option(None, "--bc-lr", help="DAgger learning rate (default 5e-4)"), "dagger.lr"),
+    "bc_rollout": (
+        int,
+        typer.Option(
+            None, "--bc-rollout", help="steps per env per DAgger iteration (BPTT length) (default 128)"
+        ),
+        "dagger.rollout",
+    ),
+    "bc_replay": (
+        int,
+        typer.Option(None, "--bc-replay", help="the last K rollouts are replayed (default 8)"),
+        "dagger.replay",
+    ),
+    "bc_epochs": (
+        int,
+        typer.Option(None, "--bc-epochs", help="passes over the replay per iteration (default 2)"),
+        "dagger.epochs",
+    ),
+    "bc_beta_fraction": (
+        float,
+        typer.Option(
+            None,
+            "--bc-beta-fraction",
+            help="the teacher drives with probability 1 -> 0 over this fraction (default 0.3)",
+        ),
+        "dagger.beta_fraction",
+    ),
+    "bc_loss": (str, typer.Option(None, "--bc-loss", help="mse | nll (default mse)"), "dagger.loss"),
+    "save_every": (
+        int,
+        typer.Option(None, "--save-every", help="DAgger iterations between checkpoints (default 100)"),
+        "dagger.save_every",
+    ),
+    "keep_snapshots": (
+        bool,
+        typer.Option(
+            None,
+            "--keep-snapshots/--no-keep-snapshots",
+            help="keep every DAgger checkpoint's weights as dagger/snapshots/it<N>.pt (default no)",
+        ),
+        "dagger.keep_snapshots",
+    ),
+    "device": (str, typer.Option(None, "--device", help="cpu | cuda (default cpu)"), "device"),
+    "scenes": (Path, SCENES_OPT, "scenes"),
+    "dagger": (
+        list[str],
+        typer.Option(
+            None, "--dagger", help="a DAgger option KEY=VALUE (policies.dagger.DAggerArgs; repeatable)"
+        ),
+        None,
+    ),
+    "ppo": (
+        list[str],
+        typer.Option(None, "--ppo", help="a PPO option KEY=VALUE (policies.ppo.PPOArgs; repeatable)"),
+        None,
+    ),
+    "set_items": (list[str], SET_OPT, None),
+    "config": (
+        Path,
+        typer.Option(
+            None,
+            "--config",
+            help="experiment file (TOML: every setting; a run folder's settings.toml reproduces that run)",
+        ),
+        None,
+    ),
+    "resume": (
+        bool,
+        typer.Option(False, "--resume", help="continue the run in --out where it stopped"),
+        None,
+    ),
+    "force": (bool, typer.Option(False, "--force", help="restart a run in a non-empty --out"), None),
 }
+
+
+def _with_train_options(fn):
+    """Adds the shared options to a command's signature; the command receives them as `opts` (a dict)."""
+    own = [p for p in inspect.signature(fn).parameters.values() if p.name != "opts"]
+    shared = [
+        inspect.Parameter(name, inspect.Parameter.KEYWORD_ONLY, default=option, annotation=kind)
+        for name, (kind, option, _) in _TRAIN_OPTIONS.items()
+    ]
+
+    @functools.wraps(fn)
+    def wrapper(**kw):
+        opts = {name: kw.pop(name) for name in _TRAIN_OPTIONS}
+        return fn(**kw, opts=opts)
+
+    wrapper.__signature__ = inspect.signature(fn).replace(parameters=own + shared)
+    wrapper.__annotations__ = {
+        **{k: v for k, v in fn.__annotations__.items() if k != "opts"},
+        **{name: kind for name, (kind, _, _) in _TRAIN_OPTIONS.items()},
+    }
+    del wrapper.__wrapped__  # typer must read the signature above, not fn's
+    return wrapper
+
+
+def _run_training(opts: dict, own_flags: dict, defaults: dict | None = None) -> None:
+    """Resolve every setting (file, flags, KEY=VALUE items), check, run; divergence is one line."""
+    from commnav.policies.divergence import TrainingDiverged
+    from commnav.policies.settings import resolve_settings
+    from commnav.policies.train import run_training
+
+    flags = {
+        key: (f"--{name.replace('_', '-')}", str(v) if isinstance(v, Path) else v)
+        for name, (_, _, key) in _TRAIN_OPTIONS.items()
+        if key is not None and (v := opts[name]) is not None
+    }
+    out = own_flags.pop("out", (None, None))[1]
+    flags.update({k: (flag, str(v) if isinstance(v, Path) else v) for k, (flag, v) in own_flags.items()})
+    settings = resolve_settings(
+        opts["config"],
+        flags,
+        set_items=opts["set_items"] or (),
+        dagger_items=opts["dagger"] or (),
+        ppo_items=opts["ppo"] or (),
+        defaults=defaults,
+    )
+    suffix = "-ft" if settings.finetune_from else ""
+    out = out or Path("runs/train") / f"{settings.policy}{suffix}"
+    try:
+        path = run_training(settings, out, resume=opts["resume"], force=opts["force"])
+    except TrainingDiverged as e:
+        typer.echo(f"error: {e}", err=True)
+        raise typer.Exit(1) from None
+    typer.echo(f"{settings.policy}: {path}")
 
 
 @app.command("train")
 @user_errors
+@_with_train_options
 def train_cmd(
-    policy: str = typer.Option("ddppo", "--policy", help="ddppo | ddppo-int | sda"),
+    policy: str = typer.Option(None, "--policy", help="ddppo | ddppo-int | sda (default ddppo)"),
     out: Path = typer.Option(None, "--out", help="run folder (default runs/train/<policy>)"),
-    encoder: str = typer.Option("scan", "--encoder", help="scan (CPU default) | cnn"),
-    core: str = typer.Option("gru", "--core", help="gru | lstm"),
-    hidden: int = typer.Option(128, "--hidden", help="core width"),
-    bc_steps: int = _TRAIN_COMMON["bc_steps"],
-    ppo_steps: int = _TRAIN_COMMON["ppo_steps"],
-    num_envs: int = _TRAIN_COMMON["num_envs"],
-    workers: int = _TRAIN_COMMON["workers"],
-    num_humans: int = _TRAIN_COMMON["num_humans"],
-    seed: int = _TRAIN_COMMON["seed"],
-    bc_lr: float = _TRAIN_COMMON["bc_lr"],
-    bc_rollout: int = _TRAIN_COMMON["bc_rollout"],
-    bc_replay: int = _TRAIN_COMMON["bc_replay"],
-    bc_epochs: int = _TRAIN_COMMON["bc_epochs"],
-    bc_beta_fraction: float = _TRAIN_COMMON["bc_beta_fraction"],
-    bc_loss: str = _TRAIN_COMMON["bc_loss"],
-    save_every: int = _TRAIN_COMMON["save_every"],
-    keep_snapshots: bool = _TRAIN_COMMON["keep_snapshots"],
-    ppo: list[str] = _TRAIN_COMMON["ppo"],
-    resume: bool = _TRAIN_COMMON["resume"],
-    force: bool = _TRAIN_COMMON["force"],
-    device: str = _TRAIN_COMMON["device"],
-    scenes: Path = _TRAIN_COMMON["scenes"],
-    set_items: list[str] = _TRAIN_COMMON["set_items"],
-    config: Path = _TRAIN_COMMON["config"],
+    encoder: str = typer.Option(None, "--encoder", help="scan (CPU default) | cnn (default scan)"),
+    core: str = typer.Option(None, "--core", help="gru | lstm (default gru)"),
+    hidden: int = typer.Option(None, "--hidden", help="core width (default 128)"),
+    opts: dict = None,
 ):
     """Train a learned policy: DAgger warm start from the scripted teacher (--bc-steps), then PPO
-    (--ppo-steps); --bc-steps 0 is pure RL. Launch with torchrun for DD-PPO over several ranks."""
-    from commnav.policies.nets import NetConfig
-    from commnav.policies.train import train
-
-    kw = dict(locals())
-    opts = _train_options(kw)
-    path = train(
-        policy,
-        out or Path("runs/train") / policy,
-        net_cfg=NetConfig(encoder=encoder, core=core, hidden=hidden),
-        **opts,
-    )
-    typer.echo(f"{policy}: {path}")
+    (--ppo-steps); --bc-steps 0 is pure RL. Launch with torchrun for DD-PPO over several ranks.
+    Settings, experiment files and --resume: docs/TRAINING_SETTINGS.md."""
+    own = {
+        "policy": ("--policy", policy),
+        "net.encoder": ("--encoder", encoder),
+        "net.core": ("--core", core),
+        "net.hidden": ("--hidden", hidden),
+    }
+    _run_training(opts, {**own, "out": ("--out", out)} if out else own)
 
 
 @app.command("finetune")
 @user_errors
+@_with_train_options
 def finetune_cmd(
-    from_: Path = typer.Option(..., "--from", help="a trained policy checkpoint (e.g. a ddppo policy.pt)"),
+    from_: Path = typer.Option(None, "--from", help="a trained policy checkpoint (e.g. a ddppo policy.pt)"),
     policy: str = typer.Option(
-        "comm",
+        None,
         "--policy",
         help="comm | comm-l (also ddppo-int, sda: same start), or the source's own policy (e.g. ddppo with "
-        "--bc-steps 0 --ppo-steps N: PPO after a DAgger student)",
+        "--bc-steps 0 --ppo-steps N: PPO after a DAgger student) (default comm)",
     ),
     comm: Path = typer.Option(None, "--comm", help="the frozen COMM checkpoint (default: the shipped one)"),
     out: Path = typer.Option(None, "--out", help="run folder (default runs/train/<policy>-ft)"),
     verbaliser: str = VERBALISER_OPT,
-    bc_steps: int = _TRAIN_COMMON["bc_steps"],
-    ppo_steps: int = _TRAIN_COMMON["ppo_steps"],
-    num_envs: int = _TRAIN_COMMON["num_envs"],
-    workers: int = _TRAIN_COMMON["workers"],
-    num_humans: int = _TRAIN_COMMON["num_humans"],
-    seed: int = _TRAIN_COMMON["seed"],
-    bc_lr: float = _TRAIN_COMMON["bc_lr"],
-    bc_rollout: int = _TRAIN_COMMON["bc_rollout"],
-    bc_replay: int = _TRAIN_COMMON["bc_replay"],
-    bc_epochs: int = _TRAIN_COMMON["bc_epochs"],
-    bc_beta_fraction: float = _TRAIN_COMMON["bc_beta_fraction"],
-    bc_loss: str = _TRAIN_COMMON["bc_loss"],
-    save_every: int = _TRAIN_COMMON["save_every"],
-    keep_snapshots: bool = _TRAIN_COMMON["keep_snapshots"],
-    ppo: list[str] = _TRAIN_COMMON["ppo"],
-    resume: bool = _TRAIN_COMMON["resume"],
-    force: bool = _TRAIN_COMMON["force"],
-    device: str = _TRAIN_COMMON["device"],
-    scenes: Path = _TRAIN_COMMON["scenes"],
-    set_items: list[str] = _TRAIN_COMMON["set_items"],
-    config: Path = _TRAIN_COMMON["config"],
+    opts: dict = None,
 ):
     """Fine-tune a trained baseline with a frozen COMM input (zero-initialised: unchanged at step 0),
     the paper's recipe, or continue a policy under a new recipe; same warm start / PPO options as
     `train`."""
-    from commnav.policies.train import finetune
-
-    kw = dict(locals())
-    opts = _train_options(kw)
-    path = finetune(
-        from_,
-        out or Path("runs/train") / f"{policy}-ft",
-        policy=policy,
-        comm=comm,
-        verbaliser=verbaliser,
-        **opts,
-    )
-    typer.echo(f"{policy}: {path}")
+    own = {
+        "finetune_from": ("--from", from_),
+        "policy": ("--policy", policy),
+        "comm": ("--comm", comm),
+        "verbaliser": ("--verbaliser", verbaliser),
+    }
+    if out:
+        own["out"] = ("--out", out)
+    if from_ is None and opts["config"] is None:
+        raise typer.BadParameter("give the policy to fine-tune", param_hint="--from")
+    _run_training(opts, own, defaults={"policy": "comm"})
 
 
 # --- benchmarks --------------------------------------------------------------------------------------------

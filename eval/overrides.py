@@ -1,7 +1,8 @@
 """Task constants from the command line (`--set key=value`) and from a config file (`--config FILE`).
 
-Any `TaskConfig` field can be changed; a value is typed by the field's annotation: `int`, `float`,
-`bool` (true/false/yes/no/1/0), a tuple (`follow_band=1.0,2.0`) or a dict (JSON, `extras={"a": 1}`).
+Any `TaskConfig` field can be changed; a value is typed by the field's annotation (commnav/typed.py, the
+one KEY=VALUE parser of every settings object): `int`, `float`, `bool` (true/false/yes/no/1/0), a tuple
+(`follow_band=1.0,2.0`) or a dict (JSON, `extras={"a": 1}`).
 A config file is JSON (`.json`) or TOML (`.toml`) holding field names at the top level, e.g.
 `sight_range = 4.0` / `follow_band = [1.0, 2.0]`. The file is read first, `--set` items after it
 (a later item wins). Range checks are `TaskConfig.validate`'s; this module only parses and types.
@@ -9,27 +10,25 @@ A config file is JSON (`.json`) or TOML (`.toml`) holding field names at the top
 
 from __future__ import annotations
 
-import dataclasses
 import json
-import math
 import tomllib
 import typing
 from pathlib import Path
 
+from commnav import typed
 from commnav.tasks.config import TaskConfig
+from commnav.typed import SettingError
 
 CONFIG_SUFFIXES = (".json", ".toml")
-_TRUE, _FALSE = ("true", "yes", "on", "1"), ("false", "no", "off", "0")
 
 
-class OverrideError(ValueError):
-    """A bad `--set` item or config file; the message names the key, the value and the fix."""
+#: The typed-settings error (commnav/typed.py), under the name this module had.
+OverrideError = SettingError
 
 
 def field_types() -> dict[str, object]:
-    """TaskConfig field name -> its resolved annotation (the module uses postponed annotations)."""
-    hints = typing.get_type_hints(TaskConfig)
-    return {f.name: hints[f.name] for f in dataclasses.fields(TaskConfig)}
+    """TaskConfig field name -> its resolved annotation."""
+    return typed.field_types(TaskConfig)
 
 
 def _unknown(key: str, where: str) -> OverrideError:
@@ -38,90 +37,14 @@ def _unknown(key: str, where: str) -> OverrideError:
     )
 
 
-def _scalar(text: str, kind: type, key: str, where: str):
-    text = text.strip()
-    if kind is bool:
-        if text.lower() in _TRUE:
-            return True
-        if text.lower() in _FALSE:
-            return False
-        raise OverrideError(f"{key} ({where}) must be true or false, not {text!r}")
-    try:
-        value = kind(text)
-    except ValueError:
-        raise OverrideError(f"{key} ({where}) must be {_describe(kind)}, not {text!r}") from None
-    if kind is float and not math.isfinite(value):
-        raise OverrideError(f"{key} ({where}) must be a finite number, not {text!r}")
-    return value
-
-
-def _describe(kind) -> str:
-    return {int: "an integer", float: "a number", bool: "true or false", str: "a string"}.get(kind, str(kind))
-
-
 def _from_text(key: str, text: str, where: str):
     """A `--set` value (always a string) -> the field's type."""
-    kind = field_types()[key]
-    origin = typing.get_origin(kind)
-    if origin is tuple:
-        parts = text.strip().strip("()[]").split(",")
-        args = typing.get_args(kind)
-        if len(parts) != len(args):
-            # The field's default as the example: a placeholder such as 1.0,1.0 can itself be invalid.
-            default = getattr(TaskConfig(), key)
-            example = ",".join(repr(float(v)) for v in default)
-            raise OverrideError(
-                f"{key} ({where}) takes {len(args)} comma-separated values "
-                f"(e.g. {key}={example}), not {text!r}"
-            )
-        return tuple(_scalar(p, a, key, where) for p, a in zip(parts, args, strict=True))
-    if kind is dict or origin is dict:
-        try:
-            value = json.loads(text)
-        except json.JSONDecodeError:
-            value = None
-        if not isinstance(value, dict):
-            raise OverrideError(
-                f'{key} ({where}) must be a JSON object (e.g. {key}={{"name": 1}}), not {text!r}'
-            )
-        return value
-    return _scalar(text, kind, key, where)
+    return typed.from_text(field_types()[key], key, text, where, getattr(TaskConfig(), key))
 
 
 def _from_value(key: str, value, where: str):
     """A config-file value (JSON/TOML typed) -> the field's type, strictly (no silent bool -> int)."""
-    if isinstance(value, str):
-        return _from_text(key, value, where)
-    kind = field_types()[key]
-    origin = typing.get_origin(kind)
-    if origin is tuple:
-        args = typing.get_args(kind)
-        if not isinstance(value, list | tuple) or len(value) != len(args):
-            raise OverrideError(f"{key} ({where}) must be a list of {len(args)} values, not {value!r}")
-        return tuple(
-            _scalar(v, a, key, where) if isinstance(v, str) else _typed(key, v, a, where)
-            for v, a in zip(value, args, strict=True)
-        )
-    if kind is dict or origin is dict:
-        if not isinstance(value, dict):
-            raise OverrideError(f"{key} ({where}) must be a table/object, not {value!r}")
-        return value
-    return _typed(key, value, kind, where)
-
-
-def _typed(key: str, value, kind, where: str):
-    if kind is bool:
-        if isinstance(value, bool):
-            return value
-    elif kind is int:
-        if isinstance(value, int) and not isinstance(value, bool):
-            return value
-        if isinstance(value, float) and value.is_integer():
-            return int(value)
-    elif kind is float:
-        if isinstance(value, int | float) and not isinstance(value, bool) and math.isfinite(value):
-            return float(value)
-    raise OverrideError(f"{key} ({where}) must be {_describe(kind)}, not {value!r}")
+    return typed.from_value(field_types()[key], key, value, where, getattr(TaskConfig(), key))
 
 
 def parse_set_items(items: typing.Iterable[str]) -> dict:

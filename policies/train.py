@@ -19,7 +19,7 @@ policies/checkpoints/<policy>.pt are). `--resume` continues a killed run where i
 from __future__ import annotations
 
 import io
-from dataclasses import asdict
+from dataclasses import replace
 from pathlib import Path
 
 import torch
@@ -34,14 +34,23 @@ from commnav.policies.dagger import (
     run_dagger,
 )
 from commnav.policies.nets import (
-    POLICY_INPUTS,
     NetConfig,
     build_actor_critic,
     env_requirements,
     transfer_weights,
 )
+from commnav.policies.ppo import run_ppo
+from commnav.policies.settings import (
+    SETTINGS_FILE,
+    SettingError,
+    TrainSettings,
+    read_settings_file,
+    resume_differences,
+    write_settings_file,
+)
+from commnav.policies.settings import to_dict as settings_dict
 
-__all__ = ["COMM_POLICIES", "export_policy", "finetune", "train"]
+__all__ = ["COMM_POLICIES", "TrainSettings", "export_policy", "finetune", "run_training", "train"]
 
 #: Configs whose input is a COMM estimate, and the COMM kind each needs.
 COMM_POLICIES = {"comm": "structured", "comm-l": "language"}
@@ -119,9 +128,8 @@ def _recipe(bc_steps: int, ppo_steps: int, finetune: bool) -> str:
     return f"finetune({base})" if finetune else base
 
 
-def train(
+def _settings_from_keywords(
     policy: str,
-    run_dir: Path | str,
     *,
     bc_steps: int = 1_000_000,
     ppo_steps: int = 0,
@@ -131,75 +139,137 @@ def train(
     num_envs: int = 4,
     workers: int = 2,
     num_humans: int = 2,
+    seed: int | None = None,
     scenes_root: Path | str | None = None,
     task_overrides: dict | None = None,
     comm: str | Path | dict | None = None,
     verbaliser: str | None = None,
+    device: str = "cpu",
+    finetune_from: str | None = None,
+) -> TrainSettings:
+    if seed is None:  # the run's one seed; a DAggerArgs / PPOArgs given with its own carries it
+        seed = next((a.seed for a in (dagger, ppo_args) if a is not None), 0)
+    return TrainSettings(
+        policy=policy,
+        bc_steps=bc_steps,
+        ppo_steps=ppo_steps,
+        num_envs=num_envs,
+        workers=workers,
+        num_humans=num_humans,
+        seed=seed,
+        device=device,
+        scenes=str(scenes_root) if scenes_root is not None else None,
+        verbaliser=verbaliser,
+        comm=None if comm is None or isinstance(comm, dict) else str(comm),
+        finetune_from=finetune_from,
+        task=dict(task_overrides or {}),
+        net=net_cfg or NetConfig(),
+        dagger=dagger,
+        ppo=ppo_args,
+    )
+
+
+#: train()'s keywords that are settings (the rest say how to run: resume, force, progress, tests).
+_RUN_KEYWORDS = ("resume", "force", "log_progress", "stop_after")
+
+
+def train(policy: str, run_dir: Path | str, **kwargs) -> Path:
+    """Train `policy` into `run_dir`; returns `run_dir/policy.pt`.
+
+    Keywords: the settings (`bc_steps`, `ppo_steps`, `net_cfg`, `dagger` (DAggerArgs), `ppo_args`
+    (PPOArgs), `num_envs`, `workers`, `num_humans`, `seed`, `scenes_root`, `task_overrides`, `comm` (a
+    path, or a COMM checkpoint's contents), `verbaliser`, `device`), which build one
+    :class:`TrainSettings` (policies/settings.py), and `resume`, `force`, `log_progress`, `stop_after`
+    (tests: stop as if killed after that DAgger iteration's checkpoint). :func:`run_training` takes a
+    TrainSettings directly."""
+    run_kw = {k: kwargs.pop(k) for k in _RUN_KEYWORDS if k in kwargs}
+    comm = kwargs.get("comm")
+    return run_training(
+        _settings_from_keywords(policy, **kwargs),
+        run_dir,
+        comm_blob=comm if isinstance(comm, dict) else None,
+        **run_kw,
+    )
+
+
+def run_training(
+    settings: TrainSettings,
+    run_dir: Path | str,
+    *,
     resume: bool = False,
     force: bool = False,
-    device: str = "cpu",
     log_progress: bool = True,
-    _init_state: dict | None = None,
-    _source: str | None = None,
     stop_after: int | None = None,
+    comm_blob: dict | None = None,
 ) -> Path:
-    """Train `policy` into `run_dir`; returns `run_dir/policy.pt`."""
-    if policy not in POLICY_INPUTS:
-        raise ValueError(f"unknown learned policy {policy!r}: choose one of {', '.join(POLICY_INPUTS)}")
-    if bc_steps < 0 or ppo_steps < 0 or bc_steps + ppo_steps == 0:
-        raise ValueError("--bc-steps and --ppo-steps must be >= 0 and not both 0")
-    if num_envs < 1 or workers < 1:
-        raise ValueError(f"--num-envs and --workers must be >= 1 (got {num_envs}, {workers})")
-    if policy in COMM_POLICIES and _init_state is None:
+    """Run the training `settings` describe into `run_dir`; returns `run_dir/policy.pt`.
+
+    Everything is checked before the first write (a refused run leaves no folder behind): the settings,
+    the finetune source and COMM, the run folder, and on `resume` that the settings equal the run's
+    `settings.toml` (docs/TRAINING_SETTINGS.md). `comm_blob`: a COMM checkpoint's contents (finetune
+    continuing a COMM policy passes the one embedded in its source; `settings.comm` stays None)."""
+    run_dir = Path(run_dir)
+    settings, init_state, comm_blob = _resolve_source(settings, comm_blob)
+    policy, net_cfg = settings.policy, settings.net
+    if policy in COMM_POLICIES and init_state is None:
         raise ValueError(
             f"policy {policy!r} reads a frozen COMM: train it with `commnav finetune --from CKPT --policy "
             f"{policy}` (the paper's recipe; a trained ddppo is the start)"
         )
-    run_dir = Path(run_dir)
+    if run_dir.exists() and not run_dir.is_dir():
+        raise ValueError(f"--out {run_dir} is a file: give a folder for the run")
     if run_dir.exists() and any(run_dir.iterdir()) and not (resume or force):
         raise ValueError(f"{run_dir} already holds a run: pass --resume to continue it or --force to restart")
-    net_cfg = net_cfg or NetConfig()
-    dagger = dagger or DAggerArgs(steps=max(bc_steps, 1))
-    if bc_steps:
-        dagger = DAggerArgs(**{**asdict(dagger), "steps": bc_steps})
+    if resume:
+        _check_resume(run_dir, settings)
     comm_path = None
-    comm_blob = None
     if policy in COMM_POLICIES:
-        if isinstance(comm, dict):  # a COMM checkpoint's contents: the env workers load a file
-            comm = save_checkpoint(run_dir / SOURCE_COMM_FILE, comm)
-        comm_path = Path(comm or DEFAULT_COMM[policy])
-        comm_blob = _comm_blob(comm_path, policy)
+        comm_path = Path(settings.comm or DEFAULT_COMM[policy])
+        if comm_blob is None:
+            comm_blob = _comm_blob(comm_path, policy)
+        else:
+            comm_path = run_dir / SOURCE_COMM_FILE  # written below, after every check
+    verbaliser = settings.verbaliser
     if policy == "comm-l" and verbaliser is None:
         verbaliser = DEFAULT_VERBALISER  # the voice the shipped COMM_L was trained on
-    dist = default_dist() if device == "cpu" else _cuda_dist(device)
+    dist = default_dist() if settings.device == "cpu" else _cuda_dist(settings.device)
+    bc_steps, ppo_steps = settings.bc_steps, settings.ppo_steps
     fns, spec = _env_fns(
         policy,
         net_cfg,
-        num_envs,
+        settings.num_envs,
         teacher=TEACHERS[policy] if bc_steps else None,
         comm_path=comm_path,
-        num_humans=num_humans,
-        scenes_root=scenes_root,
-        task_overrides=task_overrides,
+        num_humans=settings.num_humans,
+        scenes_root=settings.scenes,
+        task_overrides=settings.task,
         verbaliser=verbaliser,
     )
-    torch.manual_seed(dagger.seed)
+    torch.manual_seed(settings.seed)
+    # The first write comes after every check: a refused run leaves nothing behind.
+    if dist.is_main:
+        run_dir.mkdir(parents=True, exist_ok=True)
+        write_settings_file(run_dir, settings)
+        if comm_path == run_dir / SOURCE_COMM_FILE:
+            save_checkpoint(comm_path, comm_blob)  # the env workers load a file
+    dist.barrier()
     spaces, shapes, task_cfg = _obs_space(spec, _keys(policy, net_cfg))
     model = build_actor_critic(policy, spaces, net_cfg)
-    if _init_state is not None:
-        transfer_weights(model, _init_state)
+    if init_state is not None:
+        transfer_weights(model, init_state)
     meta = {
         "policy": policy,
         "net": net_cfg.to_dict(),
         "obs_shapes": shapes,
         "env": env_requirements(policy, net_cfg),
         "task": task_cfg,
-        "num_humans": num_humans,
-        "recipe": _recipe(bc_steps, ppo_steps, _init_state is not None),
+        "num_humans": settings.num_humans,
+        "recipe": _recipe(bc_steps, ppo_steps, init_state is not None),
         "teacher": TEACHERS[policy] if bc_steps else None,
-        "finetuned_from": _source,
+        "finetuned_from": settings.finetune_from,
         "comm_checkpoint": str(comm_path) if comm_path else None,
         "verbaliser": verbaliser,
+        "settings": settings_dict(settings),
     }
     last = None
     dagger_last = run_dir / "dagger" / "last.pt"
@@ -212,13 +282,13 @@ def train(
         with _progress(log, bc_steps + ppo_steps, log_progress):
             if bc_steps:
                 last = run_dagger(
-                    dagger,
+                    settings.dagger,
                     model,
                     fns,
                     dagger_last.parent,
                     dist,
                     log,
-                    workers=workers,
+                    workers=settings.workers,
                     meta=meta,
                     resume=resume and dagger_last.is_file(),
                     stop_after=stop_after,
@@ -228,23 +298,65 @@ def train(
                 if not ck["train"]["done"]:
                     return last  # stop_after (tests): stopped as if killed
             if ppo_steps:
-                last = _run_ppo(
-                    model,
-                    ppo_args,
-                    ppo_steps,
-                    num_envs,
-                    workers,
-                    fns_no_teacher(spec, num_envs),
-                    run_dir,
-                    dist,
-                    log,
-                    meta,
-                    resume and ppo_last.is_file(),
-                )
+                start = ppo_last if resume and ppo_last.is_file() else None
+                last = run_ppo(
+                    settings.ppo, model, fns_no_teacher(spec, settings.num_envs), run_dir / "ppo", dist, log,
+                    start_checkpoint=start, config=meta,
+                )  # fmt: skip
     finally:
         log.close()
     out = export_policy(last, run_dir / POLICY_FILE, comm_blob=comm_blob, meta=meta)
     return out
+
+
+def _resolve_source(settings: TrainSettings, comm_blob: dict | None):
+    """A finetune's source: (settings with the source's network, its weights, the COMM to keep)."""
+    if settings.finetune_from is None:
+        return settings, None, comm_blob
+    src = load_policy_checkpoint(settings.finetune_from)
+    src_policy = src["config"]["policy"]
+    if settings.policy not in FINETUNE_POLICIES and settings.policy != src_policy:
+        raise ValueError(
+            f"finetune adds an input to a trained policy (or continues the source's own, here "
+            f"{src_policy!r}): --policy must be one of {', '.join(FINETUNE_POLICIES)}"
+        )
+    net_cfg = NetConfig.from_dict(src["config"]["net"])
+    if settings.net not in (net_cfg, NetConfig()):
+        raise ValueError("finetune keeps the source's network: do not pass another --encoder/--core/--hidden")
+    settings = replace(settings, net=net_cfg)
+    if (
+        comm_blob is None
+        and settings.comm is None
+        and settings.policy in COMM_POLICIES
+        and settings.policy == src_policy
+        and "comm" in src
+    ):
+        comm_blob = src["comm"]  # continuing a COMM policy keeps its embedded COMM (the default may change)
+    return settings, src["model"], comm_blob
+
+
+def _check_resume(run_dir: Path, settings: TrainSettings) -> None:
+    """--resume continues the run's own settings: any difference that changes what is computed is
+    refused, by name (runs older than settings.toml: the policy and network of their checkpoint)."""
+    saved = read_settings_file(run_dir)
+    if saved is not None:
+        diff = resume_differences(saved, settings)
+    else:
+        diff = []
+        for last in (run_dir / "dagger" / "last.pt", run_dir / "ppo" / "last.pt"):
+            if last.is_file():
+                config = load_checkpoint(last, kind=CHECKPOINT_KIND).get("config", {})
+                if config.get("policy", settings.policy) != settings.policy:
+                    diff.append(f"--policy {config['policy']!r} -> {settings.policy!r}")
+                if config.get("net", settings.net.to_dict()) != settings.net.to_dict():
+                    diff.append(f"network {config['net']} -> {settings.net.to_dict()}")
+                break
+    if diff:
+        raise SettingError(
+            f"--resume: {run_dir} was trained with other settings ({'; '.join(diff)}): resume with the "
+            f"run's settings (commnav train --config {run_dir / SETTINGS_FILE} --out {run_dir} --resume) "
+            "or start a new run (another --out)"
+        )
 
 
 def _keys(policy, net_cfg):
@@ -283,17 +395,6 @@ def _progress(log, total: int, on: bool):
     if log is None or not on:
         return _NoProgress()
     return log.progress(total)
-
-
-def _run_ppo(model, ppo_args, ppo_steps, num_envs, workers, fns, run_dir, dist, log, meta, resuming) -> Path:
-    from dataclasses import replace
-
-    from commnav.policies import ppo
-
-    args = replace(ppo_args or ppo.PPOArgs(), total_steps=ppo_steps, num_envs=num_envs, workers=workers)
-    stage = Path(run_dir) / "ppo"
-    start = stage / "last.pt" if resuming else None
-    return ppo.run_ppo(args, model, fns, stage, dist, log, start_checkpoint=start, config=meta)
 
 
 def export_policy(
@@ -337,33 +438,24 @@ def finetune(
     *,
     policy: str = "comm",
     comm: str | Path | None = None,
+    net_cfg: NetConfig | None = None,
     **kwargs,
 ) -> Path:
     """Load a trained baseline (`ddppo`), add the frozen COMM input (zero-initialised: the loaded policy
     acts the same at step 0) and continue with the same recipe; returns `run_dir/policy.pt`.
 
     `policy` may also be the source's own config: the same network continues under a new recipe (e.g.
-    PPO after a DAgger student, `--bc-steps 0 --ppo-steps N --ppo anchor_coef=10`)."""
+    PPO after a DAgger student, `--bc-steps 0 --ppo-steps N --ppo anchor_coef=10`). Keywords as
+    :func:`train`'s; the network is the source's."""
     src = load_policy_checkpoint(from_checkpoint)
-    if policy not in FINETUNE_POLICIES and policy != src["config"]["policy"]:
-        raise ValueError(
-            f"finetune adds an input to a trained policy (or continues the source's own, here "
-            f"{src['config']['policy']!r}): --policy must be one of {', '.join(FINETUNE_POLICIES)}"
-        )
-    if comm is None and policy in COMM_POLICIES and policy == src["config"]["policy"] and "comm" in src:
-        comm = src["comm"]  # continuing a COMM policy keeps its embedded COMM (the default may have changed)
-    net_cfg = NetConfig.from_dict(src["config"]["net"])
-    kwargs.setdefault("net_cfg", net_cfg)
-    if kwargs["net_cfg"] != net_cfg:
+    source_net = NetConfig.from_dict(src["config"]["net"])
+    if net_cfg is not None and net_cfg != source_net:
         raise ValueError("finetune keeps the source's network: do not pass another --encoder/--core/--hidden")
-    return train(
-        policy,
-        run_dir,
-        comm=comm,
-        _init_state=src["model"],
-        _source=str(from_checkpoint),
-        **kwargs,
+    run_kw = {k: kwargs.pop(k) for k in _RUN_KEYWORDS if k in kwargs}
+    settings = _settings_from_keywords(
+        policy, net_cfg=source_net, comm=comm, finetune_from=str(from_checkpoint), **kwargs
     )
+    return run_training(settings, run_dir, **run_kw)
 
 
 def _bytes(obj) -> int:

@@ -105,3 +105,117 @@ def test_resume_with_other_settings_is_one_clear_error(tmp_path):
         start_checkpoint=tmp_path / "last.pt",
     )
     assert load_checkpoint(tmp_path / "last.pt")["train"]["update"] == 3
+
+
+# --- one settings object per run: commnav train / finetune (policies/settings.py) ------------------------
+def cli(*args):
+    from typer.testing import CliRunner
+
+    from commnav_cli.main import app
+
+    return CliRunner().invoke(app, [str(a) for a in args])
+
+
+def one_line_error(result, code=2) -> str:
+    lines = result.stderr.strip().splitlines()
+    assert result.exit_code == code and len(lines) == 1 and lines[0].startswith("error: "), result.stderr
+    return lines[0]
+
+
+def tiny_run(scenes, out, *extra):
+    """A DAgger run of 2 iterations (2 envs x 8 steps), a checkpoint at each."""
+    common = ["--bc-steps", 32, "--num-envs", 2, "--workers", 1, "--bc-rollout", 8, "--save-every", 1]
+    return cli("train", "--hidden", 32, *common, "--scenes", scenes, "--out", out, *extra)
+
+
+def test_settings_file_reproduces_the_run_and_flags_never_silently_win(tmp_path, built_scenes_root):
+    first = tiny_run(built_scenes_root, tmp_path / "a", "--set", "sight_range=4.0")
+    assert first.exit_code == 0, first.output
+    saved = (tmp_path / "a" / "settings.toml").read_text()
+    assert "bc_steps = 32" in saved and "[task]\nsight_range = 4.0" in saved and "[dagger]" in saved
+    again = cli("train", "--config", tmp_path / "a" / "settings.toml", "--out", tmp_path / "b")
+    assert again.exit_code == 0, again.output
+    wa, wb = (load_checkpoint(tmp_path / d / "policy.pt")["model"] for d in ("a", "b"))
+    assert all(torch.equal(wa[k], wb[k]) for k in wa)  # the same run, bit for bit
+    assert (tmp_path / "b" / "settings.toml").read_text() == saved
+    # A flag that repeats the file is fine; one that changes it is an error, and writes nothing.
+    changed = cli(
+        "train", "--config", tmp_path / "a" / "settings.toml", "--num-envs", 3, "--out", tmp_path / "c"
+    )
+    line = one_line_error(changed)
+    assert "--num-envs 3 conflicts with num_envs = 2 in settings.toml" in line, line
+    assert not (tmp_path / "c").exists()
+    # The checkpoints record every setting, DAgger's too.
+    ck = load_checkpoint(tmp_path / "a" / "dagger" / "last.pt")
+    assert ck["config"]["settings"]["dagger.rollout"] == 8 and ck["config"]["settings"]["bc_steps"] == 32
+
+
+def test_resume_with_other_settings_is_refused_by_name(tmp_path, built_scenes_root):
+    assert tiny_run(built_scenes_root, tmp_path / "a").exit_code == 0
+    # Was: a 59-line state_dict traceback (another policy), silently accepted (--num-envs on a finished run).
+    other = tiny_run(built_scenes_root, tmp_path / "a", "--resume", "--policy", "ddppo-int")
+    assert "--policy 'ddppo' -> 'ddppo-int'" in one_line_error(other)
+    base = ["--bc-steps", 32, "--workers", 1, "--bc-rollout", 8, "--save-every", 1, "--hidden", 32]
+    more_envs = cli(
+        "train", *base, "--num-envs", 3, "--scenes", built_scenes_root, "--out", tmp_path / "a", "--resume"
+    )
+    assert "--num-envs 2 -> 3" in one_line_error(more_envs)
+    # A flag may repeat the file, not change it (the file is the run's record) ...
+    same = cli("train", "--config", tmp_path / "a" / "settings.toml", "--workers", 2, "--out", tmp_path / "a")
+    assert "--workers 2 conflicts with workers = 1 in settings.toml" in one_line_error(same)
+    # ... and what does not change the computation may differ on --resume: more workers.
+    where = ["--scenes", built_scenes_root, "--out", tmp_path / "a", "--resume"]
+    ok = cli("train", *base, "--num-envs", 2, "--workers", 2, *where)
+    assert ok.exit_code == 0, ok.output
+    assert "workers = 2" in (tmp_path / "a" / "settings.toml").read_text()  # the record follows the run
+
+
+def test_a_rejected_option_leaves_no_run_folder(tmp_path, built_scenes_root):
+    assert tiny_run(built_scenes_root, tmp_path / "a").exit_code == 0
+    src = tmp_path / "a" / "policy.pt"
+    ppo = [
+        "--policy",
+        "ddppo",
+        "--bc-steps",
+        0,
+        "--ppo-steps",
+        16,
+        "--workers",
+        1,
+        "--scenes",
+        built_scenes_root,
+    ]
+    # Was: --out/train_log.jsonl written before the refusal, then "already holds a run" for the fix.
+    bad = cli("finetune", "--from", src, *ppo, "--num-envs", 1, "--out", tmp_path / "ft")
+    assert "minibatches" in one_line_error(bad)
+    assert not (tmp_path / "ft").exists()
+    fixed = cli(
+        "finetune", "--from", src, *ppo, "--num-envs", 2, "--ppo", "rollout=8", "--ppo", "minibatches=1",
+        "--ppo", "vector_mode=sync", "--out", tmp_path / "ft",
+    )  # fmt: skip
+    assert fixed.exit_code == 0, fixed.output
+    saved = (tmp_path / "ft" / "settings.toml").read_text()
+    assert f'finetune_from = "{src}"' in saved and "[ppo]" in saved and "rollout = 8" in saved
+
+
+def test_divergence_on_the_command_line_is_one_line(tmp_path, built_scenes_root):
+    # Was a 365-line traceback (--ppo lr=1e30) and Adam's overflow traceback (--bc-lr 1e38).
+    ppo = [
+        "--bc-steps",
+        0,
+        "--ppo-steps",
+        64,
+        "--ppo",
+        "lr=1e30",
+        "--ppo",
+        "rollout=8",
+        "--ppo",
+        "vector_mode=sync",
+    ]
+    res = cli("train", *ppo, "--ppo", "save_every=1", "--num-envs", 2, "--workers", 1, "--hidden", 32,
+              "--scenes", built_scenes_root, "--out", tmp_path / "p")  # fmt: skip
+    line = one_line_error(res, code=1)
+    assert line.startswith("error: PPO ") and "lower --ppo lr" in line, line
+    res = tiny_run(built_scenes_root, tmp_path / "d", "--bc-lr", 1e38)
+    line = one_line_error(res, code=1)
+    assert "DAgger optimizer step overflows float32" in line and "--bc-lr" in line, line
