@@ -200,3 +200,89 @@ def test_a_tuple_error_suggests_a_valid_value():
     from commnav.tasks.config import TaskConfig
 
     TaskConfig.from_overrides(**parse_set_items([example]))  # must not raise
+
+
+# --- the one typed KEY=VALUE parser, for every settings object (commnav/typed.py, policies/settings.py) ---
+def test_ppo_and_dagger_items_are_typed_by_their_fields():
+    from commnav.policies.dagger import DAggerArgs
+    from commnav.policies.ppo import PPOArgs
+    from commnav.typed import parse_items
+
+    got = parse_items(PPOArgs, ["info_keys=a,b", "log_std=none", "anneal_lr=yes", "lr=1e-3"], "--ppo")
+    assert got == {
+        "info_keys": ("a", "b"),
+        "log_std": None,
+        "anneal_lr": True,
+        "lr": 1e-3,
+    }  # not ('a', ',', 'b')
+    assert parse_items(PPOArgs, ["log_std=-1.5", "update_threads=2"], "--ppo") == {
+        "log_std": -1.5,
+        "update_threads": 2,
+    }
+    assert parse_items(DAggerArgs, ["loss=nll", "keep-snapshots=true"], "--dagger") == {
+        "loss": "nll",
+        "keep_snapshots": True,
+    }
+    with pytest.raises(OverrideError, match=r"^epochs \(--ppo epochs=2.5\) must be an integer, not '2.5'$"):
+        parse_items(PPOArgs, ["epochs=2.5"], "--ppo")
+    with pytest.raises(
+        OverrideError, match=r"unknown dagger option key 'lrr' \(--dagger lrr=1\): valid keys"
+    ):
+        parse_items(DAggerArgs, ["lrr=1"], "--dagger", "dagger option")
+
+
+def test_run_settings_are_set_once():
+    from commnav.policies.ppo import PPOArgs
+    from commnav.policies.settings import SettingError, TrainSettings, resolve_settings
+
+    s = resolve_settings(
+        flags={"ppo_steps": ("--ppo-steps", 64), "num_envs": ("--num-envs", 2)}, ppo_items=["minibatches=1"]
+    )
+    assert (s.dagger.steps, s.ppo.total_steps, s.ppo.num_envs, s.ppo.workers) == (1_000_000, 64, 2, 2)
+    assert s.dagger.seed == s.ppo.seed == s.seed == 0  # one seed
+    # --ppo num_envs=16 alone sets num_envs; against --num-envs 8 it is an error (was: silently overwritten).
+    assert resolve_settings(flags={"ppo_steps": ("--ppo-steps", 8)}, ppo_items=["num_envs=16"]).num_envs == 16
+    with pytest.raises(SettingError, match="--ppo num_envs=16 conflicts with --num-envs 8"):
+        resolve_settings(
+            flags={"num_envs": ("--num-envs", 8), "ppo_steps": ("--ppo-steps", 8)}, ppo_items=["num_envs=16"]
+        )
+    assert resolve_settings(
+        flags={"num_envs": ("--num-envs", 16), "ppo_steps": ("--ppo-steps", 8)}, ppo_items=["num_envs=16"]
+    )
+    with pytest.raises(SettingError, match="--dagger seed=3 conflicts with --seed 1"):
+        resolve_settings(flags={"seed": ("--seed", 1)}, dagger_items=["seed=3"])
+    # The Python API alike: a sub-object that disagrees with the run is an error, not overwritten.
+    with pytest.raises(SettingError, match="ppo.num_envs=16 conflicts with num_envs=4"):
+        TrainSettings(ppo_steps=8, ppo=PPOArgs(num_envs=16))
+    with pytest.raises(SettingError, match="PPO options .* with --ppo-steps 0"):
+        resolve_settings(ppo_items=["lr=1e-3"])
+
+
+def test_experiment_file_round_trip_and_conflicts(tmp_path):
+    from commnav.policies.settings import (
+        SettingError,
+        build_settings,
+        file_values,
+        resolve_settings,
+        settings_toml,
+    )
+
+    s = resolve_settings(
+        flags={"ppo_steps": ("--ppo-steps", 64), "policy": ("--policy", "sda")},
+        set_items=["follow_band=1.0,2.5", 'extras={"a": 1}'],
+        ppo_items=["info_keys=x,y", "lr=3e-05"],
+        dagger_items=["loss=nll"],
+    )
+    path = tmp_path / "run.toml"
+    path.write_text(settings_toml(s))
+    assert build_settings(file_values(path)) == s
+    assert resolve_settings(path, {"policy": ("--policy", "sda")}) == s  # repeating a value is fine
+    with pytest.raises(SettingError, match=r"--policy ddppo conflicts with policy = 'sda' in run.toml"):
+        resolve_settings(path, {"policy": ("--policy", "ddppo")})
+    with pytest.raises(SettingError, match=r"--ppo lr=0.001 conflicts with ppo.lr = 3e-05 in run.toml"):
+        resolve_settings(path, ppo_items=["lr=1e-3"])
+    path.write_text("sight_range = 4.0\n")  # a task-constants file is not an experiment file
+    with pytest.raises(
+        SettingError, match=r"unknown training setting 'sight_range' in run.toml \(task constants go"
+    ):
+        resolve_settings(path)
