@@ -15,6 +15,7 @@ from commnav.eval.runner import run_evaluation
 from commnav.eval.spec import EvalConfigError, EvalSpec
 from commnav.policies import is_checkpoint_path, load_policy
 from commnav.policies.base import MapView, Policy
+from commnav.policies.base import reset_policy as base_reset_policy
 from commnav.tasks.config import TaskConfig
 from commnav.tasks.episodes import DEFAULT_EPISODE_COUNT, SAMPLING_FIELDS, resolve_episode_set, scene_hashes
 
@@ -72,8 +73,9 @@ def env_map_view(env) -> MapView:
 
 
 def reset_policy(policy: Policy, env, seed: int) -> None:
-    """`policy.reset(seed, map_view)` after `env.reset`, with the map view when the policy requires it."""
-    policy.reset(seed, MapView.from_env(env) if "map" in policy.requires else None)
+    """`policy.reset(seed, map_view)` after `env.reset`, with the map view when the policy requires it
+    (policies/base.py reset_policy)."""
+    base_reset_policy(policy, seed, lambda: MapView.from_env(env))
 
 
 def evaluate(

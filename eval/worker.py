@@ -13,6 +13,7 @@ import traceback
 from dataclasses import dataclass
 from pathlib import Path
 
+from commnav.policies.base import reset_policy as base_reset_policy
 from commnav.tasks.metrics import EPISODE_METRIC_KEYS  # the keys info["episode_metrics"] must carry
 
 #: Row fields that are timing, never compared or aggregated.
@@ -73,10 +74,8 @@ class RerunRecorder:
 
 
 def reset_policy(policy, env, seed: int, map_view_factory=None) -> None:
-    """The one policy reset protocol (policies/base.py): `policy.reset(seed, map_view)` after the env's
-    reset, with `map_view_factory(env)` when the policy's `requires` holds "map", else None."""
-    wants_map = "map" in getattr(policy, "requires", ()) and map_view_factory is not None
-    policy.reset(seed, map_view_factory(env) if wants_map else None)
+    """The one policy reset protocol (policies/base.py reset_policy), with `map_view_factory(env)`."""
+    base_reset_policy(policy, seed, None if map_view_factory is None else lambda: map_view_factory(env))
 
 
 def run_episode(env, policy, job: Job, max_steps: int, recorder_factory=None, map_view_factory=None) -> dict:

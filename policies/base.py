@@ -136,3 +136,13 @@ class StillPolicy(Policy):
 
     def act(self, obs: dict, info: dict) -> np.ndarray:
         return np.zeros(2, dtype=np.float32)
+
+
+def reset_policy(policy, seed: int | None, map_view=None) -> None:
+    """The one policy reset protocol, used by eval, collect and the DAgger teacher alike:
+    `policy.reset(seed, map_view)` after the env's reset, with the map only for a policy whose `requires`
+    holds "map". `map_view`: a MapView, or a function of no arguments that builds one (built only then)."""
+    view = None
+    if "map" in getattr(policy, "requires", ()) and map_view is not None:
+        view = map_view() if callable(map_view) else map_view
+    policy.reset(seed, view)

@@ -34,7 +34,6 @@ message; the last good checkpoint (written before the update that failed) stays.
 
 from __future__ import annotations
 
-import inspect
 import math
 from collections import deque
 from dataclasses import asdict, dataclass, field
@@ -44,6 +43,7 @@ import gymnasium as gym
 import numpy as np
 import torch
 
+from commnav.policies.base import reset_policy
 from commnav.policies.checkpoint import capture_rng, load_checkpoint, restore_rng, save_checkpoint
 from commnav.policies.distributed import sync_seed
 from commnav.policies.divergence import DivergenceGuard, TrainingDiverged
@@ -120,17 +120,6 @@ class DAggerArgs:
 
 
 # --- env side: runs in each env worker -------------------------------------------------------------------
-def reset_policy(policy, seed: int | None, map_view) -> None:
-    """The one reset protocol `reset(seed, map_view)`, or the older `reset(map_view)` (+ `seed(s)`)."""
-    params = list(inspect.signature(policy.reset).parameters)
-    if len(params) >= 2:
-        policy.reset(seed, map_view)
-        return
-    if seed is not None and hasattr(policy, "seed"):
-        policy.seed(seed)
-    policy.reset(map_view)
-
-
 class TeacherWrapper(gym.Wrapper):
     """Runs a scripted teacher beside the env: every observation the env returns gets the teacher's
     action for it as `info["teacher_action"]` (2,), float32 in [-1, 1].
@@ -186,7 +175,7 @@ class TeacherWrapper(gym.Wrapper):
         # The reset protocol wants an int seed; auto-resets pass None (the scripted teachers are
         # deterministic, so any fixed value does: the episode counter keeps it reproducible).
         self._episodes = getattr(self, "_episodes", 0) + 1
-        reset_policy(self.teacher, seed if seed is not None else self._episodes, self._map_view())
+        reset_policy(self.teacher, seed if seed is not None else self._episodes, self._map_view)
         info["teacher_action"] = self._label(obs, info)
         return obs, info
 

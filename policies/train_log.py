@@ -15,7 +15,8 @@ Resuming (``TrainLog(..., resume=True)`` keeps the old lines; the trainer then c
 ``rewind(update, steps)`` once it has read the checkpoint): the lines after that checkpoint (written by
 the killed run after its last save) are dropped, and TensorBoard purges its events past the
 checkpoint's step, so the log of a resumed run reads as one uninterrupted run.
-``commnav plot-training RUN`` draws the JSONL.
+``commnav plot-training RUN`` draws the JSONL. Throughput is ``steps_per_s`` in every phase (older DAgger
+logs wrote ``sps``: :func:`read_train_log` reads it under the one key).
 """
 
 from __future__ import annotations
@@ -29,10 +30,14 @@ from pathlib import Path
 
 from commnav.fileio import atomic_write_bytes
 
-__all__ = ["LOG_FILE", "TB_DIR", "TrainLog", "read_train_log"]
+__all__ = ["LOG_FILE", "TB_DIR", "THROUGHPUT_KEY", "TrainLog", "read_train_log"]
 
 LOG_FILE = "train_log.jsonl"
 TB_DIR = "tb"
+#: Env steps per second of an update, in every phase (policies/train_loop.py writes it); DAgger logs
+#: written before there was one key said "sps": read as this.
+THROUGHPUT_KEY = "steps_per_s"
+LEGACY_THROUGHPUT_KEY = "sps"
 
 
 def read_train_log(run_dir: Path | str) -> list[dict]:
@@ -43,9 +48,12 @@ def read_train_log(run_dir: Path | str) -> list[dict]:
     rows = []
     for line in path.read_text().splitlines():
         try:
-            rows.append(json.loads(line))
+            row = json.loads(line)
         except json.JSONDecodeError:
             continue  # only the last line can be partial (a kill mid-write)
+        if LEGACY_THROUGHPUT_KEY in row and THROUGHPUT_KEY not in row:  # DAgger logs before one key
+            row[THROUGHPUT_KEY] = row.pop(LEGACY_THROUGHPUT_KEY)
+        rows.append(row)
     return rows
 
 
@@ -161,7 +169,7 @@ class TrainLog:
         now = time.monotonic()
         if self._rate0 is None:
             self._rate0 = (row["run_steps"], now)
-            return float(row.get("steps_per_s") or 0.0)
+            return float(row.get(THROUGHPUT_KEY) or 0.0)
         steps0, t0 = self._rate0
         return (row["run_steps"] - steps0) / max(now - t0, 1e-9)
 

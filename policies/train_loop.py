@@ -25,11 +25,9 @@ from typing import Protocol
 import torch
 
 from commnav.policies.divergence import DivergenceGuard
+from commnav.policies.train_log import THROUGHPUT_KEY
 
 __all__ = ["LoopStage", "THROUGHPUT_KEY", "run_loop"]
-
-#: The log's env-steps-per-second key (older DAgger logs wrote "sps": eval/training_plot.py reads both).
-THROUGHPUT_KEY = "steps_per_s"
 
 
 class LoopStage(Protocol):

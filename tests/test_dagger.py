@@ -87,6 +87,7 @@ def test_dagger_learns_the_teacher(built_scenes_root, tmp_path):
     trained = run(built_scenes_root, tmp_path, args, log)
     assert len(log.rows) == 8
     assert log.rows[0]["beta"] == 1.0 and log.rows[-1]["beta"] == 0.0  # teacher -> student
+    assert all(r["steps_per_s"] > 0 and "sps" not in r for r in log.rows)  # PPO's throughput key
     ck = load_checkpoint(tmp_path / "last.pt", kind="policy")
     assert ck["train"]["done"] and ck["train"]["env_steps"] == 2 * 16 * 8
     assert ck["config"]["policy"] == "ddppo" and ck["config"]["dagger"]["rollout"] == 16
@@ -255,3 +256,29 @@ def test_non_finite_weights_are_never_checkpointed(built_scenes_root, tmp_path, 
     ):
         run(built_scenes_root, tmp_path, args)
     assert not (tmp_path / "last.pt").exists()
+
+
+def test_one_reset_protocol_for_teacher_eval_and_collect():
+    """policies/base.py reset_policy is the one: the map only for a policy that requires it, built lazily."""
+    from commnav.eval import api, worker
+    from commnav.policies import base
+
+    assert dagger_mod.reset_policy is base.reset_policy
+
+    class Probe:
+        def __init__(self, requires):
+            self.requires, self.got = frozenset(requires), None
+
+        def reset(self, seed, map_view):
+            self.got = (seed, map_view)
+
+    built = []
+    for requires, want in (({"map"}, "view"), ((), None)):
+        p = Probe(requires)
+        base.reset_policy(p, 7, lambda: built.append(1) or "view")
+        assert p.got == (7, want)
+    assert built == [1]  # not built for the policy without "map"
+    p = Probe({"map"})
+    worker.reset_policy(p, "env", 3, lambda env: f"view of {env}")
+    assert p.got == (3, "view of env")
+    assert api.reset_policy.__doc__ and "policies/base.py reset_policy" in api.reset_policy.__doc__

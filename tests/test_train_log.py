@@ -163,3 +163,15 @@ def test_plot_training_cli_errors_are_one_line(tmp_path):
     (tmp_path / LOG_FILE).write_text(json.dumps(rows(1)[0]) + "\n")
     res = CliRunner().invoke(app, ["plot-training", str(tmp_path)])
     assert res.exit_code == 0 and (tmp_path / PLOT_FILE).is_file()
+
+
+def test_one_throughput_key_also_for_old_dagger_logs(tmp_path):
+    """DAgger logged "sps", PPO "steps_per_s" (two series for one quantity): both read as steps_per_s."""
+    (tmp_path / LOG_FILE).write_text(
+        json.dumps({"phase": "dagger", "update": 1, "steps": 64, "sps": 500.0})
+        + "\n"
+        + json.dumps({"phase": "ppo", "update": 1, "steps": 64, "steps_per_s": 400.0})
+        + "\n"
+    )
+    rows = read_train_log(tmp_path)
+    assert [r.get("steps_per_s") for r in rows] == [500.0, 400.0] and not any("sps" in r for r in rows)
