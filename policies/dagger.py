@@ -24,12 +24,13 @@ of the privileged scripted explorer does.
   that does not teach recovery; the last few rollouts are the student's own current mistakes, labelled.
 
 Distributed (policies.distributed.Dist): each rank runs its own envs with its own seeds; gradients are
-averaged (DD-PPO style), so the replicas stay identical. Checkpoints (policies/checkpoint.py, kind
-"policy") every `save_every` iterations are sync points (docs TRAIN_CONTRACT item 7): all envs are
+averaged (DD-PPO style), so the replicas stay identical. The loop is the skeleton policies/train_loop.py
+shares with PPO (:class:`DAggerStage` holds DAgger's blocks). Checkpoints (policies/checkpoint.py, kind
+"policy") every `save_every` iterations are sync points (docs/TRAINING_SETTINGS.md, "Resume"): all envs are
 re-seeded from (seed, rank, iteration) and reset there, in-flight episodes are dropped, and model,
 optimiser, RNGs and the replay buffer are saved right there, so a killed run resumed with `--resume`
-does exactly what the uninterrupted run does. A non-finite loss or gradient stops the run with a clear
-message; the last good checkpoint (written before the update that failed) stays.
+does exactly what the uninterrupted run does. A non-finite loss, gradient, step, weight or optimiser
+moment stops every rank with one line (policies/divergence.py); the last good checkpoint stays.
 """
 
 from __future__ import annotations
@@ -320,7 +321,9 @@ def run_dagger(
             return stage.last
     else:
         dist.broadcast_module(model)
-    guard = DivergenceGuard(dist, "DAgger", stage.last, "lower --bc-lr and resume with --resume")
+    guard = DivergenceGuard(
+        dist, "DAgger", stage.last, "lower --bc-lr and start again (another --out, or --force)"
+    )
 
     def after(done: int) -> bool:
         return stop_after is not None and done % args.save_every == 0 and done >= stop_after

@@ -16,14 +16,17 @@ One update:
    resetting the state at episode starts. Clipped surrogate + clipped value loss - entropy bonus;
    gradients all-reduced, clipped to ``max_grad_norm``, Adam. Optional bf16 autocast here only.
 
-Resume (TRAIN_CONTRACT item 7): every ``save_every`` updates is a sync point. There the checkpoint is
-written (model, optimizer, update index, episode window, RNG), then every RNG is re-seeded and every env
-re-seeded and reset from (seed, rank, update index) alone, truncating the episodes in flight (the last
-rollout before it bootstraps them with the critic, as every rollout does). A run resumed from that
-checkpoint therefore does exactly what the uninterrupted run did after it: bit-for-bit.
+Resume (docs/TRAINING_SETTINGS.md, "Resume"): every ``save_every`` updates is a sync point. There the
+checkpoint is written (model, optimizer, update index, episode window, RNG), then every RNG is re-seeded
+and every env re-seeded and reset from (seed, rank, update index) alone, truncating the episodes in
+flight (the last rollout before it bootstraps them with the critic, as every rollout does). A run resumed
+from that checkpoint therefore does exactly what the uninterrupted run did after it: bit-for-bit.
 
-NaN/inf in a loss or in the gradient norm (on any rank) stops training with
-:class:`NonFiniteLossError`, before the bad step is applied; ``last.pt`` stays the last good checkpoint.
+The loop is the skeleton policies/train_loop.py shares with DAgger (:class:`PPOStage` holds PPO's blocks:
+sync point, rollout, advantages, losses, log row, checkpoint). Its divergence guard (policies/divergence.py)
+stops every rank in one line when a loss, the gradient norm, the optimizer step, a weight, an optimizer
+moment or the policy's action is not finite (:class:`NonFiniteLossError`), before the bad step is applied
+or saved; ``last.pt`` stays the last good checkpoint.
 
 Defaults are Habitat's DD-PPO settings (docs/TASK.md §11): lr 2.5e-4, clip 0.2, rollout 128, gamma 0.99,
 GAE 0.95, value coef 0.5, entropy 1e-4, max grad norm 0.2; epochs 2 and minibatches 2 as Habitat's
@@ -80,7 +83,10 @@ EPISODE_METRICS = ("S", "SPS", "F", "CR", "ES", "ep_steps", "ep_return")
 
 @dataclass
 class PPOArgs:
-    """PPO / DD-PPO settings; each is a CLI option of ``commnav train`` (the field name, dashed)."""
+    """PPO / DD-PPO settings. On the command line each is ``--ppo FIELD=VALUE`` (typed by its annotation,
+    commnav/typed.py) or a key of an experiment file's ``[ppo]`` table; ``total_steps``, ``num_envs``,
+    ``workers`` and ``seed`` are the run's ``--ppo-steps``, ``--num-envs``, ``--workers`` and ``--seed``
+    (policies/settings.py: set once). docs/TRAINING_SETTINGS.md lists them all."""
 
     total_steps: int = 10_000_000
     """Env steps to train for, over all ranks (the run stops at the first update reaching it)."""
@@ -319,7 +325,10 @@ def run_ppo(
     total_updates = math.ceil(args.total_steps / stage.steps_per_iteration)
     stage.total_updates = total_updates
     guard = DivergenceGuard(
-        dist, "PPO", stage.last, "lower --ppo lr or --ppo max_grad_norm and resume with --resume"
+        dist,
+        "PPO",
+        stage.last,
+        "lower --ppo lr (or --ppo max_grad_norm) and start again (another --out, or --force)",
     )
     stage.envs = make_envs(make_env_fns, args, sync_seed(args.seed, dist.rank, stage.update_index))
     # One bar per run: a caller running several phases (train.py: DAgger, then PPO) opened it already.

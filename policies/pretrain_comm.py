@@ -656,6 +656,4 @@ def _nonfinite_msg(
         else "no epoch had finished, so no checkpoint was written"
     )
     became = what if value is None else f"{what} became {value}"
-    return (
-        f"{became} at {where}: stopped; {kept}. Lower --lr (or use --loss huber) and continue with --resume"
-    )
+    return f"{became} at {where}: stopped; {kept}. Lower --lr (or use --loss huber) and start again (--force)"

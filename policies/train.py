@@ -11,9 +11,15 @@ Recipes (every checkpoint records which made it, `config.recipe`):
   ("finetune(ppo)": `--policy ddppo --bc-steps 0 --ppo-steps N`) it continues the same network, e.g. PPO
   after a DAgger student.
 
-Run folder `run_dir`: `dagger/last.pt` (+ its train_log.jsonl, tb/), `ppo/` likewise, and `policy.pt`: the
-final weights without optimiser or RNG (what `commnav eval --policy` and the shipped
-policies/checkpoints/<policy>.pt are). `--resume` continues a killed run where it stopped.
+Every setting of a run is one :class:`TrainSettings` (policies/settings.py: the CLI flags, `--dagger` /
+`--ppo` / `--set` items and an experiment file `--config run.toml` resolve into it); `run_training` checks
+all of it before the first write, so a refused run leaves no folder behind.
+
+Run folder `run_dir`: `settings.toml` (the resolved settings: `commnav train --config RUN/settings.toml
+--out NEW` runs the same again), `dagger/last.pt` (+ its train_log.jsonl, tb/), `ppo/` likewise, and
+`policy.pt`: the final weights without optimiser or RNG (what `commnav eval --policy` and the shipped
+policies/checkpoints/<policy>.pt are). `--resume` continues a killed run where it stopped, with the
+run's own settings (others are refused by name). Reference: docs/TRAINING_SETTINGS.md.
 """
 
 from __future__ import annotations
