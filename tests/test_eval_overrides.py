@@ -286,3 +286,14 @@ def test_experiment_file_round_trip_and_conflicts(tmp_path):
         SettingError, match=r"unknown training setting 'sight_range' in run.toml \(task constants go"
     ):
         resolve_settings(path)
+
+
+def test_training_settings_reference_lists_every_setting():
+    from pathlib import Path
+
+    from commnav.policies.settings import TrainSettings
+
+    doc = (Path(__file__).resolve().parents[1] / "docs" / "TRAINING_SETTINGS.md").read_text()
+    keys = [k for k in TrainSettings(ppo_steps=1).flat() if not k.startswith("task.")]
+    missing = [k for k in keys if f"`{k.split('.')[-1]}`" not in doc]
+    assert not missing, f"docs/TRAINING_SETTINGS.md does not list {missing}"
