@@ -739,7 +739,9 @@ def finetune_cmd(
     if out:
         own["out"] = ("--out", out)
     if from_ is None and opts["config"] is None:
-        raise typer.BadParameter("give the policy to fine-tune", param_hint="--from")
+        raise ValueError(
+            "finetune needs --from CKPT (a trained policy checkpoint), or a --config that names one"
+        )
     _run_training(opts, own, defaults={"policy": "comm"})
 
 

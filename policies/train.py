@@ -25,6 +25,7 @@ run's own settings (others are refused by name). Reference: docs/TRAINING_SETTIN
 from __future__ import annotations
 
 import io
+import tempfile
 from dataclasses import replace
 from pathlib import Path
 
@@ -252,6 +253,13 @@ def run_training(
         verbaliser=verbaliser,
     )
     torch.manual_seed(settings.seed)
+    with tempfile.TemporaryDirectory() as tmp:  # the probe env reads a COMM file, not yet in run_dir
+        probe = spec
+        if comm_path == run_dir / SOURCE_COMM_FILE:
+            probe = replace(
+                spec, comm_checkpoint=str(save_checkpoint(Path(tmp) / SOURCE_COMM_FILE, comm_blob))
+            )
+        spaces, shapes, task_cfg = _obs_space(probe, _keys(policy, net_cfg))  # checks scenes, task, COMM
     # The first write comes after every check: a refused run leaves nothing behind.
     if dist.is_main:
         run_dir.mkdir(parents=True, exist_ok=True)
@@ -259,7 +267,6 @@ def run_training(
         if comm_path == run_dir / SOURCE_COMM_FILE:
             save_checkpoint(comm_path, comm_blob)  # the env workers load a file
     dist.barrier()
-    spaces, shapes, task_cfg = _obs_space(spec, _keys(policy, net_cfg))
     model = build_actor_critic(policy, spaces, net_cfg)
     if init_state is not None:
         transfer_weights(model, init_state)

@@ -189,6 +189,10 @@ def test_a_rejected_option_leaves_no_run_folder(tmp_path, built_scenes_root):
     bad = cli("finetune", "--from", src, *ppo, "--num-envs", 1, "--out", tmp_path / "ft")
     assert "minibatches" in one_line_error(bad)
     assert not (tmp_path / "ft").exists()
+    no_scenes = tiny_run(tmp_path / "no-such-scenes", tmp_path / "ft")  # the probe env is before any write
+    assert "no-such-scenes" in one_line_error(no_scenes)
+    assert not (tmp_path / "ft").exists()
+    assert "finetune needs --from" in one_line_error(cli("finetune", "--out", tmp_path / "ft"))
     fixed = cli(
         "finetune", "--from", src, *ppo, "--num-envs", 2, "--ppo", "rollout=8", "--ppo", "minibatches=1",
         "--ppo", "vector_mode=sync", "--out", tmp_path / "ft",
