@@ -670,6 +670,9 @@ def _run_training(opts: dict, own_flags: dict, defaults: dict | None = None) -> 
     }
     out = own_flags.pop("out", (None, None))[1]
     flags.update({k: (flag, str(v) if isinstance(v, Path) else v) for k, (flag, v) in own_flags.items()})
+    if out is None:  # runs/train/<policy>[-ft], the policy as given, in the file, or the default
+        base = resolve_settings(opts["config"], flags, defaults=defaults)
+        out = Path("runs/train") / (f"{base.policy}-ft" if base.finetune_from else base.policy)
     settings = resolve_settings(
         opts["config"],
         flags,
@@ -677,9 +680,8 @@ def _run_training(opts: dict, own_flags: dict, defaults: dict | None = None) -> 
         dagger_items=opts["dagger"] or (),
         ppo_items=opts["ppo"] or (),
         defaults=defaults,
+        resume_run=out if opts["resume"] else None,
     )
-    suffix = "-ft" if settings.finetune_from else ""
-    out = out or Path("runs/train") / f"{settings.policy}{suffix}"
     try:
         path = run_training(settings, out, resume=opts["resume"], force=opts["force"])
     except TrainingDiverged as e:

@@ -343,7 +343,7 @@ def run_ppo(
                 save_every=args.save_every,
                 guard=guard,
                 log=log,
-                where=lambda u: f"in update {u + 1} (env step {u * stage.steps_per_iteration:,})",
+                where=stage.where,
                 after=after,
             )
     finally:
@@ -372,6 +372,10 @@ class PPOStage:
         self.ckpt_config.setdefault("recipe", "ppo")
         self.envs = None
         self.total_updates = 1
+
+    def where(self, update: int) -> str:
+        """Update ``update`` (0-based) in a divergence message."""
+        return f"in update {update + 1} (env step {update * self.steps_per_iteration:,})"
 
     @property
     def optimizers(self) -> tuple:
@@ -534,7 +538,7 @@ class PPOStage:
         ro.warmup = warmup = update < args.critic_warmup
         opt = self.critic_opt if warmup else self.optimizer
         params = self.critic_params if warmup else list(model.parameters())
-        where = f"in update {update + 1} (env step {update * self.steps_per_iteration:,})"
+        where = self.where(update)
         stats: dict[str, list[float]] = {}
         for _epoch in range(args.epochs):
             for idx in torch.randperm(args.num_envs).chunk(args.minibatches):

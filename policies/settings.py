@@ -229,12 +229,17 @@ def resolve_settings(
     dagger_items=(),
     ppo_items=(),
     defaults: dict | None = None,
+    resume_run: Path | str | None = None,
 ) -> TrainSettings:
     """The run's settings from an experiment file, the flags that were given (flat key -> (flag, value):
     ``{"num_envs": ("--num-envs", 8), "dagger.lr": ("--bc-lr", 1e-3)}``, value None = not given) and the
     KEY=VALUE items of ``--set`` (task), ``--dagger`` and ``--ppo``. A key given twice with two values is
     a :class:`SettingError`. ``defaults``: flat keys that differ from TrainSettings' own defaults
-    (finetune's policy is comm); anything given replaces them."""
+    (finetune's policy is comm); anything given replaces them. ``resume_run``: a run folder being resumed
+    without ``config``: its settings.toml is the defaults (`--resume` alone continues the run as it was;
+    a flag that differs is then checked by :func:`resume_differences`)."""
+    if resume_run is not None and config is None and (Path(resume_run) / SETTINGS_FILE).is_file():
+        defaults = {**(defaults or {}), **file_values(Path(resume_run) / SETTINGS_FILE)}
     given = _Given()
     if config is not None:
         for key, value in file_values(config).items():
@@ -347,6 +352,31 @@ def read_settings_file(run_dir: Path | str) -> TrainSettings | None:
     return build_settings(file_values(path)) if path.is_file() else None
 
 
+#: DAgger options with a flag of their own (`commnav train -h`); the others are `--dagger KEY=VALUE`.
+DAGGER_FLAGS = {
+    "rollout": "--bc-rollout",
+    "lr": "--bc-lr",
+    "replay": "--bc-replay",
+    "epochs": "--bc-epochs",
+    "beta_fraction": "--bc-beta-fraction",
+    "loss": "--bc-loss",
+    "save_every": "--save-every",
+    "keep_snapshots": "--keep-snapshots",
+}
+
+
+def flag_of(key: str) -> str:
+    """How a flat key is given on the command line: `num_envs` -> `--num-envs`, `ppo.lr` -> `--ppo lr`."""
+    table, _, name = key.rpartition(".")
+    if table == "dagger" and name in DAGGER_FLAGS:
+        return DAGGER_FLAGS[name]
+    if table in ("ppo", "dagger"):
+        return f"--{table} {name}"
+    if table == "task":
+        return f"--set {name}"
+    return {"finetune_from": "--from"}.get(name, f"--{name.replace('_', '-')}")
+
+
 def resume_differences(saved: TrainSettings, new: TrainSettings) -> list[str]:
     """``["--num-envs 4 -> 8", "--ppo lr 0.00025 -> 0.001"]``: what a --resume may not change."""
     a, b = saved.flat(), new.flat()
@@ -354,10 +384,7 @@ def resume_differences(saved: TrainSettings, new: TrainSettings) -> list[str]:
     for key in sorted(set(a) | set(b)):
         if key in RESUMABLE or a.get(key) == b.get(key):
             continue
-        table, _, name = key.rpartition(".")
-        flag = {"": "--", "ppo": "--ppo ", "dagger": "--dagger ", "task": "--set ", "net": "--"}[table]
-        name = name if table in ("ppo", "dagger", "task") else name.replace("_", "-")
-        out.append(f"{flag}{name} {a.get(key)!r} -> {b.get(key)!r}")
+        out.append(f"{flag_of(key)} {a.get(key)!r} -> {b.get(key)!r}")
     return out
 
 

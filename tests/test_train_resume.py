@@ -168,6 +168,12 @@ def test_resume_with_other_settings_is_refused_by_name(tmp_path, built_scenes_ro
     ok = cli("train", *base, "--num-envs", 2, "--workers", 2, *where)
     assert ok.exit_code == 0, ok.output
     assert "workers = 2" in (tmp_path / "a" / "settings.toml").read_text()  # the record follows the run
+    # --resume alone continues the run as its settings.toml says; a flag may change what is resumable.
+    alone = cli("train", "--out", tmp_path / "a", "--resume", "--workers", 1)
+    assert alone.exit_code == 0, alone.output
+    assert "--bc-rollout 8 -> 16" in one_line_error(
+        cli("train", "--out", tmp_path / "a", "--resume", "--bc-rollout", 16)
+    )
 
 
 def test_a_rejected_option_leaves_no_run_folder(tmp_path, built_scenes_root):
