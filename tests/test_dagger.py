@@ -87,6 +87,7 @@ def test_dagger_learns_the_teacher(built_scenes_root, tmp_path):
     trained = run(built_scenes_root, tmp_path, args, log)
     assert len(log.rows) == 8
     assert log.rows[0]["beta"] == 1.0 and log.rows[-1]["beta"] == 0.0  # teacher -> student
+    assert all(r["steps_per_s"] > 0 and "sps" not in r for r in log.rows)  # PPO's throughput key
     ck = load_checkpoint(tmp_path / "last.pt", kind="policy")
     assert ck["train"]["done"] and ck["train"]["env_steps"] == 2 * 16 * 8
     assert ck["config"]["policy"] == "ddppo" and ck["config"]["dagger"]["rollout"] == 16
@@ -206,3 +207,78 @@ def test_dagger_then_ppo(built_scenes_root, tmp_path):
     from commnav.policies.train_log import read_train_log
 
     assert {r["phase"] for r in read_train_log(tmp_path)} == {"dagger", "ppo"}
+
+
+# --- divergence (policies/divergence.py): one line, the last good checkpoint kept ---
+def test_an_overflowing_learning_rate_is_a_one_line_stop(built_scenes_root, tmp_path):
+    # --bc-lr 1e38: Adam's first step (lr / 0.1) overflows float32 inside torch (was its traceback).
+    args = DAggerArgs(steps=2 * 8 * 4, rollout=8, lr=1e38, replay=1, epochs=1, save_every=2)
+    with pytest.raises(TrainingDiverged) as err:
+        run(built_scenes_root, tmp_path, args)
+    msg = str(err.value)
+    assert "\n" not in msg and "optimizer step overflows float32" in msg and "--bc-lr" in msg, msg
+
+
+def test_huge_learning_rate_stops_and_keeps_the_last_good_checkpoint(
+    built_scenes_root, tmp_path, monkeypatch
+):
+    real = dagger_mod.DAggerStage.update
+
+    def lr_jumps(self, it, chunk, guard):  # a good start, then lr 1e30 from iteration 2 on
+        if it == 2:
+            for g in self.opt.param_groups:
+                g["lr"] = 1e30
+        return real(self, it, chunk, guard)
+
+    monkeypatch.setattr(dagger_mod.DAggerStage, "update", lr_jumps)
+    args = DAggerArgs(steps=2 * 8 * 6, rollout=8, replay=1, epochs=1, save_every=2)
+    with pytest.raises(TrainingDiverged) as err:
+        run(built_scenes_root, tmp_path, args)
+    assert "\n" not in str(err.value) and "at iteration 3" in str(err.value), err.value
+    ck = load_checkpoint(tmp_path / "last.pt", kind="policy")
+    assert ck["train"]["iteration"] == 2 and all(torch.isfinite(v).all() for v in ck["model"].values())
+
+
+def test_non_finite_weights_are_never_checkpointed(built_scenes_root, tmp_path, monkeypatch):
+    real = dagger_mod.DAggerStage.update
+
+    def poisoned(self, it, chunk, guard):
+        stats = real(self, it, chunk, guard)
+        if it == 1:  # the update of iteration 1 left a NaN weight (finite loss and gradient)
+            with torch.no_grad():
+                self.model.critic.bias.fill_(float("nan"))
+        return stats
+
+    monkeypatch.setattr(dagger_mod.DAggerStage, "update", poisoned)
+    args = DAggerArgs(steps=2 * 8 * 4, rollout=8, replay=1, epochs=1, save_every=2)
+    with pytest.raises(
+        TrainingDiverged, match=r"weight critic.bias is non-finite at iteration 1.*no checkpoint"
+    ):
+        run(built_scenes_root, tmp_path, args)
+    assert not (tmp_path / "last.pt").exists()
+
+
+def test_one_reset_protocol_for_teacher_eval_and_collect():
+    """policies/base.py reset_policy is the one: the map only for a policy that requires it, built lazily."""
+    from commnav.eval import api, worker
+    from commnav.policies import base
+
+    assert dagger_mod.reset_policy is base.reset_policy
+
+    class Probe:
+        def __init__(self, requires):
+            self.requires, self.got = frozenset(requires), None
+
+        def reset(self, seed, map_view):
+            self.got = (seed, map_view)
+
+    built = []
+    for requires, want in (({"map"}, "view"), ((), None)):
+        p = Probe(requires)
+        base.reset_policy(p, 7, lambda: built.append(1) or "view")
+        assert p.got == (7, want)
+    assert built == [1]  # not built for the policy without "map"
+    p = Probe({"map"})
+    worker.reset_policy(p, "env", 3, lambda env: f"view of {env}")
+    assert p.got == (3, "view of env")
+    assert api.reset_policy.__doc__ and "policies/base.py reset_policy" in api.reset_policy.__doc__
