@@ -138,7 +138,15 @@ def scenes_build(
     ),
     force: bool = typer.Option(False, help="rebuild houses that already exist"),
     workers: int = typer.Option(0, help="processes (0 = all cores)"),
-    strict: bool = typer.Option(False, help="fail (instead of warn) on disconnected free space"),
+    strict: bool = typer.Option(
+        False, help="fail (instead of warn) on disconnected free space or floor left outdoors (imports)"
+    ),
+    max_door_width: float = typer.Option(
+        None,
+        "--max-door-width",
+        help="imports: widest opening in the outer walls (m) closed as a door (default 3.2); wider "
+        "ones leave the space behind them outdoors (docs/OWN_HOUSES.md)",
+    ),
 ):
     """Build procedural houses (or import floorplan meshes: `--from-mesh A.obj B.glb` or just
     `A.obj B.glb`) into MJCF scene folders."""
@@ -157,6 +165,7 @@ def scenes_build(
         workers=workers,
         strict=strict,
         progress=True,
+        max_door_width=max_door_width,
     )
 
 

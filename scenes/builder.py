@@ -7,8 +7,9 @@ Pipeline (`build_house`):
    low beds). A cell is *occupied* if any slice covers it; occupied at every height = wall,
    otherwise furniture.
 2. Free space = inside the house and not occupied, decided from the building's outline
-   (`scenes.outline`): outer openings up to MAX_DOORWAY_WIDTH (a front door) are closed by door
-   boxes, the yard and courtyards reached only from outside are dropped, sealed pockets stay.
+   (`scenes.outline`): outer doors up to MAX_OUTER_DOOR_WIDTH (front, patio, garage doors; or
+   `max_door_width`) are closed by door boxes, the yard and courtyards reached only from outside are
+   dropped, sealed pockets stay; floor inside the outline lost through a wider opening is reported.
    Inflating it by NAV_INFLATION_RADIUS and keeping the largest region gives the navigation grid,
    so nothing can leave the map.
 3. Occupied cells are covered greedily by maximal rectangles (dm_control `covering` style), per
@@ -48,10 +49,12 @@ from commnav.scenes.config import (
     GROUP_FLOOR,
     GROUP_STRUCTURE,
     GROUP_VISUAL_MESH,
-    MAX_DOORWAY_WIDTH,
+    MAX_LOST_FLOOR_SHARE,
+    MAX_OUTER_DOOR_WIDTH,
     MIN_FREE_AREA,
     MIN_REGION_AREA,
     NAV_INFLATION_RADIUS,
+    OUTLINE_GAP_WIDTH,
     PHYSICS_TIMESTEP,
     SCENE_HUMANS,
     SLICE_HEIGHTS,
@@ -666,15 +669,23 @@ def build_house(
     source: dict | None = None,
     layout: dict | None = None,
     strict: bool = False,
+    max_door_width: float = MAX_OUTER_DOOR_WIDTH,
 ) -> dict:
     """Build the house folder `out_dir` (replaced if it exists) from a Z-up metre floorplan mesh with
-    the floor at z = 0. `layout` is the generator's description (rooms, doors, furniture) if any.
-    Returns meta.json's content. Raises SceneError on unusable input, leaving `out_dir` untouched."""
+    the floor at z = 0. `layout` is the generator's description (rooms, doors, furniture) if any;
+    `max_door_width` (m) is the widest outer opening closed as a door (docs/OWN_HOUSES.md). Returns meta.json's content. Raises SceneError on unusable input, leaving `out_dir` untouched."""
     from commnav.scenes.preview import render_preview
 
     out_dir = Path(out_dir)
     meta, files = house_files(
-        mesh, name=name, split=split, seed=seed, source=source, layout=layout, strict=strict
+        mesh,
+        name=name,
+        split=split,
+        seed=seed,
+        source=source,
+        layout=layout,
+        strict=strict,
+        max_door_width=max_door_width,
     )
     out_dir.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{name}.", dir=out_dir.parent))
@@ -702,6 +713,7 @@ def house_files(
     source: dict | None,
     layout: dict | None,
     strict: bool,
+    max_door_width: float = MAX_OUTER_DOOR_WIDTH,
 ) -> tuple[dict, dict[str, bytes]]:
     """Everything of a house folder but preview.png and the hash: (meta dict, {file name: bytes})."""
     if mesh is None or len(mesh.faces) == 0:
@@ -724,12 +736,20 @@ def house_files(
             f"walls (mesh z from {z_lo:.3g} to {z_hi:.3g} m): give a floor plan with walls at least "
             f"{max(SLICE_HEIGHTS)} m tall"
         )
-    outline = classify(footprint.occupied, footprint.resolution)
+    outline = classify(footprint.occupied, footprint.resolution, max_door_width)
     if not outline.inside.any():
         raise SceneError(
-            f"{name}: the walls enclose no interior (openings wider than {MAX_DOORWAY_WIDTH} m count as "
-            "outdoors): close the outer walls, leaving doors at most that wide"
+            f"{name}: the walls enclose no interior (openings wider than {max_door_width:g} m count as "
+            "outdoors): close the outer walls, leaving doors at most that wide (or pass a larger "
+            "--max-door-width)"
         )
+    warns = []
+    if outline.lost_share > MAX_LOST_FLOOR_SHARE:
+        msg = lost_floor_message(name, outline, footprint, max_door_width)
+        if strict:
+            raise SceneError(msg + " (strict mode)")
+        warnings.warn(msg, SceneWarning, stacklevel=2)
+        warns.append(msg)
     occupancy = NavGrid(outline.inside, footprint.origin, footprint.resolution, 0.0)
     nav, regions = navigable_grid(occupancy)
     free_area = nav.free_area if nav is not None else 0.0
@@ -739,15 +759,14 @@ def house_files(
             f"{NAV_INFLATION_RADIUS} m from walls): check --scale "
             f"(metres expected) or give a larger floorplan"
         )
-    warns = []
     for area, (row, col) in outline.enclosed_outdoors:
         x = footprint.origin[0] + (col + 0.5) * footprint.resolution
         y = footprint.origin[1] + (row + 0.5) * footprint.resolution
         msg = (
             f"{name}: {area:.0f} m^2 of floor around ({x:.1f}, {y:.1f}) is walled on most sides but open "
-            f"to the outside (an opening wider than {MAX_DOORWAY_WIDTH} m, or a courtyard reached only from "
-            "outside), so it is left outdoors: narrow or close the opening in the mesh to make it part "
-            "of the house"
+            f"to the outside (an opening wider than {OUTLINE_GAP_WIDTH:g} m, or a courtyard reached only "
+            "from outside), so it is left outdoors: narrow or close the opening in the mesh to make it "
+            "part of the house"
         )
         warnings.warn(msg, SceneWarning, stacklevel=2)
         warns.append(msg)
@@ -819,6 +838,30 @@ def house_files(
     for stem, grid in (("occupancy", occupancy), ("navgrid", nav)):
         files.update(_grid_files(grid, stem))
     return meta, files
+
+
+def lost_floor_message(name: str, outline: Outline, footprint: Footprint, max_door_width: float) -> str:
+    """The one-line report of floor inside the building's outline left outdoors (`Outline.lost_*`):
+    how much, through which opening (centre, width), and the --max-door-width that would close it."""
+    res, (ox, oy) = footprint.resolution, footprint.origin
+    what = (
+        f"{name}: {outline.lost_area:.0f} m^2 of floor inside the building's outline "
+        f"({outline.lost_share:.0%}) is left outdoors"
+    )
+    if not outline.lost_openings:
+        return (
+            f"{what}, behind an opening wider than --max-door-width {max_door_width:g} m: pass a larger "
+            "--max-door-width, or close the opening in the mesh"
+        )
+    where = " and ".join(
+        f"the {width:.1f} m opening at ({ox + (c + 0.5) * res:.1f}, {oy + (r + 0.5) * res:.1f})"
+        for width, (r, c) in outline.lost_openings
+    )
+    need = math.floor(max(w for w, _ in outline.lost_openings) * 10 + 1e-6) / 10 + 0.1  # one step wider
+    return (
+        f"{what} behind {where}, wider than --max-door-width {max_door_width:g} m: pass "
+        f"--max-door-width {need:.1f} to close it as a door, or narrow it in the mesh"
+    )
 
 
 def obj_bytes(mesh: trimesh.Trimesh) -> bytes:

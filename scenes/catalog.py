@@ -27,6 +27,7 @@ from commnav.scenes.config import (
     DEFAULT_SPLIT_COUNTS,
     GENERATOR_VERSION,
     IMPORTER_VERSION,
+    MAX_OUTER_DOOR_WIDTH,
     SCENES_ENV_VAR,
     SPLIT_SEED_BASE,
     USER_SCENES_SUBDIR,
@@ -114,22 +115,34 @@ def build_scenes(
     workers: int = 0,
     strict: bool = False,
     progress: bool = True,
+    max_door_width: float | None = None,
 ) -> dict:
     """Build houses into `out` (default: `default_scenes_root()`) and (re)write `out/manifest.json`;
     returns the manifest.
 
     split: "all" (train + test), "train", "val" or "test"; count: houses per split (default
     DEFAULT_SPLIT_COUNTS); seed: base seed. from_mesh: import these floorplan meshes instead (with
-    `scale`, `up_axis` "auto"|"y"|"z", and `strict` failing on disconnected free space). force:
-    rebuild houses that are already valid. workers: processes (0 = all cores).
+    `scale`, `up_axis` "auto"|"y"|"z", `max_door_width` the widest outer opening closed as a door,
+    default MAX_OUTER_DOOR_WIDTH m, and `strict` failing on disconnected free space or on floor
+    inside the building's outline left outdoors). force: rebuild houses that are already valid.
+    workers: processes (0 = all cores).
     The returned dict also holds "built" and "skipped" (names), which are not written to disk.
+    A build in which every house fails leaves no folder it created behind.
     """
     out = Path(out) if out is not None else default_scenes_root()
     if workers < 0:
         raise ValueError(f"workers must be >= 0 (got {workers}): 0 uses all cores")
+    if max_door_width is not None and not from_mesh:
+        raise ValueError("--max-door-width applies to imported meshes only: pass --from-mesh too")
+    door = MAX_OUTER_DOOR_WIDTH if max_door_width is None else float(max_door_width)
+    if not (door > 0 and door < float("inf")):
+        raise ValueError(f"max door width must be a positive number of metres (got {max_door_width})")
     jobs = (
-        _import_jobs(from_mesh, scale, up_axis, strict) if from_mesh else _generated_jobs(split, count, seed)
+        _import_jobs(from_mesh, scale, up_axis, strict, door)
+        if from_mesh
+        else _generated_jobs(split, count, seed)
     )
+    created = _missing_folders(out)
     out.mkdir(parents=True, exist_ok=True)
     for job in jobs:
         job.update(out=str(out), force=bool(force))
@@ -156,6 +169,8 @@ def build_scenes(
         done = [r for r in results if r["status"] != "failed"]
         if done or len(done) == len(jobs) or (out / MANIFEST).is_file():
             manifest = _update_manifest(out, done)
+        else:
+            _remove_if_empty(created)
     for result in results:
         for msg in result["warnings"]:
             warnings.warn(msg, SceneWarning, stacklevel=2)
@@ -204,7 +219,28 @@ def _generated_jobs(split: str, count: int | None, seed: int) -> list[dict]:
     return jobs
 
 
-def _import_jobs(paths: list[Path], scale: float, up_axis: str, strict: bool) -> list[dict]:
+def _missing_folders(path: Path) -> list[Path]:
+    """`path` and its ancestors that do not exist yet, deepest first (what mkdir(parents=True) makes)."""
+    missing = []
+    path = Path(path).absolute()
+    while not path.exists() and path != path.parent:
+        missing.append(path)
+        path = path.parent
+    return missing
+
+
+def _remove_if_empty(folders: list[Path]) -> None:
+    """Remove the folders this build created (deepest first) when nothing was left in them."""
+    for folder in folders:
+        try:
+            folder.rmdir()
+        except OSError:  # not empty, or already gone: keep what is there
+            return
+
+
+def _import_jobs(
+    paths: list[Path], scale: float, up_axis: str, strict: bool, max_door_width: float
+) -> list[dict]:
     """One job per mesh; every path is checked (exists, is a file, known format) before any is built."""
     jobs, names = [], {}
     for p in paths:
@@ -224,6 +260,7 @@ def _import_jobs(paths: list[Path], scale: float, up_axis: str, strict: bool) ->
                 "scale": float(scale),
                 "up_axis": up_axis,
                 "strict": bool(strict),
+                "max_door_width": max_door_width,
             }
         )
     return jobs
@@ -254,6 +291,7 @@ def _run_job(job: dict) -> dict:
             "sha256": hashlib.sha256(path.read_bytes()).hexdigest(),
             "scale": job["scale"],
             "up_axis": job["up_axis"],
+            "max_door_width": job["max_door_width"],
             "importer": IMPORTER_VERSION,
         }
     expected = {"split": job["split"], "seed": job["seed"], "source": source}
@@ -284,6 +322,7 @@ def _run_job(job: dict) -> dict:
                 seed=None,
                 source=source,
                 strict=job["strict"],
+                max_door_width=job["max_door_width"],
             )
     return _result(meta, "built", [str(w.message) for w in caught if issubclass(w.category, SceneWarning)])
 

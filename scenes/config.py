@@ -12,7 +12,7 @@ from __future__ import annotations
 GENERATOR_VERSION = "1"
 #: Bumped whenever imported houses change for the same file (recorded in their meta.json "source", so
 #: houses imported by an older importer are rebuilt rather than skipped).
-IMPORTER_VERSION = "3"  # 3: floor surface at z = 0, horizontal faces between the slices
+IMPORTER_VERSION = "4"  # 4: wide outer doors closed (MAX_OUTER_DOOR_WIDTH), no wall cavities as rooms
 
 # --- time (docs/TASK.md §1) ----------------------------------------------------------------------
 #: One environment step in seconds *(ours)*.
@@ -129,14 +129,25 @@ MIN_REGION_AREA = 0.5
 #: geometry in any format or unit gives the same mesh bit for bit. A binary step: a decimal
 #: coordinate (metres, centimetres, millimetres, inches) can never sit exactly halfway.
 MESH_QUANTUM = 2.0**-10
-#: Openings up to this wide (m) are doorways: in the outer walls they are closed (a collision box at
-#: the front door bounds the world), between interior regions they split rooms *(ours)*. Wider ones
-#: (an open garage, a patio gap) leave the space behind them outdoors.
+#: Openings up to this wide (m) are doorways between interior regions (they split rooms), and any
+#: passage this narrow, through a wall of any thickness, is bridged when telling inside from outside
+#: *(ours)*.
 MAX_DOORWAY_WIDTH = 1.5
+#: Gaps through the outer walls up to this wide (m) are doors: front, patio, sliding and garage doors
+#: are closed for the robot (a collision box bounds the world) and the rooms behind them stay in the
+#: house; wider ones leave the space behind them outdoors. `--max-door-width` overrides it
+#: (docs/OWN_HOUSES.md) *(ours)*.
+MAX_OUTER_DOOR_WIDTH = 3.2
+#: The building's outline bridges wall gaps up to this wide (m, or the door width when larger): floor
+#: inside it that an import leaves outdoors is reported *(ours)*.
+OUTLINE_GAP_WIDTH = 6.0
+#: An import that leaves more than this share of the floor inside the outline outdoors warns (fails
+#: with --strict), naming the opening *(ours)*.
+MAX_LOST_FLOOR_SHARE = 0.05
 #: Chord angles over 180 degrees tried when bridging doorways (scenes/outline.py).
 CHORD_DIRECTIONS = 16
 #: Outdoor floor is "walled on most sides" (warned about: a room behind an opening wider than
-#: MAX_DOORWAY_WIDTH?) when at least ENCLOSED_FRACTION of ENCLOSURE_RAYS rays from it meet structure
+#: OUTLINE_GAP_WIDTH?) when at least ENCLOSED_FRACTION of ENCLOSURE_RAYS rays from it meet structure
 #: within ENCLOSURE_RANGE (m); sampled every ENCLOSURE_STEP (m).
 ENCLOSED_FRACTION = 0.8
 ENCLOSURE_RAYS = 32
@@ -146,8 +157,10 @@ ENCLOSURE_STEP = 0.5
 DOORWAY_DEPTH = 0.5
 #: A doorway's chord meets the jambs within this angle (degrees) of square.
 HEAD_ON_ANGLE = 30.0
-#: Detected rooms on imports are regions of at least this area (m^2) once doorways are closed.
+#: Detected rooms on imports are regions of at least this area (m^2) once doorways are closed, and at
+#: least this wide (m) somewhere: a person fits (a cavity inside a thick wall is no room).
 MIN_ROOM_AREA = 1.0
+MIN_ROOM_WIDTH = 2 * HUMAN_RADIUS
 #: Depth (m) of the closed-door collision box put into an outer opening, from its outer face.
 OUTER_DOOR_PLUG_DEPTH = 0.2
 #: Agents placed at the spawn mount points keep this clearance (m) from any obstacle when possible.

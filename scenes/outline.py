@@ -7,19 +7,25 @@ border; an enclosed pocket then looks like the only interior). Here:
 1. Free space not connected to the border (through free cells) is inside: sealed rooms, cavities, and
    the whole interior of a house without an outer opening (every generated house: this path leaves
    them exactly as before).
-2. For the free space connected to the border, openings up to MAX_DOORWAY_WIDTH are closed: a free
-   cell is *bridged* when some straight chord through it joins two occupied cells at most that far
-   apart (any wall thickness, any of CHORD_DIRECTIONS angles). The unbridged free space reached from
-   the border is the outside; unbridged free space it does not reach is an interior core.
-3. A bridged patch touching both the outside and an interior core is an outer opening (a front
-   door): its outer OUTER_DOOR_PLUG_DEPTH becomes a *plug*, a closed door the builder turns into a
-   collision box, so nothing can drive out. Bridged patches touching only the outside are outside
-   (corner fillets, narrow alleys); the rest is inside.
+2. For the free space connected to the border, the outer walls' openings are closed: a free cell is
+   *bridged* when it lies in a gap through a wall at most the door width wide (MAX_OUTER_DOOR_WIDTH,
+   `--max-door-width`: front, patio, sliding and garage doors; `wall_gaps`: the chord meets both
+   jambs head on and the jambs end, so a yard between the house and a garden wall is no gap), or
+   when some straight chord through it joins two occupied cells at most MAX_DOORWAY_WIDTH apart (any
+   wall thickness, any of CHORD_DIRECTIONS angles). The unbridged free space reached from the border
+   is the outside; unbridged free space it does not reach is an interior core.
+3. A bridged patch touching both the outside and an interior core is an outer opening (a door): its
+   outer OUTER_DOOR_PLUG_DEPTH becomes a *plug*, a closed door the builder turns into a collision
+   box, so nothing can drive out. Bridged patches touching only the outside are outside (corner
+   fillets, narrow alleys); the rest is inside.
 4. Of the interior regions behind outer openings the largest is the house; any other one is reached
    only from outside (a courtyard through a street gate, a garage): it is outside and its opening
    stays open. A courtyard reached through an interior door is simply part of the house.
+5. The same split with wall gaps up to OUTLINE_GAP_WIDTH bridged is the building's outline: floor it
+   keeps that step 4 does not was lost through an opening wider than the door width, and is
+   reported with that opening (the builder warns, or fails with --strict).
 
-`find_doorways` applies the same bridging inside the house to detect rooms and doorways on imports.
+`detect_rooms` applies the same bridging inside the house to detect rooms and doorways on imports.
 """
 
 from __future__ import annotations
@@ -39,9 +45,11 @@ from commnav.scenes.config import (
     ENCLOSURE_STEP,
     HEAD_ON_ANGLE,
     MAX_DOORWAY_WIDTH,
+    MAX_OUTER_DOOR_WIDTH,
     MIN_FREE_AREA,
     MIN_ROOM_AREA,
     OUTER_DOOR_PLUG_DEPTH,
+    OUTLINE_GAP_WIDTH,
 )
 
 #: Free cells added around the grid so the outside always exists and surrounds the plan.
@@ -59,13 +67,33 @@ class Outline:
     building: np.ndarray  # the building's footprint: inside, plugs and the walls around them
     openings_closed: int  # outer openings plugged
     outside_regions: int  # interior-looking regions dropped as reached only from outside
-    #: Outdoor floor walled on most sides (a room behind an opening wider than MAX_DOORWAY_WIDTH, or
+    #: Outdoor floor walled on most sides (a room behind an opening wider than OUTLINE_GAP_WIDTH, or
     #: a courtyard reached only from outside): (area m^2, (row, col) centre) per patch, for a warning.
     enclosed_outdoors: list = field(default_factory=list)
+    #: Floor inside the building's outline (gaps up to OUTLINE_GAP_WIDTH bridged) left outdoors because
+    #: an opening is wider than the door width: its area (m^2), its share of the outline's floor, and
+    #: the openings that let it out, (width m, (row, col) centre) each.
+    lost_area: float = 0.0
+    lost_share: float = 0.0
+    lost_openings: list = field(default_factory=list)
 
 
-def classify(occupied: np.ndarray, resolution: float) -> Outline:
-    """Split the free cells of `occupied` into inside / outside and find the outer openings to plug."""
+@dataclass
+class _Split:
+    """One inside / outside split of the border-reached free space (`_split`), on the padded grid."""
+
+    keep: np.ndarray  # the house's part of the border-reached free space
+    plugs: np.ndarray  # its closed outer openings
+    openings: np.ndarray  # every outer opening patch (closed or not), labelled 1..
+    openings_closed: int
+    dropped: int
+
+
+def classify(
+    occupied: np.ndarray, resolution: float, max_door_width: float = MAX_OUTER_DOOR_WIDTH
+) -> Outline:
+    """Split the free cells of `occupied` into inside / outside and find the outer openings to plug
+    (gaps through the outer walls up to `max_door_width` m, narrow passages up to MAX_DOORWAY_WIDTH)."""
     occ = np.pad(np.asarray(occupied, dtype=bool), _PAD, constant_values=False)
     free = ~occ
     labels, _ = ndimage.label(free, structure=_CROSS)
@@ -77,7 +105,60 @@ def classify(occupied: np.ndarray, resolution: float) -> Outline:
         inside = free[_PAD:-_PAD, _PAD:-_PAD].copy()
         return Outline(inside, np.zeros_like(inside), np.ones_like(inside), 0, 0)
 
-    bridged = reach & chord_bridged(occ, MAX_DOORWAY_WIDTH / resolution)
+    # One chord march for both splits: runs up to the widest gap are exact, so narrower thresholds
+    # read the same array.
+    outline_width = max(OUTLINE_GAP_WIDTH, max_door_width)
+    chords = chord_runs(occ, outline_width / resolution, head_on=True)
+    runs = chords[0]
+    narrow = ((runs >= 1) & (runs <= min(MAX_DOORWAY_WIDTH, max_door_width) / resolution + _EPS)).any(axis=0)
+    bridged = reach & (narrow | wall_gaps(reach, chords, max_door_width / resolution, resolution))
+    house = _split(occ, reach, bridged, resolution)
+    inside = (free & ~reach) | house.keep
+
+    # The building's outline: the same split with every wall gap up to outline_width bridged. Floor it
+    # keeps that the house does not is lost through an opening wider than the doors.
+    wide_gaps = wall_gaps(reach, chords, outline_width / resolution, resolution)
+    wide = reach & (narrow | wide_gaps)
+    outline = _split(occ, reach, wide, resolution)
+    lost = outline.keep & ~house.keep & ~house.plugs
+    floor = float(((free & ~reach) | outline.keep).sum())
+    lost_openings = []
+    if lost.any():
+        near_lost = ndimage.binary_dilation(lost, structure=_SQUARE, iterations=2)
+        shortest = np.where(runs > 0, runs, np.iinfo(runs.dtype).max).min(axis=0)
+        for k in range(1, int(outline.openings.max()) + 1):
+            cells = outline.openings == k
+            if (cells & near_lost).any() and (cells & ~bridged).any():  # open in the house's split
+                rows, cols = np.nonzero(cells)
+                spans = shortest[cells & wide_gaps]
+                width = float(np.median(spans if len(spans) else shortest[cells])) * resolution
+                centre = (float(rows.mean()) - _PAD, float(cols.mean()) - _PAD)
+                lost_openings.append((width, centre))
+
+    # The building: the inside, its plugs and the structure touching them (not a free-standing garden
+    # wall), with everything they enclose.
+    solid, n_solid = ndimage.label(occ, structure=_SQUARE)
+    touches_house = _touching(solid, n_solid, inside | house.plugs, structure=_SQUARE)
+    walls = np.isin(solid, np.flatnonzero(touches_house) + 1)
+    building = ndimage.binary_fill_holes(inside | house.plugs | walls)
+    crop = (slice(_PAD, -_PAD), slice(_PAD, -_PAD))
+    enclosed = enclosed_patches(occ, free & ~inside & ~house.plugs & ~lost, resolution)
+    enclosed = [(area, (r - _PAD, c - _PAD)) for area, (r, c) in enclosed]
+    return Outline(
+        inside[crop],
+        house.plugs[crop],
+        building[crop],
+        house.openings_closed,
+        house.dropped,
+        enclosed,
+        lost_area=float(lost.sum()) * resolution**2,
+        lost_share=float(lost.sum()) / max(floor, 1.0),
+        lost_openings=lost_openings,
+    )
+
+
+def _split(occ: np.ndarray, reach: np.ndarray, bridged: np.ndarray, resolution: float) -> _Split:
+    """Steps 2-4 of the module docstring for one bridging of the border-reached free space `reach`."""
     open_free = reach & ~bridged
     lab, _ = ndimage.label(open_free, structure=_CROSS)
     outside_ids = np.unique(np.concatenate([lab[0], lab[-1], lab[:, 0], lab[:, -1]]))
@@ -113,17 +194,39 @@ def classify(occupied: np.ndarray, resolution: float) -> Outline:
         touches_keep = _touching(plug_parts, n_plug_parts, keep, structure=_SQUARE)
         kept_plugs = np.isin(plug_parts, np.flatnonzero(touches_keep) + 1)
         openings = int(touches_keep.sum())
-    inside = (free & ~reach) | keep
-    # The building: the inside, its plugs and the structure touching them (not a free-standing garden
-    # wall), with everything they enclose.
-    solid, n_solid = ndimage.label(occ, structure=_SQUARE)
-    touches_house = _touching(solid, n_solid, inside | kept_plugs, structure=_SQUARE)
-    walls = np.isin(solid, np.flatnonzero(touches_house) + 1)
-    building = ndimage.binary_fill_holes(inside | kept_plugs | walls)
-    crop = (slice(_PAD, -_PAD), slice(_PAD, -_PAD))
-    enclosed = enclosed_patches(occ, free & ~inside & ~kept_plugs, resolution)
-    enclosed = [(area, (r - _PAD, c - _PAD)) for area, (r, c) in enclosed]
-    return Outline(inside[crop], kept_plugs[crop], building[crop], openings, dropped, enclosed)
+    opening_labels, _ = ndimage.label(opening, structure=_SQUARE)
+    return _Split(keep, kept_plugs, opening_labels, openings, dropped)
+
+
+def wall_gaps(free: np.ndarray, chords: tuple, max_cells: float, resolution: float) -> np.ndarray:
+    """Free cells of `free` spanning a gap through a wall at most `max_cells` wide (`chords`:
+    `chord_runs(..., head_on=True)`): along the cell's narrowest direction the chord meets both jambs
+    head on, the run across it is longer, and DOORWAY_DEPTH / 2 + one cell to either side, across the
+    chord, both of its ends reach farther (each jamb ends: a gap through a wall, not a passage between
+    two walls such as a yard between the house and a garden wall, nor a chord from a jamb to a wall)."""
+    runs, square, ahead, behind = chords
+    dirs = chord_directions()
+    n_dirs = len(dirs)
+    offset = int(round(0.5 * DOORWAY_DEPTH / resolution)) + 1
+    run_all = runs.astype(np.int32)
+    shortest = np.argmin(np.where(run_all > 0, run_all, np.iinfo(np.int32).max), axis=0)
+    far = np.iinfo(np.int32).max  # off the grid is outdoors, beyond the plan: as far as can be
+    gap = np.zeros(free.shape, dtype=bool)
+    for d, (dr, dc) in enumerate(dirs):
+        run = run_all[d]
+        ok = free & (shortest == d) & (run >= 1) & (run <= max_cells + _EPS) & square[d]
+        ok &= run_all[(d + n_dirs // 2) % n_dirs] > run + _JAMB_MARGIN_CELLS
+        for sign in (1, -1):
+            sr, sc = int(round(sign * offset * dc)), int(round(-sign * offset * dr))  # across the chord
+            for end in (ahead[d], behind[d]):
+                ok &= _shifted(end, sr, sc, fill=far) > end + _JAMB_MARGIN_CELLS
+        gap |= ok
+    return gap
+
+
+#: A gap's jambs end when the run beside them is longer than the gap by more than this (cells): raster
+#: noise along a straight wall face is a cell or two.
+_JAMB_MARGIN_CELLS = 2
 
 
 def enclosed_patches(occupied: np.ndarray, outdoor: np.ndarray, resolution: float) -> list:
@@ -184,20 +287,14 @@ def _touching(labels: np.ndarray, n: int, mask: np.ndarray, structure=_CROSS) ->
     return out[1:]
 
 
-def chord_bridged(occupied: np.ndarray, max_width_cells: float) -> np.ndarray:
-    """Free cells on a straight chord (one of CHORD_DIRECTIONS angles over 180 degrees) between two
-    occupied cells whose free run is at most `max_width_cells` cells long: doorways of any wall
-    thickness (and corner fillets and passages narrower than that)."""
-    runs = chord_runs(occupied, max_width_cells)
-    return ((runs >= 1) & (runs <= max_width_cells + _EPS)).any(axis=0)
-
-
 def chord_runs(occupied: np.ndarray, max_width_cells: float, head_on: bool = False):
     """(CHORD_DIRECTIONS, H, W) uint16: per direction, the length in cells of the free run through each
     free cell between the occupied cells either side, or floor(max_width_cells) + 1 when longer (or
     open to the grid edge); 0 on occupied cells. With `head_on`, also a (CHORD_DIRECTIONS, H, W) bool:
     the chord meets the obstacle face at both ends within HEAD_ON_ANGLE of square (a doorway's chord
-    ends on the jambs' end faces; a chord slanting from a jamb to a corridor's far wall does not)."""
+    ends on the jambs' end faces; a chord slanting from a jamb to a corridor's far wall does not), and
+    two (CHORD_DIRECTIONS, H, W) int32: the cells from each cell to the hit ahead (+direction) and
+    behind, floor(max_width_cells) + 1 where the run is longer (0 on occupied cells)."""
     occ = np.ascontiguousarray(occupied, dtype=np.bool_)
     if occ.any() and (~occ).any():
         dist, (near_r, near_c) = ndimage.distance_transform_edt(~occ, return_indices=True)
@@ -207,7 +304,7 @@ def chord_runs(occupied: np.ndarray, max_width_cells: float, head_on: bool = Fal
     # A run of at most max cells has an end within max / 2 of every cell on it: farther cells (open
     # floor, the yard) are long without marching.
     near = np.ascontiguousarray(dist <= 0.5 * max_width_cells + 2.0)  # + 2: nearest-cell marching
-    runs, square = _chord_runs(
+    runs, square, ahead = _chord_runs(
         occ,
         near,
         chord_directions(),
@@ -217,7 +314,13 @@ def chord_runs(occupied: np.ndarray, max_width_cells: float, head_on: bool = Fal
         bool(head_on and near_r.shape == occ.shape and occ.any()),
         float(np.cos(np.radians(HEAD_ON_ANGLE))),
     )
-    return (runs, square) if head_on else runs
+    if not head_on:
+        return runs
+    cap = int(np.floor(max_width_cells + 1e-9)) + 1
+    run = runs.astype(np.int32)
+    ahead = ahead.astype(np.int32)
+    behind = np.where(run == 0, 0, np.where(run < cap, run + 1 - ahead, cap)).astype(np.int32)
+    return runs, square, ahead, behind
 
 
 def chord_directions() -> np.ndarray:
@@ -238,6 +341,7 @@ def _chord_runs(occ, near, dirs, max_cells, near_r, near_c, check_head_on, min_c
     h, w = occ.shape
     limit = int(np.floor(max_cells + 1e-9))
     out = np.zeros((dirs.shape[0], h, w), dtype=np.uint16)
+    ahead = np.zeros((dirs.shape[0], h, w), dtype=np.uint16)
     square = np.zeros((dirs.shape[0], h, w), dtype=np.bool_)
     for i in range(h):
         for j in range(w):
@@ -246,6 +350,7 @@ def _chord_runs(occ, near, dirs, max_cells, near_r, near_c, check_head_on, min_c
             if not near[i, j]:
                 for d in range(dirs.shape[0]):
                     out[d, i, j] = limit + 1
+                    ahead[d, i, j] = limit + 1
                 continue
             for d in range(dirs.shape[0]):
                 dr, dc = dirs[d, 0], dirs[d, 1]
@@ -259,6 +364,7 @@ def _chord_runs(occ, near, dirs, max_cells, near_r, near_c, check_head_on, min_c
                     if occ[r, c]:
                         forward = k
                         break
+                ahead[d, i, j] = forward if forward > 0 else limit + 1
                 if forward > 0:
                     for k in range(1, limit + 2 - forward):
                         r = int(np.floor(i - k * dr + 0.5))
@@ -273,7 +379,7 @@ def _chord_runs(occ, near, dirs, max_cells, near_r, near_c, check_head_on, min_c
                                 ) and _meets_square(i, j, k - 1, -dr, -dc, near_r, near_c, min_cos)
                             break
                 out[d, i, j] = run
-    return out, square
+    return out, square, ahead
 
 
 @numba.njit(cache=True)
@@ -303,7 +409,7 @@ def detect_rooms(inside: np.ndarray, resolution: float) -> tuple[np.ndarray, int
     (K, 2) array, "width": m, "direction": (d_row, d_col)}), rooms numbered 1.. in row-major order.
     """
     max_cells = MAX_DOORWAY_WIDTH / resolution
-    runs, square = chord_runs(~inside, max_cells, head_on=True)
+    runs, square, _, _ = chord_runs(~inside, max_cells, head_on=True)
     dirs = chord_directions()
     offset = int(round(0.5 * DOORWAY_DEPTH / resolution)) + 1
     h, w = inside.shape
@@ -346,10 +452,10 @@ def detect_rooms(inside: np.ndarray, resolution: float) -> tuple[np.ndarray, int
     return rooms, len(big), doors
 
 
-def _shifted(mask: np.ndarray, dr: int, dc: int) -> np.ndarray:
-    """out[i, j] = mask[i + dr, j + dc], False off the grid."""
+def _shifted(mask: np.ndarray, dr: int, dc: int, fill=0) -> np.ndarray:
+    """out[i, j] = mask[i + dr, j + dc], `fill` (False) off the grid."""
     h, w = mask.shape
-    out = np.zeros_like(mask)
+    out = np.full_like(mask, fill)
     r0, r1 = max(0, -dr), min(h, h - dr)
     c0, c1 = max(0, -dc), min(w, w - dc)
     if r0 < r1 and c0 < c1:

@@ -93,3 +93,48 @@ def l_house() -> trimesh.Trimesh:
     walls = walls.difference(sbox(2, -1, 3, 1))
     walls = unary_union([walls, sbox(14.8, 0, 15, 10)])
     return extrude(walls)
+
+
+def ground_floor(patio=2.6, terrace=2.0, front=0.9, outer=0.3, inner=0.1) -> trimesh.Trimesh:
+    """A 12 x 10 m ground floor with `outer` m outer walls and `inner` m partitions: a 7.5 x 5 m living
+    room (a `patio` m door in its south wall, a `terrace` m door in its west wall), a kitchen east of it
+    (0.9 m door to the hall), a north hall with a `front` m front door in the north wall, and a room on
+    either side of the hall (0.9 m doors). Wide outer doors (patio, terrace) are what real plans have."""
+    walls = wall_ring(0, 0, 12, 10, t=outer)
+    walls = walls.difference(sbox(2.0, -1, 2.0 + patio, 1))  # patio door, south wall
+    walls = walls.difference(sbox(-1, 1.5, 1, 1.5 + terrace))  # terrace door, west wall
+    walls = walls.difference(sbox(5.5, 9, 5.5 + front, 11))  # front door, north wall
+    h = inner / 2
+    partitions = [
+        sbox(0, 5 - h, 5.0, 5 + h),  # living | north rooms, door x 5.0-6.0 into the hall
+        sbox(6.0, 5 - h, 9.0, 5 + h),
+        sbox(9.9, 5 - h, 12, 5 + h),  # kitchen door x 9.0-9.9 into the hall
+        sbox(7.5 - h, 0, 7.5 + h, 5),  # living | kitchen
+        sbox(4 - h, 5, 4 + h, 7.0),  # west room | hall, door y 7.0-7.9
+        sbox(4 - h, 7.9, 4 + h, 10),
+        sbox(8 - h, 5, 8 + h, 7.0),  # hall | east room, door y 7.0-7.9
+        sbox(8 - h, 7.9, 8 + h, 10),
+    ]
+    return extrude(unary_union([walls, *partitions]))
+
+
+#: Room centres of `ground_floor` (living, kitchen, west room, hall, east room).
+GROUND_FLOOR_ROOMS = {"living": (3.7, 2.5), "kitchen": (9.8, 2.5), "west": (2.0, 7.5), "hall": (6.0, 7.5),
+                      "east": (10.0, 7.5)}
+
+
+def doorway_on_outer_wall(outer=0.3, inner=0.1) -> trimesh.Trimesh:
+    """A sealed 12 x 8 m house split by a partition at x = 6 whose 0.9 m doorway is between the
+    partition's end and the south outer wall (one jamb is the outer wall)."""
+    walls = wall_ring(0, 0, 12, 8, t=outer)
+    walls = unary_union([walls, sbox(6 - inner / 2, outer + 0.9, 6 + inner / 2, 8)])
+    return extrude(walls)
+
+
+def cavity_wall_house() -> trimesh.Trimesh:
+    """A sealed 12 x 8.5 m house (a partition with a 1 m doorway) whose 0.5 m north wall is two 0.2 m
+    skins around a sealed 0.1 m cavity (11.8 x 0.1 m = 1.18 m^2)."""
+    walls = sbox(0, 0, 12, 8.5).difference(sbox(WALL, WALL, 12 - WALL, 8.0))
+    walls = walls.difference(sbox(0.1, 8.2, 11.9, 8.3))  # the cavity, inside the thick north wall
+    walls = unary_union([walls, sbox(5.9, 0, 6.1, 3), sbox(5.9, 4, 6.1, 8.0)])
+    return extrude(walls)
