@@ -340,7 +340,7 @@ def detected_layout(outline: Outline, nav: NavGrid) -> dict:
     """Rooms and doors of an imported plan, found from its geometry (`outline.detect_rooms`), in the
     generator's meta format; closed outer doors are doors of kind "outer" to room -1 (outside)."""
     res, (ox, oy) = nav.resolution, nav.origin
-    labels, n_rooms, found = detect_rooms(outline.inside, res)
+    labels, n_rooms, found = detect_rooms(outline.inside, res, outline.building)
 
     def world(cells: np.ndarray) -> np.ndarray:
         return np.column_stack([ox + (cells[:, 1] + 0.5) * res, oy + (cells[:, 0] + 0.5) * res])

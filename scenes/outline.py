@@ -48,6 +48,7 @@ from commnav.scenes.config import (
     MAX_OUTER_DOOR_WIDTH,
     MIN_FREE_AREA,
     MIN_ROOM_AREA,
+    MIN_ROOM_WIDTH,
     OUTER_DOOR_PLUG_DEPTH,
     OUTLINE_GAP_WIDTH,
 )
@@ -397,38 +398,68 @@ def _meets_square(i, j, last, dr, dc, near_r, near_c, min_cos):
 
 
 # --- rooms and doorways (imports) ---------------------------------------------------------------------
-def detect_rooms(inside: np.ndarray, resolution: float) -> tuple[np.ndarray, int, list[dict]]:
-    """Rooms and doorways of a plan's interior free space (`inside`, (H, W) bool).
+def detect_rooms(
+    inside: np.ndarray, resolution: float, building: np.ndarray | None = None
+) -> tuple[np.ndarray, int, list[dict]]:
+    """Rooms and doorways of a plan's interior free space (`inside`, (H, W) bool; `building`, the
+    building's footprint, tells the outer walls: those within DOORWAY_DEPTH of the outside or the
+    grid's edge).
 
     A doorway cell is free and spans a wall gap: along some chord direction its free run is at most
     MAX_DOORWAY_WIDTH, while DOORWAY_DEPTH / 2 + one cell to either side, across the chord, the run in
-    that direction is longer (the jambs end: a gap through a wall, not a corridor or the gap behind a
-    sofa). Rooms are the regions of at least MIN_ROOM_AREA left with doorway cells closed; a doorway
-    patch between two rooms is a door (one touching a single room is merged back into it).
+    that direction is longer than MAX_DOORWAY_WIDTH (the jambs end: a gap through a wall, not a
+    corridor or the gap behind a sofa). A doorway between a wall's end and an outer wall (its chord
+    ends on the outer wall's face) needs only its one jamb to end: beside it the run's jamb end
+    reaches farther (so a door across a corridor along the outer wall counts). Rooms are the regions
+    of at least MIN_ROOM_AREA, and MIN_ROOM_WIDTH wide somewhere (a person fits: no wall cavity),
+    left with doorway cells closed; a doorway patch between two rooms is a door (one touching a
+    single room is merged back into it).
     Returns (room label per cell, 0 = no room; number of rooms; doors as {"rooms": [a, b], "cells":
     (K, 2) array, "width": m, "direction": (d_row, d_col)}), rooms numbered 1.. in row-major order.
     """
     max_cells = MAX_DOORWAY_WIDTH / resolution
-    runs, square, _, _ = chord_runs(~inside, max_cells, head_on=True)
+    runs, square, ahead, behind = chord_runs(~inside, max_cells, head_on=True)
     dirs = chord_directions()
     offset = int(round(0.5 * DOORWAY_DEPTH / resolution)) + 1
     h, w = inside.shape
     n_dirs = len(dirs)
     shortest = np.argmin(np.where(runs > 0, runs, np.iinfo(runs.dtype).max), axis=0)
+    outside = np.ones((h + 2, w + 2), dtype=bool)  # the grid's edge counts as outside
+    outside[1:-1, 1:-1] = ~building if building is not None else False
+    near_outside = ndimage.distance_transform_edt(~outside)[1:-1, 1:-1] <= DOORWAY_DEPTH / resolution + 1
+    outer_wall = ~inside & near_outside
+    rows, cols = np.indices(inside.shape)
     gap = np.zeros_like(inside)
     for d, (dr, dc) in enumerate(dirs):
         # Only a cell's narrowest direction counts: across a corridor, not obliquely along it.
-        long_ = runs[d] > max_cells + _EPS
-        ok = inside & (shortest == d) & (runs[d] <= max_cells + _EPS) & square[d]
+        run = runs[d].astype(np.int32)
+        long_ = run > max_cells + _EPS
+        ok = inside & (shortest == d) & (run <= max_cells + _EPS) & square[d]
         ok &= runs[(d + n_dirs // 2) % n_dirs] > max_cells + _EPS  # through the gap: long across it
-        for sign in (1, -1):
-            sr, sc = int(round(sign * offset * dc)), int(round(-sign * offset * dr))  # across the chord
-            ok &= _shifted(long_, sr, sc)
-        gap |= ok
+        jambs_end = ok.copy()
+        across = [
+            (int(round(sign * offset * dc)), int(round(-sign * offset * dr))) for sign in (1, -1)
+        ]  # across the chord
+        for sr, sc in across:
+            jambs_end &= _shifted(long_, sr, sc)
+        # One end on an outer wall, the other a jamb that ends.
+        for end, sign in ((ahead[d], 1), (behind[d], -1)):
+            other = behind[d] if sign == 1 else ahead[d]
+            hit_r = np.clip(np.floor(rows - sign * other * dr + 0.5).astype(np.int64), 0, h - 1)
+            hit_c = np.clip(np.floor(cols - sign * other * dc + 0.5).astype(np.int64), 0, w - 1)
+            at_outer = ok & outer_wall[hit_r, hit_c]
+            for sr, sc in across:
+                at_outer &= _shifted(end, sr, sc, fill=np.iinfo(np.int32).max) > end + _JAMB_MARGIN_CELLS
+            jambs_end |= at_outer
+        gap |= jambs_end
     gap_dir = shortest
     labels, n = ndimage.label(inside & ~gap, structure=_CROSS)
     sizes = np.bincount(labels.ravel(), minlength=n + 1)
-    big = np.flatnonzero(sizes[1:] * resolution**2 >= MIN_ROOM_AREA) + 1
+    # A room holds a person somewhere: a cavity inside a thick wall, however long, does not.
+    clearance = ndimage.distance_transform_edt(labels > 0) * resolution
+    widest = 2.0 * ndimage.maximum(clearance, labels, index=np.arange(1, n + 1)) if n else np.zeros(0)
+    roomy = (sizes[1:] * resolution**2 >= MIN_ROOM_AREA) & (np.asarray(widest) >= MIN_ROOM_WIDTH - _EPS)
+    big = np.flatnonzero(roomy) + 1
     rooms = np.zeros(inside.shape, dtype=np.int64)
     rooms[np.isin(labels, big)] = np.searchsorted(big, labels[np.isin(labels, big)]) + 1
     patches, n_patches = ndimage.label(gap, structure=_CROSS)

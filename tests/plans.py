@@ -123,12 +123,14 @@ GROUND_FLOOR_ROOMS = {"living": (3.7, 2.5), "kitchen": (9.8, 2.5), "west": (2.0,
                       "east": (10.0, 7.5)}
 
 
-def doorway_on_outer_wall(outer=0.3, inner=0.1) -> trimesh.Trimesh:
-    """A sealed 12 x 8 m house split by a partition at x = 6 whose 0.9 m doorway is between the
-    partition's end and the south outer wall (one jamb is the outer wall)."""
-    walls = wall_ring(0, 0, 12, 8, t=outer)
-    walls = unary_union([walls, sbox(6 - inner / 2, outer + 0.9, 6 + inner / 2, 8)])
-    return extrude(walls)
+def doorway_on_outer_wall() -> trimesh.Trimesh:
+    """A sealed 12 x 8 m house (0.3 m outer walls, 0.1 m partitions): a 1.2 m corridor along the south
+    wall (1 m doors into the two rooms north of it at x = 2..3 and 9..10) and a cross wall at x = 6
+    between the rooms whose 0.9 m doorway across the corridor ends on the south outer wall."""
+    walls = wall_ring(0, 0, 12, 8, t=0.3)
+    corridor = [sbox(0, 1.5, 2, 1.6), sbox(3, 1.5, 9, 1.6), sbox(10, 1.5, 12, 1.6)]
+    cross = sbox(6.0, 0.3 + 0.9, 6.1, 8)
+    return extrude(unary_union([walls, *corridor, cross]))
 
 
 def cavity_wall_house() -> trimesh.Trimesh:
