@@ -673,7 +673,8 @@ def build_house(
 ) -> dict:
     """Build the house folder `out_dir` (replaced if it exists) from a Z-up metre floorplan mesh with
     the floor at z = 0. `layout` is the generator's description (rooms, doors, furniture) if any;
-    `max_door_width` (m) is the widest outer opening closed as a door (docs/OWN_HOUSES.md). Returns meta.json's content. Raises SceneError on unusable input, leaving `out_dir` untouched."""
+    `max_door_width` (m) is the widest outer opening closed as a door (docs/OWN_HOUSES.md).
+    Returns meta.json's content. Raises SceneError on unusable input, leaving `out_dir` untouched."""
     from commnav.scenes.preview import render_preview
 
     out_dir = Path(out_dir)

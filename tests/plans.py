@@ -119,8 +119,13 @@ def ground_floor(patio=2.6, terrace=2.0, front=0.9, outer=0.3, inner=0.1) -> tri
 
 
 #: Room centres of `ground_floor` (living, kitchen, west room, hall, east room).
-GROUND_FLOOR_ROOMS = {"living": (3.7, 2.5), "kitchen": (9.8, 2.5), "west": (2.0, 7.5), "hall": (6.0, 7.5),
-                      "east": (10.0, 7.5)}
+GROUND_FLOOR_ROOMS = {
+    "living": (3.7, 2.5),
+    "kitchen": (9.8, 2.5),
+    "west": (2.0, 7.5),
+    "hall": (6.0, 7.5),
+    "east": (10.0, 7.5),
+}
 
 
 def doorway_on_outer_wall() -> trimesh.Trimesh:

@@ -149,7 +149,7 @@ def test_bad_input_is_a_clear_error_and_leaves_nothing(tmp_path, case):
         build_scenes(out, from_mesh=[path], workers=1, progress=False, strict=True)
     message = str(info.value)
     assert "\n" not in message and ":" in message  # one line: the problem, then the fix
-    assert not out.exists() or list(out.iterdir()) == [], f"left behind: {list(out.iterdir())}"
+    assert not out.exists(), f"left behind: {list(out.iterdir())}"  # before: an empty folder stayed
 
 
 def test_disconnected_regions_keep_the_largest_with_a_warning(tmp_path):
@@ -178,6 +178,12 @@ def test_bad_arguments(tmp_path, house_mesh):
     other = _write(house_mesh, tmp_path / "sub" / "h.obj")
     with pytest.raises(SceneError, match="would both be house"):
         build_scenes(tmp_path / "o", from_mesh=[path, other], workers=1, progress=False)
+    for bad in (0.0, -1.0, float("nan"), float("inf")):
+        with pytest.raises(ValueError, match="max door width must be a positive number"):
+            build_scenes(tmp_path / "o", from_mesh=[path], workers=1, progress=False, max_door_width=bad)
+    with pytest.raises(ValueError, match="imported meshes only"):
+        build_scenes(tmp_path / "o", count=1, workers=1, progress=False, max_door_width=2.0)
+    assert not (tmp_path / "o").exists()
 
 
 def test_pinched_section_curves_fill_exactly():

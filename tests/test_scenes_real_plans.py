@@ -319,26 +319,94 @@ def test_detected_doors_match_a_generated_plan(tmp_path, seed, extra):
         assert min(gaps) < 0.3, (door, found)
 
 
-def test_room_behind_a_wide_opening_is_outdoors_with_a_warning(tmp_path):
-    """A 2.5 m gap (wider than any door) leaves the room behind it outdoors: said in a warning, not
-    silently (before this warning the house quietly shrank to the room behind the inner door)."""
-    from commnav.scenes.importer import SceneWarning
-
-    path = tmp_path / "patio.obj"
-    plans.patio_house().export(str(path))
-    with pytest.warns(SceneWarning, match=r"walled on most sides but open to the outside"):
-        build_scenes(tmp_path / "s", from_mesh=[path], workers=1, progress=False)
-    meta = json.loads((tmp_path / "s" / "import_patio" / "meta.json").read_text())
-    assert "walled on most sides" in meta["warnings"][0]
-    # With a 1.2 m opening instead it is a door: closed, the whole house kept, no warning.
-    plans.patio_house(opening=1.2).export(str(path))
+def test_patio_and_terrace_doors_keep_every_room(tmp_path):
+    """Before: the 2.6 m patio and 2.0 m terrace doors were wider than a door (1.5 m), so the living
+    room behind them was outdoors and the build exited 0, even with --strict (34 of 84 m^2 lost)."""
     import warnings
+
+    from commnav.scenes.importer import SceneWarning
 
     with warnings.catch_warnings():
         warnings.simplefilter("error", SceneWarning)
-        build_scenes(tmp_path / "s", from_mesh=[path], workers=1, progress=False)
-    meta = json.loads((tmp_path / "s" / "import_patio" / "meta.json").read_text())
-    assert meta["free_area"] > 65.0 and meta["outline"]["outer_doors_closed"] == 1
+        scene = _built(tmp_path, plans.ground_floor(patio=2.6, terrace=2.0, front=0.9), extra=["--strict"])
+    meta = scene.meta
+    assert _free(scene.navgrid, *plans.GROUND_FLOOR_ROOMS.values()) == [True] * 5
+    assert len(meta["rooms"]) == 5 and meta["area"] == pytest.approx(12 * 10, abs=1.0)
+    outer = sorted((d for d in meta["doors"] if d["kind"] == "outer"), key=lambda d: d["width"])
+    assert [d["width"] for d in outer] == pytest.approx([0.9, 2.0, 2.6], abs=0.06)
+    assert meta["outline"]["outer_doors_closed"] == 3 and meta["warnings"] == []
+    # Every outer door is a wall-height collision box: nothing drives out of the patio door.
+    doors = [b for b in scene.boxes if b["kind"] == "door"]
+    assert any(abs(b["pos"][0] - 3.3) < 0.05 and b["size"][0] == pytest.approx(1.3, abs=0.03) for b in doors)
+    assert not scene.occupancy.is_free(np.array([[3.3, 0.15], [0.15, 2.5], [5.95, 9.85]])).any()
+
+
+def test_floor_lost_through_a_too_wide_opening_warns_or_fails_strict(tmp_path):
+    """A 4 m gap is wider than a door (3.2 m): the room behind it is left outdoors, with a warning
+    naming the opening (centre, width) and the flag that closes it; --strict fails and writes nothing.
+    Before: at most a vague "walled on most sides" warning, and --strict built the house."""
+    path = tmp_path / "patio.obj"
+    plans.patio_house(opening=4.0).export(str(path))
+    out = tmp_path / "s"
+    strict = _cli_build(out, path, extra=["--strict"])
+    line = strict.output.strip().splitlines()[-1]
+    assert strict.exit_code == 2 and line.startswith("error: "), strict.output
+    assert "the 4.0 m opening at (9.0, 0.1)" in line and "--max-door-width 4.1" in line, line
+    assert "(67%) is left outdoors" in line and "strict mode" in line
+    assert not out.exists()
+    loose = _cli_build(out, path)
+    assert loose.exit_code == 0, loose.output
+    meta = json.loads((out / "import_patio" / "meta.json").read_text())
+    assert "the 4.0 m opening at (9.0, 0.1)" in meta["warnings"][0]
+    assert meta["free_area"] < 30.0  # only the west room
+    wider = _cli_build(out, path, extra=["--strict", "--max-door-width", "4.1"])
+    assert wider.exit_code == 0, wider.output
+    meta = json.loads((out / "import_patio" / "meta.json").read_text())
+    assert meta["free_area"] > 65.0 and meta["warnings"] == [] and meta["source"]["max_door_width"] == 4.1
+    # The old rule on a real ground floor: both wide doors are named.
+    plan = tmp_path / "ground.obj"
+    plans.ground_floor().export(str(plan))
+    old_rule = _cli_build(tmp_path / "g", plan, extra=["--strict", "--max-door-width", "1.5"])
+    line = old_rule.output.strip().splitlines()[-1]
+    assert old_rule.exit_code == 2, old_rule.output
+    assert "the 2.6 m opening at (3.3, 0.2) and the 2.0 m opening at (0.2, 2.5)" in line, line
+    assert "--max-door-width 2.7" in line
+
+
+def test_wall_cavity_is_not_a_room(tmp_path):
+    """Before: the sealed 11.8 x 0.1 m void inside the thick north wall (1.18 m^2) was a room with 0
+    navigable area."""
+    scene = _built(tmp_path, plans.cavity_wall_house())
+    rooms = scene.meta["rooms"]
+    assert len(rooms) == 2 and min(r["area"] for r in rooms) > 40.0
+    assert [d["rooms"] for d in scene.meta["doors"]] == [[0, 1]]
+
+
+def test_doorway_ending_on_an_outer_wall_splits_the_rooms(tmp_path):
+    """The 0.9 m doorway across a 1.2 m corridor, between a cross wall's end and the outer wall.
+    Before: missed (the run beside it is 1.2 m, no longer than a door), so the corridor was one room."""
+    scene = _built(tmp_path, plans.doorway_on_outer_wall())
+    rooms, doors = scene.meta["rooms"], scene.meta["doors"]
+    assert len(rooms) == 4  # two corridor halves, two rooms
+    across = [d for d in doors if d["center"][1] < 1.2]
+    assert len(across) == 1 and len(doors) == 3
+    assert across[0]["width"] == pytest.approx(0.9, abs=0.06)
+    assert across[0]["center"] == pytest.approx([6.05, 0.75], abs=0.06)
+
+
+def test_failed_build_leaves_nothing_behind(tmp_path):
+    """Before: a build whose only house failed left an empty --out folder."""
+    slab = tmp_path / "slab.obj"
+    plans.slab_with_table().export(str(slab))
+    out = tmp_path / "new" / "scenes"
+    result = _cli_build(out, slab)
+    assert result.exit_code == 2 and "no walls" in result.output
+    assert not (tmp_path / "new").exists()
+    # A folder that was there before stays, with what was in it.
+    (tmp_path / "kept").mkdir()
+    (tmp_path / "kept" / "notes.txt").write_text("mine\n")
+    assert _cli_build(tmp_path / "kept", slab).exit_code == 2
+    assert [p.name for p in (tmp_path / "kept").iterdir()] == ["notes.txt"]
 
 
 def test_l_shaped_house_notch_is_outdoors_without_a_warning(tmp_path):
