@@ -155,6 +155,8 @@ ENCLOSURE_RANGE = 15.0
 ENCLOSURE_STEP = 0.5
 #: Deepest wall gap (m, the wall's thickness) still detected as a doorway on imports.
 DOORWAY_DEPTH = 0.5
+#: The same for doors in the outer walls (thick masonry, two skins with insulation) *(ours)*.
+OUTER_WALL_DEPTH = 1.0
 #: A doorway's chord meets the jambs within this angle (degrees) of square.
 HEAD_ON_ANGLE = 30.0
 #: Detected rooms on imports are regions of at least this area (m^2) once doorways are closed, and at

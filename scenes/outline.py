@@ -50,6 +50,7 @@ from commnav.scenes.config import (
     MIN_ROOM_AREA,
     MIN_ROOM_WIDTH,
     OUTER_DOOR_PLUG_DEPTH,
+    OUTER_WALL_DEPTH,
     OUTLINE_GAP_WIDTH,
 )
 
@@ -109,16 +110,16 @@ def classify(
     # One chord march for both splits: runs up to the widest gap are exact, so narrower thresholds
     # read the same array.
     outline_width = max(OUTLINE_GAP_WIDTH, max_door_width)
-    chords = chord_runs(occ, outline_width / resolution, head_on=True)
+    chords = chord_runs(occ, outline_width / resolution, head_on=True, smooth_normals=True)
     runs = chords[0]
     narrow = ((runs >= 1) & (runs <= min(MAX_DOORWAY_WIDTH, max_door_width) / resolution + _EPS)).any(axis=0)
-    bridged = reach & (narrow | wall_gaps(reach, chords, max_door_width / resolution, resolution))
+    bridged = reach & (narrow | wall_gaps(reach, occ, chords, max_door_width / resolution, resolution))
     house = _split(occ, reach, bridged, resolution)
     inside = (free & ~reach) | house.keep
 
     # The building's outline: the same split with every wall gap up to outline_width bridged. Floor it
     # keeps that the house does not is lost through an opening wider than the doors.
-    wide_gaps = wall_gaps(reach, chords, outline_width / resolution, resolution)
+    wide_gaps = wall_gaps(reach, occ, chords, outline_width / resolution, resolution)
     wide = reach & (narrow | wide_gaps)
     outline = _split(occ, reach, wide, resolution)
     lost = outline.keep & ~house.keep & ~house.plugs
@@ -199,34 +200,65 @@ def _split(occ: np.ndarray, reach: np.ndarray, bridged: np.ndarray, resolution: 
     return _Split(keep, kept_plugs, opening_labels, openings, dropped)
 
 
-def wall_gaps(free: np.ndarray, chords: tuple, max_cells: float, resolution: float) -> np.ndarray:
-    """Free cells of `free` spanning a gap through a wall at most `max_cells` wide (`chords`:
-    `chord_runs(..., head_on=True)`): along the cell's narrowest direction the chord meets both jambs
-    head on, the run across it is longer, and DOORWAY_DEPTH / 2 + one cell to either side, across the
-    chord, both of its ends reach farther (each jamb ends: a gap through a wall, not a passage between
-    two walls such as a yard between the house and a garden wall, nor a chord from a jamb to a wall)."""
+def wall_gaps(
+    free: np.ndarray, occupied: np.ndarray, chords: tuple, max_cells: float, resolution: float
+) -> np.ndarray:
+    """Free cells of `free` spanning a gap through a wall of `occupied` at most `max_cells` wide
+    (`chords`: `chord_runs(occupied, ..., head_on=True, smooth_normals=True)`): along a narrowest
+    direction of the cell the chord meets both ends head on, the run across it is longer, and each end
+    is a jamb that ends (`jamb_ends`): a gap through a wall, not a passage between two walls such as a
+    yard between the house and a garden wall, nor a chord from a wall's end to a building's corner."""
     runs, square, ahead, behind = chords
     dirs = chord_directions()
     n_dirs = len(dirs)
-    offset = int(round(0.5 * DOORWAY_DEPTH / resolution)) + 1
     run_all = runs.astype(np.int32)
-    shortest = np.argmin(np.where(run_all > 0, run_all, np.iinfo(np.int32).max), axis=0)
-    far = np.iinfo(np.int32).max  # off the grid is outdoors, beyond the plan: as far as can be
+    # A narrowest direction: marching on the grid ties neighbouring angles (a wall's axis and 11.25
+    # degrees off it), so every direction at the minimum is tried.
+    shortest = np.where(run_all > 0, run_all, np.iinfo(np.int32).max).min(axis=0)
     gap = np.zeros(free.shape, dtype=bool)
-    for d, (dr, dc) in enumerate(dirs):
+    for d in range(n_dirs):
         run = run_all[d]
-        ok = free & (shortest == d) & (run >= 1) & (run <= max_cells + _EPS) & square[d]
+        ok = free & (run == shortest) & (run >= 1) & (run <= max_cells + _EPS) & square[d]
         ok &= run_all[(d + n_dirs // 2) % n_dirs] > run + _JAMB_MARGIN_CELLS
-        for sign in (1, -1):
-            sr, sc = int(round(sign * offset * dc)), int(round(-sign * offset * dr))  # across the chord
-            for end in (ahead[d], behind[d]):
-                ok &= _shifted(end, sr, sc, fill=far) > end + _JAMB_MARGIN_CELLS
+        if ok.any():
+            ok &= jamb_ends(occupied, ahead[d], dirs[d], resolution, ok, OUTER_WALL_DEPTH)
+            ok &= jamb_ends(occupied, behind[d], -dirs[d], resolution, ok, OUTER_WALL_DEPTH)
         gap |= ok
     return gap
 
 
-#: A gap's jambs end when the run beside them is longer than the gap by more than this (cells): raster
-#: noise along a straight wall face is a cell or two.
+def jamb_ends(
+    occupied: np.ndarray,
+    distance: np.ndarray,
+    direction,
+    resolution: float,
+    where: np.ndarray,
+    depth: float = DOORWAY_DEPTH,
+) -> np.ndarray:
+    """Per cell of `where`: the obstacle its chord meets `distance` cells along `direction` (d_row,
+    d_col) is a jamb that ends, i.e. depth / 2 + one cell to either side of the hit, across the chord,
+    is free (or off the grid): a wall's end up to about `depth` thick, not the face of a wall running
+    across the chord. Robust to walls a few degrees off the chord's angle."""
+    h, w = occupied.shape
+    offset = int(round(0.5 * depth / resolution)) + 1
+    dr, dc = float(direction[0]), float(direction[1])
+    rows, cols = np.nonzero(where)
+    dist = distance[rows, cols].astype(np.float64)
+    hit_r, hit_c = rows + dist * dr, cols + dist * dc
+    out = np.ones(len(rows), dtype=bool)
+    for sign in (1, -1):
+        r = np.floor(hit_r + sign * offset * dc + 0.5).astype(np.int64)
+        c = np.floor(hit_c - sign * offset * dr + 0.5).astype(np.int64)
+        inside_grid = (r >= 0) & (r < h) & (c >= 0) & (c < w)
+        blocked = np.zeros(len(rows), dtype=bool)
+        blocked[inside_grid] = occupied[r[inside_grid], c[inside_grid]]
+        out &= ~blocked
+    mask = np.zeros(where.shape, dtype=bool)
+    mask[rows[out], cols[out]] = True
+    return mask
+
+
+#: The run across a gap is longer than the gap by more than this (cells): raster noise is a cell or two.
 _JAMB_MARGIN_CELLS = 2
 
 
@@ -288,17 +320,24 @@ def _touching(labels: np.ndarray, n: int, mask: np.ndarray, structure=_CROSS) ->
     return out[1:]
 
 
-def chord_runs(occupied: np.ndarray, max_width_cells: float, head_on: bool = False):
+def chord_runs(
+    occupied: np.ndarray, max_width_cells: float, head_on: bool = False, smooth_normals: bool = False
+):
     """(CHORD_DIRECTIONS, H, W) uint16: per direction, the length in cells of the free run through each
     free cell between the occupied cells either side, or floor(max_width_cells) + 1 when longer (or
     open to the grid edge); 0 on occupied cells. With `head_on`, also a (CHORD_DIRECTIONS, H, W) bool:
     the chord meets the obstacle face at both ends within HEAD_ON_ANGLE of square (a doorway's chord
     ends on the jambs' end faces; a chord slanting from a jamb to a corridor's far wall does not), and
     two (CHORD_DIRECTIONS, H, W) int32: the cells from each cell to the hit ahead (+direction) and
-    behind, floor(max_width_cells) + 1 where the run is longer (0 on occupied cells)."""
+    behind, floor(max_width_cells) + 1 where the run is longer (0 on occupied cells).
+    A face's normal is the direction to the nearest occupied cell, or with `smooth_normals` to the
+    centroid of the occupied cells within _NORMAL_RADIUS cells: steady on the staircase faces of walls
+    off the grid's axes, and diagonal at a convex corner, so a chord grazing a corner is not head on."""
     occ = np.ascontiguousarray(occupied, dtype=np.bool_)
     if occ.any() and (~occ).any():
         dist, (near_r, near_c) = ndimage.distance_transform_edt(~occ, return_indices=True)
+        if smooth_normals:
+            near_r, near_c = _centroid_targets(occ)
     else:
         dist = np.full(occ.shape, np.inf)
         near_r = near_c = np.zeros((1, 1), dtype=np.int64)
@@ -310,8 +349,8 @@ def chord_runs(occupied: np.ndarray, max_width_cells: float, head_on: bool = Fal
         near,
         chord_directions(),
         float(max_width_cells),
-        np.ascontiguousarray(near_r, dtype=np.int64),
-        np.ascontiguousarray(near_c, dtype=np.int64),
+        np.ascontiguousarray(near_r, dtype=np.float64),
+        np.ascontiguousarray(near_c, dtype=np.float64),
         bool(head_on and near_r.shape == occ.shape and occ.any()),
         float(np.cos(np.radians(HEAD_ON_ANGLE))),
     )
@@ -322,6 +361,25 @@ def chord_runs(occupied: np.ndarray, max_width_cells: float, head_on: bool = Fal
     ahead = ahead.astype(np.int32)
     behind = np.where(run == 0, 0, np.where(run < cap, run + 1 - ahead, cap)).astype(np.int32)
     return runs, square, ahead, behind
+
+
+#: Radius (cells) of the window whose occupied cells' centroid gives a face's normal (`chord_runs`).
+_NORMAL_RADIUS = 3
+
+
+def _centroid_targets(occ: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per cell, the centroid (row, col) of the occupied cells within _NORMAL_RADIUS (the cell itself
+    where there are none)."""
+    k = np.arange(-_NORMAL_RADIUS, _NORMAL_RADIUS + 1, dtype=np.float64)
+    dr, dc = np.meshgrid(k, k, indexing="ij")
+    disc = (dr**2 + dc**2 <= _NORMAL_RADIUS**2).astype(np.float64)
+    o = occ.astype(np.float64)
+    count = ndimage.correlate(o, disc, mode="constant")
+    sum_r = ndimage.correlate(o, disc * dr, mode="constant")
+    sum_c = ndimage.correlate(o, disc * dc, mode="constant")
+    rows, cols = np.indices(occ.shape, dtype=np.float64)
+    safe = np.maximum(count, 1.0)
+    return rows + sum_r / safe, cols + sum_c / safe
 
 
 def chord_directions() -> np.ndarray:
@@ -385,8 +443,8 @@ def _chord_runs(occ, near, dirs, max_cells, near_r, near_c, check_head_on, min_c
 
 @numba.njit(cache=True)
 def _meets_square(i, j, last, dr, dc, near_r, near_c, min_cos):
-    # The last free cell before the hit: the direction to its nearest occupied cell is the face
-    # normal there; the chord (dr, dc) must point along it.
+    # The last free cell before the hit: the direction to its nearest occupied cell (or to the
+    # occupied cells' centroid) is the face normal there; the chord (dr, dc) must point along it.
     r = int(np.floor(i + last * dr + 0.5))
     c = int(np.floor(j + last * dc + 0.5))
     vr = near_r[r, c] - r
