@@ -131,10 +131,11 @@ def classify(
         for k in range(1, int(outline.openings.max()) + 1):
             cells = outline.openings == k
             if (cells & near_lost).any() and (cells & ~bridged).any():  # open in the house's split
-                rows, cols = np.nonzero(cells)
-                spans = shortest[cells & wide_gaps]
-                width = float(np.median(spans if len(spans) else shortest[cells])) * resolution
-                centre = (float(rows.mean()) - _PAD, float(cols.mean()) - _PAD)
+                span = cells & wide_gaps if (cells & wide_gaps).any() else cells  # the gap itself
+                rows, cols = np.nonzero(span)
+                width = float(np.median(shortest[span])) * resolution
+                # Midway between the jambs (the gap's cells may thin out towards one of them).
+                centre = (0.5 * (rows.min() + rows.max()) - _PAD, 0.5 * (cols.min() + cols.max()) - _PAD)
                 lost_openings.append((width, centre))
 
     # The building: the inside, its plugs and the structure touching them (not a free-standing garden
