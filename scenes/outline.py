@@ -331,17 +331,16 @@ def chord_runs(
     ends on the jambs' end faces; a chord slanting from a jamb to a corridor's far wall does not), and
     two (CHORD_DIRECTIONS, H, W) int32: the cells from each cell to the hit ahead (+direction) and
     behind, floor(max_width_cells) + 1 where the run is longer (0 on occupied cells).
-    A face's normal is the direction to the nearest occupied cell, or with `smooth_normals` to the
-    centroid of the occupied cells within _NORMAL_RADIUS cells: steady on the staircase faces of walls
-    off the grid's axes, and diagonal at a convex corner, so a chord grazing a corner is not head on."""
+    A face's normal is the direction to the nearest occupied cell; with `smooth_normals` the direction
+    to the centroid of the occupied cells within _NORMAL_RADIUS cells also counts (steadier on the
+    staircase faces of walls off the grid's axes)."""
     occ = np.ascontiguousarray(occupied, dtype=np.bool_)
     if occ.any() and (~occ).any():
         dist, (near_r, near_c) = ndimage.distance_transform_edt(~occ, return_indices=True)
-        if smooth_normals:
-            near_r, near_c = _centroid_targets(occ)
+        cent_r, cent_c = _centroid_targets(occ) if smooth_normals else (near_r, near_c)
     else:
         dist = np.full(occ.shape, np.inf)
-        near_r = near_c = np.zeros((1, 1), dtype=np.int64)
+        near_r = near_c = cent_r = cent_c = np.zeros((1, 1), dtype=np.int64)
     # A run of at most max cells has an end within max / 2 of every cell on it: farther cells (open
     # floor, the yard) are long without marching.
     near = np.ascontiguousarray(dist <= 0.5 * max_width_cells + 2.0)  # + 2: nearest-cell marching
@@ -352,6 +351,8 @@ def chord_runs(
         float(max_width_cells),
         np.ascontiguousarray(near_r, dtype=np.float64),
         np.ascontiguousarray(near_c, dtype=np.float64),
+        np.ascontiguousarray(cent_r, dtype=np.float64),
+        np.ascontiguousarray(cent_c, dtype=np.float64),
         bool(head_on and near_r.shape == occ.shape and occ.any()),
         float(np.cos(np.radians(HEAD_ON_ANGLE))),
     )
@@ -393,7 +394,7 @@ _EPS = 1e-9
 
 
 @numba.njit(cache=True)
-def _chord_runs(occ, near, dirs, max_cells, near_r, near_c, check_head_on, min_cos):
+def _chord_runs(occ, near, dirs, max_cells, near_r, near_c, cent_r, cent_c, check_head_on, min_cos):
     # Per free cell and direction: march both ways (one cell per step, nearest cell) to the first
     # occupied cell; the run is steps + steps - 1 cells. Marches stop once the run cannot fit
     # max_cells, and a march leaving the grid finds nothing. Numba: a per-cell early-exit loop numpy
@@ -434,9 +435,13 @@ def _chord_runs(occ, near, dirs, max_cells, near_r, near_c, check_head_on, min_c
                         if occ[r, c]:
                             run = forward + k - 1
                             if check_head_on:
-                                square[d, i, j] = _meets_square(
-                                    i, j, forward - 1, dr, dc, near_r, near_c, min_cos
-                                ) and _meets_square(i, j, k - 1, -dr, -dc, near_r, near_c, min_cos)
+                                square[d, i, j] = (
+                                    _meets_square(i, j, forward - 1, dr, dc, near_r, near_c, min_cos)
+                                    or _meets_square(i, j, forward - 1, dr, dc, cent_r, cent_c, min_cos)
+                                ) and (
+                                    _meets_square(i, j, k - 1, -dr, -dc, near_r, near_c, min_cos)
+                                    or _meets_square(i, j, k - 1, -dr, -dc, cent_r, cent_c, min_cos)
+                                )
                             break
                 out[d, i, j] = run
     return out, square, ahead

@@ -341,6 +341,18 @@ def test_patio_and_terrace_doors_keep_every_room(tmp_path):
     assert not scene.occupancy.is_free(np.array([[3.3, 0.15], [0.15, 2.5], [5.95, 9.85]])).any()
 
 
+@pytest.mark.parametrize("angle", [15.0, 45.0])
+def test_rotated_ground_floor_keeps_every_room(tmp_path, angle):
+    """The same ground floor off the grid's axes (staircase walls, chords 11.25 degrees apart)."""
+    mesh = plans.ground_floor()
+    turn = trimesh.transformations.rotation_matrix(np.radians(angle), [0.0, 0.0, 1.0])
+    mesh.apply_transform(turn)
+    scene = _built(tmp_path, mesh, extra=["--strict"])
+    rooms = np.array(list(plans.GROUND_FLOOR_ROOMS.values())) @ turn[:2, :2].T
+    assert _free(scene.navgrid, *rooms) == [True] * 5
+    assert scene.meta["outline"]["outer_doors_closed"] == 3
+
+
 def test_floor_lost_through_a_too_wide_opening_warns_or_fails_strict(tmp_path):
     """A 4 m gap is wider than a door (3.2 m): the room behind it is left outdoors, with a warning
     naming the opening (centre, width) and the flag that closes it; --strict fails and writes nothing.
