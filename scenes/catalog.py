@@ -136,7 +136,10 @@ def build_scenes(
         raise ValueError("--max-door-width applies to imported meshes only: pass --from-mesh too")
     door = MAX_OUTER_DOOR_WIDTH if max_door_width is None else float(max_door_width)
     if not (door > 0 and door < float("inf")):
-        raise ValueError(f"max door width must be a positive number of metres (got {max_door_width})")
+        raise ValueError(
+            f"--max-door-width must be a positive number of metres (got {max_door_width}): e.g. "
+            f"--max-door-width {MAX_OUTER_DOOR_WIDTH:g} (the default)"
+        )
     jobs = (
         _import_jobs(from_mesh, scale, up_axis, strict, door)
         if from_mesh

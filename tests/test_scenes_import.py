@@ -179,7 +179,7 @@ def test_bad_arguments(tmp_path, house_mesh):
     with pytest.raises(SceneError, match="would both be house"):
         build_scenes(tmp_path / "o", from_mesh=[path, other], workers=1, progress=False)
     for bad in (0.0, -1.0, float("nan"), float("inf")):
-        with pytest.raises(ValueError, match="max door width must be a positive number"):
+        with pytest.raises(ValueError, match="--max-door-width must be a positive number of metres .*: e.g."):
             build_scenes(tmp_path / "o", from_mesh=[path], workers=1, progress=False, max_door_width=bad)
     with pytest.raises(ValueError, match="imported meshes only"):
         build_scenes(tmp_path / "o", count=1, workers=1, progress=False, max_door_width=2.0)
