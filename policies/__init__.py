@@ -37,7 +37,7 @@ def make_policy(name: str, cfg=None, seed: int = 0) -> Policy:
     from commnav.policies import scripted
 
     builders = {
-        "oracle": lambda: scripted.OraclePolicy(),
+        "oracle": lambda: scripted.OraclePolicy(cfg),
         "explorer": lambda: scripted.ExplorerPolicy(cfg),
         "explorer-comm": lambda: scripted.ExplorerCommPolicy(cfg),
         "random": lambda: RandomPolicy(seed),

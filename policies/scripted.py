@@ -1,7 +1,7 @@
 """Scripted baselines: a ceiling (oracle), a map-based searcher with and without talking.
 
 - `oracle`: privileged target pose + map; drives the geodesic path to the target and follows it in
-  the 1-2 m band, facing it. An upper bound.
+  the middle of the task's follow band (1-2 m by default), facing it. An upper bound.
 - `explorer`: no communication; privileged map (the house's navigation grid: a real robot would build
   it first). Sweeps the house frontier by frontier (nearest unseen free space), walks up to every
   person it sees to identify them, then follows the target.
@@ -22,10 +22,12 @@ from commnav.tasks import comm as comm_lib
 from commnav.tasks.config import TaskConfig
 from commnav.tasks.frames import rotate_from_frame, to_world_xy, wrap_angle
 
-#: Follow distance in the middle of the 1-2 m band.
-FOLLOW_DISTANCE = 1.5
-#: Within this distance (m) of the target the oracle holds the follow band instead of path-following.
-ORACLE_HOLD_RANGE = 2.5
+#: The follow controller's dead zone (m) around the middle of the band: at most this, at most a quarter
+#: of the band's width (a narrow band would otherwise be left inside the dead zone).
+FOLLOW_TOLERANCE = 0.25
+#: Within the band's far edge + this margin (m) of the target the oracle holds the band instead of
+#: path-following.
+ORACLE_HOLD_MARGIN = 0.5
 #: Keep-out distance from bystanders while driving (centre to centre) *(ours)*.
 BYSTANDER_CLEARANCE = 1.0
 #: Replan a path after this many steps even if the goal did not change.
@@ -42,6 +44,13 @@ ANCHOR_RADIUS = 5.0
 PATH_CLEAR_RADIUS = 1.5
 #: Humans closer than this (m) with the facing condition count as checked (trigger range is 2 m).
 CHECK_DISTANCE = 1.6
+
+
+def follow_setpoint(cfg: TaskConfig) -> tuple[float, float]:
+    """(distance, tolerance) the follow controller holds: the middle of the task's `follow_band` (docs/
+    TASK.md §9), so `--set follow_band=...` moves the scripted policies with the success test."""
+    lo, hi = cfg.follow_band
+    return (lo + hi) / 2, min(FOLLOW_TOLERANCE, (hi - lo) / 4)
 
 
 def nearest_free_point(navgrid, robot: np.ndarray) -> np.ndarray:
@@ -96,6 +105,11 @@ class OraclePolicy(Policy):
     obs_mode = "state"
     comm_mode = "none"
 
+    def __init__(self, cfg: TaskConfig | None = None):
+        self.cfg = cfg or TaskConfig()
+        self.follow_distance, self.follow_tolerance = follow_setpoint(self.cfg)
+        self.hold_range = self.cfg.follow_band[1] + ORACLE_HOLD_MARGIN
+
     def reset(self, seed: int | None, map_view: MapView | None) -> None:
         super().reset(seed, map_view)
         self.follower = PathFollower(map_view)
@@ -110,8 +124,8 @@ class OraclePolicy(Policy):
         ]
         # Close by, hold the band facing the target whatever the grid says: the inflated grid calls a
         # clear view blocked near walls, and path-following would then drive into the target itself.
-        if dist < ORACLE_HOLD_RANGE:
-            return avoid_bystanders(face_and_hold(rel, FOLLOW_DISTANCE), others)
+        if dist < self.hold_range:
+            return avoid_bystanders(face_and_hold(rel, self.follow_distance, self.follow_tolerance), others)
         self.follower.set_goal(target, robot)
         return avoid_bystanders(self.follower.action(robot), others)
 
@@ -170,6 +184,7 @@ class ExplorerPolicy(Policy):
         self.cfg = cfg or TaskConfig()
         # The comm vector's layout follows the env's path_length: build the policy with the env's cfg.
         self.layout = comm_lib.message_layout(self.cfg)
+        self.follow_distance, self.follow_tolerance = follow_setpoint(self.cfg)
 
     def reset(self, seed: int | None, map_view: MapView | None) -> None:
         super().reset(seed, map_view)
@@ -200,7 +215,7 @@ class ExplorerPolicy(Policy):
         if self.target_index is not None and self.target_index in visible:  # follow
             rel = rows[self.target_index, 1:3]
             self.target_last_seen = to_world_xy(*rel, robot)
-            return avoid_bystanders(face_and_hold(rel, FOLLOW_DISTANCE), others)
+            return avoid_bystanders(face_and_hold(rel, self.follow_distance, self.follow_tolerance), others)
         if self.target_index is not None and self.target_last_seen is not None:  # lost it: last seen spot
             if not self.follower.reached(robot, 0.7) or self.follower.goal is None:
                 self.follower.set_goal(self.target_last_seen, robot)

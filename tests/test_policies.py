@@ -254,3 +254,39 @@ def test_explorer_off_the_navigation_grid_heads_back_onto_it(built_scenes_root, 
     goal = nearest[np.argmin(np.hypot(*(nearest - off[:2]).T))]
     bearing = math.atan2(goal[1] - off[1], goal[0] - off[0])
     assert action[1] == pytest.approx(np.clip(bearing / (2.0 / 12.0), -1, 1), abs=1e-5)  # turning towards it
+
+
+@pytest.mark.parametrize("name", ["oracle", "explorer", "explorer-comm"])
+def test_scripted_policies_follow_in_the_middle_of_the_task_follow_band(built_scenes_root, name):
+    """Regression: the follow distance was a fixed 1.5 m, so `--set follow_band=2.0,3.0` left the
+    scripted policies holding the target outside the band. They hold the band's middle (2.5 m here):
+    still there, back off when closer, catch up when farther."""
+    from commnav.scenes.catalog import load_scene
+    from commnav.scenes.geodesic import GeodesicService
+    from commnav.tasks.comm import message_layout
+
+    cfg = TaskConfig(follow_band=(2.0, 3.0))
+    scene = load_scene(built_scenes_root / "test_000")
+    start = np.array([*scene.navgrid.sample_free(np.random.default_rng(0), 1)[0], 0.0])
+    policy = make_policy(name, cfg)
+    policy.reset(0, MapView(scene.navgrid, GeodesicService(scene.navgrid), start))
+
+    def linear(distance: float) -> float:
+        """The forward command with the identified target straight ahead at `distance`."""
+        rows = np.zeros((cfg.num_humans, 5), dtype=np.float32)
+        rows[0] = (1.0, distance, 0.0, distance, 1.0)  # seen, dx, dy, distance, is the target
+        history = np.zeros((cfg.num_humans, cfg.privileged_history, 3), dtype=np.float32)
+        history[0, :, 0], history[1, :, 0] = distance, 50.0  # the other human far away
+        obs = {
+            "gps_compass": np.zeros(3, dtype=np.float32),
+            "humans": rows,
+            "target_identified": np.ones(1, dtype=np.float32),
+            "comm": np.zeros(message_layout(cfg).dim, dtype=np.float32),
+            "target_pose": np.array([distance, 0.0, 0.0], dtype=np.float32),
+            "humans_history": history,
+        }
+        return float(policy.act(obs, {})[0])
+
+    assert linear(2.5) == 0.0  # the middle of the band: hold
+    assert linear(1.5) < 0.0  # inside the default band, too close for this one: back off
+    assert linear(2.9) > 0.0
