@@ -288,7 +288,7 @@ def _ray_box(xpos, xmat, size, g, p0, p1, p2, w0, w1, w2):
 
 
 @njit(**_INLINE)
-def _ray_geom(gtype, xpos, xmat, size, g, p0, p1, p2, w0, w1, w2):
+def ray_geom(gtype, xpos, xmat, size, g, p0, p1, p2, w0, w1, w2):
     """mju_rayGeom for the primitive types (the constructor refuses the others)."""
     if gtype == 6:  # mjGEOM_BOX
         return _ray_box(xpos, xmat, size, g, p0, p1, p2, w0, w1, w2)
@@ -567,7 +567,7 @@ def cast_columns(
                         )
                     else:
                         gt = geom_type[gid]
-                        x = _ray_geom(gt, geom_xpos, geom_xmat, geom_size, gid, px, py, pz, w0, w1, w2)
+                        x = ray_geom(gt, geom_xpos, geom_xmat, geom_size, gid, px, py, pz, w0, w1, w2)
                     if x >= 0.0 and (best < 0.0 or x < best or (x == best and gid < bestg)):
                         best, bestg = x, gid
             # RaycastDepth's post-processing, same operations
@@ -597,7 +597,7 @@ def cast_columns(
 # --------------------------------------------------------------------------------------------------
 
 
-def _ray_excluded(model: mujoco.MjModel, g: int, mask: np.ndarray, exclude_body: int) -> bool:
+def ray_excluded(model: mujoco.MjModel, g: int, mask: np.ndarray, exclude_body: int) -> bool:
     """engine_ray.c `ray_eliminate` with flg_static=1: body exclusion, alpha 0, geom group mask."""
     if model.geom_bodyid[g] == exclude_body:
         return True
@@ -626,7 +626,7 @@ def column_geometry(model: mujoco.MjModel, mask: np.ndarray, exclude_body: int) 
     mujoco.mj_kinematics(model, scratch)
     planes, zbox_gid, zbox_geo, circles = [], [], [], []
     for g in range(model.ngeom):
-        if _ray_excluded(model, g, mask, exclude_body):
+        if ray_excluded(model, g, mask, exclude_body):
             continue
         gtype = int(model.geom_type[g])
         if gtype not in _SUPPORTED:

@@ -23,6 +23,7 @@ from commnav.tasks.config import TaskConfig
 from commnav.tasks.frames import facing_cos, to_egocentric, to_world, wrap_angle  # re-exported: comm's API
 
 __all__ = [
+    "FOV_EDGE_EPS",
     "MASK_NAMES",
     "CommState",
     "Message",
@@ -42,8 +43,9 @@ __all__ = [
     "wrap_angle",
 ]
 
-# Numerical slack for the inclusive "within +-FOV" edge (cos of exactly 90 deg is 6e-17, not 0).
-_EDGE_EPS = 1e-9
+#: Numerical slack for the inclusive "within +-FOV" edge (cos of exactly 90 deg is 6e-17, not 0); public
+#: for the crowd-only simulator (tasks.comm_sampled), which compiles the same rule.
+FOV_EDGE_EPS = 1e-9
 
 
 # --- the message ----------------------------------------------------------------------------------
@@ -156,7 +158,7 @@ class CommState:
             if d2 <= range2:
                 yi = yl[i]
                 ahead = math.cos(yi) * dx + math.sin(yi) * dy
-                if ahead >= math.sqrt(d2) * cos_fov - _EDGE_EPS and line_of_sight(i):
+                if ahead >= math.sqrt(d2) * cos_fov - FOV_EDGE_EPS and line_of_sight(i):
                     if heading is None:  # a copy: the caller may reuse its array
                         heading = np.asarray(target_heading_world, dtype=np.float64).reshape(3).tolist()
                     seen[i] = True

@@ -87,6 +87,8 @@ _QASK, _QAX, _QAY, _QBX, _QBY, _QK = range(10, 16)
 _OVX, _OVY = range(16, 18)
 _SMX, _SMY, _SFRAC, _SEX, _SEY = range(18, 23)
 _NF = 23
+#: Columns of `HumanCrowd.state_rows` holding each human's position x, y and yaw (x and y adjacent).
+POSE_COLUMNS = (_PX, _PY, _YAW)
 # Ints IS[i]: target waypoint k, path length, step of the best progress, re-planned once, idle (no goal
 # reachable), last grid veto of a shortcut (waypoint, step), goals reached, ignores the robot, kernel
 # phase, goal changes this step, the waypoint whose shortcut RVO2 was asked about and its answer.
@@ -875,6 +877,13 @@ class HumanCrowd:
     @property
     def num_humans(self) -> int:
         return self._n
+
+    @property
+    def state_rows(self) -> np.ndarray:
+        """The crowd's live float state rows (N, ...), poses at `POSE_COLUMNS`: read in place, no copy,
+        by the crowd-only simulator (tasks.comm_sampled), for which `positions` / `yaws` (copies) cost 15%
+        of a step. Read-only by contract: the next `step` overwrites it."""
+        return self._F
 
     @property
     def positions(self) -> np.ndarray:

@@ -70,9 +70,11 @@ def geomgroup_mask(groups: Sequence[int]) -> np.ndarray:
 
 
 _SENSOR_MASK = geomgroup_mask(SENSOR_GROUPS)
-_STRUCTURE_MASK = geomgroup_mask((scene_cfg.GROUP_STRUCTURE,))
+#: The geom groups line of sight tests (the house structure): `line_of_sight`, the world's contact checks
+#: and the crowd-only simulator (tasks.comm_sampled).
+STRUCTURE_MASK = geomgroup_mask((scene_cfg.GROUP_STRUCTURE,))
 _SENSOR_MASK.flags.writeable = False
-_STRUCTURE_MASK.flags.writeable = False
+STRUCTURE_MASK.flags.writeable = False
 
 
 class GLUnavailableError(RuntimeError):
@@ -794,6 +796,6 @@ def line_of_sight(
     vec = np.asarray(b_xyz, dtype=np.float64).reshape(3) - a
     if not vec.any():
         return True
-    mask = _STRUCTURE_MASK if structure_only else _SENSOR_MASK
+    mask = STRUCTURE_MASK if structure_only else _SENSOR_MASK
     x = mujoco.mj_ray(model, data, a, vec, mask, 1, exclude_body, None)
     return not 0.0 <= x < 1.0

@@ -22,7 +22,7 @@ from commnav.tasks import metrics as metrics_lib
 from commnav.tasks.config import TaskConfig
 from commnav.tasks.frames import wrap_angle
 from commnav.tasks.humans import HumanCrowd
-from commnav.tasks.sensors import _STRUCTURE_MASK
+from commnav.tasks.sensors import STRUCTURE_MASK
 
 #: Slack (m) of the "no human can touch the robot this step" bound (`CommNavWorld._contact_reach`): the
 #: robot moves at most max_linear_per_step (1/12 m) in a step; the rest is margin.
@@ -445,7 +445,7 @@ class CommNavWorld:
         a, v = self._ray_pnt, self._ray_vec
         a[0], a[1], a[2] = ax, ay, az
         v[0], v[1], v[2] = vx, vy, vz
-        x = mujoco.mj_ray(self.model, self.data, a, v, _STRUCTURE_MASK, 1, -1, None)
+        x = mujoco.mj_ray(self.model, self.data, a, v, STRUCTURE_MASK, 1, -1, None)
         return not 0.0 <= x < 1.0
 
     def _handle_queries(self, positions: np.ndarray, rows: list | None = None) -> None:

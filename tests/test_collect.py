@@ -123,8 +123,8 @@ def test_sampled_instances_replay_in_the_env(sampled, three_houses):
 
 def test_line_of_sight_kernel_is_mj_ray(built_scenes_root):
     """The compiled sight test == tasks.sensors.line_of_sight in the compiled scene, segment by segment."""
-    from commnav.eval.collect import _los, structure_geometry
     from commnav.scenes import config as scene_cfg
+    from commnav.tasks.comm_sampled import line_of_sight_kernel, structure_geometry
     from commnav.tasks.env import CommNavEnv
     from commnav.tasks.sensors import line_of_sight
 
@@ -138,7 +138,7 @@ def test_line_of_sight_kernel_is_mj_ray(built_scenes_root):
     answers = []
     for a, b in zip(pts[::2], pts[1::2], strict=True):
         ref = line_of_sight(world.model, world.data, np.array([*a, eye]), np.array([*b, eye]))
-        assert _los(*geo, float(a[0]), float(a[1]), float(b[0]), float(b[1]), eye) == ref
+        assert line_of_sight_kernel(*geo, float(a[0]), float(a[1]), float(b[0]), float(b[1]), eye) == ref
         answers.append(ref)
     assert 0.1 < np.mean(answers) < 0.9  # both answers were exercised
     env.close()
@@ -391,7 +391,7 @@ def test_small_collection_uses_every_house(three_houses, tmp_path):
 def _reference_episode(sim, seed: int, every: int, n_out: int) -> dict:
     """The crowd-only episode the way collect ran it before the block kernel: the comm rules and the
     emission called once per step (issue 9's first version, kept here as the reference)."""
-    from commnav.eval.collect import _NO_ROBOT, _comm_update, _emit, sampled_episode
+    from commnav.tasks.comm_sampled import NO_ROBOT, _comm_update, _emit, sampled_episode
 
     cfg = sim.cfg
     arrays = cd.empty_arrays(n_out, cfg.path_length)
@@ -412,8 +412,8 @@ def _reference_episode(sim, seed: int, every: int, n_out: int) -> dict:
     for t in range(1, cfg.max_episode_steps + 1):
         if at >= n_out:
             break
-        sim.crowd.step(_NO_ROBOT, (0.0, 0.0))
-        F = sim.crowd._F
+        sim.crowd.step(NO_ROBOT, (0.0, 0.0))
+        F = sim.crowd.state_rows
         head = _comm_update(
             F, path, head, seen, x_t, loc, dirs, sim.range2, sim.cos_fov, sim.edge_eps, sim.geo, sim.eye
         )
@@ -425,8 +425,8 @@ def _reference_episode(sim, seed: int, every: int, n_out: int) -> dict:
 def test_block_kernel_equals_the_per_step_reference(three_houses):
     """CrowdOnly.run (crowd recorded, comm rules over blocks of steps, early stop when the chunk is full)
     gives bit for bit the per-step loop's instances, whole episodes and one cut off mid-way."""
-    from commnav.eval.collect import CrowdOnly
     from commnav.scenes.catalog import load_scene
+    from commnav.tasks.comm_sampled import CrowdOnly
     from commnav.tasks.config import TaskConfig
 
     cfg = TaskConfig.from_overrides(**SHORT)
