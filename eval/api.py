@@ -16,6 +16,8 @@ from commnav.eval.spec import EvalConfigError, EvalSpec
 from commnav.policies import is_checkpoint_path, load_policy
 from commnav.policies.base import MapView, Policy
 from commnav.tasks.config import TaskConfig
+from commnav.tasks.env import make_env
+from commnav.tasks.env_spec import EnvSpec
 from commnav.tasks.episodes import DEFAULT_EPISODE_COUNT, SAMPLING_FIELDS, resolve_episode_set, scene_hashes
 
 
@@ -33,31 +35,27 @@ def make_eval_policy(policy: str, config_or_env, checkpoint: str | None = None) 
     return load_policy(policy, checkpoint, cfg=_task_config(config_or_env))
 
 
+def eval_env_spec(config: dict, policy: Policy, with_images: bool = False) -> EnvSpec:
+    """The env spec of an evaluation: the policy's (observations, privileged grants) with the run's comm
+    mode, mask and voice from `config`.
+
+    `with_images` adds the depth/detector images (and person rows) for recordings; the sensors only
+    observe, so the episode (and its metrics) is the same either way."""
+    spec = policy.env_spec.with_comm(
+        config["comm_mode"], mask=config["mask"], verbaliser=config.get("verbaliser") or None
+    )
+    if with_images and not spec.has("depth"):  # a recording adds the images to what the policy reads
+        spec = spec.with_parts("depth", "state")
+    return spec
+
+
 def make_eval_env(config: dict, scenes_root: str, policy, with_images: bool = False):
-    """The env `policy` (an instance, or a name / .pt path loaded here to read it) needs: its obs mode,
-    privileged inputs; the comm mode and the task come from `config`.
-
-    `with_images` adds the depth/detector images for recordings; the sensors only observe, so the
-    episode (and its metrics) is the same either way."""
-    from commnav.tasks.env import CommNavEnv
-
+    """The env `policy` (an instance, or a name / .pt path loaded here to read it) needs
+    (`eval_env_spec`), in every house under `scenes_root`, with the task constants of `config`."""
     if not isinstance(policy, Policy):
         policy = make_eval_policy(policy, config)
-    obs_mode = policy.obs_mode
-    if with_images and "depth" not in obs_mode:  # a recording adds the images to what the policy reads
-        obs_mode = "depth+scan+state" if "scan" in obs_mode else "depth+state"
-    task = dict(config["task"])
-    num_humans = task.pop("num_humans")
-    return CommNavEnv(
-        num_humans=num_humans,
-        obs_mode=obs_mode,
-        comm_mode=config["comm_mode"],
-        mask=frozenset(config["mask"]),
-        verbaliser=config.get("verbaliser") or None,
-        privileged=policy.privileged,
-        scenes_root=scenes_root,
-        split="all",
-        task_overrides=task,
+    return make_env(
+        eval_env_spec(config, policy, with_images), config["task"], scenes_root=scenes_root, split="all"
     )
 
 

@@ -37,6 +37,7 @@ import numpy as np
 
 from commnav.tasks import comm_data as cd
 from commnav.tasks.comm_sampled import NO_ROBOT, CrowdOnly
+from commnav.tasks.env_spec import COMM_INSTANCE
 
 MODES = ("sampled", "encounters")
 POLICIES = ("explorer", "random")
@@ -201,21 +202,12 @@ def make_behaviour_policy(name: str, cfg):
 
 
 def encounter_env(cfg, scenes_root, houses: list[str], policy):
-    from commnav.tasks.env import CommNavEnv
+    """The behaviour policy's env, with the bystanders answering (comm_mode "structured", whatever the
+    policy reads) and the collector's own grant: each received message as `info["comm_instance"]`."""
+    from commnav.tasks.env import make_env  # dm_control: only encounters mode pays for it in a worker
 
-    task = cfg.to_dict()
-    num_humans = task.pop("num_humans")
-    return CommNavEnv(
-        num_humans=num_humans,
-        obs_mode=policy.obs_mode,
-        comm_mode="structured",  # the bystanders must answer, whatever the behaviour policy reads
-        privileged="target_pose" in policy.requires,
-        scenes_root=scenes_root,
-        split="all",
-        scene_names=houses,
-        reward_mode="none",
-        task_overrides=task,
-    )
+    spec = policy.env_spec.with_comm("structured").with_privileged(COMM_INSTANCE)
+    return make_env(spec, cfg, scenes_root=scenes_root, split="all", scene_names=houses, reward_mode="none")
 
 
 def run_encounters(env, policy, house: str, seed: int, stop_step: int | None = None):
@@ -240,8 +232,9 @@ def run_encounters(env, policy, house: str, seed: int, stop_step: int | None = N
     policy.reset(seed % 2**31, MapView.from_env(env) if "map" in policy.requires else None)
     while True:
         obs, _, terminated, truncated, info = env.step(policy.act(obs, info))
-        if "comm_instance" in info:
-            yield info["comm_instance"]
+        instance = info.pop(COMM_INSTANCE, None)  # the collector's grant: not handed to the policy
+        if instance is not None:
+            yield instance
         if terminated or truncated or (stop_step is not None and world.step_count >= stop_step):
             return
 

@@ -1,14 +1,19 @@
 """The policy interface every baseline (scripted or learned) implements.
 
 A policy sees what the env returns (`obs`, `info`) and returns an action in [-1, 1]^2
-(linear, angular). Anything beyond the robot's own observations is privileged and must be asked for
-in `requires`:
-- "target_pose": the env is built with `privileged=True` (every human's last poses, the target pose);
+(linear, angular). Each policy declares the env it needs in `env_spec` (tasks.env_spec.EnvSpec:
+observation parts, comm mode, voice, privileged grants). Anything beyond the robot's own observations
+is privileged and must be asked for there; an env built without a grant does not return its data:
+- "target_pose": the observations `humans_history` and `target_pose` (every human's last poses, the
+  target's pose);
 - "map": the policy gets a `MapView` (the house's navigation grid, geodesic planner and the episode's
-  start pose), i.e. privileged map knowledge a real robot would need to build itself.
-The evaluation harness reads `requires` / `obs_mode` / `comm_mode` / `privileged` from the policy
-**instance** (a learned policy reads them from its checkpoint) and builds the env to match, so it treats
-every policy alike.
+  start pose), i.e. privileged map knowledge a real robot would need to build itself;
+- "comm_instance": `info["comm_instance"]` (each received message with the target's true position).
+The evaluation harness reads `env_spec` from the policy **instance** (a learned policy reads it from its
+checkpoint) and builds the env to match (tasks.env.make_env), so it treats every policy alike.
+`obs_mode`, `comm_mode`, `verbaliser`, `requires` (the grants) and `privileged` (the "target_pose"
+grant) read and set the spec's fields; a subclass that declares them as class attributes instead of
+`env_spec` gets them folded into its `env_spec`.
 
 One episode protocol for every policy: `reset(seed, map_view)` after the env's reset (the seed is the
 episode's reset seed, for policies that draw random numbers; `map_view` is a `MapView` when `requires`
@@ -22,6 +27,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from commnav.tasks.env_spec import EnvSpec, parse_privileged
 from commnav.tasks.frames import to_world_xy, wrap_angle
 
 
@@ -45,28 +51,71 @@ class MapView:
         return np.array([*to_world_xy(dx, dy, self.robot_start), wrap_angle(self.robot_start[2] + dyaw)])
 
 
+#: The attributes a policy may declare instead of `env_spec` (folded into it, `Policy.__init_subclass__`).
+SPEC_ATTRIBUTES = ("obs_mode", "comm_mode", "verbaliser", "requires", "privileged")
+
+
 class Policy:
     """Class attributes are defaults: the harness reads the instance's (a learned policy sets its own)."""
 
-    #: Privileged inputs this policy needs ("target_pose", "map").
-    requires: frozenset[str] = frozenset()
-    #: Observation and communication modes the env must be built with.
-    obs_mode: str = "state"
-    comm_mode: str = "structured"
-    #: Language mode: the verbaliser the policy expects (None: the env's default voice).
-    verbaliser: str | None = None
+    #: The env this policy needs and the privileged grants it asks for (module doc).
+    env_spec: EnvSpec = EnvSpec(parts=frozenset({"state"}))
     #: Where a learned policy came from (path, sha256, recipe, config; policies.load_policy sets it).
     provenance: dict | None = None
 
+    def __init_subclass__(cls, **kwargs):
+        super().__init_subclass__(**kwargs)
+        declared = {k: cls.__dict__[k] for k in SPEC_ATTRIBUTES if k in cls.__dict__}
+        declared = {k: v for k, v in declared.items() if not isinstance(v, property)}
+        if declared:  # e.g. `obs_mode = "depth"` in a subclass: the same as declaring it in env_spec
+            spec = cls.env_spec
+            for k in declared:
+                delattr(cls, k)
+            cls.env_spec = _with_attributes(spec, declared)
+
+    # The spec's fields under the names policies have always declared.
+    @property
+    def obs_mode(self) -> str:
+        return self.env_spec.obs_mode
+
+    @obs_mode.setter
+    def obs_mode(self, value: str) -> None:
+        self.env_spec = _with_attributes(self.env_spec, {"obs_mode": value})
+
+    @property
+    def comm_mode(self) -> str:
+        return self.env_spec.comm_mode
+
+    @comm_mode.setter
+    def comm_mode(self, value: str) -> None:
+        self.env_spec = _with_attributes(self.env_spec, {"comm_mode": value})
+
+    @property
+    def verbaliser(self) -> str | None:
+        """Language mode: the verbaliser the policy expects (None: the env's default voice)."""
+        return self.env_spec.verbaliser
+
+    @verbaliser.setter
+    def verbaliser(self, value: str | None) -> None:
+        self.env_spec = _with_attributes(self.env_spec, {"verbaliser": value})
+
+    @property
+    def requires(self) -> frozenset[str]:
+        """The privileged grants ("target_pose", "map", "comm_instance") this policy asks for."""
+        return self.env_spec.privileged
+
+    @requires.setter
+    def requires(self, value) -> None:
+        self.env_spec = _with_attributes(self.env_spec, {"requires": value})
+
     @property
     def privileged(self) -> bool:
-        """Whether the env is built with privileged=True (every human's poses, the target pose): by
-        default when `requires` holds "target_pose"; a learned policy sets it from its checkpoint."""
-        return getattr(self, "_privileged", "target_pose" in self.requires)
+        """Whether the env is built with the privileged observations (the "target_pose" grant)."""
+        return self.env_spec.privileged_obs
 
     @privileged.setter
     def privileged(self, value: bool) -> None:
-        self._privileged = bool(value)
+        self.env_spec = _with_attributes(self.env_spec, {"privileged": value})
 
     def reset(self, seed: int | None, map_view: MapView | None) -> None:
         """Start an episode (the one reset protocol, module doc). Subclasses call this first.
@@ -86,6 +135,20 @@ class Policy:
 
     def act(self, obs: dict, info: dict) -> np.ndarray:
         raise NotImplementedError
+
+
+def _with_attributes(spec: EnvSpec, values: dict) -> EnvSpec:
+    """`spec` with SPEC_ATTRIBUTES values: obs_mode, comm_mode, verbaliser replace the spec's; requires
+    sets the grants; privileged (bool) adds or drops the "target_pose" grant."""
+    obs_mode = values.get("obs_mode", spec.obs_mode)
+    comm_mode = values.get("comm_mode", spec.comm_mode)
+    verbaliser = values.get("verbaliser", spec.verbaliser)
+    # A non-language policy keeps no voice (a comm mode set after the voice would otherwise refuse it).
+    verbaliser = verbaliser if comm_mode == "language" else None
+    grants = parse_privileged(values["requires"]) if "requires" in values else spec.privileged
+    if "privileged" in values:
+        grants = grants | {"target_pose"} if values["privileged"] else grants - {"target_pose"}
+    return EnvSpec.parse(obs_mode, comm_mode, grants, spec.mask, verbaliser)
 
 
 def drive_towards(robot_pose: np.ndarray, goal_xy: np.ndarray, slow_radius: float = 0.5) -> np.ndarray:

@@ -48,6 +48,7 @@ import torch
 from commnav.policies.checkpoint import capture_rng, load_checkpoint, restore_rng, save_checkpoint
 from commnav.policies.distributed import sync_seed
 from commnav.policies.nets import COMM_ESTIMATE_KEY, CommFeature, obs_to_tensors
+from commnav.tasks.env_spec import EnvSpec
 
 __all__ = [
     "TEACHERS",
@@ -146,7 +147,7 @@ class TeacherWrapper(gym.Wrapper):
         from commnav.policies import make_policy
 
         base = env.unwrapped
-        if "state" not in base.obs_mode:
+        if not base.env_spec.has("state"):
             raise ValueError(f"the teacher needs obs_mode '...+state' (got {base.obs_mode!r})")
         self.teacher_name = teacher
         self.teacher = make_policy(teacher, base.cfg)
@@ -233,23 +234,18 @@ class TrainEnvSpec:
     task_overrides: dict = field(default_factory=dict)
     verbaliser: str | None = None
 
+    @property
+    def env_spec(self) -> EnvSpec:
+        """The student's env spec, plus the teacher's person rows (the student never reads them)."""
+        spec = EnvSpec.parse(self.obs_mode, self.comm_mode, self.privileged, verbaliser=self.verbaliser)
+        return spec.with_parts("state") if self.teacher else spec
+
     def __call__(self) -> gym.Env:
         import commnav.tasks  # noqa: F401  (registers the env ids in a spawned worker)
-        from commnav.tasks.env import CommNavEnv
+        from commnav.tasks.env import make_env
 
-        obs_mode = self.obs_mode
-        if self.teacher and "state" not in obs_mode:
-            obs_mode += "+state"  # the teacher's person rows; the student never reads them
-        env: gym.Env = CommNavEnv(
-            num_humans=self.num_humans,
-            obs_mode=obs_mode,
-            comm_mode=self.comm_mode,
-            privileged=self.privileged,
-            split=self.split,
-            scenes_root=self.scenes_root,
-            verbaliser=self.verbaliser,
-            task_overrides=dict(self.task_overrides),
-        )
+        task = {**self.task_overrides, "num_humans": self.num_humans}
+        env: gym.Env = make_env(self.env_spec, task, scenes_root=self.scenes_root, split=self.split)
         if self.comm_checkpoint:
             env = CommFeatureWrapper(env, self.comm_checkpoint)
         if self.teacher:

@@ -1,11 +1,12 @@
 """A trained policy (`commnav train` / `finetune` checkpoint) behind the one Policy protocol.
 
 `LearnedPolicy.from_checkpoint(path)` rebuilds the network from the checkpoint's config; the instance
-answers `requires`, `obs_mode`, `comm_mode`, `privileged` (read from the checkpoint, so the eval
-harness builds the env each learned policy needs), and `reset(seed, map_view)` / `act(obs, info)`.
-It holds the recurrent state and, for `comm` / `comm-l`, the held COMM estimate (policies.nets.
-CommFeature, from the COMM weights embedded in the checkpoint) between steps. The action is the
-Gaussian mean clipped to [-1, 1] (deterministic: the same episode gives the same trajectory).
+declares its `env_spec` (read from the checkpoint, so the eval harness builds the env each learned
+policy needs; `requires`, `obs_mode`, `comm_mode`, `privileged` read it), and answers
+`reset(seed, map_view)` / `act(obs, info)`. It holds the recurrent state and, for `comm` / `comm-l`,
+the held COMM estimate (policies.nets.CommFeature, from the COMM weights embedded in the checkpoint)
+between steps. The action is the Gaussian mean clipped to [-1, 1] (deterministic: the same episode
+gives the same trajectory).
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ import torch
 
 from commnav.policies.base import MapView, Policy
 from commnav.policies.nets import COMM_ESTIMATE_KEY, CommFeature, NetConfig, build_actor_critic
+from commnav.tasks.env_spec import EnvSpec
 
 __all__ = ["LearnedPolicy"]
 
@@ -31,13 +33,15 @@ class LearnedPolicy(Policy):
         self.name = config["policy"]
         self.source = source
         env = config["env"]
-        self.obs_mode = env["obs_mode"]
-        self.comm_mode = env["comm_mode"]
-        self.privileged = bool(env["privileged"])
-        # The bystanders' voice the policy was trained with (language mode): eval defaults to it.
-        self.verbaliser = config.get("verbaliser")
-        # sda's social encoding reads every human's history: the env's privileged observations.
-        self.requires = frozenset({"target_pose"}) if self.privileged else frozenset()
+        # The env it was trained in, from its checkpoint: sda's social encoding reads every human's
+        # history (the "target_pose" grant, recorded as privileged); in language mode the bystanders'
+        # voice it was trained with (eval defaults to it).
+        self.env_spec = EnvSpec.parse(
+            env["obs_mode"],
+            env["comm_mode"],
+            privileged=bool(env["privileged"]),
+            verbaliser=config.get("verbaliser") if env["comm_mode"] == "language" else None,
+        )
         self.keys = model.keys
         self.feature = None
         if COMM_ESTIMATE_KEY in self.keys:

@@ -8,7 +8,9 @@
 - `explorer-comm`: the same, and it also uses the bystanders' answers: after a message it heads for
   the target estimate derived geometrically from S (last-seen location carried forward along the
   seen direction for x_t steps at walking speed), re-planning on every new message.
-All use obs_mode "state": the `humans` rows are what a perfect person detector + tracker reports.
+All use obs_mode "state": the `humans` rows are what a perfect person detector + tracker reports. Each
+declares its env and privileged grants in `env_spec` (policies/base.py): the oracle "target_pose" and
+"map", the explorers "map".
 """
 
 from __future__ import annotations
@@ -20,6 +22,15 @@ import numpy as np
 from commnav.policies.base import MapView, Policy, drive_towards, face_and_hold
 from commnav.tasks import comm as comm_lib
 from commnav.tasks.config import TaskConfig
+from commnav.tasks.env_spec import (
+    COMM,
+    GPS_COMPASS,
+    HUMANS,
+    HUMANS_HISTORY,
+    TARGET_IDENTIFIED,
+    TARGET_POSE,
+    EnvSpec,
+)
 from commnav.tasks.frames import rotate_from_frame, to_world_xy, wrap_angle
 
 #: The follow controller's dead zone (m) around the middle of the band: at most this, at most a quarter
@@ -101,9 +112,7 @@ def avoid_bystanders(action: np.ndarray, rel_positions: list[np.ndarray]) -> np.
 
 
 class OraclePolicy(Policy):
-    requires = frozenset({"target_pose", "map"})
-    obs_mode = "state"
-    comm_mode = "none"
+    env_spec = EnvSpec.parse("state", "none", privileged=("target_pose", "map"))
 
     def __init__(self, cfg: TaskConfig | None = None):
         self.cfg = cfg or TaskConfig()
@@ -115,13 +124,11 @@ class OraclePolicy(Policy):
         self.follower = PathFollower(map_view)
 
     def act(self, obs: dict, info: dict) -> np.ndarray:
-        robot = self.map_view.robot_world_pose(obs["gps_compass"])
-        rel = obs["target_pose"][:2]
+        robot = self.map_view.robot_world_pose(obs[GPS_COMPASS])
+        rel = obs[TARGET_POSE][:2]
         target = to_world_xy(*rel, robot)
         dist = math.hypot(rel[0], rel[1])
-        others = [
-            h[-1, :2] for k, h in enumerate(obs["humans_history"]) if np.hypot(*(h[-1, :2] - rel)) > 1e-6
-        ]
+        others = [h[-1, :2] for k, h in enumerate(obs[HUMANS_HISTORY]) if np.hypot(*(h[-1, :2] - rel)) > 1e-6]
         # Close by, hold the band facing the target whatever the grid says: the inflated grid calls a
         # clear view blocked near walls, and path-following would then drive into the target itself.
         if dist < self.hold_range:
@@ -175,9 +182,7 @@ class SeenMap:
 
 
 class ExplorerPolicy(Policy):
-    requires = frozenset({"map"})
-    obs_mode = "state"
-    comm_mode = "none"
+    env_spec = EnvSpec.parse("state", "none", privileged=("map",))
     uses_messages = False
 
     def __init__(self, cfg: TaskConfig | None = None):
@@ -198,11 +203,11 @@ class ExplorerPolicy(Policy):
 
     # The explorer's decision list, in priority order.
     def act(self, obs: dict, info: dict) -> np.ndarray:
-        robot = self.map_view.robot_world_pose(obs["gps_compass"])
+        robot = self.map_view.robot_world_pose(obs[GPS_COMPASS])
         self.seen.update(robot)
-        rows = obs["humans"]
+        rows = obs[HUMANS]
         visible = [k for k in range(len(rows)) if rows[k, 0] > 0]
-        identified = obs["target_identified"][0] > 0
+        identified = obs[TARGET_IDENTIFIED][0] > 0
         if identified and self.target_index is None:
             marked = [k for k in visible if rows[k, 4] > 0]
             if marked:
@@ -267,7 +272,7 @@ class ExplorerPolicy(Policy):
                 self.checked.add(k)
 
     def _read_message(self, obs: dict, robot: np.ndarray) -> None:
-        msg = obs.get("comm")
+        msg = obs.get(COMM)
         if msg is None:
             return
         L = self.layout
@@ -323,5 +328,5 @@ class ExplorerPolicy(Policy):
 
 
 class ExplorerCommPolicy(ExplorerPolicy):
-    comm_mode = "structured"
+    env_spec = ExplorerPolicy.env_spec.with_comm("structured")
     uses_messages = True

@@ -17,6 +17,7 @@ from dm_control.composer.observation import observable
 from commnav.tasks import metrics as metrics_lib
 from commnav.tasks.config import TaskConfig
 from commnav.tasks.entities import HouseArena, Humanoid, Robot
+from commnav.tasks.env_spec import BASE_KEYS, EnvSpec, resolve_env_spec
 from commnav.tasks.episodes import sample_episode
 from commnav.tasks.observations import DEPTH_BACKENDS, ObservationBuilder
 from commnav.tasks.world import CommNavWorld, Episode
@@ -34,28 +35,21 @@ class CommNavTask(composer.Task):
         scene,
         cfg: TaskConfig,
         episodes: list[Episode] | None = None,
-        obs_mode: str = "depth",
-        comm_mode: str = "structured",
+        env_spec: EnvSpec | None = None,
         depth_backend: str = DEPTH_BACKENDS[0],
-        privileged: bool = False,
-        mask: frozenset = frozenset(),
-        verbaliser: str = "template",
         reward_mode: str = "dense",
         geodesic=None,
+        **options,
     ):
+        """`env_spec` (tasks.env_spec), or its option strings (obs_mode, comm_mode, privileged, mask,
+        verbaliser) as keywords."""
         cfg.validate()
         self.cfg = cfg
         self.scene = scene
         self._episodes = episodes
         self._random_episodes = 0
-        self._obs_args = dict(
-            obs_mode=obs_mode,
-            comm_mode=comm_mode,
-            depth_backend=depth_backend,
-            privileged=privileged,
-            mask=mask,
-            verbaliser=verbaliser,
-        )
+        self.env_spec = resolve_env_spec(env_spec, **options)
+        self.depth_backend = depth_backend
         self.reward_mode = reward_mode
         self._geodesic = geodesic
         self._arena = HouseArena(scene.house_xml_path)
@@ -80,19 +74,8 @@ class CommNavTask(composer.Task):
         return self._task_observables
 
     def _make_observables(self) -> dict:
-        keys = ["gps_compass", "prev_action", "target_identified"]
-        if "depth" in self._obs_args["obs_mode"]:
-            keys += ["depth", "detector"]
-        if "scan" in self._obs_args["obs_mode"]:
-            keys += ["scan_depth", "scan_detector"]
-        if "state" in self._obs_args["obs_mode"]:
-            keys.append("humans")
-        if self._obs_args["comm_mode"] != "none":
-            keys.append("comm")
-        if self._obs_args["comm_mode"] == "language":
-            keys.append("comm_meta")
-        if self._obs_args["privileged"]:
-            keys += ["humans_history", "target_pose"]
+        # The always-present keys first (the composer's observation order since the first version).
+        keys = [*BASE_KEYS, *(k for k in self.env_spec.observation_keys() if k not in BASE_KEYS)]
         obs = {}
         for key in keys:
             obs[key] = observable.Generic(lambda physics, k=key: self._composer_value(k))
@@ -118,9 +101,9 @@ class CommNavTask(composer.Task):
             self.humans,
             self.cfg,
             self._geodesic,
-            comm_enabled=self._obs_args["comm_mode"] != "none",
+            comm_enabled=self.env_spec.comm_mode != "none",
         )
-        self.obs_builder = ObservationBuilder(self.world, **self._obs_args)
+        self.obs_builder = ObservationBuilder(self.world, self.env_spec, self.depth_backend)
         # composer.Environment reads the observables (for its specs) before the first episode starts.
         self.start_episode(self.next_episode(random_state))
 

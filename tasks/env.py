@@ -9,6 +9,7 @@ the observable buffering, so both front ends share one `evaluate()`.
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Iterable
 from pathlib import Path
 
 import gymnasium as gym
@@ -17,13 +18,12 @@ import numpy as np
 from commnav.scenes import config as scene_cfg
 from commnav.scenes.catalog import default_scenes_root, list_scenes, missing_scenes_hint
 from commnav.scenes.geodesic import GeodesicService
-from commnav.tasks import comm as comm_lib
 from commnav.tasks.comm_data import message_instance
 from commnav.tasks.composer_task import CommNavTask
 from commnav.tasks.config import TaskConfig
+from commnav.tasks.env_spec import COMM_INSTANCE, COMM_MODES, OBS_MODES, EnvSpec, resolve_env_spec
 from commnav.tasks.episodes import sample_episode
-from commnav.tasks.observations import COMM_MODES, DEPTH_BACKENDS, OBS_MODES, check_mode
-from commnav.tasks.verbalise import check_env_verbaliser
+from commnav.tasks.observations import DEPTH_BACKENDS, check_mode
 from commnav.tasks.world import Episode
 
 REWARD_MODES = ("dense", "sparse", "none")
@@ -43,33 +43,36 @@ class CommNavEnv(gym.Env):
     def __init__(
         self,
         num_humans: int | None = None,
-        obs_mode: str = "depth",
+        obs_mode: str | None = None,
         reward_mode: str = "dense",
         comm_mode: str | None = None,
         depth_backend: str = DEPTH_BACKENDS[0],
-        privileged: bool = False,
-        mask: str | frozenset = "",
+        privileged: bool | str | Iterable[str] | None = None,
+        mask: str | frozenset | None = None,
         verbaliser: str | None = None,
         split: str = "train",
         scenes_root: str | Path | None = None,
         scene_names: list[str] | None = None,
         render_mode: str | None = None,
         task_overrides: dict | None = None,
+        env_spec: EnvSpec | None = None,
         **config_overrides,
     ):
-        comm_mode = self.default_comm_mode if comm_mode is None else comm_mode
-        check_mode("obs_mode", obs_mode, OBS_MODES)
+        """What the policy sees: `env_spec` (tasks.env_spec.EnvSpec; `make_env` builds the env from one),
+        or its option strings obs_mode (default "depth"), comm_mode (the variant's default), privileged
+        (True: the privileged observations; or grant names), mask, verbaliser."""
+        #: Which observations, comm mode and privileged grants (tasks.env_spec), parsed once.
+        self.env_spec = resolve_env_spec(
+            env_spec,
+            default_comm_mode=self.default_comm_mode,
+            obs_mode=obs_mode,
+            comm_mode=comm_mode,
+            privileged=privileged,
+            mask=mask,
+            verbaliser=verbaliser,
+        )
         check_mode("reward_mode", reward_mode, REWARD_MODES)
-        check_mode("comm_mode", comm_mode, COMM_MODES)
         check_mode("depth_backend", depth_backend, DEPTH_BACKENDS)
-        if verbaliser is not None and comm_mode != "language":
-            raise ValueError(
-                f"verbaliser={verbaliser!r} given with comm_mode {comm_mode!r}: verbalisers speak only in "
-                "comm_mode='language'"
-            )
-        self.verbaliser = "template" if verbaliser is None else verbaliser
-        if comm_mode == "language":
-            check_env_verbaliser(self.verbaliser)
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"unknown render_mode {render_mode!r}: choose rgb_array or None")
         overrides = {**(task_overrides or {}), **config_overrides}
@@ -77,15 +80,18 @@ class CommNavEnv(gym.Env):
         #: Whether the caller fixed the horizon (TaskHorizon rejects a gym.make max_episode_steps against it).
         self.horizon_given = "max_episode_steps" in overrides
         self.cfg = TaskConfig.from_overrides(**overrides)
-        self.obs_mode, self.reward_mode, self.comm_mode = obs_mode, reward_mode, comm_mode
-        self.depth_backend, self.privileged, self.render_mode = depth_backend, privileged, render_mode
-        self.mask = mask if isinstance(mask, frozenset) else comm_lib.parse_mask(mask)
+        spec = self.env_spec
+        # The spec's fields under the env's old names (read by wrappers and callers).
+        self.obs_mode, self.comm_mode, self.privileged = spec.obs_mode, spec.comm_mode, spec.privileged_obs
+        self.mask, self.verbaliser = spec.mask, spec.voice
+        self.reward_mode, self.depth_backend, self.render_mode = reward_mode, depth_backend, render_mode
         self.scenes_root = Path(scenes_root) if scenes_root is not None else default_scenes_root()
         self.split = split
         self._scene_names = self._find_scenes(scene_names)
         self._tasks: dict[str, CommNavTask] = {}
         self._task: CommNavTask | None = None
         self._episode_counter = 0
+        self._gives_comm_instance = self.env_spec.grants(COMM_INSTANCE)
         self._load_scene({"scene": self._scene_names[0]})
         self.observation_space = self._observation_space()
         self.action_space = gym.spaces.Box(-1.0, 1.0, (2,), np.float32)
@@ -101,12 +107,8 @@ class CommNavEnv(gym.Env):
             task = CommNavTask(
                 scene,
                 self.cfg,
-                obs_mode=self.obs_mode,
-                comm_mode=self.comm_mode,
+                env_spec=self.env_spec,
                 depth_backend=self.depth_backend,
-                privileged=self.privileged,
-                mask=self.mask,
-                verbaliser=self.verbaliser,
                 reward_mode=self.reward_mode,
                 geodesic=GeodesicService(scene.navgrid),
             )
@@ -177,10 +179,11 @@ class CommNavEnv(gym.Env):
         task = self._task
         task.world.step(action)  # the one step path (composer.Environment runs the same pieces)
         info = self.evaluate()
-        if info["message_received"]:
+        if info["message_received"] and self._gives_comm_instance:
             # The received message as a communication-dataset instance (S + the target's true position,
-            # speaker frame; tasks.comm_data): how `commnav collect` and vector envs read it.
-            info["comm_instance"] = message_instance(task.world, task.world.last_message.speaker)
+            # speaker frame; tasks.comm_data): how `commnav collect` reads it. Privileged (the target's
+            # true position): only for an env spec with the "comm_instance" grant.
+            info[COMM_INSTANCE] = message_instance(task.world, task.world.last_message.speaker)
         task.last_info = info
         obs = self._get_obs(info)
         reward = self.get_reward(obs, action, info)
@@ -264,6 +267,36 @@ class SocialNavEnv(CommNavEnv):
 
     default_num_humans = 1
     default_comm_mode = "none"
+
+
+def make_env(
+    env_spec: EnvSpec,
+    task: dict | TaskConfig | None = None,
+    *,
+    scenes_root: str | Path | None = None,
+    split: str = "train",
+    scene_names: list[str] | None = None,
+    reward_mode: str = "dense",
+    depth_backend: str = DEPTH_BACKENDS[0],
+    env_cls: type[CommNavEnv] | None = None,
+) -> CommNavEnv:
+    """The one env factory (evaluation, recordings, collection, DAgger and PPO workers): the env
+    `env_spec` asks for, with the task constants `task` (a TaskConfig or its overrides, num_humans
+    included; None: the defaults) and the houses of `split` (or `scene_names`) under `scenes_root`."""
+    if not isinstance(env_spec, EnvSpec):
+        raise TypeError(f"make_env needs a tasks.env_spec.EnvSpec (got {type(env_spec).__name__})")
+    overrides = task.to_dict() if isinstance(task, TaskConfig) else dict(task or {})
+    num_humans = overrides.pop("num_humans", None)
+    return (env_cls or CommNavEnv)(
+        num_humans=num_humans,
+        env_spec=env_spec,
+        reward_mode=reward_mode,
+        depth_backend=depth_backend,
+        split=split,
+        scenes_root=scenes_root,
+        scene_names=scene_names,
+        task_overrides=overrides,
+    )
 
 
 class TaskHorizon(gym.Wrapper, gym.utils.RecordConstructorArgs):

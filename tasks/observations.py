@@ -1,4 +1,6 @@
-"""Policy observations (docs/TASK.md §7), built from a `CommNavWorld` for a given obs/comm mode.
+"""Policy observations (docs/TASK.md §7), built from a `CommNavWorld` for one `EnvSpec` (tasks.env_spec:
+the observation parts, comm mode and privileged grants, parsed once from the mode strings; it names the
+keys).
 
 One builder serves both front ends: the gymnasium env returns `build()`'s dict, the composer task
 exposes each entry as a `Generic` observable. Modes are plain strings (ManiSkill style):
@@ -9,11 +11,12 @@ exposes each entry as a `Generic` observable. Modes are plain strings (ManiSkill
   nearest normalised depth per column, and `scan_detector` (W,), the detector class per column (max over
   the column: 0 none, 1 a human, 2 the identified target); "scan+state" adds `humans`;
   "depth+scan+state" has everything (recordings of a scan policy: it acts on the scan, the recording
-  shows the images);
+  shows the images); "depth+scan" both without the rows;
 - comm_mode "none" | "structured" (`comm`: the S vector, docs/TASK.md §5-6) | "language" (`comm`: an
   utterance).
-Every mode also has `gps_compass`, `prev_action` and `target_identified`; `privileged=True` adds
-`humans_history` (every human's last 20 poses) and `target_pose` (for SDA and oracles).
+Every mode also has `gps_compass`, `prev_action` and `target_identified`; the "target_pose" grant
+(`privileged=True`) adds `humans_history` (every human's last 20 poses) and `target_pose` (for SDA and
+oracles).
 """
 
 from __future__ import annotations
@@ -25,12 +28,29 @@ import numpy as np
 
 from commnav.scenes import config as scene_cfg
 from commnav.tasks import comm as comm_lib
+from commnav.tasks.env_spec import (
+    COMM,
+    COMM_META,
+    COMM_MODES,
+    DEPTH,
+    DETECTOR,
+    GPS_COMPASS,
+    HUMANS,
+    HUMANS_HISTORY,
+    OBS_MODES,
+    PREV_ACTION,
+    SCAN_DEPTH,
+    SCAN_DETECTOR,
+    TARGET_IDENTIFIED,
+    TARGET_POSE,
+    EnvSpec,
+    resolve_env_spec,
+)
 from commnav.tasks.frames import relative_pose, relative_pose_floats, rotate_to_frame
 from commnav.tasks.sensors import DEPTH_BACKENDS, make_depth_sensor, visible_humans
-from commnav.tasks.verbalise import check_env_verbaliser, make_verbaliser, message_rng
+from commnav.tasks.verbalise import make_verbaliser, message_rng
 
-OBS_MODES = ("depth", "state", "depth+state", "scan", "scan+state", "depth+scan+state")
-COMM_MODES = ("none", "structured", "language")
+__all__ = ["COMM_MODES", "OBS_MODES", "ObservationBuilder", "check_mode"]  # the modes: tasks.env_spec's
 #: Longest utterance the language channel carries (characters).
 MAX_UTTERANCE_CHARS = 512
 UTTERANCE_CHARSET = string.printable
@@ -46,25 +66,26 @@ def check_mode(name: str, value: str, allowed: tuple[str, ...]) -> None:
 
 
 class ObservationBuilder:
+    """The observations of one `EnvSpec` (tasks.env_spec); the option strings (obs_mode, comm_mode,
+    privileged, mask, verbaliser) parse into one where no spec is given."""
+
     def __init__(
         self,
         world,
-        obs_mode: str = "depth",
-        comm_mode: str = "structured",
+        env_spec: EnvSpec | None = None,
         depth_backend: str = DEPTH_BACKENDS[0],
-        privileged: bool = False,
-        mask: frozenset = frozenset(),
-        verbaliser: str = "template",
+        **options,
     ):
-        check_mode("obs_mode", obs_mode, OBS_MODES)
-        check_mode("comm_mode", comm_mode, COMM_MODES)
+        spec = resolve_env_spec(env_spec, **options)
         check_mode("depth_backend", depth_backend, DEPTH_BACKENDS)
         self.world = world
-        self.obs_mode, self.comm_mode, self.privileged, self.mask = obs_mode, comm_mode, privileged, mask
+        self.env_spec = spec
+        self.obs_mode, self.comm_mode, self.mask = spec.obs_mode, spec.comm_mode, spec.mask
+        self.privileged = spec.privileged_obs
         cfg = world.cfg
-        self.wants_depth = "depth" in obs_mode
-        self.wants_scan = "scan" in obs_mode
-        self.wants_state = "state" in obs_mode
+        self.wants_depth = spec.has("depth")
+        self.wants_scan = spec.has("scan")
+        self.wants_state = spec.has("state")
         self.depth = None
         if self.wants_depth or self.wants_scan:
             self.depth = make_depth_sensor(
@@ -79,9 +100,8 @@ class ObservationBuilder:
                 exclude_body=world.robot_body,
             )
         self.verbaliser = None
-        if comm_mode == "language":
-            check_env_verbaliser(verbaliser)
-            self.verbaliser = make_verbaliser(verbaliser, cfg=cfg)
+        if spec.comm_mode == "language":
+            self.verbaliser = make_verbaliser(spec.voice, cfg=cfg)
         # (message, utterance): keyed on the message object itself, not on its step, which repeats
         # across episodes (a new episode's message at the same step must not reuse the old sentence).
         self._utterance_cache: tuple = (None, "")
@@ -97,24 +117,24 @@ class ObservationBuilder:
         spaces: dict[str, gym.Space] = {}
         if self.wants_depth:
             shape = (cfg.depth_height, cfg.depth_width, 1)
-            spaces["depth"] = gym.spaces.Box(0.0, 1.0, shape, f32)
-            spaces["detector"] = gym.spaces.Box(0, 2, shape, np.uint8)
+            spaces[DEPTH] = gym.spaces.Box(0.0, 1.0, shape, f32)
+            spaces[DETECTOR] = gym.spaces.Box(0, 2, shape, np.uint8)
         if self.wants_scan:
-            spaces["scan_depth"] = gym.spaces.Box(0.0, 1.0, (cfg.depth_width,), f32)
-            spaces["scan_detector"] = gym.spaces.Box(0, 2, (cfg.depth_width,), np.uint8)
+            spaces[SCAN_DEPTH] = gym.spaces.Box(0.0, 1.0, (cfg.depth_width,), f32)
+            spaces[SCAN_DETECTOR] = gym.spaces.Box(0, 2, (cfg.depth_width,), np.uint8)
         if self.wants_state:
-            spaces["humans"] = gym.spaces.Box(-np.inf, np.inf, (n, HUMAN_ROW), f32)
-        spaces["gps_compass"] = gym.spaces.Box(-np.inf, np.inf, (3,), f32)
-        spaces["prev_action"] = gym.spaces.Box(-1.0, 1.0, (2,), f32)
-        spaces["target_identified"] = gym.spaces.Box(0.0, 1.0, (1,), f32)
+            spaces[HUMANS] = gym.spaces.Box(-np.inf, np.inf, (n, HUMAN_ROW), f32)
+        spaces[GPS_COMPASS] = gym.spaces.Box(-np.inf, np.inf, (3,), f32)
+        spaces[PREV_ACTION] = gym.spaces.Box(-1.0, 1.0, (2,), f32)
+        spaces[TARGET_IDENTIFIED] = gym.spaces.Box(0.0, 1.0, (1,), f32)
         if self.comm_mode == "structured":
-            spaces["comm"] = gym.spaces.Box(-np.inf, np.inf, (self.message_layout.dim,), f32)
+            spaces[COMM] = gym.spaces.Box(-np.inf, np.inf, (self.message_layout.dim,), f32)
         elif self.comm_mode == "language":
-            spaces["comm"] = gym.spaces.Text(MAX_UTTERANCE_CHARS, min_length=0, charset=UTTERANCE_CHARSET)
-            spaces["comm_meta"] = gym.spaces.Box(-np.inf, np.inf, (COMM_META_DIM,), f32)
+            spaces[COMM] = gym.spaces.Text(MAX_UTTERANCE_CHARS, min_length=0, charset=UTTERANCE_CHARSET)
+            spaces[COMM_META] = gym.spaces.Box(-np.inf, np.inf, (COMM_META_DIM,), f32)
         if self.privileged:
-            spaces["humans_history"] = gym.spaces.Box(-np.inf, np.inf, (n, cfg.privileged_history, 3), f32)
-            spaces["target_pose"] = gym.spaces.Box(-np.inf, np.inf, (3,), f32)
+            spaces[HUMANS_HISTORY] = gym.spaces.Box(-np.inf, np.inf, (n, cfg.privileged_history, 3), f32)
+            spaces[TARGET_POSE] = gym.spaces.Box(-np.inf, np.inf, (3,), f32)
         return gym.spaces.Dict(spaces)
 
     # --- values -----------------------------------------------------------------------------------
@@ -125,26 +145,26 @@ class ObservationBuilder:
         if self.wants_depth:
             target = w.episode.target_index if w.identified else None
             depth, detector = self.depth(w.data, target_index=target)
-            obs["depth"] = depth[..., None]
-            obs["detector"] = detector[..., None]
+            obs[DEPTH] = depth[..., None]
+            obs[DETECTOR] = detector[..., None]
         if self.wants_scan:
             target = w.episode.target_index if w.identified else None
             scan_depth, scan_detector = self.depth.scan(w.data, target_index=target)
-            obs["scan_depth"] = scan_depth.copy()  # the sensor's buffers; callers may keep observations
-            obs["scan_detector"] = scan_detector.copy()
+            obs[SCAN_DEPTH] = scan_depth.copy()  # the sensor's buffers; callers may keep observations
+            obs[SCAN_DETECTOR] = scan_detector.copy()
         if self.wants_state:
-            obs["humans"] = self._humans_rows(pose)
+            obs[HUMANS] = self._humans_rows(pose)
         start = tuple(float(v) for v in w.episode.robot_start)
-        obs["gps_compass"] = np.array(relative_pose_floats(pose, start), dtype=np.float32)
-        obs["prev_action"] = w.prev_action.astype(np.float32)
-        obs["target_identified"] = np.array([float(w.identified)], dtype=np.float32)
+        obs[GPS_COMPASS] = np.array(relative_pose_floats(pose, start), dtype=np.float32)
+        obs[PREV_ACTION] = w.prev_action.astype(np.float32)
+        obs[TARGET_IDENTIFIED] = np.array([float(w.identified)], dtype=np.float32)
         if self.comm_mode != "none":
             self._add_comm(obs, pose)
         if self.privileged:
             robot = np.array(pose)
-            obs["humans_history"] = relative_pose(w.human_history, robot).astype(np.float32)
+            obs[HUMANS_HISTORY] = relative_pose(w.human_history, robot).astype(np.float32)
             tgt = w.episode.target_index
-            obs["target_pose"] = relative_pose(w.human_history[tgt, -1], robot).astype(np.float32)
+            obs[TARGET_POSE] = relative_pose(w.human_history[tgt, -1], robot).astype(np.float32)
         return obs
 
     def _humans_rows(self, robot: tuple[float, float, float]) -> np.ndarray:
@@ -194,15 +214,15 @@ class ObservationBuilder:
             out = encoded.copy()
             if msg is not None:
                 out[self._comm_age] = age
-            obs["comm"] = out
+            obs[COMM] = out
             return
-        obs["comm"] = self._utterance(msg)
+        obs[COMM] = self._utterance(msg)
         meta = np.zeros(COMM_META_DIM, dtype=np.float32)
         if msg is not None:
             speaker = np.asarray(msg.speaker_pose, dtype=np.float64)
             meta[0], meta[1] = 1.0, age
             meta[2:] = relative_pose(speaker, np.asarray(robot_at_message, dtype=np.float64))
-        obs["comm_meta"] = meta
+        obs[COMM_META] = meta
 
     def _utterance(self, msg) -> str:
         if msg is None:

@@ -562,3 +562,93 @@ def test_a_touch_counts_in_the_step_that_made_it(scenes_root):
             if term:
                 break
     assert checked >= 5
+
+
+# --- EnvSpec: one value for the env a policy needs, and its privileged grants ---------------------------
+def test_env_spec_parses_once_and_names_the_keys_the_env_returns(scenes_root):
+    """Every obs_mode string parses to parts (any order, canonical name back); the spec's keys are the
+    keys the env returns, in order (its Dict space sorts them); parts and grants add to the rest."""
+    from commnav.tasks.env import make_env
+    from commnav.tasks.env_spec import OBS_MODES, EnvSpec
+
+    assert EnvSpec.parse("state+depth").obs_mode == "depth+state"
+    assert EnvSpec.parse("scan").with_parts("depth", "state").obs_mode == "depth+scan+state"
+    spec = EnvSpec.parse("scan", "language", privileged=True, mask="x_h", verbaliser="precise")
+    assert spec.privileged == {"target_pose"} and spec.mask == {"x_h"} and spec.voice == "precise"
+    assert spec.with_privileged("comm_instance").privileged == {"target_pose", "comm_instance"}
+    assert EnvSpec.parse(
+        spec.obs_mode, **{k: spec.to_dict()[k] for k in ("comm_mode", "privileged")}
+    ).privileged
+    for mode, comm, privileged in [
+        *((m, "structured", False) for m in OBS_MODES),
+        ("state", "language", True),
+    ]:
+        spec = EnvSpec.parse(mode, comm, privileged)
+        env = make_env(spec, scenes_root=scenes_root, scene_names=["train_000"])
+        obs, _ = env.reset(seed=0)
+        assert tuple(obs) == spec.observation_keys() and set(obs) == set(env.observation_space.spaces), mode
+        assert env.env_spec == spec and env.obs_mode == spec.obs_mode
+        env.close()
+
+
+@pytest.mark.parametrize(
+    "kwargs, message",
+    [
+        ({"obs_mode": "depth+rgb"}, "unknown obs_mode 'depth\\+rgb'"),
+        ({"obs_mode": "state+state"}, "unknown obs_mode"),
+        ({"comm_mode": "shout"}, "unknown comm_mode 'shout'"),
+        ({"privileged": "x_ray"}, "unknown privileged grant"),
+        ({"mask": "x_q"}, "unknown message mask"),
+        ({"verbaliser": "precise"}, "verbalisers speak only in comm_mode='language'"),
+    ],
+)
+def test_env_spec_refuses_bad_options_in_one_line(kwargs, message):
+    from commnav.tasks.env_spec import EnvSpec, EnvSpecError
+
+    with pytest.raises(EnvSpecError, match=message) as err:
+        EnvSpec.parse(**kwargs)
+    assert "\n" not in str(err.value)
+
+
+def test_env_spec_and_option_strings_are_one_or_the_other(scenes_root):
+    from commnav.tasks.env_spec import EnvSpec
+
+    with pytest.raises(ValueError, match="env_spec given with obs_mode"):
+        make(scenes_root, env_spec=EnvSpec.parse("state"), obs_mode="state")
+
+
+def _wide_queries(scenes_root, **kw):
+    """An env where messages come within a few random steps (a wide query range)."""
+    task = {"num_humans": 4, "query_range": 4.0, "reencounter_range": 5.0}
+    return CommNavEnv(scenes_root=scenes_root, scene_names=["train_000"], **task, **kw)
+
+
+def _first_message(env, seed=0):
+    env.reset(seed=seed)
+    rng = np.random.default_rng(seed)
+    for _ in range(600):
+        obs, _, term, trunc, info = env.step(rng.uniform(-1, 1, 2))
+        if info["message_received"]:
+            return obs, info
+        if term or trunc:
+            env.reset()
+    raise AssertionError("no message in 600 random steps")
+
+
+def test_privileged_data_only_with_its_grant(scenes_root):
+    """Regression: every env put the target's true position into info["comm_instance"] for any policy.
+    Without the grant the env returns neither the instance nor the privileged observations; with it, the
+    instance comes (the collector's case) and target_pose only with its own grant."""
+    from commnav.tasks.env_spec import COMM_INSTANCE, PRIVILEGED_OBS_KEYS, EnvSpec
+
+    plain = _wide_queries(scenes_root, obs_mode="state", comm_mode="structured")
+    obs, info = _first_message(plain)
+    assert COMM_INSTANCE not in info and not set(PRIVILEGED_OBS_KEYS) & set(obs)
+    assert "comm" in obs  # the message itself is the robot's own observation
+    plain.close()
+    granted = _wide_queries(
+        scenes_root, spec=EnvSpec.parse("state", "structured", privileged="comm_instance")
+    )
+    obs, info = _first_message(granted)
+    assert COMM_INSTANCE in info and not set(PRIVILEGED_OBS_KEYS) & set(obs)
+    granted.close()
