@@ -149,7 +149,13 @@ def test_env_info_carries_the_received_instance(built_scenes_root):
     from commnav.tasks.comm import message_layout, to_world
     from commnav.tasks.env import CommNavEnv
 
-    env = CommNavEnv(scenes_root=built_scenes_root, scene_names=["train_000"], obs_mode="state", num_humans=3)
+    env = CommNavEnv(
+        scenes_root=built_scenes_root,
+        scene_names=["train_000"],
+        obs_mode="state",
+        num_humans=3,
+        privileged="comm_instance",  # the target's true position: privileged, only when asked for
+    )
     layout = message_layout(env.unwrapped.cfg)
     got = 0
     for seed in range(6):
@@ -342,7 +348,7 @@ def test_language_subset_rows(sampled, tmp_path):
 
 def test_process_vector_env_passes_the_instance(built_scenes_root):
     """The received message's instance comes back through ProcessVectorEnv as infos["comm_instance"][i]
-    when asked for (info_keys)."""
+    when asked for (the env's privileged grant, and info_keys)."""
     from commnav.tasks.vector import make_vector_env
 
     venv = make_vector_env(
@@ -353,6 +359,7 @@ def test_process_vector_env_passes_the_instance(built_scenes_root):
         scenes_root=str(built_scenes_root),
         scene_names=["train_000"],
         obs_mode="state",
+        privileged="comm_instance",
         num_humans=4,
         query_range=4.0,
         reencounter_range=5.0,

@@ -646,9 +646,7 @@ def test_privileged_data_only_with_its_grant(scenes_root):
     assert COMM_INSTANCE not in info and not set(PRIVILEGED_OBS_KEYS) & set(obs)
     assert "comm" in obs  # the message itself is the robot's own observation
     plain.close()
-    granted = _wide_queries(
-        scenes_root, spec=EnvSpec.parse("state", "structured", privileged="comm_instance")
-    )
+    granted = _wide_queries(scenes_root, env_spec=EnvSpec.parse("state", privileged="comm_instance"))
     obs, info = _first_message(granted)
     assert COMM_INSTANCE in info and not set(PRIVILEGED_OBS_KEYS) & set(obs)
     granted.close()

@@ -24,6 +24,7 @@ from commnav.policies import POLICY_LOADERS, PolicySpecError, file_sha256, load_
 from commnav.policies.base import Policy
 from commnav.policies.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from commnav.tasks.config import TaskConfig
+from commnav.tasks.env_spec import EnvSpec
 from commnav.tasks.episodes import build_episode_set_file, load_episode_set
 from commnav_cli.main import app
 
@@ -306,3 +307,70 @@ def test_cli_evaluates_a_trained_checkpoint(built_scenes_root, episode_set, tmp_
         assert res["config"]["policy"] == "ddppo" and ck["sha256"] == file_sha256(path)
         assert ck["recipe"] == load_checkpoint(path)["config"]["recipe"] and ck["kind"] == "policy"
     assert runs["path"]["episodes"] == runs["name"]["episodes"]
+
+
+class InfoSpy(Policy):
+    """Drives at random (seeded) and records the obs and info keys it is handed."""
+
+    env_spec = EnvSpec.parse("state", "structured")
+
+    def __init__(self):
+        self.seen_obs: set[str] = set()
+        self.seen_info: set[str] = set()
+        self.messages = 0
+
+    def reset(self, seed, map_view):
+        super().reset(seed, map_view)
+        self.rng = np.random.default_rng(seed)
+
+    def act(self, obs, info):
+        self.seen_obs |= set(obs)
+        self.seen_info |= set(info)
+        self.messages += bool(info.get("message_received"))
+        return self.rng.uniform(-1, 1, 2).astype(np.float32)
+
+
+def test_a_policy_that_does_not_ask_sees_no_privileged_data(built_scenes_root):
+    """Regression: the harness's env put the target's true position (info["comm_instance"]) in the info
+    handed to every policy's act(). A policy without grants gets neither it nor the privileged
+    observations, messages included; the oracle, which asks for target_pose, gets its observations."""
+    from commnav.eval.worker import Job, run_episode
+    from commnav.tasks.env_spec import COMM_INSTANCE, PRIVILEGED_OBS_KEYS
+
+    task = {**TaskConfig(num_humans=4, query_range=4.0, reencounter_range=5.0).to_dict()}
+    config = {"task": task, "comm_mode": "structured", "mask": []}
+    spy = InfoSpy()
+    env = harness_env(config, spy, scenes_root=str(built_scenes_root))
+    for seed in range(4):
+        env.reset(seed=seed)
+        episode = env.unwrapped.world.episode.to_dict()
+        run_episode(env, spy, Job(seed=0, episode=episode, reset_seed=seed), max_steps=10_000)
+        if spy.messages:
+            break
+    env.close()
+    assert spy.messages > 0 and "comm" in spy.seen_obs  # it got messages, as its own observation
+    assert COMM_INSTANCE not in spy.seen_info and not set(PRIVILEGED_OBS_KEYS) & spy.seen_obs
+    oracle = make_eval_policy("oracle", config)
+    assert oracle.env_spec.privileged == {"target_pose", "map"}
+    env = harness_env(config, oracle, scenes_root=str(built_scenes_root))
+    obs, info = env.reset(seed=0)
+    assert set(PRIVILEGED_OBS_KEYS) <= set(obs) and COMM_INSTANCE not in info
+    env.close()
+
+
+def test_policy_attributes_are_its_env_spec():
+    """A subclass declaring obs_mode / comm_mode / requires as class attributes (the older way) gets them
+    folded into its env_spec; setting them on an instance sets the instance's spec."""
+
+    class Declared(Policy):
+        obs_mode = "depth"
+        comm_mode = "none"
+        requires = frozenset({"map"})
+
+    p = Declared()
+    assert p.env_spec == EnvSpec.parse("depth", "none", privileged=("map",))
+    assert (p.obs_mode, p.comm_mode, p.requires, p.privileged) == ("depth", "none", {"map"}, False)
+    p.privileged = True
+    assert p.env_spec.privileged == {"map", "target_pose"} and Declared.env_spec.privileged == {"map"}
+    with pytest.raises(ValueError, match="unknown obs_mode"):
+        p.obs_mode = "sonar"
