@@ -70,6 +70,21 @@ def test_every_policy_declares_its_inputs():
     )
 
 
+def test_each_policy_declares_its_env_spec_and_grants():
+    """The privileged grants are asked for by name: the oracle target_pose + map, the explorers map,
+    the floors nothing; comm modes as the policies read them."""
+    grants = {name: make_policy(name).env_spec.privileged for name in SCRIPTED}
+    assert grants == {
+        "oracle": {"target_pose", "map"},
+        "explorer": {"map"},
+        "explorer-comm": {"map"},
+        "random": set(),
+        "still": set(),
+    }
+    assert all(make_policy(name).env_spec.obs_mode == "state" for name in SCRIPTED)
+    assert make_policy("explorer-comm").env_spec.comm_mode == "structured"
+
+
 def test_oracle_finds_and_follows_the_target(built_scenes_root, episode_set):
     episodes = load_episode_set(episode_set)["episodes"]
     found = 0
