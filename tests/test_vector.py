@@ -254,6 +254,7 @@ def test_sparse_info_key_has_a_mask(built_scenes_root):
         scenes_root=str(built_scenes_root),
         scene_names=["train_000"],
         obs_mode="state",
+        privileged="comm_instance",  # privileged (the target's true position): asked for by name
         num_humans=4,
         query_range=4.0,
         reencounter_range=5.0,
