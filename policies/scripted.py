@@ -1,14 +1,16 @@
 """Scripted baselines: a ceiling (oracle), a map-based searcher with and without talking.
 
 - `oracle`: privileged target pose + map; drives the geodesic path to the target and follows it in
-  the 1-2 m band, facing it. An upper bound.
+  the middle of the task's follow band (1-2 m by default), facing it. An upper bound.
 - `explorer`: no communication; privileged map (the house's navigation grid: a real robot would build
   it first). Sweeps the house frontier by frontier (nearest unseen free space), walks up to every
   person it sees to identify them, then follows the target.
 - `explorer-comm`: the same, and it also uses the bystanders' answers: after a message it heads for
   the target estimate derived geometrically from S (last-seen location carried forward along the
   seen direction for x_t steps at walking speed), re-planning on every new message.
-All use obs_mode "state": the `humans` rows are what a perfect person detector + tracker reports.
+All use obs_mode "state": the `humans` rows are what a perfect person detector + tracker reports. Each
+declares its env and privileged grants in `env_spec` (policies/base.py): the oracle "target_pose" and
+"map", the explorers "map".
 """
 
 from __future__ import annotations
@@ -20,12 +22,23 @@ import numpy as np
 from commnav.policies.base import MapView, Policy, drive_towards, face_and_hold
 from commnav.tasks import comm as comm_lib
 from commnav.tasks.config import TaskConfig
+from commnav.tasks.env_spec import (
+    COMM,
+    GPS_COMPASS,
+    HUMANS,
+    HUMANS_HISTORY,
+    TARGET_IDENTIFIED,
+    TARGET_POSE,
+    EnvSpec,
+)
 from commnav.tasks.frames import rotate_from_frame, to_world_xy, wrap_angle
 
-#: Follow distance in the middle of the 1-2 m band.
-FOLLOW_DISTANCE = 1.5
-#: Within this distance (m) of the target the oracle holds the follow band instead of path-following.
-ORACLE_HOLD_RANGE = 2.5
+#: The follow controller's dead zone (m) around the middle of the band: at most this, at most a quarter
+#: of the band's width (a narrow band would otherwise be left inside the dead zone).
+FOLLOW_TOLERANCE = 0.25
+#: Within the band's far edge + this margin (m) of the target the oracle holds the band instead of
+#: path-following.
+ORACLE_HOLD_MARGIN = 0.5
 #: Keep-out distance from bystanders while driving (centre to centre) *(ours)*.
 BYSTANDER_CLEARANCE = 1.0
 #: Replan a path after this many steps even if the goal did not change.
@@ -42,6 +55,13 @@ ANCHOR_RADIUS = 5.0
 PATH_CLEAR_RADIUS = 1.5
 #: Humans closer than this (m) with the facing condition count as checked (trigger range is 2 m).
 CHECK_DISTANCE = 1.6
+
+
+def follow_setpoint(cfg: TaskConfig) -> tuple[float, float]:
+    """(distance, tolerance) the follow controller holds: the middle of the task's `follow_band` (docs/
+    TASK.md §9), so `--set follow_band=...` moves the scripted policies with the success test."""
+    lo, hi = cfg.follow_band
+    return (lo + hi) / 2, min(FOLLOW_TOLERANCE, (hi - lo) / 4)
 
 
 def nearest_free_point(navgrid, robot: np.ndarray) -> np.ndarray:
@@ -92,26 +112,27 @@ def avoid_bystanders(action: np.ndarray, rel_positions: list[np.ndarray]) -> np.
 
 
 class OraclePolicy(Policy):
-    requires = frozenset({"target_pose", "map"})
-    obs_mode = "state"
-    comm_mode = "none"
+    env_spec = EnvSpec.parse("state", "none", privileged=("target_pose", "map"))
+
+    def __init__(self, cfg: TaskConfig | None = None):
+        self.cfg = cfg or TaskConfig()
+        self.follow_distance, self.follow_tolerance = follow_setpoint(self.cfg)
+        self.hold_range = self.cfg.follow_band[1] + ORACLE_HOLD_MARGIN
 
     def reset(self, seed: int | None, map_view: MapView | None) -> None:
         super().reset(seed, map_view)
         self.follower = PathFollower(map_view)
 
     def act(self, obs: dict, info: dict) -> np.ndarray:
-        robot = self.map_view.robot_world_pose(obs["gps_compass"])
-        rel = obs["target_pose"][:2]
+        robot = self.map_view.robot_world_pose(obs[GPS_COMPASS])
+        rel = obs[TARGET_POSE][:2]
         target = to_world_xy(*rel, robot)
         dist = math.hypot(rel[0], rel[1])
-        others = [
-            h[-1, :2] for k, h in enumerate(obs["humans_history"]) if np.hypot(*(h[-1, :2] - rel)) > 1e-6
-        ]
+        others = [h[-1, :2] for k, h in enumerate(obs[HUMANS_HISTORY]) if np.hypot(*(h[-1, :2] - rel)) > 1e-6]
         # Close by, hold the band facing the target whatever the grid says: the inflated grid calls a
         # clear view blocked near walls, and path-following would then drive into the target itself.
-        if dist < ORACLE_HOLD_RANGE:
-            return avoid_bystanders(face_and_hold(rel, FOLLOW_DISTANCE), others)
+        if dist < self.hold_range:
+            return avoid_bystanders(face_and_hold(rel, self.follow_distance, self.follow_tolerance), others)
         self.follower.set_goal(target, robot)
         return avoid_bystanders(self.follower.action(robot), others)
 
@@ -161,15 +182,14 @@ class SeenMap:
 
 
 class ExplorerPolicy(Policy):
-    requires = frozenset({"map"})
-    obs_mode = "state"
-    comm_mode = "none"
+    env_spec = EnvSpec.parse("state", "none", privileged=("map",))
     uses_messages = False
 
     def __init__(self, cfg: TaskConfig | None = None):
         self.cfg = cfg or TaskConfig()
         # The comm vector's layout follows the env's path_length: build the policy with the env's cfg.
         self.layout = comm_lib.message_layout(self.cfg)
+        self.follow_distance, self.follow_tolerance = follow_setpoint(self.cfg)
 
     def reset(self, seed: int | None, map_view: MapView | None) -> None:
         super().reset(seed, map_view)
@@ -183,11 +203,11 @@ class ExplorerPolicy(Policy):
 
     # The explorer's decision list, in priority order.
     def act(self, obs: dict, info: dict) -> np.ndarray:
-        robot = self.map_view.robot_world_pose(obs["gps_compass"])
+        robot = self.map_view.robot_world_pose(obs[GPS_COMPASS])
         self.seen.update(robot)
-        rows = obs["humans"]
+        rows = obs[HUMANS]
         visible = [k for k in range(len(rows)) if rows[k, 0] > 0]
-        identified = obs["target_identified"][0] > 0
+        identified = obs[TARGET_IDENTIFIED][0] > 0
         if identified and self.target_index is None:
             marked = [k for k in visible if rows[k, 4] > 0]
             if marked:
@@ -200,7 +220,7 @@ class ExplorerPolicy(Policy):
         if self.target_index is not None and self.target_index in visible:  # follow
             rel = rows[self.target_index, 1:3]
             self.target_last_seen = to_world_xy(*rel, robot)
-            return avoid_bystanders(face_and_hold(rel, FOLLOW_DISTANCE), others)
+            return avoid_bystanders(face_and_hold(rel, self.follow_distance, self.follow_tolerance), others)
         if self.target_index is not None and self.target_last_seen is not None:  # lost it: last seen spot
             if not self.follower.reached(robot, 0.7) or self.follower.goal is None:
                 self.follower.set_goal(self.target_last_seen, robot)
@@ -252,7 +272,7 @@ class ExplorerPolicy(Policy):
                 self.checked.add(k)
 
     def _read_message(self, obs: dict, robot: np.ndarray) -> None:
-        msg = obs.get("comm")
+        msg = obs.get(COMM)
         if msg is None:
             return
         L = self.layout
@@ -308,5 +328,5 @@ class ExplorerPolicy(Policy):
 
 
 class ExplorerCommPolicy(ExplorerPolicy):
-    comm_mode = "structured"
+    env_spec = ExplorerPolicy.env_spec.with_comm("structured")
     uses_messages = True

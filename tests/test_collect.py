@@ -123,8 +123,8 @@ def test_sampled_instances_replay_in_the_env(sampled, three_houses):
 
 def test_line_of_sight_kernel_is_mj_ray(built_scenes_root):
     """The compiled sight test == tasks.sensors.line_of_sight in the compiled scene, segment by segment."""
-    from commnav.eval.collect import _los, structure_geometry
     from commnav.scenes import config as scene_cfg
+    from commnav.tasks.comm_sampled import line_of_sight_kernel, structure_geometry
     from commnav.tasks.env import CommNavEnv
     from commnav.tasks.sensors import line_of_sight
 
@@ -138,7 +138,7 @@ def test_line_of_sight_kernel_is_mj_ray(built_scenes_root):
     answers = []
     for a, b in zip(pts[::2], pts[1::2], strict=True):
         ref = line_of_sight(world.model, world.data, np.array([*a, eye]), np.array([*b, eye]))
-        assert _los(*geo, float(a[0]), float(a[1]), float(b[0]), float(b[1]), eye) == ref
+        assert line_of_sight_kernel(*geo, float(a[0]), float(a[1]), float(b[0]), float(b[1]), eye) == ref
         answers.append(ref)
     assert 0.1 < np.mean(answers) < 0.9  # both answers were exercised
     env.close()
@@ -149,7 +149,13 @@ def test_env_info_carries_the_received_instance(built_scenes_root):
     from commnav.tasks.comm import message_layout, to_world
     from commnav.tasks.env import CommNavEnv
 
-    env = CommNavEnv(scenes_root=built_scenes_root, scene_names=["train_000"], obs_mode="state", num_humans=3)
+    env = CommNavEnv(
+        scenes_root=built_scenes_root,
+        scene_names=["train_000"],
+        obs_mode="state",
+        num_humans=3,
+        privileged="comm_instance",  # the target's true position: privileged, only when asked for
+    )
     layout = message_layout(env.unwrapped.cfg)
     got = 0
     for seed in range(6):
@@ -342,7 +348,7 @@ def test_language_subset_rows(sampled, tmp_path):
 
 def test_process_vector_env_passes_the_instance(built_scenes_root):
     """The received message's instance comes back through ProcessVectorEnv as infos["comm_instance"][i]
-    when asked for (info_keys)."""
+    when asked for (the env's privileged grant, and info_keys)."""
     from commnav.tasks.vector import make_vector_env
 
     venv = make_vector_env(
@@ -353,6 +359,7 @@ def test_process_vector_env_passes_the_instance(built_scenes_root):
         scenes_root=str(built_scenes_root),
         scene_names=["train_000"],
         obs_mode="state",
+        privileged="comm_instance",
         num_humans=4,
         query_range=4.0,
         reencounter_range=5.0,
@@ -391,7 +398,7 @@ def test_small_collection_uses_every_house(three_houses, tmp_path):
 def _reference_episode(sim, seed: int, every: int, n_out: int) -> dict:
     """The crowd-only episode the way collect ran it before the block kernel: the comm rules and the
     emission called once per step (issue 9's first version, kept here as the reference)."""
-    from commnav.eval.collect import _NO_ROBOT, _comm_update, _emit, sampled_episode
+    from commnav.tasks.comm_sampled import NO_ROBOT, _comm_update, _emit, sampled_episode
 
     cfg = sim.cfg
     arrays = cd.empty_arrays(n_out, cfg.path_length)
@@ -412,8 +419,8 @@ def _reference_episode(sim, seed: int, every: int, n_out: int) -> dict:
     for t in range(1, cfg.max_episode_steps + 1):
         if at >= n_out:
             break
-        sim.crowd.step(_NO_ROBOT, (0.0, 0.0))
-        F = sim.crowd._F
+        sim.crowd.step(NO_ROBOT, (0.0, 0.0))
+        F = sim.crowd.state_rows
         head = _comm_update(
             F, path, head, seen, x_t, loc, dirs, sim.range2, sim.cos_fov, sim.edge_eps, sim.geo, sim.eye
         )
@@ -425,8 +432,8 @@ def _reference_episode(sim, seed: int, every: int, n_out: int) -> dict:
 def test_block_kernel_equals_the_per_step_reference(three_houses):
     """CrowdOnly.run (crowd recorded, comm rules over blocks of steps, early stop when the chunk is full)
     gives bit for bit the per-step loop's instances, whole episodes and one cut off mid-way."""
-    from commnav.eval.collect import CrowdOnly
     from commnav.scenes.catalog import load_scene
+    from commnav.tasks.comm_sampled import CrowdOnly
     from commnav.tasks.config import TaskConfig
 
     cfg = TaskConfig.from_overrides(**SHORT)
