@@ -229,5 +229,9 @@ class Dist:
     def close(self) -> None:
         """Leave the process group (only if this object joined it)."""
         if self._initialised_here and tdist.is_initialized():
+            # Leave together: a rank that tears its gloo pairs down while a peer still holds the
+            # connection aborts the peer at exit ("terminate called without an active exception", seen
+            # about one run in four on 2 loaded cores, after every result was written).
+            self.barrier()
             tdist.destroy_process_group()
             self._initialised_here = False
