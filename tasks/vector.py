@@ -7,7 +7,10 @@
   release the GIL, so the physics and ray casting of different houses overlap; the Python parts do not;
 - `mode="processes"`: `ProcessVectorEnv`, W spawned workers each stepping N / W envs in turn,
   observations and step results in shared memory, one pipe round trip per worker and step. The main
-  process does little per step, so the workers keep the cores.
+  process does little per step, so the workers keep the cores. The workers are spawned, so they
+  re-import the main script: a script must build a processes-mode env under
+  `if __name__ == "__main__":` (else each worker would run the script again; `ProcessVectorEnv` then
+  raises `MainGuardError` naming the guard, instead of a bare EOFError).
 gymnasium's own AsyncVectorEnv (one env per process; its main process merges every info dict key by key
 and deep-copies the observations each step, which on 2 cores costs about a CommNav step) is not a mode:
 `gymnasium_async_vector_env` builds it for `commnav bench env`'s comparison only.
@@ -51,6 +54,15 @@ from gymnasium.vector.utils import batch_space
 VECTOR_MODES = ("sync", "threads", "processes")
 #: The key of the episode's metrics in `final_info` entries.
 FINAL_METRICS_KEY = "metrics"
+#: Why a processes-mode worker dies before it answers, nearly always, and the fix.
+MAIN_GUARD_HINT = (
+    'mode="processes" spawns workers that re-import the main script: build the vector env under '
+    '`if __name__ == "__main__":` in your script'
+)
+
+
+class MainGuardError(RuntimeError):
+    """A processes-mode worker died while starting: most often a script without the main guard."""
 
 
 def _stack(values: list):
@@ -492,6 +504,9 @@ class ProcessVectorEnv(CommNavVectorEnv):
     ):
         self._closed = True  # until the workers exist (close() is safe on a half-built env)
         self._pipes, self._procs = [], []
+        if getattr(mp.current_process(), "_inheriting", False):
+            # A spawned worker importing an unguarded main script: fail here, before building a probe env.
+            raise MainGuardError(f"a worker process tried to build a vector env: {MAIN_GUARD_HINT}")
         self._init_contract(len(env_fns), info_keys, seed)
         if self.num_envs < 1:
             raise ValueError("a vector env needs at least one env")
@@ -543,7 +558,7 @@ class ProcessVectorEnv(CommNavVectorEnv):
                 self._pipes.append(parent)
                 self._procs.append(proc)
             for w in range(workers):
-                self._receive(w)
+                self._receive_first(w)
         except BaseException:
             self.close()
             raise
@@ -568,6 +583,17 @@ class ProcessVectorEnv(CommNavVectorEnv):
         self._layouts: list[dict] = [{} for _ in range(workers)]
         self._typed: list[dict] = [{} for _ in range(workers)]
         self._full: dict = {}  # info key -> typed view of all slots, once every worker has one layout
+
+    def _receive_first(self, w: int) -> None:
+        """Worker w's ready message; a worker that died before it (no error sent) raises MainGuardError."""
+        try:
+            self._receive(w)
+        except (EOFError, ConnectionError):
+            self._procs[w].join(timeout=10)
+            raise MainGuardError(
+                f"vector env worker {w} exited while starting (exit code {self._procs[w].exitcode}): "
+                f"{MAIN_GUARD_HINT}"
+            ) from None
 
     def _receive(self, w: int) -> list | None:
         """Worker w's answer: None, or its rare entries (local index, obs extra, pickled infos, final)."""

@@ -7,6 +7,9 @@ constructor's seed serves the first seedless reset; env_fns are picklable factor
 
 from __future__ import annotations
 
+import subprocess
+import sys
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -328,3 +331,31 @@ def test_bad_arguments_are_one_line_errors(built_scenes_root):
             venv.reset(seed=[1, 2, 3])
     finally:
         venv.close()
+
+
+#: A user's script that builds a processes-mode env at top level, without the main guard.
+UNGUARDED_SCRIPT = """
+import sys
+import gymnasium as gym
+import commnav  # noqa: F401
+
+venv = gym.make_vec("CommNavVec-v0", num_envs=1, mode="processes", workers=1, obs_mode="state",
+                    scenes_root=sys.argv[1], split="all")
+venv.close()
+"""
+
+
+def test_processes_mode_without_main_guard_names_the_guard(built_scenes_root, tmp_path):
+    """Spawned workers re-import the main script; an unguarded script got a bare EOFError."""
+    script = tmp_path / "unguarded.py"
+    script.write_text(UNGUARDED_SCRIPT)
+    proc = subprocess.run(
+        [sys.executable, str(script), str(built_scenes_root)],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        cwd=tmp_path,
+    )
+    assert proc.returncode != 0
+    last = proc.stderr.strip().splitlines()[-1]
+    assert "MainGuardError" in last and 'if __name__ == "__main__":' in last, proc.stderr[-2000:]
