@@ -56,6 +56,7 @@ from scipy import ndimage
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import dijkstra
 
+import commnav.jit  # noqa: F401  (prints the one-time compile notice; commnav/jit.py)
 from commnav.scenes.config import CORNER_INSET_CELLS, SNAP_DISTANCE_CELLS
 from commnav.scenes.navgrid import NavGrid
 

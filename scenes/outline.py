@@ -30,6 +30,7 @@ import numba
 import numpy as np
 from scipy import ndimage
 
+import commnav.jit  # noqa: F401  (prints the one-time compile notice; commnav/jit.py)
 from commnav.scenes.config import (
     CHORD_DIRECTIONS,
     DOORWAY_DEPTH,

@@ -55,6 +55,8 @@ from llvmlite import ir
 from numba import njit, types
 from numba.extending import intrinsic
 
+import commnav.jit  # noqa: F401  (prints the one-time compile notice; commnav/jit.py)
+
 #: MuJoCo's mjMINVAL (mjmodel.h): the threshold its ray functions compare against.
 MJMINVAL = 1e-15
 #: Footprints and circles are widened by this much (m) before culling; float error is ~1e-15 m.

@@ -53,6 +53,7 @@ import numpy as np
 import pyrvo
 from scipy import ndimage
 
+import commnav.jit  # noqa: F401  (prints the one-time compile notice; commnav/jit.py)
 from commnav.scenes.config import SLICE_HEIGHTS
 from commnav.scenes.navgrid import NavGrid
 from commnav.tasks.config import TaskConfig
