@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import functools
 import importlib
+import inspect
 import json
 import sys
 import warnings
@@ -75,9 +76,31 @@ def _show_warning(message, category, filename, lineno, file=None, line=None) -> 
 _PYTHON_SHOWWARNING = warnings.showwarning
 
 
+#: Exit code of a command stopped by Ctrl-C (128 + SIGINT, as shells report it).
+INTERRUPTED_EXIT = 130
+INTERRUPTED_RESUME = "interrupted: rerun with --resume"
+INTERRUPTED_RERUN = "interrupted: rerun the same command to resume (finished work is kept)"
+INTERRUPTED = "interrupted"
+
+
+def resumes_on_rerun(fn):
+    """Marks a command that picks up where it stopped when rerun as it was (eval: its episode log;
+    scenes build: the houses already built), for the Ctrl-C line of `user_errors`."""
+    fn.interrupted_message = INTERRUPTED_RERUN
+    return fn
+
+
+def _interrupted_message(fn) -> str:
+    if "resume" in inspect.signature(fn).parameters:
+        return INTERRUPTED_RESUME
+    return getattr(fn, "interrupted_message", INTERRUPTED)
+
+
 def user_errors(fn):
     """Bad input becomes one clear line and exit code 2; everything else (RuntimeErrors from torch or
-    NCCL, a failed episode, a library's own ValueError) propagates with its traceback (exit code 1)."""
+    NCCL, a failed episode, a library's own ValueError) propagates with its traceback (exit code 1).
+    Ctrl-C prints one line saying how to continue (`_interrupted_message`) and exits 130."""
+    interrupted = _interrupted_message(fn)
 
     @functools.wraps(fn)
     def wrapper(*args, **kwargs):
@@ -85,6 +108,9 @@ def user_errors(fn):
             with warnings.catch_warnings():
                 warnings.showwarning = _show_warning
                 return fn(*args, **kwargs)
+        except KeyboardInterrupt:
+            typer.echo(interrupted, err=True)
+            raise typer.Exit(INTERRUPTED_EXIT) from None
         except (*USER_VALUE_ERRORS, *USER_PATH_ERRORS) as e:
             if not is_user_error(e):
                 raise
@@ -117,6 +143,7 @@ CONFIG_OPT = typer.Option(None, "--config", help="task constants from a JSON or 
 # --- scenes ------------------------------------------------------------------------------------------
 @scenes_app.command("build")
 @user_errors
+@resumes_on_rerun
 def scenes_build(
     meshes: list[Path] = typer.Argument(
         None, help="floorplan meshes to import (same as --from-mesh; several may follow one flag)"
@@ -247,6 +274,7 @@ def view_episode(
 # --- evaluation ------------------------------------------------------------------------------------------
 @app.command("eval")
 @user_errors
+@resumes_on_rerun
 def eval_cmd(
     policy: str = typer.Option(
         ...,

@@ -4,13 +4,17 @@ anything else (a RuntimeError from torch or NCCL, a library's own ValueError) ke
 from __future__ import annotations
 
 import json
+import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
 from typer.testing import CliRunner
 
+import commnav.eval.collect
+import commnav.eval.compare
 from commnav.tasks.episodes import build_episode_set_file
 from commnav_cli.main import app
 
@@ -203,3 +207,40 @@ def test_scene_warnings_are_one_line(tmp_path):
     warned = [line for line in result.stderr.splitlines() if "disconnected free regions" in line]
     assert len(warned) == 1 and warned[0].startswith("warning: import_flat: "), result.stderr
     assert "main.py" not in result.stderr and "build_scenes(" not in result.stderr, result.stderr
+
+
+# --- Ctrl-C ------------------------------------------------------------------------------------------
+def test_ctrl_c_in_eval_says_how_to_continue_and_exits_130(built_scenes_root, tmp_path):
+    """SIGINT mid-run: one line on stderr (no traceback), exit code 130, and the finished episodes kept."""
+    episodes = tmp_path / "many.json"
+    build_episode_set_file(split="test", count=200, scenes_root=built_scenes_root, out=episodes)
+    out = tmp_path / "run"
+    cmd = [sys.executable, "-m", "commnav_cli", "eval", "--policy", "random", "--episodes", "200"]
+    cmd += ["--workers", "1", "--scenes", str(built_scenes_root), "--episode-set", str(episodes)]
+    proc = subprocess.Popen([*cmd, "--out", str(out)], stderr=subprocess.PIPE, text=True, cwd=tmp_path)
+    log = out / "episodes.jsonl"
+    deadline = time.monotonic() + 240
+    while not (log.is_file() and log.read_text().count("\n") >= 1) and time.monotonic() < deadline:
+        assert proc.poll() is None, proc.stderr.read()
+        time.sleep(0.2)
+    proc.send_signal(signal.SIGINT)
+    _, stderr = proc.communicate(timeout=120)
+    assert proc.returncode == 130, stderr
+    assert "Traceback" not in stderr and "KeyboardInterrupt" not in stderr, stderr
+    assert (
+        stderr.strip().splitlines()[-1]
+        == "interrupted: rerun the same command to resume (finished work is kept)"
+    )
+    assert log.read_text().count("\n") >= 1
+
+
+def test_ctrl_c_message_names_resume_only_where_a_command_has_it(monkeypatch, tmp_path):
+    def interrupted(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(commnav.eval.collect, "collect", interrupted)
+    monkeypatch.setattr(commnav.eval.compare, "compare_runs", interrupted)
+    result = runner.invoke(app, ["collect", "--out", str(tmp_path / "c")])
+    assert (result.exit_code, result.stderr.strip()) == (130, "interrupted: rerun with --resume")
+    result = runner.invoke(app, ["compare", str(tmp_path / "a"), str(tmp_path / "b")])
+    assert (result.exit_code, result.stderr.strip()) == (130, "interrupted")
