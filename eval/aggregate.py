@@ -4,10 +4,15 @@ Statistics, for each metric (NaN / None = "not defined for this episode", e.g. `
 no message; such episodes are left out of that metric only):
 - The unit is the episode. With several evaluation seeds an episode's value is first averaged over
   its seeds, because the seeds re-run the *same* episodes and are not independent samples.
-- `mean`: mean over episodes. `ci95`: normal approximation, mean +- 1.96 * sd / sqrt(n) with the sample
-  sd (ddof=1) over the n episodes; used for every metric, binary ones included (with n = 400 the
-  normal and Wilson intervals differ by < 0.01 except at rates near 0 or 1, where this one is narrower
-  and can leave [0, 1]; it is left unclipped so it stays symmetric). NaN when n < 2.
+- `mean`: mean over episodes. `ci95` (`ci95_method` names which):
+  - "wilson" for a rate (every defined value of the metric, over all seeds, is 0 or 1: S, any message,
+    identified...): the Wilson score interval for the mean over the n episodes, so it stays in [0, 1]
+    (the normal approximation left it near rates of 0 or 1 and collapsed to a point at 0 and 1).
+    With several seeds an episode's value is a fraction of its seeds; the interval treats the mean as
+    a rate over n episodes, which is conservative (a value in [0, 1] varies at most as a 0/1 one).
+  - "normal" otherwise: mean +- 1.96 * sd / sqrt(n) with the sample sd (ddof=1) over the n episodes.
+  `ci95_half` is half the interval's width (for "normal", the +- value). NaN when n < 2.
+  Results files written before `ci95_method` existed hold normal intervals for every metric.
 - `seed_means`: one mean over episodes per seed; `seed_mean` / `seed_std` (ddof=1): their mean and
   sample std, the paper's +- values. `seed_std` is NaN with fewer than two seeds.
 """
@@ -26,6 +31,22 @@ METRICS = (*PAPER_METRICS, "messages", "any_message", "identified", "comm_error_
 TABLE_METRICS = PAPER_METRICS
 #: z for a two-sided 95% normal interval (as documented above; 1.96, not 1.959964).
 Z95 = 1.96
+#: `ci95_method` values (module doc).
+WILSON, NORMAL = "wilson", "normal"
+
+
+def wilson_interval(p: float, n: int, z: float = Z95) -> tuple[float, float]:
+    """The Wilson score interval of a rate p observed over n trials: always within [0, 1]."""
+    z2n = z * z / n
+    centre = (p + z2n / 2) / (1 + z2n)
+    half = z / (1 + z2n) * math.sqrt(max(p * (1 - p), 0.0) / n + z2n / (4 * n))
+    return max(centre - half, 0.0), min(centre + half, 1.0)
+
+
+def _is_rate(values: np.ndarray) -> bool:
+    """Every defined value is 0 or 1 (a success flag, not a score)."""
+    defined = values[~np.isnan(values)]
+    return bool(defined.size) and bool(np.isin(defined, (0.0, 1.0)).all())
 
 
 def _value(row: dict, metric: str) -> float:
@@ -54,15 +75,23 @@ def metric_stats(values: np.ndarray) -> dict:
     n = int(ep.size)
     mean = float(ep.mean()) if n else math.nan
     sd = float(ep.std(ddof=1)) if n > 1 else math.nan
-    half = Z95 * sd / math.sqrt(n) if n > 1 else math.nan
+    method = WILSON if _is_rate(values) else NORMAL
+    if n < 2:
+        ci = [math.nan, math.nan]
+    elif method == WILSON:
+        ci = list(wilson_interval(mean, n))
+    else:
+        ci = [mean - Z95 * sd / math.sqrt(n), mean + Z95 * sd / math.sqrt(n)]
+    half = (ci[1] - ci[0]) / 2
     seed_means = [float(x) for x in _nanmean(values, axis=0)]
     finite_seeds = [x for x in seed_means if not math.isnan(x)]
     return {
         "mean": mean,
         "sd": sd,
         "n": n,
-        "ci95": [mean - half, mean + half],
+        "ci95": ci,
         "ci95_half": half,
+        "ci95_method": method,
         "seed_means": seed_means,
         "seed_mean": float(np.mean(finite_seeds)) if finite_seeds else math.nan,
         "seed_std": float(np.std(finite_seeds, ddof=1)) if len(finite_seeds) > 1 else math.nan,

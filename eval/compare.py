@@ -9,8 +9,9 @@ per-episode difference has a much smaller spread. For each metric:
 - `diff` = mean over paired episodes of (A - B), `ci95_half` = 1.96 sd / sqrt(n) (normal approximation,
   sample sd, like every CI in eval/aggregate.py), plus how many episodes A is above / below B.
 
-A run is a `commnav eval` output folder (results.json), or a folder holding only its `episodes.csv`
-(the per-episode table that docs/results keep).
+Runs are named by their label and, where it differs, their folder ("comm (comm-ft) vs comm (comm-ppo)":
+`formatting.run_names`). A run is a `commnav eval` output folder (results.json), or a folder holding
+only its `episodes.csv` (the per-episode table that docs/results keep).
 """
 
 from __future__ import annotations
@@ -25,7 +26,7 @@ import numpy as np
 from commnav.fileio import atomic_write_bytes
 
 from .aggregate import TABLE_METRICS, Z95
-from .formatting import HEADERS, fmt, markdown_table
+from .formatting import HEADERS, fmt, markdown_table, run_names
 from .results_io import RESULTS_JSON, load_results
 
 COMPARE_JSON = "compare.json"
@@ -78,9 +79,10 @@ def paired_comparison(run_a: Path, run_b: Path, metrics: tuple[str, ...] = TABLE
             f"episode {clash[0]!r} is {id_a[clash[0]]} (house, reset seed) in {run_a} but {id_b[clash[0]]} "
             f"in {run_b}: the runs used different episode sets, so they cannot be paired"
         )
+    name_a, name_b = run_names([label_a, label_b], [run_a, run_b])
     out = {
-        "a": {"run": str(run_a), "label": label_a, "episodes": len(id_a)},
-        "b": {"run": str(run_b), "label": label_b, "episodes": len(id_b)},
+        "a": {"run": str(run_a), "label": label_a, "name": name_a, "episodes": len(id_a)},
+        "b": {"run": str(run_b), "label": label_b, "name": name_b, "episodes": len(id_b)},
         "shared_episodes": len(shared),
         "metrics": {},
     }
@@ -112,7 +114,8 @@ def _diff(metric: str, x: float, sign: bool = False) -> str:
 
 
 def comparison_markdown(result: dict) -> str:
-    a, b = result["a"]["label"], result["b"]["label"]
+    # "name" (label and folder): compare.json files written before it existed hold only the label.
+    a, b = (result[k].get("name", result[k]["label"]) for k in ("a", "b"))
     body = []
     for m, s in result["metrics"].items():
         half = s["ci95_half"]

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 #: Column headers with the paper's arrows (up = higher is better).
 HEADERS = {
@@ -49,6 +50,27 @@ def fmt_speed(scale: float) -> str:
     if scale == 0.5:
         return "½"
     return f"{scale:g}"
+
+
+def run_names(labels: list[str], folders: list) -> list[str]:
+    """How reports name runs: the label (the policy, by default) and, where it says something more, the
+    run's folder: "comm (comm-ft)". The folder is left out when it is the label itself; runs whose names
+    still coincide show more of their path ("comm (a/comm)") until they differ or the path runs out."""
+    paths = [Path(f).resolve() for f in folders]  # "." names its folder too
+    depth = [1] * len(labels)
+
+    def name(i: int) -> str:
+        shown = "/".join(paths[i].parts[-depth[i] :])
+        return labels[i] if shown == labels[i] else f"{labels[i]} ({shown})"
+
+    names = [name(i) for i in range(len(labels))]
+    while True:
+        clash = [i for i, n in enumerate(names) if names.count(n) > 1 and depth[i] < len(paths[i].parts)]
+        if not clash:
+            return names
+        for i in clash:
+            depth[i] += 1
+        names = [name(i) for i in range(len(labels))]
 
 
 def markdown_table(header: list[str], rows: list[list[str]]) -> str:

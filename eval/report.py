@@ -3,11 +3,13 @@
 Which runs go where (a table is written only when some run matches it):
 - Table I (main results): runs with no mask, at full human speed, with at most 2 humans. Columns Int.
   (comm_mode != "none") and MH (num_humans > 1), then S ... ES as mean ± std across seeds (the paper's
-  ±); a run with one seed shows the 95% CI half-width instead, marked †.
+  ±); a run with one seed shows half the 95% CI's width instead, marked †. A note under the table
+  spells out Int., MH and which interval the CIs are (Wilson for rates: `ci_legend`).
 - Table II (component ablation): each group of >= 2 runs identical except for their mask (and label),
   with at least one masked run; rows "-x_h" etc., the unmasked run first under its own label. Means,
   as in the paper.
 - Table III (more humans): unmasked runs with >= 3 humans, full speed before slower; #H and Speed columns.
+Runs are named by their label and, where it differs, their folder (`formatting.run_names`).
 Rows keep the order of `result_dirs`, so the same inputs give byte-identical output (PNGs included:
 no timestamps or version strings are embedded).
 """
@@ -28,8 +30,8 @@ import matplotlib.pyplot as plt  # noqa: E402  (the backend must be chosen first
 
 from commnav.fileio import atomic_write_bytes  # noqa: E402
 
-from .aggregate import METRICS, TABLE_METRICS  # noqa: E402
-from .formatting import HEADERS, fmt, fmt_pm, fmt_speed, markdown_table  # noqa: E402
+from .aggregate import METRICS, NORMAL, TABLE_METRICS, WILSON  # noqa: E402
+from .formatting import HEADERS, fmt, fmt_pm, fmt_speed, markdown_table, run_names  # noqa: E402
 from .results_io import load_results  # noqa: E402
 from .spec import PAPER_MASKS  # noqa: E402
 
@@ -65,13 +67,11 @@ def load_runs(result_dirs: list[Path]) -> list[Run]:
     if not result_dirs:
         raise ValueError("no result dirs given: pass one or more evaluation output dirs")
     loaded = [(Path(d), load_results(Path(d))) for d in result_dirs]
-    labels = [r["config"]["label"] for _, r in loaded]
-    runs = []
-    for (path, res), label in zip(loaded, labels, strict=True):
-        # Two runs with one label (e.g. the same policy under two settings) are told apart by their dir.
-        shown = f"{label} ({path.name})" if labels.count(label) > 1 else label
-        runs.append(Run(shown, path, res["config"], res["aggregates"]["metrics"]))
-    return runs
+    names = run_names([r["config"]["label"] for _, r in loaded], [path for path, _ in loaded])
+    return [
+        Run(name, path, res["config"], res["aggregates"]["metrics"])
+        for (path, res), name in zip(loaded, names, strict=True)
+    ]
 
 
 # --- tables ------------------------------------------------------------------------------------------
@@ -88,6 +88,28 @@ def _mean_pm(run: Run, m: str) -> str:
 
 def _yes(flag: bool) -> str:
     return CHECK if flag else "-"
+
+
+#: The paper's column "Int.", spelled out under every table that has it.
+INT_LEGEND = f"Int.: interactive ({CHECK} when the robot gets messages: comm mode structured or language)."
+#: How each `ci95_method` (eval/aggregate.py) is named in the report.
+_CI_METHODS = {WILSON: "Wilson score interval", NORMAL: "normal approximation"}
+
+
+def ci_legend(runs: list[Run]) -> str:
+    """Which interval the runs' CIs are (eval/aggregate.py): Wilson for rates, normal otherwise. A results
+    file written before `ci95_method` was recorded holds normal intervals for every metric."""
+    wilson = [m for m in METRICS if any(r.metrics[m].get("ci95_method") == WILSON for r in runs)]
+    normal = f"{_CI_METHODS[NORMAL]} (mean ± 1.96 sd / sqrt(n))"
+    if wilson:
+        rates = ", ".join(HEADERS.get(m, m).split(" ")[0] for m in wilson)
+        text = f"95% CI: {_CI_METHODS[WILSON]} for rates ({rates}: every value 0 or 1), {normal} otherwise"
+    else:
+        text = f"95% CI: {normal}"
+    old = [r.label for r in runs if not any("ci95_method" in st for st in r.metrics.values())]
+    if wilson and old:
+        text += f"; {', '.join(old)}: {_CI_METHODS[NORMAL]} for every metric (an older results file)"
+    return text
 
 
 def table_main(runs: list[Run]) -> str | None:
@@ -108,7 +130,11 @@ def table_main(runs: list[Run]) -> str | None:
         for r in rows
     ]
     table = markdown_table(["Model", "Int.", "MH", *(HEADERS[m] for m in TABLE_METRICS)], body)
-    note = "± : std across evaluation seeds. † one seed: ± is the 95% CI half-width over episodes."
+    note = (
+        f"{INT_LEGEND} MH: multiple humans ({CHECK} when the house holds more than one). "
+        "± : std across evaluation seeds. † one seed: ± is half the width of the 95% CI over episodes "
+        f"({ci_legend(rows)})."
+    )
     return f"## Table I: main results\n\n{table}\n{note}\n"
 
 
@@ -158,7 +184,8 @@ def table_more_humans(runs: list[Run]) -> str | None:
         for r in rows
     ]
     table = markdown_table(["Model", "Int.", "#H", "Speed", *(HEADERS[m] for m in TABLE_METRICS)], body)
-    return f"## Table III: more humans, full and reduced speed\n\n{table}"
+    note = f"{INT_LEGEND} #H: humans in the house. Speed: their walking speed (1 = full)."
+    return f"## Table III: more humans, full and reduced speed\n\n{table}\n{note}\n"
 
 
 def runs_table(runs: list[Run]) -> str:
@@ -221,7 +248,7 @@ def build_report(result_dirs: list[Path], out: Path) -> Path:
     (out / PLOTS_DIR).mkdir(parents=True, exist_ok=True)
     parts = ["# CommNav evaluation report\n", "## Runs\n\n" + runs_table(runs)]
     parts += [t for t in (table_main(runs), table_ablation(runs), table_more_humans(runs)) if t]
-    plots = ["## Plots (mean over episodes, 95% CI)\n"]
+    plots = [f"## Plots (mean over episodes, 95% CI)\n\n{ci_legend(runs)}.\n"]
     for m in METRICS:
         name = f"{m}.png"
         atomic_write_bytes(out / PLOTS_DIR / name, bar_chart(runs, m))

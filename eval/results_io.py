@@ -147,7 +147,8 @@ def summary_markdown(results: dict) -> str:
         )
     lines.append(markdown_table(["metric", "mean", "95% CI", "seed mean ± std", "n"], rows))
     lines.append(
-        "95% CI: normal approximation over episodes (each averaged over seeds); "
+        "95% CI over episodes (each averaged over seeds): Wilson score interval for rates (every value "
+        "0 or 1), normal approximation otherwise; "
         "± : sample std of the per-seed means (blank with one seed)."
     )
     return "\n".join(lines) + "\n"

@@ -5,7 +5,7 @@ import math
 import numpy as np
 import pytest
 
-from commnav.eval.aggregate import METRICS, TABLE_METRICS, Z95, aggregate
+from commnav.eval.aggregate import METRICS, TABLE_METRICS, Z95, aggregate, wilson_interval
 
 
 def row(seed, ep, **metrics):
@@ -31,7 +31,7 @@ def test_metric_keys_have_one_home_and_match_what_an_episode_reports():
     assert set(METRICS) <= set(EPISODE_METRIC_KEYS)
 
 
-def test_single_seed_mean_and_normal_ci():
+def test_single_seed_mean_wilson_ci_for_rates_and_normal_ci_otherwise():
     rows = [
         row(0, f"e{i}", S=s, S_steps=t) for i, (s, t) in enumerate([(1, 100), (0, 1500), (1, 300), (1, 500)])
     ]
@@ -40,12 +40,14 @@ def test_single_seed_mean_and_normal_ci():
     assert agg["n_episodes"] == 4 and agg["seeds"] == [0]
     assert st["mean"] == pytest.approx(0.75)
     assert st["sd"] == pytest.approx(0.5)
-    assert st["ci95_half"] == pytest.approx(1.96 * 0.5 / 2)
-    assert st["ci95"] == pytest.approx([0.75 - 0.49, 0.75 + 0.49])
+    # Wilson score interval for 3 successes in 4 (textbook value [0.301, 0.954]).
+    assert st["ci95_method"] == "wilson"
+    assert st["ci95"] == pytest.approx([0.30064, 0.95441], abs=1e-5)
+    assert st["ci95_half"] == pytest.approx((0.95441 - 0.30064) / 2, abs=1e-5)
     assert st["n"] == 4
     assert math.isnan(st["seed_std"]) and st["seed_means"] == [pytest.approx(0.75)]
     steps = agg["metrics"]["S_steps"]
-    assert steps["mean"] == pytest.approx(600.0)
+    assert steps["mean"] == pytest.approx(600.0) and steps["ci95_method"] == "normal"
     assert steps["ci95_half"] == pytest.approx(Z95 * np.std([100, 1500, 300, 500], ddof=1) / 2)
 
 
@@ -65,7 +67,9 @@ def test_several_seeds_std_of_seed_means_and_episode_unit():
     # CI unit = episode averaged over seeds: a -> 2/3, b -> 1/3, so n = 2 (not 6 rows).
     assert st["n"] == 2
     assert st["mean"] == pytest.approx(0.5)
-    assert st["ci95_half"] == pytest.approx(1.96 * np.std([2 / 3, 1 / 3], ddof=1) / math.sqrt(2))
+    # Every row is 0 or 1, so S is a rate: Wilson on the episode mean 0.5 over n = 2 episodes.
+    assert st["ci95_method"] == "wilson"
+    assert st["ci95"] == pytest.approx(list(wilson_interval(0.5, 2)))
 
 
 def test_nan_and_none_are_left_out_of_that_metric_only():
@@ -119,3 +123,22 @@ def test_bad_rows_are_refused():
 def test_subset_of_metrics():
     agg = aggregate([row(0, "a", S=1)], metrics=("S",))
     assert list(agg["metrics"]) == ["S"]
+
+
+@pytest.mark.parametrize("successes", [0, 1, 9, 10])
+def test_rate_intervals_stay_in_0_1(successes):
+    """1 of 10 gave a normal interval of [-0.096, 0.296]; at 0 or 10 of 10 it collapsed to a point."""
+    rows = [row(0, f"e{i}", S=float(i < successes), identified=float(i >= successes)) for i in range(10)]
+    for metric in ("S", "identified"):
+        st = aggregate(rows)["metrics"][metric]
+        lo, hi = st["ci95"]
+        assert st["ci95_method"] == "wilson"
+        assert 0.0 <= lo < hi <= 1.0 and lo <= st["mean"] <= hi
+    assert aggregate(rows)["metrics"]["S"]["ci95"] == pytest.approx(list(wilson_interval(successes / 10, 10)))
+
+
+def test_non_rate_metric_keeps_the_normal_interval():
+    rows = [row(0, f"e{i}", ES=v) for i, v in enumerate([0.2, 0.5, 0.9, 1.0])]
+    st = aggregate(rows)["metrics"]["ES"]
+    half = Z95 * np.std([0.2, 0.5, 0.9, 1.0], ddof=1) / 2
+    assert st["ci95_method"] == "normal" and st["ci95"] == pytest.approx([0.65 - half, 0.65 + half])

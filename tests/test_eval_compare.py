@@ -83,3 +83,16 @@ def test_compare_reads_an_eval_output_folder(tmp_path):
     )
     assert res["shared_episodes"] == 400
     assert res["metrics"]["ES"]["diff"] == pytest.approx(-0.0675)
+
+
+def test_runs_with_one_label_are_told_apart_by_their_folders(tmp_path):
+    """Two fine-tunes of one policy used to print "# comm vs comm"."""
+    from tests.test_eval_report import make_run
+
+    a = make_run(tmp_path / "comm-ft", "comm", s_rate=0.75, policy="comm")
+    b = make_run(tmp_path / "comm-ppo", "comm", s_rate=0.25, policy="comm")
+    result, md = compare_runs(a, b, tmp_path / "out")
+    assert md.splitlines()[0].startswith("# comm (comm-ft) vs comm (comm-ppo): paired over 4")
+    assert (result["a"]["label"], result["a"]["name"]) == ("comm", "comm (comm-ft)")
+    saved = json.loads((tmp_path / "out" / "compare.json").read_text())
+    assert saved["b"]["name"] == "comm (comm-ppo)"

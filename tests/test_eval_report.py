@@ -3,6 +3,8 @@
 import csv
 import io
 import json
+import shutil
+from pathlib import Path
 
 import pytest
 
@@ -12,6 +14,7 @@ from commnav.eval.results_io import build_results, collect_versions, load_result
 from commnav.eval.spec import EvalSpec
 
 EPISODES = [{"episode_id": f"e{i}", "scene": "test_000"} for i in range(4)]
+ROOT = Path(__file__).resolve().parent.parent
 VERSIONS = {"commnav": "0.1.0", "mujoco": "4.0.1", "python": "3.11.7", "numpy": "2.4.6", "torch": "2.13.0"}
 
 
@@ -82,9 +85,10 @@ def test_results_json_csv_and_summary_content(tmp_path):
     assert "# Evaluation: COMM" in summary
     assert "| metric | mean | 95% CI | seed mean ± std | n |" in summary
     s_line = next(x for x in summary.splitlines() if x.startswith("| S ↑"))
-    # seed means 0.75 and 0.75 -> std 0; CI over 4 episodes of 0/1 with mean 0.75
-    half = 1.96 * 0.5 / 2
-    assert s_line == f"| S ↑ | 0.75 | [{0.75 - half:.2f}, {0.75 + half:.2f}] | 0.75 ± 0.00 | 4 |"
+    # seed means 0.75 and 0.75 -> std 0; CI over 4 episodes of 0/1 with mean 0.75: Wilson, inside [0, 1]
+    # (the normal approximation's [0.26, 1.24] left it)
+    assert s_line == "| S ↑ | 0.75 | [0.30, 0.95] | 0.75 ± 0.00 | 4 |"
+    assert "Wilson score interval for rates" in summary
 
 
 def test_nan_metric_is_null_in_json_and_blank_in_csv(tmp_path):
@@ -136,13 +140,14 @@ def test_report_tables_have_the_right_rows(tmp_path, runs):
     report = build_report(runs, tmp_path / "report")
     md = report.read_text()
     t1 = section(md, "## Table I")
-    assert table_rows(t1) == ["DDPPO (ddppo)", "COMM (comm) †", "SDA-1H †"]
+    assert table_rows(t1) == ["DDPPO (ddppo)", "COMM (comm) †", "SDA-1H (single) †"]
     assert "| Model | Int. | MH | S ↑ | S_steps ↓ | SPS ↑ | F ↑ | CR ↓ | CR_T ↓ | ES ↑ |" in t1
     ddppo = next(x for x in t1.splitlines() if x.startswith("| DDPPO"))
     assert ddppo.startswith("| DDPPO (ddppo) | - | ✓ | 0.25 ± 0.00 | 1200 ± 0.00 |")
     comm = next(x for x in t1.splitlines() if x.startswith("| COMM"))
-    assert comm.startswith(f"| COMM (comm) † | ✓ | ✓ | 0.75 ± {1.96 * 0.5 / 2:.2f} |")
-    assert "| SDA-1H † | - | - |" in t1
+    # One seed: ± is half the width of S's Wilson interval [0.301, 0.954] for 3 of 4.
+    assert comm.startswith("| COMM (comm) † | ✓ | ✓ | 0.75 ± 0.33 |")
+    assert "| SDA-1H (single) † | - | - |" in t1
 
     t2 = section(md, "## Table II")
     assert table_rows(t2) == ["COMM (comm)", "-x_h", "-x_t"]
@@ -205,3 +210,44 @@ def test_compare_reads_results_json_as_its_episodes_csv(tmp_path):
     assert full["a"]["label"] == "COMM" and full["metrics"]["S"]["diff"] == pytest.approx(0.5)
     for m, stats in full["metrics"].items():
         assert stats == pytest.approx(bare["metrics"][m], nan_ok=True), m
+
+
+# --- names, legends, old files ---------------------------------------------------------------------------
+def test_runs_are_named_by_label_and_folder(tmp_path):
+    from commnav.eval.formatting import run_names
+
+    d = tmp_path / "runs"
+    a = make_run(d / "comm-ft", "comm", policy="comm")
+    b = make_run(d / "comm-ppo", "comm", policy="comm")
+    c = make_run(d / "explorer", "explorer", comm_mode="none")
+    md = build_report([a, b, c], tmp_path / "r").read_text()
+    assert table_rows(section(md, "## Table I")) == ["comm (comm-ft) †", "comm (comm-ppo) †", "explorer †"]
+    # Same label, same folder name: more of the path; a folder that is the label adds nothing.
+    assert run_names(["x", "x"], [d / "a" / "x", d / "b" / "x"]) == ["x (a/x)", "x (b/x)"]
+    assert run_names(["x", "y"], [d / "x", d / "z"]) == ["x", "y (z)"]
+
+
+def test_tables_explain_their_columns_and_the_ci(tmp_path, runs):
+    md = build_report(runs, tmp_path / "report").read_text()
+    t1, t3 = section(md, "## Table I"), section(md, "## Table III")
+    for table in (t1, t3):
+        assert "Int.: interactive (✓ when the robot gets messages" in table
+    assert "MH: multiple humans" in t1 and "#H: humans in the house" in t3
+    assert "Wilson score interval for rates (S," in t1 and "normal approximation" in t1
+    assert "Wilson score interval for rates" in section(md, "## Plots")
+
+
+def test_old_results_files_without_the_ci_method_still_report(tmp_path, runs):
+    """results.json written before `ci95_method` (docs/results hold some) are read, and said to be normal."""
+    old = tmp_path / "old"
+    shutil.copytree(runs[1], old)
+    res = json.loads((old / "results.json").read_text())
+    for st in res["aggregates"]["metrics"].values():
+        del st["ci95_method"]
+    (old / "results.json").write_text(json.dumps(res))
+    md = build_report([runs[0], old], tmp_path / "r").read_text()
+    assert "COMM (old): normal approximation for every metric (an older results file)" in md
+    shipped = sorted(ROOT.glob("docs/results/**/results.json"))
+    assert shipped, "docs/results holds evaluation results"
+    md = build_report([p.parent for p in shipped], tmp_path / "shipped").read_text()
+    assert "## Table I" in md and "95% CI: normal approximation" in md
