@@ -476,7 +476,9 @@ def report_cmd(result_dirs: list[Path], out: Path = typer.Option(Path("runs/repo
 @user_errors
 def plot_training_cmd(
     runs: list[Path] = typer.Argument(..., help="training run folders (holding train_log.jsonl)"),
-    out: Path = typer.Option(None, "--out", help="PNG path (default RUN/learning_curves.png)"),
+    out: Path = typer.Option(
+        None, "--out", help="a .png path, or a folder to write learning_curves.png into (default RUN/)"
+    ),
 ):
     """Learning curves (S, ES, SPS, losses, steps/s against env steps) of one or more training runs."""
     from commnav.eval.training_plot import plot_training

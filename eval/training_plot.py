@@ -20,7 +20,7 @@ import matplotlib.pyplot as plt  # noqa: E402  (the backend must be chosen first
 from commnav.fileio import atomic_write_bytes  # noqa: E402
 from commnav.policies.train_log import read_train_log  # noqa: E402
 
-__all__ = ["PLOT_FILE", "plot_training"]
+__all__ = ["PLOT_FILE", "plot_path", "plot_training"]
 
 PLOT_FILE = "learning_curves.png"
 EPISODE_KEYS = ("S", "ES", "SPS", "F")
@@ -37,10 +37,28 @@ def _series(rows: list[dict], key: str) -> tuple[list[float], list[float]]:
     return xs, ys
 
 
+def plot_path(run_dirs: list[Path | str], out: Path | str | None) -> Path:
+    """Where the PNG goes: `out` when it names a .png file; `out/learning_curves.png` when it is a folder
+    (one that exists, or a name without a suffix); `run_dirs[0]/learning_curves.png` without `out`.
+    `plot_training` makes missing folders (an --out in a new folder used to fail; an --out folder got a
+    file of its name, or an IsADirectoryError)."""
+    if out is None:
+        return Path(run_dirs[0]) / PLOT_FILE
+    out = Path(out)
+    if out.is_dir() or not out.suffix:
+        path = out / PLOT_FILE
+    elif out.suffix.lower() == ".png":
+        path = out
+    else:
+        raise ValueError(f"--out {out}: the plot is a PNG, give a .png path or a folder")
+    return path
+
+
 def plot_training(run_dirs: list[Path | str], out: Path | str | None = None) -> Path:
-    """Draw the runs' curves; returns the PNG path (default ``run_dirs[0]/learning_curves.png``)."""
+    """Draw the runs' curves; returns the PNG path (`plot_path`; default ``RUN/learning_curves.png``)."""
     if not run_dirs:
         raise ValueError("no run folder given: pass one or more training run folders (runs/train/NAME)")
+    path = plot_path(run_dirs, out)
     runs = []
     for d in run_dirs:
         rows = read_train_log(d)
@@ -70,9 +88,9 @@ def plot_training(run_dirs: list[Path | str], out: Path | str | None = None) -> 
             ax.legend(fontsize=7)
         ax.grid(alpha=0.3)
     fig.tight_layout()
-    path = Path(out) if out is not None else Path(run_dirs[0]) / PLOT_FILE
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=110, metadata={"Software": None})
     plt.close(fig)
+    path.parent.mkdir(parents=True, exist_ok=True)
     atomic_write_bytes(path, buf.getvalue())
     return path

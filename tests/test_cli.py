@@ -4,6 +4,7 @@ anything else (a RuntimeError from torch or NCCL, a library's own ValueError) ke
 from __future__ import annotations
 
 import json
+import shutil
 import signal
 import subprocess
 import sys
@@ -244,3 +245,24 @@ def test_ctrl_c_message_names_resume_only_where_a_command_has_it(monkeypatch, tm
     assert (result.exit_code, result.stderr.strip()) == (130, "interrupted: rerun with --resume")
     result = runner.invoke(app, ["compare", str(tmp_path / "a"), str(tmp_path / "b")])
     assert (result.exit_code, result.stderr.strip()) == (130, "interrupted")
+
+
+# --- plot-training --out -----------------------------------------------------------------------------------
+def test_plot_training_writes_where_out_says(tmp_path):
+    """A .png in a folder not yet made, an existing folder, a new folder name: each gets the PNG."""
+    run = tmp_path / "run"
+    run.mkdir()
+    shutil.copy(ROOT / "docs/results/training/logs/comm-ft.jsonl", run / "train_log.jsonl")
+    (tmp_path / "figs").mkdir()
+    for out, written in [
+        ("new/sub/curves.png", "new/sub/curves.png"),
+        ("figs", "figs/learning_curves.png"),
+        ("plots", "plots/learning_curves.png"),
+    ]:
+        result = runner.invoke(app, ["plot-training", str(run), "--out", str(tmp_path / out)])
+        assert result.exit_code == 0, (result.output, result.exception)
+        assert (tmp_path / written).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", out
+        assert result.stdout.strip() == f"wrote {tmp_path / written}"
+    one_line_error(
+        ["plot-training", str(run), "--out", str(tmp_path / "c.jpg")], "give a .png path or a folder"
+    )
