@@ -282,7 +282,9 @@ def eval_cmd(
         "or a checkpoint PATH.pt",
     ),
     checkpoint: Path = typer.Option(None, help="the learned policy's checkpoint (.pt)"),
-    episodes: int = typer.Option(400),
+    episodes: int = typer.Option(
+        400, help="the set's first N episodes; a larger N into the same --out extends that run (reused)"
+    ),
     split: str = SPLIT_OPT,
     seeds: int = typer.Option(1),
     num_humans: int = typer.Option(None, "--num-humans", help="humans per episode (default 2)"),

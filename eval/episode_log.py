@@ -3,6 +3,8 @@
 Each finished episode is appended as one JSON line and flushed + fsynced, so a crash loses at most the
 episode being written. On reopen, a truncated last line is dropped (with a warning) and rewritten away;
 a damaged line anywhere else is an error, because silently skipping it would change the results.
+A run on more episodes of the same set (`commnav eval --episodes 800` after 400) adopts the folder of
+the shorter one: its rows are the first episodes' rows, reused, not rerun.
 """
 
 from __future__ import annotations
@@ -11,6 +13,7 @@ import json
 import os
 import shutil
 import warnings
+from collections.abc import Callable
 from pathlib import Path
 
 from commnav.fileio import atomic_write_bytes
@@ -32,8 +35,18 @@ def row_key(row: dict) -> tuple[int, str]:
 class EpisodeLog:
     """Owns `out_dir`: checks the run identity, loads finished rows, appends new ones durably."""
 
-    def __init__(self, out_dir: Path, config_hash: str, identity: dict, force: bool = False):
+    def __init__(
+        self,
+        out_dir: Path,
+        config_hash: str,
+        identity: dict,
+        force: bool = False,
+        prefix_hash: Callable[[int], str | None] | None = None,
+    ):
+        """`prefix_hash(n)`: the config hash of this run cut to its first n episodes (None when it has
+        no more than n): an out dir holding that run is extended, its rows reused (`extends`)."""
         self.out_dir = Path(out_dir)
+        self.prefix_hash = prefix_hash
         self.path = self.out_dir / EPISODES_JSONL
         self.config_hash = config_hash
         self.identity = identity
@@ -58,16 +71,26 @@ class EpisodeLog:
                 )
             return
         try:
-            held = json.loads(cfg_path.read_text())["config_hash"]
+            held_cfg = json.loads(cfg_path.read_text())
+            held = held_cfg["config_hash"]
         except (OSError, ValueError, KeyError, TypeError):
             raise EvalConfigError(
                 f"out dir {self.out_dir} has an unreadable {RUN_CONFIG}: use a new --out or --force"
             ) from None
-        if held != self.config_hash:
+        if held != self.config_hash and not self.extends(held_cfg):
             raise EvalConfigError(
-                f"out dir {self.out_dir} holds a run with a different config: use a new --out or --force"
+                f"out dir {self.out_dir} holds a run with a different config: use a new --out or --force "
+                "(only --episodes may grow: the same run on more episodes of its set)"
             )
         self._parsed = self._parse()
+
+    def extends(self, held_cfg: dict) -> bool:
+        """This run is the held one on more episodes: the held run is this one cut to its episode count
+        (same set order, policy, seeds, task...), so its rows are this run's first ones."""
+        n = (held_cfg.get("identity") or {}).get("num_episodes")
+        if self.prefix_hash is None or not isinstance(n, int) or n < 1:
+            return False
+        return self.prefix_hash(n) == held_cfg["config_hash"]
 
     def open(self) -> dict[tuple[int, str], dict]:
         """Create/adopt the run dir and return the rows already finished, keyed by (seed, episode_id)."""

@@ -4,7 +4,8 @@ Order of work: validate the spec (cheap) -> check the out dir's identity -> buil
 env it asks for, in this process (an unknown policy fails here, before any episode) -> run the episodes
 not yet in `episodes.jsonl` -> aggregate every row -> write results. Rows are kept in canonical order
 (seed, then episode-set order) whatever order workers finish in, so the results do not depend on
-`workers`.
+`workers`. An out dir holding this run on fewer episodes (its first ones) is extended: those rows are
+reused (eval/episode_log.py).
 """
 
 from __future__ import annotations
@@ -14,6 +15,7 @@ import multiprocessing.connection as mp_connection
 import pickle
 import time
 from collections.abc import Callable, Iterable, Iterator
+from dataclasses import replace
 from pathlib import Path
 
 from commnav.progress import progress_bar
@@ -304,7 +306,14 @@ def run_evaluation(
     versions = collect_versions()
     identity = spec.identity(versions)
     config_hash = spec.config_hash(versions)
-    log = EpisodeLog(out_dir, config_hash, identity, force=force)
+
+    def prefix_hash(n: int) -> str | None:
+        """The config hash of this run on its first n episodes (EpisodeLog.extends)."""
+        if n >= len(spec.episodes):
+            return None
+        return replace(spec, episodes=spec.episodes[:n]).config_hash(versions)
+
+    log = EpisodeLog(out_dir, config_hash, identity, force=force, prefix_hash=prefix_hash)
     log.check()
     if spec.record and recorder_factory is None:
         raise EvalConfigError(f"record={spec.record} but no recorder_factory: pass one or set record=0")

@@ -266,3 +266,26 @@ def test_plot_training_writes_where_out_says(tmp_path):
     one_line_error(
         ["plot-training", str(run), "--out", str(tmp_path / "c.jpg")], "give a .png path or a folder"
     )
+
+
+# --- eval --episodes extends a run -------------------------------------------------------------------------
+def test_eval_extends_a_run_to_more_episodes(built_scenes_root, episode_set, tmp_path):
+    out = tmp_path / "run"
+    cmd = ["eval", "--policy", "random", "--workers", "1", "--scenes", str(built_scenes_root)]
+    cmd += [
+        "--episode-set",
+        str(episode_set),
+        "--set",
+        "max_episode_steps=40",
+        "--set",
+        "episode_success_steps=40",
+        "--out",
+        str(out),
+    ]
+    assert runner.invoke(app, [*cmd, "--episodes", "1"]).exit_code == 0
+    first = (out / "episodes.jsonl").read_text()
+    result = runner.invoke(app, [*cmd, "--episodes", "2"])
+    assert result.exit_code == 0, (result.output, result.exception)
+    assert (out / "episodes.jsonl").read_text().startswith(first)  # the first row kept, not rerun
+    timing = json.loads((out / "results.json").read_text())["timing"]
+    assert (timing["episodes_resumed"], timing["episodes_run"]) == (1, 1)

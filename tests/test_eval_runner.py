@@ -391,3 +391,34 @@ def test_a_map_policy_gets_the_map_view_of_each_episode(tmp_path, workers):
     plain = run(tmp_path / "g", spec(policy="good"))
     strip = [{k: v for k, v in r.items() if k != "wall_s"} for r in res["episodes"]]
     assert strip == [{k: v for k, v in r.items() if k != "wall_s"} for r in plain["episodes"]]
+
+
+# --- extending a run to more episodes ------------------------------------------------------------------
+def test_more_episodes_extend_a_run_reusing_its_rows(tmp_path):
+    """`commnav eval --episodes 5` after `--episodes 3` into one --out: the 3 x 2 finished rows are kept
+    byte for byte and not rerun; the result equals a fresh 5-episode run."""
+    log = tmp_path / "resets.txt"
+    factory = functools.partial(make_env, reset_log=str(log))
+    run(tmp_path / "r", spec(episodes=EPISODES[:3]), env_factory=factory)
+    first_lines = (tmp_path / "r" / "episodes.jsonl").read_text().splitlines()
+    assert len(first_lines) == 6 and len(resets(log)) == 6
+    res = run(tmp_path / "r", spec(), env_factory=factory)
+    assert res["timing"]["episodes_resumed"] == 6 and res["timing"]["episodes_run"] == 4
+    assert [line.split()[1] for line in resets(log)[6:]] == ["ep3", "ep4", "ep3", "ep4"]
+    assert (tmp_path / "r" / "episodes.jsonl").read_text().splitlines()[:6] == first_lines
+    assert comparable(res) == comparable(run(tmp_path / "fresh"))
+    assert res["config"]["num_episodes"] == 5
+
+
+@pytest.mark.parametrize(
+    "other",
+    [
+        {"episodes": [EPISODES[0], EPISODES[2], EPISODES[1], *EPISODES[3:]]},  # not the same first episodes
+        {"policy": "bad"},
+        {"seeds": [0, 1, 2]},
+    ],
+)
+def test_only_the_same_run_on_more_episodes_extends(tmp_path, other):
+    run(tmp_path / "r", spec(episodes=EPISODES[:3]))
+    with pytest.raises(EvalConfigError, match=r"different config.*only --episodes may grow"):
+        run(tmp_path / "r", spec(**other))
