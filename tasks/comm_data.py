@@ -37,12 +37,11 @@ import json
 import math
 import os
 import shutil
-import tempfile
 from pathlib import Path
 
 import numpy as np
 
-from commnav.fileio import file_sha256
+from commnav.fileio import atomic_write_bytes, file_sha256, make_temp_dir
 from commnav.tasks import comm as comm_lib
 
 FORMAT = "commnav-comm-v1"
@@ -149,7 +148,7 @@ def write_shard(root: Path | str, split: str, worker: int, chunk: int, arrays: d
     missing = [k for k in FIELDS if k not in arrays]
     if missing:
         raise ValueError(f"shard {name} lacks fields {missing}: build it with empty_arrays()")
-    tmp = Path(tempfile.mkdtemp(prefix=f".tmp-{final.name}-", dir=final.parent))
+    tmp = make_temp_dir(final.parent, prefix=f".tmp-{final.name}-")
     files = {}
     try:
         for k, (dt, _) in FIELDS.items():
@@ -170,17 +169,7 @@ def write_shard(root: Path | str, split: str, worker: int, chunk: int, arrays: d
 def write_json_atomic(path: Path, obj) -> None:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w") as f:
-            json.dump(obj, f, indent=1)
-            f.write("\n")
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    atomic_write_bytes(path, (json.dumps(obj, indent=1) + "\n").encode(), fsync=True)
 
 
 def write_manifest(root: Path | str, manifest: dict) -> None:
