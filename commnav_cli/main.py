@@ -138,6 +138,8 @@ SPLIT_OPT = typer.Option(
 )
 SET_OPT = typer.Option(None, "--set", help="a task constant, key=value (repeatable), e.g. sight_range=4.0")
 CONFIG_OPT = typer.Option(None, "--config", help="task constants from a JSON or TOML file")
+#: What --workers means, in every command (commnav/cores.py).
+WORKERS_HELP = "worker processes; 0 = one per CPU core (the same in every command)"
 
 
 # --- scenes ------------------------------------------------------------------------------------------
@@ -164,7 +166,7 @@ def scenes_build(
         "auto", "--up-axis", help="up axis of imported meshes: auto | y | z (auto: Y for GLB/glTF)"
     ),
     force: bool = typer.Option(False, help="rebuild houses that already exist"),
-    workers: int = typer.Option(0, help="processes (0 = all cores)"),
+    workers: int = typer.Option(0, help=WORKERS_HELP),
     strict: bool = typer.Option(False, help="fail (instead of warn) on disconnected free space"),
 ):
     """Build procedural houses (or import floorplan meshes: `--from-mesh A.obj B.glb` or just
@@ -294,7 +296,7 @@ def eval_cmd(
     ),
     mask: str = typer.Option("", help="message components to ablate: x_h,x_t,x_l,x_d,x_p,x_p20,x_p50"),
     verbaliser: str = VERBALISER_OPT,
-    workers: int = typer.Option(2),
+    workers: int = typer.Option(2, help=f"{WORKERS_HELP}; 1 runs in this process"),
     record: int = typer.Option(0, help="write rerun recordings of K episodes"),
     out: Path = typer.Option(None, help="result folder (default runs/eval/<policy>)"),
     scenes: Path = SCENES_OPT,
@@ -349,7 +351,7 @@ def collect_cmd(
         "--val-houses",
         help="houses held out for validation: a count K or a fraction < 1 (default 0.125)",
     ),
-    workers: int = typer.Option(1, help="worker processes (one shard per worker and chunk)"),
+    workers: int = typer.Option(1, help=f"{WORKERS_HELP}; 1 runs in this process; one shard per chunk"),
     chunk_size: int = typer.Option(
         None,
         "--chunk-size",
@@ -634,7 +636,7 @@ _TRAIN_COMMON = {
     "bc_steps": typer.Option(1_000_000, "--bc-steps", help="DAgger warm-start steps (0: pure PPO)"),
     "ppo_steps": typer.Option(0, "--ppo-steps", help="PPO steps after the warm start"),
     "num_envs": typer.Option(4, "--num-envs", help="envs per rank"),
-    "workers": typer.Option(2, "--workers", help="env worker processes per rank"),
+    "workers": typer.Option(2, "--workers", help=f"env {WORKERS_HELP}; per rank"),
     "num_humans": typer.Option(2, "--num-humans"),
     "seed": typer.Option(0, "--seed"),
     "bc_lr": typer.Option(5e-4, "--bc-lr"),
@@ -798,7 +800,7 @@ def bench_env_cmd(
 @user_errors
 def bench_collect_cmd(
     instances: int = typer.Option(200_000),
-    workers: int = typer.Option(None, help="worker processes (default: all cores)"),
+    workers: int = typer.Option(0, help=WORKERS_HELP),
     every: int = typer.Option(None, help="sample every k steps (default 5)"),
     scenes: Path = SCENES_OPT,
 ):
@@ -816,7 +818,7 @@ def bench_train_cmd(
     core: str = typer.Option("gru", help="gru | lstm"),
     hidden: int = typer.Option(128, help="recurrent core width"),
     num_envs: int = typer.Option(8, "--num-envs", help="envs (one rank)"),
-    workers: int = typer.Option(2, help="env worker processes"),
+    workers: int = typer.Option(2, help=f"env {WORKERS_HELP}"),
     rollout: int = typer.Option(128, help="steps per env per update"),
     updates: int = typer.Option(8, help="timed PPO updates"),
     warmup: int = typer.Option(2, help="untimed updates first (spawn, compiles, caches)"),

@@ -10,6 +10,7 @@ from __future__ import annotations
 import functools
 from pathlib import Path
 
+from commnav.cores import resolve_workers
 from commnav.eval.overrides import task_overrides
 from commnav.eval.runner import run_evaluation
 from commnav.eval.spec import EvalConfigError, EvalSpec
@@ -159,7 +160,7 @@ def evaluate(
         comm_mode=comm,
         mask=mask_names,
         verbaliser=verbaliser or "",
-        workers=workers,
+        workers=resolve_workers(workers),
         record=record,
         task=task,
         task_sources={

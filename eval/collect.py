@@ -39,6 +39,7 @@ from pathlib import Path
 import numba
 import numpy as np
 
+from commnav.cores import resolve_workers
 from commnav.tasks import comm_data as cd
 
 MODES = ("sampled", "encounters")
@@ -124,8 +125,8 @@ def check_options(opt: CollectOptions) -> None:
         raise CollectError(f"--instances must be >= 1 (got {opt.instances})")
     if opt.every < 1:
         raise CollectError(f"--every must be >= 1 step (got {opt.every})")
-    if opt.workers < 1:
-        raise CollectError(f"--workers must be >= 1 (got {opt.workers})")
+    if opt.workers < 0:
+        raise CollectError(f"--workers must be >= 0 (got {opt.workers}): 0 means one per CPU core")
     if opt.chunk_size is not None and opt.chunk_size < 1:
         raise CollectError(f"--chunk-size must be >= 1 (got {opt.chunk_size})")
     if opt.split == "test":
@@ -716,7 +717,7 @@ def collect(opt: CollectOptions) -> dict:
     cd.write_manifest(root, manifest)
     done = sum(s["count"] for s in done_shards)
     total = sum(c[2] for c in chunks)
-    workers = max(1, min(opt.workers, len(todo)))
+    workers = max(1, min(resolve_workers(opt.workers), len(todo)))
     t0, cpu0 = time.perf_counter(), time.process_time()
     cpu = [0.0]
     with _Progress(opt.progress, total, done) as bar:

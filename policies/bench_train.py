@@ -24,6 +24,8 @@ import tempfile
 import time
 from pathlib import Path
 
+from commnav.cores import resolve_workers
+
 #: The paper's training speed: DD-PPO, about 390 env-steps/s on 4 A100 GPUs (its "Policy Training").
 PAPER_STEPS_PER_S = 390.0
 PAPER_CAVEAT = (
@@ -83,7 +85,7 @@ def bench_train(
     args = PPOArgs(
         total_steps=total * rollout * num_envs,
         num_envs=num_envs,
-        workers=workers,
+        workers=resolve_workers(workers),
         rollout=rollout,
         save_every=total + 1,  # no sync point inside the timed window (one reset at the start)
         bf16=bf16,

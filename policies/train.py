@@ -24,6 +24,7 @@ from pathlib import Path
 
 import torch
 
+from commnav.cores import resolve_workers
 from commnav.policies.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from commnav.policies.dagger import (
     CHECKPOINT_KIND,
@@ -148,8 +149,9 @@ def train(
         raise ValueError(f"unknown learned policy {policy!r}: choose one of {', '.join(POLICY_INPUTS)}")
     if bc_steps < 0 or ppo_steps < 0 or bc_steps + ppo_steps == 0:
         raise ValueError("--bc-steps and --ppo-steps must be >= 0 and not both 0")
-    if num_envs < 1 or workers < 1:
-        raise ValueError(f"--num-envs and --workers must be >= 1 (got {num_envs}, {workers})")
+    if num_envs < 1:
+        raise ValueError(f"--num-envs must be >= 1 (got {num_envs})")
+    workers = resolve_workers(workers)
     if policy in COMM_POLICIES and _init_state is None:
         raise ValueError(
             f"policy {policy!r} reads a frozen COMM: train it with `commnav finetune --from CKPT --policy "

@@ -21,6 +21,7 @@ import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from commnav.cores import resolve_workers
 from commnav.fileio import atomic_write_bytes
 from commnav.scenes.builder import HOUSE_FILES, build_house, content_hash, json_bytes
 from commnav.scenes.config import (
@@ -125,8 +126,7 @@ def build_scenes(
     The returned dict also holds "built" and "skipped" (names), which are not written to disk.
     """
     out = Path(out) if out is not None else default_scenes_root()
-    if workers < 0:
-        raise ValueError(f"workers must be >= 0 (got {workers}): 0 uses all cores")
+    workers = resolve_workers(workers)
     jobs = (
         _import_jobs(from_mesh, scale, up_axis, strict) if from_mesh else _generated_jobs(split, count, seed)
     )
@@ -134,7 +134,7 @@ def build_scenes(
     for job in jobs:
         job.update(out=str(out), force=bool(force))
 
-    n_proc = min(len(jobs), workers or os.cpu_count() or 1)
+    n_proc = min(len(jobs), workers)
     started = time.perf_counter()
     results: list[dict] = []
     manifest: dict = {}

@@ -289,3 +289,89 @@ def test_eval_extends_a_run_to_more_episodes(built_scenes_root, episode_set, tmp
     assert (out / "episodes.jsonl").read_text().startswith(first)  # the first row kept, not rerun
     timing = json.loads((out / "results.json").read_text())["timing"]
     assert (timing["episodes_resumed"], timing["episodes_run"]) == (1, 1)
+
+
+# --- --workers 0 -------------------------------------------------------------------------------------------
+def _commands_with_workers():
+    import typer.main
+
+    group = typer.main.get_command(app)
+
+    def walk(cmd, path):
+        if hasattr(cmd, "commands"):
+            for name, sub in cmd.commands.items():
+                yield from walk(sub, [*path, name])
+        else:
+            yield " ".join(path), {p.name: p for p in cmd.params}
+
+    return {path: params["workers"] for path, params in walk(group, []) if "workers" in params}
+
+
+def test_workers_zero_is_documented_alike_in_every_command():
+    from commnav_cli.main import WORKERS_HELP
+
+    found = _commands_with_workers()
+    assert {"eval", "collect", "train", "finetune", "scenes build", "bench collect"} <= set(found)
+    for path, param in found.items():
+        assert WORKERS_HELP in (param.help or ""), path
+
+
+def test_workers_zero_means_one_per_core_in_eval_collect_and_train(built_scenes_root, episode_set, tmp_path):
+    """eval, collect and train refused --workers 0 ('must be >= 1'); scenes build took it as all cores."""
+    from commnav.cores import resolve_workers, usable_cores
+
+    assert resolve_workers(0) == usable_cores() and resolve_workers(3) == 3
+    with pytest.raises(ValueError, match="--workers must be an integer >= 0.*0 means one per CPU core"):
+        resolve_workers(-1)
+    short = ["--set", "max_episode_steps=40", "--set", "episode_success_steps=40"]
+    out = tmp_path / "eval"
+    result = runner.invoke(
+        app,
+        [
+            "eval",
+            "--policy",
+            "random",
+            "--episodes",
+            "1",
+            "--workers",
+            "0",
+            "--scenes",
+            str(built_scenes_root),
+        ]
+        + ["--episode-set", str(episode_set), *short, "--out", str(out)],
+    )
+    assert result.exit_code == 0, (result.output, result.exception)
+    assert json.loads((out / "results.json").read_text())["config"]["workers"] == usable_cores()
+    result = runner.invoke(
+        app,
+        [
+            "collect",
+            "--out",
+            str(tmp_path / "comm"),
+            "--instances",
+            "20",
+            "--val-houses",
+            "0",
+            "--workers",
+            "0",
+        ]
+        + ["--scenes", str(built_scenes_root), "--no-progress"],
+    )
+    assert result.exit_code == 0, (result.output, result.exception)
+    # train: --workers 0 passes its check; the next one (a COMM policy needs finetune) answers instead.
+    one_line_error(["train", "--policy", "comm", "--workers", "0", "--out", str(tmp_path / "t")], "finetune")
+    one_line_error(
+        [
+            "eval",
+            "--policy",
+            "random",
+            "--episodes",
+            "1",
+            "--workers",
+            "-1",
+            "--scenes",
+            str(built_scenes_root),
+        ]
+        + ["--episode-set", str(episode_set), "--out", str(tmp_path / "e2")],
+        "--workers must be an integer >= 0",
+    )
