@@ -145,7 +145,9 @@ class EvalSpec:
         self._validate_seeds()
         self._validate_episodes()
         if self.comm_mode not in COMM_MODES:
-            raise EvalConfigError(f"unknown comm_mode {self.comm_mode!r}: choose one of {list(COMM_MODES)}")
+            raise EvalConfigError(
+                f"unknown comm_mode {self.comm_mode!r} (--comm-mode): choose one of {', '.join(COMM_MODES)}"
+            )
         known = list(known_masks)
         unknown = [m for m in self.mask if m not in known]
         if unknown:
@@ -154,13 +156,13 @@ class EvalSpec:
             raise EvalConfigError(f"mask {self.mask} repeats a name: list each component once")
         if self.mask and self.comm_mode == "none":
             raise EvalConfigError(
-                f"mask {self.mask} given with comm_mode 'none': masks apply to messages; "
-                "pick a comm_mode or drop the mask"
+                f"--mask {','.join(self.mask)} given with --comm-mode none: masks apply to messages; "
+                "pick a --comm-mode or drop --mask"
             )
         if self.verbaliser:
             if self.comm_mode != "language":
                 raise EvalConfigError(
-                    f"verbaliser {self.verbaliser!r} given with comm_mode {self.comm_mode!r}: verbalisers "
+                    f"--verbaliser {self.verbaliser} given with --comm-mode {self.comm_mode}: verbalisers "
                     "speak only in --comm-mode language"
                 )
             try:
@@ -170,7 +172,7 @@ class EvalSpec:
         if not isinstance(self.workers, int) or self.workers < 1:
             raise EvalConfigError(f"workers must be an integer >= 1 (got {self.workers!r})")
         if not isinstance(self.record, int) or self.record < 0:
-            raise EvalConfigError(f"record must be an integer >= 0 (got {self.record!r})")
+            raise EvalConfigError(f"--record must be an integer >= 0 (got {self.record!r})")
         if not (
             isinstance(self.human_speed_scale, int | float)
             and self.human_speed_scale > 0
@@ -185,10 +187,10 @@ class EvalSpec:
 
     def _validate_seeds(self) -> None:
         if not self.seeds:
-            raise EvalConfigError("no evaluation seeds: give at least one seed (e.g. seeds=[0])")
+            raise EvalConfigError("no evaluation seeds: run at least one (--seeds 1, the default)")
         bad = [s for s in self.seeds if not isinstance(s, int) or isinstance(s, bool) or s < 0]
         if bad:
-            raise EvalConfigError(f"seeds must be non-negative integers (bad: {bad})")
+            raise EvalConfigError(f"evaluation seeds must be non-negative integers (bad: {bad})")
         if len(set(self.seeds)) != len(self.seeds):
             raise EvalConfigError(f"seeds {self.seeds} repeat a value: each seed once")
 

@@ -190,6 +190,8 @@ def bench_geodesic(
     from rich.console import Console
     from rich.table import Table
 
+    if n_queries < 1:
+        raise ValueError(f"--queries must be >= 1 (got {n_queries})")
     grid, name = _load(source)
     rng = np.random.default_rng(seed)
     builds = []

@@ -189,11 +189,11 @@ def _generated_jobs(split: str, count: int | None, seed: int) -> list[dict]:
     elif split in SPLITS:
         splits = (split,)
     else:
-        raise ValueError(f"unknown split '{split}': use all, {', '.join(SPLITS)}")
+        raise ValueError(f"unknown --split '{split}': use all, {', '.join(SPLITS)}")
     if count is not None and count < 0:
-        raise ValueError(f"count must be >= 0 (got {count})")
+        raise ValueError(f"--count must be >= 0 (got {count})")
     if not isinstance(seed, int) or seed < 0:
-        raise ValueError(f"seed must be a non-negative integer (got {seed!r})")
+        raise ValueError(f"--seed must be a non-negative integer (got {seed!r})")
     jobs = []
     for s in splits:
         n = DEFAULT_SPLIT_COUNTS[s] if count is None else count

@@ -509,7 +509,9 @@ def bench_env(
 
     unknown = [b for b in backends if b not in DEPTH_BACKENDS]
     if unknown:
-        raise ValueError(f"unknown depth backend(s) {unknown}: choose from {list(DEPTH_BACKENDS)}")
+        raise ValueError(f"unknown --backend(s) {unknown}: choose from {list(DEPTH_BACKENDS)}")
+    if num_envs < 1 or steps < 1:
+        raise ValueError(f"--num-envs and --steps must be >= 1 (got {num_envs}, {steps})")
     backends = tuple(dict.fromkeys((*backends, REFERENCE_BACKEND)))  # the reference is always there
     main = backends[0]
     if "gl" in backends:

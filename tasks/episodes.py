@@ -361,6 +361,8 @@ def build_episode_set_file(
 
     if count < 1:
         raise EpisodeSetError(f"--count must be >= 1 (got {count})")
+    if not isinstance(seed, int) or seed < 0:
+        raise EpisodeSetError(f"--seed must be a non-negative integer (got {seed!r})")
     root = Path(scenes_root) if scenes_root is not None else default_scenes_root()
     split, names = select_houses(root, split, houses)
     scenes = [load_scene(root / n) for n in names]

@@ -375,3 +375,47 @@ def test_workers_zero_means_one_per_core_in_eval_collect_and_train(built_scenes_
         + ["--episode-set", str(episode_set), "--out", str(tmp_path / "e2")],
         "--workers must be an integer >= 0",
     )
+
+
+# --- errors name the CLI's flags ---------------------------------------------------------------------------
+def test_errors_name_cli_flags_not_keyword_arguments(built_scenes_root, episode_set, tmp_path):
+    """Each used to print a Python name (seeds=[0], record, count, num_envs, comm_mode) or a traceback."""
+    ev = [
+        "eval",
+        "--policy",
+        "explorer",
+        "--episodes",
+        "1",
+        "--workers",
+        "1",
+        "--scenes",
+        str(built_scenes_root),
+    ]
+    ev += ["--episode-set", str(episode_set), "--out", str(tmp_path / "e")]
+    for args, fragment in [
+        ([*ev, "--seeds", "0"], "--seeds 1"),
+        ([*ev, "--record", "-1"], "--record must be"),
+        ([*ev, "--comm-mode", "telepathy"], "(--comm-mode): choose one of none, structured, language"),
+        ([*ev, "--comm-mode", "none", "--mask", "x_h"], "--mask x_h given with --comm-mode none"),
+        ([*ev, "--verbaliser", "precise"], "--verbaliser precise given with --comm-mode none"),
+        (["scenes", "build", "--out", str(tmp_path / "s"), "--count", "-1"], "--count must be >= 0"),
+        (["scenes", "build", "--out", str(tmp_path / "s"), "--seed", "-1"], "--seed must be"),
+        (["scenes", "build", "--out", str(tmp_path / "s"), "--split", "bogus"], "unknown --split 'bogus'"),
+        (
+            [
+                "episodes",
+                "build",
+                "--scenes",
+                str(built_scenes_root),
+                "--seed",
+                "-1",
+                "--out",
+                str(tmp_path / "x"),
+            ],
+            "--seed must be",
+        ),
+        (["bench", "env", "--scenes", str(built_scenes_root), "--num-envs", "0"], "--num-envs and --steps"),
+        (["bench", "geodesic", "--queries", "0"], "--queries must be >= 1"),
+    ]:
+        line = one_line_error(args, fragment)
+        assert not any(f"{name}=" in line for name in ("seeds", "record", "num_envs", "count", "seed")), line
