@@ -189,7 +189,7 @@ def _generated_jobs(split: str, count: int | None, seed: int) -> list[dict]:
     elif split in SPLITS:
         splits = (split,)
     else:
-        raise ValueError(f"unknown --split '{split}': use all, {', '.join(SPLITS)}")
+        raise ValueError(f"unknown split '{split}' (--split): use all, {', '.join(SPLITS)}")
     if count is not None and count < 0:
         raise ValueError(f"--count must be >= 0 (got {count})")
     if not isinstance(seed, int) or seed < 0:

@@ -400,7 +400,7 @@ def test_errors_name_cli_flags_not_keyword_arguments(built_scenes_root, episode_
         ([*ev, "--verbaliser", "precise"], "--verbaliser precise given with --comm-mode none"),
         (["scenes", "build", "--out", str(tmp_path / "s"), "--count", "-1"], "--count must be >= 0"),
         (["scenes", "build", "--out", str(tmp_path / "s"), "--seed", "-1"], "--seed must be"),
-        (["scenes", "build", "--out", str(tmp_path / "s"), "--split", "bogus"], "unknown --split 'bogus'"),
+        (["scenes", "build", "--out", str(tmp_path / "s"), "--split", "bogus"], "'bogus' (--split)"),
         (
             [
                 "episodes",
