@@ -195,11 +195,12 @@ def scenes_show(
     name: str,
     scenes: Path = SCENES_OPT,
     root: Path = typer.Option(None, "--root", hidden=True, help="old name of --scenes"),
+    out: Path = typer.Option(None, "--out", help="preview PNG to write (default runs/scenes/<house>.png)"),
 ):
-    """Print a house's metadata and write its top-down preview PNG."""
+    """Print a house's metadata and write its top-down preview PNG, with a colour legend."""
     from commnav.scenes.catalog import show_scene
 
-    meta, png = show_scene(name, scenes or root)
+    meta, png = show_scene(name, scenes or root, out or Path("runs/scenes") / f"{Path(name).name}.png")
     typer.echo(json.dumps({k: v for k, v in meta.items() if k != "boxes"}, indent=2))
     typer.echo(f"preview: {png}")
 

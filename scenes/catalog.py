@@ -425,11 +425,21 @@ def list_scenes(root: Path | str | None = None, split: str | None = None, load: 
     return [load_scene(root / n) for n in names] if load else names
 
 
-def show_scene(name_or_path: str | Path, root: Path | str | None = None) -> tuple[dict, Path]:
-    """(meta dict, preview.png path) of a house given by folder path or by name under `root`
-    (default `default_scenes_root()`)."""
+def show_scene(
+    name_or_path: str | Path, root: Path | str | None = None, out: Path | str | None = None
+) -> tuple[dict, Path]:
+    """(meta dict, preview path) of a house given by folder path or by name under `root` (default
+    `default_scenes_root()`): with `out`, a preview with a colour legend written there
+    (`preview.render_preview_with_legend`), else the house's own preview.png."""
+    from commnav.scenes.preview import render_preview_with_legend
+
     candidate = Path(name_or_path)
     root = Path(root) if root is not None else default_scenes_root()
     folder = candidate if candidate.is_dir() else root / str(name_or_path)
     scene = load_scene(folder)
-    return scene.meta, folder / "preview.png"
+    if out is None:
+        return scene.meta, folder / "preview.png"
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write_bytes(out, render_preview_with_legend(folder, scene.meta))
+    return scene.meta, out

@@ -4,6 +4,8 @@ Walls are dark, furniture brown, navigable floor white, floor too close to obsta
 outside darker; doorways green (wide openings light green), closed outer doors orange; the robot
 spawn red, human spawns blue;
 a 1 m grid over the floor and a 1 m scale bar with the house name underneath.
+`render_preview_with_legend` adds a key to those colours below (what `commnav scenes show` writes; the
+house folder's own preview.png stays without it, as it is part of the house's content hash).
 `render_topdown_state` draws the same plan with the robot and humans where they are now.
 """
 
@@ -62,6 +64,75 @@ def render_preview(folder: Path, meta: dict) -> bytes:
         ppc,
         f"{meta.get('name', '')}  {meta.get('free_area', 0):.1f} m2 navigable",
     )
+    buf = io.BytesIO()
+    image.save(buf, format="PNG", optimize=False)
+    return buf.getvalue()
+
+
+#: The legend's entries: (colour key, label), in reading order; door kinds only when the house has one.
+_LEGEND = (
+    ("wall", "wall"),
+    ("furniture", "furniture"),
+    ("navigable", "navigable floor"),
+    ("floor", "floor too close to obstacles"),
+    ("outside", "outside"),
+    ("door", "doorway"),
+    ("opening", "wide opening"),
+    ("outer", "outer door"),
+    ("closed_door", "closed outer door"),
+    ("robot", "robot spawn"),
+    ("human", "human spawns"),
+)
+_DOOR_KEYS = ("door", "opening", "outer")
+_SWATCH = 10
+_LEGEND_ROW = 16
+
+
+def legend_entries(meta: dict) -> list[tuple[str, str]]:
+    """(colour key, label) of what the preview of `meta` can show: door kinds and closed doors only
+    where the house has them, spawns only when it has spawns."""
+    doors = {d.get("kind", "door") for d in meta.get("doors", [])}
+    boxes = {b["kind"] for b in meta.get("boxes", [])}
+    spawn = bool(meta.get("spawn"))
+    out = []
+    for key, label in _LEGEND:
+        if key in _DOOR_KEYS and key not in doors:
+            continue
+        if key == "closed_door" and "door" not in boxes:
+            continue
+        if key in ("robot", "human") and not spawn:
+            continue
+        same = next((i for i, (k, _) in enumerate(out) if _COLORS[k] == _COLORS[key]), None)
+        if same is None:
+            out.append((key, label))
+        else:  # one swatch per colour (open and closed outer doors share one)
+            out[same] = (out[same][0], f"{out[same][1]} / {label}")
+    return out
+
+
+def render_preview_with_legend(folder: Path, meta: dict) -> bytes:
+    """PNG bytes: `render_preview` with a colour key underneath (entries wrap to the image width)."""
+    plan = Image.open(io.BytesIO(render_preview(folder, meta))).convert("RGB")
+    font = ImageFont.load_default()
+    entries = legend_entries(meta)
+    probe = ImageDraw.Draw(plan)
+    widths = [_SWATCH + 6 + int(probe.textlength(label, font=font)) + 14 for _, label in entries]
+    rows, x = [[]], 8
+    for entry, width in zip(entries, widths, strict=True):
+        if rows[-1] and x + width > plan.width:
+            rows.append([])
+            x = 8
+        rows[-1].append((entry, x))
+        x += width
+    image = Image.new("RGB", (plan.width, plan.height + len(rows) * _LEGEND_ROW + 6), _COLORS["footer"])
+    image.paste(plan, (0, 0))
+    draw = ImageDraw.Draw(image)
+    for r, row in enumerate(rows):
+        y = plan.height + 3 + r * _LEGEND_ROW
+        for (key, label), x in row:
+            box = [x, y + 2, x + _SWATCH, y + 2 + _SWATCH]
+            draw.rectangle(box, fill=_COLORS[key], outline=_COLORS["text"])
+            draw.text((x + _SWATCH + 6, y + 1), label, fill=_COLORS["text"], font=font)
     buf = io.BytesIO()
     image.save(buf, format="PNG", optimize=False)
     return buf.getvalue()

@@ -419,3 +419,29 @@ def test_errors_name_cli_flags_not_keyword_arguments(built_scenes_root, episode_
     ]:
         line = one_line_error(args, fragment)
         assert not any(f"{name}=" in line for name in ("seeds", "record", "num_envs", "count", "seed")), line
+
+
+# --- scenes show: a legend ---------------------------------------------------------------------------------
+def test_scenes_show_writes_a_preview_with_a_legend(built_scenes_root, tmp_path, monkeypatch):
+    import numpy as np
+    from PIL import Image
+
+    from commnav.scenes.preview import _COLORS, legend_entries
+
+    house = built_scenes_root / "train_000"
+    stored = (house / "preview.png").read_bytes()
+    monkeypatch.chdir(tmp_path)
+    result = runner.invoke(app, ["scenes", "show", "train_000", "--scenes", str(built_scenes_root)])
+    assert result.exit_code == 0, (result.output, result.exception)
+    png = tmp_path / "runs" / "scenes" / "train_000.png"
+    assert result.stdout.strip().splitlines()[-1] == "preview: runs/scenes/train_000.png"
+    plan_height = Image.open(house / "preview.png").height
+    image = np.asarray(Image.open(png).convert("RGB"))
+    legend = image[plan_height:]
+    assert legend.shape[0] >= 16, "a legend strip under the plan"
+    meta = json.loads((house / "meta.json").read_text())
+    keys = [k for k, _ in legend_entries(meta)]
+    assert {"wall", "furniture", "navigable", "door", "robot", "human"} <= set(keys)
+    for key in keys:
+        assert (legend == _COLORS[key]).all(axis=-1).sum() >= 50, f"no {key} swatch in the legend"
+    assert (house / "preview.png").read_bytes() == stored  # part of the house's content hash: untouched
