@@ -34,8 +34,8 @@ def test_every_slow_entry_names_an_existing_test():
 
 def test_make_test_runs_every_test():
     recipe = (ROOT / "Makefile").read_text().split("\ntest:", 1)[1].split("\n\n", 1)[0]
-    pytest_lines = [line for line in recipe.splitlines() if "pytest" in line]
-    assert pytest_lines and not any("-m" in line.split() for line in pytest_lines), recipe
+    pytest_args = [line.split("pytest", 1)[1].split() for line in recipe.splitlines() if "pytest" in line]
+    assert pytest_args and not any("-m" in args or "-k" in args for args in pytest_args), recipe
 
 
 def test_the_fast_subset_is_documented():
