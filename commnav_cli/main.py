@@ -76,9 +76,31 @@ def _show_warning(message, category, filename, lineno, file=None, line=None) -> 
 _PYTHON_SHOWWARNING = warnings.showwarning
 
 
+#: Exit code of a command stopped by Ctrl-C (128 + SIGINT, as shells report it).
+INTERRUPTED_EXIT = 130
+INTERRUPTED_RESUME = "interrupted: rerun with --resume"
+INTERRUPTED_RERUN = "interrupted: rerun the same command to resume (finished work is kept)"
+INTERRUPTED = "interrupted"
+
+
+def resumes_on_rerun(fn):
+    """Marks a command that picks up where it stopped when rerun as it was (eval: its episode log;
+    scenes build: the houses already built), for the Ctrl-C line of `user_errors`."""
+    fn.interrupted_message = INTERRUPTED_RERUN
+    return fn
+
+
+def _interrupted_message(fn) -> str:
+    if "resume" in inspect.signature(fn).parameters:
+        return INTERRUPTED_RESUME
+    return getattr(fn, "interrupted_message", INTERRUPTED)
+
+
 def user_errors(fn):
     """Bad input becomes one clear line and exit code 2; everything else (RuntimeErrors from torch or
-    NCCL, a failed episode, a library's own ValueError) propagates with its traceback (exit code 1)."""
+    NCCL, a failed episode, a library's own ValueError) propagates with its traceback (exit code 1).
+    Ctrl-C prints one line saying how to continue (`_interrupted_message`) and exits 130."""
+    interrupted = _interrupted_message(fn)
 
     @functools.wraps(fn)
     def wrapper(*args, **kwargs):
@@ -86,6 +108,9 @@ def user_errors(fn):
             with warnings.catch_warnings():
                 warnings.showwarning = _show_warning
                 return fn(*args, **kwargs)
+        except KeyboardInterrupt:
+            typer.echo(interrupted, err=True)
+            raise typer.Exit(INTERRUPTED_EXIT) from None
         except (*USER_VALUE_ERRORS, *USER_PATH_ERRORS) as e:
             if not is_user_error(e):
                 raise
@@ -113,11 +138,14 @@ SPLIT_OPT = typer.Option(
 )
 SET_OPT = typer.Option(None, "--set", help="a task constant, key=value (repeatable), e.g. sight_range=4.0")
 CONFIG_OPT = typer.Option(None, "--config", help="task constants from a JSON or TOML file")
+#: What --workers means, in every command (commnav/cores.py).
+WORKERS_HELP = "worker processes; 0 = one per CPU core (the same in every command)"
 
 
 # --- scenes ------------------------------------------------------------------------------------------
 @scenes_app.command("build")
 @user_errors
+@resumes_on_rerun
 def scenes_build(
     meshes: list[Path] = typer.Argument(
         None, help="floorplan meshes to import (same as --from-mesh; several may follow one flag)"
@@ -138,7 +166,7 @@ def scenes_build(
         "auto", "--up-axis", help="up axis of imported meshes: auto | y | z (auto: Y for GLB/glTF)"
     ),
     force: bool = typer.Option(False, help="rebuild houses that already exist"),
-    workers: int = typer.Option(0, help="processes (0 = all cores)"),
+    workers: int = typer.Option(0, help=WORKERS_HELP),
     strict: bool = typer.Option(
         False, help="fail (instead of warn) on disconnected free space or floor left outdoors (imports)"
     ),
@@ -176,11 +204,12 @@ def scenes_show(
     name: str,
     scenes: Path = SCENES_OPT,
     root: Path = typer.Option(None, "--root", hidden=True, help="old name of --scenes"),
+    out: Path = typer.Option(None, "--out", help="preview PNG to write (default runs/scenes/<house>.png)"),
 ):
-    """Print a house's metadata and write its top-down preview PNG."""
+    """Print a house's metadata and write its top-down preview PNG, with a colour legend."""
     from commnav.scenes.catalog import show_scene
 
-    meta, png = show_scene(name, scenes or root)
+    meta, png = show_scene(name, scenes or root, out or Path("runs/scenes") / f"{Path(name).name}.png")
     typer.echo(json.dumps({k: v for k, v in meta.items() if k != "boxes"}, indent=2))
     typer.echo(f"preview: {png}")
 
@@ -257,6 +286,7 @@ def view_episode(
 # --- evaluation ------------------------------------------------------------------------------------------
 @app.command("eval")
 @user_errors
+@resumes_on_rerun
 def eval_cmd(
     policy: str = typer.Option(
         ...,
@@ -264,7 +294,9 @@ def eval_cmd(
         "or a checkpoint PATH.pt",
     ),
     checkpoint: Path = typer.Option(None, help="the learned policy's checkpoint (.pt)"),
-    episodes: int = typer.Option(400),
+    episodes: int = typer.Option(
+        400, help="the set's first N episodes; a larger N into the same --out extends that run (reused)"
+    ),
     split: str = SPLIT_OPT,
     seeds: int = typer.Option(1),
     num_humans: int = typer.Option(None, "--num-humans", help="humans per episode (default 2)"),
@@ -274,7 +306,7 @@ def eval_cmd(
     ),
     mask: str = typer.Option("", help="message components to ablate: x_h,x_t,x_l,x_d,x_p,x_p20,x_p50"),
     verbaliser: str = VERBALISER_OPT,
-    workers: int = typer.Option(2),
+    workers: int = typer.Option(2, help=f"{WORKERS_HELP}; 1 runs in this process"),
     record: int = typer.Option(0, help="write rerun recordings of K episodes"),
     out: Path = typer.Option(None, help="result folder (default runs/eval/<policy>)"),
     scenes: Path = SCENES_OPT,
@@ -329,7 +361,7 @@ def collect_cmd(
         "--val-houses",
         help="houses held out for validation: a count K or a fraction < 1 (default 0.125)",
     ),
-    workers: int = typer.Option(1, help="worker processes (one shard per worker and chunk)"),
+    workers: int = typer.Option(1, help=f"{WORKERS_HELP}; 1 runs in this process; one shard per chunk"),
     chunk_size: int = typer.Option(
         None,
         "--chunk-size",
@@ -458,7 +490,9 @@ def report_cmd(result_dirs: list[Path], out: Path = typer.Option(Path("runs/repo
 @user_errors
 def plot_training_cmd(
     runs: list[Path] = typer.Argument(..., help="training run folders (holding train_log.jsonl)"),
-    out: Path = typer.Option(None, "--out", help="PNG path (default RUN/learning_curves.png)"),
+    out: Path = typer.Option(
+        None, "--out", help="a .png path, or a folder to write learning_curves.png into (default RUN/)"
+    ),
 ):
     """Learning curves (S, ES, SPS, losses, steps/s against env steps) of one or more training runs."""
     from commnav.eval.training_plot import plot_training
@@ -560,7 +594,7 @@ _TRAIN_OPTIONS = {
     "num_envs": (int, typer.Option(None, "--num-envs", help="envs per rank (default 4)"), "num_envs"),
     "workers": (
         int,
-        typer.Option(None, "--workers", help="env worker processes per rank (default 2)"),
+        typer.Option(None, "--workers", help=f"env {WORKERS_HELP} per rank (default 2)"),
         "workers",
     ),
     "num_humans": (
@@ -796,7 +830,7 @@ def bench_env_cmd(
 @user_errors
 def bench_collect_cmd(
     instances: int = typer.Option(200_000),
-    workers: int = typer.Option(None, help="worker processes (default: all cores)"),
+    workers: int = typer.Option(0, help=WORKERS_HELP),
     every: int = typer.Option(None, help="sample every k steps (default 5)"),
     scenes: Path = SCENES_OPT,
 ):
@@ -814,7 +848,7 @@ def bench_train_cmd(
     core: str = typer.Option("gru", help="gru | lstm"),
     hidden: int = typer.Option(128, help="recurrent core width"),
     num_envs: int = typer.Option(8, "--num-envs", help="envs (one rank)"),
-    workers: int = typer.Option(2, help="env worker processes"),
+    workers: int = typer.Option(2, help=f"env {WORKERS_HELP}"),
     rollout: int = typer.Option(128, help="steps per env per update"),
     updates: int = typer.Option(8, help="timed PPO updates"),
     warmup: int = typer.Option(2, help="untimed updates first (spawn, compiles, caches)"),

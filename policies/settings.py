@@ -23,6 +23,7 @@ from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 
 from commnav import typed
+from commnav.cores import resolve_workers
 from commnav.fileio import atomic_write_bytes
 from commnav.policies.dagger import DAggerArgs
 from commnav.policies.nets import POLICY_INPUTS, NetConfig
@@ -74,7 +75,7 @@ class TrainSettings:
     num_envs: int = 4
     """Envs per rank (DAgger and PPO)."""
     workers: int = 2
-    """Env worker processes per rank."""
+    """Env worker processes per rank (0: one per usable CPU core)."""
     num_humans: int = 2
     """People in each episode."""
     seed: int = 0
@@ -102,8 +103,12 @@ class TrainSettings:
             )
         if self.bc_steps < 0 or self.ppo_steps < 0 or self.bc_steps + self.ppo_steps == 0:
             raise SettingError("--bc-steps and --ppo-steps must be >= 0 and not both 0")
-        if self.num_envs < 1 or self.workers < 1:
-            raise SettingError(f"--num-envs and --workers must be >= 1 (got {self.num_envs}, {self.workers})")
+        if self.num_envs < 1:
+            raise SettingError(f"--num-envs must be >= 1 (got {self.num_envs})")
+        try:  # --workers 0: one per usable core, as in every command (recorded as the count it gave)
+            object.__setattr__(self, "workers", resolve_workers(self.workers))
+        except ValueError as exc:
+            raise SettingError(str(exc)) from None
         if self.num_humans < 0:
             raise SettingError(f"--num-humans must be >= 0 (got {self.num_humans})")
         try:

@@ -21,6 +21,7 @@ import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from commnav.cores import resolve_workers
 from commnav.fileio import atomic_write_bytes
 from commnav.scenes.builder import HOUSE_FILES, build_house, content_hash, json_bytes
 from commnav.scenes.config import (
@@ -130,8 +131,7 @@ def build_scenes(
     A build in which every house fails leaves no folder it created behind.
     """
     out = Path(out) if out is not None else default_scenes_root()
-    if workers < 0:
-        raise ValueError(f"workers must be >= 0 (got {workers}): 0 uses all cores")
+    workers = resolve_workers(workers)
     if max_door_width is not None and not from_mesh:
         raise ValueError("--max-door-width applies to imported meshes only: pass --from-mesh too")
     door = MAX_OUTER_DOOR_WIDTH if max_door_width is None else float(max_door_width)
@@ -150,7 +150,7 @@ def build_scenes(
     for job in jobs:
         job.update(out=str(out), force=bool(force))
 
-    n_proc = min(len(jobs), workers or os.cpu_count() or 1)
+    n_proc = min(len(jobs), workers)
     started = time.perf_counter()
     results: list[dict] = []
     manifest: dict = {}
@@ -207,11 +207,11 @@ def _generated_jobs(split: str, count: int | None, seed: int) -> list[dict]:
     elif split in SPLITS:
         splits = (split,)
     else:
-        raise ValueError(f"unknown split '{split}': use all, {', '.join(SPLITS)}")
+        raise ValueError(f"unknown split '{split}' (--split): use all, {', '.join(SPLITS)}")
     if count is not None and count < 0:
-        raise ValueError(f"count must be >= 0 (got {count})")
+        raise ValueError(f"--count must be >= 0 (got {count})")
     if not isinstance(seed, int) or seed < 0:
-        raise ValueError(f"seed must be a non-negative integer (got {seed!r})")
+        raise ValueError(f"--seed must be a non-negative integer (got {seed!r})")
     jobs = []
     for s in splits:
         n = DEFAULT_SPLIT_COUNTS[s] if count is None else count
@@ -467,11 +467,21 @@ def list_scenes(root: Path | str | None = None, split: str | None = None, load: 
     return [load_scene(root / n) for n in names] if load else names
 
 
-def show_scene(name_or_path: str | Path, root: Path | str | None = None) -> tuple[dict, Path]:
-    """(meta dict, preview.png path) of a house given by folder path or by name under `root`
-    (default `default_scenes_root()`)."""
+def show_scene(
+    name_or_path: str | Path, root: Path | str | None = None, out: Path | str | None = None
+) -> tuple[dict, Path]:
+    """(meta dict, preview path) of a house given by folder path or by name under `root` (default
+    `default_scenes_root()`): with `out`, a preview with a colour legend written there
+    (`preview.render_preview_with_legend`), else the house's own preview.png."""
+    from commnav.scenes.preview import render_preview_with_legend
+
     candidate = Path(name_or_path)
     root = Path(root) if root is not None else default_scenes_root()
     folder = candidate if candidate.is_dir() else root / str(name_or_path)
     scene = load_scene(folder)
-    return scene.meta, folder / "preview.png"
+    if out is None:
+        return scene.meta, folder / "preview.png"
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write_bytes(out, render_preview_with_legend(folder, scene.meta))
+    return scene.meta, out
