@@ -27,8 +27,10 @@ import multiprocessing as mp
 import os
 import queue
 import shutil
+import tempfile
 import time
 import traceback
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
@@ -337,8 +339,6 @@ class _ShardWriter:
     called, in chunk order, once a shard is on disk; leaving the block waits for the last write."""
 
     def __init__(self, root, worker: int, done):
-        from concurrent.futures import ThreadPoolExecutor
-
         self.root, self.worker, self.done = root, worker, done
         self.pool = ThreadPoolExecutor(1, thread_name_prefix="shard-writer")
         self.pending = None
@@ -635,7 +635,6 @@ def bench_collect(
 ) -> dict:
     """Sampled-mode instances/s (all workers, wall clock incl. start-up and writing) and a one-process
     profile of where an instance's time goes."""
-    import tempfile
 
     from commnav.scenes.catalog import default_scenes_root, list_scenes
     from commnav.tasks.config import TaskConfig

@@ -9,7 +9,7 @@ model, then two non-learned references computed on the first structured run's va
   walking speed); with x_h = 0 nothing was seen, so it falls back to the mean-target guess;
 - the mean target position: the mean train target (in the speaker frame), separately for x_h = 1 and 0.
 
-Targets checked (issue 9): every structured COMM beats both references on mean error for x_h = 1 and for
+Targets checked (docs/COMM.md): every structured COMM beats both references on mean error for x_h = 1 and for
 x_h = 0 separately; COMM_L on colloquial utterances has a mean error within 25% of COMM_L on precise
 ones, with a two-sided Wilcoxon signed-rank test on the instances both were evaluated on (Mann-Whitney U
 when they share none). Same inputs -> byte-identical files (no timestamps in the PNG).
@@ -37,7 +37,7 @@ REPORT_MD, REPORT_JSON, REPORT_PNG = "comm_report.md", "comm_report.json", "comm
 RUN_FILE, PREDICTIONS_FILE = "comm_run.json", "val_predictions.npz"  # = policies.pretrain_comm's names
 #: The paper's mean target-prediction errors (Fig. 4 text, HSSD houses): x_h = 1 and x_h = 0.
 PAPER_ERRORS_M = {"x_h=1": 2.52, "x_h=0": 3.8}
-#: Colloquial COMM_L must be within this factor of precise COMM_L (issue 9).
+#: Colloquial COMM_L must be within this factor of precise COMM_L (docs/LANGUAGE.md).
 COLLOQUIAL_TOLERANCE = 1.25
 SPLITS = ("x_h=1", "x_h=0", "all")
 _COLOURS = {"structured": ["#0068c9", "#4c9be8", "#003d75"], "precise": "#d80027", "colloquial": "#00a34a"}
@@ -213,7 +213,7 @@ def markdown(entries: list[dict], targets: list[dict]) -> str:
         f"| ≈{PAPER_ERRORS_M['x_h=0']} | | |"
     )
     if targets:
-        lines += ["\n## Targets (issue 9)\n", "| target | result | pass |", "|---|---|---|"]
+        lines += ["\n## Targets\n", "| target | result | pass |", "|---|---|---|"]
         lines += [f"| {t['target']} | {t['result']} | {'yes' if t['pass'] else 'NO'} |" for t in targets]
     lines.append(f"\n![errors]({REPORT_PNG})\n")
     lines.append(

@@ -33,7 +33,7 @@ DEFAULT_TIMEOUT_S = 600.0
 
 
 def sync_seed(seed: int, rank: int, index: int) -> int:
-    """The seed of a sync point (TRAIN_CONTRACT item 7): a function of (run seed, rank, update index)
+    """The seed of a sync point (docs/DESIGN.md "Sync points"): a function of (run seed, rank, update index)
     only, so an uninterrupted run and one resumed from the checkpoint at ``index`` re-seed alike.
 
     A 31-bit value less a margin, so ``seed + i`` for every env i of a vector env stays a valid seed."""

@@ -375,7 +375,7 @@ class ActorCritic(nn.Module):
         mean = self.actor(core_out)
         return torch.distributions.Normal(mean, self.log_std.exp().expand_as(mean))
 
-    # --- the contract (docs: TRAIN_CONTRACT item 3) ---
+    # --- the contract (docs/DESIGN.md "Training") ---
     def forward_step(self, obs, state, episode_start):
         """One step: (mean, value, new_state, core_out)."""
         keep = 1.0 - episode_start.float().view(-1, 1)

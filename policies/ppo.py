@@ -30,7 +30,7 @@ or saved; ``last.pt`` stays the last good checkpoint.
 
 Defaults are Habitat's DD-PPO settings (docs/TASK.md §11): lr 2.5e-4, clip 0.2, rollout 128, gamma 0.99,
 GAE 0.95, value coef 0.5, entropy 1e-4, max grad norm 0.2; epochs 2 and minibatches 2 as Habitat's
-ddppo_pointnav config. Choices beyond them (README "Choices and deviations"): rewards scaled by the
+ddppo_pointnav config. Choices beyond them (docs/TRAINING.md "PPO's choices"): rewards scaled by the
 running std of the return (``norm_reward``: CommNav's returns are ~20x Habitat PointNav's, and with
 max_grad_norm 0.2 the critic's gradient crowded out the actor's), advantages normalised over the
 rollout (Habitat's ``use_normalized_advantage`` is off by default), and truncated episodes

@@ -112,7 +112,6 @@ def _env_fns(
 
 def _obs_space(spec: TrainEnvSpec, keys) -> tuple[dict, dict, dict]:
     """The student's observation spaces (one probe env: exact shapes), their shapes, the task config."""
-    from dataclasses import replace
 
     env = replace(spec, teacher=None)()
     try:
@@ -379,8 +378,6 @@ def _keys(policy, net_cfg):
 
 
 def fns_no_teacher(spec: TrainEnvSpec, n: int) -> list:
-    from dataclasses import replace
-
     return [replace(spec, teacher=None)] * n
 
 

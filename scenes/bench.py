@@ -9,6 +9,9 @@ from __future__ import annotations
 
 import math
 import os
+import subprocess
+import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -150,9 +153,6 @@ print(t1 - t0, (t3 - t2) - (t4 - t3))
 def jit_costs() -> dict:
     """CPU seconds to compile the kernels with an empty numba cache, and to load them from the cache, each
     in a fresh process (the first use of every API minus a second, warm use); plus the module import."""
-    import subprocess
-    import sys
-    import tempfile
 
     out = {}
     with tempfile.TemporaryDirectory() as cache:

@@ -8,6 +8,7 @@ world position of the grid's lower-left corner. Saved as ``navgrid.npy`` (uint8,
 
 from __future__ import annotations
 
+import io
 import json
 from dataclasses import dataclass
 from pathlib import Path
@@ -117,8 +118,6 @@ class NavGrid:
 
     # --- persistence --------------------------------------------------------------------------
     def save(self, folder: Path, stem: str = "navgrid") -> None:
-        import io
-
         folder = Path(folder)
         buf = io.BytesIO()
         np.save(buf, self.free.astype(np.uint8))

@@ -35,9 +35,13 @@ from __future__ import annotations
 import multiprocessing as mp
 import os
 import platform
+import queue
+import resource
 import sys
+import tempfile
 import time
 from collections import defaultdict
+from pathlib import Path
 
 import numpy as np
 
@@ -276,7 +280,6 @@ def _independent_worker(
 def _get_result(results, procs, poll_s: float = 2.0):
     """The next result a worker process puts on `results`; raises (instead of waiting forever) when a
     worker died without one."""
-    import queue
 
     while True:
         try:
@@ -415,7 +418,6 @@ def sample_import_mesh():
 def build_import_house(root) -> str:
     """Build `sample_import_mesh()` into the folder `root` (as `commnav scenes build --from-mesh`
     would); returns the house name."""
-    from pathlib import Path
 
     from commnav.scenes.builder import build_house
 
@@ -432,8 +434,6 @@ def _rss_mb() -> tuple[float, float]:
             fields = dict(line.split(":", 1) for line in f)
         return int(fields["VmRSS"].split()[0]) / 1024, int(fields["VmHWM"].split()[0]) / 1024
     except OSError:
-        import resource
-
         peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
         return peak, peak
 
@@ -498,7 +498,6 @@ def bench_env(
     the houses of `episode_set`, the named `houses`, or every house of a folder of imports). The first
     backend is the one measured in depth (3 humans, imported house, all cores, memory); speeds are
     compared with `raycast` (added if missing)."""
-    import tempfile
 
     from rich.console import Console
     from rich.table import Table

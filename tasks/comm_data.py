@@ -1,4 +1,4 @@
-"""The communication dataset (issue 9): one instance = a bystander's S and where the target really is.
+"""The communication dataset (docs/COMM.md): one instance = a bystander's S and where the target really is.
 
 Frames (docs/TASK.md §1): every spatial field of an instance is in the SPEAKER's egocentric frame at the
 instance's step (origin at its ground position, +x its heading, +y its left, +z up; world z kept), exactly
@@ -37,6 +37,7 @@ import json
 import math
 import os
 import shutil
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -364,7 +365,6 @@ def compare_instances(stored: dict, simulated: dict) -> dict[str, float]:
 def sampled_episode(scene, geodesic, cfg, seed: int):
     """The episode of a sampled-mode instance (``episode`` = its seed): the task's own sampler, then nobody
     minds the robot (the crowd-only simulation has none)."""
-    from dataclasses import replace
 
     from commnav.tasks.episodes import sample_episode
 
@@ -378,7 +378,6 @@ def replay_sampled(manifest: dict, stored: dict, scenes_root=None) -> dict:
     """`message_instance` in the real env at a sampled-mode instance's step: the episode rebuilt from (house,
     seed) with the instance's target, the robot parked (every human ignores it, so the crowd is the crowd-only
     simulation's), stepped through the one step path (`CommNavWorld.step`)."""
-    from dataclasses import replace
 
     from dm_control import mjcf
 

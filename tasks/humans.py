@@ -27,7 +27,7 @@ Stuck (no ``waypoint_tolerance`` of path progress for ``cfg.human_stuck_time``):
 goal once, then draw a new goal. The planner does not see the robot or the other humans, so a human
 stuck against one of them (a robot parked in a doorway, two people meeting in one) would be sent
 straight back into it, and ORCA, a local method, holds it there: a parked robot pinned humans for whole
-episodes (issue 7). So neither the re-plan nor the new goal may lead into a disc the stuck human is in
+episodes (docs/TASK.md §3). So neither the re-plan nor the new goal may lead into a disc the stuck human is in
 contact with; if both would, the human walks off to the farthest visible free point that leads away
 from it (then draws goals as usual; it may come back once the way is clear).
 

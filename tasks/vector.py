@@ -15,7 +15,7 @@ gymnasium's own AsyncVectorEnv (one env per process; its main process merges eve
 and deep-copies the observations each step, which on 2 cores costs about a CommNav step) is not a mode:
 `gymnasium_async_vector_env` builds it for `commnav bench env`'s comparison only.
 
-The contract, the same in every mode (docs/DESIGN.md "Vector envs"; the trainers stand on it):
+The contract, the same in every mode (docs/ENV.md "Vector envs"; the trainers stand on it):
 - Auto-reset is gymnasium's SAME_STEP mode: an env whose episode ended in a step is reset inside that
   step; the observation (and the `info_keys` values) returned for it are the new episode's first ones.
 - `infos` holds only the keys named in `info_keys`, gymnasium style: `infos[k]` stacked over envs, shape

@@ -1,4 +1,4 @@
-"""`commnav collect` and the communication dataset (issue 9): both modes end to end, resume after a kill,
+"""`commnav collect` and the communication dataset (docs/COMM.md): both modes end to end, resume after a kill,
 corrupt / truncated / missing shards, instances replayed against the simulator, the split by house."""
 
 from __future__ import annotations
@@ -397,7 +397,7 @@ def test_small_collection_uses_every_house(three_houses, tmp_path):
 
 def _reference_episode(sim, seed: int, every: int, n_out: int) -> dict:
     """The crowd-only episode the way collect ran it before the block kernel: the comm rules and the
-    emission called once per step (issue 9's first version, kept here as the reference)."""
+    emission called once per step (the first version, kept here as the reference)."""
     from commnav.tasks.comm_sampled import NO_ROBOT, _comm_update, _emit, sampled_episode
 
     cfg = sim.cfg

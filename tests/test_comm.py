@@ -63,7 +63,7 @@ def test_egocentric_frame_axes_and_inverse():
 
 
 def test_angle_wrapping_and_pose_transforms_have_one_home():
-    """tasks/frames.py is the only place that wraps angles (issue 7 section 3): no inline copies."""
+    """tasks/frames.py is the only place that wraps angles (docs/TASK.md §6): no inline copies."""
     import re
     from pathlib import Path
 

@@ -124,7 +124,7 @@ def test_front_ends_agree_up_to_the_horizon(built_scenes_root):
 
 
 def test_readme_composer_example_truncates_at_the_horizon(built_scenes_root):
-    """README "The task": composer.Environment(env.unwrapped.task) as written, no time_limit."""
+    """README "Python API": composer.Environment(env.unwrapped.task) as written, no time_limit."""
     env = gym.make(
         "CommNav-v0",
         scenes_root=str(built_scenes_root),

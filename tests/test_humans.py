@@ -597,7 +597,7 @@ def test_pair_gate_within_rounding_is_decided_in_python():
 
 
 def test_a_parked_robot_does_not_pin_a_human():
-    """Issue 7: a robot parked in the doorway of a small room held the human in it pressed against the
+    """A robot parked in the doorway of a small room held the human in it pressed against the
     robot for most of the episode (ORCA stops it at contact; the stuck rule re-planned the same path,
     then drew goals that are nearly all behind the robot). Now it walks off and keeps drawing goals."""
     X, Y = 9.0, 4.0

@@ -1,4 +1,4 @@
-"""Code layout rules (docs: /README "What is where"): packages in layers, one home per shared helper.
+"""Code layout rules (README "What is where"): packages in layers, one home per shared helper.
 
 Layers, top to bottom: commnav_cli -> commnav.eval -> commnav.policies -> commnav.tasks -> commnav.scenes
 -> commnav (shared utilities). A module may import its own package and the ones below it, never one above
@@ -169,3 +169,27 @@ def test_env_and_catalog_list_the_same_houses(built_scenes_root, tmp_path):
         assert env._scene_names == list_scenes(root, "test")
     finally:
         env.close()
+
+
+def test_standard_library_imports_sit_at_the_module_top():
+    """An import inside a function needs a reason (start-up cost of a heavy library, a spawned worker,
+    an import cycle); the standard library never is one, so its imports go to the module header."""
+    import sys
+
+    lazy = []
+    for package in LAYERS:
+        for name, path in _modules(package).items():
+            for node in ast.walk(ast.parse(path.read_text())):
+                if not isinstance(node, ast.FunctionDef | ast.AsyncFunctionDef):
+                    continue
+                for sub in ast.walk(node):
+                    if isinstance(sub, ast.Import):
+                        mods = [a.name for a in sub.names]
+                    elif isinstance(sub, ast.ImportFrom) and sub.level == 0 and sub.module:
+                        mods = [sub.module]
+                    else:
+                        continue
+                    lazy += [
+                        f"{name}:{sub.lineno} {m}" for m in mods if m.split(".")[0] in sys.stdlib_module_names
+                    ]
+    assert not lazy, lazy

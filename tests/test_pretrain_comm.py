@@ -1,5 +1,6 @@
-"""COMM / COMM_L pretraining (issue 9): end-to-end tiny runs on a synthetic dataset in the collect layout,
-resume, the NaN guard, checkpoint errors, the offline text encoder, encoder shapes, the report files."""
+"""COMM / COMM_L pretraining (docs/COMM.md): end-to-end tiny runs on a synthetic dataset in the collect
+layout, resume, the NaN guard, checkpoint errors, the offline text encoder, encoder shapes,
+the report files."""
 
 from __future__ import annotations
 

@@ -140,7 +140,7 @@ def test_walkthrough_runs_as_written(tmp_path):
 
 
 #: Docs that the README links and that other work in progress adds; an entry goes once the file is in.
-EXPECTED_ELSEWHERE = ("docs/DEVELOPING.md",)
+EXPECTED_ELSEWHERE = ()
 
 
 def _anchors(markdown: str) -> set[str]:

@@ -1,6 +1,6 @@
 """Third-party-style floor plans through `commnav scenes build --from-mesh`, as a user runs them: front
 doors, closed storerooms, hollow columns, courtyards, yards, wrong up axes and units, several formats.
-Each test here failed on the importer before issue 7 (see the comments)."""
+Each test here failed on an earlier importer (see the comments)."""
 
 from __future__ import annotations
 

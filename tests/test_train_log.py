@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import io
 import json
+import time
 
 import pytest
 
@@ -101,6 +102,13 @@ def test_phases_share_one_step_axis_across_a_resume(tmp_path):
     for r in rows(3):
         log.log_update({**r, "phase": "ppo"})
     log.close()
+    # TensorBoard reads a folder's event files in name order, and a name is <creation second>.<host>.
+    # <pid>.<writer counter>: two writers of one process in the same second sort by the counter as text
+    # (".10" before ".9"), which reads the resumed file first. A real resume comes seconds after the
+    # run's first writer; here the test must wait for the next second to be one.
+    start = int(time.time())
+    while int(time.time()) == start:
+        time.sleep(0.05)
     log = TrainLog(tmp_path, resume=True)
     log.rewind(update=0, steps=256, phase="ppo")
     for r in rows(3, start=1):

@@ -1,4 +1,4 @@
-"""Bit-for-bit --resume (TRAIN_CONTRACT item 7) on the real CommNav env: a run stopped after its first
+"""Bit-for-bit --resume (docs/DESIGN.md "Sync points") on the real CommNav env: a run stopped after its first
 checkpoint and resumed ends with exactly the weights (and log) of the uninterrupted run."""
 
 from __future__ import annotations

@@ -1,7 +1,7 @@
 """S -> utterance (docs/TASK.md §6, language mode): the bystander's voices.
 
 A verbaliser is a callable ``v(fields, rng) -> str``: ``fields`` is a ``tasks.comm.Message`` (the env)
-or a dict of one instance's S arrays (a dataset row, issue 9 data contract); ``rng`` a numpy
+or a dict of one instance's S arrays (a dataset row, docs/COMM.md); ``rng`` a numpy
 Generator that picks the phrasing (same fields and rng state -> same sentence). Masked components are
 left out instead of verbalised as zeros. None of them names a room, by design (paper Sec. III-B).
 

@@ -108,7 +108,7 @@ def read_fields(obj) -> SFields:
         if missing:
             raise ValueError(
                 f"instance lacks S field(s) {missing}: pass a dict with x_h, x_t, x_l, x_d, x_p "
-                "(tasks/verbalise, the issue 9 data contract)"
+                "(tasks/verbalise, docs/COMM.md)"
             )
         masked = parse_mask(obj.get("masked", ()))
         x_h, x_t, x_l, x_d = obj["x_h"], obj["x_t"], obj["x_l"], obj["x_d"]

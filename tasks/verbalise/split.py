@@ -1,4 +1,4 @@
-"""``verbalise_split``: the language subset of a structured dataset, as JSONL (issue 9 data contract).
+"""``verbalise_split``: the language subset of a structured dataset, as JSONL (docs/LANGUAGE.md).
 
 One row per chosen instance, in index order:
 ``{"index", "split", "house", "verbaliser", "seed", "utterance", "x_h", "target"}``. The ``n`` rows
