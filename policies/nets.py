@@ -38,6 +38,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from commnav.tasks import comm as comm_lib
+from commnav.tasks.env_spec import COMM, DEPTH, DETECTOR, HUMANS_HISTORY, SCAN_DEPTH, SCAN_DETECTOR
 from commnav.tasks.frames import relative_pose_floats, to_world_xy
 
 __all__ = [
@@ -119,9 +120,9 @@ def env_requirements(policy: str, net_cfg: NetConfig) -> dict:
 def obs_keys(policy: str, net_cfg: NetConfig) -> tuple[str, ...]:
     """The observation keys the network reads (everything else in obs is ignored)."""
     check_policy(policy)
-    keys = ["scan_depth", "scan_detector"] if net_cfg.encoder == "scan" else ["depth", "detector"]
+    keys = [SCAN_DEPTH, SCAN_DETECTOR] if net_cfg.encoder == "scan" else [DEPTH, DETECTOR]
     keys += ["gps_compass", "prev_action", "target_identified"]
-    branch_keys = {"message": "comm", "social": "humans_history", "comm_estimate": COMM_ESTIMATE_KEY}
+    branch_keys = {"message": COMM, "social": HUMANS_HISTORY, "comm_estimate": COMM_ESTIMATE_KEY}
     keys += [branch_keys[b] for b in POLICY_INPUTS[policy]]
     return tuple(keys)
 
@@ -165,7 +166,7 @@ class ScanEncoder(nn.Module):
         self.net = _mlp([3 * width, embed, embed])
 
     def forward(self, obs: dict[str, torch.Tensor]) -> torch.Tensor:
-        depth = obs["scan_depth"]
+        depth = obs[SCAN_DEPTH]
         det = _detector_onehot(obs["scan_detector"])  # (N, W, 2)
         x = torch.cat([depth.unsqueeze(-1), det], dim=-1).flatten(1)
         return self.net(x)
@@ -205,7 +206,7 @@ class CNNEncoder(nn.Module):
         self.head = nn.Sequential(nn.Flatten(), nn.Linear(n, embed), nn.ReLU())
 
     def forward(self, obs: dict[str, torch.Tensor]) -> torch.Tensor:
-        depth = obs["depth"][..., 0]  # (N, H, W)
+        depth = obs[DEPTH][..., 0]  # (N, H, W)
         det = _detector_onehot(obs["detector"][..., 0])  # (N, H, W, 2)
         x = torch.cat([depth.unsqueeze(1), det.permute(0, 3, 1, 2)], dim=1)
         return self.head(self.body(x))
@@ -242,7 +243,7 @@ class MessageBranch(_Branch):
         self.net = nn.Sequential(_mlp([dim, embed]), nn.Linear(embed, out))
 
     def forward(self, obs):
-        x = obs["comm"] * self.scale
+        x = obs[COMM] * self.scale
         x = torch.cat(
             [x[:, : self.age], x[:, self.age : self.age + 1].clamp(max=AGE_CLIP), x[:, self.age + 1 :]], 1
         )
@@ -257,7 +258,7 @@ class SocialBranch(_Branch):
         self.net = nn.Sequential(_mlp([history * 4, embed, embed]), nn.Linear(embed, out))
 
     def forward(self, obs):
-        h = obs["humans_history"]  # (N, K, T, 3)
+        h = obs[HUMANS_HISTORY]  # (N, K, T, 3)
         x = torch.cat([h[..., :2] * DIST_SCALE, torch.cos(h[..., 2:]), torch.sin(h[..., 2:])], dim=-1)
         return self.net(x.flatten(2)).mean(dim=1)
 
@@ -301,11 +302,11 @@ class ActorCritic(nn.Module):
         spaces = obs_space.spaces if hasattr(obs_space, "spaces") else obs_space
         E, H = net_cfg.embed, net_cfg.hidden
         if net_cfg.encoder == "scan":
-            self._need(spaces, "scan_depth", "obs_mode 'scan'")
-            self.encoder = ScanEncoder(spaces["scan_depth"].shape[0], E)
+            self._need(spaces, SCAN_DEPTH, "obs_mode 'scan'")
+            self.encoder = ScanEncoder(spaces[SCAN_DEPTH].shape[0], E)
         else:
             self._need(spaces, "depth", "obs_mode 'depth'")
-            h, w = spaces["depth"].shape[:2]
+            h, w = spaces[DEPTH].shape[:2]
             self.encoder = CNNEncoder(h, w, E, net_cfg.cnn_channels)
         base = E + 4 + 2 + 1  # encoder, pose (dx, dy, cos, sin), prev_action, target_identified
         self.fuse = nn.Linear(base, H)
@@ -316,8 +317,8 @@ class ActorCritic(nn.Module):
                 dim = spaces["comm"].shape[0]
                 self.branches[b] = MessageBranch(dim, (dim - 13) // 3, E, H)
             elif b == "social":
-                self._need(spaces, "humans_history", "privileged=True")
-                self.branches[b] = SocialBranch(spaces["humans_history"].shape[1], E, H)
+                self._need(spaces, HUMANS_HISTORY, "privileged=True")
+                self.branches[b] = SocialBranch(spaces[HUMANS_HISTORY].shape[1], E, H)
             else:
                 self.branches[b] = CommEstimateBranch(E, H)
         rnn = nn.GRU if net_cfg.core == "gru" else nn.LSTM
@@ -459,9 +460,9 @@ class CommFeature:
             meta = np.asarray(obs["comm_meta"])
             if meta[0] < 0.5 or meta[1] != 0:
                 return None
-            est = self.estimator.estimate_text(str(obs["comm"]))
+            est = self.estimator.estimate_text(str(obs[COMM]))
             return est, meta[2:5], 1.0
-        c = np.asarray(obs["comm"], dtype=np.float32)
+        c = np.asarray(obs[COMM], dtype=np.float32)
         L = self.layout
         if c[L["valid"]][0] < 0.5 or c[L["age"]][0] != 0:
             return None
