@@ -273,6 +273,9 @@ def eval_cmd(
     set_: list[str] = SET_OPT,
     config: Path = CONFIG_OPT,
     force: bool = typer.Option(False, help="overwrite a result folder holding a different run"),
+    strict: bool = typer.Option(
+        False, help="fail (instead of warn and skip) on a house that cannot host an episode"
+    ),
 ):
     """Evaluate a policy on a fixed episode set; writes results.json, episodes.csv, summary.md."""
     from commnav.eval.api import evaluate
@@ -298,6 +301,7 @@ def eval_cmd(
         config_file=config,
         set_items=set_ or (),
         force=force,
+        strict=strict,
     )
     typer.echo((out / "summary.md").read_text())
 

@@ -16,7 +16,13 @@ from commnav.eval.spec import EvalConfigError, EvalSpec
 from commnav.policies import is_checkpoint_path, load_policy
 from commnav.policies.base import MapView, Policy
 from commnav.tasks.config import TaskConfig
-from commnav.tasks.episodes import DEFAULT_EPISODE_COUNT, SAMPLING_FIELDS, resolve_episode_set, scene_hashes
+from commnav.tasks.episodes import (
+    DEFAULT_EPISODE_COUNT,
+    SAMPLING_FIELDS,
+    resolve_episode_set,
+    scene_hashes,
+    skipped_houses,
+)
 
 
 def _task_config(config_or_env) -> TaskConfig:
@@ -57,6 +63,7 @@ def make_eval_env(config: dict, scenes_root: str, policy, with_images: bool = Fa
         privileged=policy.privileged,
         scenes_root=scenes_root,
         split="all",
+        scene_names=config.get("houses"),
         task_overrides=task,
     )
 
@@ -97,6 +104,7 @@ def evaluate(
     set_items: list[str] | tuple[str, ...] = (),
     force: bool = False,
     progress: bool = True,
+    strict: bool = False,
 ) -> dict:
     """`commnav eval`: run `policy` (a scripted name, a learned name with `checkpoint`, or a .pt path:
     policies.load_policy) on the first `episodes` episodes of the set `resolve_episode_set`
@@ -106,7 +114,8 @@ def evaluate(
     Task constants: `config_file` (JSON/TOML) then `set_items` ("key=value"), see eval/overrides.py;
     `num_humans` / `human_speed` (the paper's study axes) may come from either or from their own
     arguments (defaults 2 and 1.0), but not from both with different values. Both sources and the
-    resolved task config are recorded in results.json."""
+    resolved task config are recorded in results.json. Houses of the folder that cannot host an episode
+    are skipped with a warning and recorded ("skipped_houses"); `strict` makes one an error."""
     from commnav.scenes.catalog import default_scenes_root
     from commnav.tasks.comm import parse_mask
 
@@ -144,6 +153,7 @@ def evaluate(
         houses=houses,
         count=episodes,
         log=print if progress else None,
+        strict=strict,
     )
     hashes = scene_hashes(scenes_root)
     comm = comm_mode or instance.comm_mode
@@ -167,6 +177,7 @@ def evaluate(
             "set": list(set_items),
         },
         episode_set=set_path.name,
+        skipped_houses=skipped_houses(eps),
         label=policy
         + (f" [{verbaliser}]" if verbaliser else "")
         + (f" -{','.join(mask_names)}" if mask_names else ""),

@@ -61,6 +61,9 @@ class EvalSpec:
     task_sources: dict = field(default_factory=dict)
     #: A learned policy's checkpoint file ("" for none): its bytes (sha256) are part of the identity.
     checkpoint: str = ""
+    #: Houses of the scene folder left out of the episode set, name -> why (recorded only: the episodes
+    #: themselves are in the identity).
+    skipped_houses: dict = field(default_factory=dict)
 
     # --- derived ---------------------------------------------------------------------------------
     @property
@@ -89,6 +92,8 @@ class EvalSpec:
             "comm_mode": self.comm_mode,
             "mask": list(self.mask),
             "verbaliser": self.verbaliser,
+            # The env opens only these houses (another house of the folder may not host an episode).
+            "houses": sorted({ep["scene"] for ep in self.episodes}),
         }
 
     def jobs(self) -> list[tuple[int, dict]]:
@@ -111,6 +116,7 @@ class EvalSpec:
             # Only when chosen, so runs without one keep their config hash.
             **({"verbaliser": self.verbaliser} if self.verbaliser else {}),
             **({"checkpoint": self.checkpoint} if self.checkpoint else {}),
+            **({"skipped_houses": dict(self.skipped_houses)} if self.skipped_houses else {}),
             "task_overrides": dict(self.task),
             "task_sources": dict(self.task_sources),
             "workers": self.workers,
@@ -123,7 +129,7 @@ class EvalSpec:
         ident = {
             k: v
             for k, v in self.to_dict().items()
-            if k not in ("workers", "record", "label", "task_sources", "checkpoint")
+            if k not in ("workers", "record", "label", "task_sources", "checkpoint", "skipped_houses")
         }
         ident["task"] = _jsonable(self.task_config().to_dict())
         ident["policy_checkpoint_sha256"] = _file_sha256(self.checkpoint or self.policy)

@@ -10,12 +10,14 @@ from __future__ import annotations
 import hashlib
 import json
 import math
+import warnings
 from pathlib import Path
 
 import numpy as np
 
 from commnav.fileio import atomic_write_bytes
 from commnav.scenes import config as scene_cfg
+from commnav.scenes.importer import SceneWarning
 from commnav.tasks.config import TaskConfig
 from commnav.tasks.world import Episode
 
@@ -38,11 +40,20 @@ class EpisodeSetError(ValueError):
     """An episode set that cannot be used (missing, corrupt, or built for other houses)."""
 
 
+class HouseCannotHostError(EpisodeSetError):
+    """A house where no episode can be drawn (too little free space, no robot/target pair far enough)."""
+
+
+class SkippedHouseWarning(SceneWarning):
+    """A house of the folder left out of an episode set because it cannot host an episode."""
+
+
 def sample_episode(
     scene, geodesic, num_humans: int, rng: np.random.Generator, cfg: TaskConfig, episode_id: str
 ) -> Episode:
     """Robot and target >= 5 m apart (geodesic); all agents in free space, >= 1 m from each other."""
     grid = scene.navgrid
+    crowded = 0  # draws where the humans did not fit 1 m apart (for the error's reason)
     for _ in range(MAX_PLACEMENT_TRIES):
         robot = grid.sample_free(rng, 1)[0]
         humans: list[np.ndarray] = []
@@ -54,6 +65,7 @@ def sample_episode(
                     humans.append(p)
                     break
         if len(humans) < num_humans:
+            crowded += 1
             continue
         target = int(rng.integers(num_humans))
         d = geodesic.distance(robot, humans[target])
@@ -72,23 +84,94 @@ def sample_episode(
             ignore_robot=[bool(b) for b in ignore],
             human_seed=int(rng.integers(2**31 - 1)),
         )
-    raise EpisodeSetError(
-        f"house {scene.name} cannot host an episode with {num_humans} humans (no robot/target pair "
-        f">= {scene_cfg.MIN_ROBOT_TARGET_GEODESIC} m apart after "
-        f"{MAX_PLACEMENT_TRIES} tries): use a larger house"
+    why = hosting_problem(scene, geodesic, num_humans) or (
+        f"{num_humans} humans did not fit {scene_cfg.MIN_AGENT_SEPARATION} m apart in {crowded} of "
+        f"{MAX_PLACEMENT_TRIES} draws and no draw put the target >= {scene_cfg.MIN_ROBOT_TARGET_GEODESIC} m "
+        "(geodesic) from the robot"
     )
+    raise HouseCannotHostError(f"house {scene.name} cannot host an episode with {num_humans} humans: {why}")
+
+
+def hosting_problem(scene, geodesic, num_humans: int) -> str | None:
+    """Why `scene` can never host an episode (one clause naming the rule and the numbers), or None when
+    it can. Deterministic and independent of any sampling RNG: it reads the navigation grid only."""
+    grid = scene.navgrid
+    free = grid.free_area
+    footprint = float((scene.meta or {}).get("area") or 0.0)
+    # The builder refuses less than MIN_FREE_AREA; a much smaller free area than the footprint means the
+    # import lost rooms (classed outdoors, sealed), which a "larger house" would not fix.
+    lost = (
+        f"; only {free:.1f} of its {footprint:.0f} m^2 footprint is navigable: if rooms are missing, check "
+        "the import's warnings (docs/TASK.md §2.1)"
+        if footprint > 0 and free < 0.5 * footprint
+        else ""
+    )
+    if free < scene_cfg.MIN_FREE_AREA:
+        return f"its navigable free area is {free:.1f} m^2 < {scene_cfg.MIN_FREE_AREA} m^2{lost}"
+    extent = geodesic_extent(grid, geodesic)
+    if extent < scene_cfg.MIN_ROBOT_TARGET_GEODESIC:
+        return (
+            f"no robot/target pair is >= {scene_cfg.MIN_ROBOT_TARGET_GEODESIC} m apart (geodesic; its "
+            f"farthest two points are {extent:.1f} m apart, {free:.1f} m^2 navigable){lost}"
+        )
+    return None
+
+
+def geodesic_extent(grid, geodesic) -> float:
+    """The geodesic distance between the two farthest points of the navigation grid, from below (a
+    double sweep over cell centres: farthest from any cell, then farthest from that one; exact on most
+    floor plans, never more than the true extent)."""
+    cells = grid.cell_to_world(np.argwhere(grid.free))
+    if len(cells) == 0:
+        return 0.0
+    start = cells[0]
+    for _ in range(2):
+        d = geodesic.distances_from(start).at(cells)
+        d[~np.isfinite(d)] = -1.0
+        start = cells[int(np.argmax(d))]
+    return float(max(d.max(), 0.0))
 
 
 def build_episode_set(
-    scenes: list, geodesics: dict, count: int, num_humans: int, seed: int, cfg: TaskConfig, split: str
+    scenes: list,
+    geodesics: dict,
+    count: int,
+    num_humans: int,
+    seed: int,
+    cfg: TaskConfig,
+    split: str,
+    strict: bool = False,
 ) -> dict:
-    """`count` episodes spread round-robin over `scenes` (the paper: 400 over 12 test houses)."""
+    """`count` episodes spread round-robin over the `scenes` that can host one (the paper: 400 over 12
+    test houses). A house that cannot (`hosting_problem`) is left out and named with its reason under
+    "skipped" (an error with `strict`); none left is an error naming every house and why."""
     if not scenes:
         raise EpisodeSetError("no houses to sample episodes in: run `commnav scenes build` first")
+    skipped = {}
+    for s in scenes:
+        why = hosting_problem(s, geodesics[s.name], num_humans)
+        if why is not None:
+            skipped[s.name] = {"reason": why, "content_hash": s.meta.get("content_hash", "")}
+    hosts = [s for s in scenes if s.name not in skipped]
+    if not hosts:
+        raise HouseCannotHostError(
+            f"no house can host an episode with {num_humans} humans ("
+            + "; ".join(f"{n}: {v['reason']}" for n, v in skipped.items())
+            + f"): an episode needs >= {scene_cfg.MIN_FREE_AREA} m^2 navigable and a robot and target "
+            f">= {scene_cfg.MIN_ROBOT_TARGET_GEODESIC} m apart (geodesic): add larger houses"
+        )
+    if skipped and strict:
+        name, first = next(iter(skipped.items()))
+        raise HouseCannotHostError(
+            f"house {name} cannot host an episode with {num_humans} humans ({first['reason']}) and "
+            "--strict makes that an error: fix or remove the house, or run without --strict to skip it"
+        )
+    # The houses' own RNG stream is the same as when every house hosts: a set with nothing skipped has
+    # the bytes it always had (the shipped sets).
     rng = np.random.default_rng([seed, num_humans, EPISODE_SET_VERSION])
     episodes = []
     for i in range(count):
-        scene = scenes[i % len(scenes)]
+        scene = hosts[i % len(hosts)]
         ep = sample_episode(
             scene, geodesics[scene.name], num_humans, rng, cfg, episode_id=f"{split}-h{num_humans}-{i:04d}"
         )
@@ -99,9 +182,15 @@ def build_episode_set(
         "num_humans": num_humans,
         "seed": seed,
         "count": count,
-        "scenes": {s.name: s.meta.get("content_hash", "") for s in scenes},
+        "scenes": {s.name: s.meta.get("content_hash", "") for s in hosts},
+        **({"skipped": skipped} if skipped else {}),
         "episodes": episodes,
     }
+
+
+def skipped_houses(episode_set: dict) -> dict[str, str]:
+    """House name -> why it was left out of `episode_set` (empty when every house hosts episodes)."""
+    return {n: v["reason"] for n, v in sorted(episode_set.get("skipped", {}).items())}
 
 
 def save_episode_set(episode_set: dict, path: Path) -> Path:
@@ -226,6 +315,12 @@ def _filter_houses(episode_set: dict, houses: list[str] | None, path: Path) -> d
     if not houses:
         return episode_set
     unknown = sorted(set(houses) - set(episode_set["scenes"]))
+    skipped = skipped_houses(episode_set)
+    if unknown and unknown[0] in skipped:
+        raise HouseCannotHostError(
+            f"episode set {path.name} has no episodes in house {unknown[0]!r}: it cannot host an episode "
+            f"({skipped[unknown[0]]})"
+        )
     if unknown:
         raise EpisodeSetError(
             f"episode set {path.name} has no episodes in house {unknown[0]!r} (its houses: "
@@ -233,7 +328,7 @@ def _filter_houses(episode_set: dict, houses: list[str] | None, path: Path) -> d
         )
     keep = set(houses)
     return {
-        **episode_set,
+        **{k: v for k, v in episode_set.items() if k != "skipped"},  # the named houses all host episodes
         "scenes": {n: h for n, h in episode_set["scenes"].items() if n in keep},
         "episodes": [e for e in episode_set["episodes"] if e["scene"] in keep],
     }
@@ -247,6 +342,7 @@ def resolve_episode_set(
     houses: list[str] | None = None,
     count: int = DEFAULT_EPISODE_COUNT,
     log=None,
+    strict: bool = False,
 ) -> tuple[dict, Path]:
     """(episode set, its path) to run on the houses of `scenes_root` (default `default_scenes_root()`),
     checked against them; the set holds at least `count` episodes or it is an error.
@@ -258,6 +354,10 @@ def resolve_episode_set(
        built when missing and rebuilt (same seed) when it is stale, damaged or shorter than `count`:
        it is derived data of the houses, and sampling is prefix-stable, so a longer set starts with the
        episodes of the shorter one. `log(msg)` hears when a set is built.
+
+    Houses of the folder that cannot host an episode are left out of an own set and named with their
+    reason in its "skipped" entry and in a `SkippedHouseWarning`; with `strict` a skipped house is an
+    error, and a folder where no house can host one is always an error.
     """
     from commnav.scenes.catalog import default_scenes_root, missing_scenes_hint
 
@@ -279,8 +379,19 @@ def resolve_episode_set(
         else:
             split, names = select_houses(root, split, houses)
             path = own_episode_set_path(root, split, num_humans, names if houses else None)
-            data = _own_set(root, path, split, names, num_humans, count, hashes, log)
+            data = _own_set(root, path, split, names, num_humans, count, hashes, log, strict)
     check_scenes_match(data, hashes)
+    skipped = skipped_houses(data)
+    if skipped and strict:
+        name = next(iter(skipped))
+        raise HouseCannotHostError(
+            f"house {name} cannot host an episode with {num_humans} humans ({skipped[name]}) and --strict "
+            "makes that an error: fix or remove the house, or run without --strict to skip it"
+        )
+    for name, why in skipped.items():
+        warnings.warn(
+            f"house {name} left out of the episode set {path.name}: {why}", SkippedHouseWarning, stacklevel=2
+        )
     if count > len(data["episodes"]):
         where = f" in houses {', '.join(sorted(data['scenes']))}" if houses else ""
         raise EpisodeSetError(
@@ -314,17 +425,19 @@ def bench_houses(
     return names
 
 
-def _own_set(root, path, split, names, num_humans, count, hashes, log) -> dict:
+def _own_set(root, path, split, names, num_humans, count, hashes, log, strict=False) -> dict:
     seed = 0
     if path.is_file():
         try:
             data = load_episode_set(path)
-            fresh = data["scenes"] == {n: hashes.get(n) for n in names}
+            skipped = {n: v["content_hash"] for n, v in data.get("skipped", {}).items()}
+            drawn_on = {**data["scenes"], **skipped}  # a skipped house that changed may host now
+            fresh = drawn_on == {n: hashes.get(n) for n in names}
             if fresh and len(data["episodes"]) >= count:
                 return data
             seed = int(data.get("seed", 0))
             why = "it is shorter than asked" if fresh else "its houses changed"
-        except EpisodeSetError:
+        except (EpisodeSetError, AttributeError, KeyError, TypeError):
             why = "it was damaged"
         if log:
             log(f"rebuilding {path} ({why})")
@@ -336,11 +449,12 @@ def _own_set(root, path, split, names, num_humans, count, hashes, log) -> dict:
         scenes_root=root,
         houses=names,
         out=path,
+        strict=strict,
     )
+    data = load_episode_set(path)
     if log:
-        n = max(count, DEFAULT_EPISODE_COUNT)
-        log(f"built episode set {path} ({n} episodes in {len(names)} house(s))")
-    return load_episode_set(path)
+        log(f"built episode set {path} ({len(data['episodes'])} episodes in {len(data['scenes'])} house(s))")
+    return data
 
 
 def build_episode_set_file(
@@ -352,10 +466,12 @@ def build_episode_set_file(
     out: Path | None = None,
     cfg: TaskConfig | None = None,
     houses: list[str] | None = None,
+    strict: bool = False,
 ) -> Path:
     """`commnav episodes build`: sample a set over the houses `select_houses` picks (every house of
     `split`, or the named `houses`) and write it atomically, by default to `own_episode_set_path`
-    under the scene folder (never into the installed package)."""
+    under the scene folder (never into the installed package). Houses that cannot host an episode are
+    left out and listed under "skipped" (`build_episode_set`; an error with `strict`)."""
     from commnav.scenes.catalog import default_scenes_root, load_scene
     from commnav.scenes.geodesic import GeodesicService
 
@@ -366,5 +482,5 @@ def build_episode_set_file(
     scenes = [load_scene(root / n) for n in names]
     geodesics = {s.name: GeodesicService(s.navgrid) for s in scenes}
     cfg = cfg or TaskConfig(num_humans=num_humans)
-    episode_set = build_episode_set(scenes, geodesics, count, num_humans, seed, cfg, split)
+    episode_set = build_episode_set(scenes, geodesics, count, num_humans, seed, cfg, split, strict)
     return save_episode_set(episode_set, out or own_episode_set_path(root, split, num_humans, houses))

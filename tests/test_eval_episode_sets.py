@@ -12,12 +12,14 @@ import pytest
 from commnav.tasks import episodes as episodes_lib
 from commnav.tasks.episodes import (
     EpisodeSetError,
+    HouseCannotHostError,
     bench_houses,
     build_episode_set_file,
     load_episode_set,
     own_episode_set_path,
     resolve_episode_set,
     shipped_episode_set_path,
+    skipped_houses,
 )
 
 
@@ -121,3 +123,119 @@ def test_bench_houses(built_scenes_root, tmp_path):
     assert bench_houses(built_scenes_root, houses=["test_000"]) == ["test_000"]
     with pytest.raises(EpisodeSetError, match="not found"):
         bench_houses(tmp_path / "nowhere")
+
+
+# --- a folder with a house that cannot host an episode ------------------------------------------------
+CLOSET = "import_closet"  # 4.6 x 3.4 m: 9 m^2 navigable, but no two points 5 m apart
+
+
+def _closet_mesh(width: float = 4.6, depth: float = 3.4, wall: float = 0.2):
+    """A one-room house with a 0.9 m front door: big enough to build, too small for an episode."""
+    import trimesh
+
+    from tests.house_meshes import _box
+
+    floor = trimesh.creation.box(extents=(width, depth, 0.05))
+    floor.apply_translation((width / 2, depth / 2, -0.025))
+    walls = [
+        _box(0, 0, 1.5, wall),
+        _box(2.4, 0, width, wall),  # front door x 1.5-2.4 m
+        _box(0, depth - wall, width, depth),
+        _box(0, 0, wall, depth),
+        _box(width - wall, 0, width, depth),
+    ]
+    return trimesh.util.concatenate([floor, *walls])
+
+
+@pytest.fixture(scope="module")
+def mixed_folder(tmp_path_factory):
+    """Two imported houses: `import_my_patio` (hosts episodes) and `import_closet` (cannot)."""
+    from commnav.scenes.catalog import build_scenes
+    from tests.house_meshes import write_meshes
+
+    tmp = tmp_path_factory.mktemp("mixed")
+    meshes = write_meshes(tmp / "meshes")
+    _closet_mesh().export(str(tmp / "meshes" / "closet.obj"))
+    root = tmp / "houses"
+    build_scenes(root, from_mesh=[meshes["patio"], tmp / "meshes" / "closet.obj"], workers=1, progress=False)
+    return root
+
+
+def test_a_house_that_cannot_host_is_skipped_and_named(mixed_folder):
+    with pytest.warns(episodes_lib.SkippedHouseWarning, match=f"house {CLOSET} left out .*5.0 m apart"):
+        data, path = resolve_episode_set(mixed_folder, count=3)
+    assert data["scenes"].keys() == {"import_my_patio"}
+    assert {e["scene"] for e in data["episodes"]} == {"import_my_patio"} and len(data["episodes"]) == 400
+    why = skipped_houses(data)[CLOSET]
+    assert "no robot/target pair is >= 5.0 m apart" in why and "farthest two points are 4." in why
+    assert skipped_houses(load_episode_set(path)) == {CLOSET: why}  # recorded in the set's file
+    # Reused as it is (the skipped house's hash counts as seen), and --strict makes the skip an error.
+    stamp = path.stat().st_mtime_ns
+    with pytest.warns(episodes_lib.SkippedHouseWarning):
+        resolve_episode_set(mixed_folder, count=3)
+    assert path.stat().st_mtime_ns == stamp
+    with pytest.raises(HouseCannotHostError, match=f"house {CLOSET} cannot host .*--strict") as info:
+        resolve_episode_set(mixed_folder, count=3, strict=True)
+    assert "\n" not in str(info.value)
+    with pytest.raises(HouseCannotHostError, match=f"no episodes in house '{CLOSET}': it cannot host"):
+        resolve_episode_set(mixed_folder, episode_set=path, houses=[CLOSET], count=1)
+
+
+def test_eval_runs_the_other_houses_and_records_the_skipped_one(mixed_folder, tmp_path):
+    from commnav.eval.api import evaluate
+
+    with pytest.warns(episodes_lib.SkippedHouseWarning, match=CLOSET):
+        results = evaluate(
+            "still",
+            tmp_path / "run",
+            episodes=1,
+            scenes_root=mixed_folder,
+            workers=1,
+            set_items=["max_episode_steps=5", "episode_success_steps=5"],
+            progress=False,
+        )
+    assert [e["scene"] for e in results["episodes"]] == ["import_my_patio"]
+    saved = json.loads((tmp_path / "run" / "results.json").read_text())
+    assert CLOSET in saved["config"]["skipped_houses"]
+    assert "5.0 m apart" in saved["config"]["skipped_houses"][CLOSET]
+
+
+def test_eval_strict_names_the_skipped_house(mixed_folder, tmp_path):
+    from typer.testing import CliRunner
+
+    from commnav_cli.main import app
+
+    args = ["eval", "--policy", "still", "--episodes", "1", "--workers", "1", "--scenes", str(mixed_folder)]
+    result = CliRunner().invoke(app, [*args, "--out", str(tmp_path / "run"), "--strict"])
+    lines = result.stderr.strip().splitlines()
+    assert result.exit_code == 2 and len(lines) == 1, result.output
+    assert lines[0].startswith(f"error: house {CLOSET} cannot host an episode") and "--strict" in lines[0]
+    assert not (tmp_path / "run").exists()
+
+
+def test_a_folder_of_only_hopeless_houses_is_one_line_error(mixed_folder, tmp_path):
+    root = tmp_path / "closets"
+    shutil.copytree(mixed_folder / CLOSET, root / CLOSET)
+    with pytest.raises(HouseCannotHostError) as info:
+        resolve_episode_set(root, count=1)
+    message = str(info.value)
+    assert "\n" not in message and message.startswith("no house can host an episode with 2 humans")
+    assert f"{CLOSET}: no robot/target pair is >= 5.0 m apart" in message and "use a larger" not in message
+    assert not (root / "episodes").exists()
+
+
+def test_sampling_in_a_hopeless_house_says_why(mixed_folder):
+    import numpy as np
+
+    from commnav.scenes.catalog import load_scene
+    from commnav.scenes.geodesic import GeodesicService
+    from commnav.tasks.config import TaskConfig
+
+    scene = load_scene(mixed_folder / CLOSET)
+    geo = GeodesicService(scene.navgrid)
+    assert episodes_lib.hosting_problem(scene, geo, 2) is not None
+    assert episodes_lib.geodesic_extent(scene.navgrid, geo) < 5.0
+    with pytest.raises(HouseCannotHostError, match=f"house {CLOSET} cannot host .*farthest two points"):
+        episodes_lib.sample_episode(scene, geo, 2, np.random.default_rng(0), TaskConfig(), "e")
+    good = load_scene(mixed_folder / "import_my_patio")
+    assert episodes_lib.hosting_problem(good, GeodesicService(good.navgrid), 2) is None
