@@ -77,6 +77,11 @@ _GATE_SLACK = 1e-12
 _CONTACT_SLACK = 0.05
 #: A path that starts at contact and leaves must not count as pushing in because of rounding (m).
 _APPROACH_SLACK = 1e-3
+#: A human that gave up a goal because the robot blocked its way remembers where the robot stood, and
+#: draws its goals on its own side of it until the robot has moved this far (m) from there.
+_BLOCKED_MEMORY_RANGE = 0.3
+#: Goals such a human plans to per draw of candidates, looking for a path that does not graze the robot.
+_AVOID_TRIES = 4
 
 # Per-human state rows (one array each for floats and ints, so a kernel call passes few arguments).
 # Floats F[i]: position, velocity, yaw, best remaining path length (stuck test), goal, preferred
@@ -567,6 +572,10 @@ class HumanCrowd:
             raise TypeError(f"rng must be a numpy.random.Generator (got {type(rng).__name__})")
         self._n, self._rng, self._t = n, rng, 0
         self._robot_xy: tuple[float, float] | None = None  # known from the first step on
+        # Per human: where the robot stood when it blocked that human's way (None: not blocked), and
+        # the goal cells on the human's side of that robot (cached per robot position and region).
+        self._blocked_at: list[tuple[float, float] | None] = [None] * n
+        self._side_cells: dict = {}
         F = self._F = np.zeros((n, _NF))
         F[:, _PX], F[:, _PY] = pos[:, 0], pos[:, 1]
         F[:, _YAW] = [wrap_angle(a) for a in yaw.tolist()]
@@ -678,27 +687,80 @@ class HumanCrowd:
 
     def _new_goal(self, i: int) -> None:
         p = self._F[i, _PX : _PY + 1].copy()
+        cells = self._goal_cells(i)
+        # While the robot blocks this human's way, a goal whose path grazes the robot's disc is passed
+        # over (the first one planned is kept if every candidate's does): ORCA holds the human there.
+        avoid = [(*self._robot_xy, self._r + self._robot_r)] if cells is not self._free_cells else []
+        fallback = None
         for _ in range(_PLAN_TRIES):
-            pick = self._free_cells[self._rng.integers(0, len(self._free_cells), size=_GOAL_CANDIDATES)]
+            pick = cells[self._rng.integers(0, len(cells), size=_GOAL_CANDIDATES)]
             jitter = self._rng.uniform(-0.5, 0.5, size=(_GOAL_CANDIDATES, 2)) * self.navgrid.resolution
             cand = self.navgrid.cell_to_world(pick) + jitter
             d = np.linalg.norm(cand - p, axis=1)
             ok = np.flatnonzero(d >= self.cfg.human_goal_min_distance)
-            g = cand[ok[0]] if len(ok) else cand[int(np.argmax(d))]  # tiny house: the farthest candidate
-            if self._plan(i, (float(g[0]), float(g[1]))):
+            goals = cand[ok[:_AVOID_TRIES] if avoid else ok[:1]] if len(ok) else cand[[int(np.argmax(d))]]
+            for g in goals:  # (tiny house: the farthest candidate)
+                if not self._plan(i, (float(g[0]), float(g[1]))):
+                    continue
+                if avoid and self._pushes_into(i, avoid):
+                    fallback = fallback or (float(g[0]), float(g[1]))
+                    continue
                 self._IS[i, _REPLANNED] = self._IS[i, _IDLE] = 0
                 return
+        if fallback is not None and self._plan(i, fallback):
+            self._IS[i, _REPLANNED] = self._IS[i, _IDLE] = 0
+            return
         # Nowhere reachable (e.g. pushed into a pocket): stand still and try again after human_stuck_time.
         start = (float(p[0]), float(p[1]))
         self._F[i, _GX], self._F[i, _GY] = start
         self._set_path(i, [start, start], [0.0, 0.0])
         self._IS[i, _IDLE] = 1
 
+    def _goal_cells(self, i: int) -> np.ndarray:
+        """The free cells human i draws goals from: all of them, except while the robot still stands
+        where it blocked this human's way: then those the human reaches without passing the robot's
+        disc. (The planner does not see the robot, so a goal behind a robot parked in a doorway would
+        send the human back to press against it, one stuck time per goal, for the whole episode.)"""
+        spot = self._blocked_at[i]
+        if spot is None:
+            return self._free_cells
+        rx, ry = self._robot_xy
+        if math.hypot(rx - spot[0], ry - spot[1]) > _BLOCKED_MEMORY_RANGE:
+            self._blocked_at[i] = None  # the robot moved: the way may be open again
+            return self._free_cells
+        g = self.navgrid
+        labels, nearest = self._side_labels(spot)
+        rc = np.clip(g.world_to_cell(self._F[i, _PX : _PY + 1]), 0, np.array(g.free.shape) - 1)
+        side = int(labels[tuple(nearest[rc[0], rc[1]])])  # the human stands at contact, just outside
+        key = (spot, side)
+        if key not in self._side_cells:
+            self._side_cells[key] = np.argwhere(labels == side)
+        return self._side_cells[key]
+
+    def _side_labels(self, spot: tuple[float, float]) -> tuple[np.ndarray, np.ndarray]:
+        """Regions (4-connected, like the planner's) of the free grid with the robot's enlarged disc at
+        `spot` taken out (a cell of slack: a gap the human's centre only just fits through is closed),
+        and for every cell the nearest cell of a region."""
+        key = ("labels", spot)
+        if key not in self._side_cells:
+            g = self.navgrid
+            rows, cols = np.indices(g.free.shape)
+            x, y = g.cell_to_world(np.stack([rows, cols], axis=-1)).transpose(2, 0, 1)
+            reach = self._r + self._robot_r + g.resolution
+            open_ = g.free & (np.hypot(x - spot[0], y - spot[1]) > reach)
+            if not open_.any():  # the disc covers the whole house: no side to keep to
+                open_ = g.free
+            _, idx = ndimage.distance_transform_edt(~open_, return_indices=True)
+            self._side_cells[key] = (ndimage.label(open_)[0], np.stack(idx, axis=-1))
+        return self._side_cells[key]
+
     # --- being stuck ---------------------------------------------------------------------------------
     def _unstick(self, i: int) -> None:
         """Human i made no progress for human_stuck_time: re-plan once, then a new goal, then walk off."""
         IS = self._IS
         blockers = self._blockers(i)
+        if self._robot_blocks(i):
+            self._blocked_at[i] = self._robot_xy  # from now on its goals stay on its side (_goal_cells)
         goal = (float(self._F[i, _GX]), float(self._F[i, _GY]))
         if not IS[i, _REPLANNED] and self._plan(i, goal) and not self._pushes_into(i, blockers):
             IS[i, _REPLANNED] = 1
@@ -708,17 +770,22 @@ class HumanCrowd:
             # ORCA also holds the human off the walls it touches: the way off must leave those too
             self._walk_off(i, blockers + self._wall_contacts(i))
 
+    def _robot_blocks(self, i: int) -> bool:
+        """Human i (not ignoring the robot) is pressed against the robot's enlarged disc."""
+        if self._robot_xy is None or self._ign[i]:
+            return False
+        rx, ry = self._robot_xy
+        px, py = float(self._F[i, _PX]), float(self._F[i, _PY])
+        return math.hypot(px - rx, py - ry) <= self._r + self._robot_r + _CONTACT_SLACK
+
     def _blockers(self, i: int) -> list[tuple[float, float, float]]:
         """(x, y, contact distance) of the discs human i is pressed against: the robot (unless i ignores
         it) and other humans, within _CONTACT_SLACK of contact."""
         F = self._F
         px, py = float(F[i, _PX]), float(F[i, _PY])
         out = []
-        if self._robot_xy is not None and not self._ign[i]:
-            rx, ry = self._robot_xy
-            clear = self._r + self._robot_r
-            if math.hypot(px - rx, py - ry) <= clear + _CONTACT_SLACK:
-                out.append((rx, ry, clear))
+        if self._robot_blocks(i):
+            out.append((*self._robot_xy, self._r + self._robot_r))
         for j, (qx, qy) in enumerate(F[:, _PX : _PY + 1].tolist()):
             if j != i and math.hypot(px - qx, py - qy) <= 2.0 * self._r + _CONTACT_SLACK:
                 out.append((qx, qy, 2.0 * self._r))

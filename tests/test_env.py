@@ -245,9 +245,10 @@ def test_ignore_robot_probability_over_many_episodes(scenes_root):
 # --- golden trajectory: guards bit-exact behaviour (and determinism) across performance work ----------
 #: sha256 of `golden_digest` on the conftest houses. A change that alters behaviour on purpose must say so
 #: and update these (print them with `python -c "from tests.test_env import print_golden; print_golden()"`).
+#: Last updated when a human blocked by the robot started keeping its goals on its side (docs/TASK.md §4).
 GOLDEN = {
-    "depth+state": "875bed175a00bd62d4a002304e84b4f55b7965e4363d27a8c356411ed986b903",
-    "language": "05c23e3e1c9ece3ca852cefa160ca6c69829753e860c3492952ff793298cfaf5",
+    "depth+state": "b1c816fd64b9e4fe08a7c5e7f3379aab73240b145e4b191dc803f5177a8446e2",
+    "language": "e19166bd2fb292d440b2a200f035d9ce46fc653d406dc266a1a22be13aecc060",
 }
 GOLDEN_KWARGS = {
     "depth+state": {"obs_mode": "depth+state", "privileged": True},

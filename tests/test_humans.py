@@ -437,11 +437,12 @@ def test_episodes_do_not_read_freed_memory():
 
 # --- crowd golden digest: the compiled step must reproduce the reference behaviour bit for bit -----------
 #: sha256 of `_crowd_digest` per case, recorded with the pure-Python crowd step. A change that alters the
-#: crowd's behaviour on purpose must say so and update these (`python -m tests.test_humans`).
+#: crowd's behaviour on purpose must say so and update these (`python -m tests.test_humans`). Last
+#: updated when a human blocked by the robot started keeping its goals on its own side (docs/TASK.md §4).
 CROWD_GOLDEN = {
-    "2 humans": "2b6d0b35fdfc0508ec4c034d9d8c24320c00acaeefcd352f04091c3962c9cdf4",
-    "3 humans": "f6803a1b92209c8aa2c30573ada96d2e9b1faf5918da4f23fc701c2ab0c142b4",
-    "6 in a doorway": "75e2f3b1d0b8286487b9dab1e9f337da7a12ebac8a82e3ed671b1f4bdbc923dc",
+    "2 humans": "af660e74d77a7de99312289d21ab322e6bd40d13bad55cfdce4a58ec333a15fa",
+    "3 humans": "fe0bbdd5b28b73e6ccdbcbee408e48f6dd697b8febb1ca12756eb2b144c20c58",
+    "6 in a doorway": "43ce1274934186b466121f7f934c54f399bb20bbdeffe9050cf6a7a7ffcfe161",
 }
 #: (humans, episodes, steps): a robot that paces, chases and parks by the humans; mixed ignore flags.
 CROWD_CASES = {"2 humans": (2, 6, 400), "3 humans": (3, 6, 400), "6 in a doorway": (6, 2, 300)}
@@ -675,3 +676,44 @@ def test_walking_off_with_no_way_out_stands_and_retries(scene):
     for _ in range(3):
         crowd.step(np.array([-100.0, -100.0]), np.zeros(2))
     assert crowd._IS[0, h._IDLE] == 0 and np.linalg.norm(crowd.goals[0] - start[0]) > 1.0  # retried
+
+
+def _pressed_against(crowd, robot, steps: int) -> tuple[int, int]:
+    """(steps, returns) human 0 spends pressed against a robot parked at `robot`: its centre within 5 cm
+    of the robot's enlarged disc; a return is a new bout after at least human_stuck_time apart (the
+    measure of docs/results/humans/contact.py)."""
+    clear = CFG.human_radius + CFG.robot_radius + CFG.human_robot_clearance
+    apart = round(CFG.human_stuck_time / CFG.control_timestep)
+    pressed, returns, last = 0, 0, -(10**9)
+    for t in range(steps):
+        crowd.step(robot, np.zeros(2))
+        if np.linalg.norm(crowd.positions[0] - robot) <= clear + 0.05:
+            pressed += 1
+            returns += t - last > apart
+            last = t
+    return pressed, returns
+
+
+def test_a_human_blocked_by_a_parked_robot_stops_coming_back():
+    """A robot parked in the doorway of the room a human is in: the planner does not see the robot, so
+    before the human remembered where it stood, nearly every new goal (most of the house is behind the
+    robot) sent it back to press against it for a stuck time (3 s), ~10 returns and a fifth of the
+    episode. Now it keeps its goals on its own side while the robot stays (docs/TASK.md §4)."""
+    X, Y = 10.0, 4.0
+    boxes = [_wall(0, 0, X, 0), _wall(0, Y, X, Y), _wall(0, 0, 0, Y), _wall(X, 0, X, Y)]
+    boxes += [_wall(3, 0, 3, 1.5), _wall(3, 2.5, 3, Y)]  # a 3 m room; its 1 m doorway at x = 3
+    nav = _grid(boxes, X, Y)
+    crowd = HumanCrowd(nav, _planner(nav), boxes, CFG)
+    robot = np.array([3.15, 2.0])
+    steps = CFG.max_episode_steps
+    for seed in range(3):
+        crowd.reset(np.array([[1.0, 1.0]]), np.zeros(1), np.random.default_rng(seed), np.zeros(1, bool))
+        pressed, returns = _pressed_against(crowd, robot, steps)
+        assert pressed <= 0.05 * steps and returns <= 2, (seed, pressed, returns)
+        assert crowd.goals_reached[0] >= 10, (seed, crowd.goals_reached)  # it keeps walking its room
+        # The robot moves away: the human forgets and walks the whole house again.
+        east = 0.0
+        for _ in range(600):
+            crowd.step(np.array([8.0, 2.0]), np.zeros(2))
+            east = max(east, crowd.positions[0, 0])
+        assert east > 4.0, (seed, east)
