@@ -188,6 +188,11 @@ def build_episode_set(
     }
 
 
+def _warn_skipped(episode_set: dict, what: str) -> None:
+    for name, why in skipped_houses(episode_set).items():
+        warnings.warn(f"house {name} left out of {what}: {why}", SkippedHouseWarning, stacklevel=3)
+
+
 def skipped_houses(episode_set: dict) -> dict[str, str]:
     """House name -> why it was left out of `episode_set` (empty when every house hosts episodes)."""
     return {n: v["reason"] for n, v in sorted(episode_set.get("skipped", {}).items())}
@@ -388,10 +393,7 @@ def resolve_episode_set(
             f"house {name} cannot host an episode with {num_humans} humans ({skipped[name]}) and --strict "
             "makes that an error: fix or remove the house, or run without --strict to skip it"
         )
-    for name, why in skipped.items():
-        warnings.warn(
-            f"house {name} left out of the episode set {path.name}: {why}", SkippedHouseWarning, stacklevel=2
-        )
+    _warn_skipped(data, f"the episode set {path.name}")
     if count > len(data["episodes"]):
         where = f" in houses {', '.join(sorted(data['scenes']))}" if houses else ""
         raise EpisodeSetError(
@@ -450,6 +452,7 @@ def _own_set(root, path, split, names, num_humans, count, hashes, log, strict=Fa
         houses=names,
         out=path,
         strict=strict,
+        warn=False,  # resolve_episode_set warns about the set it returns
     )
     data = load_episode_set(path)
     if log:
@@ -467,6 +470,7 @@ def build_episode_set_file(
     cfg: TaskConfig | None = None,
     houses: list[str] | None = None,
     strict: bool = False,
+    warn: bool = True,
 ) -> Path:
     """`commnav episodes build`: sample a set over the houses `select_houses` picks (every house of
     `split`, or the named `houses`) and write it atomically, by default to `own_episode_set_path`
@@ -483,4 +487,6 @@ def build_episode_set_file(
     geodesics = {s.name: GeodesicService(s.navgrid) for s in scenes}
     cfg = cfg or TaskConfig(num_humans=num_humans)
     episode_set = build_episode_set(scenes, geodesics, count, num_humans, seed, cfg, split, strict)
+    if warn:
+        _warn_skipped(episode_set, "the episode set")
     return save_episode_set(episode_set, out or own_episode_set_path(root, split, num_humans, houses))

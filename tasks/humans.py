@@ -29,7 +29,9 @@ stuck against one of them (a robot parked in a doorway, two people meeting in on
 straight back into it, and ORCA, a local method, holds it there: a parked robot pinned humans for whole
 episodes (issue 7). So neither the re-plan nor the new goal may lead into a disc the stuck human is in
 contact with; if both would, the human walks off to the farthest visible free point that leads away
-from it (then draws goals as usual; it may come back once the way is clear).
+from it. A human that gave up against the robot also remembers where the robot stood: while the robot
+stays there, its goals come from its own side of the robot's disc (``_goal_cells``), else each new goal
+behind a parked robot brought it back for another stuck time (docs/TASK.md §4).
 
 Speed: the per-step rules run in two numba kernels over per-human state rows (``_prefer``: waypoints,
 shortcuts, stuck test, preferred velocity; ``_move``: safety layer, integration, heading); Python only

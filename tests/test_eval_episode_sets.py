@@ -239,3 +239,13 @@ def test_sampling_in_a_hopeless_house_says_why(mixed_folder):
         episodes_lib.sample_episode(scene, geo, 2, np.random.default_rng(0), TaskConfig(), "e")
     good = load_scene(mixed_folder / "import_my_patio")
     assert episodes_lib.hosting_problem(good, GeodesicService(good.navgrid), 2) is None
+
+
+def test_episodes_build_warns_about_a_skipped_house(mixed_folder, tmp_path):
+    out = tmp_path / "set.json"
+    with pytest.warns(episodes_lib.SkippedHouseWarning, match=f"house {CLOSET} left out of the episode set"):
+        build_episode_set_file(count=2, scenes_root=mixed_folder, out=out)
+    assert CLOSET in skipped_houses(load_episode_set(out))
+    with pytest.raises(HouseCannotHostError, match="--strict"):
+        build_episode_set_file(count=2, scenes_root=mixed_folder, out=tmp_path / "strict.json", strict=True)
+    assert not (tmp_path / "strict.json").exists()
