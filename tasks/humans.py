@@ -763,6 +763,8 @@ class HumanCrowd:
         blockers = self._blockers(i)
         if self._robot_blocks(i):
             self._blocked_at[i] = self._robot_xy  # from now on its goals stay on its side (_goal_cells)
+            live = set(self._blocked_at)  # drop the regions of spots no human remembers (memory)
+            self._side_cells = {k: v for k, v in self._side_cells.items() if k[0] in live or k[1] in live}
         goal = (float(self._F[i, _GX]), float(self._F[i, _GY]))
         if not IS[i, _REPLANNED] and self._plan(i, goal) and not self._pushes_into(i, blockers):
             IS[i, _REPLANNED] = 1
