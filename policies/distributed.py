@@ -18,6 +18,7 @@ from __future__ import annotations
 import datetime
 import os
 import random
+import time
 
 import numpy as np
 import torch
@@ -30,6 +31,8 @@ __all__ = ["RANK_SEED_STRIDE", "Dist", "DistError", "seed_all", "sync_seed"]
 RANK_SEED_STRIDE = 100_003
 # How long a rank waits for the others (a crashed peer otherwise hangs the rest forever).
 DEFAULT_TIMEOUT_S = 600.0
+#: How long a leaving rank waits after the last barrier for gloo's threads to release their works.
+EXIT_GRACE_S = 0.2
 
 
 def sync_seed(seed: int, rank: int, index: int) -> int:
@@ -229,9 +232,12 @@ class Dist:
     def close(self) -> None:
         """Leave the process group (only if this object joined it)."""
         if self._initialised_here and tdist.is_initialized():
-            # Leave together: a rank that tears its gloo pairs down while a peer still holds the
-            # connection aborts the peer at exit ("terminate called without an active exception", seen
-            # about one run in four on 2 loaded cores, after every result was written).
+            # Leave together, then give gloo's worker threads a moment to drop the last works: a work
+            # they release after Python has begun to shut down decrefs its tensors without the GIL
+            # and aborts the process ("terminate called without an active exception" in
+            # ProcessGroupGloo::runLoop, seen in about one 2-rank run in ten on 2 loaded cores, after
+            # every result was written; pytorch/pytorch#179291 describes the same teardown race).
             self.barrier()
+            time.sleep(EXIT_GRACE_S)
             tdist.destroy_process_group()
             self._initialised_here = False
