@@ -216,9 +216,18 @@ def test_ctrl_c_in_eval_says_how_to_continue_and_exits_130(built_scenes_root, tm
     episodes = tmp_path / "many.json"
     build_episode_set_file(split="test", count=200, scenes_root=built_scenes_root, out=episodes)
     out = tmp_path / "run"
-    cmd = [sys.executable, "-m", "commnav_cli", "eval", "--policy", "random", "--episodes", "200"]
+    # explorer: full-length episodes (about a second each), so the signal lands mid-run on any machine
+    cmd = [sys.executable, "-m", "commnav_cli", "eval", "--policy", "explorer", "--episodes", "200"]
     cmd += ["--workers", "1", "--scenes", str(built_scenes_root), "--episode-set", str(episodes)]
-    proc = subprocess.Popen([*cmd, "--out", str(out)], stderr=subprocess.PIPE, text=True, cwd=tmp_path)
+    # A child inherits an ignored SIGINT (as from a background job of a script), and Python then never
+    # turns it into KeyboardInterrupt: give the command the disposition a terminal would.
+    proc = subprocess.Popen(
+        [*cmd, "--out", str(out)],
+        stderr=subprocess.PIPE,
+        text=True,
+        cwd=tmp_path,
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
+    )
     log = out / "episodes.jsonl"
     deadline = time.monotonic() + 240
     while not (log.is_file() and log.read_text().count("\n") >= 1) and time.monotonic() < deadline:
@@ -232,7 +241,7 @@ def test_ctrl_c_in_eval_says_how_to_continue_and_exits_130(built_scenes_root, tm
         stderr.strip().splitlines()[-1]
         == "interrupted: rerun the same command to resume (finished work is kept)"
     )
-    assert log.read_text().count("\n") >= 1
+    assert 1 <= log.read_text().count("\n") < 200, "the run ended before the signal: make it longer"
 
 
 def test_ctrl_c_message_names_resume_only_where_a_command_has_it(monkeypatch, tmp_path):
