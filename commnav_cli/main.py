@@ -231,6 +231,9 @@ def episodes_build(
         None, "--set", help="sampling constant, key=value (repeatable), e.g. ignore_robot_prob=0.5"
     ),
     config: Path = CONFIG_OPT,
+    strict: bool = typer.Option(
+        False, help="fail (instead of warn) when a house cannot host an episode (it is left out otherwise)"
+    ),
 ):
     """Sample a fixed episode set over the houses of a split (or the named --house ones)."""
     from commnav.eval.overrides import sampling_config
@@ -245,6 +248,7 @@ def episodes_build(
         out=out,
         houses=house or None,
         cfg=sampling_config(num_humans, config, set_ or ()),
+        strict=strict,
     )
     typer.echo(f"wrote {path}")
 

@@ -130,6 +130,14 @@ def summary_markdown(results: dict) -> str:
             if cfg.get("task_overrides")
             else []
         ),
+        *(
+            [
+                "- houses left out (cannot host an episode): "
+                + "; ".join(f"{name}: {why}" for name, why in sorted(cfg["skipped_houses"].items()))
+            ]
+            if cfg.get("skipped_houses")
+            else []
+        ),
         f"- config hash: `{cfg['config_hash'][:16]}`",
         "- versions: " + ", ".join(f"{k} {v}" for k, v in results["versions"].items()),
         "",

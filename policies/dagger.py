@@ -77,6 +77,26 @@ LAST = "last.pt"
 EPISODE_WINDOW = 100
 
 
+#: DAgger options with a flag of their own (`commnav train -h`); the others are `--dagger KEY=VALUE`.
+DAGGER_FLAGS = {
+    "steps": "--bc-steps",
+    "seed": "--seed",
+    "rollout": "--bc-rollout",
+    "lr": "--bc-lr",
+    "replay": "--bc-replay",
+    "epochs": "--bc-epochs",
+    "beta_fraction": "--bc-beta-fraction",
+    "loss": "--bc-loss",
+    "save_every": "--save-every",
+    "keep_snapshots": "--keep-snapshots",
+}
+
+
+def dagger_flag(name: str) -> str:
+    """How a DAggerArgs field is given on the command line (errors name that, not the field)."""
+    return DAGGER_FLAGS.get(name, f"--dagger {name}")
+
+
 @dataclass
 class DAggerArgs:
     """DAgger options (each a `commnav train` option, `--bc-` prefixed where it would clash)."""
@@ -109,10 +129,10 @@ class DAggerArgs:
         for name, ok in checks:
             if not ok:
                 raise ValueError(
-                    f"DAgger {name}={getattr(self, name)!r} is out of range: see `commnav train -h`"
+                    f"{dagger_flag(name)} {getattr(self, name)!r} is out of range: see `commnav train -h`"
                 )
         if self.loss not in ("mse", "nll"):
-            raise ValueError(f"unknown DAgger loss {self.loss!r}: choose mse or nll")
+            raise ValueError(f"unknown {dagger_flag('loss')} {self.loss!r}: choose mse or nll")
 
     def beta(self, iteration: int, iterations: int) -> float:
         span = self.beta_fraction * iterations

@@ -81,6 +81,20 @@ LAST_CHECKPOINT = "last.pt"
 EPISODE_METRICS = ("S", "SPS", "F", "CR", "ES", "ep_steps", "ep_return")
 
 
+#: PPOArgs fields that are run-level flags; the others are given as `--ppo KEY=VALUE`.
+PPO_RUN_FLAGS = {
+    "total_steps": "--ppo-steps",
+    "num_envs": "--num-envs",
+    "workers": "--workers",
+    "seed": "--seed",
+}
+
+
+def ppo_flag(name: str) -> str:
+    """How a PPOArgs field is given on the command line (errors name that, not the field)."""
+    return PPO_RUN_FLAGS.get(name, f"--ppo {name}")
+
+
 @dataclass
 class PPOArgs:
     """PPO / DD-PPO settings. On the command line each is ``--ppo FIELD=VALUE`` (typed by its annotation,
@@ -159,21 +173,21 @@ class PPOArgs:
         positive = ("total_steps", "num_envs", "workers", "rollout", "epochs", "minibatches", "save_every")
         for name in positive:
             if int(getattr(self, name)) < 1:
-                raise ValueError(f"--{name.replace('_', '-')} must be >= 1 (got {getattr(self, name)})")
+                raise ValueError(f"{ppo_flag(name)} must be >= 1 (got {getattr(self, name)})")
         for name in ("lr", "gamma", "gae_lambda", "clip", "max_grad_norm"):
             if not float(getattr(self, name)) > 0:
-                raise ValueError(f"--{name.replace('_', '-')} must be > 0 (got {getattr(self, name)})")
+                raise ValueError(f"{ppo_flag(name)} must be > 0 (got {getattr(self, name)})")
         if not 0 < self.gamma <= 1 or not 0 < self.gae_lambda <= 1:
             raise ValueError(
-                f"--gamma and --gae-lambda must be in (0, 1] (got {self.gamma}, {self.gae_lambda})"
+                f"--ppo gamma and --ppo gae_lambda must be in (0, 1] (got {self.gamma}, {self.gae_lambda})"
             )
         if self.minibatches > self.num_envs:
             raise ValueError(
-                f"--minibatches {self.minibatches} > --num-envs {self.num_envs}: recurrent minibatches "
+                f"--ppo minibatches={self.minibatches} > --num-envs {self.num_envs}: recurrent minibatches "
                 "split the envs, so use at most one per env"
             )
         if self.vector_mode not in ("processes", "threads", "sync"):
-            raise ValueError(f"--vector-mode {self.vector_mode!r}: choose processes, threads or sync")
+            raise ValueError(f"--ppo vector_mode={self.vector_mode!r}: choose processes, threads or sync")
         self.info_keys = tuple(self.info_keys)
 
     def to_dict(self) -> dict:
@@ -723,7 +737,7 @@ def _check_resumable(ckpt: dict, args: PPOArgs, dist: Dist, path) -> None:
     old = PPOArgs(**{**saved["ppo"], "info_keys": tuple(saved["ppo"].get("info_keys", ()))}).identity()
     diff = sorted(k for k, v in args.identity().items() if old.get(k) != v)
     if diff:
-        changes = ", ".join(f"--{k.replace('_', '-')} {old.get(k)!r} -> {args.identity()[k]!r}" for k in diff)
+        changes = ", ".join(f"{ppo_flag(k)} {old.get(k)!r} -> {args.identity()[k]!r}" for k in diff)
         raise CheckpointError(
             f"{path} was trained with other settings ({changes}): resume with the run's settings, "
             "or start a new run (another --out)"

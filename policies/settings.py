@@ -25,7 +25,7 @@ from pathlib import Path
 from commnav import typed
 from commnav.cores import resolve_workers
 from commnav.fileio import atomic_write_bytes
-from commnav.policies.dagger import DAggerArgs
+from commnav.policies.dagger import DAGGER_FLAGS, DAggerArgs
 from commnav.policies.nets import POLICY_INPUTS, NetConfig
 from commnav.policies.ppo import PPOArgs
 from commnav.tasks.config import TaskConfig
@@ -355,19 +355,6 @@ def read_settings_file(run_dir: Path | str) -> TrainSettings | None:
     """The settings a run folder recorded, or None for a run older than settings.toml."""
     path = Path(run_dir) / SETTINGS_FILE
     return build_settings(file_values(path)) if path.is_file() else None
-
-
-#: DAgger options with a flag of their own (`commnav train -h`); the others are `--dagger KEY=VALUE`.
-DAGGER_FLAGS = {
-    "rollout": "--bc-rollout",
-    "lr": "--bc-lr",
-    "replay": "--bc-replay",
-    "epochs": "--bc-epochs",
-    "beta_fraction": "--bc-beta-fraction",
-    "loss": "--bc-loss",
-    "save_every": "--save-every",
-    "keep_snapshots": "--keep-snapshots",
-}
 
 
 def flag_of(key: str) -> str:

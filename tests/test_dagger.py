@@ -138,9 +138,12 @@ def test_nan_loss_stops_with_a_clear_message_and_keeps_the_last_checkpoint(
 
 
 def test_bad_dagger_args_are_clear_errors():
-    with pytest.raises(ValueError, match="beta_fraction"):
+    """The messages name the command-line flags (--bc-*, or --dagger KEY=VALUE), not the fields."""
+    with pytest.raises(ValueError, match="--bc-beta-fraction 2.0 is out of range"):
         DAggerArgs(beta_fraction=2.0)
-    with pytest.raises(ValueError, match="unknown DAgger loss"):
+    with pytest.raises(ValueError, match="--dagger max_grad_norm 0.0 is out of range"):
+        DAggerArgs(max_grad_norm=0.0)
+    with pytest.raises(ValueError, match="unknown --bc-loss 'l1'"):
         DAggerArgs(loss="l1")
 
 

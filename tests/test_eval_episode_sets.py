@@ -198,6 +198,8 @@ def test_eval_runs_the_other_houses_and_records_the_skipped_one(mixed_folder, tm
     saved = json.loads((tmp_path / "run" / "results.json").read_text())
     assert CLOSET in saved["config"]["skipped_houses"]
     assert "5.0 m apart" in saved["config"]["skipped_houses"][CLOSET]
+    summary = (tmp_path / "run" / "summary.md").read_text()
+    assert f"- houses left out (cannot host an episode): {CLOSET}: " in summary
 
 
 def test_eval_strict_names_the_skipped_house(mixed_folder, tmp_path):
@@ -249,3 +251,16 @@ def test_episodes_build_warns_about_a_skipped_house(mixed_folder, tmp_path):
     with pytest.raises(HouseCannotHostError, match="--strict"):
         build_episode_set_file(count=2, scenes_root=mixed_folder, out=tmp_path / "strict.json", strict=True)
     assert not (tmp_path / "strict.json").exists()
+
+
+def test_episodes_build_strict_flag(mixed_folder, tmp_path):
+    from typer.testing import CliRunner
+
+    from commnav_cli.main import app
+
+    out = tmp_path / "strict.json"
+    args = ["episodes", "build", "--count", "2", "--scenes", str(mixed_folder), "--out", str(out), "--strict"]
+    result = CliRunner().invoke(app, args)
+    lines = result.stderr.strip().splitlines()
+    assert result.exit_code == 2 and len(lines) == 1 and CLOSET in lines[0], result.output
+    assert not out.exists()

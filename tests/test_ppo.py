@@ -103,9 +103,9 @@ def test_nan_in_a_loss_stops_with_one_line_and_keeps_the_last_good_checkpoint(tm
 
 
 def test_bad_args_are_one_clear_error():
-    with pytest.raises(ValueError, match="--minibatches 3 > --num-envs 2"):
+    with pytest.raises(ValueError, match="--ppo minibatches=3 > --num-envs 2"):
         PPOArgs(num_envs=2, minibatches=3)
-    with pytest.raises(ValueError, match="--rollout must be >= 1"):
+    with pytest.raises(ValueError, match="--ppo rollout must be >= 1"):
         PPOArgs(rollout=0)
     with pytest.raises(ValueError, match="1 env factories for --num-envs 4"):
         run_ppo(toy_args(), toy_model(), toy_env_fns(1), "unused")

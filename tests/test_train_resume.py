@@ -88,7 +88,7 @@ def test_resume_with_other_settings_is_one_clear_error(tmp_path):
 
     toy = dict(num_envs=4, rollout=8, vector_mode="sync", save_every=2, total_steps=4 * 8 * 2)
     run_ppo(PPOArgs(**toy), toy_model(), toy_env_fns(4), tmp_path)
-    with pytest.raises(CheckpointError, match=r"other settings \(--lr 0.00025 -> 0.001\)"):
+    with pytest.raises(CheckpointError, match=r"other settings \(--ppo lr 0.00025 -> 0.001\)"):
         run_ppo(
             PPOArgs(**toy, lr=1e-3),
             toy_model(),
