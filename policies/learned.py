@@ -11,16 +11,18 @@ gives the same trajectory).
 
 from __future__ import annotations
 
+from copy import deepcopy
 from pathlib import Path
 
 import numpy as np
 import torch
+from torch import nn
 
 from commnav.policies.base import MapView, Policy
 from commnav.policies.nets import COMM_ESTIMATE_KEY, CommFeature, NetConfig, build_actor_critic
 from commnav.tasks.env_spec import EnvSpec
 
-__all__ = ["LearnedPolicy"]
+__all__ = ["LearnedPolicy", "LearnedPolicyBatch", "row_exact_model"]
 
 
 class LearnedPolicy(Policy):
@@ -47,8 +49,8 @@ class LearnedPolicy(Policy):
         if COMM_ESTIMATE_KEY in self.keys:
             if comm_estimator is None:
                 raise ValueError(f"policy {self.name!r} needs a COMM: its checkpoint lacks the embedded COMM")
-            path_length = config.get("task", {}).get("path_length")
-            self.feature = CommFeature(comm_estimator, path_length)
+            self.comm_estimator = comm_estimator
+            self.feature = self.new_feature()
         self.state = None
         self.map_view = None
 
@@ -81,13 +83,173 @@ class LearnedPolicy(Policy):
             self.reset()
         if self.feature is not None:
             obs = {**obs, COMM_ESTIMATE_KEY: self.feature(obs)}
-        x = {}
-        for k in self.keys:
-            if k not in obs:
-                raise KeyError(
-                    f"observation lacks {k!r}: build the env with obs_mode={self.obs_mode!r}, "
-                    f"comm_mode={self.comm_mode!r}, privileged={self.privileged}"
-                )
-            x[k] = torch.as_tensor(np.asarray(obs[k], dtype=np.float32)[None])
+        x = {k: torch.as_tensor(self.input(obs, k)[None]) for k in self.keys}
         mean, _, self.state, _ = self.model.forward_step(x, self.state, torch.zeros(1))
         return mean[0].numpy().clip(-1.0, 1.0).astype(np.float32)
+
+    def input(self, obs: dict, key: str) -> np.ndarray:
+        """The network input `key` of one observation, float32."""
+        if key not in obs:
+            raise KeyError(
+                f"observation lacks {key!r}: build the env with obs_mode={self.obs_mode!r}, "
+                f"comm_mode={self.comm_mode!r}, privileged={self.privileged}"
+            )
+        return np.asarray(obs[key], dtype=np.float32)
+
+    def new_feature(self) -> CommFeature | None:
+        """A fresh held COMM estimate (None for a policy without the comm_estimate input)."""
+        if COMM_ESTIMATE_KEY not in self.keys:
+            return None
+        return CommFeature(self.comm_estimator, self.config.get("task", {}).get("path_length"))
+
+    def batch(self, slots: int) -> LearnedPolicyBatch:
+        """This policy over `slots` episodes at once (one forward pass per step): `LearnedPolicyBatch`."""
+        return LearnedPolicyBatch(self, slots)
+
+
+# --- batched inference: one forward pass over many episodes, the same actions as one at a time ----------
+class _RowLinear(nn.Module):
+    """nn.Linear over a batch of policy rows (dim 0) that gives each row bit for bit what the linear
+    gives that row alone. MKL computes a one-row linear as a matrix-vector product, which rounds
+    differently (last bits) from the matrix-matrix product of a batch, and a recurrent policy turns that
+    into another trajectory. `bmm` with one matrix per row runs each row's own product for most shapes,
+    but not all (e.g. 2 outputs): which way a row shape gets is decided on its first use by probing
+    (`_bmm_is_row_exact`); the others run row by row."""
+
+    def __init__(self, linear: nn.Linear):
+        super().__init__()
+        self.linear = linear
+        self.use_bmm: dict[tuple[int, ...], bool] = {}  # row shape -> probed
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        shape = tuple(x.shape[1:])
+        if shape not in self.use_bmm:
+            self.use_bmm[shape] = _bmm_is_row_exact(self.linear, shape)
+        return _bmm_linear(self.linear, x) if self.use_bmm[shape] else _rows_linear(self.linear, x)
+
+
+def _rows_linear(linear: nn.Linear, x: torch.Tensor) -> torch.Tensor:
+    return torch.cat([linear(x[i : i + 1]) for i in range(x.shape[0])])
+
+
+def _bmm_linear(linear: nn.Linear, x: torch.Tensor) -> torch.Tensor:
+    n, w = x.shape[0], linear.weight.t()
+    y = torch.bmm(x.reshape(n, -1, x.shape[-1]), w.expand(n, *w.shape))
+    if linear.bias is not None:
+        y = y + linear.bias
+    return y.reshape(*x.shape[:-1], w.shape[1])
+
+
+#: Batch sizes and input scales `_bmm_is_row_exact` probes.
+_PROBE_ROWS, _PROBE_SCALES = (2, 5, 16), (0.01, 1.0, 100.0)
+
+
+@torch.no_grad()
+def _bmm_is_row_exact(linear: nn.Linear, row_shape: tuple[int, ...]) -> bool:
+    """Whether `_bmm_linear` equals the one-row linear bit for bit on random probes of rows of
+    `row_shape` (the BLAS kernel, hence the rounding, follows from the shapes, not the values)."""
+    gen = torch.Generator().manual_seed(0)
+    for n in _PROBE_ROWS:
+        for scale in _PROBE_SCALES:
+            x = torch.randn(n, *row_shape, generator=gen) * scale
+            if not torch.equal(_bmm_linear(linear, x), _rows_linear(linear, x)):
+                return False
+    return True
+
+
+class _RowGRU(nn.Module):
+    """One step of a one-layer nn.GRU, as torch's CPU GRU cell computes it (aten RNN.cpp GRUCell: the
+    gates summed hidden + input, reset, update, new gate, then (h - n) * z + n), with row-wise linears."""
+
+    def __init__(self, gru: nn.GRU):
+        super().__init__()
+        self.ih = _RowLinear(_linear(gru.weight_ih_l0, gru.bias_ih_l0))
+        self.hh = _RowLinear(_linear(gru.weight_hh_l0, gru.bias_hh_l0))
+
+    def forward(self, x: torch.Tensor, h: torch.Tensor):
+        x, h0 = x[0], h[0]  # (1, N, H) -> (N, H): one step
+        ir, iz, in_ = self.ih(x).chunk(3, 1)
+        hr, hz, hn = self.hh(h0).chunk(3, 1)
+        reset = (hr + ir).sigmoid()
+        update = (hz + iz).sigmoid()
+        new = (in_ + hn * reset).tanh()
+        h1 = (h0 - new) * update + new
+        return h1.unsqueeze(0), h1.unsqueeze(0)
+
+
+def _linear(weight: torch.Tensor, bias: torch.Tensor | None) -> nn.Linear:
+    lin = nn.Linear(weight.shape[1], weight.shape[0], bias=bias is not None)
+    lin.weight, lin.bias = weight, bias
+    return lin
+
+
+class _Rowwise(nn.Module):
+    """Any other module (a convolution, a norm): run on each row alone, which is exact by definition."""
+
+    def __init__(self, module: nn.Module):
+        super().__init__()
+        self.module = module
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return torch.cat([self.module(x[i : i + 1]) for i in range(x.shape[0])])
+
+
+def row_exact_model(model: nn.Module) -> nn.Module:
+    """A copy of `model` (the same weights) whose forward over N rows gives each row bit for bit what a
+    forward over that row alone gives: linears and the GRU computed row by row (`_RowLinear`,
+    `_RowGRU`), convolutions and norms looped over rows; the element-wise ops in between do not depend
+    on the batch. tests/test_learned.py checks it on every shipped checkpoint."""
+    copy = deepcopy(model)
+
+    def swap(parent: nn.Module) -> None:
+        for name, child in parent.named_children():
+            if isinstance(child, nn.Linear):
+                setattr(parent, name, _RowLinear(child))
+            elif isinstance(child, nn.GRU):
+                if child.num_layers != 1 or child.bidirectional or not child.bias:
+                    raise ValueError("batched inference supports a one-layer GRU core")
+                setattr(parent, name, _RowGRU(child))
+            elif isinstance(child, nn.Conv2d | nn.GroupNorm | nn.LSTM):
+                setattr(parent, name, _Rowwise(child))
+            else:
+                swap(child)
+
+    swap(copy)
+    return copy
+
+
+class LearnedPolicyBatch:
+    """`slots` episodes of one LearnedPolicy at once: `reset(slot, seed, map_view)` starts an episode in a
+    slot, `act({slot: (obs, info)})` -> {slot: action} with one forward pass over the slots given.
+    Each slot's actions are those `LearnedPolicy.act` gives for that episode alone (row_exact_model)."""
+
+    def __init__(self, policy: LearnedPolicy, slots: int):
+        if slots < 1:
+            raise ValueError(f"slots must be >= 1 (got {slots})")
+        self.policy = policy
+        self.model = row_exact_model(policy.model).eval()
+        self.keys = policy.keys
+        self.state = policy.model.initial_state(slots)
+        self.features = [policy.new_feature() for _ in range(slots)]
+
+    def reset(self, slot: int, seed: int | None = None, map_view: MapView | None = None) -> None:
+        Policy.reset(self.policy, seed, map_view)  # the protocol's checks (seed type, the map grant)
+        self.state[slot] = 0.0
+        if self.features[slot] is not None:
+            self.features[slot].reset()
+
+    @torch.no_grad()
+    def act(self, batch: dict[int, tuple[dict, dict]]) -> dict[int, np.ndarray]:
+        slots = list(batch)
+        obs_list = []
+        for s in slots:
+            obs = batch[s][0]
+            if self.features[s] is not None:
+                obs = {**obs, COMM_ESTIMATE_KEY: self.features[s](obs)}
+            obs_list.append(obs)
+        x = {k: torch.as_tensor(np.stack([self.policy.input(o, k) for o in obs_list])) for k in self.keys}
+        index = torch.as_tensor(slots)
+        mean, _, state, _ = self.model.forward_step(x, self.state[index], torch.zeros(len(slots)))
+        self.state[index] = state
+        actions = mean.numpy().clip(-1.0, 1.0).astype(np.float32)
+        return {s: actions[i] for i, s in enumerate(slots)}
