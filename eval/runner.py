@@ -24,7 +24,16 @@ from .aggregate import aggregate
 from .episode_log import EpisodeLog, row_key
 from .results_io import build_results, collect_versions, write_results
 from .spec import PAPER_MASKS, EvalConfigError, EvalSpec, episode_seed
-from .worker import Job, RerunRecorder, record_path, run_episode, worker_main
+from .worker import (
+    BatchedEpisodes,
+    Job,
+    RerunRecorder,
+    SlotError,
+    batch_slots,
+    policy_batch,
+    record_path,
+    worker_main,
+)
 
 
 class EvalRunError(RuntimeError):
@@ -41,27 +50,39 @@ def _episode_failed(job: Job | None, where: str, detail: str) -> EvalRunError:
 
 # --- executors: both turn a list of Jobs into a stream of rows -------------------------------------
 class InProcessExecutor:
-    """workers=1: run in this process on the env/policy built for validation (no spawn cost)."""
+    """workers=1: run in this process on the env built for validation (no spawn cost), and for a batched
+    policy one more env per further slot (`worker.batch_slots`), built when first needed."""
 
-    def __init__(self, env, policy, max_steps: int, recorder_factory=None, map_view_factory=None):
-        self.env, self.policy, self.max_steps = env, policy, max_steps
-        self.recorder_factory, self.map_view_factory = recorder_factory, map_view_factory
+    def __init__(
+        self, env, policy, max_steps: int, recorder_factory=None, map_view_factory=None, new_env=None
+    ):
+        slots = batch_slots(policy) if new_env is not None else 1
+        self.episodes = BatchedEpisodes(
+            slots,
+            new_env,
+            policy_batch(policy, slots),
+            max_steps,
+            recorder_factory,
+            map_view_factory,
+            envs=[env],
+        )
 
     def run(self, jobs: list[Job]) -> Iterator[dict]:
-        for job in jobs:
-            try:
-                row = run_episode(
-                    self.env, self.policy, job, self.max_steps, self.recorder_factory, self.map_view_factory
-                )
-            except Exception as exc:
-                raise _episode_failed(job, "", f"{type(exc).__name__}: {exc}") from exc
-            yield row
+        todo = list(reversed(jobs))  # pop() from the end = canonical order
+        try:
+            while todo or self.episodes.running:
+                while todo and self.episodes.free:
+                    self.episodes.start(todo.pop())
+                yield from self.episodes.step()
+        except SlotError as exc:
+            raise _episode_failed(exc.job, "", str(exc)) from exc.__cause__
 
 
 class ProcessExecutor:
-    """workers>1: spawned processes each build env/policy once; this process hands out one Job at a time.
+    """workers>1: spawned processes each build env/policy once; this process hands out Jobs, up to `slots`
+    in flight per worker (worker.batch_slots: one, or a batch for a policy with batched inference).
 
-    Handing out jobs (rather than a shared queue) means this process always knows which episode each
+    Handing out jobs (rather than a shared queue) means this process always knows which episodes each
     worker is on, so even a worker that dies without a word (segfault, OOM kill) is reported by episode.
     """
 
@@ -75,8 +96,9 @@ class ProcessExecutor:
         max_steps: int,
         recorder_factory=None,
         map_view_factory=None,
+        slots: int = 1,
     ):
-        self.workers = workers
+        self.workers, self.slots = workers, slots
         self.args = (
             env_factory,
             policy_factory,
@@ -95,7 +117,19 @@ class ProcessExecutor:
         ctx = mp.get_context("spawn")
         loaders = dict(POLICY_LOADERS)  # spawned workers start from the shipped registry: add this run's
         todo = list(reversed(jobs))  # pop() from the end = canonical order
-        conns, procs, current = {}, {}, {}
+        conns, procs = {}, {}
+        inflight: dict[int, list[Job]] = {}
+        stopped: set[int] = set()
+
+        def hand_out(i: int, limit: int) -> None:
+            """Fill worker i up to `limit` jobs in flight; tell it to stop once nothing is left."""
+            while todo and len(inflight[i]) < limit:
+                inflight[i].append(todo.pop())
+                conns[i].send(inflight[i][-1])
+            if not todo and i not in stopped:
+                stopped.add(i)
+                conns[i].send(None)
+
         try:
             for i in range(min(self.workers, len(jobs))):
                 parent, child = ctx.Pipe()
@@ -103,19 +137,22 @@ class ProcessExecutor:
                 procs[i].start()
                 child.close()
                 conns[i] = parent
-                current[i] = todo.pop()
-                parent.send(current[i])
+                inflight[i] = []
+            for limit in range(1, self.slots + 1):  # round robin: a short run still spreads over workers
+                for i in conns:
+                    hand_out(i, limit)
             while conns:
                 ready = mp_connection.wait([*conns.values(), *(procs[i].sentinel for i in conns)])
                 for i in [i for i in list(conns) if conns[i] in ready or procs[i].sentinel in ready]:
-                    row = self._receive(i, conns[i], procs[i], current.get(i))
+                    row = self._receive(i, conns[i], procs[i], inflight[i])
                     if row is None:  # the worker exited after its stop signal
                         conns.pop(i).close()
                         continue
+                    key = row_key(row)
+                    inflight[i] = [j for j in inflight[i] if j.key != key]
                     yield row
-                    current[i] = todo.pop() if todo else None
                     try:
-                        conns[i].send(current[i])
+                        hand_out(i, self.slots)
                     except OSError:
                         pass  # it died after its last row: the next wait sees its sentinel and names the job
         finally:
@@ -128,7 +165,7 @@ class ProcessExecutor:
                 c.close()
 
     @staticmethod
-    def _receive(i: int, conn, proc, job: Job | None) -> dict | None:
+    def _receive(i: int, conn, proc, inflight: list[Job]) -> dict | None:
         """The row worker i sent, None if it exited cleanly with no job, or raise naming the episode."""
         try:
             has_data = conn.poll()
@@ -137,17 +174,22 @@ class ProcessExecutor:
             msg = None
         if msg is None:
             proc.join(timeout=10)
-            if job is None and proc.exitcode == 0:
+            if not inflight and proc.exitcode == 0:
                 return None
+            others = f" (or one of the {len(inflight)} episodes it ran at once)" if len(inflight) > 1 else ""
             raise _episode_failed(
-                job, f" in worker {i}", f"the worker process died (exit code {proc.exitcode})"
+                inflight[0] if inflight else None,
+                f" in worker {i}",
+                f"the worker process died (exit code {proc.exitcode}){others}",
             )
-        kind, payload = msg
+        kind, *payload = msg
         if kind == "row":
-            return payload
+            return payload[0]
         if kind == "init_error":
-            raise _episode_failed(None, f" in worker {i}", payload)
-        raise _episode_failed(job, f" in worker {i}", payload)
+            raise _episode_failed(None, f" in worker {i}", payload[0])
+        key, detail = payload
+        job = next((j for j in inflight if j.key == key), None)
+        raise _episode_failed(job, f" in worker {i}", detail)
 
 
 # --- progress ----------------------------------------------------------------------------------------
@@ -340,16 +382,22 @@ def run_evaluation(
             task_cfg.max_episode_steps,
             recorder_factory,
             map_view_factory,
+            slots=batch_slots(policy),
         )
     else:
         executor = InProcessExecutor(
-            env, policy, task_cfg.max_episode_steps, recorder_factory, map_view_factory
+            env,
+            policy,
+            task_cfg.max_episode_steps,
+            recorder_factory,
+            map_view_factory,
+            new_env=lambda: env_factory(env_config, policy),
         )
     try:
         done, new_rows, timing, bar = _run_pending(spec, log, executor, all_jobs, progress)
     finally:
         if spec.workers == 1:
-            _close(env)
+            executor.episodes.close()
     timing["build_s"] = build_s
 
     by_key = {**done, **{row_key(r): r for r in new_rows}}

@@ -232,6 +232,10 @@ class LearnedPolicyBatch:
         self.state = policy.model.initial_state(slots)
         self.features = [policy.new_feature() for _ in range(slots)]
 
+    def slot(self, i: int) -> _BatchSlot:
+        """Slot i as a Policy-like object for the one reset protocol (policies/base.py reset_policy)."""
+        return _BatchSlot(self, i)
+
     def reset(self, slot: int, seed: int | None = None, map_view: MapView | None = None) -> None:
         Policy.reset(self.policy, seed, map_view)  # the protocol's checks (seed type, the map grant)
         self.state[slot] = 0.0
@@ -253,3 +257,14 @@ class LearnedPolicyBatch:
         self.state[index] = state
         actions = mean.numpy().clip(-1.0, 1.0).astype(np.float32)
         return {s: actions[i] for i, s in enumerate(slots)}
+
+
+class _BatchSlot:
+    """One slot of a LearnedPolicyBatch: `requires` and `reset(seed, map_view)` (the reset protocol)."""
+
+    def __init__(self, batch: LearnedPolicyBatch, index: int):
+        self.batch, self.index = batch, index
+        self.requires = batch.policy.requires
+
+    def reset(self, seed: int | None, map_view: MapView | None) -> None:
+        self.batch.reset(self.index, seed, map_view)

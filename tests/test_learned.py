@@ -195,3 +195,70 @@ def test_view_episode_of_a_scan_checkpoint_replays_its_eval_episode(built_scenes
     assert (tmp_path / "e.rrd").stat().st_size > 0
     for key in ("S", "S_steps", "F", "CR", "ES", "steps"):
         assert shown[key] == pytest.approx(row[key]), key
+
+
+# --- batched inference (eval runs one forward pass over a worker's episodes) ---------------------------
+@pytest.mark.parametrize("name", ["ddppo", "sda", "comm", "ddppo-int"])
+def test_batched_inference_gives_each_episode_its_one_at_a_time_actions(built_scenes_root, name):
+    """LearnedPolicy.batch(n): n episodes in lockstep (ending at different steps, so the batch shrinks),
+    each slot's action bit for bit what a policy of its own gives that episode (a shipped checkpoint:
+    its real widths decide which BLAS kernels run)."""
+    from commnav.eval.api import eval_env_spec
+    from commnav.policies import load_policy
+    from commnav.tasks.env import make_env
+
+    path = f"policies/checkpoints/{name}.pt"
+    policy = load_policy(path)
+    config = {"comm_mode": policy.comm_mode, "mask": [], "verbaliser": policy.verbaliser}
+    n = 3
+    tasks = [{"max_episode_steps": 40 + 15 * i, "episode_success_steps": 40} for i in range(n)]
+    envs = [make_env(eval_env_spec(config, policy), t, scenes_root=built_scenes_root) for t in tasks]
+    singles = [load_policy(path) for _ in range(n)]
+    batch = policy.batch(n)
+    running = {}
+    for i, env in enumerate(envs):
+        running[i] = env.reset(seed=10 + i)
+        singles[i].reset(10 + i, None)
+        batch.slot(i).reset(10 + i, None)
+    lengths = dict.fromkeys(running, 0)
+    while running:
+        actions = batch.act(running)
+        assert sorted(actions) == sorted(running)
+        for i in list(running):
+            alone = singles[i].act(*running[i])
+            np.testing.assert_array_equal(actions[i], alone)
+            assert actions[i].dtype == np.float32 and actions[i].shape == (2,)
+            obs, _, te, tr, info = envs[i].step(alone)
+            lengths[i] += 1
+            running[i] = (obs, info)
+            if te or tr:
+                del running[i]
+    assert len(set(lengths.values())) > 1  # the batch shrank as episodes ended
+    for env in envs:
+        env.close()
+
+
+def test_batch_slot_reset_starts_a_fresh_recurrent_state():
+    from commnav.policies import load_policy
+
+    batch = load_policy("policies/checkpoints/ddppo.pt").batch(2)
+    batch.state[:] = 1.0
+    batch.slot(1).reset(0, None)
+    assert torch.all(batch.state[0] == 1.0) and torch.all(batch.state[1] == 0.0)
+    with pytest.raises(ValueError, match="slots must be >= 1"):
+        load_policy("policies/checkpoints/ddppo.pt").batch(0)
+
+
+def test_row_exact_linear_matches_one_row_where_a_plain_batch_does_not():
+    """The reason for row_exact_model: a batched nn.Linear rounds rows differently from one-row calls
+    on this BLAS; the row-exact copy does not, for every layer width the policies use."""
+    from commnav.policies.learned import _RowLinear
+
+    torch.manual_seed(0)
+    for n_in, n_out in [(96, 128), (128, 128), (135, 128), (128, 384), (128, 2), (128, 1), (80, 128)]:
+        lin = torch.nn.Linear(n_in, n_out)
+        x = torch.randn(6, 2, n_in)
+        with torch.no_grad():
+            alone = torch.cat([lin(x[i : i + 1]) for i in range(6)])
+            assert torch.equal(_RowLinear(lin)(x), alone)
+            assert torch.equal(_RowLinear(lin)(x[:, 0]), torch.cat([lin(x[i : i + 1, 0]) for i in range(6)]))
