@@ -113,6 +113,31 @@ class FakePolicy:
         return np.array([self.rng.random() - 0.5 + self.bias, 0.0], dtype=np.float32)
 
 
+class FakeBatchPolicy(FakePolicy):
+    """A FakePolicy with batched inference (eval/worker.py BatchedEpisodes): `batch(n)` acts for up to n
+    episodes in one call, each slot as a FakePolicy of its own. `width_log`: a file that gets the number
+    of episodes of every call, to see that several ran at once (also in a spawned worker)."""
+
+    width_log = None
+
+    def batch(self, slots):
+        return FakeBatch([FakePolicy(self.bias, self.requires) for _ in range(slots)], self.width_log)
+
+
+class FakeBatch:
+    def __init__(self, policies, width_log):
+        self.policies, self.width_log = policies, width_log
+
+    def slot(self, i):
+        return self.policies[i]
+
+    def act(self, batch):
+        if self.width_log:
+            with open(self.width_log, "a") as f:
+                f.write(f"{len(batch)}\n")
+        return {s: self.policies[s].act(obs, info) for s, (obs, info) in batch.items()}
+
+
 class FakeRecorder:
     """Writes "<episode_id> <steps logged>" to the path on close."""
 
@@ -130,12 +155,17 @@ def make_env(config, policy=None, **kw):
     return FakeEnv(config, **kw)
 
 
-def make_policy(name, env_config):
+def make_policy(name, env_config, width_log=None):
     assert isinstance(env_config, dict)  # built before the env, from the env config
-    biases = {"good": 0.4, "bad": -0.2, "mapper": 0.4}
+    biases = {"good": 0.4, "bad": -0.2, "mapper": 0.4, "batched": 0.4, "batched-mapper": 0.4}
     if name not in biases:
         raise ValueError(f"unknown policy {name!r}: choose one of {sorted(biases)}")
-    return FakePolicy(biases[name], frozenset({"map"}) if name == "mapper" else frozenset())
+    requires = frozenset({"map"}) if name.endswith("mapper") else frozenset()
+    if name.startswith("batched"):
+        policy = FakeBatchPolicy(biases[name], requires)
+        policy.width_log = width_log
+        return policy
+    return FakePolicy(biases[name], requires)
 
 
 def fake_map_view(env):
@@ -158,9 +188,9 @@ def spec(**kw):
     return EvalSpec(**base)
 
 
-def run(out, s=None, env_factory=make_env, **kw):
+def run(out, s=None, env_factory=make_env, policy_factory=make_policy, **kw):
     return run_evaluation(
-        s or spec(), out, env_factory, make_policy, progress=False, available_scenes=SCENES, **kw
+        s or spec(), out, env_factory, policy_factory, progress=False, available_scenes=SCENES, **kw
     )
 
 
@@ -422,3 +452,49 @@ def test_only_the_same_run_on_more_episodes_extends(tmp_path, other):
     run(tmp_path / "r", spec(episodes=EPISODES[:3]))
     with pytest.raises(EvalConfigError, match=r"different config.*only --episodes may grow"):
         run(tmp_path / "r", spec(**other))
+
+
+# --- batched inference: a worker runs several episodes at once -------------------------------------------
+def rows_without_timing(results):
+    return [{k: v for k, v in r.items() if k != "wall_s"} for r in results["episodes"]]
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+def test_a_batched_policy_runs_episodes_at_once_with_the_same_rows(tmp_path, workers):
+    """A policy with `batch` acts for several episodes per call (one forward pass in a learned policy),
+    in this process and in spawned workers; every row is the one-at-a-time row, in canonical order, and
+    the map view still comes per episode."""
+    widths = tmp_path / "widths.txt"
+    factory = functools.partial(make_policy, width_log=str(widths))
+    one = run(tmp_path / "one", spec(policy="mapper"), map_view_factory=fake_map_view)
+    batched = run(
+        tmp_path / "b",
+        spec(policy="batched-mapper", workers=workers),
+        policy_factory=factory,
+        map_view_factory=fake_map_view,
+    )
+    assert rows_without_timing(batched) == rows_without_timing(one)
+    assert batched["aggregates"] == one["aggregates"]
+    assert max(int(w) for w in widths.read_text().split()) > 1
+    csv_one = (tmp_path / "one" / "episodes.csv").read_text()
+    assert (tmp_path / "b" / "episodes.csv").read_text() == csv_one
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+def test_a_batched_run_names_the_failed_episode_and_resumes(tmp_path, workers):
+    crashing = functools.partial(make_env, fail_on="ep1")
+    with pytest.raises(
+        EvalRunError, match=r"episode 'ep1' \(scene 'test_001', seed \d\) failed.*simulated crash"
+    ):
+        run(tmp_path / "r", spec(policy="batched", workers=workers), env_factory=crashing)
+    rows = [json.loads(x) for x in (tmp_path / "r" / "episodes.jsonl").read_text().splitlines()]
+    assert all(r["episode_id"] != "ep1" for r in rows)
+    res = run(tmp_path / "r", spec(policy="batched", workers=workers))
+    assert res["timing"]["episodes_resumed"] == len(rows)
+    assert rows_without_timing(res) == rows_without_timing(run(tmp_path / "fresh", spec(policy="good")))
+
+
+def test_a_dead_batched_worker_names_its_episodes(tmp_path):
+    dying = functools.partial(make_env, die_on="ep2")
+    with pytest.raises(EvalRunError, match=r"failed in worker \d: the worker process died \(exit code 3\)"):
+        run(tmp_path / "r", spec(policy="batched", workers=2, seeds=[0]), env_factory=dying)
