@@ -877,6 +877,25 @@ def bench_train_cmd(
     )
 
 
+@bench_app.command("eval")
+@user_errors
+def bench_eval_cmd(
+    policy: str = typer.Option("explorer", help="scripted name or checkpoint .pt"),
+    episodes: int = typer.Option(400),
+    workers: int = typer.Option(2, help="worker processes of the timed eval"),
+    baseline: Path = typer.Option(
+        None, help="another checkout (with its own .venv) to run alternately: prints the ratio"
+    ),
+    repeats: int = typer.Option(1, help="timed runs per checkout"),
+    scenes: Path = SCENES_OPT,
+):
+    """The whole `commnav eval` command's wall time, episodes/s and env-steps/s, the load, the first run's
+    numba compile time apart, and with --baseline the ratio to another checkout (alternating runs)."""
+    from commnav.eval.bench import bench_eval
+
+    bench_eval(policy, episodes, workers, baseline, repeats, scenes, print_fn=typer.echo)
+
+
 def main() -> None:
     app()
 

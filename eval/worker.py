@@ -208,7 +208,7 @@ class BatchedEpisodes:
         slot = next(i for i in range(self.slots) if i not in self.running)
         try:
             if slot == len(self.envs):
-                self.envs.append(self.new_env())
+                self.envs.append(self._another_env())
             env, policy = self.envs[slot], self.batch.slot(slot)
             self.running[slot] = EpisodeRun(
                 env,
@@ -219,6 +219,15 @@ class BatchedEpisodes:
             )
         except Exception as exc:
             raise SlotError(job, f"{type(exc).__name__}: {exc}") from exc
+
+    def _another_env(self):
+        """A new env for a further slot, sharing the first one's compiled houses where the env can
+        (CommNavEnv.share_houses): otherwise every slot's env would compile every house."""
+        env = self.new_env()
+        share = getattr(getattr(env, "unwrapped", env), "share_houses", None)
+        if share is not None and self.envs:
+            share(getattr(self.envs[0], "unwrapped", self.envs[0]))
+        return env
 
     def close(self) -> None:
         close_envs(self.envs)

@@ -90,6 +90,8 @@ class CommNavEnv(gym.Env):
         self._scene_names = self._find_scenes(scene_names)
         self._tasks: dict[str, CommNavTask] = {}
         self._task: CommNavTask | None = None
+        self._house_pool: dict[str, list[CommNavTask]] | None = None  # share_houses
+        self._task_name: str | None = None
         self._episode_counter = 0
         self._gives_comm_instance = self.env_spec.grants(COMM_INSTANCE)
         self._load_scene({"scene": self._scene_names[0]})
@@ -97,28 +99,67 @@ class CommNavEnv(gym.Env):
         self.action_space = gym.spaces.Box(-1.0, 1.0, (2,), np.float32)
 
     # --- hooks (override these in variants) ----------------------------------------------------------
+    def share_houses(self, other: CommNavEnv) -> None:
+        """Use one pool of compiled houses with `other` (envs of one process, each running its own episode
+        at the same time, e.g. eval's batched workers): an env takes an idle compiled copy of the house
+        its episode needs from the pool, or compiles one, and gives its previous house back. A house is
+        then compiled once per episode running in it at once, not once per env. An episode starts from
+        the house's compiled state whichever env ran it before, so the episodes are the same."""
+        mine = (self.cfg, self.env_spec, self.depth_backend, self.reward_mode, self.scenes_root)
+        theirs = (other.cfg, other.env_spec, other.depth_backend, other.reward_mode, other.scenes_root)
+        if mine != theirs:
+            raise ValueError("share_houses needs envs of one config (task, spec, backend, reward, scenes)")
+        pool = other._house_pool
+        if pool is None:
+            pool = other._house_pool = {n: [t] for n, t in other._tasks.items() if t is not other._task}
+        for n, task in self._tasks.items():
+            if task is not self._task:
+                pool.setdefault(n, []).append(task)
+        self._house_pool = pool
+
     def _load_scene(self, options: dict) -> None:
         """Compile (once, then cache) the house the episode needs."""
         name = options.get("scene") or self._scene_names[int(self.np_random.integers(len(self._scene_names)))]
+        if self._house_pool is not None:
+            self._take_house(name)
+            return
         if name not in self._tasks:
-            from commnav.scenes.catalog import load_scene
+            self._tasks[name] = self._compile_house(name)
+        self._task, self._task_name = self._tasks[name], name
 
-            scene = load_scene(self.scenes_root / name)
-            task = CommNavTask(
-                scene,
-                self.cfg,
-                env_spec=self.env_spec,
-                depth_backend=self.depth_backend,
-                reward_mode=self.reward_mode,
-                geodesic=GeodesicService(scene.navgrid),
-            )
-            from dm_control import mjcf
+    def _take_house(self, name: str) -> None:
+        """`share_houses`: keep the current house, or swap it for an idle copy of `name` (or a new one)."""
+        if self._task is not None and self._task_name == name:
+            return
+        if self._task is not None:
+            self._house_pool.setdefault(self._task_name, []).append(self._task)
+        idle = self._house_pool.get(name)
+        if idle:
+            self._task = idle.pop()
+        else:
+            self._task = self._compile_house(name)
+            self._tasks[f"{name}#{len(self._tasks)}"] = self._task  # this env closes what it compiled
+        self._task_name = name
 
-            physics = mjcf.Physics.from_mjcf_model(task.root_entity.mjcf_model)
-            task.after_compile(physics, np.random.RandomState(0))
-            task.physics = physics
-            self._tasks[name] = task
-        self._task = self._tasks[name]
+    def _compile_house(self, name: str) -> CommNavTask:
+        """Load and compile house `name` into a CommNavTask (its physics attached)."""
+        from commnav.scenes.catalog import load_scene
+
+        scene = load_scene(self.scenes_root / name)
+        task = CommNavTask(
+            scene,
+            self.cfg,
+            env_spec=self.env_spec,
+            depth_backend=self.depth_backend,
+            reward_mode=self.reward_mode,
+            geodesic=GeodesicService(scene.navgrid),
+        )
+        from dm_control import mjcf
+
+        physics = mjcf.Physics.from_mjcf_model(task.root_entity.mjcf_model)
+        task.after_compile(physics, np.random.RandomState(0))
+        task.physics = physics
+        return task
 
     def _initialize_episode(self, options: dict) -> None:
         """A fixed episode from options["episode"], else a random one in the current house."""

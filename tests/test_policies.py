@@ -305,3 +305,27 @@ def test_scripted_policies_follow_in_the_middle_of_the_task_follow_band(built_sc
     assert linear(2.5) == 0.0  # the middle of the band: hold
     assert linear(1.5) < 0.0  # inside the default band, too close for this one: back off
     assert linear(2.9) > 0.0
+
+
+def test_compiled_segments_free_answers_as_the_navgrid_does(built_scenes_root):
+    """The explorer's seen-map line-of-sight kernel (policies/scripted.py segments_free) gives
+    NavGrid.segments_free's answers exactly, on a real house: from many points to many cells, ends on
+    and off the grid, and points placed on cell boundaries (where a rounding difference would show)."""
+    from commnav.policies.scripted import segments_free
+    from commnav.scenes.catalog import load_scene
+
+    grid = load_scene(built_scenes_root / "test_000").navgrid
+    rng = np.random.default_rng(0)
+    h, w = grid.free.shape
+    origin = np.asarray(grid.origin, dtype=float)
+    lo, hi = origin, origin + np.array([w, h]) * grid.resolution
+    boundary = origin + rng.integers(0, max(h, w), size=(200, 2)) * grid.resolution  # on cell edges
+    starts = np.concatenate([grid.sample_free(rng, 100), boundary[:50]])
+    checked = 0
+    for a in starts:
+        ends = np.concatenate([rng.uniform(lo - 1.0, hi + 1.0, size=(60, 2)), boundary[50:110]])
+        expected = grid.segments_free(a, ends)
+        np.testing.assert_array_equal(segments_free(grid, a, ends), expected)
+        checked += int(expected.sum())
+    assert checked > 100  # free segments were among them, not only blocked ones
+    assert segments_free(grid, starts[0], np.zeros((0, 2))).shape == (0,)
