@@ -650,3 +650,35 @@ def test_privileged_data_only_with_its_grant(scenes_root):
     obs, info = _first_message(granted)
     assert COMM_INSTANCE in info and not set(PRIVILEGED_OBS_KEYS) & set(obs)
     granted.close()
+
+
+def test_envs_sharing_houses_run_the_same_episodes_and_compile_fewer(built_scenes_root):
+    """CommNavEnv.share_houses (eval's batched workers): envs taking turns with the houses of one pool run
+    every episode exactly as an env of its own does, and compile a house only while another env holds it."""
+
+    def rollout(env, scene, seed):
+        obs, _ = env.reset(seed=seed, options={"scene": scene})
+        h = hashlib.sha256()
+        rng = np.random.default_rng(seed)
+        for _ in range(40):
+            obs, reward, *_ = env.step(rng.uniform(-1, 1, 2).astype(np.float32))
+            h.update(np.float64(reward).tobytes())
+            for k in sorted(obs):
+                h.update(np.ascontiguousarray(obs[k]).tobytes())
+        return h.hexdigest()
+
+    def env():
+        return CommNavEnv(obs_mode="scan", scenes_root=built_scenes_root, split="all")
+
+    a, b = env(), env()
+    b.share_houses(a)
+    schedule = [(a, "test_000"), (b, "test_000"), (a, "train_000"), (b, "test_000"), (a, "test_000")]
+    schedule += [(b, "train_000"), (b, "test_000"), (a, "train_000")]
+    shared = [rollout(e, scene, 7 + i) for i, (e, scene) in enumerate(schedule)]
+    solo = env()
+    assert shared == [rollout(solo, scene, 7 + i) for i, (_, scene) in enumerate(schedule)]
+    assert len(a._tasks) + len(b._tasks) == 3  # unshared: 4 (each env compiles both houses)
+    with pytest.raises(ValueError, match="one config"):
+        CommNavEnv(obs_mode="state", scenes_root=built_scenes_root, split="all").share_houses(a)
+    for e in (a, b, solo):
+        e.close()
