@@ -153,7 +153,7 @@ def run_episode(env, policy, job: Job, max_steps: int, recorder_factory=None, ma
 
 
 #: Episodes a worker runs at once for a policy with batched inference (`policy.batch(slots)`): its
-#: network runs one forward pass over them per step (docs/EVALUATION.md "Speed").
+#: network runs one forward pass over them per step (docs/BENCHMARKS.md "Evaluation speed").
 BATCH_SLOTS = 8
 
 

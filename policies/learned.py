@@ -159,7 +159,8 @@ def _bmm_is_row_exact(linear: nn.Linear, row_shape: tuple[int, ...]) -> bool:
 
 class _RowGRU(nn.Module):
     """One step of a one-layer nn.GRU, as torch's CPU GRU cell computes it (aten RNN.cpp GRUCell: the
-    gates summed hidden + input, reset, update, new gate, then (h - n) * z + n), with row-wise linears."""
+    gates summed hidden + input, reset, update, new gate, then (h - n) * z + n), with row-wise linears
+    and each row's sigmoid / tanh run as its own loop (`_per_row`)."""
 
     def __init__(self, gru: nn.GRU):
         super().__init__()
@@ -170,11 +171,22 @@ class _RowGRU(nn.Module):
         x, h0 = x[0], h[0]  # (1, N, H) -> (N, H): one step
         ir, iz, in_ = self.ih(x).chunk(3, 1)
         hr, hz, hn = self.hh(h0).chunk(3, 1)
-        reset = (hr + ir).sigmoid()
-        update = (hz + iz).sigmoid()
-        new = (in_ + hn * reset).tanh()
+        reset = _per_row(torch.sigmoid_, hr + ir)
+        update = _per_row(torch.sigmoid_, hz + iz)
+        new = _per_row(torch.tanh_, in_ + hn * reset)
         h1 = (h0 - new) * update + new
         return h1.unsqueeze(0), h1.unsqueeze(0)
+
+
+def _per_row(inplace_op, x: torch.Tensor) -> torch.Tensor:
+    """`inplace_op` on each row of x (N, W) as on a one-row tensor: torch's element-wise loop vectorises
+    32 floats at a time and finishes with scalar code, which rounds transcendental functions differently.
+    Over a contiguous (N, W) tensor the rows merge into one loop (another split, when W is not a multiple
+    of 32); a row stride of W + 1 keeps one loop of W per row, the split of a one-row call."""
+    n, w = x.shape
+    padded = x.new_empty(n, w + 1)[:, :w]
+    padded.copy_(x)
+    return inplace_op(padded)
 
 
 def _linear(weight: torch.Tensor, bias: torch.Tensor | None) -> nn.Linear:

@@ -262,3 +262,33 @@ def test_row_exact_linear_matches_one_row_where_a_plain_batch_does_not():
             alone = torch.cat([lin(x[i : i + 1]) for i in range(6)])
             assert torch.equal(_RowLinear(lin)(x), alone)
             assert torch.equal(_RowLinear(lin)(x[:, 0]), torch.cat([lin(x[i : i + 1, 0]) for i in range(6)]))
+
+
+@pytest.mark.parametrize("hidden", [16, 40, 100, 128])
+def test_row_exact_model_matches_one_row_forwards_at_any_width(hidden):
+    """Batch vs one-at-a-time forward steps of an untrained sda net (every branch) over 20 recurrent
+    steps: actions and states equal bit for bit. Widths that are not multiples of 32 split torch's
+    vectorised sigmoid/tanh loops differently over a batch (the reason for learned._per_row)."""
+    from commnav.policies.learned import row_exact_model
+    from commnav.policies.nets import build_actor_critic
+    from commnav.policies.train import spaces_from_shapes
+
+    shapes = load_checkpoint("policies/checkpoints/sda.pt", kind="policy")["config"]["obs_shapes"]
+    torch.manual_seed(hidden)
+    model = build_actor_critic(
+        "sda", spaces_from_shapes(shapes), NetConfig(hidden=hidden, embed=hidden)
+    ).eval()
+    rows = row_exact_model(model).eval()
+    n, rng = 5, np.random.default_rng(0)
+    batch_state, states = model.initial_state(n), [model.initial_state(1) for _ in range(n)]
+    with torch.no_grad():
+        for _ in range(20):
+            obs = {}
+            for k in model.keys:
+                shape = shapes[k]["shape"] if isinstance(shapes[k], dict) else shapes[k]
+                obs[k] = torch.as_tensor(rng.uniform(-2, 3, size=(n, *shape)).astype(np.float32))
+            mean, _, batch_state, _ = rows.forward_step(obs, batch_state, torch.zeros(n))
+            for i in range(n):
+                one = {k: v[i : i + 1] for k, v in obs.items()}
+                alone, _, states[i], _ = model.forward_step(one, states[i], torch.zeros(1))
+                assert torch.equal(alone[0], mean[i]) and torch.equal(states[i][0], batch_state[i])
