@@ -206,11 +206,28 @@ class _Rowwise(nn.Module):
         return torch.cat([self.module(x[i : i + 1]) for i in range(x.shape[0])])
 
 
+class _RowLSTM(nn.Module):
+    """An LSTM core run on each row alone (dim 1 of its (T, N, H) input and (1, N, H) states): exact by
+    definition; the shipped policies use the GRU core (`_RowGRU`)."""
+
+    def __init__(self, lstm: nn.LSTM):
+        super().__init__()
+        self.lstm = lstm
+
+    def forward(self, x: torch.Tensor, state):
+        h, c = state
+        outs = [self.lstm(x[:, i : i + 1], (h[:, i : i + 1], c[:, i : i + 1])) for i in range(x.shape[1])]
+        out = torch.cat([o for o, _ in outs], dim=1)
+        return out, (torch.cat([s[0] for _, s in outs], dim=1), torch.cat([s[1] for _, s in outs], dim=1))
+
+
 def row_exact_model(model: nn.Module) -> nn.Module:
     """A copy of `model` (the same weights) whose forward over N rows gives each row bit for bit what a
     forward over that row alone gives: linears and the GRU computed row by row (`_RowLinear`,
-    `_RowGRU`), convolutions and norms looped over rows; the element-wise ops in between do not depend
-    on the batch. tests/test_learned.py checks it on every shipped checkpoint."""
+    `_RowGRU`, `_per_row`), convolutions, norms and an LSTM core looped over rows; the other
+    element-wise ops give the same bits in any batch (exact arithmetic, or strided slices that torch
+    loops over one element at a time). tests/test_learned.py checks every shipped checkpoint and
+    untrained nets of several widths."""
     copy = deepcopy(model)
 
     def swap(parent: nn.Module) -> None:
@@ -221,7 +238,9 @@ def row_exact_model(model: nn.Module) -> nn.Module:
                 if child.num_layers != 1 or child.bidirectional or not child.bias:
                     raise ValueError("batched inference supports a one-layer GRU core")
                 setattr(parent, name, _RowGRU(child))
-            elif isinstance(child, nn.Conv2d | nn.GroupNorm | nn.LSTM):
+            elif isinstance(child, nn.LSTM):
+                setattr(parent, name, _RowLSTM(child))
+            elif isinstance(child, nn.Conv2d | nn.GroupNorm):
                 setattr(parent, name, _Rowwise(child))
             else:
                 swap(child)

@@ -264,8 +264,8 @@ def test_row_exact_linear_matches_one_row_where_a_plain_batch_does_not():
             assert torch.equal(_RowLinear(lin)(x[:, 0]), torch.cat([lin(x[i : i + 1, 0]) for i in range(6)]))
 
 
-@pytest.mark.parametrize("hidden", [16, 40, 100, 128])
-def test_row_exact_model_matches_one_row_forwards_at_any_width(hidden):
+@pytest.mark.parametrize("hidden, core", [(16, "gru"), (40, "gru"), (100, "gru"), (128, "gru"), (40, "lstm")])
+def test_row_exact_model_matches_one_row_forwards_at_any_width(hidden, core):
     """Batch vs one-at-a-time forward steps of an untrained sda net (every branch) over 20 recurrent
     steps: actions and states equal bit for bit. Widths that are not multiples of 32 split torch's
     vectorised sigmoid/tanh loops differently over a batch (the reason for learned._per_row)."""
