@@ -82,7 +82,11 @@ SLOW_TESTS = {
         "test_tables_explain_their_columns_and_the_ci",
         "test_undefined_metric_plots_without_error",
     ),
-    "test_eval_runner.py": ("test_record_first_k_episodes_without_changing_rows",),
+    "test_eval_runner.py": (
+        "test_record_first_k_episodes_without_changing_rows",
+        "test_a_batched_run_names_the_failed_episode_and_resumes",
+        "test_a_batched_policy_runs_episodes_at_once_with_the_same_rows",
+    ),
     "test_frontends.py": (
         "test_front_ends_agree_along_walls",
         "test_front_ends_agree_on_a_human_collision",
@@ -103,6 +107,7 @@ SLOW_TESTS = {
         "test_shared_helpers_have_one_home",
     ),
     "test_learned.py": (
+        "test_batched_inference_gives_each_episode_its_one_at_a_time_actions",
         "test_cli_train_and_finetune",
         "test_learned_policy_reads_its_requirements_and_is_deterministic",
         "test_view_episode_of_a_scan_checkpoint_replays_its_eval_episode",
