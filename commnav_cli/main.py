@@ -890,7 +890,7 @@ def bench_train_cmd(
 def bench_eval_cmd(
     policy: str = typer.Option("explorer", help="scripted name or checkpoint .pt"),
     episodes: int = typer.Option(400),
-    workers: int = typer.Option(2, help="worker processes of the timed eval"),
+    workers: int = typer.Option(2, help=f"{WORKERS_HELP}, of the timed eval"),
     baseline: Path = typer.Option(
         None, help="another checkout (with its own .venv) to run alternately: prints the ratio"
     ),

@@ -247,7 +247,11 @@ def test_old_results_files_without_the_ci_method_still_report(tmp_path, runs):
     (old / "results.json").write_text(json.dumps(res))
     md = build_report([runs[0], old], tmp_path / "r").read_text()
     assert "COMM (old): normal approximation for every metric (an older results file)" in md
-    shipped = sorted(ROOT.glob("docs/results/**/results.json"))
-    assert shipped, "docs/results holds evaluation results"
+    shipped = [
+        p
+        for p in sorted(ROOT.glob("docs/results/**/results.json"))
+        if "ci95_method" not in next(iter(json.loads(p.read_text())["aggregates"]["metrics"].values()))
+    ]
+    assert shipped, "docs/results holds evaluation results written before ci95_method"
     md = build_report([p.parent for p in shipped], tmp_path / "shipped").read_text()
     assert "## Table I" in md and "95% CI: normal approximation" in md
