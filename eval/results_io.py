@@ -17,6 +17,7 @@ import tomllib
 from pathlib import Path
 
 from commnav.fileio import atomic_write_bytes
+from commnav.tasks.metrics import EPISODE_LOG_KEYS
 
 from .aggregate import METRICS
 from .formatting import HEADERS, fmt, fmt_ci, fmt_pm, fmt_speed, markdown_table
@@ -78,10 +79,13 @@ def strip_timing(row: dict) -> dict:
 
 
 def row_columns(rows: list[dict]) -> list[str]:
-    """CSV column order: identity, paper metrics, episode extras, then anything else (sorted)."""
+    """CSV column order: identity, paper metrics, episode extras, anything else (sorted), then the
+    episode log (docs/TASK.md §9) in its order: the columns of files written before the log came first
+    stay a prefix."""
     keys = set().union(*(r.keys() for r in rows)) if rows else set()
     fixed = [k for k in (*_ROW_LEAD, *METRICS, *_ROW_TAIL) if k in keys]
-    return fixed + sorted(keys - set(fixed))
+    log = [k for k in EPISODE_LOG_KEYS if k in keys]
+    return fixed + sorted(keys - set(fixed) - set(log)) + log
 
 
 def build_results(

@@ -196,6 +196,11 @@ class CommNavTask(composer.Task):
                 comm_error=info["comm_error"],
                 oracle_distance=info["oracle_distance"],
                 oracle_target=w.target_xy,
+                target_in_view=info["target_in_view"],
+                message_x_h=info["message_x_h"],
+                queries=info["queries"],
+                wall_collision=info["wall_collision"],
+                collision_motion=info["collision_motion"],
             )
         found_steps = self.episode_metrics.found_steps
         success = found_steps >= self.cfg.episode_success_steps

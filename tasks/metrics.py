@@ -12,11 +12,15 @@ from commnav.tasks.config import TaskConfig
 from commnav.tasks.frames import wrap_angle
 
 __all__ = [
+    "COLLISION_KINDS",
+    "EPISODE_LOG_KEYS",
     "EPISODE_METRIC_KEYS",
+    "ROBOT_STILL_SPEED",
     "PAPER_METRICS",
     "REWARD_TERMS",
     "EpisodeMetrics",
     "OracleMinimum",
+    "collision_kind",
     "found",
     "reward_terms",
     "turn_then_move_steps",
@@ -24,6 +28,30 @@ __all__ = [
 
 #: The metrics of docs/TASK.md §9, in the order of the paper's tables.
 PAPER_METRICS = ("S", "S_steps", "SPS", "F", "CR", "CR_T", "ES")
+#: How a human collision happened (:func:`collision_kind`, docs/TASK.md §9), each a 0/1 episode field
+#: "CR_<kind>"; exactly one is 1 when CR is.
+COLLISION_KINDS = ("robot_into_person", "person_into_still_robot", "person_into_moving_robot")
+#: Below this speed (m/s, the robot's own commanded linear speed) the robot counts as still in a collision:
+#: 12% of its full speed (1/12 m per 0.1 s step), slower than any driving the scripted policies do.
+ROBOT_STILL_SPEED = 0.1
+#: The per-episode log (docs/TASK.md §9, "Episode log"): what happened in the episode, beside the metrics.
+#: Step fields are NaN when the event never happened.
+EPISODE_LOG_KEYS = (
+    "first_message_step",
+    "first_seen_message_step",
+    "identified_step",
+    "first_in_view_step",
+    "target_in_view_steps",
+    "longest_lost_steps",
+    "queries_after_identified",
+    "messages_after_identified",
+    "wall_collisions",
+    "collision_step",
+    *(f"CR_{kind}" for kind in COLLISION_KINDS),
+    "collision_robot_speed",
+    "collision_robot_approach",
+    "collision_human_approach",
+)
 #: Every key of :meth:`EpisodeMetrics.finalize` (= `info["episode_metrics"]`), in its order: the one
 #: list the evaluation harness checks episodes against and the results files are laid out by.
 EPISODE_METRIC_KEYS = (
@@ -35,6 +63,7 @@ EPISODE_METRIC_KEYS = (
     "comm_error_mean",
     "steps",
     "found_steps",
+    *EPISODE_LOG_KEYS,
 )
 
 
@@ -42,6 +71,33 @@ def found(geodesic_distance: float, facing_cos: float, cfg: TaskConfig) -> bool:
     """Spec 9: geodesic robot-target distance in [follow_band] (closed) and facing cos > found_cos."""
     lo, hi = cfg.follow_band
     return lo <= geodesic_distance <= hi and facing_cos > cfg.found_cos
+
+
+def collision_kind(robot_xy, robot_velocity, human_xy, human_velocity) -> tuple[str, float, float, float]:
+    """Who moved into whom in a robot-human collision (docs/TASK.md §9): (kind, robot speed, robot
+    approach, human approach), speeds in m/s, from the positions and velocities at the end of the contact
+    step. The approaches are each one's velocity along the line towards the other (negative: moving away).
+
+    - "person_into_still_robot": the robot's own speed is below :data:`ROBOT_STILL_SPEED`;
+    - "robot_into_person": the robot moves and approaches at least as fast as the person does;
+    - "person_into_moving_robot": the robot moves, but the person closes in faster.
+    """
+    rx, ry = float(robot_xy[0]), float(robot_xy[1])
+    dx, dy = float(human_xy[0]) - rx, float(human_xy[1]) - ry
+    norm = math.hypot(dx, dy)
+    ux, uy = (dx / norm, dy / norm) if norm > 0.0 else (0.0, 0.0)
+    rvx, rvy = float(robot_velocity[0]), float(robot_velocity[1])
+    hvx, hvy = float(human_velocity[0]), float(human_velocity[1])
+    speed = math.hypot(rvx, rvy)
+    robot_approach = rvx * ux + rvy * uy
+    human_approach = -(hvx * ux + hvy * uy)
+    if speed < ROBOT_STILL_SPEED:
+        kind = "person_into_still_robot"
+    elif robot_approach >= human_approach:
+        kind = "robot_into_person"
+    else:
+        kind = "person_into_moving_robot"
+    return kind, speed, robot_approach, human_approach
 
 
 #: Keys of :func:`reward_terms` (besides "total", their sum).
@@ -224,6 +280,17 @@ class EpisodeMetrics:
         self._identified = False
         self._err_sum = 0.0
         self._err_count = 0
+        self._first_message: int | None = None
+        self._first_seen_message: int | None = None
+        self._identified_step: int | None = None
+        self._first_in_view: int | None = None
+        self._in_view_steps = 0
+        self._lost_run = 0
+        self._longest_lost = 0
+        self._queries_after_identified = 0
+        self._messages_after_identified = 0
+        self._wall_collisions = 0
+        self._collision: tuple[int, str, float, float, float] | None = None
 
     def update(
         self,
@@ -236,11 +303,22 @@ class EpisodeMetrics:
         comm_error: float | None,
         oracle_distance: float,
         oracle_target=None,
+        target_in_view: bool = False,
+        message_x_h: int | None = None,
+        queries: int = 0,
+        wall_collision: bool = False,
+        collision_motion=None,
     ) -> None:
         """One env step. ``collided_human``: index of a human touched this step, -1 for none.
         ``comm_error``: estimate error (m) of a message received this step, else None.
         ``oracle_distance``: geodesic from the robot's START to the target's current position
-        ``oracle_target`` (x, y); NaN once the oracle minimum is known."""
+        ``oracle_target`` (x, y); NaN once the oracle minimum is known.
+
+        The episode log (docs/TASK.md §9): ``target_in_view``: the robot's camera sees the target;
+        ``message_x_h``: the x_h of the message received this step (None without one); ``queries``:
+        bystanders queried this step (with or without comm); ``wall_collision``: a new wall collision;
+        ``collision_motion``: (robot xy, robot velocity, human xy, human velocity) of a human collision
+        this step (:func:`collision_kind`), else None."""
         if step <= self._last_step:
             raise ValueError(
                 f"EpisodeMetrics.update got step {step} after {self._last_step}: steps must increase"
@@ -261,7 +339,34 @@ class EpisodeMetrics:
         if comm_error is not None:
             self._err_sum += float(comm_error)
             self._err_count += 1
+        self._log(step, message_received, target_identified, target_in_view, message_x_h, queries)
+        if wall_collision:
+            self._wall_collisions += 1
+        if collision_motion is not None and self._collision is None:
+            self._collision = (int(step), *collision_kind(*collision_motion))
         self.oracle.update(step, oracle_target, oracle_distance)
+
+    def _log(self, step, message_received, target_identified, target_in_view, message_x_h, queries) -> None:
+        """The episode log's messages, queries and sightings (docs/TASK.md §9)."""
+        if message_received:
+            if self._first_message is None:
+                self._first_message = int(step)
+            if message_x_h and self._first_seen_message is None:
+                self._first_seen_message = int(step)
+        # "After identification": on the steps after the one that identified the target.
+        if self._identified_step is not None:
+            self._queries_after_identified += int(queries)
+            self._messages_after_identified += int(message_received)
+        elif target_identified:
+            self._identified_step = int(step)
+        if target_in_view:
+            self._in_view_steps += 1
+            self._lost_run = 0
+            if self._first_in_view is None:
+                self._first_in_view = int(step)
+        elif self._first_in_view is not None:
+            self._lost_run += 1
+            self._longest_lost = max(self._longest_lost, self._lost_run)
 
     @property
     def found_steps(self) -> int:
@@ -295,4 +400,30 @@ class EpisodeMetrics:
             "comm_error_mean": float(self._err_sum / self._err_count) if self._err_count else math.nan,
             "steps": int(steps_run),
             "found_steps": int(self._found_steps),
+            **self._log_fields(),
         }
+
+    def _log_fields(self) -> dict:
+        """The :data:`EPISODE_LOG_KEYS` values (NaN: the event never happened)."""
+
+        def step_or_nan(step: int | None) -> float | int:
+            return math.nan if step is None else int(step)
+
+        out = {
+            "first_message_step": step_or_nan(self._first_message),
+            "first_seen_message_step": step_or_nan(self._first_seen_message),
+            "identified_step": step_or_nan(self._identified_step),
+            "first_in_view_step": step_or_nan(self._first_in_view),
+            "target_in_view_steps": int(self._in_view_steps),
+            "longest_lost_steps": math.nan if self._first_in_view is None else int(self._longest_lost),
+            "queries_after_identified": int(self._queries_after_identified),
+            "messages_after_identified": int(self._messages_after_identified),
+            "wall_collisions": int(self._wall_collisions),
+        }
+        step, kind, speed, robot_approach, human_approach = self._collision or (None, None, *[math.nan] * 3)
+        out["collision_step"] = step_or_nan(step)
+        out.update({f"CR_{k}": bool(kind == k) for k in COLLISION_KINDS})
+        out["collision_robot_speed"] = float(speed)
+        out["collision_robot_approach"] = float(robot_approach)
+        out["collision_human_approach"] = float(human_approach)
+        return out

@@ -22,7 +22,7 @@ from commnav.tasks import metrics as metrics_lib
 from commnav.tasks.config import TaskConfig
 from commnav.tasks.frames import wrap_angle
 from commnav.tasks.humans import HumanCrowd
-from commnav.tasks.sensors import STRUCTURE_MASK
+from commnav.tasks.sensors import STRUCTURE_MASK, visible_humans
 
 #: Slack (m) of the "no human can touch the robot this step" bound (`CommNavWorld._contact_reach`): the
 #: robot moves at most max_linear_per_step (1/12 m) in a step; the rest is margin.
@@ -290,6 +290,7 @@ class CommNavWorld:
         self.last_message_step = -1
         self.last_message_robot_pose = None
         self.new_message = False
+        self.new_queries = 0
         self.messages_received = 0
         self.prev_action = np.zeros(2, dtype=np.float32)
         self._command = (0.0, 0.0)
@@ -458,10 +459,12 @@ class CommNavWorld:
             return los(x, y, cam, rows[k][0], rows[k][1], cam)
 
         self.new_message = False
+        self.new_queries = 0
         for k in self.trigger.check((x, y), yaw, positions, robot_sees):
             if k == self.episode.target_index:
                 self.identified = True
                 continue
+            self.new_queries += 1
             if not self.comm_enabled:
                 continue
             self.last_message = self.comm.message(k)
@@ -505,7 +508,39 @@ class CommNavWorld:
             "target_identified": bool(self.identified),
             "oracle_distance": oracle,
             "comm_error": self.last_comm_error if self.new_message else None,
+            # The episode log (docs/TASK.md §9).
+            "target_in_view": self.target_in_view(),
+            "message_x_h": self.last_message.x_h if self.new_message else None,
+            "queries": int(self.new_queries),
+            "collision_motion": self.collision_motion(k) if (k := self.collided_human) >= 0 else None,
         }
+
+    def target_in_view(self) -> bool:
+        """The robot's camera sees the target: the "humans" observation's rule (`sensors.visible_humans`:
+        within the depth camera's FOV and range, the ray to its torso unblocked)."""
+        x, y, yaw = self.robot_pose_tuple()
+        tx, ty = self.target_xy.tolist()
+        k = self.episode.target_index
+        seen = visible_humans(
+            self.model,
+            self.data,
+            np.array([x, y, self.cfg.camera_height]),
+            yaw,
+            np.array([[tx, ty, scene_cfg.HUMAN_TORSO_HEIGHT]]),
+            self.cfg.depth_hfov_deg,
+            self.cfg.depth_max_range,
+            self.robot_body,
+            [self.human_body_ids[k]],
+        )
+        return bool(seen[0])
+
+    def collision_motion(self, k: int) -> tuple:
+        """(robot xy, robot velocity, human k's xy, its velocity) at the end of the step, world frame:
+        the robot's own commanded velocity (a contact may have slowed the base), the human's ORCA one."""
+        x, y, yaw = self.robot_pose_tuple()
+        v = self._command[0]
+        robot_velocity = (v * math.cos(yaw), v * math.sin(yaw))
+        return (x, y), robot_velocity, self.crowd.positions[k].tolist(), self.crowd.velocities[k].tolist()
 
     def path_from_start(self, xy) -> np.ndarray:
         """Geodesic path from the robot's start to ``xy`` (the oracle minimum m follows it)."""

@@ -18,6 +18,7 @@ import pytest  # noqa: E402
 import commnav.tasks  # noqa: E402,F401
 from commnav.tasks.config import TaskConfig  # noqa: E402
 from commnav.tasks.env import CommNavEnv  # noqa: E402
+from commnav.tasks.metrics import EPISODE_LOG_KEYS  # noqa: E402
 from commnav.tasks.world import Episode  # noqa: E402
 
 
@@ -305,7 +306,10 @@ def golden_digest(scenes_root, episodes=3, steps=150, **kwargs) -> str:
                 keys.append("oracle_distance")
             h.update(repr([info[k] for k in keys]).encode())
             if term or trunc:
-                h.update(json.dumps(info["episode_metrics"], sort_keys=True).encode())
+                # The metrics GOLDEN was recorded with: the episode log (docs/TASK.md §9) came later
+                # and is tested in tests/test_metrics.py.
+                metrics = {k: v for k, v in info["episode_metrics"].items() if k not in EPISODE_LOG_KEYS}
+                h.update(json.dumps(metrics, sort_keys=True).encode())
                 break
     env.close()
     return h.hexdigest()

@@ -9,7 +9,16 @@ import numpy as np
 import pytest
 
 from commnav.tasks.config import TaskConfig
-from commnav.tasks.metrics import REWARD_TERMS, EpisodeMetrics, OracleMinimum, found, reward_terms
+from commnav.tasks.metrics import (
+    EPISODE_LOG_KEYS,
+    REWARD_TERMS,
+    ROBOT_STILL_SPEED,
+    EpisodeMetrics,
+    OracleMinimum,
+    collision_kind,
+    found,
+    reward_terms,
+)
 
 CFG = TaskConfig()
 STEP_LEN = CFG.robot_top_speed * CFG.control_timestep  # 1/12 m
@@ -293,7 +302,14 @@ def test_messages_identification_and_comm_error():
 
 
 def test_finalize_is_plain_json():
-    r = run(found_steps=range(50, 60), n=100, events={55: dict(message_received=True, comm_error=1.5)})
+    # Every field defined (no NaN, which compares unequal): a seen message, a sighting, a collision.
+    collision = dict(collided_human=1, collision_motion=((0, 0), (0.5, 0), (0.5, 0), (0, 0)))
+    events = {
+        55: dict(message_received=True, comm_error=1.5, message_x_h=1, target_identified=True),
+        56: dict(target_in_view=True),
+        100: collision,
+    }
+    r = run(found_steps=range(50, 60), n=100, events=events)
     assert json.loads(json.dumps(r)) == r
     assert {type(v) for v in r.values()} <= {bool, int, float}
     assert set(r) >= {
@@ -320,3 +336,78 @@ def test_steps_must_increase():
         em.update(1, False, -1, False, False, False, None, 5.0)
     em.reset()
     em.update(1, False, -1, False, False, False, None, 5.0)
+
+
+# --- the episode log (docs/TASK.md §9) ---------------------------------------------------------------------
+def test_log_is_nan_or_zero_when_nothing_happens():
+    r = run(n=50)
+    for key in EPISODE_LOG_KEYS:
+        assert r[key] in (0, False) or math.isnan(r[key]), key
+    assert math.isnan(r["first_message_step"]) and math.isnan(r["longest_lost_steps"])
+    assert math.isnan(r["collision_step"]) and r["wall_collisions"] == 0
+
+
+def test_log_message_steps_first_and_first_seen():
+    events = {
+        10: dict(message_received=True, message_x_h=0),
+        20: dict(message_received=True, message_x_h=1),
+        30: dict(message_received=True, message_x_h=1),
+    }
+    r = run(n=50, events=events)
+    assert r["first_message_step"] == 10 and r["first_seen_message_step"] == 20 and r["messages"] == 3
+
+
+def test_log_queries_and_messages_after_identification():
+    # Identified on step 20 (and stays so); step 20's own query and message count as before it.
+    events = {s: dict(target_identified=True) for s in range(20, 51)}
+    events[5] = dict(queries=1, message_received=True)
+    events[20].update(queries=1, message_received=True)
+    events[30].update(queries=2, message_received=True)
+    events[40].update(queries=1)  # comm off: a query, no message
+    r = run(n=50, events=events)
+    assert r["identified_step"] == 20
+    assert r["queries_after_identified"] == 3 and r["messages_after_identified"] == 1
+
+
+def test_log_in_view_and_longest_lost_stretch():
+    # Out of view until 10; in view 10-19, lost 20-49 (30 steps), in view 50-59, lost 60-100 (41, to the end).
+    in_view = set(range(10, 20)) | set(range(50, 60))
+    events = {s: dict(target_in_view=True) for s in in_view}
+    r = run(n=100, events=events)
+    assert r["first_in_view_step"] == 10 and r["target_in_view_steps"] == 20
+    assert r["longest_lost_steps"] == 41
+    r = run(n=100, events={s: dict(target_in_view=True) for s in range(10, 91)})
+    assert r["longest_lost_steps"] == 10  # the stretch before the first sighting does not count
+
+
+def test_log_wall_collisions_are_counted():
+    r = run(n=20, events={3: dict(wall_collision=True), 9: dict(wall_collision=True)})
+    assert r["wall_collisions"] == 2 and not r["CR"]
+
+
+@pytest.mark.parametrize(
+    ("robot_v", "human_v", "kind"),
+    [
+        ((0.0, 0.0), (-0.8, 0.0), "person_into_still_robot"),  # parked robot, person walks into it
+        ((0.5 * ROBOT_STILL_SPEED, 0.0), (-0.8, 0.0), "person_into_still_robot"),  # creeping = still
+        ((0.8, 0.0), (0.0, 0.0), "robot_into_person"),  # robot drives into a standing person
+        ((0.8, 0.0), (-0.5, 0.0), "robot_into_person"),  # head on, the robot faster
+        ((0.3, 0.0), (-0.8, 0.0), "person_into_moving_robot"),  # head on, the person faster
+        ((-0.5, 0.0), (-0.8, 0.0), "person_into_moving_robot"),  # backing away, caught up
+    ],
+)
+def test_collision_kind_rule(robot_v, human_v, kind):
+    # The person stands 0.6 m in front (+x) of the robot.
+    got, speed, robot_approach, human_approach = collision_kind((1.0, 2.0), robot_v, (1.6, 2.0), human_v)
+    assert got == kind
+    assert speed == pytest.approx(math.hypot(*robot_v))
+    assert robot_approach == pytest.approx(robot_v[0]) and human_approach == pytest.approx(-human_v[0])
+
+
+def test_log_records_the_collision_step_and_kind():
+    motion = ((0.0, 0.0), (0.0, 0.0), (0.5, 0.0), (-0.8, 0.0))
+    r = run(n=40, events={40: dict(collided_human=0, collided_target=True, collision_motion=motion)})
+    assert r["CR"] and r["CR_T"] and r["collision_step"] == 40
+    assert r["CR_person_into_still_robot"] and not r["CR_robot_into_person"]
+    assert not r["CR_person_into_moving_robot"]
+    assert r["collision_robot_speed"] == 0.0 and r["collision_human_approach"] == pytest.approx(0.8)
