@@ -23,7 +23,7 @@ import math
 
 import numpy as np
 
-from commnav.tasks.metrics import PAPER_METRICS
+from commnav.tasks.metrics import COLLISION_KINDS, PAPER_METRICS
 
 #: Metric order of the paper's tables, then the communication extras (keys from tasks/metrics.py).
 METRICS = (*PAPER_METRICS, "messages", "any_message", "identified", "comm_error_mean")
@@ -120,3 +120,42 @@ def aggregate(rows: list[dict], metrics=METRICS) -> dict:
             values[e_index[str(r["episode_id"])], s_index[int(r["seed"])]] = _value(r, m)
         out[m] = metric_stats(values)
     return {"n_episodes": len(episode_ids), "n_rows": len(rows), "seeds": seeds, "metrics": out}
+
+
+# --- ES-loss decomposition (docs/EVALUATION.md) ------------------------------------------------------------
+#: Why an episode is not an ES success, in report order ("ok" = ES); each episode (x seed) is in exactly one.
+LOSS_CATEGORIES = ("never_found", "collision_after_found", "too_few_found_steps", "ok")
+
+
+def _flag(row: dict, key: str) -> bool:
+    v = row.get(key)
+    return v is not None and not (isinstance(v, float) and math.isnan(v)) and bool(v)
+
+
+def loss_category(row: dict) -> str:
+    """ok (ES), else never found (not S), else a collision after found (CR: a human collision ends the
+    episode, so after the first found step), else too few found steps."""
+    if _flag(row, "ES"):
+        return "ok"
+    if not _flag(row, "S"):
+        return "never_found"
+    return "collision_after_found" if _flag(row, "CR") else "too_few_found_steps"
+
+
+def es_loss_decomposition(rows: list[dict]) -> dict:
+    """Counts over the rows (one per episode and seed) of each :data:`LOSS_CATEGORIES`, and of each
+    collision kind (tasks.metrics.COLLISION_KINDS) among the collisions after found; ``kinds`` is None when
+    a row of those lacks the kind fields (a results file written before the episode log)."""
+    counts = dict.fromkeys(LOSS_CATEGORIES, 0)
+    kinds: dict | None = dict.fromkeys(COLLISION_KINDS, 0)
+    for row in rows:
+        cat = loss_category(row)
+        counts[cat] += 1
+        if cat != "collision_after_found" or kinds is None:
+            continue
+        if any(row.get(f"CR_{k}") is None for k in COLLISION_KINDS):
+            kinds = None
+            continue
+        for k in COLLISION_KINDS:
+            kinds[k] += int(_flag(row, f"CR_{k}"))
+    return {"n": len(rows), "counts": counts, "kinds": kinds}

@@ -9,6 +9,9 @@ Which runs go where (a table is written only when some run matches it):
   with at least one masked run; rows "-x_h" etc., the unmasked run first under its own label. Means,
   as in the paper.
 - Table III (more humans): unmasked runs with >= 3 humans, full speed before slower; #H and Speed columns.
+- ES-loss decomposition (every run): why episodes are not ES successes (`aggregate.es_loss_decomposition`,
+  docs/EVALUATION.md), counts and shares; the collision kinds read "not recorded" for a results file
+  written before the episode log.
 Runs are named by their label and, where it differs, their folder (`formatting.run_names`).
 Rows keep the order of `result_dirs`, so the same inputs give byte-identical output (PNGs included:
 no timestamps or version strings are embedded).
@@ -29,8 +32,16 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402  (the backend must be chosen first)
 
 from commnav.fileio import atomic_write_bytes  # noqa: E402
+from commnav.tasks.metrics import COLLISION_KINDS  # noqa: E402
 
-from .aggregate import METRICS, NORMAL, TABLE_METRICS, WILSON  # noqa: E402
+from .aggregate import (  # noqa: E402
+    LOSS_CATEGORIES,
+    METRICS,
+    NORMAL,
+    TABLE_METRICS,
+    WILSON,
+    es_loss_decomposition,
+)
 from .formatting import HEADERS, fmt, fmt_pm, fmt_speed, markdown_table, run_names  # noqa: E402
 from .results_io import load_results  # noqa: E402
 from .spec import PAPER_MASKS  # noqa: E402
@@ -48,6 +59,7 @@ class Run:
     path: Path
     config: dict
     metrics: dict  # aggregates["metrics"]
+    decomposition: dict | None = None  # aggregate.es_loss_decomposition of its episodes
 
     @property
     def n_seeds(self) -> int:
@@ -69,7 +81,7 @@ def load_runs(result_dirs: list[Path]) -> list[Run]:
     loaded = [(Path(d), load_results(Path(d))) for d in result_dirs]
     names = run_names([r["config"]["label"] for _, r in loaded], [path for path, _ in loaded])
     return [
-        Run(name, path, res["config"], res["aggregates"]["metrics"])
+        Run(name, path, res["config"], res["aggregates"]["metrics"], es_loss_decomposition(res["episodes"]))
         for (path, res), name in zip(loaded, names, strict=True)
     ]
 
@@ -211,6 +223,56 @@ def runs_table(runs: list[Run]) -> str:
     )
 
 
+#: Column headers of the ES-loss decomposition (aggregate.LOSS_CATEGORIES, tasks.metrics.COLLISION_KINDS).
+LOSS_HEADERS = {
+    "never_found": "never found",
+    "collision_after_found": "collision after found",
+    "too_few_found_steps": "too few found steps",
+    "ok": "ok (ES)",
+    "robot_into_person": "↳ robot into person",
+    "person_into_still_robot": "↳ person into still robot",
+    "person_into_moving_robot": "↳ person into moving robot",
+}
+NOT_RECORDED = "not recorded"
+LOSS_LEGEND = (
+    "Each episode (x seed) is in exactly one of never found, collision after found, too few found steps and "
+    "ok: ok = ES; otherwise never found (S = 0), "
+    "else a human collision after the target was found (CR; the collision ends the episode), else too few "
+    "found steps (found, no collision, fewer than `episode_success_steps`). The ↳ columns split the "
+    "collisions after found by who moved into whom (docs/TASK.md §9): the robot moving into the person, "
+    "the person walking into a (nearly) still robot, or into a moving robot that approached slower than "
+    f"the person; '{NOT_RECORDED}': a results file written before the episode log. Cells: count (share of n)."
+)
+
+
+def _count_share(count: int, n: int) -> str:
+    return f"{count} ({count / n:.0%})" if n else "-"
+
+
+def table_loss_decomposition(runs: list[Run]) -> str | None:
+    """Why episodes fail ES, per run (docs/EVALUATION.md); None when no run has episodes."""
+    body = []
+    for r in runs:
+        d = r.decomposition
+        if not d or not d["n"]:
+            continue
+        n = d["n"]
+        cells = [_count_share(d["counts"][c], n) for c in LOSS_CATEGORIES]
+        kinds = d["kinds"]
+        kind_cells = [NOT_RECORDED if kinds is None else _count_share(kinds[k], n) for k in COLLISION_KINDS]
+        body.append([r.label, str(n), *cells[:2], *kind_cells, *cells[2:]])
+    if not body:
+        return None
+    header = [
+        "Run",
+        "n",
+        *(LOSS_HEADERS[c] for c in LOSS_CATEGORIES[:2]),
+        *(LOSS_HEADERS[k] for k in COLLISION_KINDS),
+        *(LOSS_HEADERS[c] for c in LOSS_CATEGORIES[2:]),
+    ]
+    return f"## ES-loss decomposition\n\n{markdown_table(header, body)}\n{LOSS_LEGEND}\n"
+
+
 # --- plots -------------------------------------------------------------------------------------------
 def bar_chart(runs: list[Run], metric: str) -> bytes:
     """PNG bytes: one bar per run (its mean over episodes), error bars = 95% CI; undefined means empty."""
@@ -247,7 +309,8 @@ def build_report(result_dirs: list[Path], out: Path) -> Path:
         raise ValueError(f"report out {out} is a file: give a directory")
     (out / PLOTS_DIR).mkdir(parents=True, exist_ok=True)
     parts = ["# CommNav evaluation report\n", "## Runs\n\n" + runs_table(runs)]
-    parts += [t for t in (table_main(runs), table_ablation(runs), table_more_humans(runs)) if t]
+    tables = (table_main(runs), table_ablation(runs), table_more_humans(runs), table_loss_decomposition(runs))
+    parts += [t for t in tables if t]
     plots = [f"## Plots (mean over episodes, 95% CI)\n\n{ci_legend(runs)}.\n"]
     for m in METRICS:
         name = f"{m}.png"

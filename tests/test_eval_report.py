@@ -8,10 +8,11 @@ from pathlib import Path
 
 import pytest
 
-from commnav.eval.aggregate import METRICS, aggregate
+from commnav.eval.aggregate import METRICS, aggregate, es_loss_decomposition
 from commnav.eval.report import build_report
 from commnav.eval.results_io import build_results, collect_versions, load_results, write_results
 from commnav.eval.spec import EvalSpec
+from commnav.tasks.metrics import COLLISION_KINDS, EPISODE_LOG_KEYS
 
 EPISODES = [{"episode_id": f"e{i}", "scene": "test_000"} for i in range(4)]
 ROOT = Path(__file__).resolve().parent.parent
@@ -251,3 +252,67 @@ def test_old_results_files_without_the_ci_method_still_report(tmp_path, runs):
     assert shipped, "docs/results holds evaluation results"
     md = build_report([p.parent for p in shipped], tmp_path / "shipped").read_text()
     assert "## Table I" in md and "95% CI: normal approximation" in md
+
+
+# --- ES-loss decomposition (docs/EVALUATION.md) ------------------------------------------------------------
+def loss_rows():
+    """One row per case, the answer known: 2 ok (one with a late collision), 1 never found (it collided),
+    3 collisions after found (2 robot into person, 1 person into still robot), 2 too few found steps."""
+    cases = [  # S, CR, ES, kind
+        (1, 0, 1, None),
+        (1, 1, 1, "robot_into_person"),  # ES reached before the collision: ok
+        (0, 1, 0, "person_into_moving_robot"),  # never found, whatever ended it
+        (1, 1, 0, "robot_into_person"),
+        (1, 1, 0, "robot_into_person"),
+        (1, 1, 0, "person_into_still_robot"),
+        (1, 0, 0, None),
+        (1, 0, 0, None),
+    ]
+    rows = []
+    for i, (s, cr, es, kind) in enumerate(cases):
+        row = rows_for([0], 1.0)[0] | {"episode_id": f"d{i}", "S": s, "CR": cr, "ES": es}
+        row |= {f"CR_{k}": int(k == kind) for k in COLLISION_KINDS}
+        rows.append(row)
+    return rows
+
+
+def test_es_loss_decomposition_counts_each_episode_once():
+    d = es_loss_decomposition(loss_rows())
+    assert d["n"] == 8
+    assert d["counts"] == {"never_found": 1, "collision_after_found": 3, "too_few_found_steps": 2, "ok": 2}
+    assert d["kinds"] == {"robot_into_person": 2, "person_into_still_robot": 1, "person_into_moving_robot": 0}
+    old = [{k: v for k, v in r.items() if not k.startswith("CR_") or k == "CR_T"} for r in loss_rows()]
+    assert es_loss_decomposition(old)["kinds"] is None  # written before the episode log
+    assert es_loss_decomposition(old)["counts"] == d["counts"]
+
+
+def test_report_shows_the_es_loss_decomposition(tmp_path):
+    rows = loss_rows()
+    spec = EvalSpec(policy="explorer", episodes=EPISODES, seeds=[0], label="Explorer")
+    config = {**spec.to_dict(), "config_hash": spec.config_hash(VERSIONS)}
+    res = build_results(
+        config, spec.task_config().to_dict(), VERSIONS, rows, aggregate(rows), {"wall_s": 1.0}
+    )
+    write_results(tmp_path / "new", res)
+    header = next(csv.reader(io.StringIO((tmp_path / "new" / "episodes.csv").read_text())))
+    assert header[-len(EPISODE_LOG_KEYS) :] != list(EPISODE_LOG_KEYS)  # only the kinds were given here
+    assert header[-len(COLLISION_KINDS) :] == [f"CR_{k}" for k in COLLISION_KINDS]  # the log comes last
+    md = build_report([tmp_path / "new"], tmp_path / "r").read_text()
+    assert "## ES-loss decomposition" in md
+    line = next(li for li in md.splitlines() if li.startswith("| Explorer (new) | 8 |"))
+    assert (
+        line == "| Explorer (new) | 8 | 1 (12%) | 3 (38%) | 2 (25%) | 1 (12%) | 0 (0%) | 2 (25%) | 2 (25%) |"
+    )
+
+
+def test_old_results_files_report_the_decomposition_without_collision_kinds(tmp_path):
+    shipped = sorted(ROOT.glob("docs/results/**/results.json"))
+    md = build_report([shipped[0].parent], tmp_path / "r").read_text()
+    line = next(
+        li
+        for li in md.split("## ES-loss decomposition")[1].splitlines()
+        if li.startswith("| ") and "n |" not in li and "---" not in li
+    )
+    assert line.count("not recorded") == len(COLLISION_KINDS)
+    n = len(json.loads(shipped[0].read_text())["episodes"])
+    assert f"| {n} |" in line
