@@ -411,3 +411,58 @@ def test_log_records_the_collision_step_and_kind():
     assert r["CR_person_into_still_robot"] and not r["CR_robot_into_person"]
     assert not r["CR_person_into_moving_robot"]
     assert r["collision_robot_speed"] == 0.0 and r["collision_human_approach"] == pytest.approx(0.8)
+
+
+def _episode_near_the_robot(env, seed: int, angle: float, distance: float) -> dict:
+    """Episode `seed` with the target `distance` m from the robot's start at `angle` (robot frame) and
+    every human ignoring the robot (so it walks into it rather than around it)."""
+    from commnav.tasks.world import Episode
+
+    env.reset(seed=seed)
+    ep = env.world.episode.to_dict()
+    x, y, yaw = ep["robot_start"]
+    ep["human_starts"] = [list(h) for h in ep["human_starts"]]
+    a = yaw + angle
+    ep["human_starts"][ep["target_index"]] = [
+        x + distance * math.cos(a),
+        y + distance * math.sin(a),
+        a + math.pi,
+    ]
+    ep["ignore_robot"] = [True] * len(ep["human_starts"])
+    return Episode.from_dict(ep)
+
+
+def _drive(env, episode, action, steps: int) -> dict:
+    env.reset(options={"episode": episode})
+    for _ in range(steps):
+        _, _, term, trunc, info = env.step(np.array(action))
+        if term or trunc:
+            return info["episode_metrics"]
+    return {}
+
+
+def test_collision_kinds_on_scripted_runs(built_scenes_root):
+    """A parked robot that people walk into: "person into still robot"; a robot driven at full speed
+    into a person just ahead: "robot into person" (and the target is in view from the first step)."""
+    import gymnasium as gym
+
+    import commnav.tasks  # noqa: F401  (registers the envs)
+
+    env = gym.make("CommNav-v0", scenes_root=str(built_scenes_root), split="all", obs_mode="state").unwrapped
+    try:
+        parked = []
+        for angle in np.linspace(0.0, 2 * math.pi, 8, endpoint=False):
+            m = _drive(env, _episode_near_the_robot(env, 0, float(angle), 0.7), (0.0, 0.0), 100)
+            if m.get("CR"):
+                parked.append(m)
+        assert parked, "no person walked into the parked robot: move the people closer"
+        for m in parked:
+            assert m["CR_person_into_still_robot"] and not m["CR_robot_into_person"], m
+            assert m["collision_robot_speed"] == 0.0 and m["collision_human_approach"] > 0.0
+        for seed in range(3):
+            m = _drive(env, _episode_near_the_robot(env, seed, 0.0, 0.62), (1.0, 0.0), 20)
+            assert m["CR"] and m["CR_robot_into_person"] and not m["CR_person_into_still_robot"], m
+            assert m["collision_robot_speed"] == pytest.approx(CFG.robot_top_speed)
+            assert m["collision_step"] == m["steps"] and m["first_in_view_step"] == 1
+    finally:
+        env.close()
