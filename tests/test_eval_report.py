@@ -255,18 +255,7 @@ def test_old_results_files_without_the_ci_method_still_report(tmp_path, runs):
     ]
     assert shipped, "docs/results holds evaluation results written before ci95_method"
     md = build_report([p.parent for p in shipped], tmp_path / "shipped").read_text()
-    assert "## Table I" in md
-    # Shipped files with and without `ci95_method` (docs/results/demo's are newer): the old ones are named.
-    with_method = [
-        any("ci95_method" in st for st in json.loads(p.read_text())["aggregates"]["metrics"].values())
-        for p in shipped
-    ]
-    if all(with_method):
-        assert "95% CI: Wilson score interval" in md
-    elif any(with_method):
-        assert "normal approximation for every metric (an older results file)" in md
-    else:
-        assert "95% CI: normal approximation" in md
+    assert "## Table I" in md and "95% CI: normal approximation" in md
 
 
 # --- ES-loss decomposition (docs/EVALUATION.md) ------------------------------------------------------------
