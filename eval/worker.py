@@ -14,7 +14,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from commnav.policies.base import reset_policy as base_reset_policy
-from commnav.tasks.metrics import EPISODE_METRIC_KEYS  # the keys info["episode_metrics"] must carry
+from commnav.tasks.metrics import REQUIRED_METRIC_KEYS  # the keys info["episode_metrics"] must carry
 
 #: Row fields that are timing, never compared or aggregated.
 TIMING_FIELDS = ("wall_s",)
@@ -119,7 +119,7 @@ class EpisodeRun:
         metrics = self.info.get("episode_metrics")
         if not isinstance(metrics, dict):
             raise EpisodeError("the env ended the episode without info['episode_metrics']")
-        missing = [k for k in EPISODE_METRIC_KEYS if k not in metrics]
+        missing = [k for k in REQUIRED_METRIC_KEYS if k not in metrics]
         if missing:
             raise EpisodeError(f"info['episode_metrics'] lacks {missing}")
         job = self.job

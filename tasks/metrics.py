@@ -14,6 +14,7 @@ from commnav.tasks.frames import wrap_angle
 __all__ = [
     "COLLISION_KINDS",
     "EPISODE_LOG_KEYS",
+    "REQUIRED_METRIC_KEYS",
     "EPISODE_METRIC_KEYS",
     "ROBOT_STILL_SPEED",
     "PAPER_METRICS",
@@ -65,6 +66,9 @@ EPISODE_METRIC_KEYS = (
     "found_steps",
     *EPISODE_LOG_KEYS,
 )
+#: What an env must report for the evaluation to score an episode: the metrics. The episode log is
+#: diagnostics (an env without it, or an older results file, reads as "not recorded").
+REQUIRED_METRIC_KEYS = tuple(k for k in EPISODE_METRIC_KEYS if k not in EPISODE_LOG_KEYS)
 
 
 def found(geodesic_distance: float, facing_cos: float, cfg: TaskConfig) -> bool:

@@ -158,6 +158,7 @@ def test_metric_table_lists_every_episode_metric():
 
     text = _text()
     section = text[text.index("## 9. ") : text.index("## 10. ")]
-    documented = re.findall(r"^\| `(\w+)`(?: \(m\))? \|", section, flags=re.M)
+    first_cells = re.findall(r"^\| (`[^|]*?)\|", section, flags=re.M)  # a row may name several fields
+    documented = [k for cell in first_cells for k in re.findall(r"`(\w+)`", cell)]
     documented = [k for k in documented if k not in {f.name for f in dataclasses.fields(TaskConfig)}]
     assert sorted(documented) == sorted(EPISODE_METRIC_KEYS)
