@@ -20,13 +20,19 @@ def test_metric_order_matches_paper_tables():
 
 
 def test_metric_keys_have_one_home_and_match_what_an_episode_reports():
-    """The harness checks episodes against tasks.metrics.EPISODE_METRIC_KEYS (no second list in eval/),
-    and those are exactly the keys EpisodeMetrics.finalize returns, in order."""
+    """The harness checks episodes against tasks.metrics.REQUIRED_METRIC_KEYS (no second list in eval/):
+    EPISODE_METRIC_KEYS less the episode log, which are exactly the keys EpisodeMetrics.finalize returns."""
     from commnav.eval import worker
     from commnav.tasks.config import TaskConfig
-    from commnav.tasks.metrics import EPISODE_METRIC_KEYS, EpisodeMetrics
+    from commnav.tasks.metrics import (
+        EPISODE_LOG_KEYS,
+        EPISODE_METRIC_KEYS,
+        REQUIRED_METRIC_KEYS,
+        EpisodeMetrics,
+    )
 
-    assert worker.EPISODE_METRIC_KEYS is EPISODE_METRIC_KEYS
+    assert worker.REQUIRED_METRIC_KEYS is REQUIRED_METRIC_KEYS
+    assert REQUIRED_METRIC_KEYS + EPISODE_LOG_KEYS == EPISODE_METRIC_KEYS
     assert tuple(EpisodeMetrics(TaskConfig()).finalize(0)) == EPISODE_METRIC_KEYS
     assert set(METRICS) <= set(EPISODE_METRIC_KEYS)
 
