@@ -102,3 +102,15 @@ def test_wheel_works_from_a_project_with_its_own_eval_and_tasks(wheel_venv, tmp_
         env=env,
     )
     assert (learned / "results.json").is_file()
+
+
+def test_the_editable_install_exposes_only_the_namespace_too(tmp_path):
+    """`make setup`'s editable install behaves like the wheel: from any folder `import commnav.tasks` works
+    and the repository's folder names are not importable on their own."""
+    code = (
+        "import importlib.util, commnav.tasks, commnav.eval\n"
+        "print(sorted(n for n in ('scenes', 'tasks', 'policies', 'eval') if importlib.util.find_spec(n)))\n"
+    )
+    env = {**os.environ, "PYTHONPATH": ""}
+    out = _run([sys.executable, "-c", code], cwd=tmp_path, env=env).stdout.strip()
+    assert out == "[]", f"top-level names importable outside the repository: {out}"
