@@ -17,10 +17,8 @@ from __future__ import annotations
 
 import math
 
-import numba
 import numpy as np
 
-import commnav.jit  # noqa: F401  (the one-time compile notice for the kernel below)
 from commnav.policies.base import MapView, Policy, drive_towards, face_and_hold
 from commnav.tasks import comm as comm_lib
 from commnav.tasks.config import TaskConfig
@@ -139,40 +137,6 @@ class OraclePolicy(Policy):
         return avoid_bystanders(self.follower.action(robot), others)
 
 
-@numba.njit(cache=True)
-def _segments_free(free, origin_x, origin_y, resolution, a, ends, t):
-    """NavGrid.segments_free(a, ends) with the sample fractions `t` (np.linspace, as it builds them),
-    bit for bit: the same operations per sample point (a + t * (end - a), then the floor of the cell
-    coordinate), and a segment stops at its first blocked sample instead of testing them all."""
-    h, w = free.shape
-    out = np.empty(len(ends), dtype=np.bool_)
-    for k in range(len(ends)):
-        dx, dy = ends[k, 0] - a[0], ends[k, 1] - a[1]
-        ok = True
-        for i in range(len(t)):
-            col = math.floor((a[0] + t[i] * dx - origin_x) / resolution)
-            row = math.floor((a[1] + t[i] * dy - origin_y) / resolution)
-            if row < 0 or row >= h or col < 0 or col >= w or not free[int(row), int(col)]:
-                ok = False
-                break
-        out[k] = ok
-    return out
-
-
-def segments_free(grid, a: np.ndarray, ends: np.ndarray) -> np.ndarray:
-    """`grid.segments_free(a, ends)` (scenes/navgrid.py), the same answers, with the compiled kernel:
-    the explorer's line-of-sight test of its seen-map was its largest cost (docs/bench/eval_profile/)."""
-    a = np.asarray(a, dtype=np.float64)[:2]
-    ends = np.asarray(ends, dtype=np.float64).reshape(-1, 2)
-    if len(ends) == 0:
-        return np.zeros(0, dtype=bool)
-    longest = float(np.max(np.hypot(*(ends - a).T)))
-    n = max(2, int(np.ceil(longest / (0.5 * grid.resolution))) + 1)
-    t = np.linspace(0.0, 1.0, n)
-    origin = grid.origin
-    return _segments_free(grid.free, float(origin[0]), float(origin[1]), float(grid.resolution), a, ends, t)
-
-
 class SeenMap:
     """Which coarse cells of the free space the robot has had in view (range, FOV, line of sight)."""
 
@@ -194,7 +158,7 @@ class SeenMap:
         half = math.radians(self.cfg.depth_hfov_deg) / 2
         candidates = np.flatnonzero(~self.seen & (dist < self.cfg.depth_max_range) & (np.abs(bearing) < half))
         if len(candidates):
-            self.seen[candidates[segments_free(self.grid, robot[:2], self.cells[candidates])]] = True
+            self.seen[candidates[self.grid.segments_free(robot[:2], self.cells[candidates])]] = True
         self.seen[dist < 1.0] = True
 
     def mark_near(self, points: np.ndarray, radius: float) -> None:

@@ -10,12 +10,15 @@ from __future__ import annotations
 
 import io
 import json
+import math
 from dataclasses import dataclass
 from pathlib import Path
 
+import numba
 import numpy as np
 from scipy import ndimage
 
+import commnav.jit  # noqa: F401  (the one-time compile notice for the kernel below)
 from commnav.fileio import atomic_write_bytes
 from commnav.scenes.config import GRID_RESOLUTION
 
@@ -69,16 +72,18 @@ class NavGrid:
         return bool(self.is_free(a + t * (b - a)).all())
 
     def segments_free(self, a: np.ndarray, ends: np.ndarray) -> np.ndarray:
-        """Vectorised `segment_free` from one point a to each of ends (K, 2) -> (K,) bool."""
+        """`segment_free` from one point a to each of ends (K, 2) -> (K,) bool, every segment sampled at
+        the same fractions (res/2 along the longest). A compiled loop: a segment stops at its first
+        blocked sample (the explorer's seen-map asks this every step: docs/bench/eval_profile/)."""
         a = np.asarray(a, dtype=np.float64)[:2]
         ends = np.asarray(ends, dtype=np.float64).reshape(-1, 2)
         if len(ends) == 0:
             return np.zeros(0, dtype=bool)
         longest = float(np.max(np.hypot(*(ends - a).T)))
         n = max(2, int(np.ceil(longest / (0.5 * self.resolution))) + 1)
-        t = np.linspace(0.0, 1.0, n)[None, :, None]
-        points = a + t * (ends[:, None, :] - a)
-        return self.is_free(points).all(axis=1)
+        t = np.linspace(0.0, 1.0, n)
+        ox, oy = float(self.origin[0]), float(self.origin[1])
+        return _segments_free(self.free, ox, oy, float(self.resolution), a, ends, t)
 
     # --- derived grids ------------------------------------------------------------------------
     def inflated(self, radius: float) -> NavGrid:
@@ -143,3 +148,22 @@ class NavGrid:
         info = json.loads(meta.read_text())
         free = np.load(npy).astype(bool)
         return cls(free, tuple(info["origin"]), float(info["resolution"]), float(info["inflation_radius"]))
+
+
+@numba.njit(cache=True)
+def _segments_free(free, origin_x, origin_y, resolution, a, ends, t):
+    """NavGrid.segments_free's loop: per sample point a + t * (end - a), the floor of its cell coordinate
+    (as `world_to_cell`), outside the grid = blocked."""
+    h, w = free.shape
+    out = np.empty(len(ends), dtype=np.bool_)
+    for k in range(len(ends)):
+        dx, dy = ends[k, 0] - a[0], ends[k, 1] - a[1]
+        ok = True
+        for i in range(len(t)):
+            col = math.floor((a[0] + t[i] * dx - origin_x) / resolution)
+            row = math.floor((a[1] + t[i] * dy - origin_y) / resolution)
+            if row < 0 or row >= h or col < 0 or col >= w or not free[int(row), int(col)]:
+                ok = False
+                break
+        out[k] = ok
+    return out

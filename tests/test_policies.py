@@ -307,11 +307,22 @@ def test_scripted_policies_follow_in_the_middle_of_the_task_follow_band(built_sc
     assert linear(2.9) > 0.0
 
 
-def test_compiled_segments_free_answers_as_the_navgrid_does(built_scenes_root):
-    """The explorer's seen-map line-of-sight kernel (policies/scripted.py segments_free) gives
-    NavGrid.segments_free's answers exactly, on a real house: from many points to many cells, ends on
-    and off the grid, and points placed on cell boundaries (where a rounding difference would show)."""
-    from commnav.policies.scripted import segments_free
+def _segments_free_numpy(grid, a, ends):
+    """NavGrid.segments_free as numpy computed it before the compiled loop: the reference."""
+    a = np.asarray(a, dtype=np.float64)[:2]
+    ends = np.asarray(ends, dtype=np.float64).reshape(-1, 2)
+    if len(ends) == 0:
+        return np.zeros(0, dtype=bool)
+    longest = float(np.max(np.hypot(*(ends - a).T)))
+    n = max(2, int(np.ceil(longest / (0.5 * grid.resolution))) + 1)
+    t = np.linspace(0.0, 1.0, n)[None, :, None]
+    return grid.is_free(a + t * (ends[:, None, :] - a)).all(axis=1)
+
+
+def test_compiled_segments_free_answers_as_the_navgrid_did(built_scenes_root):
+    """NavGrid.segments_free's compiled loop (the explorer's seen-map line of sight) gives the numpy
+    formulation's answers exactly, on a real house: from many points to many cells, ends on and off
+    the grid, and points placed on cell boundaries (where a rounding difference would show)."""
     from commnav.scenes.catalog import load_scene
 
     grid = load_scene(built_scenes_root / "test_000").navgrid
@@ -324,8 +335,8 @@ def test_compiled_segments_free_answers_as_the_navgrid_does(built_scenes_root):
     checked = 0
     for a in starts:
         ends = np.concatenate([rng.uniform(lo - 1.0, hi + 1.0, size=(60, 2)), boundary[50:110]])
-        expected = grid.segments_free(a, ends)
-        np.testing.assert_array_equal(segments_free(grid, a, ends), expected)
+        expected = _segments_free_numpy(grid, a, ends)
+        np.testing.assert_array_equal(grid.segments_free(a, ends), expected)
         checked += int(expected.sum())
     assert checked > 100  # free segments were among them, not only blocked ones
-    assert segments_free(grid, starts[0], np.zeros((0, 2))).shape == (0,)
+    assert grid.segments_free(starts[0], np.zeros((0, 2))).shape == (0,)
