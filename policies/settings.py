@@ -25,9 +25,9 @@ from pathlib import Path
 from commnav import typed
 from commnav.cores import resolve_workers
 from commnav.fileio import atomic_write_bytes
-from commnav.policies.dagger import DAGGER_FLAGS, DAggerArgs
+from commnav.policies.dagger import DAggerArgs, dagger_flag
 from commnav.policies.nets import POLICY_INPUTS, NetConfig
-from commnav.policies.ppo import PPOArgs
+from commnav.policies.ppo import PPOArgs, ppo_flag
 from commnav.tasks.config import TaskConfig
 from commnav.typed import SettingError
 
@@ -360,10 +360,10 @@ def read_settings_file(run_dir: Path | str) -> TrainSettings | None:
 def flag_of(key: str) -> str:
     """How a flat key is given on the command line: `num_envs` -> `--num-envs`, `ppo.lr` -> `--ppo lr`."""
     table, _, name = key.rpartition(".")
-    if table == "dagger" and name in DAGGER_FLAGS:
-        return DAGGER_FLAGS[name]
-    if table in ("ppo", "dagger"):
-        return f"--{table} {name}"
+    if table == "dagger":
+        return dagger_flag(name)
+    if table == "ppo":
+        return ppo_flag(name)
     if table == "task":
         return f"--set {name}"
     return {"finetune_from": "--from"}.get(name, f"--{name.replace('_', '-')}")
