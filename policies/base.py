@@ -55,6 +55,23 @@ class MapView:
 SPEC_ATTRIBUTES = ("obs_mode", "comm_mode", "verbaliser", "requires", "privileged")
 
 
+class _SpecView:
+    """A Policy attribute that is a view of one EnvSpec field: reading gives `env_spec.<field>`, setting
+    it replaces env_spec with the value applied (`_with_attributes`)."""
+
+    def __init__(self, field: str, doc: str):
+        self.field, self.__doc__ = field, doc
+
+    def __set_name__(self, owner, name: str) -> None:
+        self.attribute = name  # the SPEC_ATTRIBUTES name `_with_attributes` applies
+
+    def __get__(self, policy, owner=None):
+        return self if policy is None else getattr(policy.env_spec, self.field)
+
+    def __set__(self, policy, value) -> None:
+        policy.env_spec = _with_attributes(policy.env_spec, {self.attribute: value})
+
+
 class Policy:
     """Class attributes are defaults: the harness reads the instance's (a learned policy sets its own)."""
 
@@ -66,56 +83,28 @@ class Policy:
     def __init_subclass__(cls, **kwargs):
         super().__init_subclass__(**kwargs)
         declared = {k: cls.__dict__[k] for k in SPEC_ATTRIBUTES if k in cls.__dict__}
-        declared = {k: v for k, v in declared.items() if not isinstance(v, property)}
+        declared = {k: v for k, v in declared.items() if not isinstance(v, property | _SpecView)}
         if declared:  # e.g. `obs_mode = "depth"` in a subclass: the same as declaring it in env_spec
             spec = cls.env_spec
             for k in declared:
                 delattr(cls, k)
             cls.env_spec = _with_attributes(spec, declared)
 
-    # The spec's fields under the names policies have always declared.
-    @property
-    def obs_mode(self) -> str:
-        return self.env_spec.obs_mode
-
-    @obs_mode.setter
-    def obs_mode(self, value: str) -> None:
-        self.env_spec = _with_attributes(self.env_spec, {"obs_mode": value})
-
-    @property
-    def comm_mode(self) -> str:
-        return self.env_spec.comm_mode
-
-    @comm_mode.setter
-    def comm_mode(self, value: str) -> None:
-        self.env_spec = _with_attributes(self.env_spec, {"comm_mode": value})
-
-    @property
-    def verbaliser(self) -> str | None:
-        """Language mode: the verbaliser the policy expects (None: the env's default voice)."""
-        return self.env_spec.verbaliser
-
-    @verbaliser.setter
-    def verbaliser(self, value: str | None) -> None:
-        self.env_spec = _with_attributes(self.env_spec, {"verbaliser": value})
-
-    @property
-    def requires(self) -> frozenset[str]:
-        """The privileged grants ("target_pose", "map", "comm_instance") this policy asks for."""
-        return self.env_spec.privileged
-
-    @requires.setter
-    def requires(self, value) -> None:
-        self.env_spec = _with_attributes(self.env_spec, {"requires": value})
-
-    @property
-    def privileged(self) -> bool:
-        """Whether the env is built with the privileged observations (the "target_pose" grant)."""
-        return self.env_spec.privileged_obs
-
-    @privileged.setter
-    def privileged(self, value: bool) -> None:
-        self.env_spec = _with_attributes(self.env_spec, {"privileged": value})
+    # The spec's fields under the names policies have always declared (read and set through env_spec).
+    obs_mode = _SpecView("obs_mode", "The observation parts, as an obs_mode string.")
+    comm_mode = _SpecView("comm_mode", "The message mode the policy reads.")
+    verbaliser = _SpecView(
+        "verbaliser",
+        "Language mode: the verbaliser the policy expects (None: the env's default voice).",
+    )
+    requires = _SpecView(
+        "privileged",
+        'The privileged grants ("target_pose", "map", "comm_instance") this policy asks for.',
+    )
+    privileged = _SpecView(
+        "privileged_obs",
+        'Whether the env is built with the privileged observations (the "target_pose" grant).',
+    )
 
     def reset(self, seed: int | None, map_view: MapView | None) -> None:
         """Start an episode (the one reset protocol, module doc). Subclasses call this first.
