@@ -464,14 +464,19 @@ def collect_cmd(
 @app.command("compare")
 @user_errors
 def compare_cmd(
-    run_a: Path = typer.Argument(..., help="an evaluation output folder (A)"),
-    run_b: Path = typer.Argument(..., help="another, on the same episodes (B)"),
+    runs: list[Path] = typer.Argument(
+        ..., help="A B (two evaluation output folders), or with --vs: A's runs, one per training seed"
+    ),
+    vs: list[Path] = typer.Option(None, "--vs", help="B's runs, one per training seed (repeat the option)"),
     out: Path = typer.Option(None, help="also write compare.json and compare.md here"),
 ):
     """Paired difference A - B of two evaluation runs over their shared episodes, with 95% CIs (much
-    tighter than comparing the runs' own CIs: the episode is the unit)."""
-    from commnav.eval.compare import compare_runs
+    tighter than comparing the runs' own CIs: the episode is the unit). Several training seeds per side:
+    `compare A1 A2 A3 --vs B1 --vs B2 --vs B3` (each episode averaged over a side's runs; each run's
+    own mean and the spread over runs are shown too)."""
+    from commnav.eval.compare import compare_runs, compare_sides
 
+    run_a, run_b = compare_sides(runs, vs)
     _, md = compare_runs(run_a, run_b, out)
     typer.echo(md)
 

@@ -12,6 +12,14 @@ per-episode difference has a much smaller spread. For each metric:
 Runs are named by their label and, where it differs, their folder ("comm (comm-ft) vs comm (comm-ppo)":
 `formatting.run_names`). A run is a `commnav eval` output folder (results.json), or a folder holding
 only its `episodes.csv` (the per-episode table that docs/results keep).
+
+Training seeds: either side may be several runs, one per training seed of the same method
+(`commnav compare A1 A2 A3 --vs B1 B2 B3`). Each episode's value is then the mean over that side's runs
+(every run weighs the same, whatever its number of eval seeds; runs where the metric is undefined for
+the episode are left out of its mean), the paired difference is taken over the episodes every run
+shares, and each side also reports every run's own mean over those episodes and their spread (sd over
+runs): a difference the per-episode CI calls clear but the seeds scatter across says "these checkpoints
+differ", not "these methods".
 """
 
 from __future__ import annotations
@@ -65,29 +73,89 @@ def _identity(rows: list[dict]) -> dict[str, tuple[str, str]]:
     return {r["episode_id"]: (str(r["scene"]), str(r["reset_seed"])) for r in rows}
 
 
-def paired_comparison(run_a: Path, run_b: Path, metrics: tuple[str, ...] = TABLE_METRICS) -> dict:
-    """A minus B over the shared episodes, per metric (module doc)."""
-    label_a, rows_a = _rows(run_a)
-    label_b, rows_b = _rows(run_b)
-    id_a, id_b = _identity(rows_a), _identity(rows_b)
-    shared = sorted(set(id_a) & set(id_b))
-    if not shared:
-        raise ValueError(f"{run_a} and {run_b} share no episode: evaluate both on the same episode set")
-    clash = [e for e in shared if id_a[e] != id_b[e]]
+def _per_episode_over_runs(runs: list[list[dict]], metric: str) -> dict[str, float]:
+    """Episode id -> the mean over runs of each run's per-episode value (NaN where undefined in all)."""
+    per_run = [_per_episode(rows, metric) for rows in runs]
+    out = {}
+    for ep in per_run[0]:
+        vals = [p[ep] for p in per_run if ep in p and not math.isnan(p[ep])]
+        out[ep] = sum(vals) / len(vals) if vals else math.nan
+    return out
+
+
+def _side(paths: list[Path]) -> tuple[list[str], list[list[dict]], dict[str, tuple[str, str]]]:
+    """One side of a comparison: its runs' labels, rows, and the episodes all of them share (with the
+    house and reset seed each agrees on)."""
+    labels, runs, ident = [], [], None
+    for p in paths:
+        label, rows = _rows(p)
+        ids = _identity(rows)
+        if ident is not None:
+            _check_same_episodes(ident, ids, paths[0], p)
+            ident = {e: ident[e] for e in ident if e in ids}
+        else:
+            ident = ids
+        labels.append(label)
+        runs.append(rows)
+    return labels, runs, ident
+
+
+def _check_same_episodes(id_a: dict, id_b: dict, run_a: Path, run_b: Path) -> None:
+    clash = [e for e in sorted(set(id_a) & set(id_b)) if id_a[e] != id_b[e]]
     if clash:
         raise ValueError(
             f"episode {clash[0]!r} is {id_a[clash[0]]} (house, reset seed) in {run_a} but {id_b[clash[0]]} "
             f"in {run_b}: the runs used different episode sets, so they cannot be paired"
         )
-    name_a, name_b = run_names([label_a, label_b], [run_a, run_b])
+
+
+def _as_paths(runs) -> list[Path]:
+    paths = [Path(runs)] if isinstance(runs, str | Path) else [Path(r) for r in runs]
+    if not paths:
+        raise ValueError("a side of the comparison names no run: give at least one evaluation folder")
+    if len(set(p.resolve() for p in paths)) < len(paths):
+        raise ValueError("a side names the same run twice: give each training seed's run once")
+    return paths
+
+
+def compare_sides(runs: list[Path], vs: list[Path] | None) -> tuple[list[Path], list[Path]]:
+    """The command line's sides: `A B`, or `A1 A2 ... --vs B1 --vs B2 ...`."""
+    if vs:
+        return list(runs), list(vs)
+    if len(runs) != 2:
+        raise ValueError(
+            f"compare takes two runs A B (got {len(runs)}); for several training seeds per side give "
+            "A's runs and each of B's with --vs: `commnav compare A1 A2 --vs B1 --vs B2`"
+        )
+    return [runs[0]], [runs[1]]
+
+
+def paired_comparison(run_a, run_b, metrics: tuple[str, ...] = TABLE_METRICS) -> dict:
+    """A minus B over the shared episodes, per metric (module doc). `run_a` / `run_b`: a run folder, or a
+    list of them (one per training seed of the same method)."""
+    paths_a, paths_b = _as_paths(run_a), _as_paths(run_b)
+    labels_a, runs_a, id_a = _side(paths_a)
+    labels_b, runs_b, id_b = _side(paths_b)
+    shared = sorted(set(id_a) & set(id_b))
+    if not shared:
+        raise ValueError(
+            f"{paths_a[0]} and {paths_b[0]} share no episode: evaluate both on the same episode set"
+        )
+    _check_same_episodes(id_a, id_b, paths_a[0], paths_b[0])
+    label_a, label_b = (" / ".join(dict.fromkeys(labels)) for labels in (labels_a, labels_b))
+    name_a, name_b = run_names([label_a, label_b], [paths_a[0], paths_b[0]])
+    if len(paths_a) > 1 or len(paths_b) > 1:
+        name_a, name_b = (
+            f"{label} ({len(paths)} runs)" for label, paths in ((label_a, paths_a), (label_b, paths_b))
+        )
     out = {
-        "a": {"run": str(run_a), "label": label_a, "name": name_a, "episodes": len(id_a)},
-        "b": {"run": str(run_b), "label": label_b, "name": name_b, "episodes": len(id_b)},
+        "a": _side_summary(paths_a, label_a, name_a, id_a),
+        "b": _side_summary(paths_b, label_b, name_b, id_b),
         "shared_episodes": len(shared),
         "metrics": {},
     }
     for m in metrics:
-        va, vb = _per_episode(rows_a, m), _per_episode(rows_b, m)
+        va, vb = _per_episode_over_runs(runs_a, m), _per_episode_over_runs(runs_b, m)
         a = np.array([va[e] for e in shared])
         b = np.array([vb[e] for e in shared])
         ok = ~(np.isnan(a) | np.isnan(b))
@@ -102,7 +170,27 @@ def paired_comparison(run_a: Path, run_b: Path, metrics: tuple[str, ...] = TABLE
             "a_higher": int((d > 0).sum()),
             "b_higher": int((d < 0).sum()),
         }
+        if len(runs_a) > 1 or len(runs_b) > 1:
+            for key, runs in (("a", runs_a), ("b", runs_b)):
+                means = [_mean_over(_per_episode(rows, m), shared) for rows in runs]
+                out["metrics"][m][f"{key}_run_means"] = means
+                out["metrics"][m][f"{key}_run_sd"] = (
+                    float(np.std(means, ddof=1)) if len(means) > 1 else math.nan
+                )
     return out
+
+
+def _mean_over(values: dict[str, float], episodes: list[str]) -> float:
+    v = np.array([values[e] for e in episodes])
+    v = v[~np.isnan(v)]
+    return float(v.mean()) if v.size else math.nan
+
+
+def _side_summary(paths: list[Path], label: str, name: str, ident: dict) -> dict:
+    side = {"run": str(paths[0]), "label": label, "name": name, "episodes": len(ident)}
+    if len(paths) > 1:
+        side["runs"] = [str(p) for p in paths]
+    return side
 
 
 def _diff(metric: str, x: float, sign: bool = False) -> str:
@@ -140,7 +228,39 @@ def comparison_markdown(result: dict) -> str:
         "",
     ]
     table = markdown_table(["metric", "A", "B", "A - B", "95% CI", "A : B higher", "n"], body)
-    return "\n".join(head) + "\n" + table
+    return "\n".join(head) + "\n" + table + _runs_markdown(result)
+
+
+def _runs_markdown(result: dict) -> str:
+    """With several runs on a side: each run's own mean over the shared episodes, and their spread."""
+    metrics = result["metrics"]
+    if not any("a_run_means" in s for s in metrics.values()):
+        return ""
+    names = list(metrics)
+    rows = []
+    for key in ("a", "b"):
+        side = result[key]
+        runs = side.get("runs", [side["run"]])
+        for i, run in enumerate(runs):
+            rows.append(
+                [f"{key.upper()}: `{run}`"] + [fmt(m, metrics[m][f"{key}_run_means"][i]) for m in names]
+            )
+        if len(runs) > 1:
+            rows.append(
+                [f"{key.upper()}: sd over {len(runs)} runs"]
+                + [_sd(m, metrics[m][f"{key}_run_sd"]) for m in names]
+            )
+    head = [
+        "",
+        "Each run's own mean over the shared episodes (one run per training seed); the paired rows above "
+        "average each episode over a side's runs first.",
+        "",
+    ]
+    return "\n".join(head) + "\n" + markdown_table(["run"] + [HEADERS.get(m, m) for m in names], rows)
+
+
+def _sd(metric: str, x: float) -> str:
+    return "-" if math.isnan(x) else _diff(metric, x)
 
 
 def _no_nan(obj):
@@ -152,9 +272,10 @@ def _no_nan(obj):
     return obj
 
 
-def compare_runs(run_a: Path, run_b: Path, out: Path | None = None) -> tuple[dict, str]:
-    """`commnav compare`: the comparison and its markdown; written to `out/compare.{json,md}` if given."""
-    result = paired_comparison(Path(run_a), Path(run_b))
+def compare_runs(run_a, run_b, out: Path | None = None) -> tuple[dict, str]:
+    """`commnav compare`: the comparison and its markdown; written to `out/compare.{json,md}` if given.
+    Either side: a run folder or a list of them (training seeds)."""
+    result = paired_comparison(run_a, run_b)
     md = comparison_markdown(result)
     if out is not None:
         out = Path(out)

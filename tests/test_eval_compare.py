@@ -96,3 +96,45 @@ def test_runs_with_one_label_are_told_apart_by_their_folders(tmp_path):
     assert (result["a"]["label"], result["a"]["name"]) == ("comm", "comm (comm-ft)")
     saved = json.loads((tmp_path / "out" / "compare.json").read_text())
     assert saved["b"]["name"] == "comm (comm-ppo)"
+
+
+def test_several_training_seeds_per_side_average_each_episode_over_runs(tmp_path):
+    """`compare A1 A2 --vs B1`: an episode's A value is the mean of A1's and A2's (each run weighs the
+    same whatever its eval seeds), pairs over the episodes every run shares, and reports each run's mean."""
+    a1 = write_run(tmp_path / "a1", [row(0, ES=1), row(1, ES=1), row(2, ES=0), row(3, ES=1)])
+    a2 = write_run(
+        tmp_path / "a2",
+        [row(0, ES=0), row(1, ES=1), row(2, ES=0)] + [row(0, seed=1, ES=0), row(0, seed=2, ES=0)],
+    )
+    b = write_run(tmp_path / "b", [row(0, ES=0), row(1, ES=0), row(2, ES=1), row(3, ES=0)])
+    res = paired_comparison([a1, a2], [b])
+    assert res["shared_episodes"] == 3  # episode 3 is not in a2
+    es = res["metrics"]["ES"]
+    d = np.array([0.5 - 0, 1 - 0, 0 - 1])  # ep 0: a1 = 1, a2 = 0 (three eval seeds, all 0) -> 0.5
+    assert es["diff"] == pytest.approx(d.mean())
+    assert es["a_run_means"] == pytest.approx([2 / 3, 1 / 3])
+    assert es["a_run_sd"] == pytest.approx(np.std([2 / 3, 1 / 3], ddof=1))
+    assert es["b_run_means"] == pytest.approx([1 / 3]) and math.isnan(es["b_run_sd"])
+    _, md = compare_runs([a1, a2], [b], tmp_path / "out")
+    assert "(2 runs)" in md and "sd over 2 runs" in md and str(a2) in md
+    assert json.loads((tmp_path / "out" / "compare.json").read_text())["a"]["runs"] == [str(a1), str(a2)]
+    # one run per side is the plain comparison, table for table
+    assert paired_comparison([a1], [b]) == paired_comparison(a1, b)
+
+
+def test_compare_cli_takes_seed_groups_and_refuses_bad_sides(tmp_path):
+    a1 = write_run(tmp_path / "a1", [row(0, ES=1), row(1, ES=0)])
+    a2 = write_run(tmp_path / "a2", [row(0, ES=1), row(1, ES=1)])
+    b1 = write_run(tmp_path / "b1", [row(0, ES=0), row(1, ES=0)])
+    b2 = write_run(tmp_path / "b2", [row(0, ES=1), row(1, ES=0)])
+    runner = CliRunner()
+    ok = runner.invoke(app, ["compare", str(a1), str(a2), "--vs", str(b1), "--vs", str(b2)])
+    assert ok.exit_code == 0, ok.output
+    assert "+0.500" in ok.output  # A: 1, 0.5; B: 0.5, 0 -> diff 0.5
+    three = runner.invoke(app, ["compare", str(a1), str(a2), str(b1)])
+    assert three.exit_code == 2 and "--vs" in three.output
+    twice = runner.invoke(app, ["compare", str(a1), str(a1), "--vs", str(b1)])
+    assert twice.exit_code == 2 and "same run twice" in twice.output
+    clash = write_run(tmp_path / "clash", [row(0, ES=1, scene="elsewhere"), row(1, ES=0)])
+    bad = runner.invoke(app, ["compare", str(a1), str(clash), "--vs", str(b1)])
+    assert bad.exit_code == 2 and "different episode sets" in bad.output
