@@ -7,8 +7,11 @@
   release the GIL, so the physics and ray casting of different houses overlap; the Python parts do not;
 - `mode="processes"`: `ProcessVectorEnv`, W spawned workers each stepping N / W envs in turn,
   observations and step results in shared memory, one pipe round trip per worker and step. The main
-  process does little per step, so the workers keep the cores. The workers are spawned, so they
-  re-import the main script: a script must build a processes-mode env under
+  process does little per step, so the workers keep the cores. With `main_block=True` the main process
+  steps the first block itself (W - 1 workers): on a machine with W cores nothing then waits for a
+  woken process between the command and the first env step, and one process fewer shares the cores
+  (a trainer whose main process also runs the policy steps its block between inferences). The workers
+  are spawned, so they re-import the main script: a script must build a processes-mode env under
   `if __name__ == "__main__":` (else each worker would run the script again; `ProcessVectorEnv` then
   raises `MainGuardError` naming the guard, instead of a bare EOFError).
 gymnasium's own AsyncVectorEnv (one env per process; its main process merges every info dict key by key
@@ -266,10 +269,14 @@ def make_vector_env(
     workers: int | None = None,
     info_keys: Sequence[str] = (),
     env_fns: Sequence[Callable] | None = None,
+    main_block: bool = False,
     **env_kwargs,
 ) -> CommNavVectorEnv:
     """A CommNav vector env (module doc): `num_envs` copies of `env_id` built with `env_kwargs`, or the
-    envs `env_fns` build. `workers`: processes of mode="processes" (default min(num_envs, cpu count))."""
+    envs `env_fns` build. `workers`: blocks of envs of mode="processes" (default min(num_envs, cpu
+    count)), each stepped by a worker process, or with `main_block` the first one by this process."""
+    if main_block and mode != "processes":
+        raise ValueError(f'main_block=True is an option of mode="processes" (got mode={mode!r}): drop it')
     if env_fns is None:
         if num_envs is None or num_envs < 1:
             raise ValueError(f"num_envs must be >= 1 (got {num_envs}): how many envs to step together")
@@ -288,7 +295,7 @@ def make_vector_env(
     if mode == "sync":
         return SyncVectorEnv(env_fns, info_keys, seed)
     if mode == "processes":
-        return ProcessVectorEnv(env_fns, workers, info_keys, seed)
+        return ProcessVectorEnv(env_fns, workers, info_keys, seed, main_block=main_block)
     raise ValueError(f"unknown vector mode {mode!r}: choose one of {', '.join(VECTOR_MODES)}")
 
 
@@ -363,6 +370,111 @@ def _typed_slots(slots: np.ndarray, layout: tuple) -> np.ndarray:
     return slots[:, : dtype.itemsize * int(np.prod(shape))].view(dtype).reshape((len(slots), *shape))
 
 
+class _Block:
+    """A contiguous block of envs (global indices first .. first + len(envs) - 1) stepped in turn by one
+    process, their results written into the shared memory: what a worker process runs, and what the
+    main process runs for its own block (`ProcessVectorEnv(main_block=True)`). `step()` and `reset()`
+    return None, or the rare part of the answer: (new slot layouts, rare entries)."""
+
+    def __init__(
+        self,
+        envs: list,
+        first: int,
+        buffers: dict,
+        results,
+        info_buffers: dict,
+        num_envs: int,
+        info_keys: tuple[str, ...],
+    ):
+        self.envs, self.first, self.info_keys = envs, first, info_keys
+        n = len(envs)
+        space = envs[0].observation_space
+        obs_views = _views(buffers, space, num_envs)
+        # Per env, its rows of every shared observation array: the step loop only copies into them.
+        self._obs_rows = [[(k, view[first + i]) for k, view in obs_views.items()] for i in range(n)]
+        self._pickled_obs = [k for k in space.spaces if k not in obs_views]
+        self._rewards = np.frombuffer(results["reward"], dtype=np.float64)
+        self._terms = np.frombuffer(results["terminated"], dtype=np.bool_)
+        self._truncs = np.frombuffer(results["truncated"], dtype=np.bool_)
+        actions = np.frombuffer(results["action"], dtype=np.float64).reshape(num_envs, -1)
+        self._act_rows = [actions[first + i] for i in range(n)]
+        self._codes = {k: np.frombuffer(info_buffers[k][0], dtype=np.uint8) for k in info_keys}
+        self._slots = {
+            k: np.frombuffer(info_buffers[k][1], dtype=np.uint8).reshape(num_envs, INFO_SLOT_BYTES)[
+                first : first + n
+            ]
+            for k in info_keys
+        }
+        self._layouts: dict = {}
+        self._typed: dict = {}
+        self._new_layouts: dict = {}
+        self._rare: list = []
+
+    def step(self) -> tuple | None:
+        """Step every env with its action row (SAME_STEP auto-reset, as `_step_env`)."""
+        first, keys = self.first, self.info_keys
+        rewards, terms, truncs, publish = self._rewards, self._terms, self._truncs, self._publish
+        for i, (env, action) in enumerate(zip(self.envs, self._act_rows, strict=True)):
+            obs, reward, terminated, truncated, info = env.step(action)
+            final = None
+            if terminated or truncated:
+                final = (obs, _final_entry(info, keys))
+                obs, info = env.reset()
+            rewards[first + i] = float(reward)
+            terms[first + i] = bool(terminated)
+            truncs[first + i] = bool(truncated)
+            publish(i, obs, info, final)
+        return self._answer()
+
+    def reset(self, calls: list[dict]) -> tuple | None:
+        for i, env in enumerate(self.envs):
+            obs, info = env.reset(**calls[i])
+            self._publish(i, obs, info, None)
+        return self._answer()
+
+    def close(self) -> None:
+        for env in self.envs:
+            env.close()
+
+    def _publish(self, i: int, obs: dict, info: dict, final) -> None:
+        """Env i's observation and info_keys values into shared memory; rare parts into `_rare`."""
+        for k, row in self._obs_rows[i]:
+            row[...] = obs[k]
+        row_i = self.first + i
+        picked = None
+        for k in self.info_keys:
+            code = self._codes[k]
+            if k not in info:
+                code[row_i] = _ABSENT
+                continue
+            value = info[k]
+            layout = self._layouts.get(k)
+            if layout is None:
+                layout = _slot_layout(value)
+                if layout is not None:  # the first slot-able value fixes this block's layout
+                    self._layouts[k] = self._new_layouts[k] = layout
+                    self._typed[k] = _typed_slots(self._slots[k], layout)
+            if layout is not None and _fits(value, layout):
+                self._typed[k][i] = value
+                code[row_i] = _IN_SLOT
+            else:
+                code[row_i] = _PICKLED
+                if picked is None:
+                    picked = {}
+                picked[k] = value
+        extra = {k: obs[k] for k in self._pickled_obs} if self._pickled_obs else None
+        if picked is not None or extra is not None or final is not None:
+            self._rare.append((i, extra, picked, final))
+
+    def _answer(self) -> tuple | None:
+        if not (self._rare or self._new_layouts):
+            return None
+        out = (dict(self._new_layouts), list(self._rare))
+        self._new_layouts.clear()
+        self._rare.clear()
+        return out
+
+
 def _process_worker(
     pipe,
     env_fns: list,
@@ -373,105 +485,34 @@ def _process_worker(
     num_envs: int,
     info_keys: tuple[str, ...],
 ) -> None:
-    """Owns envs first .. first + len(env_fns) - 1; answers b"s" (step), b"r" + pickled kwargs (reset),
-    b"c" (close). Step results go to shared memory; the answer is b"0" unless something rare (a finished
-    episode, a pickled info value or observation entry, a new info slot layout) must travel."""
-    envs = []
+    """Owns envs first .. first + len(env_fns) - 1 (a `_Block`); answers b"s" (step), b"r" + pickled
+    kwargs (reset), b"c" (close). Step results go to shared memory; the answer is b"0" unless something
+    rare (a finished episode, a pickled info value or observation entry, a new info slot layout) must
+    travel."""
+    block = None
     try:
-        envs = [fn() for fn in env_fns]
-        n = len(envs)
-        space = envs[0].observation_space
+        block = _Block([fn() for fn in env_fns], first, buffers, results, info_buffers, num_envs, info_keys)
         pipe.send_bytes(_OK)  # ready
-        obs_views = _views(buffers, space, num_envs)
-        # Per env, its rows of every shared observation array: the step loop only copies into them.
-        obs_rows = [[(k, view[first + i]) for k, view in obs_views.items()] for i in range(n)]
-        pickled_obs = [k for k in space.spaces if k not in obs_views]
-        rewards = np.frombuffer(results["reward"], dtype=np.float64)
-        terms = np.frombuffer(results["terminated"], dtype=np.bool_)
-        truncs = np.frombuffer(results["truncated"], dtype=np.bool_)
-        actions = np.frombuffer(results["action"], dtype=np.float64).reshape(num_envs, -1)
-        act_rows = [actions[first + i] for i in range(n)]
-        codes = {k: np.frombuffer(info_buffers[k][0], dtype=np.uint8) for k in info_keys}
-        slots = {
-            k: np.frombuffer(info_buffers[k][1], dtype=np.uint8).reshape(num_envs, INFO_SLOT_BYTES)[
-                first : first + n
-            ]
-            for k in info_keys
-        }
-        layouts: dict = {}
-        typed: dict = {}
-        new_layouts: dict = {}
-        rare: list = []
         dumps, highest = pickle.dumps, pickle.HIGHEST_PROTOCOL
-
-        def publish(i: int, obs: dict, info: dict, final) -> None:
-            """Env i's observation and info_keys values into shared memory; rare parts into `rare`."""
-            for k, row in obs_rows[i]:
-                row[...] = obs[k]
-            row_i = first + i
-            picked = None
-            for k in info_keys:
-                code = codes[k]
-                if k not in info:
-                    code[row_i] = _ABSENT
-                    continue
-                value = info[k]
-                layout = layouts.get(k)
-                if layout is None:
-                    layout = _slot_layout(value)
-                    if layout is not None:  # the first slot-able value fixes this worker's layout
-                        layouts[k] = new_layouts[k] = layout
-                        typed[k] = _typed_slots(slots[k], layout)
-                if layout is not None and _fits(value, layout):
-                    typed[k][i] = value
-                    code[row_i] = _IN_SLOT
-                else:
-                    code[row_i] = _PICKLED
-                    if picked is None:
-                        picked = {}
-                    picked[k] = value
-            extra = {k: obs[k] for k in pickled_obs} if pickled_obs else None
-            if picked is not None or extra is not None or final is not None:
-                rare.append((i, extra, picked, final))
-
-        def answer() -> None:
-            if rare or new_layouts:
-                pipe.send_bytes(_PAYLOAD + dumps((dict(new_layouts), rare), protocol=highest))
-                new_layouts.clear()
-                rare.clear()
-            else:
-                pipe.send_bytes(_OK)
-
         while True:
             message = pipe.recv_bytes()
             command = message[:1]
             if command == b"s":
-                for i, env in enumerate(envs):
-                    obs, reward, terminated, truncated, info = env.step(act_rows[i])
-                    final = None
-                    if terminated or truncated:  # SAME_STEP auto-reset (as `_step_env`)
-                        final = (obs, _final_entry(info, info_keys))
-                        obs, info = env.reset()
-                    rewards[first + i] = float(reward)
-                    terms[first + i] = bool(terminated)
-                    truncs[first + i] = bool(truncated)
-                    publish(i, obs, info, final)
-                answer()
+                answer = block.step()
             elif command == b"r":
-                calls = pickle.loads(message[1:])
-                for i, env in enumerate(envs):
-                    obs, info = env.reset(**calls[i])
-                    publish(i, obs, info, None)
-                answer()
+                answer = block.reset(pickle.loads(message[1:]))
             elif command == b"c":
                 break
+            else:
+                continue
+            pipe.send_bytes(_OK if answer is None else _PAYLOAD + dumps(answer, protocol=highest))
     except (KeyboardInterrupt, EOFError):
         pass
     except Exception:  # noqa: BLE001 - sent to the main process, which raises it there
         pipe.send_bytes(_ERROR + traceback.format_exc().encode())
     finally:
-        for env in envs:
-            env.close()
+        if block is not None:
+            block.close()
 
 
 def _check_picklable(env_fns: list) -> None:
@@ -486,7 +527,10 @@ def _check_picklable(env_fns: list) -> None:
 
 
 class ProcessVectorEnv(CommNavVectorEnv):
-    """N envs in W spawned worker processes (N / W each, stepped in turn), SAME_STEP auto-reset.
+    """N envs in W blocks (N / W each, stepped in turn), each block in a spawned worker process, SAME_STEP
+    auto-reset. With `main_block=True` the main process steps the first block itself while the W - 1
+    workers step theirs, instead of idling until they answer: one process fewer for the cores, and the
+    main process's wake-up no longer sits between the workers' steps (module doc).
 
     Observations (their Box entries), rewards, flags and the `info_keys` values that fit a numeric slot
     (`INFO_SLOT_BYTES`) come back through shared memory; per step each worker gets one 1-byte command and
@@ -501,9 +545,12 @@ class ProcessVectorEnv(CommNavVectorEnv):
         workers: int | None = None,
         info_keys: Sequence[str] = (),
         seed: int | None = None,
+        main_block: bool = False,
     ):
         self._closed = True  # until the workers exist (close() is safe on a half-built env)
         self._pipes, self._procs = [], []
+        self._remote: list[int] = []  # the block each pipe's worker steps
+        self._main: _Block | None = None  # main_block: the block this process steps
         if getattr(mp.current_process(), "_inheriting", False):
             # A spawned worker importing an unguarded main script: fail here, before building a probe env.
             raise MainGuardError(f"a worker process tried to build a vector env: {MAIN_GUARD_HINT}")
@@ -529,7 +576,8 @@ class ProcessVectorEnv(CommNavVectorEnv):
         # The spaces size the shared memory, so one env is built here first (as AsyncVectorEnv does).
         probe = env_fns[0]()
         space, action_space = probe.observation_space, probe.action_space
-        probe.close()
+        if not main_block:
+            probe.close()
         adim = int(np.prod(action_space.shape))
         self._results["action"] = ctx.RawArray("b", 8 * n * adim)
         self._buffers = {
@@ -537,7 +585,7 @@ class ProcessVectorEnv(CommNavVectorEnv):
             for k in _shared_keys(space)
         }
         try:
-            for w in range(workers):
+            for w in range(1 if main_block else 0, workers):
                 parent, child = ctx.Pipe()
                 proc = ctx.Process(
                     target=_process_worker,
@@ -557,12 +605,19 @@ class ProcessVectorEnv(CommNavVectorEnv):
                 child.close()
                 self._pipes.append(parent)
                 self._procs.append(proc)
-            for w in range(workers):
-                self._receive_first(w)
+                self._remote.append(w)
+            self._bounds = bounds
+            if main_block:  # the probe is its first env (built by the same factory)
+                envs = [probe, *(fn() for fn in env_fns[1 : bounds[1]])]
+                args = (self._buffers, self._results, self._info_buffers, n, self.info_keys)
+                self._main = _Block(envs, 0, *args)
+            for j in range(len(self._pipes)):
+                self._receive_first(j)
         except BaseException:
+            if main_block and self._main is None:
+                probe.close()
             self.close()
             raise
-        self._bounds = bounds
         self.single_observation_space = space
         self.single_action_space = action_space
         self.observation_space = batch_space(space, n)
@@ -584,27 +639,31 @@ class ProcessVectorEnv(CommNavVectorEnv):
         self._typed: list[dict] = [{} for _ in range(workers)]
         self._full: dict = {}  # info key -> typed view of all slots, once every worker has one layout
 
-    def _receive_first(self, w: int) -> None:
-        """Worker w's ready message; a worker that died before it (no error sent) raises MainGuardError."""
+    def _receive_first(self, j: int) -> None:
+        """Worker j's ready message; a worker that died before it (no error sent) raises MainGuardError."""
         try:
-            self._receive(w)
+            self._receive(j)
         except (EOFError, ConnectionError):
-            self._procs[w].join(timeout=10)
+            self._procs[j].join(timeout=10)
             raise MainGuardError(
-                f"vector env worker {w} exited while starting (exit code {self._procs[w].exitcode}): "
+                f"vector env worker {j} exited while starting (exit code {self._procs[j].exitcode}): "
                 f"{MAIN_GUARD_HINT}"
             ) from None
 
-    def _receive(self, w: int) -> list | None:
-        """Worker w's answer: None, or its rare entries (local index, obs extra, pickled infos, final)."""
-        message = self._pipes[w].recv_bytes()
+    def _receive(self, j: int) -> list | None:
+        """Worker j's answer: None, or its rare entries (local index, obs extra, pickled infos, final)."""
+        message = self._pipes[j].recv_bytes()
         head = message[:1]
         if head == _OK:
             return None
         if head == _ERROR:
             self.close()
             raise RuntimeError(f"a ProcessVectorEnv worker failed:\n{message[1:].decode()}")
-        new_layouts, rare = pickle.loads(message[1:])
+        return self._absorb(self._remote[j], pickle.loads(message[1:]))
+
+    def _absorb(self, w: int, answer: tuple) -> list:
+        """Block w's (new slot layouts, rare entries): the layouts are recorded, the entries returned."""
+        new_layouts, rare = answer
         if new_layouts:
             a, b = self._bounds[w], self._bounds[w + 1]
             for k, layout in new_layouts.items():
@@ -614,11 +673,28 @@ class ProcessVectorEnv(CommNavVectorEnv):
                     self._full[k] = _typed_slots(self._slots[k], layout)
         return rare
 
-    def _collect(self) -> tuple[dict, dict, list]:
-        """After a command: (observations, info_keys columns + masks, rare entries by global env index)."""
+    def _run_main_block(self, command: str, *args) -> list | None:
+        """The main process's own block (main_block): step or reset it; its rare entries."""
+        if self._main is None:
+            return None
+        try:
+            answer = getattr(self._main, command)(*args)
+        except BaseException:
+            self.close()
+            raise
+        if answer is None:
+            return None
+        # Through pickle as a worker's answer comes: final observations and info values are copies,
+        # whatever the env keeps doing with its own objects.
+        return self._absorb(0, pickle.loads(pickle.dumps(answer, protocol=pickle.HIGHEST_PROTOCOL)))
+
+    def _collect(self, own: list | None = None) -> tuple[dict, dict, list]:
+        """After a command: (observations, info_keys columns + masks, rare entries by global env index);
+        `own`: the main block's rare entries."""
         rare: dict = {}
-        for w in range(len(self._pipes)):
-            entries = self._receive(w)
+        answers = [(0, own)] if own else []
+        answers += [(self._remote[j], self._receive(j)) for j in range(len(self._pipes))]
+        for w, entries in answers:
             if entries:
                 a = self._bounds[w]
                 for i, *entry in entries:
@@ -669,22 +745,25 @@ class ProcessVectorEnv(CommNavVectorEnv):
         return out
 
     def _worker_of(self, i: int) -> int:
-        return next(w for w in range(len(self._pipes)) if i < self._bounds[w + 1])
+        """The block env i belongs to."""
+        return next(w for w in range(len(self._bounds) - 1) if i < self._bounds[w + 1])
 
     def reset(self, *, seed: int | list[int] | None = None, options: dict | list[dict] | None = None):
         calls = [
             {"seed": s, "options": o} for s, o in zip(self._seeds(seed), self._options(options), strict=True)
         ]
-        for w, pipe in enumerate(self._pipes):
+        for w, pipe in zip(self._remote, self._pipes, strict=True):
             pipe.send_bytes(b"r" + pickle.dumps(calls[self._bounds[w] : self._bounds[w + 1]]))
-        obs, infos, _ = self._collect()
+        own = self._run_main_block("reset", calls[: self._bounds[1]])
+        obs, infos, _ = self._collect(own)
         return obs, infos
 
     def step(self, actions: np.ndarray):
         self._actions[:] = np.asarray(actions, dtype=np.float64).reshape(self._actions.shape)
         for pipe in self._pipes:
             pipe.send_bytes(b"s")
-        obs, infos, rare = self._collect()
+        own = self._run_main_block("step")  # while the workers step theirs
+        obs, infos, rare = self._collect(own)
         n = self.num_envs
         final_obs, final_info = [None] * n, [None] * n
         ended = np.zeros(n, dtype=bool)
@@ -699,6 +778,8 @@ class ProcessVectorEnv(CommNavVectorEnv):
         if self._closed:
             return
         self._closed = True
+        if self._main is not None:
+            self._main.close()
         for pipe in self._pipes:
             try:
                 pipe.send_bytes(b"c")

@@ -360,3 +360,63 @@ def test_processes_mode_without_main_guard_names_the_guard(built_scenes_root, tm
     assert proc.returncode != 0
     last = proc.stderr.strip().splitlines()[-1]
     assert "MainGuardError" in last and 'if __name__ == "__main__":' in last, proc.stderr[-2000:]
+
+
+# --- ProcessVectorEnv(main_block=True): the main process steps the first block itself ---------------------
+@pytest.mark.parametrize("workers", [1, 2])
+def test_main_block_matches_single_envs(built_scenes_root, workers):
+    """The main process's own block (all envs with one block, the first of two otherwise) gives what plain
+    envs give: observations (depth images included), rewards, ends, info columns, final infos and final
+    observations across auto-resets."""
+    kw = kwargs(built_scenes_root, obs_mode="depth+state")
+    venv = make_vector_env(3, mode="processes", workers=workers, main_block=True, info_keys=KEYS, **kw)
+    singles = [make_single_env("CommNav-v0", kw) for _ in range(3)]
+    try:
+        assert len(venv._procs) == workers - 1
+        ended = assert_vector_matches_singles(venv, singles, seeds=[7, 8, 9], steps=26, check_infos=True)
+    finally:
+        venv.close()
+    assert ended >= 6
+
+
+def test_main_block_carries_every_info_value_as_sync_does(built_scenes_root):
+    """Info values of every kind (slots, pickles, a type that changes, a sparse key) from the main
+    process's block and a worker's: equal to the sync env's, dtype for dtype, element type for element
+    type; and the same run twice gives the same trace (deterministic)."""
+    fns = [env_factory("CommNav-v0", wrappers=(OddInfos,), **kwargs(built_scenes_root)) for _ in range(3)]
+    traces = []
+    for mode, main_block in (("sync", False), ("processes", True), ("processes", True)):
+        venv = make_vector_env(env_fns=fns, mode=mode, workers=2, main_block=main_block, info_keys=ODD_KEYS)
+        try:
+            traces.append(rollout(venv, seed=4, steps=26))
+        finally:
+            venv.close()
+    for a, b, c in zip(*traces, strict=True):
+        np.testing.assert_equal(a, b)
+        np.testing.assert_equal(b, c)
+        for k, x in a[-1].items():
+            y = b[-1][k]
+            if isinstance(x, np.ndarray):
+                assert x.dtype == y.dtype and x.shape == y.shape, k
+                if x.dtype == object:
+                    assert [type(e) for e in x] == [type(e) for e in y], k
+    assert any(f is not None for t in traces[1][1:] for f in t[-1]["final_info"])
+
+
+def test_main_block_final_observations_are_copies(built_scenes_root):
+    """A finished episode's final observation from the main process's block is the vector env's own copy:
+    stepping on does not change it (a worker's comes through a pickle; the main block's too)."""
+    venv = make_vector_env(1, mode="processes", workers=1, main_block=True, **kwargs(built_scenes_root))
+    try:
+        trace = rollout(venv, seed=0, steps=13)
+        finals = [t[-1]["final_obs"][0] for t in trace[1:] if t[-1]["final_obs"][0] is not None]
+        kept = {k: v.copy() for k, v in finals[0].items()}
+        rollout(venv, steps=5)
+    finally:
+        venv.close()
+    np.testing.assert_equal(finals[0], kept)
+
+
+def test_main_block_is_an_option_of_processes_mode(built_scenes_root):
+    with pytest.raises(ValueError, match="main_block=True is an option of mode=\"processes\""):
+        make_vector_env(1, mode="sync", main_block=True, **kwargs(built_scenes_root))
