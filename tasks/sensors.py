@@ -69,11 +69,12 @@ def geomgroup_mask(groups: Sequence[int]) -> np.ndarray:
     return mask
 
 
-_SENSOR_MASK = geomgroup_mask(SENSOR_GROUPS)
+#: The geom groups the sensors see (depth, detector, visible humans; `world.CommNavWorld.target_in_view`).
+SENSOR_MASK = geomgroup_mask(SENSOR_GROUPS)
 #: The geom groups line of sight tests (the house structure): `line_of_sight`, the world's contact checks
 #: and the crowd-only simulator (tasks.comm_sampled).
 STRUCTURE_MASK = geomgroup_mask((scene_cfg.GROUP_STRUCTURE,))
-_SENSOR_MASK.flags.writeable = False
+SENSOR_MASK.flags.writeable = False
 STRUCTURE_MASK.flags.writeable = False
 
 
@@ -313,7 +314,7 @@ class RaycastDepth(_SensorBase):
             data,
             data.cam_xpos[cid],
             self._vec_flat,
-            _SENSOR_MASK,
+            SENSOR_MASK,
             1,
             self.exclude_body,
             self._geomid,
@@ -364,7 +365,7 @@ class ColumnDepth(RaycastDepth):
         """The arguments of `RaycastDepth` (camera, width, height, hfov_deg, max_range, human_body_ids,
         exclude_body): the same rays, cast another way."""
         super().__init__(model, *args, **kwargs)
-        geo = column_cast.column_geometry(model, _SENSOR_MASK, self.exclude_body)
+        geo = column_cast.column_geometry(model, SENSOR_MASK, self.exclude_body)
         # Per ray, for culling only (rotation about z keeps them): horizontal metres per unit of ray
         # length and rise per horizontal metre, from the camera-frame directions (level camera).
         dirs = self._dirs_cam
@@ -559,7 +560,7 @@ class GLDepth(_SensorBase):
 
         self._scene = mujoco.MjvScene(model, maxgeom=max(1, model.ngeom))
         self._option = mujoco.MjvOption()
-        self._option.geomgroup[:] = _SENSOR_MASK
+        self._option.geomgroup[:] = SENSOR_MASK
         for groups in (
             self._option.sitegroup,
             self._option.jointgroup,
@@ -775,7 +776,7 @@ def visible_humans(
         vec[:] = (dx, dy, hz - ez)
         if not vec.any():
             continue
-        x = mujoco.mj_ray(model, data, eye, vec, _SENSOR_MASK, 1, exclude_body, geomid)
+        x = mujoco.mj_ray(model, data, eye, vec, SENSOR_MASK, 1, exclude_body, geomid)
         out[k] = x >= 0 and _human_of_geom(model, int(geomid[0]), ids) == k
     return out
 
@@ -796,6 +797,6 @@ def line_of_sight(
     vec = np.asarray(b_xyz, dtype=np.float64).reshape(3) - a
     if not vec.any():
         return True
-    mask = STRUCTURE_MASK if structure_only else _SENSOR_MASK
+    mask = STRUCTURE_MASK if structure_only else SENSOR_MASK
     x = mujoco.mj_ray(model, data, a, vec, mask, 1, exclude_body, None)
     return not 0.0 <= x < 1.0

@@ -22,7 +22,7 @@ from commnav.tasks import metrics as metrics_lib
 from commnav.tasks.config import TaskConfig
 from commnav.tasks.frames import wrap_angle
 from commnav.tasks.humans import HumanCrowd
-from commnav.tasks.sensors import STRUCTURE_MASK, visible_humans
+from commnav.tasks.sensors import SENSOR_MASK, STRUCTURE_MASK
 
 #: Slack (m) of the "no human can touch the robot this step" bound (`CommNavWorld._contact_reach`): the
 #: robot moves at most max_linear_per_step (1/12 m) in a step; the rest is margin.
@@ -149,6 +149,8 @@ class CommNavWorld:
         self._geom_is_structure_list = self.geom_is_structure.tolist()
         self.human_body_ids = [int(b) for b in self.human_bodies]
         self._ray_pnt, self._ray_vec = np.zeros(3), np.zeros(3)  # `_line_of_sight`'s mj_ray arguments
+        self._ray_geom = np.zeros(1, dtype=np.int32)  # `target_in_view`'s hit geom
+        self._half_fov = math.radians(self.cfg.depth_hfov_deg) / 2.0
         self._mocap_pos = np.zeros((len(humans), 3))
         self._mocap_quat = np.zeros((len(humans), 4))
         self._half_yaw = np.zeros(len(humans))
@@ -492,6 +494,7 @@ class CommNavWorld:
         x, y, yaw = self.robot_pose_tuple()
         tx, ty = self.target_xy.tolist()
         ox, oy = tx - x, ty - y
+        in_view = self._target_in_view(x, y, yaw, tx, ty)
         euclid = float(np.hypot(ox, oy))
         facing = float((math.cos(yaw) * ox + math.sin(yaw) * oy) / max(euclid, 1e-9))
         geodesic = self.geodesic.distance((x, y), (tx, ty))
@@ -509,7 +512,7 @@ class CommNavWorld:
             "oracle_distance": oracle,
             "comm_error": self.last_comm_error if self.new_message else None,
             # The episode log (docs/TASK.md §9).
-            "target_in_view": self.target_in_view(),
+            "target_in_view": in_view,
             "message_x_h": self.last_message.x_h if self.new_message else None,
             "queries": int(self.new_queries),
             "collision_motion": self.collision_motion(k) if (k := self.collided_human) >= 0 else None,
@@ -520,19 +523,26 @@ class CommNavWorld:
         within the depth camera's FOV and range, the ray to its torso unblocked)."""
         x, y, yaw = self.robot_pose_tuple()
         tx, ty = self.target_xy.tolist()
-        k = self.episode.target_index
-        seen = visible_humans(
-            self.model,
-            self.data,
-            np.array([x, y, self.cfg.camera_height]),
-            yaw,
-            np.array([[tx, ty, scene_cfg.HUMAN_TORSO_HEIGHT]]),
-            self.cfg.depth_hfov_deg,
-            self.cfg.depth_max_range,
-            self.robot_body,
-            [self.human_body_ids[k]],
-        )
-        return bool(seen[0])
+        return self._target_in_view(x, y, yaw, tx, ty)
+
+    def _target_in_view(self, x: float, y: float, yaw: float, tx: float, ty: float) -> bool:
+        """`sensors.visible_humans` for the target alone, on plain floats and preallocated mj_ray
+        arguments (it runs every step): the same tests on the same doubles, the same mj_ray, and the
+        hit geom's human from the world's geom table (the subtree `visible_humans` walks up)."""
+        cfg = self.cfg
+        ez = float(cfg.camera_height)
+        dx, dy, dz = tx - x, ty - y, scene_cfg.HUMAN_TORSO_HEIGHT - ez
+        if math.hypot(dx, dy) > cfg.depth_max_range:
+            return False
+        if abs(wrap_angle(math.atan2(dy, dx) - yaw)) > self._half_fov:
+            return False
+        if dx == 0.0 and dy == 0.0 and dz == 0.0:  # visible_humans' `not vec.any()`
+            return False
+        a, v, geom = self._ray_pnt, self._ray_vec, self._ray_geom
+        a[0], a[1], a[2] = x, y, ez
+        v[0], v[1], v[2] = dx, dy, dz
+        hit = mujoco.mj_ray(self.model, self.data, a, v, SENSOR_MASK, 1, self.robot_body, geom)
+        return hit >= 0 and self._geom_human_list[int(geom[0])] == self.episode.target_index
 
     def collision_motion(self, k: int) -> tuple:
         """(robot xy, robot velocity, human k's xy, its velocity) at the end of the step, world frame:

@@ -16,7 +16,8 @@ import pytest
 
 import commnav.tasks  # noqa: F401
 from commnav.tasks import world as world_lib
-from commnav.tasks.sensors import line_of_sight
+from commnav.scenes import config as scene_cfg
+from commnav.tasks.sensors import line_of_sight, visible_humans
 from commnav.tasks.world import Episode
 
 
@@ -167,6 +168,50 @@ def test_float_line_of_sight_matches_sensors_line_of_sight(scenes_root):
         assert w._line_of_sight(*a.tolist(), *b.tolist()) == expect
         answers.add(expect)
     assert answers == {True, False}
+
+
+def reference_target_in_view(w, x: float, y: float, yaw: float) -> bool:
+    """The former `target_in_view`: `sensors.visible_humans` on the target alone."""
+    tx, ty = w.target_xy.tolist()
+    k = w.episode.target_index
+    seen = visible_humans(
+        w.model,
+        w.data,
+        np.array([x, y, w.cfg.camera_height]),
+        yaw,
+        np.array([[tx, ty, scene_cfg.HUMAN_TORSO_HEIGHT]]),
+        w.cfg.depth_hfov_deg,
+        w.cfg.depth_max_range,
+        w.robot_body,
+        [w.human_body_ids[k]],
+    )
+    return bool(seen[0])
+
+
+def test_float_target_in_view_matches_visible_humans(scenes_root):
+    """The world's own target-in-view test (every step, in `measure`) against `visible_humans`, from the
+    robot's pose along an episode and from poses around the target (in and out of range and view,
+    occluded by walls and by the other humans)."""
+    env = make(scenes_root, num_humans=3)
+    rng = np.random.default_rng(1)
+    answers = set()
+    for seed in range(3):
+        env.reset(seed=seed)
+        w = env.world
+        for t in range(120):
+            env.step(rng.uniform(-1, 1, 2))
+            x, y, yaw = w.robot_pose_tuple()
+            assert w.target_in_view() == reference_target_in_view(w, x, y, yaw)
+            tx, ty = w.target_xy.tolist()
+            for _ in range(4):
+                r, bearing = rng.uniform(0.0, 1.3 * w.cfg.depth_max_range), rng.uniform(-math.pi, math.pi)
+                px, py = tx + r * math.cos(bearing), ty + r * math.sin(bearing)
+                pyaw = bearing + math.pi + rng.normal(0.0, 0.6)  # mostly facing the target
+                expect = reference_target_in_view(w, px, py, pyaw)
+                assert w._target_in_view(px, py, pyaw, tx, ty) == expect
+                answers.add(expect)
+    assert answers == {True, False}
+    env.close()
 
 
 # --- commnav bench env: CPU-time figures -------------------------------------------------------------------
