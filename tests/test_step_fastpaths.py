@@ -15,8 +15,8 @@ import numpy as np
 import pytest
 
 import commnav.tasks  # noqa: F401
-from commnav.tasks import world as world_lib
 from commnav.scenes import config as scene_cfg
+from commnav.tasks import world as world_lib
 from commnav.tasks.sensors import line_of_sight, visible_humans
 from commnav.tasks.world import Episode
 
@@ -198,7 +198,7 @@ def test_float_target_in_view_matches_visible_humans(scenes_root):
     for seed in range(3):
         env.reset(seed=seed)
         w = env.world
-        for t in range(120):
+        for _ in range(120):
             env.step(rng.uniform(-1, 1, 2))
             x, y, yaw = w.robot_pose_tuple()
             assert w.target_in_view() == reference_target_in_view(w, x, y, yaw)

@@ -418,5 +418,5 @@ def test_main_block_final_observations_are_copies(built_scenes_root):
 
 
 def test_main_block_is_an_option_of_processes_mode(built_scenes_root):
-    with pytest.raises(ValueError, match="main_block=True is an option of mode=\"processes\""):
+    with pytest.raises(ValueError, match='main_block=True is an option of mode="processes"'):
         make_vector_env(1, mode="sync", main_block=True, **kwargs(built_scenes_root))
