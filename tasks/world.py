@@ -169,6 +169,11 @@ class CommNavWorld:
             if mocap == list(range(first, first + len(mocap)))
             else self.human_mocap
         )
+        # With a slice, persistent views of the humans' mocap rows (a plain copy each step, without
+        # MjData's property lookups and a fancy-index assignment); else None (fancy indexing).
+        contiguous = isinstance(self._mocap_rows, slice)
+        self._mocap_pos_rows = d.mocap_pos[self._mocap_rows] if contiguous else None
+        self._mocap_quat_rows = d.mocap_quat[self._mocap_rows] if contiguous else None
         self._substeps = self.cfg.physics_substeps
         self._physics_dt = float(self.model.opt.timestep)
         self._yaw_next = 0.0
@@ -571,6 +576,10 @@ class CommNavWorld:
         np.multiply(self.crowd.yaws, 0.5, out=half_yaw)
         np.cos(half_yaw, out=half[:, 0])
         np.sin(half_yaw, out=half[:, 3])
+        if self._mocap_pos_rows is not None:
+            self._mocap_pos_rows[...] = pos
+            self._mocap_quat_rows[...] = half
+            return
         d, rows = self.data, self._mocap_rows
         d.mocap_pos[rows] = pos
         d.mocap_quat[rows] = half
