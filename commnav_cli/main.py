@@ -820,8 +820,13 @@ def bench_env_cmd(
     episode_set: Path = typer.Option(None, "--episode-set", help="benchmark in this set's houses"),
     house: list[str] = HOUSE_OPT,
     num_envs: int = typer.Option(8),
+    baseline: Path = typer.Option(
+        None, help="another checkout (with its own .venv) to run alternately: prints the ratios"
+    ),
+    rounds: int = typer.Option(None, help="alternating A/B rounds with --baseline (default 3)"),
 ):
-    """Env steps/s on 1 core and all cores (ratios to the raycast backend), per-phase costs, memory."""
+    """Env steps/s on 1 core and all cores (ratios to the raycast backend), per-phase costs, memory, the
+    load; with --baseline first the ratio to another checkout (alternating runs, CPU time too)."""
     from commnav.tasks.bench import bench_env
 
     bench_env(
@@ -831,6 +836,8 @@ def bench_env_cmd(
         num_envs=num_envs,
         episode_set=episode_set,
         houses=house or None,
+        baseline=baseline,
+        rounds=rounds,
     )
 
 

@@ -17,12 +17,15 @@ less. Single-env windows of the backends are interleaved in chunks over the same
    same `scenes.builder` as `commnav scenes build --from-mesh`);
 3. `cores` independent processes, one env each (default backend), stepping at the same time: the
    most this machine gives for env steps on all cores (the scaling ceiling);
-4. `ProcessVectorEnv` (tasks.vector) with `num_envs` envs on `cores` workers, per backend; gymnasium's
+4. `ProcessVectorEnv` (tasks.vector) with `num_envs` envs on `cores` workers, per backend, and with
+   `main_block` (this process stepping one block, `cores` - 1 workers); gymnasium's
    `AsyncVectorEnv` (one env per core) and a `ThreadedVectorEnv` in one process, default backend;
 5. one env with obs_mode="state" (what scripted policies in evaluation use) and obs_mode="scan";
 6. the cost of an episode reset, in a compiled house and in a new one;
 7. memory: the resident set of one env (in a fresh process) after visiting every train house;
 8. the numba JIT: loading the compiled column caster from its on-disk cache in this process.
+With `baseline` (another checkout with its own .venv), first an A/B (`bench_against`): one env and
+`ProcessVectorEnv` in fresh processes of each checkout, alternating, with the ratios and the load.
 
 Every speed is printed twice: wall-clock steps/s, and steps per CPU-second (`time.process_time` of the
 stepping process; for vector envs and independent processes the CPU time of every process involved,
@@ -32,11 +35,15 @@ CPU-time figure mostly does not: it is what one core gives when the env has it t
 
 from __future__ import annotations
 
+import json
+import math
 import multiprocessing as mp
 import os
 import platform
 import queue
 import resource
+import statistics
+import subprocess
 import sys
 import tempfile
 import time
@@ -358,10 +365,12 @@ def time_vector(
     seed: int = 0,
     scene_names=None,
     with_cpu: bool = False,
+    main_block: bool = False,
 ):
     """Aggregate steps/s of a vector env: `steps` timed vector steps after `warmup` vector steps in the
     episodes of one reset (auto-resets inside the timed window are rare: an early collision). With
-    `with_cpu`: (steps/s, steps per CPU-second of this process and its workers together, or None)."""
+    `with_cpu`: (steps/s, steps per CPU-second of this process and its workers together, or None).
+    `main_block`: mode "processes" with the main process stepping the first block itself."""
     from commnav.tasks.config import TaskConfig
     from commnav.tasks.vector import gymnasium_async_vector_env, make_vector_env
 
@@ -370,7 +379,7 @@ def time_vector(
     if mode == "async":  # gymnasium's AsyncVectorEnv, the baseline (not a CommNav vector env mode)
         venv = gymnasium_async_vector_env(num_envs, **env_kwargs)
     else:
-        kwargs = {"workers": workers} if mode == "processes" else {}
+        kwargs = {"workers": workers, "main_block": main_block} if mode == "processes" else {}
         venv = make_vector_env(num_envs, mode=mode, **env_kwargs, **kwargs)
     rng = np.random.default_rng(seed)
     try:
@@ -471,6 +480,135 @@ def rss_after_houses(
     return out
 
 
+# --- A/B against another checkout ----------------------------------------------------------------------
+#: Alternating A/B rounds (this checkout, then the baseline, per measurement) of `bench env --baseline`.
+AB_ROUNDS = 3
+#: What each A/B run executes in a fresh process of its checkout: only functions this module had before
+#: the A/B existed (`_make_env`, `time_one_env`, `time_vector`), so an older checkout runs it too; a
+#: measurement that checkout cannot make (`main_block`) prints null.
+_AB_RUNNER = """
+import inspect, json, sys
+from commnav.tasks import bench
+a = json.loads(sys.argv[1])
+if a["what"] == "one":
+    env = bench._make_env(a["backend"], a["scenes"], scene_names=a["houses"])
+    out = bench.time_one_env(env, a["steps"], a["warmup"], episodes=a["episodes"], seed=a["seed"])
+    env.close()
+elif a["main_block"] and "main_block" not in inspect.signature(bench.time_vector).parameters:
+    out = None
+else:
+    kw = {"main_block": True} if a["main_block"] else {}
+    out = bench.time_vector("processes", a["num_envs"], a["steps"], a["backend"], a["scenes"], a["warmup"],
+        workers=a["workers"], seed=a["seed"], scene_names=a["houses"], with_cpu=True, **kw)
+print("AB_RESULT " + json.dumps(out))
+"""
+
+
+class BenchEnvError(ValueError):
+    """Bad input to `bench env`: the message names the problem and the fix."""
+
+
+def checkout_python(path) -> tuple[str, Path]:
+    """(python, root) of another CommNav checkout with its own .venv (commnav installed from it)."""
+    root = Path(path).resolve()
+    python = root / ".venv" / "bin" / "python"
+    if not (root / "commnav_cli").is_dir():
+        raise BenchEnvError(f"--baseline {path} is not a CommNav checkout (no commnav_cli/): pass one")
+    if not python.is_file():
+        raise BenchEnvError(
+            f"--baseline {path} has no .venv/bin/python: create one there with commnav installed editable "
+            "from that checkout (python -m venv .venv && .venv/bin/pip install -e .)"
+        )
+    return str(python), root
+
+
+def run_ab_measurement(python: str, root: Path, args: dict):
+    """One measurement (`_AB_RUNNER`) in a fresh process of the checkout at `root`: its result (a pair of
+    steps/s and steps per CPU-second, or None when that checkout cannot make it)."""
+    env = {**os.environ, "PYTHONPATH": ""}  # each checkout imports its own commnav
+    proc = subprocess.run(
+        [python, "-c", _AB_RUNNER, json.dumps(args)], cwd=root, capture_output=True, text=True, env=env
+    )
+    lines = [line for line in proc.stdout.splitlines() if line.startswith("AB_RESULT ")]
+    if proc.returncode != 0 or not lines:
+        last = (proc.stderr.strip() or proc.stdout.strip() or "no output").splitlines()[-1]
+        raise RuntimeError(f"bench env run in {root} failed ({proc.returncode}): {last}")
+    return json.loads(lines[-1].split(" ", 1)[1])
+
+
+def bench_against(
+    baseline,
+    scenes_root,
+    houses: list[str] | None,
+    steps: int,
+    warmup: int,
+    num_envs: int,
+    backend: str = "column",
+    rounds: int = AB_ROUNDS,
+    print_fn=print,
+) -> dict:
+    """This checkout against `baseline` (another checkout with its own .venv): one env and
+    ProcessVectorEnv (`num_envs` envs on all cores; this checkout also with main_block), each run in a
+    fresh process, alternating this / baseline per measurement and round so a load change hits both
+    alike. Prints each checkout's mean steps/s and steps per CPU-second, the median of the per-round
+    ratios (this / baseline) and the 1-minute load around each measurement."""
+    base_python, base_root = checkout_python(baseline)
+    this = (sys.executable, Path(__file__).resolve().parent.parent)
+    cores = os.cpu_count() or 1
+    vec_steps = max(50, _window(steps, warmup, 1500)[1] // 4)  # (as bench env's own vector rows)
+    common = {"backend": backend, "scenes": str(scenes_root), "houses": houses, "warmup": warmup, "seed": 0}
+    what = {
+        f"1 env, default config ({backend})": {"what": "one", "steps": steps, "episodes": EPISODES},
+        f"ProcessVectorEnv, {num_envs} envs on {cores} workers": {
+            "what": "vector",
+            "steps": vec_steps,
+            "num_envs": num_envs,
+            "workers": cores,
+            "main_block": False,
+        },
+        f"ProcessVectorEnv, {num_envs} envs on {cores} workers, main_block": {
+            "what": "vector",
+            "steps": vec_steps,
+            "num_envs": num_envs,
+            "workers": cores,
+            "main_block": True,
+        },
+    }
+    runs = {label: {"this": [], "baseline": [], "load": []} for label in what}
+    for _ in range(rounds):
+        for label, args in what.items():
+            runs[label]["load"].append(_load_value())
+            for side, (python, root) in (("this", this), ("baseline", (base_python, base_root))):
+                runs[label][side].append(run_ab_measurement(python, root, {**common, **args}))
+            runs[label]["load"].append(_load_value())
+    out = {}
+    print_fn(
+        f"A/B: this checkout vs {base_root} ({rounds} alternating rounds, a fresh process per run); "
+        "ratio = median over rounds of this / baseline"
+    )
+    plain = runs[next(k for k, a in what.items() if a["what"] == "vector" and not a["main_block"])]
+    for label, r in runs.items():
+        if what[label].get("main_block") and None in r["baseline"]:
+            # A baseline without the option: compared with its plain ProcessVectorEnv of the same rounds.
+            r["baseline"] = plain["baseline"]
+            label += " (baseline: without main_block)"
+        this_runs, base_runs = r["this"], r["baseline"]
+        row = {"this": this_runs, "baseline": base_runs, "load": r["load"]}
+        mean = [statistics.fmean(x[k] for x in this_runs) for k in (0, 1)]
+        base = [statistics.fmean(x[k] for x in base_runs) for k in (0, 1)]
+        ratios = [
+            statistics.median(t[k] / b[k] for t, b in zip(this_runs, base_runs, strict=True)) for k in (0, 1)
+        ]
+        row.update(ratio_wall=ratios[0], ratio_cpu=ratios[1])
+        print_fn(
+            f"  {label}: this {mean[0]:,.0f} steps/s, {mean[1]:,.0f} steps/CPU-s; baseline "
+            f"{base[0]:,.0f} steps/s, {base[1]:,.0f} steps/CPU-s; ratio {ratios[0]:.2f}x (CPU "
+            f"{ratios[1]:.2f}x); 1-min load {min(r['load']):.1f}-{max(r['load']):.1f}"
+        )
+        out[label] = row
+    return out
+
+
 # --- the command ---------------------------------------------------------------------------------------
 def _load() -> str:
     """The 1-minute load average (`uptime`), printed beside every timing."""
@@ -478,6 +616,14 @@ def _load() -> str:
         return f"{os.getloadavg()[0]:.1f}"
     except OSError:
         return "?"
+
+
+def _load_value() -> float:
+    """The 1-minute load average as a number (NaN where the platform does not tell)."""
+    try:
+        return os.getloadavg()[0]
+    except OSError:
+        return math.nan
 
 
 def _ratio(value: float, reference: float | None) -> str:
@@ -492,12 +638,15 @@ def bench_env(
     warmup: int = DEFAULT_WARMUP_STEPS,
     episode_set=None,
     houses: list[str] | None = None,
+    baseline=None,
+    rounds: int | None = None,
 ) -> dict:
     """Run the measurements of the module docstring and print them; `steps` = timed steps per window
     (at most an episode minus the warm-up). Houses: `tasks.episodes.bench_houses` (the train split,
     the houses of `episode_set`, the named `houses`, or every house of a folder of imports). The first
     backend is the one measured in depth (3 humans, imported house, all cores, memory); speeds are
-    compared with `raycast` (added if missing)."""
+    compared with `raycast` (added if missing). With `baseline` (another checkout with its own .venv):
+    first the A/B of `bench_against` (`rounds` alternating rounds), then the rest."""
 
     from rich.console import Console
     from rich.table import Table
@@ -509,8 +658,11 @@ def bench_env(
     unknown = [b for b in backends if b not in DEPTH_BACKENDS]
     if unknown:
         raise ValueError(f"unknown --backend(s) {unknown}: choose from {list(DEPTH_BACKENDS)}")
-    if num_envs < 1 or steps < 1:
-        raise ValueError(f"--num-envs and --steps must be >= 1 (got {num_envs}, {steps})")
+    rounds = AB_ROUNDS if rounds is None else rounds
+    if num_envs < 1 or steps < 1 or rounds < 1:
+        raise ValueError(f"--num-envs, --steps and --rounds must be >= 1 (got {num_envs}, {steps}, {rounds})")
+    if baseline is not None:
+        checkout_python(baseline)  # a bad --baseline fails before anything runs
     backends = tuple(dict.fromkeys((*backends, REFERENCE_BACKEND)))  # the reference is always there
     main = backends[0]
     if "gl" in backends:
@@ -535,6 +687,11 @@ def bench_env(
         "jit_from_cache": jit_cached,
         "backends": {b: {} for b in backends},
     }
+    if baseline is not None:
+        console.print(f"load average (1 min) {_load()}")
+        results["against_baseline"] = bench_against(
+            baseline, scenes_root, names, steps, warmup, num_envs, main, rounds, print_fn=console.print
+        )
     envs = {b: _make_env(b, scenes_root, scene_names=names) for b in backends}
     warm, timed = _window(steps, warmup, envs[main].cfg.max_episode_steps)
 
@@ -615,6 +772,9 @@ def bench_env(
         b: time_vector("processes", num_envs, vec_steps, b, scenes_root, warmup, workers=cores, **vec)
         for b in backends
     }
+    main_block = time_vector(
+        "processes", num_envs, vec_steps, main, scenes_root, warmup, workers=cores, main_block=True, **vec
+    )
     async_ = time_vector("async", cores, vec_steps, main, scenes_root, warmup, **vec)
     threads = time_vector("threads", num_envs, vec_steps, main, scenes_root, warmup, **vec)
     modes = {}
@@ -662,6 +822,10 @@ def bench_env(
         table.add_row(
             label, f"{r:,.0f}", _ratio(r, one), _ratio(r, procs[REFERENCE_BACKEND][0]), *cpu_cells(c)
         )
+    results["backends"][main]["process_vector_main_block_steps_per_s"] = main_block[0]
+    results["backends"][main]["process_vector_main_block_steps_per_cpu_s"] = main_block[1]
+    label = f"ProcessVectorEnv, {num_envs} envs on {cores} workers, main_block (this process steps one)"
+    table.add_row(label, f"{main_block[0]:,.0f}", _ratio(main_block[0], one), "", *cpu_cells(main_block[1]))
     label = f"gymnasium AsyncVectorEnv, {cores} processes"
     table.add_row(label, f"{async_[0]:,.0f}", _ratio(async_[0], one), "", *cpu_cells(async_[1]))
     label = f"ThreadedVectorEnv, {num_envs} envs, 1 process"
