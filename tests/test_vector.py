@@ -403,10 +403,32 @@ def test_main_block_carries_every_info_value_as_sync_does(built_scenes_root):
     assert any(f is not None for t in traces[1][1:] for f in t[-1]["final_info"])
 
 
+class ReusedBuffers(gym.Wrapper):
+    """An env that returns the same observation arrays every step, refilled in place (gymnasium allows
+    it; module level: workers unpickle it)."""
+
+    def _fill(self, obs):
+        if not hasattr(self, "_buffers"):
+            self._buffers = {k: np.array(v) for k, v in obs.items()}
+        for k, v in obs.items():
+            self._buffers[k][...] = v
+        return dict(self._buffers)
+
+    def reset(self, **kw):
+        obs, info = self.env.reset(**kw)
+        return self._fill(obs), info
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        return self._fill(obs), reward, terminated, truncated, info
+
+
 def test_main_block_final_observations_are_copies(built_scenes_root):
-    """A finished episode's final observation from the main process's block is the vector env's own copy:
-    stepping on does not change it (a worker's comes through a pickle; the main block's too)."""
-    venv = make_vector_env(1, mode="processes", workers=1, main_block=True, **kwargs(built_scenes_root))
+    """A finished episode's final observation from the main process's block is the vector env's own copy,
+    as a worker's (which comes through a pickle) is: an env refilling its arrays in place on later steps
+    does not change it."""
+    fns = [env_factory("CommNav-v0", wrappers=(ReusedBuffers,), **kwargs(built_scenes_root))]
+    venv = make_vector_env(env_fns=fns, mode="processes", workers=1, main_block=True)
     try:
         trace = rollout(venv, seed=0, steps=13)
         finals = [t[-1]["final_obs"][0] for t in trace[1:] if t[-1]["final_obs"][0] is not None]
