@@ -20,7 +20,7 @@ from pathlib import Path
 from commnav.fileio import file_sha256
 from commnav.policies.base import MapView, Policy, RandomPolicy, StillPolicy
 
-SCRIPTED = ("oracle", "explorer", "explorer-comm", "random", "still")
+SCRIPTED = ("oracle", "explorer", "explorer-comm", "asker", "asker-masked", "random", "still")
 #: Checkpoint kind -> "module:attribute" of the loader (called with the checkpoint path, returns a Policy).
 #: Strings, so importing this module stays cheap (no torch) and spawned workers resolve them alike.
 POLICY_LOADERS: dict[str, str] = {"policy": "commnav.policies.learned:LearnedPolicy.from_checkpoint"}
@@ -34,12 +34,14 @@ class PolicySpecError(ValueError):
 
 def make_policy(name: str, cfg=None, seed: int = 0) -> Policy:
     """A scripted policy by name (`load_policy` also takes learned ones)."""
-    from commnav.policies import scripted
+    from commnav.policies import asker, scripted
 
     builders = {
         "oracle": lambda: scripted.OraclePolicy(cfg),
         "explorer": lambda: scripted.ExplorerPolicy(cfg),
         "explorer-comm": lambda: scripted.ExplorerCommPolicy(cfg),
+        "asker": lambda: asker.AskerPolicy(cfg),
+        "asker-masked": lambda: asker.AskerMaskedPolicy(cfg),
         "random": lambda: RandomPolicy(seed),
         "still": lambda: StillPolicy(),
     }
