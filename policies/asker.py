@@ -324,6 +324,10 @@ class AskerPolicy(ExplorerPolicy):
             if np.hypot(*(belief.point - robot[:2])) < BELIEF_REACHED:
                 belief.reached = True  # looked there: sweep the unseen space around it
                 self.anchor = belief.point
+            elif np.hypot(*(belief.point - robot[:2])) < self.cfg.depth_max_range and (
+                self.map_view.navgrid.segment_free(robot[:2], belief.point)
+            ):  # in straight sight: turn to look there first (the camera sees 5 m), then drive
+                return avoid_bystanders(drive_towards(robot, belief.point), others)
             else:
                 self.follower.set_goal(belief.point, robot)
                 return avoid_bystanders(self.follower.action(robot), others)
