@@ -63,6 +63,8 @@ OWN_CARRY_MAX_STEPS = 30
 MESSAGE_MAX_AGE = 100
 #: A bystander's sighting is carried at most this far (m): people turn at their goals.
 MESSAGE_CARRY_MAX = 2.5
+#: Around a new belief point the sweep looks again at space within this radius (m), seen or not.
+SEARCH_RADIUS = 3.0
 #: A belief point is reached within this distance (m); then the sweep around it starts.
 BELIEF_REACHED = 1.0
 
@@ -266,7 +268,7 @@ class AskerPolicy(ExplorerPolicy):
         carry = min(x_t * self.walk_per_step, MESSAGE_CARRY_MAX)
         point = carry_along(self.map_view.navgrid, seen_at, heading, carry)
         if self.belief.offer(point, self.step - int(x_t), from_message=True):
-            self.anchor = self.belief.point
+            self._search_around(self.belief.point)
 
     # --- the decision list ----------------------------------------------------------------------------
     def act(self, obs: dict, info: dict) -> np.ndarray:
@@ -322,8 +324,7 @@ class AskerPolicy(ExplorerPolicy):
             and (self.target_index is not None or belief.from_message)
         ):
             if np.hypot(*(belief.point - robot[:2])) < BELIEF_REACHED:
-                belief.reached = True  # looked there: sweep the unseen space around it
-                self.anchor = belief.point
+                belief.reached = True  # looked there: sweep around it
             elif np.hypot(*(belief.point - robot[:2])) < self.cfg.depth_max_range and (
                 self.map_view.navgrid.segment_free(robot[:2], belief.point)
             ):  # in straight sight: turn to look there first (the camera sees 5 m), then drive
@@ -368,6 +369,14 @@ class AskerPolicy(ExplorerPolicy):
         point = carry_along(self.map_view.navgrid, start, vel, speed * self.dt * OWN_CARRY_MAX_STEPS)
         self.belief.offer(point, int(self.tracker.last_seen[k]), from_message=False)
         self.belief.reached = False
+        self._search_around(self.belief.point)
+
+    def _search_around(self, point: np.ndarray) -> None:
+        """The target moves: space seen before is worth a new look near where it is believed to be, so
+        the sweep (anchored there) covers it again before going farther."""
+        cells = self.seen.cells
+        self.seen.seen[np.hypot(cells[:, 0] - point[0], cells[:, 1] - point[1]) < SEARCH_RADIUS] = False
+        self.anchor = np.asarray(point, dtype=np.float64)
 
     def _safe(self, action: np.ndarray, rows, visible, robot: np.ndarray, obs: dict) -> np.ndarray:
         """Override the action with an evasive step when a tracked person is about to walk into the robot."""
