@@ -196,13 +196,14 @@ def keep_clear(action: np.ndarray, robot: np.ndarray, people: list[np.ndarray]) 
     return action
 
 
-def yield_to(robot: np.ndarray, rel: np.ndarray, navgrid) -> np.ndarray:
-    """Back straight away from a threatening person ahead (drive on, away, from one behind), if free."""
+def yield_to(robot: np.ndarray, rel: np.ndarray, navgrid) -> np.ndarray | None:
+    """Back straight away from a threatening person ahead (drive on, away, from one behind); None when
+    that way is blocked."""
     heading = np.array([math.cos(robot[2]), math.sin(robot[2])])
     sign = -1.0 if float(heading @ rel) > 0 else 1.0
     ahead = robot[:2] + sign * heading * EVADE_LOOKAHEAD
     if not bool(navgrid.is_free(ahead[None])[0]):
-        return np.zeros(2, dtype=np.float32)
+        return None  # boxed in: standing still would only wait for the contact
     return np.array([sign, 0.0], dtype=np.float32)
 
 
@@ -391,7 +392,8 @@ class AskerPolicy(ExplorerPolicy):
                 if worst is None or d < worst[0]:
                     worst = (d, rel, vel)
         if worst is not None:
-            action = yield_to(robot, worst[1], self.map_view.navgrid)
+            escape = yield_to(robot, worst[1], self.map_view.navgrid)
+            action = action if escape is None else escape
         following = self.target_index is not None and self.target_index in visible
         near = [
             self.tracker.predicted(k, self.step)

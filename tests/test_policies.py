@@ -78,6 +78,8 @@ def test_each_policy_declares_its_env_spec_and_grants():
         "oracle": {"target_pose", "map"},
         "explorer": {"map"},
         "explorer-comm": {"map"},
+        "asker": {"map"},
+        "asker-masked": {"map"},
         "random": set(),
         "still": set(),
     }
