@@ -206,3 +206,31 @@ def test_asker_is_a_dagger_teacher(built_scenes_root):
         if te or tr:
             break
     env.close()
+
+
+def test_one_dagger_iteration_with_the_asker_teacher(built_scenes_root, tmp_path):
+    """The student (here `ddppo`, scan only) imitates the asker for one iteration: labels come back and a
+    checkpoint is written. The teacher is named in the env factory (TrainEnvSpec.teacher)."""
+    from commnav.policies.checkpoint import load_checkpoint
+    from commnav.policies.dagger import DAggerArgs, TrainEnvSpec, run_dagger
+    from commnav.policies.distributed import Dist
+    from commnav.policies.nets import NetConfig, build_actor_critic, obs_keys
+
+    spec = TrainEnvSpec(
+        obs_mode="scan",
+        comm_mode="structured",
+        privileged=False,
+        teacher="asker",
+        scenes_root=str(built_scenes_root),
+    )
+    probe = TrainEnvSpec(
+        obs_mode="scan", comm_mode="structured", privileged=False, scenes_root=str(built_scenes_root)
+    )()
+    small = NetConfig(hidden=32, embed=32)
+    spaces = {k: probe.observation_space[k] for k in obs_keys("ddppo", small)}
+    probe.close()
+    model = build_actor_critic("ddppo", spaces, small)
+    args = DAggerArgs(steps=2 * 8, rollout=8, replay=1, epochs=1, save_every=1)
+    run_dagger(args, model, [spec] * 2, tmp_path, Dist(), None, workers=1, meta={"policy": "ddppo"})
+    ck = load_checkpoint(tmp_path / "last.pt", kind="policy")
+    assert ck["train"]["done"] and ck["train"]["env_steps"] == 16
