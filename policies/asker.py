@@ -1,7 +1,7 @@
 """`asker`: a scripted searcher that asks bystanders where the target went, and dodges people.
 
 The `explorer` (policies/scripted.py) with three additions, each aimed at a measured cause of lost
-episode success (docs/results/scripted-current/report.md, docs/EVALUATION.md "Why episodes fail"):
+episode success (docs/results/scripted-current/report.md; docs/EVALUATION.md, "Why episodes fail"):
 
 - **Asking when lost** (the paper's selective querying; a query is standing near a person, facing it,
   docs/TASK.md §6): once the identified target has been out of view for `ASK_AFTER_LOST` steps, the
@@ -9,14 +9,16 @@ episode success (docs/results/scripted-current/report.md, docs/EVALUATION.md "Wh
   it asked that bystander since it last left it (`reencounter_range`: the env would not answer again).
 - **A belief of where the target is** (`TargetBelief`): the freshest sighting wins, the robot's own
   (last seen position carried along the tracked velocity) or a bystander's (x_l carried along x_d at
-  walking speed for x_t steps, stopped at the first wall); a sighting's time is when it was made, so an
-  old answer never replaces a newer one. While the target is lost the robot heads for the belief, then
-  sweeps the unseen space nearest to it.
-- **Avoiding people by their velocities** (`evade`): people are tracked from the `humans` rows (world
-  positions differenced over steps: what a person tracker reports, no privileged history); a person
-  whose straight-line motion brings it within `DANGER_RADIUS` of the robot within `TTC_HORIZON` seconds
-  makes the robot step off that line, forward or backward, whichever the heading allows, into free space.
-  Most failed episodes end in a person walking into a slow robot.
+  walking speed for x_t <= `MESSAGE_MAX_AGE` steps, at most `MESSAGE_CARRY_MAX`, stopped at the first
+  wall); a sighting's time is when it was made, so an old answer never replaces a newer one. While the
+  target is lost the robot heads for the belief point, then sweeps around it (`SEARCH_RADIUS`: seen
+  space too, the target moves).
+- **Avoiding people by their velocities** (`threat`, `yield_to`, `keep_clear`): people are tracked from
+  the `humans` rows (world positions differenced over steps: what a person tracker reports, no privileged
+  history). A bystander whose straight walk comes within `DANGER_RADIUS` of the robot within `TTC_HORIZON`
+  seconds makes the robot back straight away (drive on, from one behind) where that way is free; and the
+  robot never drives towards a tracked person within `CLEARANCE` (the target excepted while followed).
+  Most failed episodes end in a collision after the target was found.
 
 `asker-masked` is the same policy with every message zeroed before it reads it (the env, the queries and
 the answers are the same), so `asker` - `asker-masked` paired is the effect of the messages alone.
@@ -34,7 +36,7 @@ from commnav.policies.base import MapView, drive_towards, face_and_hold
 from commnav.policies.scripted import ExplorerPolicy, avoid_bystanders, nearest_free_point
 from commnav.tasks.config import TaskConfig
 from commnav.tasks.env_spec import COMM, GPS_COMPASS, HUMANS, TARGET_IDENTIFIED
-from commnav.tasks.frames import rotate_from_frame, to_world_xy, wrap_angle
+from commnav.tasks.frames import rotate_from_frame, to_world_xy
 
 #: Steps the identified target must be out of view before the robot goes to ask someone.
 ASK_AFTER_LOST = 15
@@ -45,6 +47,8 @@ ASK_DISTANCE = 1.3
 ASKED_DISTANCE, ASKED_COS = 1.8, 0.6
 #: A tracked person is remembered (for asking and avoiding) this many steps after it was last seen.
 TRACK_MEMORY = 30
+#: People out of view longer than this (steps) are no longer avoided (their predicted place drifts).
+AVOID_MEMORY = 10
 #: Smoothing of the tracked velocity (weight of the newest difference).
 VELOCITY_SMOOTHING = 0.5
 #: Time-to-collision rule: a person predicted within this centre distance (m: contact is at 0.55 m)...
@@ -55,8 +59,8 @@ TTC_HORIZON = 2.5
 THREAT_MIN_SPEED = 0.25
 #: Centre distance (m) within which the robot never drives towards a person (contact is at 0.55 m).
 CLEARANCE = 1.0
-#: How far ahead (m) the evasive move checks for free space.
-EVADE_LOOKAHEAD = 0.4
+#: How far (m) along its heading the yielding robot checks for free space.
+YIELD_LOOKAHEAD = 0.4
 #: The own sighting is carried along the tracked velocity for at most this long (steps).
 OWN_CARRY_MAX_STEPS = 30
 #: Answers about a sighting older than this (steps) are ignored: the target has gone anywhere since.
@@ -151,34 +155,6 @@ def threat(rel: np.ndarray, vel: np.ndarray) -> bool:
     return float(np.hypot(*closest)) < DANGER_RADIUS
 
 
-def evade(robot: np.ndarray, rel: np.ndarray, vel: np.ndarray, navgrid) -> np.ndarray:
-    """Step off a threatening person's line of walk: (linear, angular) moving the robot along its
-    heading, forward or backward, whichever side of the line it gains on, into free space."""
-    u = vel / max(float(np.hypot(*vel)), 1e-9)
-    away = -rel  # robot relative to the person
-    side = away - (away @ u) * u  # the robot's offset from the person's line
-    if float(np.hypot(*side)) < 0.05:  # head-on: pick the robot's left of the person's walk
-        side = np.array([-u[1], u[0]])
-    side = side / max(float(np.hypot(*side)), 1e-9)
-    heading = np.array([math.cos(robot[2]), math.sin(robot[2])])
-    candidates = []
-    for escape in (side, -side):  # the own side first: it is closer to safety
-        for sign in (1.0, -1.0):
-            gain = sign * float(heading @ escape)
-            ahead = robot[:2] + sign * heading * EVADE_LOOKAHEAD
-            free = bool(navgrid.is_free(ahead[None])[0])
-            candidates.append((free, gain, sign, escape))
-    free_ones = [c for c in candidates if c[0]] or candidates
-    free, gain, sign, escape = max(free_ones, key=lambda c: c[1])
-    # Turn so the driving direction (sign x heading) lines up with the escape direction.
-    drive_dir = math.atan2(sign * escape[1], sign * escape[0])
-    angular = float(np.clip(wrap_angle(drive_dir - robot[2]) / (2.0 / 12.0), -1.0, 1.0))
-    linear = sign * (1.0 if gain > 0.2 else 0.5)
-    if gain <= 0.2:  # nearly across the escape direction: back away from the person along the heading
-        linear = -0.5 if float(heading @ rel) > 0 else 0.5
-    return np.array([linear, angular], dtype=np.float32)
-
-
 def keep_clear(action: np.ndarray, robot: np.ndarray, people: list[np.ndarray]) -> np.ndarray:
     """No driving into a person (world xy, tracked: also just out of view) within CLEARANCE ahead or
     behind: the robot must not be the one that closes the gap."""
@@ -201,7 +177,7 @@ def yield_to(robot: np.ndarray, rel: np.ndarray, navgrid) -> np.ndarray | None:
     that way is blocked."""
     heading = np.array([math.cos(robot[2]), math.sin(robot[2])])
     sign = -1.0 if float(heading @ rel) > 0 else 1.0
-    ahead = robot[:2] + sign * heading * EVADE_LOOKAHEAD
+    ahead = robot[:2] + sign * heading * YIELD_LOOKAHEAD
     if not bool(navgrid.is_free(ahead[None])[0]):
         return None  # boxed in: standing still would only wait for the contact
     return np.array([sign, 0.0], dtype=np.float32)
@@ -228,7 +204,6 @@ class AskerPolicy(ExplorerPolicy):
         self.belief = TargetBelief()
         self.lost_steps = 0
         self.asked: set[int] = set()
-        self.asking: int | None = None
 
     # --- per-step bookkeeping --------------------------------------------------------------------------
     def _message(self, obs: dict) -> np.ndarray | None:
@@ -290,15 +265,14 @@ class AskerPolicy(ExplorerPolicy):
         msg = self._message(obs)
         if msg is not None:
             self._read_answer(msg, robot)
-        action = self._navigate(obs, rows, visible, robot)
-        return self._safe(action, rows, visible, robot, obs)
+        action = self._navigate(rows, visible, robot)
+        return self._safe(action, visible, robot)
 
-    def _navigate(self, obs: dict, rows: np.ndarray, visible: list[int], robot: np.ndarray) -> np.ndarray:
+    def _navigate(self, rows: np.ndarray, visible: list[int], robot: np.ndarray) -> np.ndarray:
         others = [rows[k, 1:3] for k in visible if k != self.target_index]
         target_seen = self.target_index is not None and self.target_index in visible
         if target_seen:  # follow; the sighting is the freshest belief there is
             self.lost_steps = 0
-            self.asking = None
             rel = rows[self.target_index, 1:3]
             self.belief.offer(to_world_xy(*rel, robot), self.step, from_message=False)
             return avoid_bystanders(face_and_hold(rel, self.follow_distance, self.follow_tolerance), others)
@@ -312,12 +286,10 @@ class AskerPolicy(ExplorerPolicy):
             return self._approach(rows[k, 1:3], rows[k, 3], robot)
         ask = self._whom_to_ask()
         if ask is not None:
-            self.asking = ask
             if ask in visible:
                 return self._approach(rows[ask, 1:3], rows[ask, 3], robot)
             self.follower.set_goal(self._snap(self.tracker.predicted(ask, self.step)), robot, tolerance=0.5)
             return avoid_bystanders(self.follower.action(robot), others)
-        self.asking = None
         belief = self.belief
         if (
             belief.point is not None
@@ -379,11 +351,11 @@ class AskerPolicy(ExplorerPolicy):
         self.seen.seen[np.hypot(cells[:, 0] - point[0], cells[:, 1] - point[1]) < SEARCH_RADIUS] = False
         self.anchor = np.asarray(point, dtype=np.float64)
 
-    def _safe(self, action: np.ndarray, rows, visible, robot: np.ndarray, obs: dict) -> np.ndarray:
+    def _safe(self, action: np.ndarray, visible: list[int], robot: np.ndarray) -> np.ndarray:
         """Override the action with an evasive step when a tracked person is about to walk into the robot."""
         worst = None
         for k in self.tracker.known(self.step):
-            if k == self.target_index or self.step - self.tracker.last_seen[k] > 10:
+            if k == self.target_index or self.step - self.tracker.last_seen[k] > AVOID_MEMORY:
                 continue
             rel = self.tracker.predicted(k, self.step) - robot[:2]
             vel = self.tracker.vel[k]
@@ -394,12 +366,10 @@ class AskerPolicy(ExplorerPolicy):
         if worst is not None:
             escape = yield_to(robot, worst[1], self.map_view.navgrid)
             action = action if escape is None else escape
-        following = self.target_index is not None and self.target_index in visible
-        near = [
-            self.tracker.predicted(k, self.step)
-            for k in self.tracker.known(self.step)
-            if self.step - self.tracker.last_seen[k] <= 10 and not (following and k == self.target_index)
-        ]
+        followed = self.target_index if self.target_index in visible else None
+        step = self.step
+        recent = [k for k in self.tracker.known(step) if step - self.tracker.last_seen[k] <= AVOID_MEMORY]
+        near = [self.tracker.predicted(k, step) for k in recent if k != followed]
         return keep_clear(action, robot, near)
 
 
