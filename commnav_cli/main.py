@@ -294,8 +294,8 @@ def view_episode(
 def eval_cmd(
     policy: str = typer.Option(
         ...,
-        help="oracle | explorer | explorer-comm | random | still, a learned policy name with --checkpoint, "
-        "or a checkpoint PATH.pt",
+        help="a scripted policy (oracle | explorer | explorer-comm | asker | asker-masked | random | still), "
+        "a learned policy name with --checkpoint, or a checkpoint PATH.pt",
     ),
     checkpoint: Path = typer.Option(None, help="the learned policy's checkpoint (.pt)"),
     episodes: int = typer.Option(

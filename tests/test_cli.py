@@ -454,3 +454,13 @@ def test_scenes_show_writes_a_preview_with_a_legend(built_scenes_root, tmp_path,
     for key in keys:
         assert (legend == _COLORS[key]).all(axis=-1).sum() >= 50, f"no {key} swatch in the legend"
     assert (house / "preview.png").read_bytes() == stored  # part of the house's content hash: untouched
+
+
+def test_eval_help_lists_every_scripted_policy():
+    """The --policy help is written out by hand (the CLI imports no policy code at start-up): it must
+    name every scripted policy the library builds."""
+    from commnav.policies import SCRIPTED
+
+    text = CliRunner().invoke(app, ["eval", "--help"], terminal_width=400).output
+    missing = [name for name in SCRIPTED if name not in text]
+    assert not missing, f"commnav eval --help does not name {missing}"
