@@ -189,8 +189,9 @@ def test_python_dash_m_runs_the_cli(tmp_path):
     )
     assert bad.returncode == 2
     assert bad.stderr.strip().splitlines() == [
-        "error: unknown policy 'teleport': choose one of oracle, explorer, explorer-comm, random, still, "
-        "a learned policy name with --checkpoint PATH, or a checkpoint path ending in .pt"
+        "error: unknown policy 'teleport': choose one of oracle, explorer, explorer-comm, asker, "
+        "asker-masked, random, still, a learned policy name with --checkpoint PATH, or a checkpoint path "
+        "ending in .pt"
     ]
 
 
@@ -423,7 +424,10 @@ def test_errors_name_cli_flags_not_keyword_arguments(built_scenes_root, episode_
             ],
             "--seed must be",
         ),
-        (["bench", "env", "--scenes", str(built_scenes_root), "--num-envs", "0"], "--num-envs and --steps"),
+        (
+            ["bench", "env", "--scenes", str(built_scenes_root), "--num-envs", "0"],
+            "--num-envs, --steps and --rounds must be >= 1",
+        ),
         (["bench", "geodesic", "--queries", "0"], "--queries must be >= 1"),
     ]:
         line = one_line_error(args, fragment)
