@@ -851,6 +851,7 @@ def bench_collect_cmd(
 @bench_app.command("train")
 @user_errors
 def bench_train_cmd(
+    algo: str = typer.Option("ppo", help="ppo | dagger (the scripted teacher inside the env workers)"),
     policy: str = typer.Option("ddppo", help="learned policy config"),
     encoder: str = typer.Option("scan", help="scan | cnn"),
     core: str = typer.Option("gru", help="gru | lstm"),
@@ -858,17 +859,27 @@ def bench_train_cmd(
     num_envs: int = typer.Option(8, "--num-envs", help="envs (one rank)"),
     workers: int = typer.Option(2, help=f"env {WORKERS_HELP}"),
     rollout: int = typer.Option(128, help="steps per env per update"),
-    updates: int = typer.Option(8, help="timed PPO updates"),
-    warmup: int = typer.Option(2, help="untimed updates first (spawn, compiles, caches)"),
+    updates: int = typer.Option(8, help="timed updates (PPO) / iterations (DAgger)"),
+    warmup: int = typer.Option(
+        None,
+        help="untimed iterations first (spawn, compiles, caches; DAgger: fills the replay) [ppo 2, dagger 8]",
+    ),
     bf16: bool = typer.Option(False, help="bf16 autocast in the update"),
     update_threads: int = typer.Option(None, "--update-threads", help="torch threads in the update phase"),
+    baseline: Path = typer.Option(
+        None, help="another checkout (with its own .venv): whole `commnav train` runs, alternating: the ratio"
+    ),
+    repeats: int = typer.Option(1, help="alternating runs per checkout with --baseline"),
     scenes: Path = SCENES_OPT,
 ):
     """End-to-end training env-steps/s (env + inference + update), per phase, with the load average and
-    the ratio to the paper's DD-PPO speed."""
+    the ratio to the paper's DD-PPO speed; --baseline adds the ratio to another checkout's code."""
     from commnav.policies.bench_train import bench_train
 
     bench_train(
+        algo=algo,
+        baseline=baseline,
+        repeats=repeats,
         policy=policy,
         encoder=encoder,
         core=core,

@@ -1,11 +1,15 @@
 """`commnav bench train`: end-to-end training speed (env + inference + update) of the default config.
 
-Protocol: the real training loop (policies.ppo.run_ppo) on the default config (``ddppo``, scan encoder,
-GRU 128, 8 envs on 2 env worker processes, rollout 128), for ``warmup`` + ``updates`` PPO updates.
-The warm-up updates (worker spawn, house compiles, numba cache loads, allocator warm-up) are not timed.
-Printed, over the timed updates:
+Protocol: the real training loop of ``algo`` (``ppo``: policies.ppo.run_ppo, PPOStage; ``dagger``:
+policies.dagger.run_dagger, DAggerStage with the scripted teacher inside the env workers; both through
+policies/train_loop.py) on the default config (``ddppo``, scan encoder, GRU 128, 8 envs on 2 env worker
+processes, rollout 128), for ``warmup`` + ``updates`` iterations. The warm-up iterations (worker spawn,
+house compiles, numba cache loads, allocator warm-up; for DAgger also the filling of the replay buffer,
+so each timed update replays as many rollouts as in a long run) are not timed. Printed, over the timed
+iterations:
 - env-steps/s (wall clock) and the time per 1,000 steps in each phase: env (the learner waits for the
-  workers), inference (observations -> actions, on the learner) and update (GAE + PPO epochs);
+  workers: env step, and for DAgger the teacher's label), inference (observations -> actions, on the
+  learner) and update (PPO: GAE + epochs; DAgger: the imitation epochs over the replay buffer);
 - CPU seconds per 1,000 steps of the learner and of the env workers (from /proc), and the steps/s those
   CPU costs allow on this machine's cores: with perfect overlap (cores / total), and for this
   synchronous loop (learner + workers / W in a row). CPU time moves much less than wall time on a
@@ -13,18 +17,36 @@ Printed, over the timed updates:
   wall figure;
 - the load average (other jobs on the machine slow the wall figure: it is printed with it), and the
   ratio to the paper's DD-PPO speed (about 390 steps/s on 4 A100s) with its caveats.
+
+With ``baseline`` (another checkout with its own ``.venv``, as `commnav bench eval --baseline`), each
+checkout then runs the whole real `commnav train` command (``--bc-steps N`` or ``--bc-steps 0 --ppo-steps
+N``, the same config) ``repeats`` times, alternating (A B A B ...) so a load change on the shared machine
+hits both alike. Its figure is env-steps/s between the log rows of the last warm-up iteration and the
+last iteration (train_log.jsonl's time stamps: logging and TensorBoard included, the start-up not), the
+whole command's CPU seconds (it and its env workers) beside it; the ratio is this / baseline, and the
+train logs (timing columns aside) and the exported weights are compared: a speed-up that keeps the
+semantics must leave them identical.
 """
 
 from __future__ import annotations
 
+import hashlib
 import io
 import multiprocessing as mp
 import os
+import resource
+import subprocess
+import sys
 import tempfile
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 from commnav.cores import resolve_workers
+
+ALGOS = ("ppo", "dagger")
+#: Untimed iterations first, by algo (DAgger: its default replay length, so the buffer is full).
+DEFAULT_WARMUP = {"ppo": 2, "dagger": 8}
 
 #: The paper's training speed: DD-PPO, about 390 env-steps/s on 4 A100 GPUs (its "Policy Training").
 PAPER_STEPS_PER_S = 390.0
@@ -57,49 +79,97 @@ def bench_train(
     workers: int = 2,
     rollout: int = 128,
     updates: int = 8,
-    warmup: int = 2,
+    warmup: int | None = None,
     bf16: bool = False,
     update_threads: int | None = None,
     scenes_root=None,
     print_fn=print,
+    algo: str = "ppo",
+    baseline: Path | str | None = None,
+    repeats: int = 1,
 ) -> dict:
     """Run the protocol of the module docstring; returns the figures (and prints them)."""
-    from commnav.policies.nets import NetConfig, build_actor_critic, env_requirements
-    from commnav.policies.ppo import PPOArgs, run_ppo
-    from commnav.policies.train_log import TrainLog, read_train_log
-    from commnav.scenes.catalog import default_scenes_root
-    from commnav.tasks.vector import env_factory
-
+    if algo not in ALGOS:
+        raise ValueError(f"unknown --algo {algo!r}: choose ppo or dagger")
+    warmup = DEFAULT_WARMUP[algo] if warmup is None else warmup
     if updates < 1 or warmup < 1:
         raise ValueError(f"--updates and --warmup must be >= 1 (got {updates}, {warmup})")
+    if repeats < 1:
+        raise ValueError(f"--repeats must be >= 1 (got {repeats})")
+    if algo == "dagger" and (bf16 or update_threads):
+        raise ValueError("--bf16 and --update-threads are PPO update options: drop them with --algo dagger")
+    base = _Checkout.baseline(baseline) if baseline is not None else None
+    result = _bench_in_process(
+        algo, policy, encoder, core, hidden, num_envs, workers, rollout, updates, warmup, bf16,
+        update_threads, scenes_root, print_fn,
+    )  # fmt: skip
+    if base is not None:
+        cmd = _TrainCommand(algo, policy, encoder, core, hidden, num_envs, workers, rollout, updates, warmup,
+                            scenes_root)  # fmt: skip
+        result["ab"] = _alternate(cmd, [_Checkout.this(), base], repeats, print_fn)
+    return result
+
+
+def _bench_in_process(
+    algo, policy, encoder, core, hidden, num_envs, workers, rollout, updates, warmup, bf16, update_threads,
+    scenes_root, print_fn,
+) -> dict:  # fmt: skip
+    from commnav.policies.nets import NetConfig, build_actor_critic, env_requirements
+    from commnav.policies.train_log import TrainLog, read_train_log
+    from commnav.scenes.catalog import default_scenes_root
+
     net_cfg = NetConfig(encoder=encoder, core=core, hidden=hidden)
-    env_kwargs = {
-        **env_requirements(policy, net_cfg),
-        "scenes_root": str(scenes_root or default_scenes_root()),
-    }
-    fns = [env_factory("CommNav-v0", **env_kwargs) for _ in range(num_envs)]
-    probe = fns[0]()
-    model = build_actor_critic(policy, probe.observation_space, net_cfg)
-    probe.close()
+    root = str(scenes_root or default_scenes_root())
     total = warmup + updates
-    args = PPOArgs(
-        total_steps=total * rollout * num_envs,
-        num_envs=num_envs,
-        workers=resolve_workers(workers),
-        rollout=rollout,
-        save_every=total + 1,  # no sync point inside the timed window (one reset at the start)
-        bf16=bf16,
-        update_threads=update_threads,
-    )
     marks: dict[int, tuple[float, float, float]] = {}
 
     def mark(update: int, _model) -> None:
         marks[update] = (time.perf_counter(), time.process_time(), _children_cpu_s())
 
+    if algo == "ppo":
+        from commnav.policies.ppo import PPOArgs, run_ppo
+        from commnav.tasks.vector import env_factory
+
+        env_kwargs = {**env_requirements(policy, net_cfg), "scenes_root": root}
+        fns = [env_factory("CommNav-v0", **env_kwargs) for _ in range(num_envs)]
+        probe = fns[0]()
+        args = PPOArgs(
+            total_steps=total * rollout * num_envs,
+            num_envs=num_envs,
+            workers=resolve_workers(workers),
+            rollout=rollout,
+            save_every=total + 1,  # no sync point inside the timed window (one reset at the start)
+            bf16=bf16,
+            update_threads=update_threads,
+        )
+
+        def run(model, tmp, log):
+            run_ppo(args, model, fns, tmp, log=log, after_update=mark)
+    else:
+        from dataclasses import replace
+
+        from commnav.policies.dagger import TEACHERS, DAggerArgs, TrainEnvSpec, run_dagger
+        from commnav.policies.nets import COMM_ESTIMATE_KEY, obs_keys
+
+        if COMM_ESTIMATE_KEY in obs_keys(policy, net_cfg):
+            raise ValueError(
+                "--algo dagger times a policy without a COMM estimator (ddppo, ddppo-int, sda), "
+                f"not {policy!r}"
+            )
+        spec = TrainEnvSpec(**env_requirements(policy, net_cfg), teacher=TEACHERS[policy], scenes_root=root)
+        fns = [spec] * num_envs
+        probe = replace(spec, teacher=None)()
+        args = DAggerArgs(steps=total * rollout * num_envs, rollout=rollout, save_every=total + 1)
+
+        def run(model, tmp, log):
+            run_dagger(args, model, fns, tmp, log=log, workers=resolve_workers(workers), after_update=mark)
+
+    model = build_actor_critic(policy, probe.observation_space, net_cfg)
+    probe.close()
     load_before = os.getloadavg()
     with tempfile.TemporaryDirectory(prefix="commnav-bench-train-") as tmp:
         log = TrainLog(tmp, tensorboard=False, print_every_s=1e9, stream=io.StringIO())
-        run_ppo(args, model, fns, tmp, log=log, after_update=mark)
+        run(model, tmp, log)
         log.close()
         rows = read_train_log(tmp)[warmup:]
     load_after = os.getloadavg()
@@ -111,6 +181,7 @@ def bench_train(
     cores = os.cpu_count() or 1
     result = {
         "config": {
+            "algo": algo,
             "policy": policy,
             "encoder": encoder,
             "core": core,
@@ -119,6 +190,7 @@ def bench_train(
             "workers": workers,
             "rollout": rollout,
             "updates_timed": updates,
+            "warmup": warmup,
             "bf16": bf16,
             "update_threads": update_threads,
         },
@@ -136,10 +208,11 @@ def bench_train(
         "paper_steps_per_s": PAPER_STEPS_PER_S,
     }
     result["ratio_to_paper"] = result["steps_per_s"] / PAPER_STEPS_PER_S
+    what = "PPO" if algo == "ppo" else f"DAgger (teacher {TEACHERS[policy]} in the env workers)"
     print_fn(
-        f"bench train: {policy} ({encoder} encoder, {core.upper()} {hidden}), {num_envs} envs on {workers} "
-        f"env workers, rollout {rollout}, {updates} timed updates ({steps:,} steps) after {warmup} warm-up"
-        + (", bf16 update" if bf16 else "")
+        f"bench train: {what}, {policy} ({encoder} encoder, {core.upper()} {hidden}), {num_envs} envs on "
+        f"{workers} env workers, rollout {rollout}, {updates} timed updates ({steps:,} steps) after {warmup} "
+        "warm-up" + (", bf16 update" if bf16 else "")
     )
     print_fn(f"  end-to-end: {result['steps_per_s']:,.0f} env-steps/s (wall clock)")
     print_fn(
@@ -164,3 +237,148 @@ def bench_train(
         f"Caveat: {PAPER_CAVEAT}"
     )
     return result
+
+
+# --- A/B against another checkout: the whole `commnav train` command, alternating ---------------------------
+@dataclass(frozen=True)
+class _Checkout:
+    """A CommNav checkout to time: its python (with commnav installed from that checkout) and folder."""
+
+    label: str
+    python: str
+    root: Path
+
+    @classmethod
+    def this(cls) -> _Checkout:
+        return cls("this", sys.executable, Path(__file__).resolve().parent.parent)
+
+    @classmethod
+    def baseline(cls, path) -> _Checkout:
+        root = Path(path).resolve()
+        python = root / ".venv" / "bin" / "python"
+        if not (root / "commnav_cli").is_dir():
+            raise ValueError(f"--baseline {path} is not a CommNav checkout (no commnav_cli/): pass one")
+        if not python.is_file():
+            raise ValueError(
+                f"--baseline {path} has no .venv/bin/python: create one there with commnav installed "
+                "editable from that checkout (python -m venv .venv && .venv/bin/pip install -e .)"
+            )
+        return cls("baseline", str(python), root)
+
+
+@dataclass(frozen=True)
+class _TrainCommand:
+    """The real `commnav train` command both checkouts run (options every checkout has)."""
+
+    algo: str
+    policy: str
+    encoder: str
+    core: str
+    hidden: int
+    num_envs: int
+    workers: int
+    rollout: int
+    updates: int
+    warmup: int
+    scenes_root: object
+
+    @property
+    def steps(self) -> int:
+        return (self.warmup + self.updates) * self.rollout * self.num_envs
+
+    def argv(self, checkout: _Checkout, out: Path) -> list[str]:
+        cmd = [checkout.python, "-m", "commnav_cli", "train", "--policy", self.policy, "--out", str(out)]
+        cmd += ["--force", "--encoder", self.encoder, "--core", self.core, "--hidden", str(self.hidden)]
+        cmd += ["--num-envs", str(self.num_envs), "--workers", str(self.workers), "--seed", "0"]
+        if self.algo == "dagger":
+            cmd += ["--bc-steps", str(self.steps), "--bc-rollout", str(self.rollout)]
+        else:
+            cmd += ["--bc-steps", "0", "--ppo-steps", str(self.steps), "--ppo", f"rollout={self.rollout}"]
+        if self.scenes_root is not None:
+            cmd += ["--scenes", str(Path(self.scenes_root).resolve())]
+        return cmd
+
+
+#: train_log columns that are timing, not results (the rest must match between checkouts).
+def _is_timing(key: str) -> bool:
+    return key in ("time", "steps_per_s") or key.startswith("time/")
+
+
+def _run_train_once(cmd: _TrainCommand, checkout: _Checkout) -> dict:
+    from commnav.policies.train_log import read_train_log
+
+    with tempfile.TemporaryDirectory(prefix="commnav-bench-train-ab-") as tmp:
+        out = Path(tmp) / "run"
+        env = {**os.environ, "PYTHONPATH": ""}  # each checkout imports its own commnav
+        cpu0 = resource.getrusage(resource.RUSAGE_CHILDREN)
+        t0 = time.perf_counter()
+        proc = subprocess.run(
+            cmd.argv(checkout, out), cwd=checkout.root, capture_output=True, text=True, env=env
+        )
+        wall = time.perf_counter() - t0
+        cpu1 = resource.getrusage(resource.RUSAGE_CHILDREN)
+        if proc.returncode != 0:
+            last = (proc.stderr.strip() or proc.stdout.strip() or "no output").splitlines()[-1]
+            raise RuntimeError(
+                f"the {checkout.label} checkout's `commnav train` failed ({proc.returncode}): {last}"
+            )
+        rows = read_train_log(out)
+        weights = _weights_digest(out / "policy.pt")
+    first, last = rows[cmd.warmup - 1], rows[-1]
+    cpu = (cpu1.ru_utime - cpu0.ru_utime) + (cpu1.ru_stime - cpu0.ru_stime)
+    return {
+        "steps_per_s": (last["steps"] - first["steps"]) / max(last["time"] - first["time"], 1e-9),
+        "wall_s": wall,
+        "cpu_s_per_1k_steps": 1000.0 * cpu / cmd.steps,
+        "load": os.getloadavg(),
+        "rows": [{k: v for k, v in r.items() if not _is_timing(k)} for r in rows],
+        "weights": weights,
+    }
+
+
+def _weights_digest(path: Path) -> str:
+    import torch
+
+    model = torch.load(path, map_location="cpu", weights_only=True)["model"]
+    h = hashlib.sha256()
+    for k in sorted(model):
+        h.update(k.encode())
+        h.update(model[k].contiguous().numpy().tobytes())
+    return h.hexdigest()
+
+
+def _alternate(cmd: _TrainCommand, checkouts: list[_Checkout], repeats: int, print_fn) -> dict:
+    print_fn(
+        f"  A/B, the whole `commnav train` command ({cmd.algo}, {cmd.steps:,} steps, the last "
+        f"{cmd.updates} iterations timed from train_log.jsonl), {repeats} alternating run(s) per checkout:"
+    )
+    runs: dict[str, list[dict]] = {c.label: [] for c in checkouts}
+    for r in range(repeats):
+        for c in checkouts:  # A B A B: a load change hits both alike
+            t = _run_train_once(cmd, c)
+            runs[c.label].append(t)
+            print_fn(
+                f"    {c.label} #{r + 1}: {t['steps_per_s']:,.0f} env-steps/s, "
+                f"whole command {t['wall_s']:.1f} s, "
+                f"CPU {t['cpu_s_per_1k_steps']:.2f} s per 1,000 steps (command + env workers), "
+                "load {:.2f} {:.2f} {:.2f}".format(*t["load"])
+            )
+    best = {k: max(t["steps_per_s"] for t in ts) for k, ts in runs.items()}
+    cpu = {k: min(t["cpu_s_per_1k_steps"] for t in ts) for k, ts in runs.items()}
+    pairs = list(zip(runs["this"], runs["baseline"], strict=True))
+    summary = {
+        "best_steps_per_s": best,
+        "min_cpu_s_per_1k_steps": cpu,
+        "ratio": best["this"] / best["baseline"],
+        "cpu_ratio": cpu["baseline"] / cpu["this"],
+        "identical_log": all(a["rows"] == b["rows"] for a, b in pairs),
+        "identical_weights": all(a["weights"] == b["weights"] for a, b in pairs),
+        "runs": {k: [{f: v for f, v in t.items() if f != "rows"} for t in ts] for k, ts in runs.items()},
+    }
+    print_fn(
+        f"  ratio (this / baseline, best of {repeats}): {summary['ratio']:.2f}x env-steps/s "
+        f"({best['baseline']:,.0f} -> {best['this']:,.0f}); CPU per step {summary['cpu_ratio']:.2f}x less; "
+        f"train log identical (timing aside): {summary['identical_log']}; weights identical: "
+        f"{summary['identical_weights']}"
+    )
+    return summary

@@ -36,7 +36,9 @@ moment stops every rank with one line (policies/divergence.py); the last good ch
 from __future__ import annotations
 
 import math
+import time
 from collections import deque
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -319,13 +321,15 @@ def run_dagger(
     meta: dict | None = None,
     resume: bool = False,
     stop_after: int | None = None,
+    after_update: Callable[[int, torch.nn.Module], None] | None = None,
 ) -> Path:
     """Train ``model`` (policies.nets.ActorCritic) by DAgger; returns the last checkpoint's path.
 
     ``env_fns``: this rank's picklable env factories (TrainEnvSpec with a teacher). ``meta``: what
     the checkpoint's config records beside the DAgger args (policy, net, task, recipe ...).
     ``resume``: continue from ``run_dir/last.pt`` bit for bit. ``stop_after``: stop once iteration
-    ``stop_after`` is checkpointed, as if killed right after that save (tests).
+    ``stop_after`` is checkpointed, as if killed right after that save (tests). ``after_update(done,
+    model)``: called after each iteration is done and (at a sync point) saved (tests, `bench train`).
     """
     dist = dist or default_dist()
     torch.set_num_threads(1)  # the envs hold the cores: 2 torch threads collapse 10-70x here
@@ -342,6 +346,8 @@ def run_dagger(
     )
 
     def after(done: int) -> bool:
+        if after_update is not None:
+            after_update(done, model)
         return stop_after is not None and done % args.save_every == 0 and done >= stop_after
 
     stage.envs = make_vector(env_fns, workers)
@@ -370,6 +376,9 @@ class _Chunk:
     state0: np.ndarray | None = None
     beta: float = 1.0
     bad: str | None = None
+    t_env: float = 0.0  # wall s waiting for the env workers (their step and the teacher's label)
+    t_inf: float = 0.0  # wall s of the student's forward passes and the driver's bookkeeping
+    t_update: float = 0.0
 
 
 class DAggerStage:
@@ -421,6 +430,7 @@ class DAggerStage:
         chunk = _Chunk(state0=self.state.numpy().copy(), beta=self.args.beta(it, self.iterations))
         model.eval()
         for _ in range(self.args.rollout):
+            t0 = time.perf_counter()
             o = {k: np.asarray(self.obs[k], dtype=np.float32) for k in keys}
             chunk.obs.append(o)
             chunk.starts.append(self.starts.copy())
@@ -435,11 +445,15 @@ class DAggerStage:
                 student = np.zeros_like(student)
             use_teacher = self.rng.random(self.n_envs) < chunk.beta
             action = np.where(use_teacher[:, None], self.teacher, student)
+            t1 = time.perf_counter()
             self.obs, _, term, trunc, infos = self.envs.step(action)
+            t2 = time.perf_counter()
             self.teacher = infos["teacher_action"].astype(np.float32)
             self.starts = (term | trunc).astype(np.float32)
             for m in final_metrics(infos):
                 self.episodes.append({"S": float(m["S"]), "ES": float(m["ES"]), "steps": int(m["steps"])})
+            chunk.t_inf += (t1 - t0) + (time.perf_counter() - t2)
+            chunk.t_env += t2 - t1
         self.replay.append(
             {
                 "obs": {k: np.stack([c[k] for c in chunk.obs]) for k in keys},
@@ -456,6 +470,7 @@ class DAggerStage:
     # --- 2. update: `epochs` passes over the replay buffer, truncated BPTT per chunk ---
     def update(self, it: int, chunk: _Chunk, guard: DivergenceGuard) -> dict:
         model, args = self.model, self.args
+        t0 = time.perf_counter()
         model.train()
         losses = []
         for _ in range(args.epochs):
@@ -469,11 +484,15 @@ class DAggerStage:
                 guard.check({"gradient norm": norm}, f"at iteration {it}")
                 guard.step(self.opt, f"at iteration {it}")
                 losses.append(float(loss.detach()))
+        chunk.t_update = time.perf_counter() - t0
         return {"loss/imitation": float(np.mean(losses))}
 
     # --- log ---
     def log_row(self, done: int, chunk: _Chunk, stats: dict) -> dict:
         row = {"beta": chunk.beta, **stats, "episodes": len(self.episodes)}
+        row.update(
+            {"time/env_s": chunk.t_env, "time/inference_s": chunk.t_inf, "time/update_s": chunk.t_update}
+        )
         row.update(self.dist.allreduce_mean(_episode_means(self.episodes)) if self.episodes else {})
         return row
 
