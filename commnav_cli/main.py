@@ -870,6 +870,9 @@ def bench_train_cmd(
         None, help="another checkout (with its own .venv): whole `commnav train` runs, alternating: the ratio"
     ),
     repeats: int = typer.Option(1, help="alternating runs per checkout with --baseline"),
+    overlap: bool = typer.Option(
+        False, help="DAgger: collect the next rollout during each update (--dagger overlap=true)"
+    ),
     scenes: Path = SCENES_OPT,
 ):
     """End-to-end training env-steps/s (env + inference + update), per phase, with the load average and
@@ -880,6 +883,7 @@ def bench_train_cmd(
         algo=algo,
         baseline=baseline,
         repeats=repeats,
+        overlap=overlap,
         policy=policy,
         encoder=encoder,
         core=core,

@@ -87,6 +87,7 @@ def bench_train(
     algo: str = "ppo",
     baseline: Path | str | None = None,
     repeats: int = 1,
+    overlap: bool = False,
 ) -> dict:
     """Run the protocol of the module docstring; returns the figures (and prints them)."""
     if algo not in ALGOS:
@@ -98,21 +99,23 @@ def bench_train(
         raise ValueError(f"--repeats must be >= 1 (got {repeats})")
     if algo == "dagger" and (bf16 or update_threads):
         raise ValueError("--bf16 and --update-threads are PPO update options: drop them with --algo dagger")
+    if overlap and algo != "dagger":
+        raise ValueError("--overlap is a DAgger setting (--dagger overlap=true): use it with --algo dagger")
     base = _Checkout.baseline(baseline) if baseline is not None else None
     result = _bench_in_process(
         algo, policy, encoder, core, hidden, num_envs, workers, rollout, updates, warmup, bf16,
-        update_threads, scenes_root, print_fn,
+        update_threads, scenes_root, print_fn, overlap,
     )  # fmt: skip
     if base is not None:
         cmd = _TrainCommand(algo, policy, encoder, core, hidden, num_envs, workers, rollout, updates, warmup,
-                            scenes_root)  # fmt: skip
+                            scenes_root, overlap)  # fmt: skip
         result["ab"] = _alternate(cmd, [_Checkout.this(), base], repeats, print_fn)
     return result
 
 
 def _bench_in_process(
     algo, policy, encoder, core, hidden, num_envs, workers, rollout, updates, warmup, bf16, update_threads,
-    scenes_root, print_fn,
+    scenes_root, print_fn, overlap=False,
 ) -> dict:  # fmt: skip
     from commnav.policies.nets import NetConfig, build_actor_critic, env_requirements
     from commnav.policies.train_log import TrainLog, read_train_log
@@ -159,7 +162,9 @@ def _bench_in_process(
         spec = TrainEnvSpec(**env_requirements(policy, net_cfg), teacher=TEACHERS[policy], scenes_root=root)
         fns = [spec] * num_envs
         probe = replace(spec, teacher=None)()
-        args = DAggerArgs(steps=total * rollout * num_envs, rollout=rollout, save_every=total + 1)
+        args = DAggerArgs(
+            steps=total * rollout * num_envs, rollout=rollout, save_every=total + 1, overlap=overlap
+        )
 
         def run(model, tmp, log):
             run_dagger(args, model, fns, tmp, log=log, workers=resolve_workers(workers), after_update=mark)
@@ -209,6 +214,11 @@ def _bench_in_process(
     }
     result["ratio_to_paper"] = result["steps_per_s"] / PAPER_STEPS_PER_S
     what = "PPO" if algo == "ppo" else f"DAgger (teacher {TEACHERS[policy]} in the env workers)"
+    if overlap:
+        what += ", overlap on (the next rollout collected during each update)"
+        result["config"]["overlap"] = True
+        waits = sum(r["time/wait_s"] for r in rows) * per_k
+        result["phase_s_per_1k_steps"]["wait"] = waits
     print_fn(
         f"bench train: {what}, {policy} ({encoder} encoder, {core.upper()} {hidden}), {num_envs} envs on "
         f"{workers} env workers, rollout {rollout}, {updates} timed updates ({steps:,} steps) after {warmup} "
@@ -218,7 +228,11 @@ def _bench_in_process(
     print_fn(
         "  per 1,000 steps (wall s): "
         + ", ".join(f"{p} {v:.3f}" for p, v in phases.items())
-        + f"  [sum {sum(phases.values()):.3f}]"
+        + (
+            "  [env and inference run beside the update; wait: the learner waiting for the rollout after it]"
+            if overlap
+            else f"  [sum {sum(phases.values()):.3f}]"
+        )
     )
     print_fn(
         f"  CPU s per 1,000 steps: learner {learner_cpu:.3f}, env workers {worker_cpu:.3f} -> at most "
@@ -281,6 +295,7 @@ class _TrainCommand:
     updates: int
     warmup: int
     scenes_root: object
+    overlap: bool = False  #: this checkout only (`--dagger overlap=true`): the baseline runs its default
 
     @property
     def steps(self) -> int:
@@ -292,6 +307,8 @@ class _TrainCommand:
         cmd += ["--num-envs", str(self.num_envs), "--workers", str(self.workers), "--seed", "0"]
         if self.algo == "dagger":
             cmd += ["--bc-steps", str(self.steps), "--bc-rollout", str(self.rollout)]
+            if self.overlap and checkout.label == "this":
+                cmd += ["--dagger", "overlap=true"]
         else:
             cmd += ["--bc-steps", "0", "--ppo-steps", str(self.steps), "--ppo", f"rollout={self.rollout}"]
         if self.scenes_root is not None:

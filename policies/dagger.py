@@ -35,10 +35,13 @@ moment stops every rank with one line (policies/divergence.py); the last good ch
 
 from __future__ import annotations
 
+import contextlib
+import copy
 import math
 import time
 from collections import deque
 from collections.abc import Callable
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -77,6 +80,8 @@ CHECKPOINT_KIND = "policy"
 LAST = "last.pt"
 #: Episodes the running S / ES of the log average over.
 EPISODE_WINDOW = 100
+#: The seed-sequence tail of the driver's per-rollout draws with ``overlap`` (apart from every other stream).
+OVERLAP_DRAW_STREAM = 0x0D
 
 
 #: DAgger options with a flag of their own (`commnav train -h`); the others are `--dagger KEY=VALUE`.
@@ -114,6 +119,9 @@ class DAggerArgs:
     max_grad_norm: float = 1.0
     save_every: int = 100  #: iterations between checkpoints (= sync points)
     keep_snapshots: bool = False  #: also keep each checkpoint's weights as snapshots/it<N>.pt (curves)
+    #: collect the next rollout while updating, with the weights before the update (docs/
+    #: TRAINING_SETTINGS.md, "Overlap"): faster, a different (deterministic) run; off by default
+    overlap: bool = False
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -363,6 +371,7 @@ def run_dagger(
             after=after,
         )
     finally:
+        stage.close()
         stage.envs.close()
 
 
@@ -379,6 +388,9 @@ class _Chunk:
     t_env: float = 0.0  # wall s waiting for the env workers (their step and the teacher's label)
     t_inf: float = 0.0  # wall s of the student's forward passes and the driver's bookkeeping
     t_update: float = 0.0
+    t_wait: float = 0.0  # overlap: wall s the learner waited for this rollout after its update
+    finished: list = field(default_factory=list)  # the metrics of the episodes that ended in it
+    entry: dict | None = None  # its replay-buffer entry (stacked arrays)
 
 
 class DAggerStage:
@@ -401,6 +413,9 @@ class DAggerStage:
         self.episodes: deque = deque(maxlen=EPISODE_WINDOW)
         self.iterations = 1
         self.envs = None
+        self._collector = None  # overlap: the weights the next rollout is collected with
+        self._executor: ThreadPoolExecutor | None = None
+        self._pending: Future | None = None
 
     def resume(self, log) -> bool:
         """Load ``last.pt``; True when that run had finished."""
@@ -426,7 +441,28 @@ class DAggerStage:
 
     # --- 1. rollout: each env executes the teacher's action with probability beta, else the student's ---
     def rollout(self, it: int) -> _Chunk:
-        model, keys = self.model, self.model.keys
+        if self._pending is not None:  # overlap: collected during the previous update
+            t0 = time.perf_counter()
+            chunk, self._pending = self._pending.result(), None
+            chunk.t_wait = time.perf_counter() - t0
+        else:
+            chunk = self._collect(it, self.model, self._draws(it))
+        self.replay.append(chunk.entry)
+        self.episodes.extend(chunk.finished)
+        return chunk
+
+    def _draws(self, it: int) -> np.random.Generator:
+        """The driver's teacher/student draws of rollout ``it``: the stage's one RNG (it also shuffles
+        the replay), or with ``overlap`` a stream of (seed, rank, it) alone, since the rollout then
+        runs beside the update that shuffles."""
+        if not self.args.overlap:
+            return self.rng
+        return np.random.default_rng([self.args.seed, self.dist.rank, it, OVERLAP_DRAW_STREAM])
+
+    def _collect(self, it: int, model, draws: np.random.Generator) -> _Chunk:
+        """Rollout ``it`` of every env driven by ``model``'s student and the teacher; returns it with its
+        replay entry and finished episodes (the caller adds them: this may run in the overlap thread)."""
+        keys = model.keys
         chunk = _Chunk(state0=self.state.numpy().copy(), beta=self.args.beta(it, self.iterations))
         model.eval()
         for _ in range(self.args.rollout):
@@ -443,7 +479,7 @@ class DAggerStage:
             if not np.isfinite(student).all():
                 chunk.bad = "student action is non-finite"  # the guard stops after this rollout
                 student = np.zeros_like(student)
-            use_teacher = self.rng.random(self.n_envs) < chunk.beta
+            use_teacher = draws.random(self.n_envs) < chunk.beta
             action = np.where(use_teacher[:, None], self.teacher, student)
             t1 = time.perf_counter()
             self.obs, _, term, trunc, infos = self.envs.step(action)
@@ -451,18 +487,38 @@ class DAggerStage:
             self.teacher = infos["teacher_action"].astype(np.float32)
             self.starts = (term | trunc).astype(np.float32)
             for m in final_metrics(infos):
-                self.episodes.append({"S": float(m["S"]), "ES": float(m["ES"]), "steps": int(m["steps"])})
+                chunk.finished.append({"S": float(m["S"]), "ES": float(m["ES"]), "steps": int(m["steps"])})
             chunk.t_inf += (t1 - t0) + (time.perf_counter() - t2)
             chunk.t_env += t2 - t1
-        self.replay.append(
-            {
-                "obs": {k: np.stack([c[k] for c in chunk.obs]) for k in keys},
-                "starts": np.stack(chunk.starts),
-                "teacher": np.stack(chunk.teacher),
-                "state0": chunk.state0,
-            }
-        )
+        chunk.entry = {
+            "obs": {k: np.stack([c[k] for c in chunk.obs]) for k in keys},
+            "starts": np.stack(chunk.starts),
+            "teacher": np.stack(chunk.teacher),
+            "state0": chunk.state0,
+        }
         return chunk
+
+    def _prefetch(self, it: int) -> None:
+        """Overlap: start collecting rollout ``it`` now, with a copy of the weights before this update,
+        unless ``it`` is past the end or a sync point (where the envs are reset and the run checkpointed:
+        nothing may be in flight there, so a resumed run does what the uninterrupted one did)."""
+        if not self.args.overlap or it >= self.iterations or it % self.args.save_every == 0:
+            return
+        if self._collector is None:
+            self._collector = copy.deepcopy(self.model).requires_grad_(False)
+            self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="dagger-collect")
+        self._collector.load_state_dict(self.model.state_dict())
+        self._pending = self._executor.submit(self._collect, it, self._collector, self._draws(it))
+
+    def close(self) -> None:
+        """Wait for a rollout still in flight (an update that raised leaves one) before the envs close."""
+        if self._pending is not None:
+            with contextlib.suppress(Exception):
+                self._pending.result()
+            self._pending = None
+        if self._executor is not None:
+            self._executor.shutdown()
+            self._executor = None
 
     def rollout_bad(self, chunk: _Chunk) -> str | None:
         return chunk.bad
@@ -471,6 +527,7 @@ class DAggerStage:
     def update(self, it: int, chunk: _Chunk, guard: DivergenceGuard) -> dict:
         model, args = self.model, self.args
         t0 = time.perf_counter()
+        self._prefetch(it + 1)
         model.train()
         losses = []
         for _ in range(args.epochs):
@@ -493,6 +550,8 @@ class DAggerStage:
         row.update(
             {"time/env_s": chunk.t_env, "time/inference_s": chunk.t_inf, "time/update_s": chunk.t_update}
         )
+        if self.args.overlap:
+            row["time/wait_s"] = chunk.t_wait
         row.update(self.dist.allreduce_mean(_episode_means(self.episodes)) if self.episodes else {})
         return row
 
