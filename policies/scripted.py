@@ -20,6 +20,7 @@ import math
 import numpy as np
 
 from commnav.policies.base import MapView, Policy, drive_towards, face_and_hold
+from commnav.scenes.config import CORNER_INSET_CELLS, SNAP_DISTANCE_CELLS
 from commnav.tasks import comm as comm_lib
 from commnav.tasks.config import TaskConfig
 from commnav.tasks.env_spec import (
@@ -55,6 +56,12 @@ ANCHOR_RADIUS = 5.0
 PATH_CLEAR_RADIUS = 1.5
 #: Humans closer than this (m) with the facing condition count as checked (trigger range is 2 m).
 CHECK_DISTANCE = 1.6
+#: Unseen cells ranked by straight-line distance, of which the geodesically nearest is the next frontier.
+FRONTIER_CANDIDATES = 8
+#: How far (cells) the geodesic service may move one end of a query onto free space (scenes/geodesic.py
+#: `_snap`: the snap reach, then the corner inset on each axis): a geodesic is never shorter than the
+#: straight line minus twice this.
+SNAP_REACH_CELLS = SNAP_DISTANCE_CELLS + 2 * CORNER_INSET_CELLS
 
 
 def follow_setpoint(cfg: TaskConfig) -> tuple[float, float]:
@@ -150,6 +157,7 @@ class SeenMap:
         free = grid.free[rows, cols]
         self.cells = grid.cell_to_world(np.stack([rows[free], cols[free]], axis=-1))
         self.seen = np.zeros(len(self.cells), dtype=bool)
+        self.snap_slack = 2 * SNAP_REACH_CELLS * grid.resolution
 
     def update(self, robot: np.ndarray) -> None:
         offset = self.cells - robot[:2]
@@ -172,8 +180,17 @@ class SeenMap:
         if len(unseen) == 0:
             return None
         anchor = robot[:2] if prefer is None else prefer
-        order = unseen[np.argsort(np.hypot(*(self.cells[unseen] - anchor).T))][:8]
-        dists = [geodesic.distance(anchor, self.cells[i]) for i in order]
+        straight = np.hypot(*(self.cells[unseen] - anchor).T)
+        ranked = np.argsort(straight)[:FRONTIER_CANDIDATES]
+        order = unseen[ranked]
+        dists = []
+        for i, line in zip(order.tolist(), straight[ranked].tolist(), strict=True):
+            # Ranked by straight line, and a geodesic is at least the line minus the snap slack: once
+            # that bound passes the best geodesic so far no later candidate can win, so the answer is
+            # the one the full list gives, for fewer queries.
+            if dists and line - self.snap_slack > min(dists):
+                break
+            dists.append(geodesic.distance(anchor, self.cells[i]))
         best = order[int(np.argmin(dists))]
         if not np.isfinite(min(dists)):
             self.seen[order] = True  # unreachable leftovers: stop chasing them
