@@ -39,7 +39,7 @@ import subprocess
 import sys
 import tempfile
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 from commnav.cores import resolve_workers
@@ -149,8 +149,6 @@ def _bench_in_process(
         def run(model, tmp, log):
             run_ppo(args, model, fns, tmp, log=log, after_update=mark)
     else:
-        from dataclasses import replace
-
         from commnav.policies.dagger import TEACHERS, DAggerArgs, TrainEnvSpec, run_dagger
         from commnav.policies.nets import COMM_ESTIMATE_KEY, obs_keys
 
