@@ -160,14 +160,18 @@ class SeenMap:
         self.snap_slack = 2 * SNAP_REACH_CELLS * grid.resolution
 
     def update(self, robot: np.ndarray) -> None:
-        offset = self.cells - robot[:2]
+        # Only unseen cells can change (a seen cell stays seen), so only they are measured: the same
+        # marks as over every cell, for a cost that falls as the house gets seen.
+        unseen = np.flatnonzero(~self.seen)
+        offset = self.cells[unseen] - robot[:2]
         dist = np.hypot(offset[:, 0], offset[:, 1])
         bearing = wrap_angle(np.arctan2(offset[:, 1], offset[:, 0]) - robot[2])
         half = math.radians(self.cfg.depth_hfov_deg) / 2
-        candidates = np.flatnonzero(~self.seen & (dist < self.cfg.depth_max_range) & (np.abs(bearing) < half))
+        candidates = unseen[(dist < self.cfg.depth_max_range) & (np.abs(bearing) < half)]
+        near = unseen[dist < 1.0]
         if len(candidates):
             self.seen[candidates[self.grid.segments_free(robot[:2], self.cells[candidates])]] = True
-        self.seen[dist < 1.0] = True
+        self.seen[near] = True
 
     def mark_near(self, points: np.ndarray, radius: float) -> None:
         """Mark cells within `radius` of any of `points` (world, (K, 2)) as seen."""
