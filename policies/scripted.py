@@ -20,6 +20,7 @@ import math
 import numpy as np
 
 from commnav.policies.base import MapView, Policy, drive_towards, face_and_hold
+from commnav.scenes.config import CORNER_INSET_CELLS, SNAP_DISTANCE_CELLS
 from commnav.tasks import comm as comm_lib
 from commnav.tasks.config import TaskConfig
 from commnav.tasks.env_spec import (
@@ -55,6 +56,12 @@ ANCHOR_RADIUS = 5.0
 PATH_CLEAR_RADIUS = 1.5
 #: Humans closer than this (m) with the facing condition count as checked (trigger range is 2 m).
 CHECK_DISTANCE = 1.6
+#: Unseen cells ranked by straight-line distance, of which the geodesically nearest is the next frontier.
+FRONTIER_CANDIDATES = 8
+#: How far (cells) the geodesic service may move one end of a query onto free space (scenes/geodesic.py
+#: `_snap`: the snap reach, then the corner inset on each axis): a geodesic is never shorter than the
+#: straight line minus twice this.
+SNAP_REACH_CELLS = SNAP_DISTANCE_CELLS + 2 * CORNER_INSET_CELLS
 
 
 def follow_setpoint(cfg: TaskConfig) -> tuple[float, float]:
@@ -150,16 +157,21 @@ class SeenMap:
         free = grid.free[rows, cols]
         self.cells = grid.cell_to_world(np.stack([rows[free], cols[free]], axis=-1))
         self.seen = np.zeros(len(self.cells), dtype=bool)
+        self.snap_slack = 2 * SNAP_REACH_CELLS * grid.resolution
 
     def update(self, robot: np.ndarray) -> None:
-        offset = self.cells - robot[:2]
+        # Only unseen cells can change (a seen cell stays seen), so only they are measured: the same
+        # marks as over every cell, for a cost that falls as the house gets seen.
+        unseen = np.flatnonzero(~self.seen)
+        offset = self.cells[unseen] - robot[:2]
         dist = np.hypot(offset[:, 0], offset[:, 1])
         bearing = wrap_angle(np.arctan2(offset[:, 1], offset[:, 0]) - robot[2])
         half = math.radians(self.cfg.depth_hfov_deg) / 2
-        candidates = np.flatnonzero(~self.seen & (dist < self.cfg.depth_max_range) & (np.abs(bearing) < half))
+        candidates = unseen[(dist < self.cfg.depth_max_range) & (np.abs(bearing) < half)]
+        near = unseen[dist < 1.0]
         if len(candidates):
             self.seen[candidates[self.grid.segments_free(robot[:2], self.cells[candidates])]] = True
-        self.seen[dist < 1.0] = True
+        self.seen[near] = True
 
     def mark_near(self, points: np.ndarray, radius: float) -> None:
         """Mark cells within `radius` of any of `points` (world, (K, 2)) as seen."""
@@ -172,8 +184,17 @@ class SeenMap:
         if len(unseen) == 0:
             return None
         anchor = robot[:2] if prefer is None else prefer
-        order = unseen[np.argsort(np.hypot(*(self.cells[unseen] - anchor).T))][:8]
-        dists = [geodesic.distance(anchor, self.cells[i]) for i in order]
+        straight = np.hypot(*(self.cells[unseen] - anchor).T)
+        ranked = np.argsort(straight)[:FRONTIER_CANDIDATES]
+        order = unseen[ranked]
+        dists = []
+        for i, line in zip(order.tolist(), straight[ranked].tolist(), strict=True):
+            # Ranked by straight line, and a geodesic is at least the line minus the snap slack: once
+            # that bound passes the best geodesic so far no later candidate can win, so the answer is
+            # the one the full list gives, for fewer queries.
+            if dists and line - self.snap_slack > min(dists):
+                break
+            dists.append(geodesic.distance(anchor, self.cells[i]))
         best = order[int(np.argmin(dists))]
         if not np.isfinite(min(dists)):
             self.seen[order] = True  # unreachable leftovers: stop chasing them
