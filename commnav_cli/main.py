@@ -616,6 +616,25 @@ _TRAIN_OPTIONS = {
         "num_humans",
     ),
     "seed": (int, typer.Option(None, "--seed", help="the run's one seed (default 0)"), "seed"),
+    "teacher": (
+        str,
+        typer.Option(
+            None,
+            "--teacher",
+            help="DAgger's scripted teacher: oracle | explorer | explorer-comm | asker | asker-masked "
+            "(default: the policy's own, explorer or explorer-comm)",
+        ),
+        "teacher",
+    ),
+    "message_mask": (
+        str,
+        typer.Option(
+            None,
+            "--message-mask",
+            help="message components zeroed in training (x_h,x_t,x_l,x_d,x_p: a masked-message twin)",
+        ),
+        "message_mask",
+    ),
     "bc_lr": (float, typer.Option(None, "--bc-lr", help="DAgger learning rate (default 5e-4)"), "dagger.lr"),
     "bc_rollout": (
         int,

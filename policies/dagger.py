@@ -59,6 +59,8 @@ from commnav.tasks.env_spec import EnvSpec
 
 __all__ = [
     "TEACHERS",
+    "MESSAGE_TEACHERS",
+    "TEACHER_CHOICES",
     "CommFeatureWrapper",
     "DAggerArgs",
     "DAggerStage",
@@ -76,6 +78,11 @@ TEACHERS = {
     "comm": "explorer-comm",
     "comm-l": "explorer-comm",
 }
+#: Scripted policies that can teach (`commnav train --teacher`): they act from the env's observations
+#: plus the privileged map, like the TEACHERS above.
+TEACHER_CHOICES = ("oracle", "explorer", "explorer-comm", "asker", "asker-masked")
+#: The teachers that read the bystanders' messages: they need a policy that trains with messages.
+MESSAGE_TEACHERS = ("explorer-comm", "asker", "asker-masked")
 CHECKPOINT_KIND = "policy"
 LAST = "last.pt"
 #: Episodes the running S / ES of the log average over.
@@ -251,11 +258,14 @@ class TrainEnvSpec:
     scenes_root: str | None = None
     task_overrides: dict = field(default_factory=dict)
     verbaliser: str | None = None
+    message_mask: str = ""  #: message components zeroed (a masked-message twin: "x_h,x_t,x_l,x_d,x_p")
 
     @property
     def env_spec(self) -> EnvSpec:
         """The student's env spec, plus the teacher's person rows (the student never reads them)."""
-        spec = EnvSpec.parse(self.obs_mode, self.comm_mode, self.privileged, verbaliser=self.verbaliser)
+        spec = EnvSpec.parse(
+            self.obs_mode, self.comm_mode, self.privileged, mask=self.message_mask, verbaliser=self.verbaliser
+        )
         return spec.with_parts("state") if self.teacher else spec
 
     def __call__(self) -> gym.Env:

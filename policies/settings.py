@@ -25,9 +25,10 @@ from pathlib import Path
 from commnav import typed
 from commnav.cores import resolve_workers
 from commnav.fileio import atomic_write_bytes
-from commnav.policies.dagger import DAggerArgs, dagger_flag
+from commnav.policies.dagger import TEACHER_CHOICES, DAggerArgs, dagger_flag
 from commnav.policies.nets import POLICY_INPUTS, NetConfig
 from commnav.policies.ppo import PPOArgs, ppo_flag
+from commnav.tasks.comm import parse_mask
 from commnav.tasks.config import TaskConfig
 from commnav.typed import SettingError
 
@@ -90,6 +91,11 @@ class TrainSettings:
     """The frozen COMM checkpoint of comm / comm-l (default: the shipped one)."""
     finetune_from: str | None = None
     """A trained policy checkpoint this run continues (`commnav finetune --from`)."""
+    teacher: str | None = None
+    """DAgger's scripted teacher (default: the policy's own, policies.dagger.TEACHERS)."""
+    message_mask: str = ""
+    """Message components zeroed in every training env ("x_h,x_t,x_l,x_d,x_p" masks the whole message: a
+    masked-message twin); the student and the teacher both read the masked message."""
     task: dict = field(default_factory=dict)
     """Task constants (TaskConfig fields) that differ from the defaults."""
     net: NetConfig = field(default_factory=NetConfig)
@@ -109,6 +115,14 @@ class TrainSettings:
             object.__setattr__(self, "workers", resolve_workers(self.workers))
         except ValueError as exc:
             raise SettingError(str(exc)) from None
+        if self.teacher is not None and self.teacher not in TEACHER_CHOICES:
+            raise SettingError(
+                f"unknown --teacher {self.teacher!r}: choose one of {', '.join(TEACHER_CHOICES)}"
+            )
+        try:
+            parse_mask(self.message_mask)
+        except ValueError as exc:
+            raise SettingError(f"--message-mask: {exc}") from None
         if self.num_humans < 0:
             raise SettingError(f"--num-humans must be >= 0 (got {self.num_humans})")
         try:

@@ -34,6 +34,7 @@ import torch
 from commnav.policies.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from commnav.policies.dagger import (
     CHECKPOINT_KIND,
+    MESSAGE_TEACHERS,
     TEACHERS,
     DAggerArgs,
     TrainEnvSpec,
@@ -92,9 +93,26 @@ def _comm_blob(path: str | Path, policy: str) -> dict:
 
 
 def _env_fns(
-    policy, net_cfg, n_envs, *, teacher, comm_path, num_humans, scenes_root, task_overrides, verbaliser
+    policy,
+    net_cfg,
+    n_envs,
+    *,
+    teacher,
+    comm_path,
+    num_humans,
+    scenes_root,
+    task_overrides,
+    verbaliser,
+    message_mask="",
 ):
     req = env_requirements(policy, net_cfg)
+    if teacher in MESSAGE_TEACHERS and req["comm_mode"] == "none":
+        raise SettingError(
+            f"teacher {teacher!r} reads messages but {policy} trains without them: choose a policy with "
+            "messages (ddppo-int, comm, comm-l) or a teacher without (explorer)"
+        )
+    if message_mask and req["comm_mode"] == "none":
+        raise SettingError(f"--message-mask masks messages, but {policy} trains without them")
     spec = TrainEnvSpec(
         obs_mode=req["obs_mode"],
         comm_mode=req["comm_mode"],
@@ -106,6 +124,7 @@ def _env_fns(
         scenes_root=str(scenes_root) if scenes_root else None,
         task_overrides=dict(task_overrides or {}),
         verbaliser=verbaliser if req["comm_mode"] == "language" else None,
+        message_mask=message_mask,
     )
     return [spec] * n_envs, spec
 
@@ -240,16 +259,18 @@ def run_training(
         verbaliser = DEFAULT_VERBALISER  # the voice the shipped COMM_L was trained on
     dist = default_dist() if settings.device == "cpu" else _cuda_dist(settings.device)
     bc_steps, ppo_steps = settings.bc_steps, settings.ppo_steps
+    teacher = (settings.teacher or TEACHERS[policy]) if bc_steps else None
     fns, spec = _env_fns(
         policy,
         net_cfg,
         settings.num_envs,
-        teacher=TEACHERS[policy] if bc_steps else None,
+        teacher=teacher,
         comm_path=comm_path,
         num_humans=settings.num_humans,
         scenes_root=settings.scenes,
         task_overrides=settings.task,
         verbaliser=verbaliser,
+        message_mask=settings.message_mask,
     )
     torch.manual_seed(settings.seed)
     with tempfile.TemporaryDirectory() as tmp:  # the probe env reads a COMM file, not yet in run_dir
@@ -277,7 +298,8 @@ def run_training(
         "task": task_cfg,
         "num_humans": settings.num_humans,
         "recipe": _recipe(bc_steps, ppo_steps, init_state is not None),
-        "teacher": TEACHERS[policy] if bc_steps else None,
+        "teacher": teacher,
+        "message_mask": settings.message_mask,
         "finetuned_from": settings.finetune_from,
         "comm_checkpoint": str(comm_path) if comm_path else None,
         "verbaliser": verbaliser,

@@ -1,0 +1,71 @@
+"""`commnav train --teacher NAME --message-mask x_h,...`: DAgger from another scripted teacher, and the
+masked-message twin of a message arm (the same recipe with every training env's message masked)."""
+
+from __future__ import annotations
+
+import pytest
+from typer.testing import CliRunner
+
+from commnav.policies.checkpoint import load_checkpoint
+from commnav.policies.dagger import TrainEnvSpec
+from commnav.policies.settings import SettingError, TrainSettings, read_settings_file
+from commnav_cli.main import app
+
+WHOLE_MESSAGE = "x_h,x_t,x_l,x_d,x_p"
+
+
+def test_bad_teacher_or_mask_is_a_setting_error():
+    with pytest.raises(SettingError, match="unknown --teacher 'teleport': choose one of oracle"):
+        TrainSettings(teacher="teleport")
+    with pytest.raises(SettingError, match="--message-mask: unknown message mask name"):
+        TrainSettings(message_mask="x_h,x_q")
+    assert TrainSettings(teacher="asker", message_mask=WHOLE_MESSAGE).teacher == "asker"
+
+
+def test_train_refuses_a_message_teacher_for_a_policy_without_messages(tmp_path):
+    out = tmp_path / "run"
+    r = CliRunner().invoke(app, ["train", "--policy", "ddppo", "--teacher", "asker", "--out", str(out)])
+    assert r.exit_code == 2, r.output
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and "reads messages but ddppo trains without them" in lines[0]
+    r = CliRunner().invoke(app, ["train", "--policy", "ddppo", "--message-mask", "x_h", "--out", str(out)])
+    assert r.exit_code == 2 and "trains without them" in r.stderr
+    assert not out.exists()  # refused before anything is written
+
+
+def test_message_mask_reaches_the_training_env(built_scenes_root):
+    spec = TrainEnvSpec(
+        obs_mode="scan",
+        comm_mode="structured",
+        privileged=False,
+        message_mask=WHOLE_MESSAGE,
+        scenes_root=str(built_scenes_root),
+    )
+    assert spec.env_spec.mask == frozenset(WHOLE_MESSAGE.split(","))
+    env = spec()
+    try:
+        assert env.unwrapped.env_spec.mask == frozenset(WHOLE_MESSAGE.split(","))
+    finally:
+        env.close()
+    assert (
+        TrainEnvSpec(obs_mode="scan", comm_mode="structured", privileged=False).env_spec.mask == frozenset()
+    )
+
+
+@pytest.mark.slow
+def test_a_masked_twin_trains_from_the_asker_and_records_both(built_scenes_root, tmp_path):
+    out = tmp_path / "twin"
+    args = [
+        "train", "--policy", "ddppo-int", "--teacher", "asker", "--message-mask", WHOLE_MESSAGE,
+        "--out", str(out), "--bc-steps", "16", "--hidden", "16", "--scenes", str(built_scenes_root),
+        "--num-envs", "2", "--workers", "1", "--bc-rollout", "8", "--bc-replay", "1", "--bc-epochs", "1",
+    ]  # fmt: skip
+    r = CliRunner().invoke(app, args)
+    assert r.exit_code == 0, r.output
+    config = load_checkpoint(out / "policy.pt", kind="policy")["config"]
+    assert (config["teacher"], config["message_mask"]) == ("asker", WHOLE_MESSAGE)
+    settings = read_settings_file(out)
+    assert (settings.teacher, settings.message_mask) == ("asker", WHOLE_MESSAGE)
+    # a resume with another teacher would compute something else: refused, naming it
+    r = CliRunner().invoke(app, [*args[:4], "explorer-comm", *args[5:], "--resume"])
+    assert r.exit_code == 2 and "teacher" in r.output
