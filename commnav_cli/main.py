@@ -478,16 +478,31 @@ def compare_cmd(
 
 @app.command("report")
 @user_errors
-def report_cmd(result_dirs: list[Path], out: Path = typer.Option(Path("runs/report"))):
+def report_cmd(
+    result_dirs: list[Path] = typer.Argument(None),
+    out: Path = typer.Option(Path("runs/report")),
+    comm_data: list[Path] = typer.Option(
+        None,
+        "--comm-data",
+        help="COMM report: also compare each COMM with the honest references on this `commnav collect` "
+        "dataset's validation split (repeatable: sampled and encounters sets)",
+    ),
+    comm_checkpoint: list[Path] = typer.Option(
+        None, "--comm-checkpoint", help="COMM report: a COMM checkpoint to compare too (e.g. a shipped one)"
+    ),
+    scenes: Path = SCENES_OPT,
+):
     """Combine result folders into the paper's tables (markdown) and bar charts. `commnav pretrain-comm`
     run folders (holding comm_run.json) go into the COMM error report (comm_report.md) instead."""
     from commnav.eval.comm_report import build_comm_report, is_comm_run
 
+    result_dirs = result_dirs or []
     comm_runs = [d for d in result_dirs if is_comm_run(d)]
     eval_runs = [d for d in result_dirs if not is_comm_run(d)]
-    if comm_runs:
-        typer.echo(Path(build_comm_report(comm_runs, out)).read_text())
-    if eval_runs or not comm_runs:
+    if comm_runs or comm_checkpoint or comm_data:
+        md = build_comm_report(comm_runs, out, comm_data or (), comm_checkpoint or (), scenes)
+        typer.echo(Path(md).read_text())
+    if eval_runs or not (comm_runs or comm_checkpoint or comm_data):
         from commnav.eval.report import build_report
 
         path = build_report(eval_runs, out)
@@ -517,6 +532,9 @@ def pretrain_comm_cmd(
     ),
     out: Path = typer.Option(None, "--out", help="run folder (default runs/comm/<encoder or language>)"),
     traj_encoder: str = typer.Option("st-mlp", "--traj-encoder", help="COMM: st-mlp | tcn | transformer"),
+    residual: bool = typer.Option(
+        False, "--residual", help="COMM: predict the offset from the last-seen x_l (a zero output is x_l)"
+    ),
     language: str = typer.Option(
         None,
         "--language",
@@ -555,6 +573,7 @@ def pretrain_comm_cmd(
         data=data,
         out=out or Path("runs/comm") / name,
         traj_encoder=traj_encoder,
+        residual=residual,
         language=language,
         text_encoder=text_encoder,
         epochs=epochs,

@@ -29,19 +29,29 @@ import matplotlib.pyplot as plt  # noqa: E402  (the backend must be chosen first
 import numpy as np  # noqa: E402
 from matplotlib.patches import Ellipse  # noqa: E402
 
+from commnav.eval.comm_references import (  # noqa: E402
+    AGE_BINS,
+    BOOTSTRAP_REPS,
+    REFERENCES,
+    beats,
+    compare_on,
+    load_reference_data,
+    predict_comm,
+)
 from commnav.fileio import atomic_write_bytes  # noqa: E402
+from commnav.policies.comm_net import load_comm  # noqa: E402
 
 __all__ = ["PAPER_ERRORS_M", "REPORT_JSON", "REPORT_MD", "REPORT_PNG", "build_comm_report", "is_comm_run"]
 
 REPORT_MD, REPORT_JSON, REPORT_PNG = "comm_report.md", "comm_report.json", "comm_errors.png"
-RUN_FILE, PREDICTIONS_FILE = "comm_run.json", "val_predictions.npz"  # = policies.pretrain_comm's names
+RUN_FILE, PREDICTIONS_FILE, BEST_FILE = "comm_run.json", "val_predictions.npz", "best.pt"  # pretrain_comm's
 #: The paper's mean target-prediction errors (Fig. 4 text, HSSD houses): x_h = 1 and x_h = 0.
 PAPER_ERRORS_M = {"x_h=1": 2.52, "x_h=0": 3.8}
 #: Colloquial COMM_L must be within this factor of precise COMM_L (docs/LANGUAGE.md).
 COLLOQUIAL_TOLERANCE = 1.25
 SPLITS = ("x_h=1", "x_h=0", "all")
 _COLOURS = {"structured": ["#0068c9", "#4c9be8", "#003d75"], "precise": "#d80027", "colloquial": "#00a34a"}
-_REF_COLOURS = {"geometric": "#7f7f7f", "mean": "#ff9f1c"}
+_REF_COLOURS = {"geometric": "#7f7f7f", "mean": "#ff9f1c", "last_seen": "#8c564b"}
 
 
 def is_comm_run(path: Path | str) -> bool:
@@ -114,6 +124,8 @@ def collect_entries(run_dirs: list[Path]) -> list[dict]:
                 ("geometric dead reckoning (reference)", "geometric", arr["ref_geometric"]),
                 ("mean target position (reference)", "mean", arr["ref_mean"]),
             ]
+            if "ref_last_seen" in arr:  # runs written before it have the two above only
+                refs.insert(0, ("last seen x_l (reference)", "last_seen", arr["ref_last_seen"]))
             ref_arr, ref_run = arr, str(d)
     for label, style, pred in refs or []:
         entries.append(
@@ -146,9 +158,10 @@ def check_targets(entries: list[dict]) -> list[dict]:
             others = [r["stats"][split]["mean"] for r in refs]
             ok = mine is not None and all(o is not None and mine < o for o in others)
             shown = ", ".join(f"{r['style']} {_m(r['stats'][split]['mean'])}" for r in refs)
+            which = "both references" if len(refs) == 2 else f"all {len(refs)} references"
             rows.append(
                 {
-                    "target": f"{e['label']} beats both references ({split})",
+                    "target": f"{e['label']} beats {which} ({split})",
                     "result": f"{_m(mine)} m vs {shown} m",
                     "pass": bool(ok),
                 }
@@ -269,16 +282,124 @@ def figure(entries: list[dict]) -> bytes:
     return buf.getvalue()
 
 
-def build_comm_report(run_dirs: list[Path], out: Path) -> Path:
-    """Write comm_report.md/.json/.png for the runs into ``out``; returns the markdown path."""
-    if not run_dirs:
-        raise ValueError("no COMM runs given: pass one or more `commnav pretrain-comm` --out folders")
+# --- honest references (eval/comm_references.py) ------------------------------------------------------------
+def _structured_models(run_dirs: list[Path], checkpoints: list[Path]) -> list[tuple[str, object]]:
+    """(label, CommEstimator) of every structured run's best.pt and every given checkpoint."""
+    models = []
+    for d in run_dirs:
+        run = json.loads((Path(d) / RUN_FILE).read_text())
+        if run["kind"] == "structured":
+            models.append((run["label"], load_comm(Path(d) / BEST_FILE)))
+    for path in checkpoints:
+        comm = load_comm(path)
+        if comm.kind != "structured":
+            raise ValueError(
+                f"{path} is a COMM_L (language) checkpoint: the references read structured S; pass a COMM one"
+            )
+        models.append((f"COMM ({Path(path).name})", comm))
+    return models
+
+
+def reference_sections(
+    run_dirs: list[Path], checkpoints: list[Path], datasets: list[Path], scenes_root: Path | None = None
+) -> list[dict]:
+    """One section per (dataset, model): the model against the honest references on the dataset's
+    validation split (comm_references.compare_on)."""
+    models = _structured_models(run_dirs, checkpoints)
+    if datasets and not models:
+        raise ValueError(
+            "--comm-data needs a structured COMM to compare: give a `commnav pretrain-comm` run folder "
+            "or --comm-checkpoint policies/checkpoints/comm_st_mlp.pt"
+        )
+    sections = []
+    for root in datasets:
+        data = load_reference_data(root, "val", scenes_root)
+        for label, comm in models:
+            sections.append(compare_on(data, predict_comm(comm, data), label))
+    return sections
+
+
+def reference_targets(sections: list[dict]) -> list[dict]:
+    """COMM beats the last-seen x_l overall and for x_h = 1, x_t > 0 (mean error, CI of the paired
+    difference below 0), per section."""
+    rows = []
+    for sec in sections:
+        for group in ("all", "x_h = 1, x_t > 0"):
+            row = next(g for g in sec["groups"] if g["group"] == group)
+            d, err = row["comm_minus"]["last_seen"], row["mean_error_m"]
+            lo, hi = d["ci95"]
+            where = f"{Path(sec['data']).name} ({sec['mode']})"
+            rows.append(
+                {
+                    "target": f"{sec['model']} beats last seen x_l on {where}, {group}",
+                    "result": f"{_m(err['comm'])} vs {_m(err['last_seen'])} m, "
+                    f"difference {_d(d['mean'])} [{_d(lo)}, {_d(hi)}] m, n = {row['n']}",
+                    "pass": bool(beats(sec, group)),
+                }
+            )
+    return rows
+
+
+def _d(v) -> str:
+    return "–" if v is None else f"{v:+.3f}"
+
+
+def references_markdown(sections: list[dict]) -> str:
+    if not sections:
+        return ""
+    lines = [
+        "\n## Against honest references\n",
+        "Validation split of each dataset, mean ground error in metres. References: last seen x_l; x_l "
+        "carried along x_d at the walking speed for x_t steps and stopped at the first wall (the house's "
+        "nav grid); the unbounded dead reckoning; the train split's mean target. With x_h = 0 (nothing "
+        "seen) every reference is the x_h = 0 mean target. Paired differences COMM - reference with 95% "
+        "bootstrap CIs over episodes (negative: COMM is better).\n",
+    ]
+    refs = list(REFERENCES)
+    for sec in sections:
+        lines.append(
+            f"### {sec['model']} on {sec['data']} ({sec['mode']}, {sec['split']}: {sec['instances']} "
+            f"instances, {sec['episodes']} episodes)\n"
+        )
+        head = ["group", "n", "COMM", *(REFERENCES[r] for r in refs), "COMM - x_l [95% CI]", "COMM - carried"]
+        lines.append("| " + " | ".join(head) + " |")
+        lines.append("|" + "---|" * len(head))
+        for g in sec["groups"]:
+            m = g["mean_error_m"]
+            diffs = [g["comm_minus"][r] for r in ("last_seen", "carried")]
+            shown = [f"{_d(x['mean'])} [{_d(x['ci95'][0])}, {_d(x['ci95'][1])}]" for x in diffs]
+            cells = [g["group"], str(g["n"]), _m(m["comm"]), *(_m(m[r]) for r in refs), *shown]
+            lines.append("| " + " | ".join(cells) + " |")
+        lines.append("")
+    return "\n".join(lines)
+
+
+def build_comm_report(
+    run_dirs: list[Path],
+    out: Path,
+    comm_data: list[Path] = (),
+    checkpoints: list[Path] = (),
+    scenes_root: Path | None = None,
+) -> Path:
+    """Write comm_report.md/.json/.png for the runs into ``out``; returns the markdown path. With
+    ``comm_data`` (datasets written by `commnav collect`), every structured COMM (the runs' best.pt and
+    ``checkpoints``) is also compared with the honest references on each dataset's validation split."""
+    if not run_dirs and not checkpoints:
+        raise ValueError(
+            "no COMM runs given: pass one or more `commnav pretrain-comm` --out folders or --comm-checkpoint"
+        )
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise ValueError(f"report out {out} is a file: give a directory")
+    run_dirs = [Path(d) for d in run_dirs]
+    for d in run_dirs:
+        _load_run(d)  # a bad run folder fails before anything is written
+    sections = reference_sections(
+        run_dirs, [Path(c) for c in checkpoints], [Path(c) for c in comm_data], scenes_root
+    )
     out.mkdir(parents=True, exist_ok=True)
-    entries = collect_entries([Path(d) for d in run_dirs])
-    targets = check_targets(entries)
+    entries = collect_entries(run_dirs)
+    targets = check_targets(entries) + reference_targets(sections)
     public = [{k: v for k, v in e.items() if not k.startswith("_")} for e in entries]
     doc = {
         "format": "commnav-comm-report-v1",
@@ -286,7 +407,13 @@ def build_comm_report(run_dirs: list[Path], out: Path) -> Path:
         "entries": public,
         "targets": targets,
     }
+    if sections:
+        doc["references"] = {
+            "age_bins": [[name, lo, None if math.isinf(hi) else hi] for name, lo, hi in AGE_BINS],
+            "bootstrap_reps": BOOTSTRAP_REPS,
+            "sections": sections,
+        }
     atomic_write_bytes(out / REPORT_JSON, (json.dumps(doc, indent=1) + "\n").encode())
     atomic_write_bytes(out / REPORT_PNG, figure(entries))
-    atomic_write_bytes(out / REPORT_MD, markdown(entries, targets).encode())
+    atomic_write_bytes(out / REPORT_MD, (markdown(entries, targets) + references_markdown(sections)).encode())
     return out / REPORT_MD

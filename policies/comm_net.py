@@ -46,6 +46,7 @@ __all__ = [
     "TextEncoder",
     "build_model",
     "load_comm",
+    "residual_base",
     "s_fields_from_comm_obs",
     "scalar_features",
 ]
@@ -78,6 +79,10 @@ class CommConfig:
     text_dim: int = 384  #: sentence embedding size (language only; MiniLM-L6: 384, BERT-base: 768)
     text_encoder: str = DEFAULT_TEXT_ENCODER  #: language only: DEFAULT_TEXT_ENCODER or a model folder
     text_encoder_id: str = ""  #: language only: TextEncoder.identity (checked when loading)
+    #: structured only: the regressor predicts the offset from the last-seen x_l (x_h = 1; the speaker's
+    #: own position with x_h = 0), so a zero output is x_l (docs/results/comm_references.md). Checkpoints
+    #: from before the option load with False: the same network, the same outputs.
+    residual: bool = False
     extra: dict = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -87,6 +92,8 @@ class CommConfig:
             raise ValueError(
                 f"unknown trajectory encoder {self.traj_encoder!r}: use one of {', '.join(TRAJ_ENCODERS)}"
             )
+        if self.residual and self.kind != "structured":
+            raise ValueError("a residual COMM head needs structured S (it adds x_l): drop --residual")
         if self.path_length < 1 or self.hidden < 1 or self.heads < 1 or self.regressor_layers < 2:
             raise ValueError(f"invalid COMM config {self}: sizes must be >= 1 and regressor_layers >= 2")
 
@@ -218,6 +225,12 @@ def scalar_features(x_h, x_t, x_l, x_d) -> torch.Tensor:
     return torch.cat(cols, dim=1)
 
 
+def residual_base(scalars: torch.Tensor) -> torch.Tensor:
+    """What a residual head adds to its offset: x_l from the raw scalar block (zeros with x_h = 0, where
+    the message holds no x_l), (B, 3)."""
+    return scalars[:, 2:5]
+
+
 class _Normalised(nn.Module):
     """Holds the input/target mean and std as buffers (saved with the weights)."""
 
@@ -261,8 +274,13 @@ class CommNet(_Normalised):
         p = (x_p - self.path_mean) / self.path_std
         return self.regressor(torch.cat((self.encoder(p), s), dim=1))
 
+    def to_metres(self, out: torch.Tensor, scalars: torch.Tensor) -> torch.Tensor:
+        """The regressor's normalised output -> metres in the speaker frame (plus x_l when residual)."""
+        y = self.denormalise_target(out)
+        return y + residual_base(scalars) if self.cfg.residual else y
+
     def predict(self, scalars: torch.Tensor, x_p: torch.Tensor) -> torch.Tensor:
-        return self.denormalise_target(self(scalars, x_p))
+        return self.to_metres(self(scalars, x_p), scalars)
 
 
 class CommLNet(_Normalised):
@@ -278,8 +296,11 @@ class CommLNet(_Normalised):
     def forward(self, emb: torch.Tensor) -> torch.Tensor:
         return self.regressor((emb - self.text_mean) / self.text_std)
 
+    def to_metres(self, out: torch.Tensor, emb: torch.Tensor) -> torch.Tensor:
+        return self.denormalise_target(out)
+
     def predict(self, emb: torch.Tensor) -> torch.Tensor:
-        return self.denormalise_target(self(emb))
+        return self.to_metres(self(emb), emb)
 
 
 def build_model(cfg: CommConfig) -> CommNet | CommLNet:

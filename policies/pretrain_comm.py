@@ -46,6 +46,7 @@ from commnav.policies.comm_net import (
     TextEncoder,
     build_model,
     geometric_estimates,
+    residual_base,
     scalar_features,
 )
 from commnav.policies.divergence import (
@@ -85,6 +86,8 @@ class PretrainArgs:
     """run folder: checkpoints, comm_run.json, val_predictions.npz, the report"""
     traj_encoder: str = "st-mlp"
     """COMM's trajectory encoder: st-mlp | tcn | transformer"""
+    residual: bool = False
+    """COMM: predict the offset from the last-seen x_l (a zero output is x_l; CommConfig.residual)"""
     language: str | None = None
     """train COMM_L on <data>/language/<language>.jsonl (a verbaliser name) or on this JSONL path"""
     text_encoder: str | None = None
@@ -128,6 +131,8 @@ class PretrainArgs:
             raise ValueError(f"unknown --precision {self.precision!r}: use one of {', '.join(PRECISIONS)}")
         if self.loss not in LOSSES:
             raise ValueError(f"unknown --loss {self.loss!r}: use one of {', '.join(LOSSES)}")
+        if self.residual and self.language is not None:
+            raise ValueError("--residual is for structured COMM (it adds x_l): drop it or --language")
         if self.text_encoder is not None and self.language is None:
             raise ValueError("--text-encoder is for COMM_L: add --language precise|colloquial|FILE.jsonl")
         for name in ("epochs", "patience", "batch_size", "max_instances", "max_val", "threads"):
@@ -157,6 +162,8 @@ class PretrainArgs:
         """What must match for --resume to continue a run (not epochs/patience/progress/threads)."""
         d = {k: v for k, v in asdict(self).items() if k not in ("epochs", "patience", "resume", "force")}
         d.pop("progress"), d.pop("threads"), d.pop("label")
+        if not d["residual"]:
+            d.pop("residual")  # runs from before the option resume as they were
         return {k: str(v) if isinstance(v, Path) else v for k, v in d.items()}
 
 
@@ -330,12 +337,14 @@ def load_language(paths: list[Path], encoder: TextEncoder) -> tuple[Split, Split
     return splits[0], splits[1], "/".join(names)
 
 
-def normalisation(train: Split, kind: str) -> dict:
+def normalisation(train: Split, kind: str, residual: bool = False) -> dict:
     def ms(x: torch.Tensor, dims) -> tuple[np.ndarray, np.ndarray]:
         x64 = x.double()
         return x64.mean(dim=dims).numpy(), x64.std(dim=dims).numpy()
 
-    stats = {"target": ms(train.target, 0)}
+    # A residual head regresses the offset from x_l (CommConfig.residual): normalise that instead.
+    target = train.target - residual_base(train.inputs[0]) if residual else train.target
+    stats = {"target": ms(target, 0)}
     if kind == "structured":
         stats["scalars"] = ms(train.inputs[0], 0)
         # Per coordinate over all points: a path is a shape, one scale for all its points.
@@ -422,8 +431,10 @@ def pretrain_comm(args: PretrainArgs) -> dict:
     if args.kind == "structured":
         train = load_structured(ds, "train", args.max_instances)
         val = load_structured(ds, "val", args.max_val)
-        model_cfg = CommConfig(kind="structured", traj_encoder=args.traj_encoder, path_length=path_length)
-        label = args.label or f"COMM ({args.traj_encoder})"
+        model_cfg = CommConfig(
+            kind="structured", traj_encoder=args.traj_encoder, path_length=path_length, residual=args.residual
+        )
+        label = args.label or f"COMM ({args.traj_encoder}{', residual' if args.residual else ''})"
     else:
         lang_paths = language_files(ds.root, args.language)
         encoder = TextEncoder(args.text_encoder)
@@ -459,7 +470,7 @@ def pretrain_comm(args: PretrainArgs) -> dict:
     torch.manual_seed(args.seed)
     np.random.seed(args.seed)
     model = build_model(model_cfg)
-    stats = normalisation(train, args.kind)
+    stats = normalisation(train, args.kind, args.residual)
     model.set_normalisation(stats)
     opt = torch.optim.AdamW(model.parameters(), lr=args.lr, weight_decay=args.weight_decay)
     state = {"epoch": 0, "best": math.inf, "best_epoch": -1, "bad_epochs": 0, "history": [], "train_s": 0.0}
@@ -508,7 +519,7 @@ def pretrain_comm(args: PretrainArgs) -> dict:
                 # bf16: the matrix products in bf16 (AMX), accumulation, loss and optimizer in fp32.
                 with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
                     out_n = model(*(x[idx] for x in train.inputs))
-                pred = model.denormalise_target(out_n.float())
+                pred = model.to_metres(out_n.float(), train.inputs[0][idx])
                 loss = compute_loss(pred, train.target[idx], args.loss)
                 value = float(loss.item())
                 if not math.isfinite(value):
@@ -595,6 +606,10 @@ def pretrain_comm(args: PretrainArgs) -> dict:
         # x_h = 0: nothing was seen, dead reckoning has no estimate; use the mean-target guess there.
         geo[~vt] = mean_ref[0]
         refs["ref_geometric"] = geo.astype(np.float32)
+        # The last-seen position itself (eval/comm_report.py), with the same x_h = 0 fallback.
+        seen_at = np.asarray(val.fields["x_l"], dtype=np.float64).copy()
+        seen_at[~vt] = mean_ref[0]
+        refs["ref_last_seen"] = seen_at.astype(np.float32)
     _write_npz(
         out / PREDICTIONS_FILE,
         pred=pred,
