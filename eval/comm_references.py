@@ -161,7 +161,7 @@ def load_reference_data(
 ) -> ReferenceData:
     """A dataset split's fields and every reference's estimate on it."""
     ds = CommDataset(root)
-    if ds.count(split) == 0:
+    if not ds.shards(split):  # (an unknown split name raises there)
         raise ValueError(
             f"{ds.root} has no {split!r} instances: collect it with `commnav collect --out {ds.root}` "
             "(the validation houses hold the instances a module was not trained on)"

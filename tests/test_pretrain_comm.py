@@ -267,6 +267,7 @@ def test_comm_l_and_report(tmp_path, data):
         "COMM (st-mlp)",
         "COMM_L (precise)",
         "COMM_L (colloquial)",
+        "last seen x_l (reference)",
         "geometric dead reckoning (reference)",
         "mean target position (reference)",
     ]
