@@ -80,8 +80,9 @@ class CommConfig:
     text_encoder: str = DEFAULT_TEXT_ENCODER  #: language only: DEFAULT_TEXT_ENCODER or a model folder
     text_encoder_id: str = ""  #: language only: TextEncoder.identity (checked when loading)
     #: structured only: the regressor predicts the offset from the last-seen x_l (x_h = 1; the speaker's
-    #: own position with x_h = 0), so a zero output is x_l (docs/results/comm_references.md). Checkpoints
-    #: from before the option load with False: the same network, the same outputs.
+    #: own position with x_h = 0), so a zero output is x_l, and no offset while the speaker sees the
+    #: target (x_h = 1, x_t = 0: it is at x_l) (docs/results/comm_references.md). Checkpoints from before
+    #: the option load with False: the same network, the same outputs.
     residual: bool = False
     extra: dict = field(default_factory=dict)
 
@@ -231,6 +232,12 @@ def residual_base(scalars: torch.Tensor) -> torch.Tensor:
     return scalars[:, 2:5]
 
 
+def residual_gate(scalars: torch.Tensor) -> torch.Tensor:
+    """(B, 1): 0 where the speaker sees the target now (x_h = 1, x_t = 0: the target is at x_l), else 1."""
+    seen_now = (scalars[:, 0:1] > 0.5) & (scalars[:, 1:2] == 0)
+    return (~seen_now).to(scalars.dtype)
+
+
 class _Normalised(nn.Module):
     """Holds the input/target mean and std as buffers (saved with the weights)."""
 
@@ -277,7 +284,9 @@ class CommNet(_Normalised):
     def to_metres(self, out: torch.Tensor, scalars: torch.Tensor) -> torch.Tensor:
         """The regressor's normalised output -> metres in the speaker frame (plus x_l when residual)."""
         y = self.denormalise_target(out)
-        return y + residual_base(scalars) if self.cfg.residual else y
+        if not self.cfg.residual:
+            return y
+        return y * residual_gate(scalars) + residual_base(scalars)
 
     def predict(self, scalars: torch.Tensor, x_p: torch.Tensor) -> torch.Tensor:
         return self.to_metres(self(scalars, x_p), scalars)

@@ -167,6 +167,12 @@ def test_residual_head_outputs_x_l_at_zero_and_trains(tmp_path, data_and_scenes)
     scalars = torch.tensor([[1.0, 7.0, 2.0, -1.0, 0.9, 0.0, 1.0, 0.0], [0.0, 9.0, 0.0, 0.0, 0.0, 0, 0, 0]])
     out = model.predict(scalars, torch.randn(2, P, 3))
     torch.testing.assert_close(out, torch.tensor([[2.0, -1.0, 0.9], [0.0, 0.0, 0.0]]))  # x_l; the speaker
+    # While the speaker sees the target (x_h = 1, x_t = 0) it is at x_l: no offset, whatever the weights.
+    torch.manual_seed(0)
+    model = build_model(CommConfig(path_length=P, residual=True))
+    now = torch.tensor([[1.0, 0.0, 2.0, -1.0, 0.9, 0.0, 1.0, 0.0], [1.0, 1.0, 2.0, -1.0, 0.9, 0.0, 1.0, 0.0]])
+    out = model.predict(now, torch.randn(2, P, 3))
+    assert torch.equal(out[0], now[0, 2:5]) and not torch.equal(out[1], now[1, 2:5])
     with pytest.raises(ValueError, match="residual COMM head needs structured S"):
         CommConfig(kind="language", residual=True)
     with pytest.raises(ValueError, match="--residual is for structured COMM"):
