@@ -11,10 +11,12 @@ References (all in the speaker's frame, like COMM's estimate):
 With x_h = 0 the speaker saw nothing (x_l = x_d = 0): every reference there is the x_h = 0 mean target.
 
 Groups (``GROUPS``): all, x_h = 1, x_h = 1 with x_t > 0, x_h = 1 per message age bin (``AGE_BINS``),
-x_h = 0. Per group and estimator: n, mean and median error; per reference the paired difference
-COMM - reference (mean over the group's instances) with a 95% bootstrap CI that resamples whole
-episodes (instances of one episode are not independent: a speaker's message changes little from one
-sample to the next). Deterministic: same data and model -> the same numbers.
+x_h = 0, and x_h = 1, x_t > 0 split by whether the carried walk met a wall (what a wall ahead of the
+target is worth: COMM does not see the house). Per group and estimator: n, mean and median error; per
+reference the paired difference COMM - reference (mean over the group's instances) with a 95% bootstrap
+CI that resamples whole episodes (instances of one episode are not independent: a speaker's message
+changes little from one sample to the next); the same for the gated COMM (``GATED``) against x_l.
+Deterministic: same data and model -> the same numbers.
 """
 
 from __future__ import annotations
@@ -54,7 +56,12 @@ GROUPS = (
     "x_h = 1, x_t > 0",
     *(f"x_h = 1, {name}" for name, _, _ in AGE_BINS),
     "x_h = 0",
+    "x_h = 1, x_t > 0, walk met a wall",
+    "x_h = 1, x_t > 0, walk met no wall",
 )
+#: Beside COMM itself: COMM with x_l while the speaker sees the target (x_h = 1, x_t = 0: the target is
+#: at x_l), the residual head's gate (policies.comm_net.residual_gate) applied to any COMM after the fact.
+GATED = "comm_gated"
 #: Reference key -> the label the report shows.
 REFERENCES = {
     "last_seen": "last seen x_l",
@@ -216,14 +223,25 @@ def predict_comm(comm, data: ReferenceData) -> np.ndarray:
 
 
 # --- statistics ---------------------------------------------------------------------------------------------
-def group_masks(x_h: np.ndarray, x_t: np.ndarray) -> dict[str, np.ndarray]:
+def group_masks(x_h: np.ndarray, x_t: np.ndarray, walled: np.ndarray | None = None) -> dict[str, np.ndarray]:
+    """GROUPS -> (N,) bool; ``walled``: where the carried walk stopped at a wall (None: nowhere)."""
     seen = np.asarray(x_h) > 0.5
     x_t = np.asarray(x_t)
-    masks = {"all": np.ones(len(seen), bool), "x_h = 1": seen, "x_h = 1, x_t > 0": seen & (x_t > 0)}
+    walled = np.zeros(len(seen), bool) if walled is None else np.asarray(walled, bool)
+    moving = seen & (x_t > 0)
+    masks = {"all": np.ones(len(seen), bool), "x_h = 1": seen, "x_h = 1, x_t > 0": moving}
     for name, lo, hi in AGE_BINS:
         masks[f"x_h = 1, {name}"] = seen & (x_t >= lo) & (x_t <= hi)
     masks["x_h = 0"] = ~seen
+    masks["x_h = 1, x_t > 0, walk met a wall"] = moving & walled
+    masks["x_h = 1, x_t > 0, walk met no wall"] = moving & ~walled
     return masks
+
+
+def walk_met_a_wall(data: ReferenceData) -> np.ndarray:
+    """(N,) bool: the wall-stopped walk ended short of the unbounded one."""
+    gap = data.references["carried"][:, :2] - data.references["dead_reckoning"][:, :2]
+    return np.hypot(gap[:, 0], gap[:, 1]) > 1e-6
 
 
 def cluster_bootstrap_ci(
@@ -267,12 +285,15 @@ def compare_on(data: ReferenceData, comm_pred: np.ndarray, label: str) -> dict:
     """The section of one model on one dataset split: per group, every estimator's n / mean / median and
     the paired COMM - reference differences with their cluster-bootstrap CIs."""
     target = data.fields["target"].astype(np.float64)
-    masks = group_masks(data.fields["x_h"], data.fields["x_t"])
-    errors = {"comm": _errors(comm_pred, target)}
+    masks = group_masks(data.fields["x_h"], data.fields["x_t"], walk_met_a_wall(data))
+    seen_now = (data.fields["x_h"] > 0.5) & (data.fields["x_t"] == 0)
+    gated = np.where(seen_now[:, None], data.references["last_seen"], comm_pred)
+    errors = {"comm": _errors(comm_pred, target), GATED: _errors(gated, target)}
     errors.update({k: _errors(v, target) for k, v in data.references.items()})
     cis = {
         ref: cluster_bootstrap_ci(errors["comm"] - errors[ref], data.episode_ids, masks) for ref in REFERENCES
     }
+    gated_ci = cluster_bootstrap_ci(errors[GATED] - errors["last_seen"], data.episode_ids, masks)
     groups = []
     for name, m in masks.items():
         n = int(m.sum())
@@ -285,6 +306,10 @@ def compare_on(data: ReferenceData, comm_pred: np.ndarray, label: str) -> dict:
                 "ci95": [None if math.isnan(v) else v for v in cis[ref][name]],
             }
             for ref in REFERENCES
+        }
+        row["gated_minus_last_seen"] = {
+            "mean": float((errors[GATED][m] - errors["last_seen"][m]).mean()) if n else None,
+            "ci95": [None if math.isnan(v) else v for v in gated_ci[name]],
         }
         groups.append(row)
     return {

@@ -32,6 +32,7 @@ from matplotlib.patches import Ellipse  # noqa: E402
 from commnav.eval.comm_references import (  # noqa: E402
     AGE_BINS,
     BOOTSTRAP_REPS,
+    GATED,
     REFERENCES,
     beats,
     compare_on,
@@ -353,7 +354,9 @@ def references_markdown(sections: list[dict]) -> str:
         "carried along x_d at the walking speed for x_t steps and stopped at the first wall (the house's "
         "nav grid); the unbounded dead reckoning; the train split's mean target. With x_h = 0 (nothing "
         "seen) every reference is the x_h = 0 mean target. Paired differences COMM - reference with 95% "
-        "bootstrap CIs over episodes (negative: COMM is better).\n",
+        "bootstrap CIs over episodes (negative: COMM is better). Gated COMM: COMM with x_l while the speaker "
+        "sees the target (x_h = 1, x_t = 0, where the target is at x_l). The last two groups split x_h = 1, "
+        "x_t > 0 by whether the carried walk met a wall.\n",
     ]
     refs = list(REFERENCES)
     for sec in sections:
@@ -361,14 +364,25 @@ def references_markdown(sections: list[dict]) -> str:
             f"### {sec['model']} on {sec['data']} ({sec['mode']}, {sec['split']}: {sec['instances']} "
             f"instances, {sec['episodes']} episodes)\n"
         )
-        head = ["group", "n", "COMM", *(REFERENCES[r] for r in refs), "COMM - x_l [95% CI]", "COMM - carried"]
+        head = [
+            "group",
+            "n",
+            "COMM",
+            *(REFERENCES[r] for r in refs),
+            "COMM - x_l [95% CI]",
+            "COMM - carried",
+            "gated COMM",
+            "gated - x_l",
+        ]
         lines.append("| " + " | ".join(head) + " |")
         lines.append("|" + "---|" * len(head))
         for g in sec["groups"]:
             m = g["mean_error_m"]
             diffs = [g["comm_minus"][r] for r in ("last_seen", "carried")]
+            gated = g["gated_minus_last_seen"]
             shown = [f"{_d(x['mean'])} [{_d(x['ci95'][0])}, {_d(x['ci95'][1])}]" for x in diffs]
             cells = [g["group"], str(g["n"]), _m(m["comm"]), *(_m(m[r]) for r in refs), *shown]
+            cells += [_m(m[GATED]), f"{_d(gated['mean'])} [{_d(gated['ci95'][0])}, {_d(gated['ci95'][1])}]"]
             lines.append("| " + " | ".join(cells) + " |")
         lines.append("")
     return "\n".join(lines)

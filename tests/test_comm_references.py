@@ -71,6 +71,19 @@ def test_groups_split_the_seen_instances_by_age():
     assert (np.sum(bins, axis=0) == x_h).all()  # every seen instance in exactly one bin
     assert m["x_h = 1, x_t > 0"].sum() == 5 and m["x_h = 0"].sum() == 2 and m["all"].sum() == 8
     assert m["x_h = 1, x_t 51-200"].tolist() == [False, False, False, True, True, False, False, False]
+    walled = np.array([0, 1, 0, 1, 0, 0, 1, 0], bool)
+    w = cr.group_masks(x_h, x_t, walled)
+    assert w["x_h = 1, x_t > 0, walk met a wall"].tolist() == [
+        False,
+        True,
+        False,
+        True,
+        False,
+        False,
+        False,
+        False,
+    ]
+    assert (w["x_h = 1, x_t > 0, walk met a wall"] ^ w["x_h = 1, x_t > 0, walk met no wall"]).sum() == 5
 
 
 def test_episode_bootstrap_is_deterministic_and_wider_than_instances_when_episodes_differ():
@@ -119,6 +132,11 @@ def test_references_on_a_dataset(data_and_scenes):
     assert sum(row[f"x_h = 1, {name}"]["n"] for name, _, _ in cr.AGE_BINS) == row["x_h = 1"]["n"]
     err = np.hypot(*(f["x_l"][seen, :2] - f["target"][seen, :2]).T)
     assert row["x_h = 1"]["mean_error_m"]["last_seen"] == pytest.approx(float(err.mean()))
+    # Gated COMM takes x_l where the speaker sees the target: there its error is x_l's.
+    now = row["x_h = 1, x_t = 0"]
+    assert now["n"] > 0 and now["mean_error_m"][cr.GATED] == now["mean_error_m"]["last_seen"]
+    walls = cr.walk_met_a_wall(ref)
+    assert row["x_h = 1, x_t > 0, walk met a wall"]["n"] == int((walls & seen & (f["x_t"] > 0)).sum())
     # The truth itself beats x_l with the CI below 0.
     truth = cr.compare_on(ref, f["target"].astype(np.float64), "oracle")
     assert cr.beats(truth, "all") is True and cr.beats(truth, "x_h = 1, x_t > 0") is True
