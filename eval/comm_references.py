@@ -28,6 +28,7 @@ from pathlib import Path
 import numba
 import numpy as np
 
+import commnav.jit  # noqa: F401  (prints the one-time compile notice; commnav/jit.py)
 from commnav.policies.comm_net import geometric_estimates
 from commnav.scenes.catalog import default_scenes_root
 from commnav.scenes.navgrid import NavGrid
