@@ -811,6 +811,25 @@ def bench_geodesic_cmd(
     bench_geodesic(scene, queries)
 
 
+@bench_app.command("scenes")
+@user_errors
+def bench_scenes_cmd(
+    count: int = typer.Option(200, help="houses to build (into a temp folder)"),
+    workers: int = typer.Option(0, help=WORKERS_HELP),
+    split: str = typer.Option("train", help="train | val | test"),
+    baseline: Path = typer.Option(
+        None, help="another checkout (with its own .venv) to build the same houses: prints the ratio"
+    ),
+    repeats: int = typer.Option(1, help="timed runs per checkout (alternating with --baseline)"),
+    keep: Path = typer.Option(None, help="build into this new folder and keep it (default: a temp folder)"),
+):
+    """`commnav scenes build` timed: houses/s, the projected time for 10,000 houses, peak memory of the
+    main process and its workers, the load, and with --baseline the ratio and a byte-identity check."""
+    from commnav.scenes.bench import bench_scenes
+
+    bench_scenes(count, workers, split, baseline, repeats, keep, print_fn=typer.echo)
+
+
 @bench_app.command("env")
 @user_errors
 def bench_env_cmd(

@@ -1,18 +1,28 @@
-"""Micro-benchmarks of the scene-level services (`commnav bench geodesic`).
+"""Benchmarks of the scene-level services: `commnav bench geodesic` and `commnav bench scenes`.
 
 `bench_geodesic` times `GeodesicService` on a house navigation grid: a `NavGrid`, a house folder
 (its `navgrid.npy/.json`), or, by default, `synthetic_house_grid` (rooms with doorways, a corridor,
 furniture), so the benchmark runs without generated scenes.
+
+`bench_scenes` times the whole `commnav scenes build` command (a fresh process, into a temp folder) and
+samples the memory of its process tree; with a baseline checkout it runs that one's build too and
+compares the houses' content hashes (docs/SCENES.md "Building many houses").
 """
 
 from __future__ import annotations
 
+import json
 import math
 import os
+import re
+import resource
+import shutil
+import statistics
 import subprocess
 import sys
 import tempfile
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -269,3 +279,274 @@ def bench_geodesic(
     table.add_row("reference: one 8-element numpy add", f"{out['numpy_add_us']:.2f} µs")
     (console or Console()).print(table)
     return out
+
+
+# --- the scene build, as a user waits for it (`commnav bench scenes`) ------------------------------
+#: What the projection is for: the issue-sized build of docs/BENCHMARKS.md.
+PROJECT_TO_HOUSES = 10_000
+#: Seconds between two samples of the build's process tree (its memory).
+_SAMPLE_EVERY_S = 0.25
+#: The build's own closing line: "N houses built, M already valid, in S s with W worker(s) -> OUT".
+_BUILD_LINE = re.compile(r"(\d+) houses built, (\d+) already valid, in ([0-9.]+) s with (\d+) worker")
+
+
+class BenchScenesError(ValueError):
+    """Bad input to `bench_scenes`: the message names the problem and the fix."""
+
+
+@dataclass(frozen=True)
+class BuildCheckout:
+    """A CommNav checkout whose `commnav scenes build` is timed: its python and folder."""
+
+    label: str
+    python: str
+    root: Path
+
+    @classmethod
+    def this(cls) -> BuildCheckout:
+        return cls("this", sys.executable, Path(__file__).resolve().parent.parent)
+
+    @classmethod
+    def baseline(cls, path: Path | str) -> BuildCheckout:
+        root = Path(path).expanduser().resolve()
+        python = root / ".venv" / "bin" / "python"
+        if not (root / "commnav_cli").is_dir():
+            raise BenchScenesError(f"--baseline {path} is not a CommNav checkout (no commnav_cli/): pass one")
+        if not python.is_file():
+            raise BenchScenesError(
+                f"--baseline {path} has no .venv/bin/python: create one there with commnav installed "
+                "editable from that checkout (python -m venv .venv && .venv/bin/pip install -e .)"
+            )
+        return cls("baseline", str(python), root)
+
+
+@dataclass
+class BuildTiming:
+    """One `commnav scenes build` run: times, memory of its process tree, the load, the houses' hashes."""
+
+    label: str
+    count: int
+    wall_s: float  # the whole command (imports, workers, manifest)
+    build_s: float  # the build itself, as the command reports it
+    cpu_s: float  # user + system of the command and its workers
+    main_peak_rss: int  # bytes (VmHWM of the main process)
+    worker_peak_rss: int  # bytes (the largest VmHWM of any worker)
+    main_rss_quarter: int  # main's resident memory a quarter into the run, and at its last sample
+    main_rss_end: int
+    worker_rss_quarter: int  # the largest worker's resident memory then, and at the last sample
+    worker_rss_end: int
+    load_before: float  # 1-minute load average
+    load_after: float
+    hashes: dict  # house name -> content hash (manifest.json)
+
+    @property
+    def houses_per_s(self) -> float:
+        return self.count / self.build_s if self.build_s > 0 else math.inf
+
+    def projected_s(self, houses: int = PROJECT_TO_HOUSES) -> float:
+        """The whole command for `houses`: its start-up plus the build at this rate."""
+        return (self.wall_s - self.build_s) + houses / self.houses_per_s
+
+
+def _proc_status(pid: int) -> dict[str, int]:
+    """VmRSS / VmHWM of a process in bytes (empty once it is gone, or off Linux)."""
+    out = {}
+    try:
+        with open(f"/proc/{pid}/status") as f:
+            for line in f:
+                if line.startswith(("VmRSS:", "VmHWM:")):
+                    key, value = line.split(":", 1)
+                    out[key] = int(value.split()[0]) * 1024
+    except (OSError, ValueError):
+        return {}
+    return out
+
+
+def _children(pid: int) -> list[int]:
+    try:
+        with open(f"/proc/{pid}/task/{pid}/children") as f:
+            return [int(p) for p in f.read().split()]
+    except (OSError, ValueError):
+        return []
+
+
+class _TreeMemory:
+    """Samples the resident memory of a process and its descendants (the build's workers) while it runs:
+    the peaks (VmHWM, kept by the kernel, so a spike between samples still counts) and a timeline."""
+
+    def __init__(self, pid: int):
+        self.pid = pid
+        self.main_peak = 0
+        self.worker_peak = 0
+        self.timeline: list[tuple[float, int, int]] = []  # (seconds, main RSS, largest worker RSS)
+        self._t0 = time.perf_counter()
+
+    def sample(self) -> None:
+        main = _proc_status(self.pid)
+        if not main:
+            return
+        self.main_peak = max(self.main_peak, main.get("VmHWM", 0))
+        worker_rss = 0
+        todo = _children(self.pid)
+        while todo:
+            pid = todo.pop()
+            status = _proc_status(pid)
+            self.worker_peak = max(self.worker_peak, status.get("VmHWM", 0))
+            worker_rss = max(worker_rss, status.get("VmRSS", 0))
+            todo.extend(_children(pid))
+        self.timeline.append((time.perf_counter() - self._t0, main.get("VmRSS", 0), worker_rss))
+
+    def at_fraction(self, fraction: float) -> tuple[int, int]:
+        """(main RSS, largest worker RSS) at the first sample past `fraction` of the run (workers
+        running: the start-up samples before any worker exists are skipped)."""
+        running = [s for s in self.timeline if s[2] > 0] or self.timeline or [(0.0, 0, 0)]
+        t_end = running[-1][0]
+        t0 = running[0][0]
+        for t, main, worker in running:
+            if t >= t0 + fraction * (t_end - t0):
+                return main, worker
+        return running[-1][1], running[-1][2]
+
+
+def _build_command(checkout: BuildCheckout, split: str, count: int, workers: int, out: Path) -> list[str]:
+    cmd = [checkout.python, "-m", "commnav_cli", "scenes", "build", "--split", split, "--count", str(count)]
+    return cmd + ["--out", str(out), "--workers", str(workers)]
+
+
+def run_build_once(checkout: BuildCheckout, split: str, count: int, workers: int, out: Path) -> BuildTiming:
+    """Run `commnav scenes build` of `checkout` into the new folder `out` as a fresh process, sampling
+    its process tree's memory; raises BenchScenesError (with the command's last output) if it fails."""
+    load_before = os.getloadavg()[0]
+    cpu0 = resource.getrusage(resource.RUSAGE_CHILDREN)
+    t0 = time.perf_counter()
+    with tempfile.TemporaryFile("w+") as log:
+        proc = subprocess.Popen(
+            _build_command(checkout, split, count, workers, out),
+            cwd=checkout.root,
+            stdout=log,
+            stderr=subprocess.STDOUT,
+            text=True,
+            env={**os.environ, "COLUMNS": "200"},  # the closing line unwrapped
+        )
+        memory = _TreeMemory(proc.pid)
+        while proc.poll() is None:
+            memory.sample()
+            time.sleep(_SAMPLE_EVERY_S)
+        wall = time.perf_counter() - t0
+        cpu1 = resource.getrusage(resource.RUSAGE_CHILDREN)
+        log.seek(0)
+        output = log.read()
+    if proc.returncode != 0:
+        tail = " | ".join(line.strip() for line in output.strip().splitlines()[-3:])
+        raise BenchScenesError(
+            f"{checkout.label} checkout ({checkout.root}): `commnav scenes build --count {count}` failed "
+            f"(exit {proc.returncode}): {tail}"
+        )
+    match = _BUILD_LINE.search(output)
+    build_s = float(match.group(3)) if match else wall
+    manifest = json.loads((out / "manifest.json").read_text())
+    quarter, end = memory.at_fraction(0.25), memory.at_fraction(1.0)
+    return BuildTiming(
+        label=checkout.label,
+        count=count,
+        wall_s=wall,
+        build_s=build_s,
+        cpu_s=(cpu1.ru_utime - cpu0.ru_utime) + (cpu1.ru_stime - cpu0.ru_stime),
+        main_peak_rss=memory.main_peak,
+        worker_peak_rss=memory.worker_peak,
+        main_rss_quarter=quarter[0],
+        main_rss_end=end[0],
+        worker_rss_quarter=quarter[1],
+        worker_rss_end=end[1],
+        load_before=load_before,
+        load_after=os.getloadavg()[0],
+        hashes={h["name"]: h["content_hash"] for h in manifest["houses"]},
+    )
+
+
+def _mb(n: int) -> str:
+    return f"{n / 2**20:.0f} MB"
+
+
+def bench_scenes(
+    count: int = 200,
+    workers: int = 0,
+    split: str = "train",
+    baseline: Path | str | None = None,
+    repeats: int = 1,
+    keep: Path | str | None = None,
+    print_fn=print,
+) -> dict:
+    """Time `commnav scenes build --split SPLIT --count N --workers W` into a temp folder, as a fresh
+    process: houses/s, the projected time for PROJECT_TO_HOUSES houses, CPU time, the peak resident
+    memory of the main process and of its workers (with their memory a quarter into the run and at
+    the end: flat memory means these agree), and the 1-minute load before and after. With `baseline`
+    (another checkout with its own .venv) the two alternate, baseline first (B A B A ...), `repeats`
+    runs each: the ratios (baseline / this, build time and CPU time per house) and whether every
+    house's content hash agrees between the checkouts. `keep`: build into this new folder (one
+    sub-folder per run) and leave it; by default each run's houses are deleted after it.
+    Returns {"runs": [figures], "this": the fastest run of this checkout, "baseline": ..., "ratio",
+    "cpu_ratio" (medians over the pairs), "identical"}."""
+    from commnav.cores import resolve_workers
+
+    if count < 1 or repeats < 1:
+        raise BenchScenesError(
+            f"--count and --repeats must be >= 1 (got {count}, {repeats}): e.g. --count 200 --repeats 2"
+        )
+    if split not in ("train", "val", "test"):
+        raise BenchScenesError(f"unknown split '{split}' (--split): use train, val or test")
+    workers = resolve_workers(workers)
+    checkouts = [BuildCheckout.this()]
+    if baseline is not None:
+        checkouts.insert(0, BuildCheckout.baseline(baseline))  # the baseline first: this one is not favoured
+    if keep is not None and Path(keep).exists():
+        raise BenchScenesError(f"--keep {keep} already exists: name a new folder")
+    print_fn(
+        f"bench scenes: `commnav scenes build --split {split} --count {count} --workers {workers}`, "
+        f"{os.cpu_count()} cores, load {os.getloadavg()[0]:.2f}"
+    )
+    runs: list[BuildTiming] = []
+    with tempfile.TemporaryDirectory(prefix="commnav_bench_scenes_") as tmp:
+        for r in range(repeats):
+            for c in checkouts:
+                out = (Path(keep) if keep is not None else Path(tmp)) / f"{c.label}_{r}"
+                t = run_build_once(c, split, count, workers, out)
+                if keep is None:
+                    shutil.rmtree(out, ignore_errors=True)  # 10,000 houses are 1.5 GB
+                runs.append(t)
+                _print_run(t, print_fn)
+    result: dict = {"runs": [_figures(t) for t in runs]}
+    for c in checkouts:
+        result[c.label] = _figures(min((t for t in runs if t.label == c.label), key=lambda t: t.build_s))
+    if baseline is not None:
+        pairs = list(zip(runs[0::2], runs[1::2], strict=True))  # (baseline, this), run next to each other
+        result["ratio"] = statistics.median(b.build_s / t.build_s for b, t in pairs)
+        result["cpu_ratio"] = statistics.median(b.cpu_s / t.cpu_s for b, t in pairs)
+        hashes = {t.label: t.hashes for t in runs}
+        names = set(hashes["baseline"]) | set(hashes["this"])
+        differ = sorted(n for n in names if hashes["baseline"].get(n) != hashes["this"].get(n))
+        result["identical"] = not differ and all(t.hashes == hashes[t.label] for t in runs)
+        same = "byte-identical (all content hashes agree)" if result["identical"] else f"DIFFER: {differ[:5]}"
+        print_fn(
+            f"  ratio baseline / this (median of {len(pairs)} pair(s)): build time {result['ratio']:.2f}x, "
+            f"CPU time {result['cpu_ratio']:.2f}x; houses {same}"
+        )
+    return result
+
+
+def _figures(t: BuildTiming) -> dict:
+    return {**vars(t), "hashes": None, "houses_per_s": t.houses_per_s, "projected_s": t.projected_s()}
+
+
+def _print_run(t: BuildTiming, print_fn) -> None:
+    print_fn(
+        f"  {t.label}: {t.houses_per_s:.1f} houses/s ({t.count} in {t.build_s:.1f} s, command "
+        f"{t.wall_s:.1f} s, CPU {t.cpu_s:.1f} s = {t.cpu_s / t.count * 1e3:.0f} ms per house); "
+        f"projected {PROJECT_TO_HOUSES:,} houses: {t.projected_s() / 60:.1f} min; load "
+        f"{t.load_before:.2f} -> {t.load_after:.2f}"
+    )
+    print_fn(
+        f"    peak RSS main {_mb(t.main_peak_rss)}, largest worker {_mb(t.worker_peak_rss)}; "
+        f"RSS a quarter in / at the end: main {_mb(t.main_rss_quarter)} / {_mb(t.main_rss_end)}, "
+        f"worker {_mb(t.worker_rss_quarter)} / {_mb(t.worker_rss_end)}"
+    )

@@ -902,14 +902,22 @@ def json_bytes(obj: dict) -> bytes:
 
 
 def _check_compiles(xml_path: Path) -> None:
+    """Compile scene.xml once as a check, past MuJoCo's asset cache: a build compiles each of its
+    houses once, and caching every house's mesh grew each worker by ~150 KB a house (up to the cache's
+    500 MB default), so a 10,000-house build's memory was not flat."""
     import mujoco
 
+    cache = mujoco.mj_getCache()
+    capacity = mujoco.mj_getCacheCapacity(cache)
+    mujoco.mj_setCacheCapacity(cache, 0)  # off (this empties it: the process only re-reads files)
     try:
         mujoco.MjModel.from_xml_path(str(xml_path))
     except ValueError as exc:  # MuJoCo compile errors
         raise SceneError(
             f"{xml_path.parent.name}: scene.xml does not compile ({exc}): report this floorplan"
         ) from exc
+    finally:
+        mujoco.mj_setCacheCapacity(cache, capacity)
 
 
 def _replace_dir(tmp: Path, final: Path) -> None:

@@ -2,10 +2,11 @@
 house (`load_scene`), list them (`list_scenes`) and show one (`show_scene`).
 
 Houses live in `<root>/<name>/` (docs/DESIGN.md); `<root>/manifest.json` lists them. Generated houses
-are `train_000`, `test_011`, ... with seed SPLIT_SEED_BASE[split] + base_seed * 1000 + index, so splits
-never share a seed; imported meshes become `import_<stem>` (split "import"). A house already built
-with the same inputs (same generator version and seed, or the same source file, scale and up axis)
-and an intact content hash is skipped, so an interrupted build resumes where it stopped.
+are `train_000`, `test_011`, ... with seed SPLIT_SEED_BASE[split] + base_seed * 1000 + index (houses
+past the first 1000 of a split: `house_seed`), so splits never share a seed; imported meshes become
+`import_<stem>` (split "import"). A house already built with the same inputs (same generator version
+and seed, or the same source file, scale and up axis) and an intact content hash is skipped, so an
+interrupted build resumes where it stopped.
 """
 
 from __future__ import annotations
@@ -42,8 +43,15 @@ ALL_SPLITS = ("train", "test")
 IMPORT_SPLIT = "import"
 MANIFEST = "manifest.json"
 _MANIFEST_FORMAT = 1
-#: Seeds of consecutive base seeds stay apart by this much (a split holds fewer houses).
+#: Seeds of consecutive base seeds stay apart by this much: the first 1000 houses of a split.
 _SEEDS_PER_BASE = 1000
+#: Houses past the first _SEEDS_PER_BASE of a split (large builds, docs/SCENES.md "Building many
+#: houses") take their seeds from a second range above every first-range seed, one block per split
+#: and base seed, so (split, base seed, index) -> seed stays one-to-one and the first 1000 keep theirs.
+_LARGE_SEED_START = 10**12
+_LARGE_SEEDS_PER_SPLIT = 10**11
+_MAX_HOUSES_PER_SPLIT = 10**6
+_MAX_LARGE_BASE_SEED = _LARGE_SEEDS_PER_SPLIT // _MAX_HOUSES_PER_SPLIT - 1
 
 
 @dataclass
@@ -96,12 +104,23 @@ def missing_scenes_hint(root: Path | str) -> str:
 
 # --- building --------------------------------------------------------------------------------------
 def house_seed(split: str, index: int, base_seed: int = 0) -> int:
-    """Seed of house `index` of `split` (disjoint ranges per split)."""
+    """Seed of house `index` of `split` (disjoint ranges per split): SPLIT_SEED_BASE[split] + base_seed *
+    1000 + index for the first 1000 houses, a second range above those for the rest (module constants)."""
     if split not in SPLIT_SEED_BASE:
         raise ValueError(f"unknown split '{split}': use one of {', '.join(SPLIT_SEED_BASE)}")
-    if not 0 <= index < _SEEDS_PER_BASE:
-        raise ValueError(f"house index {index} out of range: a split holds at most {_SEEDS_PER_BASE} houses")
-    return SPLIT_SEED_BASE[split] + base_seed * _SEEDS_PER_BASE + index
+    if not 0 <= index < _MAX_HOUSES_PER_SPLIT:
+        raise ValueError(
+            f"house index {index} out of range: a split holds at most {_MAX_HOUSES_PER_SPLIT:,} houses"
+        )
+    if index < _SEEDS_PER_BASE:
+        return SPLIT_SEED_BASE[split] + base_seed * _SEEDS_PER_BASE + index
+    if not 0 <= base_seed <= _MAX_LARGE_BASE_SEED:
+        raise ValueError(
+            f"--seed {base_seed} is too large for a split of more than {_SEEDS_PER_BASE} houses: use a base "
+            f"seed of at most {_MAX_LARGE_BASE_SEED}"
+        )
+    rank = list(SPLIT_SEED_BASE).index(split)
+    return _LARGE_SEED_START + rank * _LARGE_SEEDS_PER_SPLIT + base_seed * _MAX_HOUSES_PER_SPLIT + index
 
 
 def build_scenes(

@@ -134,6 +134,7 @@ SLOW_TESTS = {
         "test_text_encoder_offline_shipped_minilm",
     ),
     "test_scenes_build.py": ("test_default_build_layout_and_speed",),
+    "test_scenes_large.py": ("test_bench_scenes_times_builds_and_compares_checkouts",),
     "test_scenes_real_plans.py": (
         "test_front_door_and_closed_storeroom_keep_the_house",
         "test_same_geometry_any_format_or_unit_gives_the_same_house",
