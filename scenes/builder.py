@@ -694,9 +694,9 @@ def build_house(
     try:
         for fname, data in files.items():
             atomic_write_bytes(tmp / fname, data)
-        atomic_write_bytes(tmp / "preview.png", render_preview(tmp, meta))
-        meta["content_hash"] = content_hash(tmp, meta)
-        atomic_write_bytes(tmp / "meta.json", json_bytes(meta))
+        files["preview.png"] = render_preview(tmp, meta)
+        atomic_write_bytes(tmp / "preview.png", files["preview.png"])
+        atomic_write_bytes(tmp / "meta.json", _hashed_meta_bytes(files, meta))
         _check_compiles(tmp / "scene.xml")
         _replace_dir(tmp, out_dir)
     except BaseException:
@@ -885,16 +885,43 @@ def content_hash(folder: Path, meta: dict) -> str:
     """sha256 over the house files (fixed order) and meta.json without its hash field. An imported
     house's "source" (file name, its sha256, scale, up axis) is provenance, not content, and is left
     out: the same plan as OBJ or GLB, in metres or millimetres, is the same house."""
-    digest = hashlib.sha256()
-    for fname in HOUSE_FILES:
-        digest.update(fname.encode())
-        digest.update((Path(folder) / fname).read_bytes())
+    files = {fname: (Path(folder) / fname).read_bytes() for fname in HOUSE_FILES}
+    return _digest(files, json_bytes(_hash_body(meta)))
+
+
+def _hash_body(meta: dict) -> dict:
+    """meta.json as the content hash covers it (`content_hash`)."""
     body = dict(meta)
     body["content_hash"] = ""
     if (meta.get("source") or {}).get("kind") == "imported":
         body.pop("source")
-    digest.update(json_bytes(body))
+    return body
+
+
+def _digest(files: dict[str, bytes], body: bytes) -> str:
+    digest = hashlib.sha256()
+    for fname in HOUSE_FILES:
+        digest.update(fname.encode())
+        digest.update(files[fname])
+    digest.update(body)
     return digest.hexdigest()
+
+
+#: meta.json's top-level hash line before hashing (json_bytes indents top-level keys by 2 spaces, and
+#: only those: nested keys sit deeper).
+_EMPTY_HASH_LINE = b'\n  "content_hash": "",\n'
+
+
+def _hashed_meta_bytes(files: dict[str, bytes], meta: dict) -> bytes:
+    """Set meta["content_hash"] from the house files' bytes in memory (`content_hash` reads the same
+    files back) and return meta.json's bytes. The JSON is encoded once: for a generated house the
+    hashed body is meta.json itself with an empty hash, so only that line changes (indented JSON goes
+    through the pure-Python encoder, the costliest step of a house after the geometry)."""
+    body = json_bytes(_hash_body(meta))
+    meta["content_hash"] = _digest(files, body)
+    if body.count(_EMPTY_HASH_LINE) == 1 and _hash_body(meta) == {**meta, "content_hash": ""}:
+        return body.replace(_EMPTY_HASH_LINE, f'\n  "content_hash": "{meta["content_hash"]}",\n'.encode())
+    return json_bytes(meta)  # an import: its hashed body leaves out "source"
 
 
 def json_bytes(obj: dict) -> bytes:

@@ -3,6 +3,7 @@ split, flat worker memory, and `commnav bench scenes` (scenes/bench.py)."""
 
 from __future__ import annotations
 
+import json
 import sys
 
 import mujoco
@@ -10,6 +11,7 @@ import pytest
 
 from commnav.scenes import bench
 from commnav.scenes.bench import BenchScenesError, BuildCheckout, bench_scenes
+from commnav.scenes.builder import HOUSE_FILES, _hashed_meta_bytes, content_hash, json_bytes
 from commnav.scenes.catalog import _generated_jobs, _run_job, build_scenes, house_seed
 from commnav.scenes.config import SPLIT_SEED_BASE
 
@@ -90,3 +92,17 @@ def test_a_failing_build_is_reported_with_its_output(monkeypatch, tmp_path):
     )
     with pytest.raises(BenchScenesError, match=r"this checkout .*failed \(exit 1\): no houses"):
         bench.run_build_once(BuildCheckout.this(), "train", 2, 1, tmp_path / "out")
+
+
+def test_meta_json_encoded_once_is_what_json_bytes_and_content_hash_give(built_scenes_root):
+    """build_house encodes meta.json once and hashes the files from memory: the bytes must be those of
+    `json_bytes(meta)`, the hash the one `content_hash` computes from the folder (resuming needs it)."""
+    folder = built_scenes_root / "train_000"
+    data = (folder / "meta.json").read_bytes()
+    meta = json.loads(data)
+    assert data == json_bytes(meta) and content_hash(folder, meta) == meta["content_hash"]
+    files = {f: (folder / f).read_bytes() for f in HOUSE_FILES}
+    for source in (meta["source"], {"kind": "imported", "file": "plan.obj", "sha256": "0" * 64}):
+        fresh = {**meta, "source": source, "content_hash": ""}
+        out = _hashed_meta_bytes(files, fresh)
+        assert out == json_bytes(fresh) and fresh["content_hash"] == content_hash(folder, fresh)
