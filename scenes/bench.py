@@ -511,10 +511,10 @@ def bench_scenes(
             for c in checkouts:
                 out = (Path(keep) if keep is not None else Path(tmp)) / f"{c.label}_{r}"
                 t = run_build_once(c, split, count, workers, out)
-                if keep is None:
-                    shutil.rmtree(out, ignore_errors=True)  # 10,000 houses are 1.5 GB
                 runs.append(t)
                 _print_run(t, print_fn)
+                if keep is None:  # 10,000 houses are 1.5 GB (and 90,000 files: minutes to delete)
+                    shutil.rmtree(out, ignore_errors=True)
     result: dict = {"runs": [_figures(t) for t in runs]}
     for c in checkouts:
         result[c.label] = _figures(min((t for t in runs if t.label == c.label), key=lambda t: t.build_s))

@@ -678,7 +678,7 @@ def build_house(
     from commnav.scenes.preview import render_preview
 
     out_dir = Path(out_dir)
-    meta, files = house_files(
+    meta, files, grids = house_files(
         mesh,
         name=name,
         split=split,
@@ -694,6 +694,9 @@ def build_house(
     try:
         for fname, data in files.items():
             atomic_write_bytes(tmp / fname, data)
+        for stem, grid in grids.items():  # NavGrid.save: the one writer of the grid format
+            grid.save(tmp, stem)
+            files.update({f: (tmp / f).read_bytes() for f in (f"{stem}.npy", f"{stem}.json")})
         files["preview.png"] = render_preview(tmp, meta)
         atomic_write_bytes(tmp / "preview.png", files["preview.png"])
         atomic_write_bytes(tmp / "meta.json", _hashed_meta_bytes(files, meta))
@@ -715,8 +718,9 @@ def house_files(
     layout: dict | None,
     strict: bool,
     max_door_width: float = MAX_OUTER_DOOR_WIDTH,
-) -> tuple[dict, dict[str, bytes]]:
-    """Everything of a house folder but preview.png and the hash: (meta dict, {file name: bytes})."""
+) -> tuple[dict, dict[str, bytes], dict[str, NavGrid]]:
+    """Everything of a house folder but preview.png and the hash: (meta dict, {file name: bytes} of the
+    mesh and the MJCF, {file stem: grid} of the occupancy and navigation grids)."""
     if mesh is None or len(mesh.faces) == 0:
         raise SceneError(f"{name}: the floorplan mesh has no faces: give a mesh with walls")
     z_lo, z_hi = float(mesh.bounds[0, 2]), float(mesh.bounds[1, 2])
@@ -836,9 +840,7 @@ def house_files(
         "house.xml": agents.to_xml_string(house).encode(),
         "scene.xml": agents.to_xml_string(scene).encode(),
     }
-    for stem, grid in (("occupancy", occupancy), ("navgrid", nav)):
-        files.update(_grid_files(grid, stem))
-    return meta, files
+    return meta, files, {"occupancy": occupancy, "navgrid": nav}
 
 
 def lost_floor_message(name: str, outline: Outline, footprint: Footprint, max_door_width: float) -> str:
@@ -869,16 +871,6 @@ def obj_bytes(mesh: trimesh.Trimesh) -> bytes:
     """The mesh as Wavefront OBJ (positions and faces only: small, and what MuJoCo needs)."""
     text = mesh.export(file_type="obj", include_normals=False, include_color=False, include_texture=False)
     return text.encode() if isinstance(text, str) else text
-
-
-def _grid_files(grid: NavGrid, stem: str) -> dict[str, bytes]:
-    """The bytes NavGrid.save writes, built in memory (same format, so NavGrid.load reads them)."""
-    with tempfile.TemporaryDirectory() as tmp:
-        grid.save(Path(tmp), stem)
-        return {
-            f"{stem}.npy": (Path(tmp) / f"{stem}.npy").read_bytes(),
-            f"{stem}.json": (Path(tmp) / f"{stem}.json").read_bytes(),
-        }
 
 
 def content_hash(folder: Path, meta: dict) -> str:
