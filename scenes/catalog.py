@@ -45,9 +45,9 @@ MANIFEST = "manifest.json"
 _MANIFEST_FORMAT = 1
 #: Seeds of consecutive base seeds stay apart by this much: the first 1000 houses of a split.
 _SEEDS_PER_BASE = 1000
-#: Houses past the first _SEEDS_PER_BASE of a split (large builds, docs/SCENES.md "Building many
-#: houses") take their seeds from a second range above every first-range seed, one block per split
-#: and base seed, so (split, base seed, index) -> seed stays one-to-one and the first 1000 keep theirs.
+#: Houses past the first _SEEDS_PER_BASE of a split take their seeds from a second range above every
+#: first-range seed, one block per split and base seed, so (split, base seed, index) -> seed stays
+#: one-to-one and the first 1000 keep theirs (docs/SCENES.md "Building many houses").
 _LARGE_SEED_START = 10**12
 _LARGE_SEEDS_PER_SPLIT = 10**11
 _MAX_HOUSES_PER_SPLIT = 10**6

@@ -36,7 +36,8 @@ BASE_OPT=()
 load1() { cut -d' ' -f1 /proc/loadavg; }
 wanted() { [ -z "${ROWS:-}" ] || [[ " $ROWS " == *" $1 "* ]]; }
 
-# row NAME TIMEOUT_S COMMAND...: runs COMMAND, its output and the load around it into OUT/NAME.txt.
+# row NAME TIMEOUT_S COMMAND...: runs COMMAND, its output and the load around it into OUT/NAME.txt. On
+# timeout, `timeout` signals COMMAND's whole process group (its workers too): exit 124 in the file.
 row() {
   local name=$1 limit=$2
   shift 2
@@ -84,9 +85,9 @@ row eval_ddppo 1500 $CLI bench eval --policy policies/checkpoints/ddppo.pt --epi
 train_row dagger "$TRAIN_STEPS" 0
 train_row ppo 0 "$TRAIN_STEPS"
 row bench_train 900 $CLI bench train --updates "$TRAIN_UPDATES"
-row bench_env 1200 $CLI bench env --steps "$ENV_STEPS"
 row scenes 1800 $CLI bench scenes --count "$SCENES" "${BASE_OPT[@]}"
 row collect 600 $CLI bench collect --instances "$INSTANCES"
+row bench_env 900 $CLI bench env --steps "$ENV_STEPS"
 if [ -n "${COMM_DATA:-}" ]; then
   row pretrain 900 $CLI pretrain-comm --data "$COMM_DATA" --out "$WORK/pretrain" --max-instances 1000000 \
     --max-val 100000 --force
