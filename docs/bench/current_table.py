@@ -63,6 +63,9 @@ class Row:
             else ""
         )
         cmd = f"`{cmd}`" if cmd else ""
+        exit_status = self.fields.get("exit", "0")
+        if self.ran and exit_status != "0" and not self.figure.startswith("failed"):
+            self.figure += f" (printed before the command failed: exit {exit_status})"
         return f"| {self.loop} | {cmd} | {self.figure} | {self.goal} | {self.met} | {load} |"
 
 
