@@ -284,8 +284,9 @@ def bench_geodesic(
 # --- the scene build, as a user waits for it (`commnav bench scenes`) ------------------------------
 #: What the projection is for: the issue-sized build of docs/BENCHMARKS.md.
 PROJECT_TO_HOUSES = 10_000
-#: Seconds between two samples of the build's process tree (its memory).
-_SAMPLE_EVERY_S = 0.25
+#: Seconds between two samples of the build's process tree (its memory; a worker that lives shorter
+#: than this may be missed, so a build of a few houses can show no worker).
+_SAMPLE_EVERY_S = 0.1
 #: The build's own closing line: "N houses built, M already valid, in S s with W worker(s) -> OUT".
 _BUILD_LINE = re.compile(r"(\d+) houses built, (\d+) already valid, in ([0-9.]+) s with (\d+) worker")
 

@@ -72,12 +72,12 @@ def test_bench_scenes_times_builds_and_compares_checkouts(monkeypatch, tmp_path)
         BuildCheckout, "baseline", classmethod(lambda cls, p: cls("baseline", sys.executable, this.root))
     )
     lines: list[str] = []
-    out = bench_scenes(count=2, workers=2, baseline=this.root, keep=tmp_path / "kept", print_fn=lines.append)
+    out = bench_scenes(count=8, workers=2, baseline=this.root, keep=tmp_path / "kept", print_fn=lines.append)
     assert out["identical"] is True and out["ratio"] > 0 and out["cpu_ratio"] > 0
     assert [r["label"] for r in out["runs"]] == ["baseline", "this"]
     for label in ("this", "baseline"):
         fig = out[label]
-        assert fig["count"] == 2 and 0 < fig["build_s"] <= fig["wall_s"] and fig["cpu_s"] > 0
+        assert fig["count"] == 8 and 0 < fig["build_s"] <= fig["wall_s"] and fig["cpu_s"] > 0
         assert fig["main_peak_rss"] > 0 and fig["worker_peak_rss"] > 0  # the 2 pool workers were seen
         assert fig["projected_s"] > fig["wall_s"]
     assert sorted(p.name for p in (tmp_path / "kept").iterdir()) == ["baseline_0", "this_0"]
