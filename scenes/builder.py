@@ -678,7 +678,7 @@ def build_house(
     from commnav.scenes.preview import render_preview
 
     out_dir = Path(out_dir)
-    meta, files = house_files(
+    meta, files, grids = house_files(
         mesh,
         name=name,
         split=split,
@@ -694,9 +694,12 @@ def build_house(
     try:
         for fname, data in files.items():
             atomic_write_bytes(tmp / fname, data)
-        atomic_write_bytes(tmp / "preview.png", render_preview(tmp, meta))
-        meta["content_hash"] = content_hash(tmp, meta)
-        atomic_write_bytes(tmp / "meta.json", json_bytes(meta))
+        for stem, grid in grids.items():  # NavGrid.save: the one writer of the grid format
+            grid.save(tmp, stem)
+            files.update({f: (tmp / f).read_bytes() for f in (f"{stem}.npy", f"{stem}.json")})
+        files["preview.png"] = render_preview(tmp, meta)
+        atomic_write_bytes(tmp / "preview.png", files["preview.png"])
+        atomic_write_bytes(tmp / "meta.json", _hashed_meta_bytes(files, meta))
         _check_compiles(tmp / "scene.xml")
         _replace_dir(tmp, out_dir)
     except BaseException:
@@ -715,8 +718,9 @@ def house_files(
     layout: dict | None,
     strict: bool,
     max_door_width: float = MAX_OUTER_DOOR_WIDTH,
-) -> tuple[dict, dict[str, bytes]]:
-    """Everything of a house folder but preview.png and the hash: (meta dict, {file name: bytes})."""
+) -> tuple[dict, dict[str, bytes], dict[str, NavGrid]]:
+    """Everything of a house folder but preview.png and the hash: (meta dict, {file name: bytes} of the
+    mesh and the MJCF, {file stem: grid} of the occupancy and navigation grids)."""
     if mesh is None or len(mesh.faces) == 0:
         raise SceneError(f"{name}: the floorplan mesh has no faces: give a mesh with walls")
     z_lo, z_hi = float(mesh.bounds[0, 2]), float(mesh.bounds[1, 2])
@@ -836,9 +840,7 @@ def house_files(
         "house.xml": agents.to_xml_string(house).encode(),
         "scene.xml": agents.to_xml_string(scene).encode(),
     }
-    for stem, grid in (("occupancy", occupancy), ("navgrid", nav)):
-        files.update(_grid_files(grid, stem))
-    return meta, files
+    return meta, files, {"occupancy": occupancy, "navgrid": nav}
 
 
 def lost_floor_message(name: str, outline: Outline, footprint: Footprint, max_door_width: float) -> str:
@@ -871,30 +873,47 @@ def obj_bytes(mesh: trimesh.Trimesh) -> bytes:
     return text.encode() if isinstance(text, str) else text
 
 
-def _grid_files(grid: NavGrid, stem: str) -> dict[str, bytes]:
-    """The bytes NavGrid.save writes, built in memory (same format, so NavGrid.load reads them)."""
-    with tempfile.TemporaryDirectory() as tmp:
-        grid.save(Path(tmp), stem)
-        return {
-            f"{stem}.npy": (Path(tmp) / f"{stem}.npy").read_bytes(),
-            f"{stem}.json": (Path(tmp) / f"{stem}.json").read_bytes(),
-        }
-
-
 def content_hash(folder: Path, meta: dict) -> str:
     """sha256 over the house files (fixed order) and meta.json without its hash field. An imported
     house's "source" (file name, its sha256, scale, up axis) is provenance, not content, and is left
     out: the same plan as OBJ or GLB, in metres or millimetres, is the same house."""
-    digest = hashlib.sha256()
-    for fname in HOUSE_FILES:
-        digest.update(fname.encode())
-        digest.update((Path(folder) / fname).read_bytes())
+    files = {fname: (Path(folder) / fname).read_bytes() for fname in HOUSE_FILES}
+    return _digest(files, json_bytes(_hash_body(meta)))
+
+
+def _hash_body(meta: dict) -> dict:
+    """meta.json as the content hash covers it (`content_hash`)."""
     body = dict(meta)
     body["content_hash"] = ""
     if (meta.get("source") or {}).get("kind") == "imported":
         body.pop("source")
-    digest.update(json_bytes(body))
+    return body
+
+
+def _digest(files: dict[str, bytes], body: bytes) -> str:
+    digest = hashlib.sha256()
+    for fname in HOUSE_FILES:
+        digest.update(fname.encode())
+        digest.update(files[fname])
+    digest.update(body)
     return digest.hexdigest()
+
+
+#: meta.json's top-level hash line before hashing (json_bytes indents top-level keys by 2 spaces, and
+#: only those: nested keys sit deeper).
+_EMPTY_HASH_LINE = b'\n  "content_hash": "",\n'
+
+
+def _hashed_meta_bytes(files: dict[str, bytes], meta: dict) -> bytes:
+    """Set meta["content_hash"] from the house files' bytes in memory (`content_hash` reads the same
+    files back) and return meta.json's bytes. The JSON is encoded once: for a generated house the
+    hashed body is meta.json itself with an empty hash, so only that line changes (indented JSON goes
+    through the pure-Python encoder, the costliest step of a house after the geometry)."""
+    body = json_bytes(_hash_body(meta))
+    meta["content_hash"] = _digest(files, body)
+    if body.count(_EMPTY_HASH_LINE) == 1 and _hash_body(meta) == {**meta, "content_hash": ""}:
+        return body.replace(_EMPTY_HASH_LINE, f'\n  "content_hash": "{meta["content_hash"]}",\n'.encode())
+    return json_bytes(meta)  # an import: its hashed body leaves out "source"
 
 
 def json_bytes(obj: dict) -> bytes:
@@ -902,14 +921,22 @@ def json_bytes(obj: dict) -> bytes:
 
 
 def _check_compiles(xml_path: Path) -> None:
+    """Compile scene.xml once as a check, past MuJoCo's asset cache: a build compiles each of its
+    houses once, and caching every house's mesh grew each worker by ~150 KB a house (up to the cache's
+    500 MB default), so a 10,000-house build's memory was not flat."""
     import mujoco
 
+    cache = mujoco.mj_getCache()
+    capacity = mujoco.mj_getCacheCapacity(cache)
+    mujoco.mj_setCacheCapacity(cache, 0)  # off (this empties it: the process only re-reads files)
     try:
         mujoco.MjModel.from_xml_path(str(xml_path))
     except ValueError as exc:  # MuJoCo compile errors
         raise SceneError(
             f"{xml_path.parent.name}: scene.xml does not compile ({exc}): report this floorplan"
         ) from exc
+    finally:
+        mujoco.mj_setCacheCapacity(cache, capacity)
 
 
 def _replace_dir(tmp: Path, final: Path) -> None:
