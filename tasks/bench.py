@@ -391,13 +391,16 @@ def time_vector(
         for a in actions:
             venv.step(a)
         wall, cpu1 = time.perf_counter() - start, _tree_cpu_s()
-        rate = steps * num_envs / wall
-        if not with_cpu:
-            return rate
-        cpu = None if cpu0 is None or cpu1 is None or cpu1 <= cpu0 else steps * num_envs / (cpu1 - cpu0)
-        return rate, cpu
-    finally:
-        venv.close()
+    except BaseException:
+        # gymnasium's AsyncVectorEnv.close() waits for a step that failed forever: terminate its workers
+        venv.close(**({"terminate": True} if mode == "async" else {}))
+        raise
+    venv.close()
+    rate = steps * num_envs / wall
+    if not with_cpu:
+        return rate
+    cpu = None if cpu0 is None or cpu1 is None or cpu1 <= cpu0 else steps * num_envs / (cpu1 - cpu0)
+    return rate, cpu
 
 
 # --- an imported house ---------------------------------------------------------------------------------

@@ -305,10 +305,25 @@ def make_vec_entry(num_envs: int = 1, env_id: str = "CommNav-v0", **kwargs) -> C
     return make_vector_env(num_envs, env_id, **kwargs)
 
 
+class DropInfo(gym.Wrapper):
+    """Returns empty infos. gymnasium's AsyncVectorEnv stacks every info key into one typed array, and
+    CommNav's episode-log values are None until they happen (a first message step) and ints after: two
+    envs at different points of their episodes cannot be stacked (TypeError in step_wait). The baseline
+    moves no infos, like a CommNav vector env without `info_keys`."""
+
+    def reset(self, **kwargs):
+        obs, _ = self.env.reset(**kwargs)
+        return obs, {}
+
+    def step(self, action):
+        obs, reward, terminated, truncated, _ = self.env.step(action)
+        return obs, reward, terminated, truncated, {}
+
+
 def gymnasium_async_vector_env(num_envs: int, env_id: str = "CommNav-v0", **env_kwargs) -> VectorEnv:
-    """gymnasium's AsyncVectorEnv over CommNav (shared-memory observations, spawn): a benchmark baseline
-    with gymnasium's own info layout, not a CommNav vector env."""
-    fns = [env_factory(env_id, **env_kwargs) for _ in range(num_envs)]
+    """gymnasium's AsyncVectorEnv over CommNav (shared-memory observations, spawn): a benchmark baseline,
+    not a CommNav vector env; its envs return no infos (`DropInfo`)."""
+    fns = [env_factory(env_id, wrappers=(DropInfo,), **env_kwargs) for _ in range(num_envs)]
     return gym.vector.AsyncVectorEnv(
         fns, autoreset_mode=AutoresetMode.SAME_STEP, context="spawn", shared_memory=True
     )

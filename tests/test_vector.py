@@ -442,3 +442,28 @@ def test_main_block_final_observations_are_copies(built_scenes_root):
 def test_main_block_is_an_option_of_processes_mode(built_scenes_root):
     with pytest.raises(ValueError, match='main_block=True is an option of mode="processes"'):
         make_vector_env(1, mode="sync", main_block=True, **kwargs(built_scenes_root))
+
+
+def test_gymnasium_async_baseline_steps_envs_at_different_points_of_their_episodes(built_scenes_root):
+    """Two envs whose episode-log infos differ in type (None before a first message, an int after) made
+    gymnasium's info stacking raise in step_wait, and the bench's close() then waited forever. The
+    baseline now moves no infos (DropInfo); without it this step raises TypeError."""
+    from commnav.tasks.vector import DropInfo
+
+    kw = kwargs(built_scenes_root)
+    single = make_single_env("CommNav-v0", kw)
+    _, info = single.reset(seed=0)
+    single.close()
+    assert any(v is None for v in info.values())  # the kind of value gymnasium cannot stack with an int
+    env = DropInfo(make_single_env("CommNav-v0", kw))
+    assert env.reset(seed=0)[1] == {} and env.step(np.zeros(2))[4] == {}
+    env.close()
+    venv = gymnasium_async_vector_env(2, **kw)
+    try:
+        venv.reset(seed=[0, 1])
+        rng = np.random.default_rng(0)
+        for _ in range(40):
+            _, _, _, _, infos = venv.step(rng.uniform(-1, 1, (2, 2)))
+            assert set(infos) <= {"final_info", "_final_info", "final_obs", "_final_obs"}  # auto-resets
+    finally:
+        venv.close(terminate=True)
