@@ -597,19 +597,33 @@ def bench_against(
             label += " (baseline: without main_block)"
         this_runs, base_runs = r["this"], r["baseline"]
         row = {"this": this_runs, "baseline": base_runs, "load": r["load"]}
-        mean = [statistics.fmean(x[k] for x in this_runs) for k in (0, 1)]
-        base = [statistics.fmean(x[k] for x in base_runs) for k in (0, 1)]
-        ratios = [
-            statistics.median(t[k] / b[k] for t, b in zip(this_runs, base_runs, strict=True)) for k in (0, 1)
-        ]
+        mean = [_mean_known(x[k] for x in this_runs) for k in (0, 1)]
+        base = [_mean_known(x[k] for x in base_runs) for k in (0, 1)]
+        ratios = [_median_ratio(this_runs, base_runs, k) for k in (0, 1)]
         row.update(ratio_wall=ratios[0], ratio_cpu=ratios[1])
         print_fn(
-            f"  {label}: this {mean[0]:,.0f} steps/s, {mean[1]:,.0f} steps/CPU-s; baseline "
-            f"{base[0]:,.0f} steps/s, {base[1]:,.0f} steps/CPU-s; ratio {ratios[0]:.2f}x (CPU "
-            f"{ratios[1]:.2f}x); 1-min load {min(r['load']):.1f}-{max(r['load']):.1f}"
+            f"  {label}: this {_fig(mean[0])} steps/s, {_fig(mean[1])} steps/CPU-s; baseline "
+            f"{_fig(base[0])} steps/s, {_fig(base[1])} steps/CPU-s; ratio {_fig(ratios[0], '.2f')}x (CPU "
+            f"{_fig(ratios[1], '.2f')}x); 1-min load {min(r['load']):.1f}-{max(r['load']):.1f}"
         )
         out[label] = row
     return out
+
+
+# A run's CPU figure is None when its window was shorter than the kernel's CPU-time tick (10 ms on
+# Linux): means and ratios are then taken over the runs that have one (None if none has).
+def _mean_known(values) -> float | None:
+    known = [v for v in values if v is not None]
+    return statistics.fmean(known) if known else None
+
+
+def _median_ratio(this_runs: list, base_runs: list, k: int) -> float | None:
+    ratios = [t[k] / b[k] for t, b in zip(this_runs, base_runs, strict=True) if t[k] and b[k]]
+    return statistics.median(ratios) if ratios else None
+
+
+def _fig(x: float | None, spec: str = ",.0f") -> str:
+    return "-" if x is None else format(x, spec)
 
 
 # --- the command ---------------------------------------------------------------------------------------

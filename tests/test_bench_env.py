@@ -58,6 +58,31 @@ def test_ratios_are_medians_of_alternating_rounds_and_an_older_baseline_gets_the
     assert out[fallback[0]]["baseline"] == plain["baseline"]
 
 
+def test_a_run_without_a_cpu_figure_leaves_it_out_of_the_cpu_mean_and_ratio(tmp_path, monkeypatch):
+    """A short window's CPU time can read 0 ticks (the run answers None for it): the CPU mean and ratio
+    come from the other rounds, or are None, and the wall figures are unaffected (was: TypeError)."""
+    base = tmp_path / "base"
+    (base / "commnav_cli").mkdir(parents=True)
+    (base / ".venv" / "bin").mkdir(parents=True)
+    (base / ".venv" / "bin" / "python").write_text("")
+    calls = {"n": 0}
+
+    def fake(python, root, args):
+        calls["n"] += 1
+        side = "baseline" if Path(root) == base.resolve() else "this"
+        cpu = None if calls["n"] <= 6 or args["what"] == "vector" else 3000.0
+        return [2000.0 if side == "this" else 1000.0, cpu]
+
+    monkeypatch.setattr(bench, "run_ab_measurement", fake)
+    lines = []
+    out = bench.bench_against(base, tmp_path, None, 100, 10, 4, rounds=2, print_fn=lines.append)
+    one = next(v for k, v in out.items() if k.startswith("1 env"))
+    assert one["ratio_wall"] == pytest.approx(2.0) and one["ratio_cpu"] == pytest.approx(1.0)  # round 2 only
+    vector = next(v for k, v in out.items() if k.startswith("ProcessVectorEnv"))
+    assert vector["ratio_wall"] == pytest.approx(2.0) and vector["ratio_cpu"] is None
+    assert any("CPU -x" in line for line in lines)
+
+
 @pytest.mark.skipif(not (ROOT / ".venv" / "bin" / "python").is_file(), reason="needs this checkout's .venv")
 def test_against_this_checkout_runs_every_measurement_in_fresh_processes(built_scenes_root):
     """The runner really runs in a checkout (here this one against itself): every row has figures."""
