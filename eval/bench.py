@@ -14,12 +14,12 @@ from __future__ import annotations
 import json
 import os
 import subprocess
-import sys
 import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
 
+from commnav import checkout
 from commnav.jit import COMPILE_NOTICE
 from commnav.policies import is_checkpoint_path
 
@@ -30,30 +30,8 @@ class BenchEvalError(ValueError):
     """Bad input to `bench_eval`: the message names the problem and the fix."""
 
 
-@dataclass(frozen=True)
-class Checkout:
-    """A CommNav checkout to time: its python (with commnav installed from that checkout) and folder."""
-
-    label: str
-    python: str
-    root: Path
-
-    @classmethod
-    def this(cls) -> Checkout:
-        return cls("this", sys.executable, Path(__file__).resolve().parent.parent)
-
-    @classmethod
-    def baseline(cls, path: Path) -> Checkout:
-        root = Path(path).resolve()
-        python = root / ".venv" / "bin" / "python"
-        if not (root / "commnav_cli").is_dir():
-            raise BenchEvalError(f"--baseline {path} is not a CommNav checkout (no commnav_cli/): pass one")
-        if not python.is_file():
-            raise BenchEvalError(
-                f"--baseline {path} has no .venv/bin/python: create one there with commnav installed "
-                "editable from that checkout (python -m venv .venv && .venv/bin/pip install -e .)"
-            )
-        return cls("baseline", str(python), root)
+class Checkout(checkout.Checkout):
+    error = BenchEvalError
 
 
 @dataclass

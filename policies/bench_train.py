@@ -36,12 +36,12 @@ import multiprocessing as mp
 import os
 import resource
 import subprocess
-import sys
 import tempfile
 import time
 from dataclasses import dataclass, replace
 from pathlib import Path
 
+from commnav.checkout import Checkout
 from commnav.cores import resolve_workers
 
 ALGOS = ("ppo", "dagger")
@@ -101,7 +101,7 @@ def bench_train(
         raise ValueError("--bf16 and --update-threads are PPO update options: drop them with --algo dagger")
     if overlap and algo != "dagger":
         raise ValueError("--overlap is a DAgger setting (--dagger overlap=true): use it with --algo dagger")
-    base = _Checkout.baseline(baseline) if baseline is not None else None
+    base = Checkout.baseline(baseline) if baseline is not None else None
     result = _bench_in_process(
         algo, policy, encoder, core, hidden, num_envs, workers, rollout, updates, warmup, bf16,
         update_threads, scenes_root, print_fn, overlap,
@@ -109,7 +109,7 @@ def bench_train(
     if base is not None:
         cmd = _TrainCommand(algo, policy, encoder, core, hidden, num_envs, workers, rollout, updates, warmup,
                             scenes_root, overlap)  # fmt: skip
-        result["ab"] = _alternate(cmd, [_Checkout.this(), base], repeats, print_fn)
+        result["ab"] = _alternate(cmd, [Checkout.this(), base], repeats, print_fn)
     return result
 
 
@@ -253,32 +253,6 @@ def _bench_in_process(
 
 # --- A/B against another checkout: the whole `commnav train` command, alternating ---------------------------
 @dataclass(frozen=True)
-class _Checkout:
-    """A CommNav checkout to time: its python (with commnav installed from that checkout) and folder."""
-
-    label: str
-    python: str
-    root: Path
-
-    @classmethod
-    def this(cls) -> _Checkout:
-        return cls("this", sys.executable, Path(__file__).resolve().parent.parent)
-
-    @classmethod
-    def baseline(cls, path) -> _Checkout:
-        root = Path(path).resolve()
-        python = root / ".venv" / "bin" / "python"
-        if not (root / "commnav_cli").is_dir():
-            raise ValueError(f"--baseline {path} is not a CommNav checkout (no commnav_cli/): pass one")
-        if not python.is_file():
-            raise ValueError(
-                f"--baseline {path} has no .venv/bin/python: create one there with commnav installed "
-                "editable from that checkout (python -m venv .venv && .venv/bin/pip install -e .)"
-            )
-        return cls("baseline", str(python), root)
-
-
-@dataclass(frozen=True)
 class _TrainCommand:
     """The real `commnav train` command both checkouts run (options every checkout has)."""
 
@@ -299,7 +273,7 @@ class _TrainCommand:
     def steps(self) -> int:
         return (self.warmup + self.updates) * self.rollout * self.num_envs
 
-    def argv(self, checkout: _Checkout, out: Path) -> list[str]:
+    def argv(self, checkout: Checkout, out: Path) -> list[str]:
         cmd = [checkout.python, "-m", "commnav_cli", "train", "--policy", self.policy, "--out", str(out)]
         cmd += ["--force", "--encoder", self.encoder, "--core", self.core, "--hidden", str(self.hidden)]
         cmd += ["--num-envs", str(self.num_envs), "--workers", str(self.workers), "--seed", "0"]
@@ -319,7 +293,7 @@ def _is_timing(key: str) -> bool:
     return key in ("time", "steps_per_s") or key.startswith("time/")
 
 
-def _run_train_once(cmd: _TrainCommand, checkout: _Checkout) -> dict:
+def _run_train_once(cmd: _TrainCommand, checkout: Checkout) -> dict:
     from commnav.policies.train_log import read_train_log
 
     with tempfile.TemporaryDirectory(prefix="commnav-bench-train-ab-") as tmp:
@@ -362,7 +336,7 @@ def _weights_digest(path: Path) -> str:
     return h.hexdigest()
 
 
-def _alternate(cmd: _TrainCommand, checkouts: list[_Checkout], repeats: int, print_fn) -> dict:
+def _alternate(cmd: _TrainCommand, checkouts: list[Checkout], repeats: int, print_fn) -> dict:
     print_fn(
         f"  A/B, the whole `commnav train` command ({cmd.algo}, {cmd.steps:,} steps, the last "
         f"{cmd.updates} iterations timed from train_log.jsonl), {repeats} alternating run(s) per checkout:"

@@ -27,6 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
+from commnav.checkout import Checkout
 from commnav.scenes.config import (
     DOOR_WIDTH,
     GRID_RESOLUTION,
@@ -295,30 +296,8 @@ class BenchScenesError(ValueError):
     """Bad input to `bench_scenes`: the message names the problem and the fix."""
 
 
-@dataclass(frozen=True)
-class BuildCheckout:
-    """A CommNav checkout whose `commnav scenes build` is timed: its python and folder."""
-
-    label: str
-    python: str
-    root: Path
-
-    @classmethod
-    def this(cls) -> BuildCheckout:
-        return cls("this", sys.executable, Path(__file__).resolve().parent.parent)
-
-    @classmethod
-    def baseline(cls, path: Path | str) -> BuildCheckout:
-        root = Path(path).expanduser().resolve()
-        python = root / ".venv" / "bin" / "python"
-        if not (root / "commnav_cli").is_dir():
-            raise BenchScenesError(f"--baseline {path} is not a CommNav checkout (no commnav_cli/): pass one")
-        if not python.is_file():
-            raise BenchScenesError(
-                f"--baseline {path} has no .venv/bin/python: create one there with commnav installed "
-                "editable from that checkout (python -m venv .venv && .venv/bin/pip install -e .)"
-            )
-        return cls("baseline", str(python), root)
+class BuildCheckout(Checkout):
+    error = BenchScenesError
 
 
 @dataclass

@@ -52,6 +52,8 @@ from pathlib import Path
 
 import numpy as np
 
+from commnav.checkout import Checkout
+
 #: Steps run in each episode before it is timed (the house's caches start filling).
 DEFAULT_WARMUP_STEPS = 300
 #: Episodes (seeds, hence houses) one env is measured on.
@@ -511,18 +513,8 @@ class BenchEnvError(ValueError):
     """Bad input to `bench env`: the message names the problem and the fix."""
 
 
-def checkout_python(path) -> tuple[str, Path]:
-    """(python, root) of another CommNav checkout with its own .venv (commnav installed from it)."""
-    root = Path(path).resolve()
-    python = root / ".venv" / "bin" / "python"
-    if not (root / "commnav_cli").is_dir():
-        raise BenchEnvError(f"--baseline {path} is not a CommNav checkout (no commnav_cli/): pass one")
-    if not python.is_file():
-        raise BenchEnvError(
-            f"--baseline {path} has no .venv/bin/python: create one there with commnav installed editable "
-            "from that checkout (python -m venv .venv && .venv/bin/pip install -e .)"
-        )
-    return str(python), root
+class EnvCheckout(Checkout):
+    error = BenchEnvError
 
 
 def run_ab_measurement(python: str, root: Path, args: dict):
@@ -555,8 +547,7 @@ def bench_against(
     fresh process, alternating this / baseline per measurement and round so a load change hits both
     alike. Prints each checkout's mean steps/s and steps per CPU-second, the median of the per-round
     ratios (this / baseline) and the 1-minute load around each measurement."""
-    base_python, base_root = checkout_python(baseline)
-    this = (sys.executable, Path(__file__).resolve().parent.parent)
+    this, base = EnvCheckout.this(), EnvCheckout.baseline(baseline)
     cores = os.cpu_count() or 1
     vec_steps = max(50, _window(steps, warmup, 1500)[1] // 4)  # (as bench env's own vector rows)
     common = {"backend": backend, "scenes": str(scenes_root), "houses": houses, "warmup": warmup, "seed": 0}
@@ -581,12 +572,14 @@ def bench_against(
     for _ in range(rounds):
         for label, args in what.items():
             runs[label]["load"].append(_load_value())
-            for side, (python, root) in (("this", this), ("baseline", (base_python, base_root))):
-                runs[label][side].append(run_ab_measurement(python, root, {**common, **args}))
+            for side, checkout in (("this", this), ("baseline", base)):
+                runs[label][side].append(
+                    run_ab_measurement(checkout.python, checkout.root, {**common, **args})
+                )
             runs[label]["load"].append(_load_value())
     out = {}
     print_fn(
-        f"A/B: this checkout vs {base_root} ({rounds} alternating rounds, a fresh process per run); "
+        f"A/B: this checkout vs {base.root} ({rounds} alternating rounds, a fresh process per run); "
         "ratio = median over rounds of this / baseline"
     )
     plain = runs[next(k for k, a in what.items() if a["what"] == "vector" and not a["main_block"])]
@@ -679,7 +672,7 @@ def bench_env(
     if num_envs < 1 or steps < 1 or rounds < 1:
         raise ValueError(f"--num-envs, --steps and --rounds must be >= 1 (got {num_envs}, {steps}, {rounds})")
     if baseline is not None:
-        checkout_python(baseline)  # a bad --baseline fails before anything runs
+        EnvCheckout.baseline(baseline)  # a bad --baseline fails before anything runs
     backends = tuple(dict.fromkeys((*backends, REFERENCE_BACKEND)))  # the reference is always there
     main = backends[0]
     if "gl" in backends:

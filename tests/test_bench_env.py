@@ -13,11 +13,11 @@ ROOT = Path(bench.__file__).resolve().parent.parent
 
 def test_a_baseline_that_is_no_checkout_or_has_no_venv_is_a_one_line_error(tmp_path):
     with pytest.raises(bench.BenchEnvError, match="is not a CommNav checkout") as e:
-        bench.checkout_python(tmp_path)
+        bench.EnvCheckout.baseline(tmp_path)
     assert "\n" not in str(e.value)
     (tmp_path / "commnav_cli").mkdir()
     with pytest.raises(bench.BenchEnvError, match=r"has no \.venv/bin/python: create one there"):
-        bench.checkout_python(tmp_path)
+        bench.EnvCheckout.baseline(tmp_path)
     with pytest.raises(bench.BenchEnvError, match="has no .venv"):  # before any measurement runs
         bench.bench_env(baseline=tmp_path, scenes_root=tmp_path)
 
