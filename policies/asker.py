@@ -33,7 +33,7 @@ import math
 import numpy as np
 
 from commnav.policies.base import MapView, drive_towards, face_and_hold
-from commnav.policies.scripted import ExplorerPolicy, avoid_bystanders, nearest_free_point
+from commnav.policies.scripted import ExplorerPolicy, avoid_bystanders, carry_along, nearest_free_point
 from commnav.tasks.config import TaskConfig
 from commnav.tasks.env_spec import COMM, GPS_COMPASS, HUMANS, TARGET_IDENTIFIED
 from commnav.tasks.frames import rotate_from_frame, to_world_xy
@@ -125,22 +125,6 @@ class TargetBelief:
         if moved:
             self.reached = False
         return True
-
-
-def carry_along(navgrid, start: np.ndarray, heading: np.ndarray, length: float, step: float = 0.1):
-    """`start` moved `length` metres along `heading`, stopped before the first non-free cell (people turn
-    at walls: the free point before the wall is the better guess)."""
-    start = np.asarray(start, dtype=np.float64)
-    norm = float(np.hypot(*heading))
-    if norm == 0 or length <= 0:
-        return start
-    steps = np.arange(1, int(length / step) + 1) * step
-    if len(steps) == 0:
-        return start
-    points = start + steps[:, None] * (np.asarray(heading, dtype=np.float64) / norm)
-    blocked = np.flatnonzero(~navgrid.is_free(points))
-    last = len(points) if len(blocked) == 0 else blocked[0]
-    return start if last == 0 else points[last - 1]
 
 
 def threat(rel: np.ndarray, vel: np.ndarray) -> bool:
@@ -242,7 +226,8 @@ class AskerPolicy(ExplorerPolicy):
         seen_at = self._snap(to_world_xy(*msg[L["x_l"]][:2], speaker))
         heading = np.array(rotate_from_frame(*msg[L["x_d"]][:2], speaker[2]))
         carry = min(x_t * self.walk_per_step, MESSAGE_CARRY_MAX)
-        point = carry_along(self.map_view.navgrid, seen_at, heading, carry)
+        f64 = np.float64
+        point = carry_along(self.map_view.navgrid, np.asarray(seen_at, f64), heading, carry, dtype=f64)
         if self.belief.offer(point, self.step - int(x_t), from_message=True):
             self._search_around(self.belief.point)
 
@@ -338,8 +323,10 @@ class AskerPolicy(ExplorerPolicy):
             return
         vel = self.tracker.vel[k]
         speed = float(np.hypot(*vel))
-        start = self._snap(self.tracker.pos[k])
-        point = carry_along(self.map_view.navgrid, start, vel, speed * self.dt * OWN_CARRY_MAX_STEPS)
+        start = np.asarray(self._snap(self.tracker.pos[k]), dtype=np.float64)
+        point = carry_along(
+            self.map_view.navgrid, start, vel, speed * self.dt * OWN_CARRY_MAX_STEPS, dtype=np.float64
+        )
         self.belief.offer(point, int(self.tracker.last_seen[k]), from_message=False)
         self.belief.reached = False
         self._search_around(self.belief.point)

@@ -64,6 +64,24 @@ FRONTIER_CANDIDATES = 8
 SNAP_REACH_CELLS = SNAP_DISTANCE_CELLS + 2 * CORNER_INSET_CELLS
 
 
+def carry_along(navgrid, start, heading, length: float, step: float = CARRY_STEP, dtype=None) -> np.ndarray:
+    """The dead reckoning of docs/TASK.md §6 (last seen + direction x time x speed): `start` moved `length`
+    metres along `heading`, stopped before the first non-free cell (people turn at walls: the free point
+    before the wall is the better guess). The march direction is `heading` / |heading| in `dtype` (default:
+    heading's own); `start` is returned as given when it does not move. The explorer-comm marches in
+    float32, the asker in float64: their committed results depend on it."""
+    norm = float(np.hypot(*heading))
+    if norm == 0 or length <= 0:
+        return start
+    steps = np.arange(1, int(length / step) + 1) * step
+    if len(steps) == 0:
+        return start
+    points = start + steps[:, None] * (np.asarray(heading, dtype=dtype) / norm)
+    blocked = np.flatnonzero(~navgrid.is_free(points))
+    last = len(points) if len(blocked) == 0 else blocked[0]
+    return start if last == 0 else points[last - 1]
+
+
 def follow_setpoint(cfg: TaskConfig) -> tuple[float, float]:
     """(distance, tolerance) the follow controller holds: the middle of the task's `follow_band` (docs/
     TASK.md §9), so `--set follow_band=...` moves the scripted policies with the success test."""
@@ -318,25 +336,10 @@ class ExplorerPolicy(Policy):
         x_d = msg[L["x_d"]]
         seen_at = self._snap(to_world_xy(*x_l[:2], speaker))
         heading = np.array(rotate_from_frame(x_d[0], x_d[1], speaker[2]))
-        self.estimate = self._carry_forward(
-            seen_at, heading, x_t * self.cfg.walking_speed * self.cfg.control_timestep
+        self.estimate = carry_along(
+            self.map_view.navgrid, seen_at, heading, x_t * self.cfg.walking_speed * self.cfg.control_timestep
         )
         self.anchor = self.estimate
-
-    def _carry_forward(self, start: np.ndarray, heading: np.ndarray, length: float) -> np.ndarray:
-        """The dead reckoning of docs/TASK.md §6 (last seen + direction x time x speed), stopped at the
-        first wall: people turn at walls, so the free point before the wall is the better guess."""
-        norm = float(np.hypot(*heading))
-        if norm == 0 or length <= 0:
-            return start
-        steps = np.arange(1, int(length / CARRY_STEP) + 1) * CARRY_STEP
-        if len(steps) == 0:
-            return start
-        points = start + steps[:, None] * (heading / norm)
-        free = self.map_view.navgrid.is_free(points)
-        blocked = np.flatnonzero(~free)
-        last = len(points) if len(blocked) == 0 else blocked[0]
-        return start if last == 0 else points[last - 1]
 
     def _snap(self, xy: np.ndarray) -> np.ndarray:
         """Nearest free point: a dead-reckoned estimate may fall inside a wall or outside the house."""

@@ -13,12 +13,12 @@ from commnav.policies.asker import (
     AskerPolicy,
     PersonTracker,
     TargetBelief,
-    carry_along,
     keep_clear,
     threat,
     yield_to,
 )
 from commnav.policies.base import MapView
+from commnav.policies.scripted import carry_along
 from commnav.scenes.navgrid import NavGrid
 from commnav.tasks.comm import message_layout
 from commnav.tasks.config import TaskConfig
