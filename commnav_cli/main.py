@@ -481,6 +481,41 @@ def compare_cmd(
     typer.echo(md)
 
 
+@app.command("results")
+@user_errors
+def results_cmd(
+    manifest: Path = typer.Option(
+        None, help="the tables (docs/RESULTS_TOOL.md; default docs/results/results.toml)"
+    ),
+    out: Path = typer.Option(
+        None, help="the markdown file to fill, its .json beside (default docs/results/RESULTS.md)"
+    ),
+    check: bool = typer.Option(False, "--check", help="write nothing; exit 1 when the files are stale"),
+    print_commands: bool = typer.Option(
+        False, "--print-commands", help="print the commands that produce every run, in order (pipe to bash)"
+    ),
+):
+    """The paper-style tables regenerated from committed per-episode files: fills each table's block
+    (`<!-- results:ID -->` ... `<!-- /results:ID -->`) of the markdown file, leaving the prose as it is,
+    and writes every number to the .json beside it."""
+    from commnav.eval import results
+
+    manifest = manifest or results.DEFAULT_MANIFEST
+    out = out or results.DEFAULT_OUT
+    if print_commands:
+        typer.echo("\n".join(results.commands(manifest)))
+    elif check:
+        stale = results.check_results(manifest, out)
+        if stale:
+            typer.echo(f"stale: {stale}", err=True)
+            raise typer.Exit(1)
+        typer.echo(f"{out} and {results.json_path(out)} are up to date")
+    else:
+        done = results.build_results(manifest, out)
+        verb = "created" if done["created"] else "filled"
+        typer.echo(f"{verb} {done['tables']} table(s) in {done['markdown']}; every number in {done['json']}")
+
+
 @app.command("report")
 @user_errors
 def report_cmd(
