@@ -7,7 +7,7 @@ STAMP := $(VENV)/.installed-$(shell cat pyproject.toml | cksum | cut -d' ' -f1)
 export MUJOCO_GL ?= egl
 export PYOPENGL_PLATFORM ?= egl
 
-.PHONY: setup demo test lint bench results clean
+.PHONY: setup demo test lint bench results results-from-scratch results-scripted clean
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -40,10 +40,22 @@ bench: setup
 	$(VENV)/bin/commnav bench geodesic
 	$(VENV)/bin/commnav bench env
 
+# The tables of docs/results/RESULTS.md regenerated from the committed per-episode files (seconds), by
+# the manifest docs/results/results.toml (docs/RESULTS_TOOL.md).
+results: setup
+	$(VENV)/bin/commnav results
+
+# Every run of the manifest from scratch (its commands, in order: hours), then the tables.
+results-from-scratch: setup
+	mkdir -p runs
+	$(VENV)/bin/commnav results --print-commands > runs/results_commands.sh
+	PATH="$(abspath $(VENV))/bin:$$PATH" bash -e runs/results_commands.sh
+	$(VENV)/bin/commnav results
+
 # The first numbers (docs/results/scripted.md): 4 scripted policies x (2 humans; 3 humans at full and
 # half speed) on the 400 test episodes, then the paper-style report.
 SCRIPTED_POLICIES := oracle explorer explorer-comm random
-results: setup
+results-scripted: setup
 	$(VENV)/bin/commnav scenes build
 	for p in $(SCRIPTED_POLICIES); do \
 	  $(VENV)/bin/commnav eval --policy $$p --episodes 400 --workers 2 --out runs/scripted/$$p-h2 || exit 1; \
