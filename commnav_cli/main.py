@@ -495,9 +495,9 @@ def results_cmd(
         False, "--print-commands", help="print the commands that produce every run, in order (pipe to bash)"
     ),
 ):
-    """The paper-style tables regenerated from committed per-episode files: fills each table's block
-    (`<!-- results:ID -->` ... `<!-- /results:ID -->`) of the markdown file, leaving the prose as it is,
-    and writes every number to the .json beside it."""
+    """The paper-style tables regenerated from committed per-episode files, by a manifest: fills each
+    table's marked block of the markdown file, leaving the prose as it is, and writes every number to the
+    .json beside it (docs/RESULTS_TOOL.md)."""
     from commnav.eval import results
 
     manifest = manifest or results.DEFAULT_MANIFEST
