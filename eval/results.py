@@ -232,7 +232,9 @@ def load_manifest(path: Path | str) -> Manifest:
     if not isinstance(root, str):
         raise ResultsError(f"manifest {path}: root must be a folder path relative to the manifest")
     commands = _strings(str(path), spec["commands"], "commands") if "commands" in spec else ()
-    return Manifest(path=path, root=path.parent / root, tables=parsed, commands=commands)
+    # normpath: errors name "docs/results/x", not "docs/results/../../docs/results/x".
+    root = Path(os.path.normpath(path.parent / root))
+    return Manifest(path=path, root=root, tables=parsed, commands=commands)
 
 
 # --- reading a run ---------------------------------------------------------------------------------------
@@ -240,10 +242,13 @@ def _read_episodes_csv(table: Path, needed: tuple[str, ...]) -> list[dict]:
     """The rows of an episodes.csv, each checked whole: a file cut short or corrupt is an error, never a
     run with fewer episodes or undefined values."""
     fix = "restore it from git or rerun its evaluation"
-    text = table.read_text()
+    try:
+        text = table.read_text()
+        records = list(csv.reader(io.StringIO(text)))
+    except (UnicodeDecodeError, csv.Error) as e:
+        raise ResultsError(f"{table} is not a readable csv file ({e}): {fix}") from None
     if not text.endswith("\n"):
         raise ResultsError(f"{table} does not end with a newline (cut short): {fix}")
-    records = list(csv.reader(io.StringIO(text)))
     if not records or not records[0]:
         raise ResultsError(f"{table} is empty: {fix}")
     header = records[0]

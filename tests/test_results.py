@@ -241,6 +241,10 @@ ERRORS = {
         lambda d: _set(d / "runs/asker/episodes.csv", ",1500,", "\n"),
         r"asker/episodes.csv line \d+ has \d+ fields, the header 36",
     ),
+    "not text": (
+        lambda d: (d / "runs/asker/episodes.csv").write_bytes(b"seed,\xff\xfe\n"),
+        r"asker/episodes.csv is not a readable csv file \(.*codec.*\): restore it from git",
+    ),
     "corrupt value": (
         lambda d: _edit_csv(d / "runs/student-msg/episodes.csv", 4, "ES", "yes"),
         r"student-msg/episodes.csv line 5: ES = 'yes' is not a number",
