@@ -15,6 +15,12 @@ Encoder (`NetConfig.encoder`): `scan` (CPU default) = the env's obs_mode "scan" 
 images (obs_mode "depth"), as in the paper. Core: GRU (default, 128) or LSTM. Head: Gaussian with a
 state-independent learned log-std (init -1) and a critic.
 
+Privileged critic (training only; PPO's ``--ppo critic=privileged``, docs/TRAINING_SETTINGS.md):
+:meth:`ActorCritic.use_privileged_critic` adds :class:`PrivilegedCritic`, a separate value head on the
+core's output (detached) plus the true state (`target_pose`, `target_identified`, each human's current
+relative position from `humans_history`). The actor never reads those keys; the head's weights are
+training state only (:func:`deployed_weights` drops them from every exported or loaded policy).
+
 Fusion: the base features go through one linear layer to the core's input width; each extra branch
 ends in a linear layer to that same width whose output is *added* before the nonlinearity. Adding (not
 concatenating) is what lets `commnav finetune` bolt the COMM branch onto a trained `ddppo` with its last
@@ -38,7 +44,16 @@ import torch.nn.functional as F
 from torch import nn
 
 from commnav.tasks import comm as comm_lib
-from commnav.tasks.env_spec import COMM, DEPTH, DETECTOR, HUMANS_HISTORY, SCAN_DEPTH, SCAN_DETECTOR
+from commnav.tasks.env_spec import (
+    COMM,
+    DEPTH,
+    DETECTOR,
+    HUMANS_HISTORY,
+    SCAN_DEPTH,
+    SCAN_DETECTOR,
+    TARGET_IDENTIFIED,
+    TARGET_POSE,
+)
 from commnav.tasks.frames import relative_pose_floats, to_world_xy
 
 __all__ = [
@@ -48,7 +63,10 @@ __all__ = [
     "ActorCritic",
     "CommFeature",
     "NetConfig",
+    "PRIVILEGED_CRITIC_KEYS",
+    "PrivilegedCritic",
     "build_actor_critic",
+    "deployed_weights",
     "env_requirements",
     "obs_keys",
     "obs_to_tensors",
@@ -72,6 +90,10 @@ COMM_ESTIMATE_DIM = 4
 DIST_SCALE = 0.2  # 1 / 5 m
 AGE_SCALE = 0.01  # 1 / 100 steps
 AGE_CLIP = 5.0  # ages beyond 500 steps all look "old"
+#: The observation keys the privileged critic reads beyond the actor's (the "target_pose" grant).
+PRIVILEGED_CRITIC_KEYS = (TARGET_POSE, HUMANS_HISTORY)
+#: The state-dict prefix of the privileged critic's weights (training state, never deployed).
+PRIVILEGED_CRITIC_PREFIX = "privileged_critic."
 
 
 @dataclass(frozen=True)
@@ -286,6 +308,49 @@ class CommEstimateBranch(_Branch):
         return self.net(x)
 
 
+class PrivilegedCritic(nn.Module):
+    """The value from the core's output and the true state (asymmetric actor-critic, Pinto et al. 2018):
+    the target's relative pose (distance, cos/sin bearing, cos/sin relative heading) and whether it is
+    identified, and each human's current relative position (distance, cos/sin bearing) through a shared
+    per-human MLP, max-pooled (the nearest / most threatening person dominates the risk)."""
+
+    #: Inputs per human and of the target (module doc of this class).
+    HUMAN_FEATURES, TARGET_FEATURES = 3, 6
+
+    def __init__(self, hidden: int, embed: int):
+        super().__init__()
+        self.embed = embed
+        self.humans = _mlp([self.HUMAN_FEATURES, embed, embed])
+        self.head = nn.Sequential(_mlp([hidden + self.TARGET_FEATURES + embed, embed]), nn.Linear(embed, 1))
+        nn.init.orthogonal_(self.head[-1].weight, 1.0)  # as the shared critic's (CleanRL's gain 1)
+        nn.init.zeros_(self.head[-1].bias)
+
+    @staticmethod
+    def _polar(xy: torch.Tensor) -> torch.Tensor:
+        """(..., 2) robot-frame offsets -> (..., 3): scaled distance, cos and sin of the bearing."""
+        bearing = torch.atan2(xy[..., 1], xy[..., 0])
+        dist = torch.linalg.vector_norm(xy, dim=-1)
+        return torch.stack([dist * DIST_SCALE, torch.cos(bearing), torch.sin(bearing)], dim=-1)
+
+    def forward(self, core_out: torch.Tensor, obs: dict[str, torch.Tensor]) -> torch.Tensor:
+        """``core_out`` (..., H) and the obs of the same leading shape -> the value (...)."""
+        target = obs[TARGET_POSE]  # (..., 3): dx, dy, dyaw in the robot frame
+        heading = target[..., 2:3]
+        x = [core_out, self._polar(target[..., :2]), torch.cos(heading), torch.sin(heading)]
+        x.append(obs[TARGET_IDENTIFIED])
+        now = obs[HUMANS_HISTORY][..., -1, :2]  # (..., K, 2): the newest frame (oldest first)
+        if now.shape[-2] == 0:  # no humans: nothing to pool
+            x.append(core_out.new_zeros((*core_out.shape[:-1], self.embed)))
+        else:
+            x.append(self.humans(self._polar(now)).amax(dim=-2))
+        return self.head(torch.cat(x, dim=-1)).squeeze(-1)
+
+
+def deployed_weights(state_dict: dict) -> dict:
+    """A policy's weights without the training-only privileged critic (what eval and finetune load)."""
+    return {k: v for k, v in state_dict.items() if not k.startswith(PRIVILEGED_CRITIC_PREFIX)}
+
+
 # --- the actor-critic ----------------------------------------------------------------------------------
 class ActorCritic(nn.Module):
     """Encoder + branches -> recurrent core -> Gaussian head (learned log-std) and critic.
@@ -327,6 +392,8 @@ class ActorCritic(nn.Module):
         self.actor = nn.Linear(H, 2)
         self.critic = nn.Linear(H, 1)
         self.log_std = nn.Parameter(torch.full((2,), float(net_cfg.log_std_init)))
+        #: Training only (PPO's critic=privileged): see use_privileged_critic.
+        self.privileged_critic: PrivilegedCritic | None = None
         # Small initial actions and values (CleanRL's layer_init gains for the heads).
         nn.init.orthogonal_(self.actor.weight, 0.01)
         nn.init.zeros_(self.actor.bias)
@@ -340,6 +407,34 @@ class ActorCritic(nn.Module):
 
     def zero_init_branch(self, name: str) -> None:
         self.branches[name].zero_init()
+
+    def use_privileged_critic(self, seed: int) -> None:
+        """Compute the value with a fresh :class:`PrivilegedCritic` (training only; a no-op if it has one).
+
+        Its weights are drawn from ``seed`` alone (the caller's RNG is left as it was), the shared
+        critic head is frozen (it no longer computes the value), and ``keys`` grows by the privileged
+        observations, which only the new head reads. The head sees the core's output detached: the
+        value loss then never moves the actor's weights (the deployed network), so a warm-started
+        student changes by the policy loss alone, and the critic's ~100x larger gradients cannot pull
+        the shared features towards what predicts the value *given* the privileged state."""
+        if self.privileged_critic is not None:
+            return
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(seed)
+            head = PrivilegedCritic(self.net_cfg.hidden, self.net_cfg.embed)
+        self.privileged_critic = head.to(self.log_std.device)
+        self.critic.requires_grad_(False)
+        self.keys = (*self.keys, *(k for k in PRIVILEGED_CRITIC_KEYS if k not in self.keys))
+
+    def value_head(self) -> nn.Module:
+        """The module whose weights fit the value (PPO's critic warm-up trains only these)."""
+        return self.critic if self.privileged_critic is None else self.privileged_critic
+
+    def value(self, core_out: torch.Tensor, obs: dict[str, torch.Tensor]) -> torch.Tensor:
+        """The critic's value of the core outputs (..., H); the privileged head also reads ``obs``."""
+        if self.privileged_critic is None:
+            return self.critic(core_out).squeeze(-1)
+        return self.privileged_critic(core_out.detach(), obs)
 
     # --- pieces ---
     def initial_state(self, n: int) -> torch.Tensor:
@@ -383,7 +478,7 @@ class ActorCritic(nn.Module):
         x = self.features(obs)
         out, s = self.rnn(x.unsqueeze(0), self._to_rnn(state * keep))
         out = out.squeeze(0)
-        return self.actor(out), self.critic(out).squeeze(-1), self._from_rnn(s), out
+        return self.actor(out), self.value(out, obs), self._from_rnn(s), out
 
     def act(self, obs_t, state, episode_start, deterministic: bool = False):
         """-> (action (N, 2), logp (N,), value (N,), new state). The action is unclipped (the env
@@ -417,7 +512,7 @@ class ActorCritic(nn.Module):
         """-> (logp (T, N), entropy (T, N), value (T, N)) for recurrent minibatches."""
         out = self.core_sequence(obs_seq, state0, episode_starts_seq)
         dist = self._dist(out)
-        return dist.log_prob(actions_seq).sum(-1), dist.entropy().sum(-1), self.critic(out).squeeze(-1)
+        return dist.log_prob(actions_seq).sum(-1), dist.entropy().sum(-1), self.value(out, obs_seq)
 
     def action_mean_sequence(self, obs_seq, state0, episode_starts_seq) -> torch.Tensor:
         """The Gaussian means (T, N, 2) over a sequence (DAgger's loss)."""

@@ -35,6 +35,12 @@ running std of the return (``norm_reward``: CommNav's returns are ~20x Habitat P
 max_grad_norm 0.2 the critic's gradient crowded out the actor's), advantages normalised over the
 rollout (Habitat's ``use_normalized_advantage`` is off by default), and truncated episodes
 bootstrapped (Habitat treats the time limit as terminal).
+
+Options beyond plain PPO (off by default, docs/TRAINING_SETTINGS.md): ``critic="privileged"``, an
+asymmetric actor-critic whose value head also reads the true state (policies/nets.py
+``PrivilegedCritic``; the envs must give the privileged observations), and ``ttc_coef`` > 0, a
+time-to-collision potential added to the rewards in the env workers (policies/shaping.py; the log's
+``reward_mean`` and ``ep_return`` stay the env's own rewards, ``shaping_mean`` is the added term).
 """
 
 from __future__ import annotations
@@ -61,8 +67,10 @@ from commnav.policies.checkpoint import (
 )
 from commnav.policies.distributed import Dist, seed_all, sync_seed
 from commnav.policies.divergence import DivergenceGuard, TrainingDiverged
+from commnav.policies.shaping import SHAPING_INFO_KEY, shaped_env_fns
 from commnav.policies.train_log import TrainLog
 from commnav.policies.train_loop import run_loop
+from commnav.tasks.env_spec import PRIVILEGED_OBS_KEYS
 from commnav.tasks.vector import FINAL_METRICS_KEY
 
 __all__ = [
@@ -80,6 +88,9 @@ LAST_CHECKPOINT = "last.pt"
 #: episode's length and undiscounted return.
 EPISODE_METRICS = ("S", "SPS", "F", "CR", "ES", "ep_steps", "ep_return")
 
+
+#: The value heads `--ppo critic` chooses from (policies/nets.py).
+CRITICS = ("shared", "privileged")
 
 #: PPOArgs fields that are run-level flags; the others are given as `--ppo KEY=VALUE`.
 PPO_RUN_FLAGS = {
@@ -168,6 +179,16 @@ class PPOArgs:
     """Episodes in the running means of S, ES ... that the log and the progress bar show."""
     info_keys: tuple[str, ...] = field(default=())
     """Extra per-step info keys to ask the vector env for (PPO itself needs none)."""
+    critic: str = "shared"
+    """shared: the value head on the core, as the actor's features | privileged: a separate head on the
+    detached core output plus the true state (target pose and identification, each human's relative
+    position; policies/nets.py PrivilegedCritic), training only: the envs must give the privileged
+    observations (commnav train builds them so); the exported policy has no such head and needs none."""
+    ttc_coef: float = 0.0
+    """Weight C of the time-to-collision shaping potential phi = -C * sum_i max(0, 1 - ttc_i / T), added
+    as gamma * phi(s') - phi(s) to the training rewards (policies/shaping.py; 0 = off)."""
+    ttc_horizon: float = 2.0
+    """T of the shaping potential, seconds: a person closer in time to collision than this counts."""
 
     def __post_init__(self) -> None:
         positive = ("total_steps", "num_envs", "workers", "rollout", "epochs", "minibatches", "save_every")
@@ -188,6 +209,12 @@ class PPOArgs:
             )
         if self.vector_mode not in ("processes", "threads", "sync"):
             raise ValueError(f"--ppo vector_mode={self.vector_mode!r}: choose processes, threads or sync")
+        if self.critic not in CRITICS:
+            raise ValueError(f"--ppo critic={self.critic!r}: choose {' or '.join(CRITICS)}")
+        if not (math.isfinite(self.ttc_coef) and self.ttc_coef >= 0):
+            raise ValueError(f"--ppo ttc_coef must be >= 0 (got {self.ttc_coef}; 0 turns the shaping off)")
+        if not (math.isfinite(self.ttc_horizon) and self.ttc_horizon > 0):
+            raise ValueError(f"--ppo ttc_horizon must be > 0 seconds (got {self.ttc_horizon})")
         self.info_keys = tuple(self.info_keys)
 
     def to_dict(self) -> dict:
@@ -237,13 +264,27 @@ def make_envs(env_fns: Sequence[Callable], args: PPOArgs, seed: int):
     final_obs, reset(seed=s) seeding env i with s + i)."""
     from commnav.tasks.vector import make_vector_env
 
+    shaping = (SHAPING_INFO_KEY,) if args.ttc_coef > 0 and SHAPING_INFO_KEY not in args.info_keys else ()
     return make_vector_env(
         env_fns=list(env_fns),
         mode=args.vector_mode,
         workers=min(args.workers, len(env_fns)) if args.vector_mode == "processes" else None,
-        info_keys=args.info_keys,
+        info_keys=args.info_keys + shaping,
         seed=seed,
     )
+
+
+def _shaping_terms(infos: dict, done: np.ndarray) -> np.ndarray:
+    """The shaping term each env's reward of this step holds (an ended episode's is in its final_info:
+    the step's own info is the next episode's first)."""
+    n = len(done)
+    if SHAPING_INFO_KEY in infos:
+        out = np.where(infos["_" + SHAPING_INFO_KEY], infos[SHAPING_INFO_KEY], 0.0).astype(np.float64)
+    else:
+        out = np.zeros(n)
+    for i in np.flatnonzero(done):
+        out[i] = float((infos["final_info"][i] or {}).get(SHAPING_INFO_KEY, 0.0))
+    return out
 
 
 def _obs_tensors(model: nn.Module, obs: dict, device: torch.device) -> dict[str, torch.Tensor]:
@@ -344,6 +385,7 @@ def run_ppo(
         stage.last,
         "lower --ppo lr (or --ppo max_grad_norm) and start again (another --out, or --force)",
     )
+    make_env_fns = shaped_env_fns(make_env_fns, args.ttc_coef, args.ttc_horizon, args.gamma)
     stage.envs = make_envs(make_env_fns, args, sync_seed(args.seed, dist.rank, stage.update_index))
     # One bar per run: a caller running several phases (train.py: DAgger, then PPO) opened it already.
     bar = log.progress(args.total_steps) if log is not None and not log.in_progress else _null()
@@ -374,6 +416,12 @@ class PPOStage:
     def __init__(self, args: PPOArgs, model: nn.Module, run_dir: Path, dist: Dist, config: dict | None):
         self.args, self.model, self.dist = args, model, dist
         self.device = dist.device
+        if args.critic == "privileged":
+            if not hasattr(model, "use_privileged_critic"):
+                raise ValueError(
+                    f"--ppo critic=privileged needs a policies.nets.ActorCritic, not {type(model).__name__}"
+                )
+            model.use_privileged_critic(args.seed)  # before the optimiser: it trains the new head too
         model.to(self.device)
         self.steps_per_iteration = args.rollout * args.num_envs * dist.world_size
         self.optimizer = torch.optim.Adam(model.parameters(), lr=args.lr, eps=args.adam_eps)
@@ -430,7 +478,7 @@ class PPOStage:
             dist.broadcast_module(model)
             if self.anchor is not None:
                 self.anchor.load_state_dict(model.state_dict())
-        self.critic_params = list(model.critic.parameters())
+        self.critic_params = list(model.value_head().parameters())
         self.critic_opt = torch.optim.Adam(self.critic_params, lr=args.lr, eps=args.adam_eps)
 
     # --- sync point: re-seed and reset everything (module doc) ---
@@ -438,6 +486,12 @@ class PPOStage:
         seed = sync_seed(self.args.seed, self.dist.rank, update)
         seed_all(seed)
         self.next_obs, _ = self.envs.reset(seed=seed)
+        missing = [k for k in PRIVILEGED_OBS_KEYS if k not in self.next_obs]
+        if self.args.critic == "privileged" and missing:
+            raise ValueError(
+                f"--ppo critic=privileged reads {', '.join(missing)}, which the training envs do not give: "
+                "build them with privileged=True (commnav train / finetune do)"
+            )
         N = self.args.num_envs
         self.state = self.model.initial_state(N)
         self.next_start = torch.ones(N, dtype=torch.bool, device=self.device)
@@ -479,8 +533,14 @@ class PPOStage:
         """Rewards, time-limit bootstraps and finished episodes of one step into the rollout."""
         args, model, device, buf = self.args, self.model, self.device, ro.buf
         reward_np = np.asarray(reward, dtype=np.float32)
-        self.returns_run += reward_np
-        ro.reward_sum += float(reward_np.sum())
+        done = np.asarray(terminated) | np.asarray(truncated)
+        env_reward = reward_np
+        if args.ttc_coef > 0:  # the log shows the env's own rewards; PPO learns from the shaped ones
+            shaping = _shaping_terms(infos, done)
+            ro.shaping_sum += float(shaping.sum())
+            env_reward = reward_np - shaping
+        self.returns_run += env_reward
+        ro.reward_sum += float(env_reward.sum())
         bootstrap = np.flatnonzero(np.asarray(truncated) & ~np.asarray(terminated))
         if bootstrap.size:
             # A time limit is not a terminal state: add gamma * V(final obs) (SB3's fix).
@@ -500,7 +560,6 @@ class PPOStage:
         buf.rewards[t] = torch.as_tensor(reward_np, device=device)
         self.ret_acc = self.ret_acc * args.gamma + reward_np
         buf.returns_seen[t] = self.ret_acc
-        done = np.asarray(terminated) | np.asarray(truncated)
         for i in np.flatnonzero(done):
             fin = infos["final_info"][i] or {}
             metrics = dict(fin.get(FINAL_METRICS_KEY) or {})
@@ -649,6 +708,9 @@ class PPOStage:
                 **self.window.means(),
             }
         )
+        if args.ttc_coef > 0:
+            mean = ro.shaping_sum / (args.rollout * args.num_envs)
+            row["shaping_mean"] = dist.allreduce_mean({"s": mean})["s"]
         return row
 
     # --- checkpoint (rank 0 writes; every rank waits for it) ---
@@ -684,6 +746,7 @@ class _Rollout:
     buf: _Buffer | None = None
     finished: list = field(default_factory=list)
     reward_sum: float = 0.0  # the env's rewards, for the log
+    shaping_sum: float = 0.0  # the shaping terms added to them (ttc_coef > 0)
     reward_scale: float = 1.0
     t_env: float = 0.0
     t_inf: float = 0.0

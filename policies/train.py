@@ -44,6 +44,7 @@ from commnav.policies.dagger import (
 from commnav.policies.nets import (
     NetConfig,
     build_actor_critic,
+    deployed_weights,
     env_requirements,
     transfer_weights,
 )
@@ -334,7 +335,7 @@ def run_training(
             if ppo_steps:
                 start = ppo_last if resume and ppo_last.is_file() else None
                 last = run_ppo(
-                    settings.ppo, model, fns_no_teacher(spec, settings.num_envs), run_dir / "ppo", dist, log,
+                    settings.ppo, model, ppo_env_fns(spec, settings), run_dir / "ppo", dist, log,
                     start_checkpoint=start, config=meta,
                 )  # fmt: skip
     finally:
@@ -403,6 +404,14 @@ def fns_no_teacher(spec: TrainEnvSpec, n: int) -> list:
     return [replace(spec, teacher=None)] * n
 
 
+def ppo_env_fns(spec: TrainEnvSpec, settings: TrainSettings) -> list:
+    """PPO's training envs: no teacher; with ``--ppo critic=privileged`` the privileged observations too,
+    for the critic alone (the checkpoint's `env`, what eval builds, stays the policy's own)."""
+    if settings.ppo.critic == "privileged":
+        spec = replace(spec, privileged=True)
+    return fns_no_teacher(spec, settings.num_envs)
+
+
 def _cuda_dist(device: str):
     from commnav.policies.distributed import Dist
 
@@ -442,7 +451,7 @@ def export_policy(
     body = {
         "kind": CHECKPOINT_KIND,
         "config": config,
-        "model": {k: v.clone() for k, v in ck["model"].items()},
+        "model": {k: v.clone() for k, v in deployed_weights(ck["model"]).items()},
         "train_summary": {"env_steps": int(train_state.get("env_steps", 0)), "source": str(last)},
     }
     if comm_blob is None and "comm" in ck:
@@ -453,6 +462,8 @@ def export_policy(
 
 
 def load_policy_checkpoint(path: Path | str) -> dict:
+    """A policy checkpoint to use (eval, a finetune's source): its weights without a training-only
+    privileged critic (a PPO `last.pt` of `--ppo critic=privileged` holds one)."""
     ck = load_checkpoint(
         path, kind=CHECKPOINT_KIND, fix="train one with `commnav train` (or restore the file)"
     )
@@ -461,6 +472,7 @@ def load_policy_checkpoint(path: Path | str) -> dict:
             raise CheckpointError(
                 f"checkpoint {path} lacks config.{key}: it was not written by `commnav train`"
             )
+    ck["model"] = deployed_weights(ck["model"])
     return ck
 
 
