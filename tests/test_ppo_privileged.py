@@ -244,3 +244,12 @@ def _spaces(ck) -> dict:
     from commnav.policies.train import spaces_from_shapes
 
     return spaces_from_shapes(ck["config"]["obs_shapes"])
+
+
+def test_a_train_resume_that_changes_the_critic_is_refused_by_name():
+    from commnav.policies.settings import TrainSettings, resume_differences
+
+    saved = TrainSettings(bc_steps=0, ppo_steps=64)
+    ppo = PPOArgs(total_steps=64, num_envs=4, critic="privileged")
+    new = TrainSettings(bc_steps=0, ppo_steps=64, ppo=ppo)
+    assert resume_differences(saved, new) == ["--ppo critic 'shared' -> 'privileged'"]
