@@ -60,6 +60,7 @@ from commnav.tasks.env_spec import EnvSpec
 __all__ = [
     "TEACHERS",
     "MESSAGE_TEACHERS",
+    "CONTENT_BLIND_TEACHERS",
     "TEACHER_CHOICES",
     "CommFeatureWrapper",
     "DAggerArgs",
@@ -83,6 +84,10 @@ TEACHERS = {
 TEACHER_CHOICES = ("oracle", "explorer", "explorer-comm", "asker", "asker-masked")
 #: The teachers that read the bystanders' messages: they need a policy that trains with messages.
 MESSAGE_TEACHERS = ("explorer-comm", "asker", "asker-masked")
+#: Message teachers that zero every message before reading it: a student without messages (ddppo, sda)
+#: may learn from them; its training envs then carry the structured channel for the teacher alone (the
+#: messages change no one's motion: tasks/world.py, so the student's episodes are those of comm_mode "none").
+CONTENT_BLIND_TEACHERS = ("asker-masked",)
 CHECKPOINT_KIND = "policy"
 LAST = "last.pt"
 #: Episodes the running S / ES of the log average over.

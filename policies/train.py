@@ -34,6 +34,7 @@ import torch
 from commnav.policies.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from commnav.policies.dagger import (
     CHECKPOINT_KIND,
+    CONTENT_BLIND_TEACHERS,
     MESSAGE_TEACHERS,
     TEACHERS,
     DAggerArgs,
@@ -107,16 +108,20 @@ def _env_fns(
     message_mask="",
 ):
     req = env_requirements(policy, net_cfg)
-    if teacher in MESSAGE_TEACHERS and req["comm_mode"] == "none":
-        raise SettingError(
-            f"teacher {teacher!r} reads messages but {policy} trains without them: choose a policy with "
-            "messages (ddppo-int, comm, comm-l) or a teacher without (explorer)"
-        )
+    comm_mode = req["comm_mode"]
+    if teacher in MESSAGE_TEACHERS and comm_mode == "none":
+        if teacher not in CONTENT_BLIND_TEACHERS:
+            raise SettingError(
+                f"teacher {teacher!r} reads messages but {policy} trains without them: choose a policy with "
+                "messages (ddppo-int, comm, comm-l) or a teacher without (explorer, "
+                f"{', '.join(CONTENT_BLIND_TEACHERS)})"
+            )
+        comm_mode = "structured"  # the teacher's channel only: the student's keys have no message
     if message_mask and req["comm_mode"] == "none":
         raise SettingError(f"--message-mask masks messages, but {policy} trains without them")
     spec = TrainEnvSpec(
         obs_mode=req["obs_mode"],
-        comm_mode=req["comm_mode"],
+        comm_mode=comm_mode,
         privileged=req["privileged"],
         teacher=teacher,
         comm_checkpoint=str(comm_path) if comm_path else None,

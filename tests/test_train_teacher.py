@@ -69,3 +69,21 @@ def test_a_masked_twin_trains_from_the_asker_and_records_both(built_scenes_root,
     # a resume with another teacher would compute something else: refused, naming it
     r = CliRunner().invoke(app, [*args[:4], "explorer-comm", *args[5:], "--resume"])
     assert r.exit_code == 2 and "teacher" in r.output
+
+
+@pytest.mark.slow
+def test_a_student_without_messages_learns_from_the_content_blind_asker(built_scenes_root, tmp_path):
+    """asker-masked zeroes every message before reading it: a ddppo student may learn from it; the
+    training envs carry the channel for the teacher only, the checkpoint's env has no messages."""
+    out = tmp_path / "ddppo"
+    args = [
+        "train", "--policy", "ddppo", "--teacher", "asker-masked",
+        "--out", str(out), "--bc-steps", "16", "--hidden", "16", "--scenes", str(built_scenes_root),
+        "--num-envs", "2", "--workers", "1", "--bc-rollout", "8", "--bc-replay", "1", "--bc-epochs", "1",
+    ]  # fmt: skip
+    r = CliRunner().invoke(app, args)
+    assert r.exit_code == 0, r.output
+    config = load_checkpoint(out / "policy.pt", kind="policy")["config"]
+    assert config["teacher"] == "asker-masked"
+    assert config["env"]["comm_mode"] == "none"  # eval builds the student's own env
+    assert "comm" not in config["obs_shapes"]
