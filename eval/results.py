@@ -38,7 +38,7 @@ from commnav.fileio import atomic_write_bytes
 # The per-episode reading and pairing of `commnav compare`, so both commands agree to the last digit.
 from .aggregate import METRICS, TABLE_METRICS, metric_stats
 from .compare import _diff, _identity, _per_episode, paired_comparison
-from .formatting import HEADERS, fmt, fmt_ci, markdown_table
+from .formatting import HEADERS, fmt, markdown_table
 from .results_io import EPISODES_CSV, RESULTS_JSON, jsonable, load_results
 from .spec import PAPER_MASKS
 
@@ -396,11 +396,22 @@ def table_numbers(table: Table, root: Path) -> dict:
 
 
 # --- markdown --------------------------------------------------------------------------------------------
+def _spread(metric: str, x: float) -> str:
+    """A ± or a seed value in the mean's own decimals where those are coarser (S_steps: whole steps)."""
+    return fmt(metric, x) if metric == "S_steps" else fmt(metric, x, spread=True)
+
+
 def _cell(metric: str, st: dict) -> str:
-    """'mean over seeds ± seed sd [95% CI over episodes]'; '-' for the sd of one seed."""
-    sd = st["seed_std"]
-    spread = "-" if sd is None or math.isnan(sd) else fmt(metric, sd, spread=True)
-    return f"{fmt(metric, st['seed_mean'])} ± {spread} {fmt_ci(metric, st['ci95'])}"
+    """'mean over seeds ± half the 95% CI over episodes' (the paper's style of ±)."""
+    half = st["ci95_half"]
+    if half is None or math.isnan(half):
+        return fmt(metric, st["seed_mean"])
+    return f"{fmt(metric, st['seed_mean'])} ± {_spread(metric, half)}"
+
+
+def _seeds_cell(metric: str, st: dict) -> str:
+    """Each training seed's mean, 'a / b / c' (the seed spread, shown rather than summarised)."""
+    return " / ".join(_spread(metric, x) for x in st["seed_means"])
 
 
 def _paired_cell(metric: str, p: dict) -> str:
@@ -415,13 +426,14 @@ def _paper_cell(metric: str, paper: dict) -> str:
     if metric not in paper:
         return ""
     v = paper[metric]
-    return fmt(metric, v["value"]) + ("" if v["pm"] is None else f" ± {fmt(metric, v['pm'], spread=True)}")
+    return fmt(metric, v["value"]) + ("" if v["pm"] is None else f" ± {_spread(metric, v['pm'])}")
 
 
 def table_markdown(numbers: dict) -> str:
     metrics, paired, ref = numbers["metrics"], numbers["paired"], numbers["reference"]
     with_notes = any(r["mask"] or r["notes"] for r in numbers["rows"])
-    header = ["Method", "Recipe", "seeds", *(HEADERS.get(m, m) for m in metrics)]
+    seeds_of = numbers.get("seeds_metric", "ES") if "ES" in metrics else metrics[-1]
+    header = ["Method", "Recipe", "seeds", *(HEADERS.get(m, m) for m in metrics), f"{seeds_of} per seed"]
     header += [f"{HEADERS.get(m, m)} vs {ref}" for m in paired] + (["notes"] if with_notes else [])
     body = []
     for r in numbers["rows"]:
@@ -433,19 +445,20 @@ def table_markdown(numbers: dict) -> str:
                 r["recipe"],
                 str(r["n_seeds"]),
                 *(_cell(m, r["metrics"][m]) for m in metrics),
+                _seeds_cell(seeds_of, r["metrics"][seeds_of]),
                 *pair,
             ]
             + ([notes] if with_notes else [])
         )
         if r["paper"]:
             body.append(
-                ["↳ paper", "", "", *(_paper_cell(m, r["paper"]) for m in metrics), *([""] * len(paired))]
+                ["↳ paper", "", "", *(_paper_cell(m, r["paper"]) for m in metrics), "", *([""] * len(paired))]
                 + ([""] if with_notes else [])
             )
     legend = (
         f"{numbers['n_episodes']} episodes ({numbers['episodes']}), the same for every run. Cells: mean over "
-        "training seeds ± sd over the seeds' means ('-': one seed) [95% CI over episodes of the "
-        "seed-averaged episode values: Wilson for rates, normal otherwise]."
+        "training seeds ± half the 95% CI over episodes of the seed-averaged episode values (Wilson for "
+        f"rates, normal otherwise); '{seeds_of} per seed': each training seed's mean."
     )
     if paired:
         legend += (

@@ -72,7 +72,14 @@ def _expected(runs: list[Path], metric: str) -> dict:
         half = 1.96 * per_episode.std(ddof=1) / math.sqrt(n)
         ci = (mean - half, mean + half)
     sd = float(np.std(seed_means, ddof=1)) if len(runs) > 1 else None
-    return {"seed_mean": float(seed_means.mean()), "seed_std": sd, "mean": float(mean), "ci95": ci, "n": n}
+    return {
+        "seed_mean": float(seed_means.mean()),
+        "seed_means": [float(x) for x in seed_means],
+        "seed_std": sd,
+        "mean": float(mean),
+        "ci95": ci,
+        "n": n,
+    }
 
 
 def test_numbers_match_numpy_over_the_csv_files(data):
@@ -95,13 +102,15 @@ def test_numbers_match_numpy_over_the_csv_files(data):
                     assert st["seed_std"] == pytest.approx(want["seed_std"], abs=1e-12)
                 checked += 1
     assert checked == 3 * 7 + 2 * 2
-    # The cell as printed: mean over seeds ± their sd [CI]; one seed shows '-' for the sd.
+    # The cell as printed: mean over seeds ± half the CI over episodes, then each seed's mean.
     md = (data / "RESULTS.md").read_text()
     es = _expected([data / "runs/student-msg", data / "runs/student-testmasked"], "ES")
     lo, hi = es["ci95"]
-    assert f"| {es['seed_mean']:.2f} ± {es['seed_std']:.2f} [{lo:.2f}, {hi:.2f}] |" in md
+    seeds = " / ".join(f"{x:.2f}" for x in es["seed_means"])
+    assert f"| {es['seed_mean']:.2f} ± {(hi - lo) / 2:.2f} | {seeds} |" in md
     ex = _expected([data / "runs/explorer-comm"], "ES")
-    assert f"| {ex['seed_mean']:.2f} ± - [{ex['ci95'][0]:.2f}, {ex['ci95'][1]:.2f}] | reference |" in md
+    lo, hi = ex["ci95"]
+    assert f"| {ex['seed_mean']:.2f} ± {(hi - lo) / 2:.2f} | {ex['seed_means'][0]:.2f} | reference |" in md
 
 
 def test_an_undefined_value_is_left_out_of_its_episode_and_seed_means(data):
@@ -177,7 +186,9 @@ def test_check_is_red_on_a_stale_file_and_green_after_regenerating(data):
     args = ["results", "--manifest", str(data / "results.toml"), "--out", str(data / "RESULTS.md"), "--check"]
     assert runner.invoke(app, args).exit_code == 0
     md = data / "RESULTS.md"
-    md.write_text(md.read_text().replace("| 0.58 ± 0.00", "| 0.59 ± 0.00", 1))
+    stale_text = md.read_text().replace("| 0.58 ± 0.24", "| 0.59 ± 0.24", 1)
+    assert stale_text != md.read_text()
+    md.write_text(stale_text)
     stale = runner.invoke(app, args)
     assert stale.exit_code == 1
     lines = stale.stderr.strip().splitlines()
