@@ -242,11 +242,6 @@ def run_training(
     run_dir = Path(run_dir)
     settings, init_state, comm_blob = _resolve_source(settings, comm_blob)
     policy, net_cfg = settings.policy, settings.net
-    if policy in COMM_POLICIES and init_state is None:
-        raise ValueError(
-            f"policy {policy!r} reads a frozen COMM: train it with `commnav finetune --from CKPT --policy "
-            f"{policy}` (the paper's recipe; a trained ddppo is the start)"
-        )
     if run_dir.exists() and not run_dir.is_dir():
         raise ValueError(f"--out {run_dir} is a file: give a folder for the run")
     if run_dir.exists() and any(run_dir.iterdir()) and not (resume or force):

@@ -8,6 +8,7 @@ from typer.testing import CliRunner
 
 from commnav.policies.checkpoint import load_checkpoint
 from commnav.policies.dagger import TrainEnvSpec
+from commnav.policies.learned import LearnedPolicy
 from commnav.policies.settings import SettingError, TrainSettings, read_settings_file
 from commnav_cli.main import app
 
@@ -87,3 +88,19 @@ def test_a_student_without_messages_learns_from_the_content_blind_asker(built_sc
     assert config["teacher"] == "asker-masked"
     assert config["env"]["comm_mode"] == "none"  # eval builds the student's own env
     assert "comm" not in config["obs_shapes"]
+
+
+@pytest.mark.slow
+def test_comm_trains_from_step_0_with_the_frozen_comm(built_scenes_root, tmp_path):
+    """The paper's COMM (Train) of its Table IV: the COMM input from step 0 (not a fine-tune); the
+    checkpoint embeds the frozen COMM the input came from, so eval rebuilds it."""
+    out = tmp_path / "comm"
+    args = [
+        "train", "--policy", "comm", "--teacher", "asker",
+        "--out", str(out), "--bc-steps", "16", "--hidden", "16", "--scenes", str(built_scenes_root),
+        "--num-envs", "2", "--workers", "1", "--bc-rollout", "8", "--bc-replay", "1", "--bc-epochs", "1",
+    ]  # fmt: skip
+    r = CliRunner().invoke(app, args)
+    assert r.exit_code == 0, r.output
+    policy = LearnedPolicy.from_checkpoint(out / "policy.pt")
+    assert policy.name == "comm" and policy.feature is not None
