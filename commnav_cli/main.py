@@ -308,7 +308,11 @@ def eval_cmd(
     comm_mode: str = typer.Option(
         None, "--comm-mode", help="structured | language | none (default: the policy's)"
     ),
-    mask: str = typer.Option("", help="message components to ablate: x_h,x_t,x_l,x_d,x_p,x_p20,x_p50"),
+    mask: str = typer.Option(
+        None,
+        help="message components to ablate: x_h,x_t,x_l,x_d,x_p,x_p20,x_p50 (default: the mask a learned "
+        "policy was trained with, e.g. a masked-message twin's; --mask '' for none)",
+    ),
     verbaliser: str = VERBALISER_OPT,
     workers: int = typer.Option(2, help=f"{WORKERS_HELP}; 1 runs in this process"),
     record: int = typer.Option(0, help="write rerun recordings of K episodes"),

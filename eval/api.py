@@ -97,7 +97,7 @@ def evaluate(
     num_humans: int | None = None,
     human_speed: float | None = None,
     comm_mode: str | None = None,
-    mask: str = "",
+    mask: str | None = None,
     verbaliser: str | None = None,
     workers: int = 1,
     record: int = 0,
@@ -115,6 +115,9 @@ def evaluate(
     picks for `scenes_root` (the shipped benchmark set on the default houses; a set built beside your
     own houses otherwise) and write the results into `out`.
 
+    `mask` None: the message mask a learned policy was trained with (`commnav train --message-mask`;
+    none for every other policy); "" masks nothing.
+
     Task constants: `config_file` (JSON/TOML) then `set_items` ("key=value"), see eval/overrides.py;
     `num_humans` / `human_speed` (the paper's study axes) may come from either or from their own
     arguments (defaults 2 and 1.0), but not from both with different values. Both sources and the
@@ -126,7 +129,6 @@ def evaluate(
     if episodes < 1:
         raise ValueError(f"--episodes must be >= 1 (got {episodes})")
     scenes_root = Path(scenes_root or default_scenes_root())
-    mask_names = sorted(parse_mask(mask))
     task = task_overrides(config_file, set_items)
     baked = sorted(set(task) & set(SAMPLING_FIELDS))
     if baked:
@@ -145,6 +147,9 @@ def evaluate(
     except (TypeError, ValueError) as exc:
         raise EvalConfigError(f"bad task config: {exc}") from None
     instance = load_policy(policy, checkpoint, cfg=cfg)
+    if mask is None:  # a masked-message twin is evaluated as it was trained, unless told otherwise
+        mask = getattr(instance, "training_mask", "")
+    mask_names = sorted(parse_mask(mask))
     if checkpoint is None and is_checkpoint_path(policy):
         checkpoint, policy = policy, None
     if checkpoint is not None:  # recorded as (policy name, checkpoint file): both spellings alike

@@ -45,6 +45,8 @@ class LearnedPolicy(Policy):
             verbaliser=config.get("verbaliser") if env["comm_mode"] == "language" else None,
         )
         self.keys = model.keys
+        #: The message mask it was trained with (a masked-message twin's): eval's default mask.
+        self.training_mask = config.get("message_mask", "")
         self.feature = None
         if COMM_ESTIMATE_KEY in self.keys:
             if comm_estimator is None:

@@ -3,6 +3,8 @@ masked-message twin of a message arm (the same recipe with every training env's 
 
 from __future__ import annotations
 
+import json
+
 import pytest
 from typer.testing import CliRunner
 
@@ -70,6 +72,15 @@ def test_a_masked_twin_trains_from_the_asker_and_records_both(built_scenes_root,
     # a resume with another teacher would compute something else: refused, naming it
     r = CliRunner().invoke(app, [*args[:4], "explorer-comm", *args[5:], "--resume"])
     assert r.exit_code == 2 and "teacher" in r.output
+    # eval defaults to the mask it was trained with; --mask '' evaluates it with the messages
+    for given, want in ((None, sorted(WHOLE_MESSAGE.split(","))), ("", [])):
+        res = tmp_path / f"eval-{want}"
+        ev = ["eval", "--policy", str(out / "policy.pt"), "--episodes", "1", "--workers", "1", "--house"]
+        ev += ["test_000", "--scenes", str(built_scenes_root), "--out", str(res)]
+        ev += [] if given is None else ["--mask", given]
+        r = CliRunner().invoke(app, ev)
+        assert r.exit_code == 0, r.output
+        assert json.loads((res / "results.json").read_text())["config"]["mask"] == want
 
 
 @pytest.mark.slow
