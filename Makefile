@@ -22,10 +22,15 @@ setup: $(STAMP)
 demo: setup
 	$(VENV)/bin/commnav scenes build
 	$(VENV)/bin/commnav eval --policy explorer --episodes 400 --workers 2 --out runs/eval/explorer
-	$(VENV)/bin/commnav eval --policy explorer-comm --episodes 400 --workers 2 --out runs/eval/explorer-comm
-	# A learned policy: the shipped DAgger-trained ddppo (docs/results/training.md), no privileged input.
-	$(VENV)/bin/commnav eval --policy policies/checkpoints/ddppo.pt --episodes 400 --workers 2 --out runs/eval/ddppo
-	$(VENV)/bin/commnav report runs/eval/explorer runs/eval/explorer-comm runs/eval/ddppo --out runs/report
+	# The best communicating policies beside their masked-message twins (docs/results/comm_pays.md): the
+	# scripted asker, and its learned student (DAgger then PPO; the twin is evaluated blind, as trained).
+	$(VENV)/bin/commnav eval --policy asker --episodes 400 --workers 2 --out runs/eval/asker
+	$(VENV)/bin/commnav eval --policy asker-masked --episodes 400 --workers 2 --out runs/eval/asker-masked
+	$(VENV)/bin/commnav eval --policy policies/checkpoints/ddppo-int.pt --episodes 400 --workers 2 --out runs/eval/ddppo-int
+	$(VENV)/bin/commnav eval --policy policies/checkpoints/ddppo-int-masked.pt --episodes 400 --workers 2 --out runs/eval/ddppo-int-masked
+	$(VENV)/bin/commnav report runs/eval/explorer runs/eval/asker runs/eval/asker-masked runs/eval/ddppo-int runs/eval/ddppo-int-masked --out runs/report
+	$(VENV)/bin/commnav compare runs/eval/asker runs/eval/asker-masked --out runs/report/message_effect_asker
+	$(VENV)/bin/commnav compare runs/eval/ddppo-int runs/eval/ddppo-int-masked --out runs/report/message_effect_ddppo-int
 
 lint: setup
 	$(VENV)/bin/ruff check .

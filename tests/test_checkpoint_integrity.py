@@ -39,14 +39,17 @@ runner = CliRunner()
 
 #: content_sha256 of each shipped checkpoint (recorded when digests were added: every tensor bit-identical
 #: to the files before, and 4-episode evals of the policies gave identical episodes.csv). Replacing a
-#: shipped checkpoint on purpose updates this table.
+#: shipped checkpoint on purpose updates this table (ddppo-int.pt and ddppo-int-masked.pt: the asker's
+#: PPO students, docs/results/comm_pays.md; the earlier ddppo-int.pt is
+#: docs/results/training/checkpoints/ddppo-int-explorer-comm.pt, digest d3b01c76...).
 SHIPPED_DIGESTS = {
     "comm-l.pt": "f59742812bee4716f465bf43550e3abfd979bd6a1b894638f6e961cb53b15ea5",
     "comm.pt": "64d8e8670a8a949b030aae3a310c8e7f2ea34a35a662fdb6eaf71df656ffb6c2",
     "comm_l_colloquial.pt": "beb8c1c1094851781e2cb15d45281b21cd8963db1665c90e1a91af93909c5e2e",
     "comm_l_precise.pt": "0fb5de63baed3d098097b5f3bf8c88a6df5ffb937f505bdfbf738277feddfc2c",
     "comm_st_mlp.pt": "db0f6405870184ecf938eee1c76c9b3e47318b88d71bcfae56d177d04f7a817d",
-    "ddppo-int.pt": "d3b01c760d93ed6ee9a2ddec8617c0dde725c9972a0b2dec3108fcc02e2a2c0e",
+    "ddppo-int-masked.pt": "66dfb4c114b749dcb2231548a74cbb1d094468aa088efefe083ebcc8a15f25b3",
+    "ddppo-int.pt": "6c1ae7359ddc2dd6c317b820cd9477b6b948d2984b7a4c3520e69cfb6b6ce545",
     "ddppo.pt": "d54ae77df89190e6863922ad6d28435ed4a7099024e7abee2a23a6b0e006d8ae",
     "sda.pt": "046ac624a7d874f4881412e087cc7711df4b46b82b2eb163a00d915a1da35b2a",
 }
