@@ -182,6 +182,13 @@ def test_the_committed_test_tables_are_what_the_files_give():
     assert check_results(DATA / "results.toml", DATA / "RESULTS.md") is None
 
 
+def test_the_committed_result_pages_are_what_their_files_give():
+    """docs/results/comm_pays.md's tables come from its committed per-episode files (a stale table,
+    or a per-episode file changed without regenerating, fails here)."""
+    docs = DATA.parents[2] / "docs" / "results"
+    assert check_results(docs / "comm_pays" / "results.toml", docs / "comm_pays.md") is None
+
+
 def test_check_is_red_on_a_stale_file_and_green_after_regenerating(data):
     args = ["results", "--manifest", str(data / "results.toml"), "--out", str(data / "RESULTS.md"), "--check"]
     assert runner.invoke(app, args).exit_code == 0
