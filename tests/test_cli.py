@@ -368,8 +368,12 @@ def test_workers_zero_means_one_per_core_in_eval_collect_and_train(built_scenes_
         + ["--scenes", str(built_scenes_root), "--no-progress"],
     )
     assert result.exit_code == 0, (result.output, result.exception)
-    # train: --workers 0 passes its check; the next one (a COMM policy needs finetune) answers instead.
-    one_line_error(["train", "--policy", "comm", "--workers", "0", "--out", str(tmp_path / "t")], "finetune")
+    # train: --workers 0 passes its check; the next one (a message teacher for a policy without messages)
+    # answers instead.
+    one_line_error(
+        ["train", "--policy", "ddppo", "--teacher", "asker", "--workers", "0", "--out", str(tmp_path / "t")],
+        "reads messages but ddppo trains without them",
+    )
     one_line_error(
         [
             "eval",

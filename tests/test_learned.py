@@ -118,8 +118,6 @@ def test_cli_train_and_finetune(built_scenes_root, tmp_path):
     assert LearnedPolicy.from_checkpoint(snaps[-1]).name == "ddppo"
     r = runner.invoke(app, ["train", "--policy", "ddppo", "--out", str(out), "--bc-steps", "16", *base])
     assert r.exit_code == 2 and "--resume" in r.output
-    r = runner.invoke(app, ["train", "--policy", "comm", "--out", str(tmp_path / "c"), *base])
-    assert r.exit_code == 2 and "commnav finetune" in r.output
     r = runner.invoke(
         app,
         ["finetune", "--from", str(out / "policy.pt"), "--policy", "comm", "--comm",
