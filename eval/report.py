@@ -1,14 +1,17 @@
 """`build_report`: finished runs -> report.md in the paper's table layouts + one bar chart per metric.
 
 Which runs go where (a table is written only when some run matches it):
-- Table I (main results): runs with no mask, at full human speed, with at most 2 humans. Columns Int.
+- Table I (main results): runs with no mask (or a mask that is no ablation: a masked run with no unmasked
+  twin of the same identity, e.g. a masked-message twin evaluated as trained), at full human speed, with
+  at most 2 humans. Columns Int.
   (comm_mode != "none") and MH (num_humans > 1), then S ... ES as mean ± std across seeds (the paper's
   ±); a run with one seed shows half the 95% CI's width instead, marked †. A note under the table
   spells out Int., MH and which interval the CIs are (Wilson for rates: `ci_legend`).
 - Table II (component ablation): each group of >= 2 runs identical except for their mask (and label),
   with at least one masked run; rows "-x_h" etc., the unmasked run first under its own label. Means,
   as in the paper.
-- Table III (more humans): unmasked runs with >= 3 humans, full speed before slower; #H and Speed columns.
+- Table III (more humans): runs with >= 3 humans (unmasked, or masked as in Table I), full speed before
+  slower; #H and Speed columns. So every run is in some table.
 - ES-loss decomposition (every run): why episodes are not ES successes (`aggregate.es_loss_decomposition`,
   docs/EVALUATION.md), counts and shares; the collision kinds read "not recorded" for a results file
   written before the episode log.
@@ -124,12 +127,23 @@ def ci_legend(runs: list[Run]) -> str:
     return text
 
 
+def _ablation_groups(runs: list[Run]) -> list[list[Run]]:
+    """Table II's groups: >= 2 runs identical but for their mask, at least one of them masked."""
+    groups: dict[str, list[Run]] = {}
+    for r in runs:
+        groups.setdefault(r.group_key(), []).append(r)
+    return [g for g in groups.values() if len(g) >= 2 and any(r.config["mask"] for r in g)]
+
+
+def _main_kind(runs: list[Run]) -> list[Run]:
+    """Runs that are results of their own (Tables I and III): unmasked, or masked outside any ablation
+    group (a masked-message twin evaluated with the mask it was trained with)."""
+    ablated = {id(r) for g in _ablation_groups(runs) for r in g if r.config["mask"]}
+    return [r for r in runs if id(r) not in ablated]
+
+
 def table_main(runs: list[Run]) -> str | None:
-    rows = [
-        r
-        for r in runs
-        if not r.config["mask"] and r.config["human_speed_scale"] == 1 and r.config["num_humans"] <= 2
-    ]
+    rows = [r for r in _main_kind(runs) if r.config["human_speed_scale"] == 1 and r.config["num_humans"] <= 2]
     if not rows:
         return None
     body = [
@@ -160,13 +174,8 @@ def _mask_order(mask: list[str]) -> tuple:
 
 
 def table_ablation(runs: list[Run]) -> str | None:
-    groups: dict[str, list[Run]] = {}
-    for r in runs:
-        groups.setdefault(r.group_key(), []).append(r)
     sections = []
-    for members in groups.values():
-        if len(members) < 2 or not any(r.config["mask"] for r in members):
-            continue
+    for members in _ablation_groups(runs):
         base = [r for r in members if not r.config["mask"]]
         masked = sorted((r for r in members if r.config["mask"]), key=lambda r: _mask_order(r.config["mask"]))
         body = [[r.label, *(_mean(r, m) for m in TABLE_METRICS)] for r in base]
@@ -181,7 +190,7 @@ def table_ablation(runs: list[Run]) -> str | None:
 
 
 def table_more_humans(runs: list[Run]) -> str | None:
-    rows = [r for r in runs if not r.config["mask"] and r.config["num_humans"] >= 3]
+    rows = [r for r in _main_kind(runs) if r.config["num_humans"] >= 3]
     if not rows:
         return None
     rows = sorted(rows, key=lambda r: -r.config["human_speed_scale"])  # stable: input order within a speed

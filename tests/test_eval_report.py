@@ -320,3 +320,29 @@ def test_old_results_files_report_the_decomposition_without_collision_kinds(tmp_
     assert line.count("not recorded") == len(COLLISION_KINDS)
     n = len(json.loads(shipped[0].read_text())["episodes"])
     assert f"| {n} |" in line
+
+
+def test_a_masked_run_without_an_unmasked_twin_is_a_result_of_its_own(tmp_path):
+    """A masked-message twin evaluated with the mask it was trained with (another checkpoint: no unmasked
+    run of the same identity) was in no table: Tables I and III took unmasked runs only, Table II groups."""
+    d = tmp_path / "runs"
+    runs = [
+        make_run(d / "arm", "ARM", s_rate=0.75, policy="ddppo-int", checkpoint="arm.pt"),
+        make_run(
+            d / "twin", "TWIN", s_rate=0.5, policy="ddppo-int", checkpoint="twin.pt", mask=["x_h", "x_t"]
+        ),
+        make_run(
+            d / "twin3",
+            "TWIN",
+            s_rate=0.5,
+            policy="ddppo-int",
+            checkpoint="twin.pt",
+            mask=["x_h"],
+            num_humans=3,
+        ),
+        make_run(d / "arm_xh", "ARM", s_rate=0.5, policy="ddppo-int", checkpoint="arm.pt", mask=["x_h"]),
+    ]
+    md = build_report(runs, tmp_path / "report").read_text()
+    assert table_rows(section(md, "## Table I")) == ["ARM (arm) †", "TWIN (twin) †"]
+    assert table_rows(section(md, "## Table III")) == ["TWIN (twin3)"]
+    assert table_rows(section(md, "## Table II")) == ["ARM (arm)", "-x_h"]  # the arm's own ablation only
