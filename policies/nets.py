@@ -49,6 +49,7 @@ from commnav.tasks.env_spec import (
     DEPTH,
     DETECTOR,
     HUMANS_HISTORY,
+    PRIVILEGED_OBS_KEYS,
     SCAN_DEPTH,
     SCAN_DETECTOR,
     TARGET_IDENTIFIED,
@@ -63,7 +64,6 @@ __all__ = [
     "ActorCritic",
     "CommFeature",
     "NetConfig",
-    "PRIVILEGED_CRITIC_KEYS",
     "PrivilegedCritic",
     "build_actor_critic",
     "deployed_weights",
@@ -90,8 +90,6 @@ COMM_ESTIMATE_DIM = 4
 DIST_SCALE = 0.2  # 1 / 5 m
 AGE_SCALE = 0.01  # 1 / 100 steps
 AGE_CLIP = 5.0  # ages beyond 500 steps all look "old"
-#: The observation keys the privileged critic reads beyond the actor's (the "target_pose" grant).
-PRIVILEGED_CRITIC_KEYS = (TARGET_POSE, HUMANS_HISTORY)
 #: The state-dict prefix of the privileged critic's weights (training state, never deployed).
 PRIVILEGED_CRITIC_PREFIX = "privileged_critic."
 
@@ -424,7 +422,8 @@ class ActorCritic(nn.Module):
             head = PrivilegedCritic(self.net_cfg.hidden, self.net_cfg.embed)
         self.privileged_critic = head.to(self.log_std.device)
         self.critic.requires_grad_(False)
-        self.keys = (*self.keys, *(k for k in PRIVILEGED_CRITIC_KEYS if k not in self.keys))
+        # The privileged grant's observations (tasks.env_spec), which only the new head reads.
+        self.keys = (*self.keys, *(k for k in PRIVILEGED_OBS_KEYS if k not in self.keys))
 
     def value_head(self) -> nn.Module:
         """The module whose weights fit the value (PPO's critic warm-up trains only these)."""
