@@ -17,6 +17,15 @@ from commnav_cli.main import app
 WHOLE_MESSAGE = "x_h,x_t,x_l,x_d,x_p"
 
 
+def tiny_train(policy_args: list[str], out, scenes_root) -> list[str]:
+    """`commnav train` with POLICY_ARGS at toy size (one 16-step DAgger iteration of a 16-wide net)."""
+    return [
+        "train", *policy_args, "--out", str(out), "--bc-steps", "16", "--hidden", "16",
+        "--scenes", str(scenes_root), "--num-envs", "2", "--workers", "1", "--bc-rollout", "8",
+        "--bc-replay", "1", "--bc-epochs", "1",
+    ]  # fmt: skip
+
+
 def test_bad_teacher_or_mask_is_a_setting_error():
     with pytest.raises(SettingError, match="unknown --teacher 'teleport': choose one of oracle"):
         TrainSettings(teacher="teleport")
@@ -58,11 +67,8 @@ def test_message_mask_reaches_the_training_env(built_scenes_root):
 @pytest.mark.slow
 def test_a_masked_twin_trains_from_the_asker_and_records_both(built_scenes_root, tmp_path):
     out = tmp_path / "twin"
-    args = [
-        "train", "--policy", "ddppo-int", "--teacher", "asker", "--message-mask", WHOLE_MESSAGE,
-        "--out", str(out), "--bc-steps", "16", "--hidden", "16", "--scenes", str(built_scenes_root),
-        "--num-envs", "2", "--workers", "1", "--bc-rollout", "8", "--bc-replay", "1", "--bc-epochs", "1",
-    ]  # fmt: skip
+    twin = ["--policy", "ddppo-int", "--teacher", "asker", "--message-mask", WHOLE_MESSAGE]
+    args = tiny_train(twin, out, built_scenes_root)
     r = CliRunner().invoke(app, args)
     assert r.exit_code == 0, r.output
     config = load_checkpoint(out / "policy.pt", kind="policy")["config"]
@@ -88,11 +94,7 @@ def test_a_student_without_messages_learns_from_the_content_blind_asker(built_sc
     """asker-masked zeroes every message before reading it: a ddppo student may learn from it; the
     training envs carry the channel for the teacher only, the checkpoint's env has no messages."""
     out = tmp_path / "ddppo"
-    args = [
-        "train", "--policy", "ddppo", "--teacher", "asker-masked",
-        "--out", str(out), "--bc-steps", "16", "--hidden", "16", "--scenes", str(built_scenes_root),
-        "--num-envs", "2", "--workers", "1", "--bc-rollout", "8", "--bc-replay", "1", "--bc-epochs", "1",
-    ]  # fmt: skip
+    args = tiny_train(["--policy", "ddppo", "--teacher", "asker-masked"], out, built_scenes_root)
     r = CliRunner().invoke(app, args)
     assert r.exit_code == 0, r.output
     config = load_checkpoint(out / "policy.pt", kind="policy")["config"]
@@ -106,11 +108,7 @@ def test_comm_trains_from_step_0_with_the_frozen_comm(built_scenes_root, tmp_pat
     """The paper's COMM (Train) of its Table IV: the COMM input from step 0 (not a fine-tune); the
     checkpoint embeds the frozen COMM the input came from, so eval rebuilds it."""
     out = tmp_path / "comm"
-    args = [
-        "train", "--policy", "comm", "--teacher", "asker",
-        "--out", str(out), "--bc-steps", "16", "--hidden", "16", "--scenes", str(built_scenes_root),
-        "--num-envs", "2", "--workers", "1", "--bc-rollout", "8", "--bc-replay", "1", "--bc-epochs", "1",
-    ]  # fmt: skip
+    args = tiny_train(["--policy", "comm", "--teacher", "asker"], out, built_scenes_root)
     r = CliRunner().invoke(app, args)
     assert r.exit_code == 0, r.output
     policy = LearnedPolicy.from_checkpoint(out / "policy.pt")
